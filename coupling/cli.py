@@ -1,0 +1,93 @@
+"""The ``studsim`` command line.
+
+Sub-commands: ``geometry`` (mesh export).  Each exits 2 with one line on bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .errors import UserError
+
+
+def _positive(name):
+    def conv(s):
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {s!r}") from None
+        if not v > 0:
+            raise argparse.ArgumentTypeError(f"{name} must be > 0, got {s!r}")
+        return v
+    return conv
+
+
+def cmd_geometry(args) -> int:
+    from geometry import builders
+    from geometry.export import write_surface, write_volume
+    from geometry.mesh import enclosed_volume
+    out = Path(args.out)
+    spec = builders.BracketSpec(shape=args.shape, ring_radius_m=args.ring_radius_mm * 1e-3,
+                                turn_deg=args.turn_deg, include_plate=args.plate,
+                                mesh_size_m=args.mesh_size_mm * 1e-3)
+    bracket = builders.bracket_surface(spec)
+    written = write_surface(bracket, out / f"bracket_{args.shape}")
+    box = builders.box_surface()
+    written += write_surface(box, out / "box")
+    info = {"shape": args.shape, "ring_radius_mm": args.ring_radius_mm,
+            "bracket_triangles": int(len(bracket.triangles)),
+            "stud_volumes_mm3": [enclosed_volume(*_part(bracket, k)) * 1e9 for k in range(3)]}
+    if not args.no_assembly:
+        asm = builders.assembly_volume(builders.AssemblySpec(
+            shape=args.shape, ring_radius_m=args.ring_radius_mm * 1e-3, turn_deg=args.turn_deg,
+            mesh_size_m=args.assembly_mesh_size_mm * 1e-3))
+        written += write_volume(asm, out / f"assembly_{args.shape}")
+        written += write_surface(asm.surface_mesh("contact"), out / f"assembly_{args.shape}_contact",
+                                 formats=("stl", "vtu"))
+        info.update(assembly_nodes=int(len(asm.points)), assembly_tets=int(len(asm.tets)),
+                    assembly_volume_mm3=asm.region_volume_m3() * 1e9)
+    (out / f"geometry_{args.shape}.json").write_text(json.dumps(info, indent=2))
+    for p in written:
+        print(p)
+    return 0
+
+
+def _part(m, k):
+    s = m.select(k)
+    return s.points, s.triangles
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from geometry.studs import SHAPES
+    p = argparse.ArgumentParser(prog="studsim", description="Football studs in artificial turf: DEM-FEM pipeline.")
+    sub = p.add_subparsers(dest="command", required=True)
+    g = sub.add_parser("geometry", help="write bracket, box and assembly meshes for a stud shape")
+    g.add_argument("--shape", choices=SHAPES, default="round")
+    g.add_argument("--out", required=True, help="output folder")
+    g.add_argument("--ring-radius-mm", type=_positive("--ring-radius-mm"), default=20.0)
+    g.add_argument("--turn-deg", type=float, default=0.0, help="turn of each stud about its own axis")
+    g.add_argument("--mesh-size-mm", type=_positive("--mesh-size-mm"), default=1.5)
+    g.add_argument("--assembly-mesh-size-mm", type=_positive("--assembly-mesh-size-mm"), default=4.0)
+    g.add_argument("--plate", action="store_true", help="include the bracket plate in the DEM wall")
+    g.add_argument("--no-assembly", action="store_true", help="skip the FEM tet mesh")
+    g.set_defaults(func=cmd_geometry)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except UserError as e:
+        print(f"studsim: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("studsim: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Numba discrete element model of rubber infill: spheres and triangle-mesh walls."""

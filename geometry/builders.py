@@ -1,0 +1,421 @@
+"""gmsh builders: parameters in, gmsh OCC model with named physical groups, numpy meshes out.
+
+SI units (metres), z up.  Every builder opens its own gmsh session
+(:func:`gmsh_session`), so builders can be called one after another from one
+process; gmsh itself is not thread-safe, so do not call them from threads.
+
+The reference bracket (thesis section 3.3, Figs 2.3, 3.6; ring radius ours,
+see :data:`DEFAULT_RING_RADIUS_M`): three studs whose axes stand on a circle
+of radius ``ring_radius`` about the z axis, at 90, 210 and 330 degrees from +x
+(one stud on +y), tips in the plane z = 0, hanging below a steel disc
+(radius 35 mm, 6.35 mm thick) whose underside is the plane z = h.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .mesh import SurfaceMesh, VolumeMesh, compact, merge, orient_outward, tet_volumes
+from .studs import HEIGHT_M, stud_dims
+
+#: Ring radius of the reference bracket [m].  The thesis gives none; 20 mm makes
+#: the thesis's rotation protocol in Yade 2023 (round studs, density 15220 kg/m3)
+#: give about its reported 201 N.mm average torque (212 N.mm average, 393 max
+#: against 201 / 401; rings of 17 and 30 mm gave 154 and 317 N.mm): see issue 2.
+DEFAULT_RING_RADIUS_M = 20e-3
+#: Angular positions of the three studs [deg from +x], one stud on +y.
+STUD_ANGLES_DEG = (90.0, 210.0, 330.0)
+#: Bracket plate: steel disc radius and thickness [m] (issue 2; 1/4 inch plate).
+PLATE_RADIUS_M = 35e-3
+PLATE_THICKNESS_M = 6.35e-3
+#: Box inside length [m]: 112.5 + 112.5 - 6.35 - 6.35 mm (Appendix C); wall height ours.
+BOX_INSIDE_M = 212.3e-3
+BOX_WALL_HEIGHT_M = 50e-3
+#: Deformable assembly defaults [m]: sole plate 70 x 70 x 4 mm, foot proxy 20 mm thick.
+SOLE_SIZE_M = (70e-3, 70e-3, 4e-3)
+FOOT_THICKNESS_M = 20e-3
+
+
+@contextlib.contextmanager
+def gmsh_session(verbose: bool = False):
+    """Initialise gmsh quietly (no signal handlers, so it works off the main thread too)."""
+    import gmsh
+    if gmsh.isInitialized():
+        gmsh.finalize()
+    gmsh.initialize(interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 1 if verbose else 0)
+        gmsh.option.setNumber("General.Verbosity", 2)
+        gmsh.option.setNumber("General.NumThreads", 1)
+        gmsh.option.setNumber("Mesh.RandomSeed", 1)
+        gmsh.model.add("studsim")
+        yield gmsh
+    finally:
+        gmsh.finalize()
+
+
+def stud_positions(ring_radius_m: float = DEFAULT_RING_RADIUS_M,
+                   angles_deg=STUD_ANGLES_DEG) -> np.ndarray:
+    """(3, 2) xy positions of the stud axes [m]."""
+    a = np.radians(np.asarray(angles_deg, dtype=float))
+    return ring_radius_m * np.column_stack([np.cos(a), np.sin(a)])
+
+
+def _turns(turn_deg, n=3) -> list[float]:
+    if np.isscalar(turn_deg):
+        return [float(turn_deg)] * n
+    t = [float(x) for x in turn_deg]
+    if len(t) != n:
+        raise ValueError(f"turn_deg needs 1 or {n} values, got {len(t)}")
+    return t
+
+
+def _occ_polyhedron(occ, bottom: np.ndarray, top: np.ndarray, z0: float, z1: float) -> int:
+    """Solid between polygon ``bottom`` at z0 and ``top`` at z1 (same vertex count, or a
+    2-point edge on top as for the wedge), built face by face."""
+    def pts(poly, z):
+        return [occ.addPoint(float(x), float(y), z) for x, y in poly]
+
+    pb = pts(bottom, z0)
+    n = len(pb)
+    faces = []
+    if len(top) == 2:  # wedge: bottom is a rectangle (-b,-a),(b,-a),(b,a),(-b,a); top an edge along y
+        pt = pts(top, z1)  # (e, -c), (e, c)
+        lb = [occ.addLine(pb[i], pb[(i + 1) % 4]) for i in range(4)]
+        le = occ.addLine(pt[0], pt[1])
+        s = [occ.addLine(pb[0], pt[0]), occ.addLine(pb[1], pt[0]), occ.addLine(pb[2], pt[1]),
+             occ.addLine(pb[3], pt[1])]
+        loops = [
+            [lb[0], lb[1], lb[2], lb[3]],       # base rectangle
+            [lb[0], s[1], s[0]],                # y = -a end triangle
+            [lb[1], s[2], le, s[1]],            # +x trapezoid
+            [lb[2], s[3], s[2]],                # y = +a end triangle
+            [lb[3], s[0], le, s[3]],            # -x trapezoid
+        ]
+    else:
+        pt = pts(top, z1)
+        lb = [occ.addLine(pb[i], pb[(i + 1) % n]) for i in range(n)]
+        lt = [occ.addLine(pt[i], pt[(i + 1) % n]) for i in range(n)]
+        sd = [occ.addLine(pb[i], pt[i]) for i in range(n)]
+        loops = [lb, lt] + [[lb[i], sd[(i + 1) % n], lt[i], sd[i]] for i in range(n)]
+    for lp in loops:
+        faces.append(occ.addPlaneSurface([occ.addCurveLoop(lp)]))
+    return occ.addVolume([occ.addSurfaceLoop(faces, sewing=True)])
+
+
+def _occ_stadium_wire(occ, length: float, radius: float, z: float) -> int:
+    """Closed wire of a stadium: straight length along y, half-discs of ``radius`` at y = +-length/2.
+
+    Each half-circle is two quarter arcs (a 180-degree arc is ambiguous to OCC)."""
+    hl = length / 2.0
+    p = [occ.addPoint(radius, -hl, z), occ.addPoint(radius, hl, z), occ.addPoint(0, hl + radius, z),
+         occ.addPoint(-radius, hl, z), occ.addPoint(-radius, -hl, z), occ.addPoint(0, -hl - radius, z)]
+    c1, c2 = occ.addPoint(0, hl, z), occ.addPoint(0, -hl, z)
+    curves = [occ.addLine(p[0], p[1]), occ.addCircleArc(p[1], c1, p[2]), occ.addCircleArc(p[2], c1, p[3]),
+              occ.addLine(p[3], p[4]), occ.addCircleArc(p[4], c2, p[5]), occ.addCircleArc(p[5], c2, p[0])]
+    return occ.addWire(curves)
+
+
+def add_stud(occ, shape: str, x: float = 0.0, y: float = 0.0, z_tip: float = 0.0,
+             turn_deg: float = 0.0, **dims_kw) -> int:
+    """Add one stud as an OCC volume: tip face at z_tip, wide end at z_tip + h, axis at (x, y).
+
+    ``turn_deg`` turns the stud about its own axis (counter-clockwise seen from above).
+    Returns the volume tag.
+    """
+    d = stud_dims(shape, **dims_kw)
+    h = d.height_m
+    z0, z1 = z_tip, z_tip + h
+    if shape == "round":
+        tag = occ.addCone(0, 0, z0, 0, 0, h, d.params["tip_radius_m"], d.params["base_radius_m"])
+    elif shape == "bladed":
+        p = d.params
+        w0 = _occ_stadium_wire(occ, p["straight_length_m"], p["tip_end_radius_m"], z0)
+        w1 = _occ_stadium_wire(occ, p["straight_length_m"], p["base_end_radius_m"], z1)
+        tag = occ.addThruSections([w0, w1], makeSolid=True, makeRuled=True)[0][1]
+    elif shape == "cross":
+        poly = d.tip_polygon()
+        tag = _occ_polyhedron(occ, poly, poly, z0, z1)
+    elif shape == "wedge":
+        tag = _occ_polyhedron(occ, d.base_polygon(), d.tip_polygon(), z1, z0)
+    else:  # square, hex: frustum between tip and base polygons
+        tag = _occ_polyhedron(occ, d.tip_polygon(), d.base_polygon(), z0, z1)
+    if turn_deg:
+        occ.rotate([(3, tag)], 0, 0, 0, 0, 0, 1, math.radians(turn_deg))
+    if x or y:
+        occ.translate([(3, tag)], x, y, 0)
+    return tag
+
+
+def _mesh_options(gmsh, mesh_size_m: float, curvature_points: int = 40):
+    gmsh.option.setNumber("Mesh.MeshSizeMax", mesh_size_m)
+    gmsh.option.setNumber("Mesh.MeshSizeMin", mesh_size_m / 20.0)
+    gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", curvature_points)
+    gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 1)
+    gmsh.option.setNumber("Mesh.Algorithm", 6)
+
+
+def _node_table(gmsh):
+    tags, coords, _ = gmsh.model.mesh.getNodes()
+    pts = coords.reshape(-1, 3)
+    lut = np.full(int(tags.max()) + 1, -1, dtype=np.int64)
+    lut[tags.astype(np.int64)] = np.arange(len(tags))
+    return pts, lut
+
+
+def _surface_triangles(gmsh, surf_tags, lut) -> np.ndarray:
+    out = []
+    for s in surf_tags:
+        types, _, nodes = gmsh.model.mesh.getElements(2, s)
+        for t, nd in zip(types, nodes):
+            if t != 2:
+                raise RuntimeError(f"unexpected element type {t} on surface {s} (want linear triangles)")
+            out.append(lut[nd.astype(np.int64)].reshape(-1, 3))
+    return np.vstack(out) if out else np.zeros((0, 3), dtype=np.int64)
+
+
+def _volume_boundary(gmsh, vol_tag) -> list[int]:
+    return [abs(t) for (_, t) in gmsh.model.getBoundary([(3, vol_tag)], oriented=False)]
+
+
+def stud_surface(shape: str, mesh_size_m: float = 1.5e-3, turn_deg: float = 0.0,
+                 curvature_points: int = 40, **dims_kw) -> SurfaceMesh:
+    """Closed, outward surface mesh of one stud in its own frame (tip at z = 0)."""
+    with gmsh_session() as gmsh:
+        occ = gmsh.model.occ
+        v = add_stud(occ, shape, turn_deg=turn_deg, **dims_kw)
+        occ.synchronize()
+        gmsh.model.addPhysicalGroup(3, [v], name=f"stud_{shape}")
+        _mesh_options(gmsh, mesh_size_m, curvature_points)
+        gmsh.model.mesh.generate(2)
+        pts, lut = _node_table(gmsh)
+        tris = _surface_triangles(gmsh, _volume_boundary(gmsh, v), lut)
+    m = compact(pts, tris)
+    m.triangles = orient_outward(m.points, m.triangles)
+    return m
+
+
+@dataclass
+class BracketSpec:
+    """The reference bracket: stud shape, ring radius [m], stud turn [deg], plate switch."""
+
+    shape: str = "round"
+    ring_radius_m: float = DEFAULT_RING_RADIUS_M
+    turn_deg: float | tuple = 0.0
+    include_plate: bool = False
+    plate_radius_m: float = PLATE_RADIUS_M
+    plate_thickness_m: float = PLATE_THICKNESS_M
+    mesh_size_m: float = 1.5e-3
+    plate_mesh_size_m: float = 5e-3
+    #: elements per 2 pi on curved faces; 40 keeps a faceted round stud's volume within 0.3 %
+    curvature_points: int = 40
+
+
+def bracket_surface(spec: BracketSpec | None = None, **kw) -> SurfaceMesh:
+    """DEM wall of the bracket: three closed stud surfaces (parts 0, 1, 2) and,
+    when ``include_plate``, the plate's closed surface (part 3).  Tips at z = 0,
+    ring centred on the z axis.
+
+    The studs are meshed separately (not fused to the plate): each is a closed
+    surface, as the thesis's studs.mesh (App. H imports the studs alone).
+    """
+    spec = spec or BracketSpec(**kw)
+    xy = stud_positions(spec.ring_radius_m)
+    turns = _turns(spec.turn_deg)
+    parts, names = [], []
+    for k in range(3):
+        s = stud_surface(spec.shape, spec.mesh_size_m, turn_deg=turns[k],
+                         curvature_points=spec.curvature_points)
+        parts.append(s.transformed(shift=(xy[k, 0], xy[k, 1], 0.0)))
+        names.append(f"stud_{k}")
+    if spec.include_plate:
+        parts.append(plate_surface(spec.plate_radius_m, spec.plate_thickness_m, HEIGHT_M,
+                                   spec.plate_mesh_size_m))
+        names.append("plate")
+    return merge(parts, names)
+
+
+def plate_surface(radius_m=PLATE_RADIUS_M, thickness_m=PLATE_THICKNESS_M, z_bottom_m=HEIGHT_M,
+                  mesh_size_m=5e-3) -> SurfaceMesh:
+    """Closed surface of the bracket plate (disc), underside at ``z_bottom_m``."""
+    with gmsh_session() as gmsh:
+        occ = gmsh.model.occ
+        v = occ.addCylinder(0, 0, z_bottom_m, 0, 0, thickness_m, radius_m)
+        occ.synchronize()
+        _mesh_options(gmsh, mesh_size_m, curvature_points=36)
+        gmsh.model.mesh.generate(2)
+        pts, lut = _node_table(gmsh)
+        tris = _surface_triangles(gmsh, _volume_boundary(gmsh, v), lut)
+    m = compact(pts, tris)
+    m.triangles = orient_outward(m.points, m.triangles)
+    return m
+
+
+def box_surface(inside_m: float = BOX_INSIDE_M, wall_height_m: float = BOX_WALL_HEIGHT_M,
+                mesh_size_m: float = 20e-3) -> SurfaceMesh:
+    """The rigid box as the DEM sees it: floor (z = 0) and four walls, open top.
+
+    Inside ``inside_m`` x ``inside_m`` centred on the z axis; normals point into
+    the box (towards the infill).  Parts: 0 floor, 1..4 walls (+x, +y, -x, -y).
+    """
+    h = inside_m / 2.0
+    with gmsh_session() as gmsh:
+        occ = gmsh.model.occ
+        floor = occ.addRectangle(-h, -h, 0.0, inside_m, inside_m)
+        occ.synchronize()
+        walls = []
+        for ang in (0.0, 90.0, 180.0, 270.0):
+            w = occ.addRectangle(-h, 0.0, 0.0, inside_m, wall_height_m)
+            occ.rotate([(2, w)], 0, 0, 0, 1, 0, 0, math.pi / 2)       # into the xz plane ... at y = 0
+            occ.rotate([(2, w)], 0, 0, 0, 0, 0, 1, math.pi / 2)       # ... now the yz plane
+            occ.translate([(2, w)], h, 0, 0)                          # wall at x = +h
+            occ.rotate([(2, w)], 0, 0, 0, 0, 0, 1, math.radians(ang))
+            walls.append(w)
+        occ.synchronize()
+        _mesh_options(gmsh, mesh_size_m)
+        gmsh.model.mesh.generate(2)
+        pts, lut = _node_table(gmsh)
+        surfaces = [floor] + walls
+        meshes = [compact(pts, _surface_triangles(gmsh, [s], lut)) for s in surfaces]
+    out = []
+    for k, m in enumerate(meshes):
+        n = np.cross(m.points[m.triangles[:, 1]] - m.points[m.triangles[:, 0]],
+                     m.points[m.triangles[:, 2]] - m.points[m.triangles[:, 0]])
+        c = m.points[m.triangles].mean(axis=1)
+        inward = -c.copy()
+        inward[:, 2] = 0.0
+        if k == 0:
+            inward = np.tile([0.0, 0.0, 1.0], (len(c), 1))
+        flip = np.einsum("ij,ij->i", n, inward) < 0
+        m.triangles[flip] = m.triangles[flip][:, ::-1]
+        out.append(m)
+    return merge(out, ["floor", "wall_+x", "wall_+y", "wall_-x", "wall_-y"])
+
+
+@dataclass
+class AssemblySpec:
+    """The deformable assembly of the FEM: studs fused to a sole plate and a foot proxy.
+
+    Sole plate (default 70 x 70 x 4 mm) with its underside at z = h (stud
+    height), foot-proxy block above it (default 20 mm).  ``mesh_size_m`` is the
+    characteristic length; ``tip_mesh_size_m`` (optional) refines near the stud tips.
+    """
+
+    shape: str = "round"
+    ring_radius_m: float = DEFAULT_RING_RADIUS_M
+    turn_deg: float | tuple = 0.0
+    sole_size_m: tuple = SOLE_SIZE_M
+    foot_thickness_m: float = FOOT_THICKNESS_M
+    mesh_size_m: float = 4e-3
+    tip_mesh_size_m: float | None = None
+    curvature_points: int = 32
+
+
+def assembly_volume(spec: AssemblySpec | None = None, **kw) -> VolumeMesh:
+    """Tetrahedral mesh of the assembly with regions ``stud_0..2``, ``sole``, ``foot``.
+
+    Boundary groups (outward triangles on the volume's nodes):
+    ``foot_top`` (the driven surface), ``contact`` (every other boundary face:
+    what can touch infill), ``stud_k`` (each stud's exposed faces).
+    """
+    spec = spec or AssemblySpec(**kw)
+    h = HEIGHT_M
+    sx, sy, sz = spec.sole_size_m
+    xy = stud_positions(spec.ring_radius_m)
+    turns = _turns(spec.turn_deg)
+    with gmsh_session() as gmsh:
+        occ = gmsh.model.occ
+        studs = [add_stud(occ, spec.shape, xy[k, 0], xy[k, 1], 0.0, turns[k]) for k in range(3)]
+        sole = occ.addBox(-sx / 2, -sy / 2, h, sx, sy, sz)
+        foot = occ.addBox(-sx / 2, -sy / 2, h + sz, sx, sy, spec.foot_thickness_m)
+        tool = [(3, t) for t in studs] + [(3, foot)]
+        _, out_map = occ.fragment([(3, sole)], tool)
+        occ.synchronize()
+        # out_map[i]: the pieces of input i (sole first, then studs, then foot)
+        pieces = {"sole": out_map[0], "foot": out_map[4]}
+        for k in range(3):
+            pieces[f"stud_{k}"] = out_map[1 + k]
+        region_names, region_of_vol = {}, {}
+        for rid, name in enumerate(["stud_0", "stud_1", "stud_2", "sole", "foot"]):
+            vols = [t for (d, t) in pieces[name] if d == 3]
+            gmsh.model.addPhysicalGroup(3, vols, tag=rid + 1, name=name)
+            region_names[rid] = name
+            for v in vols:
+                region_of_vol[v] = rid
+        all_vols = [t for (_, t) in gmsh.model.getEntities(3)]
+        outer = [abs(t) for (_, t) in gmsh.model.getBoundary([(3, v) for v in all_vols],
+                                                              combined=True, oriented=False)]
+        ztop = h + sz + spec.foot_thickness_m
+        foot_top, contact, stud_faces = [], [], {k: [] for k in range(3)}
+        for s in outer:
+            bb = gmsh.model.getBoundingBox(2, s)
+            if abs(bb[2] - ztop) < 1e-6 and abs(bb[5] - ztop) < 1e-6:
+                foot_top.append(s)
+            else:
+                contact.append(s)
+                up, _ = gmsh.model.getAdjacencies(2, s)
+                for v in up:
+                    r = region_of_vol.get(v)
+                    if r is not None and r < 3:
+                        stud_faces[r].append(s)
+        gmsh.model.addPhysicalGroup(2, foot_top, name="foot_top")
+        gmsh.model.addPhysicalGroup(2, contact, name="contact")
+        _mesh_options(gmsh, spec.mesh_size_m, spec.curvature_points)
+        if spec.tip_mesh_size_m:
+            tips = []
+            for s in contact:
+                bb = gmsh.model.getBoundingBox(2, s)
+                if bb[2] < 0.25 * h:
+                    tips.append(s)
+            f = gmsh.model.mesh.field
+            fd = f.add("Distance")
+            f.setNumbers(fd, "SurfacesList", tips)
+            ft = f.add("Threshold")
+            f.setNumber(ft, "InField", fd)
+            f.setNumber(ft, "SizeMin", spec.tip_mesh_size_m)
+            f.setNumber(ft, "SizeMax", spec.mesh_size_m)
+            f.setNumber(ft, "DistMin", 0.1 * h)
+            f.setNumber(ft, "DistMax", 0.6 * h)
+            f.setAsBackgroundMesh(ft)
+            gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+        gmsh.model.mesh.generate(3)
+        gmsh.model.mesh.optimize("Netgen")
+        pts, lut = _node_table(gmsh)
+        tets, region = [], []
+        for v in all_vols:
+            types, _, nodes = gmsh.model.mesh.getElements(3, v)
+            for t, nd in zip(types, nodes):
+                if t != 4:
+                    raise RuntimeError(f"unexpected element type {t} in volume {v}")
+                tt = lut[nd.astype(np.int64)].reshape(-1, 4)
+                tets.append(tt)
+                region.append(np.full(len(tt), region_of_vol[v]))
+        tets = np.vstack(tets)
+        region = np.concatenate(region)
+        surfaces = {"foot_top": _surface_triangles(gmsh, foot_top, lut),
+                    "contact": _surface_triangles(gmsh, contact, lut)}
+        for k in range(3):
+            surfaces[f"stud_{k}"] = _surface_triangles(gmsh, stud_faces[k], lut)
+    # drop nodes not used by tets (gmsh keeps geometry-vertex nodes of all entities)
+    used, inv = np.unique(tets.ravel(), return_inverse=True)
+    remap = np.full(len(pts), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    pts = pts[used]
+    tets = inv.reshape(-1, 4)
+    neg = tet_volumes(pts, tets) < 0
+    tets[neg] = tets[neg][:, [0, 2, 1, 3]]
+    for name, tri in surfaces.items():
+        surfaces[name] = _orient_boundary(pts, tets, remap[tri])
+    return VolumeMesh(pts, tets, region, region_names, surfaces)
+
+
+def _orient_boundary(pts, tets, tri):
+    """Orient boundary triangles outward using the tet that owns each face."""
+    from .mesh import boundary_triangles
+    bt = boundary_triangles(tets)
+    key = {tuple(sorted(t)): t for t in bt.tolist()}
+    out = np.array([key[tuple(sorted(t))] for t in tri.tolist()], dtype=np.int64)
+    return out.reshape(-1, 3)

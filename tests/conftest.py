@@ -1,0 +1,35 @@
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+FIXTURES = Path(__file__).parent / "fixtures"
+
+
+def _has_gmsh():
+    try:
+        import gmsh  # noqa: F401
+        return True
+    except Exception:  # pragma: no cover - missing system libraries
+        return False
+
+
+HAS_GMSH = _has_gmsh()
+needs_gmsh = pytest.mark.skipif(not HAS_GMSH, reason="gmsh not importable")
+
+
+@pytest.fixture(scope="session")
+def bracket_fixture():
+    from geometry.mesh import SurfaceMesh
+    d = np.load(FIXTURES / "bracket_round_coarse.npz")
+    return SurfaceMesh(d["points"], d["triangles"], d["part"])
+
+
+@pytest.fixture(scope="session")
+def assembly_fixture():
+    from geometry.mesh import VolumeMesh
+    d = np.load(FIXTURES / "assembly_round_coarse.npz")
+    surfaces = {k[5:]: d[k] for k in d.files if k.startswith("surf_")}
+    names = {0: "stud_0", 1: "stud_1", 2: "stud_2", 3: "sole", 4: "foot"}
+    return VolumeMesh(d["points"], d["tets"], d["region"], names, surfaces)
