@@ -1,0 +1,513 @@
+"""The DEM step, compiled: Yade's engine sequence without its Python.
+
+One call of :func:`advance` runs up to ``n_steps`` steps and returns early when the
+Verlet lists need a rebuild.  Each step (Yade: ForceResetter -> collider ->
+InteractionLoop(geometry, physics, law) -> NewtonIntegrator, plus kinematic engines):
+
+1. walls: each wall's rigid pose advances exactly (translation of its pivot, rotation
+   about it); its vertices are placed at R (X_ref + u) + t, u the elastic displacement
+   set from outside (coupling), with velocities v + w x (x - p) + R du/dt.
+2. one parallel region over sphere pairs (contact geometry + Cundall-Strack law, one
+   result per pair, no scatter) and wall vertices (step 1's placement);
+3. one parallel region over spheres: sphere-wall contacts (closest feature, one contact
+   per touched feature), gather of the pair forces, Newton's law with Cundall damping,
+   leapfrog update;
+4. a serial pass summing each wall's force and torque (and, on request, the force on
+   each wall vertex, split by the barycentric weights of the contact point so that force
+   and moment are conserved).
+
+Units: SI.  Sources: see :mod:`dem.contact_law` (law, ScGeom kinematics) and
+Yade pkg/dem/NewtonIntegrator.cpp (``cundallDamp2nd``: a_k *= 1 - damping *
+sign(a_k (v_k + dt a_k / 2)), gravity damped too, Yade's default ``dampGravity``).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .contact_geometry import closest_point_triangle, feature_vertices
+from .contact_law import rolling_update, rotate_shear, shear_update, sphere_sphere_stiffness
+from .jit import inline, kernel, prange
+
+# bits of the per-sphere ``blocked`` mask (Yade's blockedDOFs)
+BLOCK_X, BLOCK_Y, BLOCK_Z, BLOCK_RX, BLOCK_RY, BLOCK_RZ = 1, 2, 4, 8, 16, 32
+BLOCK_ALL = 63
+
+
+@inline
+def _sign(x):
+    if x > 0.0:
+        return 1.0
+    if x < 0.0:
+        return -1.0
+    return 0.0
+
+
+@inline
+def _dashpot(e, kn, meff):
+    """Normal dashpot coefficient cn = 2 zeta sqrt(m_eff kn) for restitution e (1: none)."""
+    if e >= 1.0:
+        return 0.0
+    le = math.log(e)
+    zeta = -le / math.sqrt(math.pi * math.pi + le * le)
+    return 2.0 * zeta * math.sqrt(meff * kn)
+
+
+@kernel
+def update_wall_poses(dt, wall_R, wall_t, wall_p, wall_v, wall_w):
+    """Advance each wall's rigid pose by dt: pivot p += v dt; R <- exp(w dt) R;
+    t <- p_new + exp(w dt) (t - p_old).  Exact for constant v, w."""
+    nw = wall_R.shape[0]
+    for w in range(nw):
+        ox, oy, oz = wall_w[w, 0] * dt, wall_w[w, 1] * dt, wall_w[w, 2] * dt
+        ang = math.sqrt(ox * ox + oy * oy + oz * oz)
+        R = np.eye(3)
+        if ang > 0.0:
+            kx, ky, kz = ox / ang, oy / ang, oz / ang
+            c, s = math.cos(ang), math.sin(ang)
+            C = 1.0 - c
+            R[0, 0] = c + kx * kx * C
+            R[0, 1] = kx * ky * C - kz * s
+            R[0, 2] = kx * kz * C + ky * s
+            R[1, 0] = ky * kx * C + kz * s
+            R[1, 1] = c + ky * ky * C
+            R[1, 2] = ky * kz * C - kx * s
+            R[2, 0] = kz * kx * C - ky * s
+            R[2, 1] = kz * ky * C + kx * s
+            R[2, 2] = c + kz * kz * C
+        tp = np.empty(3)
+        for d in range(3):
+            tp[d] = wall_t[w, d] - wall_p[w, d]
+            wall_p[w, d] += wall_v[w, d] * dt
+        for d in range(3):
+            wall_t[w, d] = wall_p[w, d] + R[d, 0] * tp[0] + R[d, 1] * tp[1] + R[d, 2] * tp[2]
+        Rn = np.empty((3, 3))
+        for a in range(3):
+            for b in range(3):
+                Rn[a, b] = R[a, 0] * wall_R[w, 0, b] + R[a, 1] * wall_R[w, 1, b] + R[a, 2] * wall_R[w, 2, b]
+        wall_R[w] = Rn
+
+
+@inline
+def _place_vertex(k, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w):
+    w = vwall[k]
+    X0 = Xref[k, 0] + u[k, 0]
+    X1 = Xref[k, 1] + u[k, 1]
+    X2 = Xref[k, 2] + u[k, 2]
+    for d in range(3):
+        xv[k, d] = wall_R[w, d, 0] * X0 + wall_R[w, d, 1] * X1 + wall_R[w, d, 2] * X2 + wall_t[w, d]
+    rx = xv[k, 0] - wall_p[w, 0]
+    ry = xv[k, 1] - wall_p[w, 1]
+    rz = xv[k, 2] - wall_p[w, 2]
+    wx, wy, wz = wall_w[w, 0], wall_w[w, 1], wall_w[w, 2]
+    vv[k, 0] = wall_v[w, 0] + wy * rz - wz * ry
+    vv[k, 1] = wall_v[w, 1] + wz * rx - wx * rz
+    vv[k, 2] = wall_v[w, 2] + wx * ry - wy * rx
+    for d in range(3):
+        vv[k, d] += wall_R[w, d, 0] * du[k, 0] + wall_R[w, d, 1] * du[k, 1] + wall_R[w, d, 2] * du[k, 2]
+
+
+@inline
+def _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat_tanphi, mat_e, mat_mur,
+                pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, pf, pti, ptj):
+    """Sphere-sphere contact k: Ig2_Sphere_Sphere_ScGeom + Ip2_FrictMat_FrictMat_FrictPhys +
+    Law2_ScGeom_FrictPhys_CundallStrack.  Writes the force on i (body 1) and both torques."""
+    i = pair_i[k]
+    j = pair_j[k]
+    dx = pos[j, 0] - pos[i, 0]
+    dy = pos[j, 1] - pos[i, 1]
+    dz = pos[j, 2] - pos[i, 2]
+    r1 = radius[i]
+    r2 = radius[j]
+    rs = r1 + r2
+    d2 = dx * dx + dy * dy + dz * dz
+    if d2 >= rs * rs:
+        if pair_on[k]:
+            pair_on[k] = 0
+            for d in range(3):
+                pair_fs[k, d] = 0.0
+                pair_mr[k, d] = 0.0
+        for d in range(3):
+            pf[k, d] = 0.0
+            pti[k, d] = 0.0
+            ptj[k, d] = 0.0
+        return
+    dist = math.sqrt(d2)
+    un = rs - dist
+    nx, ny, nz = dx / dist, dy / dist, dz / dist
+    m1 = mat[i]
+    m2 = mat[j]
+    kn, ks = sphere_sphere_stiffness(mat_E[m1], r1, mat_nu[m1], mat_E[m2], r2, mat_nu[m2])
+    tan_phi = min(mat_tanphi[m1], mat_tanphi[m2])
+    w1x, w1y, w1z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
+    w2x, w2y, w2z = angvel[j, 0], angvel[j, 1], angvel[j, 2]
+    fsx, fsy, fsz = pair_fs[k, 0], pair_fs[k, 1], pair_fs[k, 2]
+    mrx, mry, mrz = pair_mr[k, 0], pair_mr[k, 1], pair_mr[k, 2]
+    if pair_on[k]:
+        twist = 0.5 * dt * (nx * (w1x + w2x) + ny * (w1y + w2y) + nz * (w1z + w2z))
+        fsx, fsy, fsz = rotate_shear(fsx, fsy, fsz, pair_n[k, 0], pair_n[k, 1], pair_n[k, 2],
+                                     nx, ny, nz, twist)
+        mrx, mry, mrz = rotate_shear(mrx, mry, mrz, pair_n[k, 0], pair_n[k, 1], pair_n[k, 2],
+                                     nx, ny, nz, twist)
+    else:
+        fsx = fsy = fsz = 0.0
+        mrx = mry = mrz = 0.0
+    # relative velocity of 2 w.r.t. 1 at the contact, avoidGranularRatcheting (ScGeom.cpp)
+    alpha = rs / (rs - un)
+    vx = (vel[j, 0] - vel[i, 0]) * alpha + (w2y * (-r2 * nz) - w2z * (-r2 * ny)) - (w1y * (r1 * nz) - w1z * (r1 * ny))
+    vy = (vel[j, 1] - vel[i, 1]) * alpha + (w2z * (-r2 * nx) - w2x * (-r2 * nz)) - (w1z * (r1 * nx) - w1x * (r1 * nz))
+    vz = (vel[j, 2] - vel[i, 2]) * alpha + (w2x * (-r2 * ny) - w2y * (-r2 * nx)) - (w1x * (r1 * ny) - w1y * (r1 * nx))
+    fn_el = kn * un
+    fsx, fsy, fsz, slid = shear_update(fsx, fsy, fsz, ks, vx, vy, vz, nx, ny, nz, dt, fn_el, tan_phi)
+    fn = fn_el
+    e = min(mat_e[m1], mat_e[m2])
+    if e < 1.0:
+        meff = mass[i] * mass[j] / (mass[i] + mass[j])
+        vn = (vel[j, 0] - vel[i, 0]) * nx + (vel[j, 1] - vel[i, 1]) * ny + (vel[j, 2] - vel[i, 2]) * nz
+        fn = fn_el - _dashpot(e, kn, meff) * vn
+    mur = min(mat_mur[m1], mat_mur[m2])
+    if mur > 0.0:
+        reff = r1 * r2 / rs
+        kr = 2.25 * kn * mur * mur * reff * reff
+        mrx, mry, mrz = rolling_update(mrx, mry, mrz, kr, w1x - w2x, w1y - w2y, w1z - w2z,
+                                       nx, ny, nz, dt, mur * reff * fn_el)
+    # force on body 1: -(Fn n + Fs)
+    f1x = -(fn * nx + fsx)
+    f1y = -(fn * ny + fsy)
+    f1z = -(fn * nz + fsz)
+    pf[k, 0] = f1x
+    pf[k, 1] = f1y
+    pf[k, 2] = f1z
+    cx = ny * f1z - nz * f1y
+    cy = nz * f1x - nx * f1z
+    cz = nx * f1y - ny * f1x
+    a1 = r1 - 0.5 * un
+    a2 = r2 - 0.5 * un
+    pti[k, 0] = a1 * cx + mrx
+    pti[k, 1] = a1 * cy + mry
+    pti[k, 2] = a1 * cz + mrz
+    ptj[k, 0] = a2 * cx - mrx
+    ptj[k, 1] = a2 * cy - mry
+    ptj[k, 2] = a2 * cz - mrz
+    pair_fs[k, 0] = fsx
+    pair_fs[k, 1] = fsy
+    pair_fs[k, 2] = fsz
+    pair_mr[k, 0] = mrx
+    pair_mr[k, 1] = mry
+    pair_mr[k, 2] = mrz
+    pair_n[k, 0] = nx
+    pair_n[k, 1] = ny
+    pair_n[k, 2] = nz
+    pair_on[k] = 1
+
+
+@inline
+def _tri_has(tris, t, a):
+    return tris[t, 0] == a or tris[t, 1] == a or tris[t, 2] == a
+
+
+@kernel
+def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat_tanphi, mat_e, mat_mur,
+                  xv, vv, tris, twall, wall_mat, wall_w,
+                  ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f):
+    """All wall contacts of sphere i (sphere = body 2, wall = body 1 as in Ig2_Facet_Sphere_ScGeom).
+
+    One contact per touched feature: a slot whose closest point lies on an edge or a
+    vertex is kept only if every touching triangle that shares that feature also has
+    its closest point there (the point is then a true local minimum of the distance to
+    the mesh), and only once; a face contact is always kept (coincident points once).
+    Contact history follows a contact that moves onto a neighbouring triangle.
+    Returns the force and torque on the sphere (fx, fy, fz, tx, ty, tz).
+    """
+    s0 = ws_start[i]
+    s1 = ws_start[i + 1]
+    fx = fy = fz = tx = ty = tz = 0.0
+    if s1 == s0:
+        return fx, fy, fz, tx, ty, tz
+    r = radius[i]
+    px, py, pz = pos[i, 0], pos[i, 1], pos[i, 2]
+    # A: closest features
+    for s in range(s0, s1):
+        t = ws_tri[s]
+        ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
+        qx, qy, qz, f, wa, wb, wc = closest_point_triangle(
+            px, py, pz, xv[ia, 0], xv[ia, 1], xv[ia, 2], xv[ib, 0], xv[ib, 1], xv[ib, 2],
+            xv[ic, 0], xv[ic, 1], xv[ic, 2])
+        ws_q[s, 0] = qx
+        ws_q[s, 1] = qy
+        ws_q[s, 2] = qz
+        ws_q[s, 3] = wa
+        ws_q[s, 4] = wb
+        ws_q[s, 5] = wc
+        ws_d[s] = math.sqrt((px - qx) ** 2 + (py - qy) ** 2 + (pz - qz) ** 2)
+        ws_feat[s] = f
+        k0, k1 = feature_vertices(f, ia, ib, ic)
+        ws_k[s, 0] = k0
+        ws_k[s, 1] = k1
+    # B: one contact per feature
+    tol = 1e-9 * r
+    for s in range(s0, s1):
+        ok = ws_d[s] < r and ws_d[s] > 1e-12 * r
+        if ok and ws_feat[s] != 0:
+            k0, k1 = ws_k[s, 0], ws_k[s, 1]
+            for m in range(s0, s1):
+                if m == s or ws_d[m] >= r:
+                    continue
+                tm = ws_tri[m]
+                if _tri_has(tris, tm, k0) and _tri_has(tris, tm, k1):
+                    if ws_feat[m] == 0 or ws_k[m, 0] != k0 or ws_k[m, 1] != k1:
+                        ok = False
+                        break
+                    if m < s:  # same feature reported by an earlier slot
+                        ok = False
+                        break
+        if ok:
+            for m in range(s0, s):
+                if ws_valid[m] and abs(ws_q[m, 0] - ws_q[s, 0]) < tol and abs(ws_q[m, 1] - ws_q[s, 1]) < tol \
+                        and abs(ws_q[m, 2] - ws_q[s, 2]) < tol:
+                    ok = False
+                    break
+        ws_valid[s] = 1 if ok else 0
+    # C: history follows a contact onto a neighbouring triangle of the same wall
+    for s in range(s0, s1):
+        if ws_valid[s] and not ws_on[s]:
+            d = ws_d[s]
+            nx, ny, nz = (px - ws_q[s, 0]) / d, (py - ws_q[s, 1]) / d, (pz - ws_q[s, 2]) / d
+            best = -1
+            bestdot = 0.5
+            for m in range(s0, s1):
+                if ws_on[m] and not ws_valid[m] and twall[ws_tri[m]] == twall[ws_tri[s]]:
+                    dot = nx * ws_n[m, 0] + ny * ws_n[m, 1] + nz * ws_n[m, 2]
+                    if dot > bestdot:
+                        bestdot = dot
+                        best = m
+            if best >= 0:
+                for dd in range(3):
+                    ws_fs[s, dd] = ws_fs[best, dd]
+                    ws_mr[s, dd] = ws_mr[best, dd]
+                    ws_n[s, dd] = ws_n[best, dd]
+                    ws_fs[best, dd] = 0.0
+                    ws_mr[best, dd] = 0.0
+                ws_on[s] = 1
+                ws_on[best] = 0
+    # D: forces
+    ms = mat[i]
+    for s in range(s0, s1):
+        if not ws_valid[s]:
+            if ws_on[s]:
+                ws_on[s] = 0
+                for dd in range(3):
+                    ws_fs[s, dd] = 0.0
+                    ws_mr[s, dd] = 0.0
+            ws_f[s, 0] = 0.0
+            ws_f[s, 1] = 0.0
+            ws_f[s, 2] = 0.0
+            continue
+        t = ws_tri[s]
+        w = twall[t]
+        mw = wall_mat[w]
+        d = ws_d[s]
+        un = r - d
+        qx, qy, qz = ws_q[s, 0], ws_q[s, 1], ws_q[s, 2]
+        nx, ny, nz = (px - qx) / d, (py - qy) / d, (pz - qz) / d
+        kn, ks = sphere_sphere_stiffness(mat_E[ms], r, mat_nu[ms], mat_E[mw], r, mat_nu[mw])
+        tan_phi = min(mat_tanphi[ms], mat_tanphi[mw])
+        w1x, w1y, w1z = wall_w[w, 0], wall_w[w, 1], wall_w[w, 2]
+        w2x, w2y, w2z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
+        fsx, fsy, fsz = ws_fs[s, 0], ws_fs[s, 1], ws_fs[s, 2]
+        mrx, mry, mrz = ws_mr[s, 0], ws_mr[s, 1], ws_mr[s, 2]
+        if ws_on[s]:
+            twist = 0.5 * dt * (nx * (w1x + w2x) + ny * (w1y + w2y) + nz * (w1z + w2z))
+            fsx, fsy, fsz = rotate_shear(fsx, fsy, fsz, ws_n[s, 0], ws_n[s, 1], ws_n[s, 2], nx, ny, nz, twist)
+            mrx, mry, mrz = rotate_shear(mrx, mry, mrz, ws_n[s, 0], ws_n[s, 1], ws_n[s, 2], nx, ny, nz, twist)
+        else:
+            fsx = fsy = fsz = 0.0
+            mrx = mry = mrz = 0.0
+        # contact point: midway through the overlap (ScGeom contactPoint)
+        a2 = r - 0.5 * un
+        cx, cy, cz = px - a2 * nx, py - a2 * ny, pz - a2 * nz
+        # wall velocity at the contact point: barycentric at q, plus w x (c - q)
+        ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
+        wa, wb, wc = ws_q[s, 3], ws_q[s, 4], ws_q[s, 5]
+        vwx = wa * vv[ia, 0] + wb * vv[ib, 0] + wc * vv[ic, 0] + (w1y * (cz - qz) - w1z * (cy - qy))
+        vwy = wa * vv[ia, 1] + wb * vv[ib, 1] + wc * vv[ic, 1] + (w1z * (cx - qx) - w1x * (cz - qz))
+        vwz = wa * vv[ia, 2] + wb * vv[ib, 2] + wc * vv[ic, 2] + (w1x * (cy - qy) - w1y * (cx - qx))
+        rcx, rcy, rcz = cx - px, cy - py, cz - pz
+        vsx = vel[i, 0] + (w2y * rcz - w2z * rcy)
+        vsy = vel[i, 1] + (w2z * rcx - w2x * rcz)
+        vsz = vel[i, 2] + (w2x * rcy - w2y * rcx)
+        vx, vy, vz = vsx - vwx, vsy - vwy, vsz - vwz
+        fn_el = kn * un
+        fsx, fsy, fsz, slid = shear_update(fsx, fsy, fsz, ks, vx, vy, vz, nx, ny, nz, dt, fn_el, tan_phi)
+        fn = fn_el
+        e = min(mat_e[ms], mat_e[mw])
+        if e < 1.0:
+            fn = fn_el - _dashpot(e, kn, mass[i]) * (vx * nx + vy * ny + vz * nz)
+        mur = min(mat_mur[ms], mat_mur[mw])
+        if mur > 0.0:
+            kr = 2.25 * kn * mur * mur * r * r
+            mrx, mry, mrz = rolling_update(mrx, mry, mrz, kr, w1x - w2x, w1y - w2y, w1z - w2z,
+                                           nx, ny, nz, dt, mur * r * fn_el)
+        f1x = -(fn * nx + fsx)
+        f1y = -(fn * ny + fsy)
+        f1z = -(fn * nz + fsz)
+        ws_f[s, 0] = f1x
+        ws_f[s, 1] = f1y
+        ws_f[s, 2] = f1z
+        fx -= f1x
+        fy -= f1y
+        fz -= f1z
+        # torque on the sphere (body 2): (r - un/2) n x F1, minus the rolling moment on body 1
+        tx += a2 * (ny * f1z - nz * f1y) - mrx
+        ty += a2 * (nz * f1x - nx * f1z) - mry
+        tz += a2 * (nx * f1y - ny * f1x) - mrz
+        ws_fs[s, 0] = fsx
+        ws_fs[s, 1] = fsy
+        ws_fs[s, 2] = fsz
+        ws_mr[s, 0] = mrx
+        ws_mr[s, 1] = mry
+        ws_mr[s, 2] = mrz
+        ws_n[s, 0] = nx
+        ws_n[s, 1] = ny
+        ws_n[s, 2] = nz
+        ws_on[s] = 1
+    return fx, fy, fz, tx, ty, tz
+
+
+@kernel(parallel=True)
+def advance(n_steps, dt, gravity, damping, skin,
+            pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
+            mat_E, mat_nu, mat_tanphi, mat_e, mat_mur,
+            Xref, u, du, vwall, xv, vv, xv_build, tris, twall,
+            wall_mat, wall_R, wall_t, wall_p, wall_v, wall_w,
+            pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, pf, pti, ptj,
+            adj_start, adj_pair, adj_role,
+            ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
+            sphere_force, sphere_torque, rec_force, rec_torque, rec_contacts,
+            vertex_force, accumulate_vertex):
+    """Run up to ``n_steps`` steps; returns the number done (fewer when the lists need a rebuild).
+
+    Records per step s: rec_force[s, w] and rec_torque[s, w] (force on wall w [N], torque
+    about its pivot [N m]), rec_contacts[s, 0/1] (sphere-sphere / sphere-wall contacts).
+    With ``accumulate_vertex``, vertex_force (V, 3) accumulates each step's per-vertex
+    wall force (the caller divides by the steps to average).
+    """
+    n = pos.shape[0]
+    npair = pair_i.shape[0]
+    nv = xv.shape[0]
+    nw = wall_R.shape[0]
+    ns = ws_tri.shape[0]
+    disp2 = np.zeros(n)
+    done = 0
+    for step in range(n_steps):
+        # 1. pairs + wall vertices (placed at the current pose) in one parallel region
+        for k in prange(npair + nv):
+            if k < npair:
+                _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat_tanphi,
+                            mat_e, mat_mur, pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, pf, pti, ptj)
+            else:
+                _place_vertex(k - npair, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
+        # 2. per sphere: wall contacts, gather, Newton + Cundall damping, leapfrog
+        for i in prange(n):
+            fx, fy, fz, tx, ty, tz = wall_contacts(
+                i, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat_tanphi, mat_e, mat_mur,
+                xv, vv, tris, twall, wall_mat, wall_w,
+                ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f)
+            for a in range(adj_start[i], adj_start[i + 1]):
+                k = adj_pair[a]
+                if adj_role[a] == 0:
+                    fx += pf[k, 0]
+                    fy += pf[k, 1]
+                    fz += pf[k, 2]
+                    tx += pti[k, 0]
+                    ty += pti[k, 1]
+                    tz += pti[k, 2]
+                else:
+                    fx -= pf[k, 0]
+                    fy -= pf[k, 1]
+                    fz -= pf[k, 2]
+                    tx += ptj[k, 0]
+                    ty += ptj[k, 1]
+                    tz += ptj[k, 2]
+            sphere_force[i, 0] = fx
+            sphere_force[i, 1] = fy
+            sphere_force[i, 2] = fz
+            sphere_torque[i, 0] = tx
+            sphere_torque[i, 1] = ty
+            sphere_torque[i, 2] = tz
+            b = blocked[i]
+            im = 1.0 / mass[i]
+            ii = 1.0 / inertia[i]
+            f3 = (fx, fy, fz)
+            t3 = (tx, ty, tz)
+            for d in range(3):
+                if not (b >> d) & 1:
+                    acc = f3[d] * im + gravity[d]
+                    acc *= 1.0 - damping * _sign(acc * (vel[i, d] + 0.5 * dt * acc))
+                    vel[i, d] += dt * acc
+                if not (b >> (3 + d)) & 1:
+                    aa = t3[d] * ii
+                    aa *= 1.0 - damping * _sign(aa * (angvel[i, d] + 0.5 * dt * aa))
+                    angvel[i, d] += dt * aa
+            dd2 = 0.0
+            for d in range(3):
+                pos[i, d] += vel[i, d] * dt
+                dd2 += (pos[i, d] - pos_build[i, d]) ** 2
+            disp2[i] = dd2
+        # 3. wall totals (serial, over slots) and records
+        for w in range(nw):
+            for d in range(3):
+                rec_force[step, w, d] = 0.0
+                rec_torque[step, w, d] = 0.0
+        nwc = 0
+        for s in range(ns):
+            if ws_valid[s]:
+                nwc += 1
+                t = ws_tri[s]
+                w = twall[t]
+                fx, fy, fz = ws_f[s, 0], ws_f[s, 1], ws_f[s, 2]
+                rx = ws_q[s, 0] - wall_p[w, 0]
+                ry = ws_q[s, 1] - wall_p[w, 1]
+                rz = ws_q[s, 2] - wall_p[w, 2]
+                rec_force[step, w, 0] += fx
+                rec_force[step, w, 1] += fy
+                rec_force[step, w, 2] += fz
+                rec_torque[step, w, 0] += ry * fz - rz * fy
+                rec_torque[step, w, 1] += rz * fx - rx * fz
+                rec_torque[step, w, 2] += rx * fy - ry * fx
+                if accumulate_vertex:
+                    for c in range(3):
+                        wgt = ws_q[s, 3 + c]
+                        vtx = tris[t, c]
+                        vertex_force[vtx, 0] += wgt * fx
+                        vertex_force[vtx, 1] += wgt * fy
+                        vertex_force[vtx, 2] += wgt * fz
+        npc = 0
+        for k in range(npair):
+            npc += pair_on[k]
+        rec_contacts[step, 0] = npc
+        rec_contacts[step, 1] = nwc
+        done = step + 1
+        # 4. walls to their pose at t + dt (placed at the start of the next step)
+        update_wall_poses(dt, wall_R, wall_t, wall_p, wall_v, wall_w)
+        # 5. Verlet criterion: 2 d_sphere < skin and d_sphere + d_wall < skin, the wall's
+        #    displacement counted one step ahead (it is placed at the start of the next step)
+        dmax2 = 0.0
+        for i in range(n):
+            if disp2[i] > dmax2:
+                dmax2 = disp2[i]
+        wmax2 = 0.0
+        vmax2 = 0.0
+        for k in range(nv):
+            dv2 = (xv[k, 0] - xv_build[k, 0]) ** 2 + (xv[k, 1] - xv_build[k, 1]) ** 2 + (xv[k, 2] - xv_build[k, 2]) ** 2
+            if dv2 > wmax2:
+                wmax2 = dv2
+            sp2 = vv[k, 0] ** 2 + vv[k, 1] ** 2 + vv[k, 2] ** 2
+            if sp2 > vmax2:
+                vmax2 = sp2
+        ds = math.sqrt(dmax2)
+        dw = math.sqrt(wmax2) + 1.01 * math.sqrt(vmax2) * dt
+        if 2.0 * ds >= skin or ds + dw >= skin:
+            break
+    return done

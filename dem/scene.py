@@ -1,0 +1,404 @@
+"""The DEM scene: spheres, triangle-mesh walls, materials; the Python side of the engine.
+
+Python holds the arrays and decides when to rebuild the neighbour lists; the compiled
+:func:`dem.engine.advance` runs the steps in between (many per call).  No formulas here.
+
+Wall kinds (one mechanism): every wall has a rigid pose (rotation R, translation t,
+pivot p, linear velocity v, angular velocity w about p) and per-vertex elastic
+displacements u (in the wall's body frame) with rates du; vertex positions are
+R (X_ref + u) + t.  A kinematic wall (Yade's TranslationEngine / RotationEngine) sets
+v and w; a deformable wall (the coupling) also sets u and du between calls.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import engine, neighbors
+from .materials import FrictMat, contact_stiffness, critical_time_step, rayleigh_time_step
+
+
+@dataclass
+class Records:
+    """Per-step records of one :meth:`Scene.run`: time [s], force and torque on each wall
+    (force [N], torque about the wall's pivot [N m], shape (steps, walls, 3)) and contact counts."""
+
+    time_s: np.ndarray
+    wall_force_N: np.ndarray
+    wall_torque_Nm: np.ndarray
+    contacts: np.ndarray
+
+
+class TimeStepError(ValueError):
+    """dt is above a contact's critical step."""
+
+
+class Scene:
+    """Spheres and walls.  SI units throughout.
+
+    ``gravity_m_s2``: gravity vector; ``damping``: Cundall's non-viscous damping
+    coefficient (Yade NewtonIntegrator.damping, 0.2 in the thesis); ``skin_fraction``:
+    Verlet skin as a fraction of the smallest radius.
+    """
+
+    def __init__(self, gravity_m_s2=(0.0, 0.0, -9.81), damping: float = 0.2, skin_fraction: float = 0.3):
+        self.gravity = np.asarray(gravity_m_s2, dtype=np.float64)
+        if not 0.0 <= damping < 1.0:
+            raise ValueError(f"damping must lie in [0, 1), got {damping}")
+        self.damping = float(damping)
+        self.skin_fraction = float(skin_fraction)
+        self.materials: list[FrictMat] = []
+        self.time_s = 0.0
+        self.step_count = 0
+        self.dt: float | None = None
+        self.n_rebuilds = 0
+        # spheres
+        self.pos = np.zeros((0, 3))
+        self.vel = np.zeros((0, 3))
+        self.angvel = np.zeros((0, 3))
+        self.radius = np.zeros(0)
+        self.mat = np.zeros(0, dtype=np.int64)
+        self.blocked = np.zeros(0, dtype=np.int64)
+        # walls
+        self.wall_names: list[str] = []
+        self._wall_meshes = []
+        self.wall_mat = np.zeros(0, dtype=np.int64)
+        self.wall_R = np.zeros((0, 3, 3))
+        self.wall_t = np.zeros((0, 3))
+        self.wall_p = np.zeros((0, 3))
+        self.wall_v = np.zeros((0, 3))
+        self.wall_w = np.zeros((0, 3))
+        self._walls_dirty = True
+        self._lists_ok = False
+
+    # ---------------------------------------------------------------- building
+    def add_material(self, m: FrictMat) -> int:
+        self.materials.append(m)
+        return len(self.materials) - 1
+
+    def add_spheres(self, pos, radius, material: int = 0, vel=None, blocked: int = 0) -> np.ndarray:
+        """Add spheres; returns their ids.  ``blocked``: Yade-style DOF mask (see dem.engine.BLOCK_*)."""
+        pos = np.atleast_2d(np.asarray(pos, dtype=np.float64))
+        n = len(pos)
+        radius = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,)).copy()
+        if np.any(radius <= 0):
+            raise ValueError("sphere radius must be > 0")
+        if not 0 <= material < len(self.materials):
+            raise ValueError(f"unknown material id {material}")
+        ids = np.arange(len(self.pos), len(self.pos) + n)
+        self.pos = np.vstack([self.pos, pos])
+        v = np.zeros((n, 3)) if vel is None else np.broadcast_to(np.asarray(vel, float), (n, 3))
+        self.vel = np.vstack([self.vel, v])
+        self.angvel = np.vstack([self.angvel, np.zeros((n, 3))])
+        self.radius = np.concatenate([self.radius, radius])
+        self.mat = np.concatenate([self.mat, np.full(n, material, dtype=np.int64)])
+        self.blocked = np.concatenate([self.blocked, np.full(n, blocked, dtype=np.int64)])
+        self._lists_ok = False
+        return ids
+
+    def remove_spheres(self, mask):
+        """Remove the spheres where ``mask`` is True (contact history is dropped)."""
+        keep = ~np.asarray(mask, dtype=bool)
+        for a in ("pos", "vel", "angvel", "radius", "mat", "blocked"):
+            setattr(self, a, np.ascontiguousarray(getattr(self, a)[keep]))
+        self._lists_ok = False
+        self._pairs = None
+
+    @property
+    def n_spheres(self) -> int:
+        return len(self.radius)
+
+    @property
+    def mass(self) -> np.ndarray:
+        rho = np.array([m.density_kg_m3 for m in self.materials])[self.mat]
+        return 4.0 / 3.0 * math.pi * self.radius**3 * rho
+
+    @property
+    def inertia(self) -> np.ndarray:
+        return 0.4 * self.mass * self.radius**2
+
+    def add_wall(self, mesh, material: int, name: str = "", pivot=(0.0, 0.0, 0.0)) -> int:
+        """Add a triangle-mesh wall (``geometry.mesh.SurfaceMesh``, points in m); returns its id.
+        ``pivot``: the point its angular velocity turns about and its torque is taken about."""
+        if not 0 <= material < len(self.materials):
+            raise ValueError(f"unknown material id {material}")
+        self._wall_meshes.append((np.array(mesh.points, dtype=np.float64), np.array(mesh.triangles, dtype=np.int64)))
+        self.wall_names.append(name or f"wall_{len(self.wall_names)}")
+        self.wall_mat = np.append(self.wall_mat, material)
+        self.wall_R = np.concatenate([self.wall_R, np.eye(3)[None]])
+        self.wall_t = np.vstack([self.wall_t, np.zeros(3)])
+        self.wall_p = np.vstack([self.wall_p, np.asarray(pivot, dtype=np.float64)])
+        self.wall_v = np.vstack([self.wall_v, np.zeros(3)])
+        self.wall_w = np.vstack([self.wall_w, np.zeros(3)])
+        self._walls_dirty = True
+        self._lists_ok = False
+        return len(self.wall_names) - 1
+
+    def set_wall_motion(self, wall: int, velocity_m_s=(0.0, 0.0, 0.0), angular_velocity_rad_s=(0.0, 0.0, 0.0)):
+        """Prescribed rigid motion from now on: pivot velocity and angular velocity about the pivot."""
+        self.wall_v[wall] = velocity_m_s
+        self.wall_w[wall] = angular_velocity_rad_s
+
+    def wall_pose(self, wall: int):
+        """(R, t, pivot) of a wall: vertex = R X_ref + t."""
+        return self.wall_R[wall].copy(), self.wall_t[wall].copy(), self.wall_p[wall].copy()
+
+    def move_wall(self, wall: int, shift_m):
+        """Translate a wall (and its pivot) instantly by ``shift_m`` (set-up, not dynamics)."""
+        self.wall_t[wall] += shift_m
+        self.wall_p[wall] += shift_m
+        self._lists_ok = False
+
+    def _build_walls(self):
+        pts, tris, vw, tw = [], [], [], []
+        off = 0
+        for w, (p, t) in enumerate(self._wall_meshes):
+            pts.append(p)
+            tris.append(t + off)
+            vw.append(np.full(len(p), w))
+            tw.append(np.full(len(t), w))
+            off += len(p)
+        if pts:
+            self.Xref = np.ascontiguousarray(np.vstack(pts))
+            self.tris = np.ascontiguousarray(np.vstack(tris))
+            self.vwall = np.concatenate(vw).astype(np.int64)
+            self.twall = np.concatenate(tw).astype(np.int64)
+        else:
+            self.Xref = np.zeros((0, 3))
+            self.tris = np.zeros((0, 3), dtype=np.int64)
+            self.vwall = np.zeros(0, dtype=np.int64)
+            self.twall = np.zeros(0, dtype=np.int64)
+        nv = len(self.Xref)
+        self.u = np.zeros((nv, 3))
+        self.du = np.zeros((nv, 3))
+        self.xv = np.zeros((nv, 3))
+        self.vv = np.zeros((nv, 3))
+        self._place_vertices()
+        self._walls_dirty = False
+
+    def wall_vertex_slice(self, wall: int) -> slice:
+        """Rows of the global vertex arrays (``xv``, ``u``) that belong to ``wall``."""
+        if self._walls_dirty:
+            self._build_walls()
+        idx = np.nonzero(self.vwall == wall)[0]
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+
+    def set_wall_displacement(self, wall: int, u_m, du_m_s=None):
+        """Elastic vertex displacement of a wall in its body frame (and its rate)."""
+        sl = self.wall_vertex_slice(wall)
+        self.u[sl] = u_m
+        self.du[sl] = 0.0 if du_m_s is None else du_m_s
+
+    def _place_vertices(self):
+        X = self.Xref + self.u
+        for w in range(len(self.wall_names)):
+            m = self.vwall == w
+            self.xv[m] = X[m] @ self.wall_R[w].T + self.wall_t[w]
+            r = self.xv[m] - self.wall_p[w]
+            self.vv[m] = self.wall_v[w] + np.cross(self.wall_w[w], r) + self.du[m] @ self.wall_R[w].T
+
+    def wall_vertices(self, wall: int) -> np.ndarray:
+        """Current vertex positions of a wall [m]."""
+        if self._walls_dirty:
+            self._build_walls()
+        self._place_vertices()
+        return self.xv[self.wall_vertex_slice(wall)].copy()
+
+    # ---------------------------------------------------------------- time step
+    def _mat_arrays(self):
+        E = np.array([m.young_Pa for m in self.materials], dtype=np.float64)
+        nu = np.array([m.poisson for m in self.materials], dtype=np.float64)
+        tp = np.array([math.tan(math.radians(m.friction_deg)) for m in self.materials], dtype=np.float64)
+        e = np.array([m.restitution for m in self.materials], dtype=np.float64)
+        mur = np.array([m.rolling_friction for m in self.materials], dtype=np.float64)
+        return E, nu, tp, e, mur
+
+    def rayleigh_time_step(self) -> float:
+        """Yade's RayleighWaveTimeStep over the spheres [s]."""
+        rho = np.array([m.density_kg_m3 for m in self.materials])[self.mat]
+        E = np.array([m.young_Pa for m in self.materials])[self.mat]
+        nu = np.array([m.poisson for m in self.materials])[self.mat]
+        return rayleigh_time_step(self.radius, rho, E, nu)
+
+    def critical_time_step(self):
+        """(dt_crit [s], description) of the stiffest single contact present: for each sphere
+        material and size extreme, against spheres and each wall material."""
+        best = (math.inf, "")
+        m = self.mass
+        inertia = self.inertia
+        for k in np.unique(self.mat):
+            sel = np.nonzero(self.mat == k)[0]
+            i = sel[np.argmin(m[sel])]
+            mk = self.materials[k]
+            r = self.radius[i]
+            # sphere-sphere against itself (reduced mass m/2)
+            kn, ks = contact_stiffness(mk.young_Pa, r, mk.poisson, mk.young_Pa, r, mk.poisson)
+            dt = critical_time_step(m[i] / 2.0, inertia[i] / 2.0, r, kn, ks)
+            if self.n_spheres > 1 and dt < best[0]:
+                best = (dt, f"sphere {i} (radius {r:.4g} m, material {mk.name or k}) against a sphere")
+            for w in range(len(self.wall_names)):
+                mw = self.materials[self.wall_mat[w]]
+                kn, ks = contact_stiffness(mk.young_Pa, r, mk.poisson, mw.young_Pa, r, mw.poisson)
+                dt = critical_time_step(m[i], inertia[i], r, kn, ks)
+                if dt < best[0]:
+                    best = (dt, f"sphere {i} (radius {r:.4g} m, material {mk.name or k}) against wall "
+                                f"'{self.wall_names[w]}'")
+        return best
+
+    def set_time_step(self, dt: float):
+        """Set dt [s]; refuses a dt above the critical step of a contact present."""
+        crit, who = self.critical_time_step()
+        if dt > crit:
+            raise TimeStepError(f"time step {dt:.4g} s is above the critical step {crit:.4g} s of {who}; "
+                                f"largest safe dt is {crit:.4g} s")
+        self.dt = float(dt)
+
+    # ---------------------------------------------------------------- lists
+    @property
+    def skin(self) -> float:
+        return self.skin_fraction * float(self.radius.min())
+
+    def _rebuild(self):
+        if self._walls_dirty:
+            self._build_walls()
+        self._place_vertices()
+        n = self.n_spheres
+        skin = self.skin
+        lo, cell, dims = neighbors.grid_for(self.pos, self.radius, skin)
+        pi, pj, pstart = neighbors.build_pairs(self.pos, self.radius, skin, lo, cell, dims)
+        old = getattr(self, "_pairs", None)
+        if old is not None and old["start"].shape[0] == n + 1:
+            fs, mr, nn, on = neighbors.carry_pairs(n, pstart, pj, old["start"], old["j"], old["fs"],
+                                                   old["mr"], old["n"], old["on"])
+        else:
+            m = len(pi)
+            fs, mr, nn, on = np.zeros((m, 3)), np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m, np.uint8)
+        adj_start, adj_pair, adj_role = neighbors.build_adjacency(n, pi, pj)
+        m = len(pi)
+        self._pairs = dict(i=pi, j=pj, start=pstart, fs=fs, mr=mr, n=nn, on=on,
+                           pf=np.zeros((m, 3)), pti=np.zeros((m, 3)), ptj=np.zeros((m, 3)),
+                           adj_start=adj_start, adj_pair=adj_pair, adj_role=adj_role)
+        if len(self.tris):
+            reach = float(self.radius.max()) + skin
+            ws_start, ws_tri = neighbors.build_wall_slots(self.pos, self.radius, skin, self.xv, self.tris,
+                                                          lo, cell, dims, reach)
+        else:
+            ws_start, ws_tri = np.zeros(n + 1, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        oldw = getattr(self, "_slots", None)
+        if oldw is not None and oldw["start"].shape[0] == n + 1:
+            wfs, wmr, wn, won = neighbors.carry_slots(n, ws_start, ws_tri, oldw["start"], oldw["tri"],
+                                                      oldw["fs"], oldw["mr"], oldw["n"], oldw["on"])
+        else:
+            s = len(ws_tri)
+            wfs, wmr, wn, won = np.zeros((s, 3)), np.zeros((s, 3)), np.zeros((s, 3)), np.zeros(s, np.uint8)
+        s = len(ws_tri)
+        self._slots = dict(start=ws_start, tri=ws_tri, fs=wfs, mr=wmr, n=wn, on=won,
+                           q=np.zeros((s, 6)), d=np.zeros(s), feat=np.zeros(s, np.int64),
+                           k=np.zeros((s, 2), np.int64), valid=np.zeros(s, np.uint8), f=np.zeros((s, 3)))
+        self.pos_build = self.pos.copy()
+        self.xv_build = self.xv.copy()
+        self._lists_ok = True
+        self.n_rebuilds += 1
+
+    # ---------------------------------------------------------------- running
+    def run(self, n_steps: int, accumulate_vertex_forces: bool = False, progress=None,
+            chunk_steps: int = 5000) -> Records:
+        """Advance ``n_steps`` steps of ``self.dt``; returns the per-step :class:`Records`.
+
+        ``progress(steps_done)`` is called between compiled chunks.  With
+        ``accumulate_vertex_forces``, :attr:`vertex_force_sum` holds the sum over these
+        steps of the force on each wall vertex [N] (divide by n_steps for the mean).
+        """
+        if self.dt is None:
+            raise ValueError("set the time step first (Scene.set_time_step)")
+        if self.n_spheres == 0:
+            raise ValueError("the scene has no spheres")
+        if self._walls_dirty:
+            self._build_walls()
+            self._lists_ok = False
+        nw = len(self.wall_names)
+        rec_f = np.zeros((n_steps, max(nw, 1), 3))
+        rec_t = np.zeros((n_steps, max(nw, 1), 3))
+        rec_c = np.zeros((n_steps, 2), dtype=np.int64)
+        self.vertex_force_sum = np.zeros_like(self.xv)
+        self.sphere_force = getattr(self, "sphere_force", None)
+        if self.sphere_force is None or len(self.sphere_force) != self.n_spheres:
+            self.sphere_force = np.zeros((self.n_spheres, 3))
+            self.sphere_torque = np.zeros((self.n_spheres, 3))
+        mass, inertia = self.mass, self.inertia
+        E, nu, tp, e, mur = self._mat_arrays()
+        t0 = self.time_s
+        done = 0
+        wall_R = self.wall_R if nw else np.zeros((0, 3, 3))
+        while done < n_steps:
+            if not self._lists_ok:
+                self._rebuild()
+            P, S = self._pairs, self._slots
+            k = engine.advance(
+                min(n_steps - done, chunk_steps), self.dt, self.gravity, self.damping, self.skin,
+                self.pos, self.vel, self.angvel, self.radius, mass, inertia, self.mat, self.blocked, self.pos_build,
+                E, nu, tp, e, mur,
+                self.Xref, self.u, self.du, self.vwall, self.xv, self.vv, self.xv_build, self.tris, self.twall,
+                self.wall_mat, wall_R, self.wall_t, self.wall_p, self.wall_v, self.wall_w,
+                P["i"], P["j"], P["fs"], P["mr"], P["n"], P["on"], P["pf"], P["pti"], P["ptj"],
+                P["adj_start"], P["adj_pair"], P["adj_role"],
+                S["start"], S["tri"], S["fs"], S["mr"], S["n"], S["on"], S["q"], S["d"], S["feat"], S["k"],
+                S["valid"], S["f"],
+                self.sphere_force, self.sphere_torque, rec_f[done:], rec_t[done:], rec_c[done:],
+                self.vertex_force_sum, accumulate_vertex_forces)
+            done += k
+            self.step_count += k
+            if k == 0 or done < n_steps or True:
+                # the kernel stops when the lists are stale; it also stops at chunk ends
+                if not self._fresh_enough():
+                    self._lists_ok = False
+            if progress is not None:
+                progress(done)
+        self.time_s = t0 + n_steps * self.dt
+        time = t0 + self.dt * np.arange(1, n_steps + 1)
+        return Records(time, rec_f[:, :nw], rec_t[:, :nw], rec_c)
+
+    def _fresh_enough(self) -> bool:
+        d = np.sqrt(((self.pos - self.pos_build) ** 2).sum(axis=1)).max()
+        if len(self.xv):
+            self._place_vertices()
+            w = np.sqrt(((self.xv - self.xv_build) ** 2).sum(axis=1)).max()
+            w += 1.01 * np.sqrt((self.vv**2).sum(axis=1)).max() * self.dt
+        else:
+            w = 0.0
+        return 2.0 * d < self.skin and d + w < self.skin
+
+    # ---------------------------------------------------------------- queries
+    def kinetic_energy(self) -> float:
+        """Translational + rotational kinetic energy [J] (leapfrog mid-step velocities)."""
+        return float(0.5 * (self.mass * (self.vel**2).sum(1)).sum() + 0.5 * (self.inertia * (self.angvel**2).sum(1)).sum())
+
+    def wall_contact_forces(self):
+        """Last step's sphere-wall contacts: (sphere ids, triangle ids, point on wall (k, 3),
+        force on wall (k, 3))."""
+        S = self._slots
+        v = S["valid"].astype(bool)
+        sph = np.repeat(np.arange(self.n_spheres), np.diff(S["start"]))
+        return sph[v], S["tri"][v], S["q"][v, :3].copy(), S["f"][v].copy()
+
+    def triangle_forces(self) -> np.ndarray:
+        """Force on each wall triangle at the last step [N], shape (T, 3)."""
+        _, tri, _, f = self.wall_contact_forces()
+        out = np.zeros((len(self.tris), 3))
+        np.add.at(out, tri, f)
+        return out
+
+    def vertex_forces(self) -> np.ndarray:
+        """Force on each wall vertex at the last step [N], split by barycentric weights."""
+        S = self._slots
+        v = S["valid"].astype(bool)
+        out = np.zeros((len(self.xv), 3))
+        for c in range(3):
+            np.add.at(out, self.tris[S["tri"][v], c], S["q"][v, 3 + c][:, None] * S["f"][v])
+        return out
+
+    def n_contacts(self):
+        """(sphere-sphere, sphere-wall) contacts at the last step."""
+        return int(self._pairs["on"].sum()), int(self._slots["valid"].sum())
