@@ -109,7 +109,7 @@ def _place_vertex(k, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v,
 
 
 @inline
-def _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat_tanphi, mat_e, mat_mur,
+def _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mprop,
                 pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, pf, pti, ptj):
     """Sphere-sphere contact k: Ig2_Sphere_Sphere_ScGeom + Ip2_FrictMat_FrictMat_FrictPhys +
     Law2_ScGeom_FrictPhys_CundallStrack.  Writes the force on i (body 1) and both torques."""
@@ -138,18 +138,20 @@ def _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat_t
     nx, ny, nz = dx / dist, dy / dist, dz / dist
     m1 = mat[i]
     m2 = mat[j]
-    kn, ks = sphere_sphere_stiffness(mat_E[m1], r1, mat_nu[m1], mat_E[m2], r2, mat_nu[m2])
-    tan_phi = min(mat_tanphi[m1], mat_tanphi[m2])
+    kn, ks = sphere_sphere_stiffness(mprop[m1, 0], r1, mprop[m1, 1], mprop[m2, 0], r2, mprop[m2, 1])
+    tan_phi = min(mprop[m1, 2], mprop[m2, 2])
     w1x, w1y, w1z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
     w2x, w2y, w2z = angvel[j, 0], angvel[j, 1], angvel[j, 2]
     fsx, fsy, fsz = pair_fs[k, 0], pair_fs[k, 1], pair_fs[k, 2]
     mrx, mry, mrz = pair_mr[k, 0], pair_mr[k, 1], pair_mr[k, 2]
+    mur = min(mprop[m1, 4], mprop[m2, 4])
     if pair_on[k]:
         twist = 0.5 * dt * (nx * (w1x + w2x) + ny * (w1y + w2y) + nz * (w1z + w2z))
         fsx, fsy, fsz = rotate_shear(fsx, fsy, fsz, pair_n[k, 0], pair_n[k, 1], pair_n[k, 2],
                                      nx, ny, nz, twist)
-        mrx, mry, mrz = rotate_shear(mrx, mry, mrz, pair_n[k, 0], pair_n[k, 1], pair_n[k, 2],
-                                     nx, ny, nz, twist)
+        if mur > 0.0:
+            mrx, mry, mrz = rotate_shear(mrx, mry, mrz, pair_n[k, 0], pair_n[k, 1], pair_n[k, 2],
+                                         nx, ny, nz, twist)
     else:
         fsx = fsy = fsz = 0.0
         mrx = mry = mrz = 0.0
@@ -161,12 +163,11 @@ def _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat_t
     fn_el = kn * un
     fsx, fsy, fsz, slid = shear_update(fsx, fsy, fsz, ks, vx, vy, vz, nx, ny, nz, dt, fn_el, tan_phi)
     fn = fn_el
-    e = min(mat_e[m1], mat_e[m2])
+    e = min(mprop[m1, 3], mprop[m2, 3])
     if e < 1.0:
         meff = mass[i] * mass[j] / (mass[i] + mass[j])
         vn = (vel[j, 0] - vel[i, 0]) * nx + (vel[j, 1] - vel[i, 1]) * ny + (vel[j, 2] - vel[i, 2]) * nz
         fn = fn_el - _dashpot(e, kn, meff) * vn
-    mur = min(mat_mur[m1], mat_mur[m2])
     if mur > 0.0:
         reff = r1 * r2 / rs
         kr = 2.25 * kn * mur * mur * reff * reff
@@ -207,8 +208,8 @@ def _tri_has(tris, t, a):
     return tris[t, 0] == a or tris[t, 1] == a or tris[t, 2] == a
 
 
-@kernel
-def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat_tanphi, mat_e, mat_mur,
+@inline
+def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mprop,
                   xv, vv, tris, twall, wall_mat, wall_w,
                   ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f):
     """All wall contacts of sphere i (sphere = body 2, wall = body 1 as in Ig2_Facet_Sphere_ScGeom).
@@ -219,18 +220,31 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat
     the mesh), and only once; a face contact is always kept (coincident points once).
     Contact history follows a contact that moves onto a neighbouring triangle.
     Returns the force and torque on the sphere (fx, fy, fz, tx, ty, tz).
+    ``mprop`` (materials, 5): young, poisson (ks/kn), tan(friction), restitution, rolling friction.
     """
     s0 = ws_start[i]
     s1 = ws_start[i + 1]
     fx = fy = fz = tx = ty = tz = 0.0
-    if s1 == s0:
-        return fx, fy, fz, tx, ty, tz
     r = radius[i]
     px, py, pz = pos[i, 0], pos[i, 1], pos[i, 2]
     # A: closest features
     for s in range(s0, s1):
         t = ws_tri[s]
         ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
+        # cheap reject: centroid farther than r + the largest centroid-vertex distance
+        gx = (xv[ia, 0] + xv[ib, 0] + xv[ic, 0]) / 3.0
+        gy = (xv[ia, 1] + xv[ib, 1] + xv[ic, 1]) / 3.0
+        gz = (xv[ia, 2] + xv[ib, 2] + xv[ic, 2]) / 3.0
+        ra = (xv[ia, 0] - gx) ** 2 + (xv[ia, 1] - gy) ** 2 + (xv[ia, 2] - gz) ** 2
+        rb = (xv[ib, 0] - gx) ** 2 + (xv[ib, 1] - gy) ** 2 + (xv[ib, 2] - gz) ** 2
+        rc = (xv[ic, 0] - gx) ** 2 + (xv[ic, 1] - gy) ** 2 + (xv[ic, 2] - gz) ** 2
+        reach = r + math.sqrt(max(ra, rb, rc))
+        if (px - gx) ** 2 + (py - gy) ** 2 + (pz - gz) ** 2 >= reach * reach:
+            ws_d[s] = 2.0 * r + 1.0
+            ws_feat[s] = -1
+            ws_k[s, 0] = -1
+            ws_k[s, 1] = -1
+            continue
         qx, qy, qz, f, wa, wb, wc = closest_point_triangle(
             px, py, pz, xv[ia, 0], xv[ia, 1], xv[ia, 2], xv[ib, 0], xv[ib, 1], xv[ib, 2],
             xv[ic, 0], xv[ic, 1], xv[ic, 2])
@@ -240,7 +254,7 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat
         ws_q[s, 3] = wa
         ws_q[s, 4] = wb
         ws_q[s, 5] = wc
-        ws_d[s] = math.sqrt((px - qx) ** 2 + (py - qy) ** 2 + (pz - qz) ** 2)
+        ws_d[s] = math.sqrt((px - qx) * (px - qx) + (py - qy) * (py - qy) + (pz - qz) * (pz - qz))
         ws_feat[s] = f
         k0, k1 = feature_vertices(f, ia, ib, ic)
         ws_k[s, 0] = k0
@@ -311,16 +325,18 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat
         un = r - d
         qx, qy, qz = ws_q[s, 0], ws_q[s, 1], ws_q[s, 2]
         nx, ny, nz = (px - qx) / d, (py - qy) / d, (pz - qz) / d
-        kn, ks = sphere_sphere_stiffness(mat_E[ms], r, mat_nu[ms], mat_E[mw], r, mat_nu[mw])
-        tan_phi = min(mat_tanphi[ms], mat_tanphi[mw])
+        kn, ks = sphere_sphere_stiffness(mprop[ms, 0], r, mprop[ms, 1], mprop[mw, 0], r, mprop[mw, 1])
+        tan_phi = min(mprop[ms, 2], mprop[mw, 2])
         w1x, w1y, w1z = wall_w[w, 0], wall_w[w, 1], wall_w[w, 2]
         w2x, w2y, w2z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
         fsx, fsy, fsz = ws_fs[s, 0], ws_fs[s, 1], ws_fs[s, 2]
         mrx, mry, mrz = ws_mr[s, 0], ws_mr[s, 1], ws_mr[s, 2]
+        mur = min(mprop[ms, 4], mprop[mw, 4])
         if ws_on[s]:
             twist = 0.5 * dt * (nx * (w1x + w2x) + ny * (w1y + w2y) + nz * (w1z + w2z))
             fsx, fsy, fsz = rotate_shear(fsx, fsy, fsz, ws_n[s, 0], ws_n[s, 1], ws_n[s, 2], nx, ny, nz, twist)
-            mrx, mry, mrz = rotate_shear(mrx, mry, mrz, ws_n[s, 0], ws_n[s, 1], ws_n[s, 2], nx, ny, nz, twist)
+            if mur > 0.0:
+                mrx, mry, mrz = rotate_shear(mrx, mry, mrz, ws_n[s, 0], ws_n[s, 1], ws_n[s, 2], nx, ny, nz, twist)
         else:
             fsx = fsy = fsz = 0.0
             mrx = mry = mrz = 0.0
@@ -341,10 +357,9 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat
         fn_el = kn * un
         fsx, fsy, fsz, slid = shear_update(fsx, fsy, fsz, ks, vx, vy, vz, nx, ny, nz, dt, fn_el, tan_phi)
         fn = fn_el
-        e = min(mat_e[ms], mat_e[mw])
+        e = min(mprop[ms, 3], mprop[mw, 3])
         if e < 1.0:
             fn = fn_el - _dashpot(e, kn, mass[i]) * (vx * nx + vy * ny + vz * nz)
-        mur = min(mat_mur[ms], mat_mur[mw])
         if mur > 0.0:
             kr = 2.25 * kn * mur * mur * r * r
             mrx, mry, mrz = rolling_update(mrx, mry, mrz, kr, w1x - w2x, w1y - w2y, w1z - w2z,
@@ -376,9 +391,145 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat
 
 
 @kernel(parallel=True)
+def phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
+                pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, pf, pti, ptj,
+                Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w):
+    """Parallel region 1: every sphere pair's contact (one result per pair, no scatter)
+    and the placement of every wall vertex at the walls' current pose."""
+    npair = pair_i.shape[0]
+    nv = xv.shape[0]
+    for k in prange(npair + nv):
+        if k < npair:
+            _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_i, pair_j, pair_fs, pair_mr,
+                        pair_n, pair_on, pf, pti, ptj)
+        else:
+            _place_vertex(k - npair, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
+
+
+@kernel(parallel=True)
+def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
+                  mprop, xv, vv, tris, twall, wall_mat, wall_w, pf, pti, ptj, adj_start, adj_pair, adj_role,
+                  ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
+                  sphere_force, sphere_torque, disp2):
+    """Parallel region 2, per sphere: its wall contacts, the gather of its pair forces,
+    Newton's law with Cundall damping (Yade cundallDamp2nd, gravity damped) and the
+    leapfrog update; disp2[i] = squared displacement since the last list build."""
+    n = pos.shape[0]
+    for i in prange(n):
+        fx, fy, fz, tx, ty, tz = wall_contacts(
+            i, dt, pos, vel, angvel, radius, mass, mat, mprop,
+            xv, vv, tris, twall, wall_mat, wall_w,
+            ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f)
+        for a in range(adj_start[i], adj_start[i + 1]):
+            k = adj_pair[a]
+            if adj_role[a] == 0:
+                fx += pf[k, 0]
+                fy += pf[k, 1]
+                fz += pf[k, 2]
+                tx += pti[k, 0]
+                ty += pti[k, 1]
+                tz += pti[k, 2]
+            else:
+                fx -= pf[k, 0]
+                fy -= pf[k, 1]
+                fz -= pf[k, 2]
+                tx += ptj[k, 0]
+                ty += ptj[k, 1]
+                tz += ptj[k, 2]
+        sphere_force[i, 0] = fx
+        sphere_force[i, 1] = fy
+        sphere_force[i, 2] = fz
+        sphere_torque[i, 0] = tx
+        sphere_torque[i, 1] = ty
+        sphere_torque[i, 2] = tz
+        b = blocked[i]
+        im = 1.0 / mass[i]
+        ii = 1.0 / inertia[i]
+        f3 = (fx, fy, fz)
+        t3 = (tx, ty, tz)
+        for d in range(3):
+            if not (b >> d) & 1:
+                acc = f3[d] * im + gravity[d]
+                acc *= 1.0 - damping * _sign(acc * (vel[i, d] + 0.5 * dt * acc))
+                vel[i, d] += dt * acc
+            if not (b >> (3 + d)) & 1:
+                aa = t3[d] * ii
+                aa *= 1.0 - damping * _sign(aa * (angvel[i, d] + 0.5 * dt * aa))
+                angvel[i, d] += dt * aa
+        dd2 = 0.0
+        for d in range(3):
+            pos[i, d] += vel[i, d] * dt
+            dd2 += (pos[i, d] - pos_build[i, d]) ** 2
+        disp2[i] = dd2
+
+
+@kernel
+def phase_walls(step, tris, twall, wall_p, pair_on, ws_tri, ws_q, ws_valid, ws_f,
+                rec_force, rec_torque, rec_contacts, vertex_force, accumulate_vertex):
+    """Serial: each wall's total force and torque about its pivot (taken at the contact
+    point on the wall surface, so that the barycentric split onto the vertices conserves
+    force and moment exactly), contact counts, and optionally the per-vertex forces."""
+    nw = wall_p.shape[0]
+    for w in range(nw):
+        for d in range(3):
+            rec_force[step, w, d] = 0.0
+            rec_torque[step, w, d] = 0.0
+    nwc = 0
+    for s in range(ws_tri.shape[0]):
+        if ws_valid[s]:
+            nwc += 1
+            t = ws_tri[s]
+            w = twall[t]
+            fx, fy, fz = ws_f[s, 0], ws_f[s, 1], ws_f[s, 2]
+            rx = ws_q[s, 0] - wall_p[w, 0]
+            ry = ws_q[s, 1] - wall_p[w, 1]
+            rz = ws_q[s, 2] - wall_p[w, 2]
+            rec_force[step, w, 0] += fx
+            rec_force[step, w, 1] += fy
+            rec_force[step, w, 2] += fz
+            rec_torque[step, w, 0] += ry * fz - rz * fy
+            rec_torque[step, w, 1] += rz * fx - rx * fz
+            rec_torque[step, w, 2] += rx * fy - ry * fx
+            if accumulate_vertex:
+                for c in range(3):
+                    wgt = ws_q[s, 3 + c]
+                    vtx = tris[t, c]
+                    vertex_force[vtx, 0] += wgt * fx
+                    vertex_force[vtx, 1] += wgt * fy
+                    vertex_force[vtx, 2] += wgt * fz
+    npc = 0
+    for k in range(pair_on.shape[0]):
+        npc += pair_on[k]
+    rec_contacts[step, 0] = npc
+    rec_contacts[step, 1] = nwc
+
+
+@kernel
+def lists_stale(disp2, xv, xv_build, vv, dt, skin):
+    """Verlet criterion: rebuild when 2 d_sphere >= skin or d_sphere + d_wall >= skin, the
+    wall's displacement counted one step ahead (it is placed at the start of the next step)."""
+    dmax2 = 0.0
+    for i in range(disp2.shape[0]):
+        if disp2[i] > dmax2:
+            dmax2 = disp2[i]
+    wmax2 = 0.0
+    vmax2 = 0.0
+    for k in range(xv.shape[0]):
+        dv2 = (xv[k, 0] - xv_build[k, 0]) ** 2 + (xv[k, 1] - xv_build[k, 1]) ** 2 + (xv[k, 2] - xv_build[k, 2]) ** 2
+        if dv2 > wmax2:
+            wmax2 = dv2
+        sp2 = vv[k, 0] ** 2 + vv[k, 1] ** 2 + vv[k, 2] ** 2
+        if sp2 > vmax2:
+            vmax2 = sp2
+    ds = math.sqrt(dmax2)
+    dw = math.sqrt(wmax2) + 1.01 * math.sqrt(vmax2) * dt
+    return 2.0 * ds >= skin or ds + dw >= skin
+
+
+@kernel
 def advance(n_steps, dt, gravity, damping, skin,
             pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
-            mat_E, mat_nu, mat_tanphi, mat_e, mat_mur,
+            mprop,
             Xref, u, du, vwall, xv, vv, xv_build, tris, twall,
             wall_mat, wall_R, wall_t, wall_p, wall_v, wall_w,
             pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, pf, pti, ptj,
@@ -393,121 +544,20 @@ def advance(n_steps, dt, gravity, damping, skin,
     With ``accumulate_vertex``, vertex_force (V, 3) accumulates each step's per-vertex
     wall force (the caller divides by the steps to average).
     """
-    n = pos.shape[0]
-    npair = pair_i.shape[0]
-    nv = xv.shape[0]
-    nw = wall_R.shape[0]
-    ns = ws_tri.shape[0]
-    disp2 = np.zeros(n)
+    disp2 = np.zeros(pos.shape[0])
     done = 0
     for step in range(n_steps):
-        # 1. pairs + wall vertices (placed at the current pose) in one parallel region
-        for k in prange(npair + nv):
-            if k < npair:
-                _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat_tanphi,
-                            mat_e, mat_mur, pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, pf, pti, ptj)
-            else:
-                _place_vertex(k - npair, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
-        # 2. per sphere: wall contacts, gather, Newton + Cundall damping, leapfrog
-        for i in prange(n):
-            fx, fy, fz, tx, ty, tz = wall_contacts(
-                i, dt, pos, vel, angvel, radius, mass, mat, mat_E, mat_nu, mat_tanphi, mat_e, mat_mur,
-                xv, vv, tris, twall, wall_mat, wall_w,
-                ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f)
-            for a in range(adj_start[i], adj_start[i + 1]):
-                k = adj_pair[a]
-                if adj_role[a] == 0:
-                    fx += pf[k, 0]
-                    fy += pf[k, 1]
-                    fz += pf[k, 2]
-                    tx += pti[k, 0]
-                    ty += pti[k, 1]
-                    tz += pti[k, 2]
-                else:
-                    fx -= pf[k, 0]
-                    fy -= pf[k, 1]
-                    fz -= pf[k, 2]
-                    tx += ptj[k, 0]
-                    ty += ptj[k, 1]
-                    tz += ptj[k, 2]
-            sphere_force[i, 0] = fx
-            sphere_force[i, 1] = fy
-            sphere_force[i, 2] = fz
-            sphere_torque[i, 0] = tx
-            sphere_torque[i, 1] = ty
-            sphere_torque[i, 2] = tz
-            b = blocked[i]
-            im = 1.0 / mass[i]
-            ii = 1.0 / inertia[i]
-            f3 = (fx, fy, fz)
-            t3 = (tx, ty, tz)
-            for d in range(3):
-                if not (b >> d) & 1:
-                    acc = f3[d] * im + gravity[d]
-                    acc *= 1.0 - damping * _sign(acc * (vel[i, d] + 0.5 * dt * acc))
-                    vel[i, d] += dt * acc
-                if not (b >> (3 + d)) & 1:
-                    aa = t3[d] * ii
-                    aa *= 1.0 - damping * _sign(aa * (angvel[i, d] + 0.5 * dt * aa))
-                    angvel[i, d] += dt * aa
-            dd2 = 0.0
-            for d in range(3):
-                pos[i, d] += vel[i, d] * dt
-                dd2 += (pos[i, d] - pos_build[i, d]) ** 2
-            disp2[i] = dd2
-        # 3. wall totals (serial, over slots) and records
-        for w in range(nw):
-            for d in range(3):
-                rec_force[step, w, d] = 0.0
-                rec_torque[step, w, d] = 0.0
-        nwc = 0
-        for s in range(ns):
-            if ws_valid[s]:
-                nwc += 1
-                t = ws_tri[s]
-                w = twall[t]
-                fx, fy, fz = ws_f[s, 0], ws_f[s, 1], ws_f[s, 2]
-                rx = ws_q[s, 0] - wall_p[w, 0]
-                ry = ws_q[s, 1] - wall_p[w, 1]
-                rz = ws_q[s, 2] - wall_p[w, 2]
-                rec_force[step, w, 0] += fx
-                rec_force[step, w, 1] += fy
-                rec_force[step, w, 2] += fz
-                rec_torque[step, w, 0] += ry * fz - rz * fy
-                rec_torque[step, w, 1] += rz * fx - rx * fz
-                rec_torque[step, w, 2] += rx * fy - ry * fx
-                if accumulate_vertex:
-                    for c in range(3):
-                        wgt = ws_q[s, 3 + c]
-                        vtx = tris[t, c]
-                        vertex_force[vtx, 0] += wgt * fx
-                        vertex_force[vtx, 1] += wgt * fy
-                        vertex_force[vtx, 2] += wgt * fz
-        npc = 0
-        for k in range(npair):
-            npc += pair_on[k]
-        rec_contacts[step, 0] = npc
-        rec_contacts[step, 1] = nwc
-        done = step + 1
-        # 4. walls to their pose at t + dt (placed at the start of the next step)
+        phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
+                    pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, pf, pti, ptj,
+                    Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
+        phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
+                      mprop, xv, vv, tris, twall, wall_mat, wall_w, pf, pti, ptj, adj_start, adj_pair, adj_role,
+                      ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
+                      sphere_force, sphere_torque, disp2)
+        phase_walls(step, tris, twall, wall_p, pair_on, ws_tri, ws_q, ws_valid, ws_f,
+                    rec_force, rec_torque, rec_contacts, vertex_force, accumulate_vertex)
         update_wall_poses(dt, wall_R, wall_t, wall_p, wall_v, wall_w)
-        # 5. Verlet criterion: 2 d_sphere < skin and d_sphere + d_wall < skin, the wall's
-        #    displacement counted one step ahead (it is placed at the start of the next step)
-        dmax2 = 0.0
-        for i in range(n):
-            if disp2[i] > dmax2:
-                dmax2 = disp2[i]
-        wmax2 = 0.0
-        vmax2 = 0.0
-        for k in range(nv):
-            dv2 = (xv[k, 0] - xv_build[k, 0]) ** 2 + (xv[k, 1] - xv_build[k, 1]) ** 2 + (xv[k, 2] - xv_build[k, 2]) ** 2
-            if dv2 > wmax2:
-                wmax2 = dv2
-            sp2 = vv[k, 0] ** 2 + vv[k, 1] ** 2 + vv[k, 2] ** 2
-            if sp2 > vmax2:
-                vmax2 = sp2
-        ds = math.sqrt(dmax2)
-        dw = math.sqrt(wmax2) + 1.01 * math.sqrt(vmax2) * dt
-        if 2.0 * ds >= skin or ds + dw >= skin:
+        done = step + 1
+        if lists_stale(disp2, xv, xv_build, vv, dt, skin):
             break
     return done

@@ -25,7 +25,14 @@ from .jit import kernel, prange
 
 
 def grid_for(pos, radius, skin, max_cells_per_dim=256):
-    """Cell grid over the spheres: (lo (3,), cell size [m], dims (3,) int64)."""
+    """Cell grid over the spheres: (lo (3,), cell size [m], dims (3,) int64).
+
+    Raises FloatingPointError naming a sphere whose position is not finite (a blown-up run)."""
+    bad = ~np.isfinite(pos).all(axis=1)
+    if bad.any():
+        i = int(np.nonzero(bad)[0][0])
+        raise FloatingPointError(f"sphere {i} has a non-finite position {pos[i].tolist()}: the run blew up "
+                                 f"(time step too large for the contact stiffness, or a wall moving too fast)")
     lo = pos.min(axis=0) - 1e-9
     hi = pos.max(axis=0) + 1e-9
     rng = 2.0 * float(radius.max()) + skin

@@ -213,7 +213,7 @@ class Scene:
         tp = np.array([math.tan(math.radians(m.friction_deg)) for m in self.materials], dtype=np.float64)
         e = np.array([m.restitution for m in self.materials], dtype=np.float64)
         mur = np.array([m.rolling_friction for m in self.materials], dtype=np.float64)
-        return E, nu, tp, e, mur
+        return np.ascontiguousarray(np.column_stack([E, nu, tp, e, mur]))
 
     def rayleigh_time_step(self) -> float:
         """Yade's RayleighWaveTimeStep over the spheres [s]."""
@@ -328,7 +328,7 @@ class Scene:
             self.sphere_force = np.zeros((self.n_spheres, 3))
             self.sphere_torque = np.zeros((self.n_spheres, 3))
         mass, inertia = self.mass, self.inertia
-        E, nu, tp, e, mur = self._mat_arrays()
+        mprop = self._mat_arrays()
         t0 = self.time_s
         done = 0
         wall_R = self.wall_R if nw else np.zeros((0, 3, 3))
@@ -339,7 +339,7 @@ class Scene:
             k = engine.advance(
                 min(n_steps - done, chunk_steps), self.dt, self.gravity, self.damping, self.skin,
                 self.pos, self.vel, self.angvel, self.radius, mass, inertia, self.mat, self.blocked, self.pos_build,
-                E, nu, tp, e, mur,
+                mprop,
                 self.Xref, self.u, self.du, self.vwall, self.xv, self.vv, self.xv_build, self.tris, self.twall,
                 self.wall_mat, wall_R, self.wall_t, self.wall_p, self.wall_v, self.wall_w,
                 P["i"], P["j"], P["fs"], P["mr"], P["n"], P["on"], P["pf"], P["pti"], P["ptj"],

@@ -1,0 +1,155 @@
+"""DEM speed benchmark (issue 3): particle-steps per second and time per step by phase.
+
+    python benchmarks/bench_dem.py                 # both scenes, all cores
+    python benchmarks/bench_dem.py --scene thesis --threads 1
+    python benchmarks/bench_dem.py --scene large --spheres 100000
+
+(a) ``thesis``: r = 4 mm spheres filling the 212.3 mm box to 25 mm (radius-growth packing,
+    settled), the three round studs lowered into it at 20 mm/s, then timed while lowering at
+    the thesis's 0.444 mm/s.
+(b) ``large``: about 100,000 smaller spheres (r = 1 mm) dropped from a jittered lattice
+    into the same box, settled for a while, then timed.
+
+Particle-steps per second = spheres x steps / wall seconds, after compilation.  The phase
+split times each compiled phase on its own from Python (it includes a few microseconds of
+call overhead per phase), and the list rebuilds over the timed run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import numpy as np
+
+
+def _scene_arrays(s):
+    from dem import engine
+    P, S = s._pairs, s._slots
+    mprop, mass, inertia = s._mat_arrays(), s.mass, s.inertia
+    disp2 = np.zeros(s.n_spheres)
+    rec_f, rec_t = np.zeros((1, max(1, len(s.wall_names)), 3)), np.zeros((1, max(1, len(s.wall_names)), 3))
+    rec_c = np.zeros((1, 2), np.int64)
+
+    def pairs():
+        engine.phase_pairs(s.dt, s.pos, s.vel, s.angvel, s.radius, mass, s.mat, mprop, P["i"], P["j"], P["fs"],
+                           P["mr"], P["n"], P["on"], P["pf"], P["pti"], P["ptj"], s.Xref, s.u, s.du, s.vwall, s.xv,
+                           s.vv, s.wall_R, s.wall_t, s.wall_p, s.wall_v, s.wall_w)
+
+    def spheres():
+        engine.phase_spheres(s.dt, s.gravity, s.damping, s.pos, s.vel, s.angvel, s.radius, mass, inertia, s.mat,
+                             s.blocked, s.pos_build, mprop, s.xv, s.vv, s.tris, s.twall, s.wall_mat, s.wall_w,
+                             P["pf"], P["pti"], P["ptj"], P["adj_start"], P["adj_pair"], P["adj_role"], S["start"],
+                             S["tri"], S["fs"], S["mr"], S["n"], S["on"], S["q"], S["d"], S["feat"], S["k"],
+                             S["valid"], S["f"], s.sphere_force, s.sphere_torque, disp2)
+
+    def walls():
+        engine.phase_walls(0, s.tris, s.twall, s.wall_p, P["on"], S["tri"], S["q"], S["valid"], S["f"], rec_f,
+                           rec_t, rec_c, s.vertex_force_sum, False)
+
+    return {"contacts + wall vertices": pairs, "wall contacts + integration": spheres, "wall totals": walls}
+
+
+def measure(s, steps: int) -> dict:
+    s.run(50)  # compile / warm
+    r0 = s.n_rebuilds
+    t = time.perf_counter()
+    s.run(steps)
+    wall = time.perf_counter() - t
+    rebuilds = s.n_rebuilds - r0
+    t = time.perf_counter()
+    for _ in range(3):
+        s._rebuild()
+    t_rebuild = (time.perf_counter() - t) / 3
+    phases = {}
+    for name, fn in _scene_arrays(s).items():
+        fn()
+        reps = 50
+        t = time.perf_counter()
+        for _ in range(reps):
+            fn()
+        phases[name] = (time.perf_counter() - t) / reps * 1e3
+    per_step = wall / steps * 1e3
+    phases["list rebuilds (amortised)"] = t_rebuild * rebuilds / steps * 1e3
+    pc, wc = s.n_contacts()
+    return {"spheres": s.n_spheres, "steps": steps, "wall_s": wall, "ms_per_step": per_step,
+            "particle_steps_per_s": s.n_spheres * steps / wall, "rebuilds": rebuilds,
+            "sphere_contacts": pc, "wall_contacts": wc, "phase_ms": phases}
+
+
+def thesis_scene(seed=1):
+    from dem.materials import RUBBER, STEEL
+    from dem.packing import bed_top, grow_pack, settle
+    from dem.scene import Scene
+    from geometry.builders import BOX_INSIDE_M, BracketSpec, box_surface, bracket_surface
+    L = BOX_INSIDE_M
+    pts, _ = grow_pack((-L / 2, -L / 2, 0), (L / 2, L / 2, 0.025), 4e-3, 0.50, seed, RUBBER)
+    s = Scene(damping=0.2)
+    mr, ms = s.add_material(RUBBER), s.add_material(STEEL)
+    s.add_wall(box_surface(), ms, name="box")
+    s.add_spheres(pts, 4e-3, mr)
+    s.set_time_step(0.2 * s.rayleigh_time_step())
+    settle(s, 1e-9, 8000, min_steps=1000)
+    top = bed_top(s.pos, s.radius, (-L / 2, -L / 2), (L / 2, L / 2))
+    w = s.add_wall(bracket_surface(BracketSpec("round", mesh_size_m=3e-3, curvature_points=32)), ms, name="studs")
+    s.move_wall(w, (0, 0, top))
+    s.set_wall_motion(w, (0, 0, -0.02))
+    s.run(int(0.010 / 0.02 / s.dt))  # 10 mm in quickly
+    s.set_wall_motion(w, (0, 0, -0.444e-3))
+    return s
+
+
+def large_scene(n_target=100_000, r=1e-3, seed=2):
+    from dem.materials import RUBBER, STEEL
+    from dem.scene import Scene
+    from geometry.builders import BOX_INSIDE_M, box_surface
+    L = BOX_INSIDE_M
+    a = 2.2 * r
+    nx = int((L - 2 * r) // a)
+    nz = math.ceil(n_target / nx**2)
+    g = (np.arange(nx) - (nx - 1) / 2) * a
+    X, Y, Z = np.meshgrid(g, g, r * 1.1 + np.arange(nz) * a, indexing="ij")
+    pts = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])[:n_target]
+    pts += np.random.default_rng(seed).uniform(-0.05 * r, 0.05 * r, pts.shape)
+    s = Scene(damping=0.2)
+    mr, ms = s.add_material(RUBBER), s.add_material(STEEL)
+    s.add_wall(box_surface(), ms, name="box")
+    s.add_spheres(pts, r, mr)
+    s.set_time_step(0.2 * s.rayleigh_time_step())
+    s.run(3000)
+    return s
+
+
+def main(argv=None):
+    import numba
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", choices=["thesis", "large", "both"], default="both")
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--spheres", type=int, default=100_000)
+    ap.add_argument("--json", help="also write the figures to this file")
+    a = ap.parse_args(argv)
+    if a.threads:
+        numba.set_num_threads(a.threads)
+    out = {"threads": numba.get_num_threads()}
+    if a.scene in ("thesis", "both"):
+        out["thesis"] = measure(thesis_scene(), a.steps or 4000)
+    if a.scene in ("large", "both"):
+        out["large"] = measure(large_scene(a.spheres), a.steps or 300)
+    for k in ("thesis", "large"):
+        if k in out:
+            d = out[k]
+            print(f"[{k}] {d['spheres']} spheres, {d['steps']} steps on {out['threads']} threads: "
+                  f"{d['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, {d['ms_per_step']:.3f} ms/step, "
+                  f"{d['rebuilds']} rebuilds, {d['sphere_contacts']} sphere and {d['wall_contacts']} wall contacts")
+            for name, ms in d["phase_ms"].items():
+                print(f"      {name:32s} {ms:8.3f} ms")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=2)
+    return out
+
+
+if __name__ == "__main__":
+    main()

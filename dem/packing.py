@@ -1,0 +1,152 @@
+"""Packings: random dense packing in a box region, gravity settling, bed-top measurement.
+
+* :func:`random_positions` - random sequential addition (RSA) of non-overlapping
+  centres at a reduced radius, reproducible from a seed.
+* :func:`grow_pack` - the radius-growth method (Lubachevsky-Stillinger style, done
+  with the DEM itself): RSA at half size, then radii grow in stages to full size with
+  frictionless contacts, no gravity and heavy damping inside the region's six walls.
+* :func:`settle` - gravity settling until the kinetic energy per sphere falls below
+  a threshold (or a step cap), as the thesis's 8000 settling steps.
+* :func:`bed_top` - the bed surface height as a levelling probe sees it.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from geometry.mesh import SurfaceMesh
+
+from .materials import FrictMat
+
+
+def region_box_mesh(lo, hi) -> SurfaceMesh:
+    """Closed box [lo, hi] as 12 triangles with normals pointing inward."""
+    (x0, y0, z0), (x1, y1, z1) = lo, hi
+    p = np.array([[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0],
+                  [x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]], dtype=float)
+    outward = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
+                        [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
+    return SurfaceMesh(p, outward[:, ::-1].copy())
+
+
+def random_positions(lo, hi, radius: float, n: int, seed: int, max_tries: int = 200) -> np.ndarray:
+    """``n`` non-overlapping centres of spheres of ``radius`` inside [lo, hi] (RSA).
+    Raises ValueError if the region cannot take them."""
+    rng = np.random.default_rng(seed)
+    lo = np.asarray(lo, float) + radius
+    hi = np.asarray(hi, float) - radius
+    if np.any(hi <= lo):
+        raise ValueError("region is thinner than one sphere")
+    cell = 2.0 * radius
+    dims = np.maximum(1, np.ceil((hi - lo) / cell).astype(int))
+    grid: dict[tuple, list[int]] = {}
+    pts = np.empty((n, 3))
+    k = 0
+    tries = 0
+    while k < n:
+        c = lo + rng.random(3) * (hi - lo)
+        key = tuple(np.minimum(((c - lo) / cell).astype(int), dims - 1))
+        ok = True
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for dz in (-1, 0, 1):
+                    for j in grid.get((key[0] + dx, key[1] + dy, key[2] + dz), ()):
+                        if np.sum((pts[j] - c) ** 2) < cell * cell:
+                            ok = False
+                            break
+                    if not ok:
+                        break
+                if not ok:
+                    break
+            if not ok:
+                break
+        if ok:
+            pts[k] = c
+            grid.setdefault(key, []).append(k)
+            k += 1
+            tries = 0
+        else:
+            tries += 1
+            if tries > max_tries * 50:
+                raise ValueError(f"could only place {k} of {n} spheres in the region")
+    return pts
+
+
+def grow_pack(lo, hi, radius: float, fraction: float, seed: int, material: FrictMat,
+              stages: int = 12, steps_per_stage: int = 400, progress=None):
+    """Random dense packing of equal spheres in the box [lo, hi] by radius growth.
+
+    ``fraction``: target solid fraction (the number of spheres is
+    round(fraction V / (4/3 pi r^3))).  Returns (centres (n, 3), achieved fraction).
+    """
+    from .scene import Scene
+    lo = np.asarray(lo, float)
+    hi = np.asarray(hi, float)
+    vol = float(np.prod(hi - lo))
+    n = int(round(fraction * vol / (4.0 / 3.0 * math.pi * radius**3)))
+    s0 = 0.5
+    pts = random_positions(lo, hi, s0 * radius, n, seed)
+    sc = Scene(gravity_m_s2=(0, 0, 0), damping=0.7)
+    slick = FrictMat(material.young_Pa, material.poisson, material.density_kg_m3, 0.0, name="packing")
+    m = sc.add_material(slick)
+    sc.add_wall(region_box_mesh(lo, hi), m, name="region")
+    sc.add_spheres(pts, s0 * radius, m)
+    sc.set_time_step(0.2 * sc.rayleigh_time_step())
+    dt_full = 0.2 * _rayleigh_for(radius, material)
+    for k in range(1, stages + 1):
+        s = s0 + (1.0 - s0) * k / stages
+        sc.radius[:] = s * radius
+        sc._lists_ok = False
+        sc.dt = min(dt_full, 0.2 * sc.rayleigh_time_step())
+        sc.run(steps_per_stage)
+        sc.vel[:] = 0.0
+        sc.angvel[:] = 0.0
+        if progress:
+            progress(k, stages)
+    sc.run(steps_per_stage)
+    achieved = n * 4.0 / 3.0 * math.pi * radius**3 / vol
+    return sc.pos.copy(), achieved
+
+
+def _rayleigh_for(radius, mat: FrictMat):
+    from .materials import rayleigh_time_step
+    return rayleigh_time_step(radius, mat.density_kg_m3, mat.young_Pa, mat.poisson)
+
+
+def settle(scene, ke_per_sphere_J: float, max_steps: int, min_steps: int = 0, chunk: int = 500,
+           progress=None) -> int:
+    """Run ``scene`` until its kinetic energy per sphere is below ``ke_per_sphere_J``
+    (checked every ``chunk`` steps, at least ``min_steps``), at most ``max_steps``.
+    Returns the steps run."""
+    done = 0
+    while done < max_steps:
+        k = min(chunk, max_steps - done)
+        scene.run(k)
+        done += k
+        if progress:
+            progress(done)
+        if done >= min_steps and scene.kinetic_energy() / scene.n_spheres < ke_per_sphere_J:
+            break
+    return done
+
+
+def bed_top(pos, radius, lo_xy, hi_xy, cell: float | None = None, margin: float | None = None) -> float:
+    """Height of the bed surface [m]: the mean over a grid of xy cells (size 2 r_max,
+    ``margin`` away from the walls) of the highest sphere top (z + r) in each cell;
+    what a levelling probe dragged over the bed would read."""
+    r = float(np.max(radius))
+    cell = cell or 2.0 * r
+    margin = 2.0 * r if margin is None else margin
+    lo = np.asarray(lo_xy, float) + margin
+    hi = np.asarray(hi_xy, float) - margin
+    top = pos[:, 2] + radius
+    inside = np.all((pos[:, :2] >= lo) & (pos[:, :2] < hi), axis=1)
+    ij = np.floor((pos[inside, :2] - lo) / cell).astype(int)
+    dims = np.maximum(1, np.floor((hi - lo) / cell).astype(int))
+    ok = np.all(ij < dims, axis=1)
+    key = ij[ok, 0] * dims[1] + ij[ok, 1]
+    best = np.full(dims[0] * dims[1], -np.inf)
+    np.maximum.at(best, key, top[inside][ok])
+    best = best[np.isfinite(best)]
+    return float(best.mean())

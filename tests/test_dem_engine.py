@@ -1,0 +1,102 @@
+"""DEM engine: determinism, neighbour lists, packing, wall kinematics."""
+import math
+
+import numba
+import numpy as np
+import pytest
+
+from dem.materials import RUBBER, STEEL, FrictMat
+from dem.packing import bed_top, grow_pack, random_positions
+from dem.scene import Scene
+from tests.dem_scenes import plane_mesh
+
+
+def _pile(threads, seed=0):
+    numba.set_num_threads(threads)
+    rng = np.random.default_rng(seed)
+    s = Scene(damping=0.2)
+    m = s.add_material(FrictMat(1e6, 0.4, 2000, 30))
+    s.add_wall(plane_mesh(3, 3, 0.06, 0.06), m)
+    pts = random_positions((-0.025, -0.025, 0.0), (0.025, 0.025, 0.06), 4e-3, 60, seed)
+    s.add_spheres(pts, rng.uniform(3.5e-3, 4.5e-3, 60), m)
+    s.set_time_step(0.2 * s.rayleigh_time_step())
+    rec = s.run(1500)
+    return s, rec
+
+
+def test_parallel_equals_serial_bitwise():
+    n0 = numba.get_num_threads()
+    try:
+        s1, r1 = _pile(1)
+        s2, r2 = _pile(max(2, n0))
+    finally:
+        numba.set_num_threads(n0)
+    assert r1.contacts[:, 0].max() > 0
+    assert np.array_equal(s1.pos, s2.pos)
+    assert np.array_equal(s1.angvel, s2.angvel)
+    assert np.array_equal(r1.wall_force_N, r2.wall_force_N)
+
+
+def test_same_seed_same_result_and_other_seed_differs():
+    a, _ = _pile(1, seed=5)
+    b, _ = _pile(1, seed=5)
+    c, _ = _pile(1, seed=6)
+    assert np.array_equal(a.pos, b.pos)
+    assert not np.allclose(a.pos, c.pos)
+
+
+def test_pair_list_matches_brute_force():
+    from dem import neighbors
+    rng = np.random.default_rng(1)
+    pos = rng.uniform(0, 0.1, (300, 3))
+    rad = rng.uniform(2e-3, 5e-3, 300)
+    skin = 1e-3
+    lo, cell, dims = neighbors.grid_for(pos, rad, skin)
+    pi, pj, start = neighbors.build_pairs(pos, rad, skin, lo, cell, dims)
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+    i, j = np.nonzero(np.triu(d < rad[:, None] + rad[None] + skin, 1))
+    assert set(zip(pi.tolist(), pj.tolist())) == set(zip(i.tolist(), j.tolist()))
+    assert np.all(np.diff(pi) >= 0) and start[-1] == len(pi)
+
+
+def test_kinematic_wall_rotation_is_exact():
+    s = Scene()
+    m = s.add_material(RUBBER)
+    w = s.add_wall(plane_mesh(2, 2, 0.02, 0.02, x0=0.01, y0=-0.01), m, pivot=(0, 0, 0))
+    s.add_spheres([[0.5, 0.5, 0.5]], 4e-3, m)  # far away
+    s.set_time_step(5e-4)
+    x0 = s.wall_vertices(w)
+    omega = math.radians(1.0)  # 1 deg/s as the thesis's rotation
+    s.set_wall_motion(w, (0, 0, -0.444e-3), (0, 0, omega))
+    s.run(2000)
+    t = 1.0
+    c, sn = math.cos(omega * t), math.sin(omega * t)
+    R = np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1]])
+    expect = x0 @ R.T + [0, 0, -0.444e-3 * t]
+    assert np.allclose(s.wall_vertices(w), expect, atol=1e-12)
+
+
+def test_grow_pack_is_reproducible_and_non_overlapping():
+    lo, hi = (-0.03, -0.03, 0.0), (0.03, 0.03, 0.025)
+    p1, f1 = grow_pack(lo, hi, 4e-3, 0.45, seed=3, material=RUBBER, stages=6, steps_per_stage=300)
+    p2, f2 = grow_pack(lo, hi, 4e-3, 0.45, seed=3, material=RUBBER, stages=6, steps_per_stage=300)
+    assert np.array_equal(p1, p2) and f1 == pytest.approx(0.45, rel=0.02)
+    d = np.linalg.norm(p1[:, None] - p1[None], axis=2) + np.eye(len(p1))
+    assert d.min() > 2 * 4e-3 * 0.97  # overlaps below 3 % of a diameter
+    assert p1[:, 2].min() > 4e-3 * 0.97 and p1[:, 2].max() < 0.025 - 4e-3 * 0.97
+
+
+def test_bed_top_of_a_square_layer():
+    g = (np.arange(10) - 4.5) * 8e-3
+    X, Y = np.meshgrid(g, g)
+    pos = np.column_stack([X.ravel(), Y.ravel(), np.full(100, 0.01)])
+    assert bed_top(pos, np.full(100, 4e-3), (-0.04, -0.04), (0.04, 0.04), margin=0.0) == pytest.approx(0.014)
+
+
+def test_blown_up_run_is_reported():
+    s = Scene()
+    m = s.add_material(STEEL)
+    s.add_spheres([[0, 0, 0], [np.nan, 0, 0]], 1e-3, m)
+    s.dt = 1e-6
+    with pytest.raises(FloatingPointError, match="sphere 1"):
+        s.run(1)
