@@ -54,6 +54,20 @@ def cmd_geometry(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    from .config import load_case
+    from .rigid import run_case
+    cfg, path = load_case(args.case, args.set)
+    case_dir = path.parent
+    out = Path(args.out) if args.out else case_dir / "output"
+    summary = run_case(cfg, out, path, force=args.force, resume=args.resume, progress=not args.quiet)
+    key = "average_torque_Nmm" if summary["kind"] == "rotation" else "average_force_N"
+    mkey = key.replace("average", "maximum")
+    print(f"{path}: {key} = {summary[key]:.4g}, {mkey} = {summary[mkey]:.4g} "
+          f"({summary['spheres']} spheres, {summary['steps']} steps, {summary['wall_time_s']:.1f} s) -> {out}")
+    return 0
+
+
 def _part(m, k):
     s = m.select(k)
     return s.points, s.triangles
@@ -73,6 +87,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--plate", action="store_true", help="include the bracket plate in the DEM wall")
     g.add_argument("--no-assembly", action="store_true", help="skip the FEM tet mesh")
     g.set_defaults(func=cmd_geometry)
+
+    r = sub.add_parser("run", help="run a case directory (cases/<name>/case.toml)")
+    r.add_argument("case", help="case folder or case.toml")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set studs.shape=hex (repeatable)")
+    r.add_argument("--out", help="output folder (default: <case>/output)")
+    r.add_argument("--force", action="store_true", help="replace the outputs of an earlier run")
+    r.add_argument("--resume", action="store_true", help="continue a killed run from its last checkpoint")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=cmd_run)
     return p
 
 

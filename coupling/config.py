@@ -1,0 +1,219 @@
+"""Case configuration: package defaults -> case file -> ``--set key=value``.
+
+Strict: every key must exist in the defaults (:file:`coupling/defaults.toml`) with a
+value of the same type; unknown keys and bad values raise :class:`UserError` with one
+line that names the file, the key and the value.
+"""
+from __future__ import annotations
+
+import copy
+import difflib
+import math
+import tomllib
+from importlib.resources import files
+from pathlib import Path
+
+from geometry.studs import SHAPES
+
+from .errors import UserError
+
+CHOICES = {
+    "studs.shape": SHAPES,
+    "protocol.kind": ("rotation", "push"),
+    "protocol.push_direction": ("two-stud", "three-stud"),
+}
+POSITIVE = {
+    "young_Pa", "poisson", "density_kg_m3", "radius_m", "box_inside_m", "box_wall_height_m",
+    "fill_height_m", "packing_fraction", "ring_radius_m", "mesh_size_m", "curvature_points",
+    "lower_speed_m_s", "rotation_deg", "rotation_rate_deg_s", "push_speed_m_s", "push_travel_m",
+    "fast_factor", "time_step_factor", "settle_ke_per_sphere_J", "wall_travel_fraction",
+    "skin_fraction", "sample_rate_hz", "filter_cutoff_hz", "filter_order", "checkpoint_interval_s",
+    "settle_steps_max",
+}
+NON_NEGATIVE = {"lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",
+                "settle_steps_min", "slope_split_s"}
+RANGES = {"damping": (0.0, 1.0), "packing_fraction": (0.0, 0.74), "restitution": (0.0, 1.0),
+          "friction_deg": (0.0, 89.9), "time_step_factor": (0.0, 1.0)}
+
+
+def defaults() -> dict:
+    return tomllib.loads(files("coupling").joinpath("defaults.toml").read_text())
+
+
+def _flatten(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _set(d, dotted, value):
+    parts = dotted.split(".")
+    for p in parts[:-1]:
+        d = d[p]
+    d[parts[-1]] = value
+
+
+def _coerce(src, key, value, default):
+    """Value of ``key`` in the type of its default; UserError otherwise."""
+    if isinstance(default, bool):
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        raise UserError(f"{src}: key '{key}' = {value!r}: expected true or false")
+    if isinstance(default, int):
+        if isinstance(value, bool):
+            raise UserError(f"{src}: key '{key}' = {value!r}: expected an integer")
+        if isinstance(value, int):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, str):
+            try:
+                return int(value)
+            except ValueError:
+                pass
+        raise UserError(f"{src}: key '{key}' = {value!r}: expected an integer")
+    if isinstance(default, float):
+        if isinstance(value, bool):
+            raise UserError(f"{src}: key '{key}' = {value!r}: expected a number")
+        if isinstance(value, (int, float)):
+            v = float(value)
+        else:
+            try:
+                v = float(value)
+            except (TypeError, ValueError):
+                raise UserError(f"{src}: key '{key}' = {value!r}: expected a number") from None
+        if not math.isfinite(v):
+            raise UserError(f"{src}: key '{key}' = {value!r}: expected a finite number")
+        return v
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise UserError(f"{src}: key '{key}' = {value!r}: expected a string")
+        return value
+    raise UserError(f"{src}: key '{key}': unsupported value {value!r}")  # pragma: no cover
+
+
+def _check_value(src, key, v):
+    leaf = key.split(".")[-1]
+    if key in CHOICES and v not in CHOICES[key]:
+        raise UserError(f"{src}: key '{key}' = {v!r}: choose one of {', '.join(CHOICES[key])}")
+    if leaf in POSITIVE and not v > 0:
+        raise UserError(f"{src}: key '{key}' = {v!r}: must be > 0")
+    if leaf in NON_NEGATIVE and v < 0:
+        raise UserError(f"{src}: key '{key}' = {v!r}: must be >= 0")
+    if leaf in RANGES:
+        lo, hi = RANGES[leaf]
+        if not lo <= v <= hi:
+            raise UserError(f"{src}: key '{key}' = {v!r}: must lie in [{lo}, {hi}]")
+
+
+def _unknown(src, key, known):
+    near = difflib.get_close_matches(key, known, n=1)
+    hint = f" (did you mean '{near[0]}'?)" if near else ""
+    return UserError(f"{src}: unknown key '{key}'{hint}")
+
+
+def merge(base: dict, overrides: dict, src: str, allow_new_sections=("materials.",)) -> dict:
+    """``base`` updated with the flat or nested ``overrides``, checked against ``base``'s types.
+    New material sections (``materials.<name>``) may be added with the keys of ``materials.infill``."""
+    out = copy.deepcopy(base)
+    flat_base = _flatten(base)
+    for key, value in _flatten(overrides).items() if isinstance(overrides, dict) else overrides:
+        if key not in flat_base:
+            parts = key.split(".")
+            if len(parts) == 3 and parts[0] == "materials" and f"materials.infill.{parts[2]}" in flat_base:
+                out["materials"].setdefault(parts[1], copy.deepcopy(base["materials"]["infill"]))
+                default = flat_base[f"materials.infill.{parts[2]}"]
+            else:
+                raise _unknown(src, key, list(flat_base))
+        else:
+            default = flat_base[key]
+        v = _coerce(src, key, value, default)
+        _check_value(src, key, v)
+        _set(out, key, v)
+    return out
+
+
+def parse_set(items) -> list[tuple[str, str]]:
+    """``["a.b=1", ...]`` -> [("a.b", value)], value parsed as TOML when it parses, else a string."""
+    out = []
+    for it in items or []:
+        if "=" not in it:
+            raise UserError(f"--set: expected key=value, got {it!r}")
+        k, v = it.split("=", 1)
+        k, v = k.strip(), v.strip()
+        try:
+            val = tomllib.loads(f"x = {v}")["x"]
+        except tomllib.TOMLDecodeError:
+            val = v
+        out.append((k, val))
+    return out
+
+
+def load_case(case_dir: str | Path, sets=None) -> tuple[dict, Path]:
+    """Resolved config of ``case_dir`` (its case.toml over the package defaults, then ``sets``)."""
+    case_dir = Path(case_dir)
+    path = case_dir / "case.toml" if case_dir.is_dir() else case_dir
+    if not path.exists():
+        raise UserError(f"{path}: no such case file")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"{path}: not valid TOML: {e}") from None
+    data.pop("description", None)
+    cfg = merge(defaults(), data, str(path))
+    cfg = merge(cfg, parse_set(sets), "--set")
+    validate(cfg, str(path))
+    return cfg, path
+
+
+def validate(cfg: dict, src: str):
+    """Cross-key checks that need more than one value."""
+    b, p, st = cfg["bed"], cfg["protocol"], cfg["studs"]
+    if b["radius_m"] * 2 >= b["fill_height_m"]:
+        raise UserError(f"{src}: key 'bed.radius_m' = {b['radius_m']}: a sphere does not fit in the "
+                        f"fill height {b['fill_height_m']} m")
+    if p["lower_depth_m"] >= b["fill_height_m"]:
+        raise UserError(f"{src}: key 'protocol.lower_depth_m' = {p['lower_depth_m']}: the stud would go deeper "
+                        f"than the bed (fill height {b['fill_height_m']} m)")
+    reach = st["ring_radius_m"] + 0.02
+    if p["kind"] == "push" and p["push_travel_m"] + reach > b["box_inside_m"] / 2:
+        raise UserError(f"{src}: key 'protocol.push_travel_m' = {p['push_travel_m']}: the studs would leave "
+                        f"the box (half width {b['box_inside_m'] / 2:.4g} m)")
+    if st["ring_radius_m"] + 0.02 > b["box_inside_m"] / 2:
+        raise UserError(f"{src}: key 'studs.ring_radius_m' = {st['ring_radius_m']}: the bracket does not fit in the box")
+
+
+def to_toml(cfg: dict) -> str:
+    """Resolved config as TOML text."""
+    lines = []
+
+    def emit(d, prefix):
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        if scalars:
+            lines.append(f"[{prefix}]")
+            for k, v in scalars.items():
+                lines.append(f"{k} = {_toml_value(v)}")
+            lines.append("")
+        for k, v in d.items():
+            if isinstance(v, dict):
+                emit(v, f"{prefix}.{k}" if prefix else k)
+
+    emit(cfg, "")
+    return "\n".join(lines)
+
+
+def _toml_value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)

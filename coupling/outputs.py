@@ -1,0 +1,96 @@
+"""Atomic output writing and the run's output folder life cycle.
+
+A run writes into a staging folder ``<out>.partial`` (checkpoints live there too); only
+when everything is written is the staging folder swapped in for ``<out>``.  A killed run
+therefore never leaves a half-written summary, and earlier outputs stay whole.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+from .errors import UserError
+
+
+def atomic_write_text(path: Path, text: str):
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_json(path: Path, obj):
+    atomic_write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(o):
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def atomic_savez(path: Path, **arrays):
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def write_csv(path: Path, columns: dict[str, np.ndarray], fmt="%.9g"):
+    names = list(columns)
+    data = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
+    tmp = Path(path).with_name(Path(path).name + ".tmp")
+    np.savetxt(tmp, data, delimiter=",", header=",".join(names), comments="", fmt=fmt)
+    os.replace(tmp, path)
+
+
+def prepare_staging(out: Path, force: bool, resume: bool) -> Path:
+    """The staging folder for a run into ``out``; refuses to clobber a finished run without ``force``."""
+    out = Path(out)
+    staging = out.with_name(out.name + ".partial")
+    if resume:
+        if not (staging / "checkpoint.npz").exists():
+            raise UserError(f"{staging}: no checkpoint to resume from")
+        return staging
+    if (out / "summary.json").exists() and not force:
+        raise UserError(f"{out}: holds the outputs of an earlier run; use --force to replace them")
+    if staging.exists():
+        shutil.rmtree(staging)
+    staging.mkdir(parents=True)
+    return staging
+
+
+def publish(staging: Path, out: Path):
+    """Swap the finished staging folder in for ``out`` (the old one is removed after the swap)."""
+    out = Path(out)
+    old = out.with_name(out.name + ".old")
+    if old.exists():
+        shutil.rmtree(old)
+    if out.exists():
+        os.replace(out, old)
+    os.replace(staging, out)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def git_commit() -> str | None:
+    try:
+        here = Path(__file__).resolve().parent
+        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
+        return r.stdout.strip() or None
+    except Exception:
+        return None

@@ -1,0 +1,410 @@
+"""Rigid-stud case runs: the thesis's protocol (section 3.3, Appendices H and I).
+
+Bed: spheres packed in the box from 0 to ``bed.fill_height_m`` (radius growth), settled under
+gravity; studs: the reference bracket with its tips at the settled bed top, lowered
+``protocol.lower_depth_m`` at ``protocol.lower_speed_m_s``, then rotated about the ring axis
+(torque recorded) or pushed along +x (two-stud) / +y (three-stud) (force recorded).
+
+Orchestration only: the physics is in :mod:`dem`, the formulas of the post-processing in
+:mod:`coupling.postprocess`.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dem.materials import FrictMat
+from dem.packing import bed_top, grow_pack, settle
+from dem.scene import Scene, TimeStepError
+from geometry.builders import BracketSpec, box_surface, bracket_surface
+
+from . import __version__
+from . import postprocess as pp
+from .config import to_toml
+from .errors import UserError
+from .outputs import (atomic_savez, atomic_write_json, atomic_write_text, git_commit, prepare_staging,
+                      publish, write_csv)
+
+PUSH_DIRECTIONS = {"two-stud": np.array([1.0, 0.0, 0.0]), "three-stud": np.array([0.0, 1.0, 0.0])}
+
+
+def material(cfg, name) -> FrictMat:
+    m = cfg["materials"][name]
+    return FrictMat(m["young_Pa"], m["poisson"], m["density_kg_m3"], m["friction_deg"],
+                    m["restitution"], m["rolling_friction"], name=name)
+
+
+@dataclass
+class Phase:
+    """One driven phase: ``name``, steps, dt [s], wall velocity [m/s] and angular velocity [rad/s]."""
+
+    name: str
+    steps: int
+    dt: float
+    velocity: np.ndarray
+    omega: np.ndarray
+    dt_limit: str = ""
+
+
+@dataclass
+class RunState:
+    """What a checkpoint holds besides the scene."""
+
+    phase_index: int = 0
+    phase_done: int = 0
+    records: dict = field(default_factory=dict)  # phase name -> list of (F (n,3), T (n,3))
+    bed_top_m: float = 0.0
+    settle_steps: int = 0
+    wall_s_before: float = 0.0
+    packing_fraction: float = 0.0
+
+
+def _dt_for(scene: Scene, cfg, wall_speed_m_s: float):
+    """dt = min(factor x Rayleigh, wall-travel limit); refuses above the critical step."""
+    s = cfg["solver"]
+    dt_r = s["time_step_factor"] * scene.rayleigh_time_step()
+    reason = f"{s['time_step_factor']} x Rayleigh time step"
+    dt = dt_r
+    if wall_speed_m_s > 0:
+        dt_w = s["wall_travel_fraction"] * float(scene.radius.min()) / wall_speed_m_s
+        if dt_w < dt:
+            dt = dt_w
+            reason = (f"wall travel: {wall_speed_m_s:.4g} m/s may move {s['wall_travel_fraction']} "
+                      f"of the smallest radius per step")
+    crit, who = scene.critical_time_step()
+    if dt > crit:
+        raise UserError(f"solver.time_step_factor = {s['time_step_factor']}: dt {dt:.4g} s is above the "
+                        f"critical step {crit:.4g} s of {who}; largest safe dt is {crit:.4g} s")
+    return dt, reason
+
+
+def build_bed(cfg, progress=None):
+    """Packed and settled bed: (scene, bed top [m], settle steps, packing fraction)."""
+    b, s = cfg["bed"], cfg["solver"]
+    L = b["box_inside_m"]
+    infill = material(cfg, "infill")
+    pts, frac = grow_pack((-L / 2, -L / 2, 0.0), (L / 2, L / 2, b["fill_height_m"]), b["radius_m"],
+                          b["packing_fraction"], s["seed"], infill)
+    scene = Scene(damping=s["damping"], skin_fraction=s["skin_fraction"])
+    mi = scene.add_material(infill)
+    ms = scene.add_material(material(cfg, "steel"))
+    scene.add_wall(box_surface(L, b["box_wall_height_m"]), ms, name="box")
+    scene.add_spheres(pts, b["radius_m"], mi)
+    dt, _ = _dt_for(scene, cfg, 0.0)
+    scene.set_time_step(dt)
+    n = settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"], s["settle_steps_min"],
+               progress=progress)
+    top = bed_top(scene.pos, scene.radius, (-L / 2, -L / 2), (L / 2, L / 2))
+    return scene, top, n, frac
+
+
+def add_studs(scene: Scene, cfg, tip_z: float) -> int:
+    st = cfg["studs"]
+    spec = BracketSpec(shape=st["shape"], ring_radius_m=st["ring_radius_m"], turn_deg=st["turn_deg"],
+                       include_plate=st["include_plate"], mesh_size_m=st["mesh_size_m"],
+                       curvature_points=st["curvature_points"])
+    ms = scene.materials.index(next(m for m in scene.materials if m.name == "steel"))
+    w = scene.add_wall(bracket_surface(spec), ms, name="studs", pivot=(0.0, 0.0, 0.0))
+    scene.move_wall(w, (0.0, 0.0, tip_z))
+    return w
+
+
+def plan_phases(scene: Scene, cfg, stud_wall: int) -> list[Phase]:
+    p = cfg["protocol"]
+    lower_v = p["lower_speed_m_s"] * (p["fast_factor"] if p["fast"] else 1.0)
+    phases = []
+    if p["lower_depth_m"] > 0:
+        dt, why = _dt_for(scene, cfg, lower_v)
+        n = int(round(p["lower_depth_m"] / lower_v / dt))
+        phases.append(Phase("lower", n, dt, np.array([0.0, 0.0, -lower_v]), np.zeros(3), why))
+    if p["kind"] == "rotation":
+        w = math.radians(p["rotation_rate_deg_s"])
+        rmax = float(np.max(np.linalg.norm(scene.wall_vertices(stud_wall)[:, :2], axis=1)))
+        dt, why = _dt_for(scene, cfg, w * rmax)
+        n = int(round(math.radians(p["rotation_deg"]) / w / dt))
+        phases.append(Phase("rotate", n, dt, np.zeros(3), np.array([0.0, 0.0, w]), why))
+    else:
+        d = PUSH_DIRECTIONS[p["push_direction"]]
+        dt, why = _dt_for(scene, cfg, p["push_speed_m_s"])
+        n = int(round(p["push_travel_m"] / p["push_speed_m_s"] / dt))
+        phases.append(Phase("push", n, dt, d * p["push_speed_m_s"], np.zeros(3), why))
+    return phases
+
+
+# ----------------------------------------------------------------------------- checkpoints
+_SCENE_ARRAYS = ("pos", "vel", "angvel", "radius", "mat", "blocked", "wall_R", "wall_t", "wall_p", "wall_v",
+                 "wall_w", "u", "du")
+
+
+def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str):
+    arrs = {f"scene_{k}": getattr(scene, k) for k in _SCENE_ARRAYS}
+    for k in ("i", "j", "start", "fs", "mr", "n", "on"):
+        arrs[f"pairs_{k}"] = scene._pairs[k]
+    for k in ("start", "tri", "fs", "mr", "n", "on"):
+        arrs[f"slots_{k}"] = scene._slots[k]
+    for name, chunks in state.records.items():
+        if chunks:
+            arrs[f"rec_{name}_F"] = np.concatenate([c[0] for c in chunks])
+            arrs[f"rec_{name}_T"] = np.concatenate([c[1] for c in chunks])
+    meta = np.array([scene.time_s, scene.step_count, state.phase_index, state.phase_done, state.bed_top_m,
+                     state.settle_steps, state.wall_s_before, state.packing_fraction, scene.dt or 0.0])
+    atomic_savez(path, meta=meta, config=np.array(cfg_text), **arrs)
+
+
+def load_checkpoint(path: Path, scene: Scene, cfg_text: str) -> RunState:
+    d = np.load(path, allow_pickle=False)
+    if str(d["config"]) != cfg_text:
+        raise UserError(f"{path}: the checkpoint was written with another configuration; run without --resume")
+    for k in _SCENE_ARRAYS:
+        setattr(scene, k, np.ascontiguousarray(d[f"scene_{k}"]))
+    scene._pairs = {k: d[f"pairs_{k}"].copy() for k in ("i", "j", "start", "fs", "mr", "n", "on")}
+    scene._slots = {k: d[f"slots_{k}"].copy() for k in ("start", "tri", "fs", "mr", "n", "on")}
+    scene._lists_ok = False
+    meta = d["meta"]
+    scene.time_s, scene.step_count = float(meta[0]), int(meta[1])
+    scene.dt = float(meta[8]) or None
+    st = RunState(int(meta[2]), int(meta[3]), {}, float(meta[4]), int(meta[5]), float(meta[6]), float(meta[7]))
+    for k in d.files:
+        if k.startswith("rec_") and k.endswith("_F"):
+            name = k[4:-2]
+            st.records[name] = [(d[k].copy(), d[f"rec_{name}_T"].copy())]
+    return st
+
+
+# ----------------------------------------------------------------------------- the run
+class Progress:
+    """A tqdm bar over all driven steps, with the phase in its description and an ETA."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, unit="step", dynamic_ncols=True, smoothing=0.1)
+
+    def phase(self, name):
+        if self.bar:
+            self.bar.set_description(name)
+
+    def update(self, n):
+        if self.bar:
+            self.bar.update(n)
+
+    def close(self):
+        if self.bar:
+            self.bar.close()
+
+
+def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, resume=False,
+             progress=True, stop_after_steps: int | None = None, chunk_steps: int = 2000) -> dict | None:
+    """Run a rigid-stud case into ``out``; returns the summary (None when stopped early by
+    ``stop_after_steps``, a test hook that leaves a checkpoint as a kill would)."""
+    import numba
+
+    from dem.jit import set_threads
+    t_start = time.perf_counter()
+    if cfg["solver"]["threads"]:
+        set_threads(cfg["solver"]["threads"])
+    cfg_text = to_toml(cfg)
+    staging = prepare_staging(out, force, resume)
+    ckpt = staging / "checkpoint.npz"
+    if not resume:
+        atomic_write_text(staging / "config.resolved.toml", cfg_text)
+    if resume:
+        # rebuild the static parts (walls) deterministically, then load the dynamic state
+        b = cfg["bed"]
+        scene = Scene(damping=cfg["solver"]["damping"], skin_fraction=cfg["solver"]["skin_fraction"])
+        scene.add_material(material(cfg, "infill"))
+        ms = scene.add_material(material(cfg, "steel"))
+        scene.add_wall(box_surface(b["box_inside_m"], b["box_wall_height_m"]), ms, name="box")
+        d = np.load(ckpt)
+        top = float(d["meta"][4])
+        scene.add_spheres(np.zeros((len(d["scene_radius"]), 3)), 1.0, 0)
+        w = add_studs(scene, cfg, top)
+        scene._build_walls()
+        state = load_checkpoint(ckpt, scene, cfg_text)
+        scene._rebuild()  # fresh lists, the saved contact history carried over
+    else:
+        scene, top, nset, frac = build_bed(cfg)
+        state = RunState(bed_top_m=top, settle_steps=nset, packing_fraction=frac)
+        w = add_studs(scene, cfg, top)
+    phases = plan_phases(scene, cfg, w)
+    total = sum(p.steps for p in phases)
+    bar = Progress(total, progress)
+    bar.update(sum(p.steps for p in phases[:state.phase_index]) + state.phase_done)
+    last_ckpt = time.perf_counter()
+    interval = cfg["record"]["checkpoint_interval_s"]
+    steps_this_call = 0
+    try:
+        for pi in range(state.phase_index, len(phases)):
+            ph = phases[pi]
+            bar.phase(ph.name)
+            scene.dt = ph.dt
+            scene.set_wall_motion(w, ph.velocity, ph.omega)
+            recs = state.records.setdefault(ph.name, [])
+            while state.phase_done < ph.steps:
+                k = min(chunk_steps, ph.steps - state.phase_done)
+                if stop_after_steps is not None:
+                    k = min(k, stop_after_steps - steps_this_call)
+                rec = scene.run(k)
+                recs.append((rec.wall_force_N[:, w].copy(), rec.wall_torque_Nm[:, w].copy()))
+                state.phase_done += k
+                steps_this_call += k
+                bar.update(k)
+                now = time.perf_counter()
+                if stop_after_steps is not None and steps_this_call >= stop_after_steps:
+                    state.phase_index = pi
+                    state.wall_s_before += now - t_start
+                    save_checkpoint(ckpt, scene, state, cfg_text)
+                    return None
+                if now - last_ckpt > interval:
+                    state.phase_index = pi
+                    save_checkpoint(ckpt, scene, state, cfg_text)
+                    last_ckpt = now
+            state.phase_index = pi + 1
+            state.phase_done = 0
+    finally:
+        bar.close()
+    wall_s = state.wall_s_before + time.perf_counter() - t_start
+    summary = write_outputs(staging, cfg, scene, phases, state, wall_s, numba.get_num_threads(), case_path)
+    if ckpt.exists():
+        ckpt.unlink()
+    publish(staging, out)
+    return summary
+
+
+def series(phases, state, cfg):
+    """Per-phase arrays: time, kinematics, force [N], torque [N m], raw and filtered."""
+    out = {}
+    t0 = 0.0
+    rec = cfg["record"]
+    for ph in phases:
+        chunks = state.records.get(ph.name, [])
+        if not chunks:
+            continue
+        F = np.concatenate([c[0] for c in chunks])
+        T = np.concatenate([c[1] for c in chunks])
+        n = len(F)
+        tp = ph.dt * np.arange(1, n + 1)
+        fs = 1.0 / ph.dt
+        filt = lambda y: pp.lowpass(y, fs, rec["filter_cutoff_hz"], rec["filter_order"])  # noqa: E731
+        d = {"time_s": t0 + tp, "phase_time_s": tp, "dt": ph.dt, "F": F, "T": T,
+             "depth_m": None, "angle_deg": None, "displacement_m": None}
+        if ph.name == "lower":
+            d["depth_m"] = -ph.velocity[2] * tp
+            d["resist"] = F[:, 2] * 1.0  # the infill pushes the studs up: +z
+            d["resist_name"] = "force_up_N"
+        elif ph.name == "rotate":
+            d["angle_deg"] = np.degrees(ph.omega[2] * tp)
+            d["resist"] = -np.sign(ph.omega[2]) * T[:, 2] * 1e3
+            d["resist_name"] = "resisting_torque_Nmm"
+        else:
+            v = ph.velocity / np.linalg.norm(ph.velocity)
+            d["displacement_m"] = np.linalg.norm(ph.velocity) * tp
+            d["resist"] = -(F @ v)
+            d["resist_name"] = "resisting_force_N"
+        d["resist_filt"] = filt(d["resist"])
+        d["T_z_filt"] = filt(T[:, 2])
+        d["F_filt"] = np.column_stack([filt(F[:, k]) for k in range(3)])
+        out[ph.name] = d
+        t0 += n * ph.dt
+    return out
+
+
+def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, case_path) -> dict:
+    rec = cfg["record"]
+    S = series(phases, state, cfg)
+    # timeseries.csv at the record rate
+    cols = {k: [] for k in ("phase", "time_s", "phase_time_s", "depth_mm", "angle_deg", "displacement_mm",
+                            "force_x_N", "force_y_N", "force_z_N", "torque_z_Nmm",
+                            "force_x_filtered_N", "force_y_filtered_N", "force_z_filtered_N",
+                            "torque_z_filtered_Nmm", "resisting_raw", "resisting_filtered")}
+    for code, ph in enumerate(phases):
+        if ph.name not in S:
+            continue
+        d = S[ph.name]
+        step = max(1, int(round(1.0 / (rec["sample_rate_hz"] * ph.dt))))
+        idx = np.arange(step - 1, len(d["time_s"]), step)
+        nan = np.full(len(idx), np.nan)
+        cols["phase"].append(np.full(len(idx), code))
+        cols["time_s"].append(d["time_s"][idx])
+        cols["phase_time_s"].append(d["phase_time_s"][idx])
+        cols["depth_mm"].append(d["depth_m"][idx] * 1e3 if d["depth_m"] is not None else nan)
+        cols["angle_deg"].append(d["angle_deg"][idx] if d["angle_deg"] is not None else nan)
+        cols["displacement_mm"].append(d["displacement_m"][idx] * 1e3 if d["displacement_m"] is not None else nan)
+        for k, ax in enumerate("xyz"):
+            cols[f"force_{ax}_N"].append(d["F"][idx, k])
+            cols[f"force_{ax}_filtered_N"].append(d["F_filt"][idx, k])
+        cols["torque_z_Nmm"].append(d["T"][idx, 2] * 1e3)
+        cols["torque_z_filtered_Nmm"].append(d["T_z_filt"][idx] * 1e3)
+        cols["resisting_raw"].append(d["resist"][idx])
+        cols["resisting_filtered"].append(d["resist_filt"][idx])
+    write_csv(staging / "timeseries.csv", {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()})
+    main = "rotate" if cfg["protocol"]["kind"] == "rotation" else "push"
+    d = S[main]
+    if main == "rotate":
+        m = pp.rotation_metrics(d["phase_time_s"], d["resist_filt"])
+        metrics = {"average_torque_Nmm": m["average"], "maximum_torque_Nmm": m["maximum"],
+                   "time_of_maximum_s": m["time_of_maximum_s"]}
+        sl = pp.slopes(d["phase_time_s"], d["resist_filt"], rec["slope_split_s"])
+        metrics.update({k.replace("_per_s", "_Nmm_per_s"): v for k, v in sl.items()})
+    else:
+        m = pp.push_metrics(d["phase_time_s"], d["resist_filt"])
+        metrics = {"average_force_N": m["average"], "maximum_force_N": m["maximum"],
+                   "time_of_maximum_s": m["time_of_maximum_s"], "average_until_s": m["average_until_s"]}
+    lower = S.get("lower")
+    summary = {
+        "case": str(case_path) if case_path else None,
+        "kind": cfg["protocol"]["kind"], "shape": cfg["studs"]["shape"],
+        "push_direction": cfg["protocol"]["push_direction"] if main == "push" else None,
+        **metrics,
+        "lowering_final_force_up_N": float(lower["resist_filt"][-1]) if lower is not None else None,
+        "spheres": int(scene.n_spheres), "packing_fraction": state.packing_fraction,
+        "bed_top_m": state.bed_top_m, "settle_steps": state.settle_steps,
+        "phases": [{"name": p.name, "steps": p.steps, "dt_s": p.dt, "dt_limited_by": p.dt_limit} for p in phases],
+        "steps": int(state.settle_steps + sum(p.steps for p in phases)),
+        "simulated_s": float(sum(p.steps * p.dt for p in phases)),
+        "wall_time_s": wall_s, "threads": threads,
+        "version": __version__, "git_commit": git_commit(),
+        "filter": {"kind": "Butterworth low-pass, zero phase (filtfilt)", "order": rec["filter_order"],
+                   "cutoff_hz": rec["filter_cutoff_hz"]},
+    }
+    atomic_write_json(staging / "summary.json", summary)
+    if rec["plots"]:
+        plot_run(staging, S, main, summary)
+    return summary
+
+
+def plot_run(folder: Path, S, main, summary):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    d = S[main]
+    fig, axes = plt.subplots(1, 2 if "lower" in S else 1, figsize=(11, 4), squeeze=False)
+    ax = axes[0, 0]
+    unit = "Torque [N.mm]" if main == "rotate" else "Force [N]"
+    ax.plot(d["phase_time_s"], d["resist"], color="0.75", lw=0.5, label="raw")
+    ax.plot(d["phase_time_s"], d["resist_filt"], color="C0", lw=1.5, label="filtered (20 Hz)")
+    key = "average_torque_Nmm" if main == "rotate" else "average_force_N"
+    mkey = key.replace("average", "maximum")
+    ax.axhline(summary[key], color="C1", ls="--", lw=1, label=f"average {summary[key]:.4g}")
+    ax.set_title(f"{summary['shape']} studs, {main}: max {summary[mkey]:.4g}")
+    ax.set_xlabel("Time [s]")
+    ax.set_ylabel(unit)
+    ax.legend(fontsize=8)
+    if "lower" in S:
+        lo = S["lower"]
+        ax2 = axes[0, 1]
+        ax2.plot(lo["depth_m"] * 1e3, lo["resist"], color="0.75", lw=0.5)
+        ax2.plot(lo["depth_m"] * 1e3, lo["resist_filt"], color="C2")
+        ax2.set_xlabel("Depth [mm]")
+        ax2.set_ylabel("Vertical force on studs [N]")
+        ax2.set_title("lowering")
+    fig.tight_layout()
+    tmp = folder / f"{main}.tmp.png"
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(folder / f"{main}.png")
