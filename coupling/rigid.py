@@ -94,12 +94,22 @@ def build_bed(cfg, progress=None):
     ms = scene.add_material(material(cfg, "steel"))
     scene.add_wall(box_surface(L, b["box_wall_height_m"]), ms, name="box")
     scene.add_spheres(pts, b["radius_m"], mi)
+    scene.domain = domain_of(cfg)
     dt, _ = _dt_for(scene, cfg, 0.0)
     scene.set_time_step(dt)
     n = settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"], s["settle_steps_min"],
                progress=progress)
     top = bed_top(scene.pos, scene.radius, (-L / 2, -L / 2), (L / 2, L / 2))
     return scene, top, n, frac
+
+
+def domain_of(cfg):
+    """The box interior grown by two radii (top: the wall height plus two radii): a sphere
+    thrown out of it is frozen and counted lost (reported in the summary)."""
+    b = cfg["bed"]
+    m = 2.0 * b["radius_m"]
+    h = b["box_inside_m"] / 2 + m
+    return (np.array([-h, -h, -m]), np.array([h, h, b["box_wall_height_m"] + m]))
 
 
 def add_studs(scene: Scene, cfg, tip_z: float) -> int:
@@ -142,6 +152,7 @@ _SCENE_ARRAYS = ("pos", "vel", "angvel", "radius", "mat", "blocked", "wall_R", "
 
 def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str):
     arrs = {f"scene_{k}": getattr(scene, k) for k in _SCENE_ARRAYS}
+    arrs["scene_lost"] = scene.lost
     for k in ("i", "j", "start", "fs", "mr", "n", "on"):
         arrs[f"pairs_{k}"] = scene._pairs[k]
     for k in ("start", "tri", "fs", "mr", "n", "on"):
@@ -220,12 +231,14 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
         scene.add_material(material(cfg, "infill"))
         ms = scene.add_material(material(cfg, "steel"))
         scene.add_wall(box_surface(b["box_inside_m"], b["box_wall_height_m"]), ms, name="box")
+        scene.domain = domain_of(cfg)
         d = np.load(ckpt)
         top = float(d["meta"][4])
         scene.add_spheres(np.zeros((len(d["scene_radius"]), 3)), 1.0, 0)
         w = add_studs(scene, cfg, top)
         scene._build_walls()
         state = load_checkpoint(ckpt, scene, cfg_text)
+        scene.lost = np.asarray(d["scene_lost"], dtype=bool)
         scene._rebuild()  # fresh lists, the saved contact history carried over
     else:
         scene, top, nset, frac = build_bed(cfg)
@@ -362,7 +375,8 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         "push_direction": cfg["protocol"]["push_direction"] if main == "push" else None,
         **metrics,
         "lowering_final_force_up_N": float(lower["resist_filt"][-1]) if lower is not None else None,
-        "spheres": int(scene.n_spheres), "packing_fraction": state.packing_fraction,
+        "spheres": int(scene.n_spheres), "spheres_lost": scene.n_lost,
+        "packing_fraction": state.packing_fraction,
         "bed_top_m": state.bed_top_m, "settle_steps": state.settle_steps,
         "phases": [{"name": p.name, "steps": p.steps, "dt_s": p.dt, "dt_limited_by": p.dt_limit} for p in phases],
         "steps": int(state.settle_steps + sum(p.steps for p in phases)),

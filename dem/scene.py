@@ -72,6 +72,9 @@ class Scene:
         self.wall_w = np.zeros((0, 3))
         self._walls_dirty = True
         self._lists_ok = False
+        #: optional (lo, hi) box [m]: a sphere found outside it is frozen and counted lost
+        self.domain = None
+        self.lost = np.zeros(0, dtype=bool)
 
     # ---------------------------------------------------------------- building
     def add_material(self, m: FrictMat) -> int:
@@ -95,13 +98,14 @@ class Scene:
         self.radius = np.concatenate([self.radius, radius])
         self.mat = np.concatenate([self.mat, np.full(n, material, dtype=np.int64)])
         self.blocked = np.concatenate([self.blocked, np.full(n, blocked, dtype=np.int64)])
+        self.lost = np.concatenate([self.lost, np.zeros(n, dtype=bool)])
         self._lists_ok = False
         return ids
 
     def remove_spheres(self, mask):
         """Remove the spheres where ``mask`` is True (contact history is dropped)."""
         keep = ~np.asarray(mask, dtype=bool)
-        for a in ("pos", "vel", "angvel", "radius", "mat", "blocked"):
+        for a in ("pos", "vel", "angvel", "radius", "mat", "blocked", "lost"):
             setattr(self, a, np.ascontiguousarray(getattr(self, a)[keep]))
         self._lists_ok = False
         self._pairs = None
@@ -260,7 +264,25 @@ class Scene:
     def skin(self) -> float:
         return self.skin_fraction * float(self.radius.min())
 
+    def _freeze_escaped(self):
+        """Spheres that left :attr:`domain` are frozen (all DOFs blocked, at rest) and counted in
+        :attr:`lost`; they can no longer trigger list rebuilds or stretch the grid."""
+        if self.domain is None:
+            return
+        lo, hi = self.domain
+        out = np.any((self.pos < lo) | (self.pos > hi), axis=1) & ~self.lost
+        if out.any():
+            self.lost |= out
+            self.blocked[out] = engine.BLOCK_ALL
+            self.vel[out] = 0.0
+            self.angvel[out] = 0.0
+
+    @property
+    def n_lost(self) -> int:
+        return int(self.lost.sum())
+
     def _rebuild(self):
+        self._freeze_escaped()
         if self._walls_dirty:
             self._build_walls()
         self._place_vertices()

@@ -1,0 +1,98 @@
+"""Post-processing on signals with known answers (issue 4)."""
+import numpy as np
+import pytest
+
+from coupling import postprocess as pp
+
+
+def test_lowpass_removes_noise_without_phase_lag():
+    fs = 1000.0
+    t = np.arange(0, 10, 1 / fs)
+    clean = 100 * np.sin(2 * np.pi * 0.5 * t)
+    noisy = clean + 20 * np.sin(2 * np.pi * 150 * t) + np.random.default_rng(0).normal(0, 5, t.size)
+    f = pp.lowpass(noisy, fs, 20.0, 3)
+    core = slice(500, -500)
+    assert np.sqrt(np.mean((f[core] - clean[core]) ** 2)) < 1.5
+    # zero lag: the filtered peak sits where the clean one does
+    assert abs(t[np.argmax(f[:2000])] - t[np.argmax(clean[:2000])]) < 2 / fs
+
+
+def test_lowpass_gain_at_cutoff_is_butterworth():
+    fs = 2000.0
+    t = np.arange(0, 20, 1 / fs)
+    x = np.sin(2 * np.pi * 20.0 * t)
+    y = pp.lowpass(x, fs, 20.0, 3)
+    # filtfilt squares the magnitude response: |H(fc)|^2 = 1/2
+    amp = np.sqrt(2) * np.std(y[4000:-4000])
+    assert amp == pytest.approx(0.5, rel=0.02)
+
+
+def test_rotation_metrics_on_a_ramp():
+    t = np.linspace(0, 60, 6001)
+    y = 10 * t
+    m = pp.rotation_metrics(t, y)
+    assert m["average"] == pytest.approx(300.0)
+    assert m["maximum"] == pytest.approx(600.0)
+    s = pp.slopes(t, np.where(t <= 2, 30 * t, 60 - 0.5 * (t - 2)), 2.0)
+    assert s["initial_slope_per_s"] == pytest.approx(30.0)
+    assert s["descending_slope_per_s"] == pytest.approx(-0.5)
+
+
+def test_push_average_stops_at_first_negative_after_maximum():
+    t = np.linspace(0, 1, 1001)
+    y = np.where(t < 0.5, 100 * t, 50 - 200 * (t - 0.5))  # peak 50 at 0.5, crosses 0 at 0.75
+    m = pp.push_metrics(t, y)
+    assert m["maximum"] == pytest.approx(50.0, rel=1e-3)
+    assert m["average_until_s"] == pytest.approx(0.751, abs=2e-3)
+    k = np.nonzero(t > 0.75)[0][0] + 1
+    assert m["average"] == pytest.approx(y[:k].mean())
+
+
+def _write_specimen(path, t0_shift, slope, plateau, rng, n=8000, dt=0.01):
+    t = np.arange(1, n + 1) * dt
+    angle = t * 1.0  # 1 deg/s
+    torque = np.minimum(slope * (t + t0_shift), plateau) + rng.normal(0, 2, n)
+    torque = np.maximum(torque, 0)
+    rows = np.column_stack([t, angle, torque])
+    rows = np.vstack([np.zeros((3, 3)), rows])  # leading all-zero rows, dropped by the reader
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = "\n".join(["load frame export", "test", "rate 100 Hz", "", "columns", "time,angle,torque"])
+    np.savetxt(path, rows, delimiter=",", header=header, comments="", fmt="%.6f")
+
+
+def test_lab_folder_reader_and_t_test(tmp_path):
+    rng = np.random.default_rng(1)
+    for k in range(5):
+        _write_specimen(tmp_path / "a" / f"run_{k}" / "specimen.dat", 0.1 * k, 40.0, 200.0 + 5 * k, rng)
+        _write_specimen(tmp_path / "b" / f"run_{k}" / "specimen.dat", 0.05 * k, 40.0, 300.0 + 5 * k, rng)
+    a = pp.process_lab_folder(tmp_path / "a")
+    b = pp.process_lab_folder(tmp_path / "b")
+    assert a["repeats"] == 5
+    # cut at 60 deg: 60 s at 1 deg/s, 100 Hz
+    assert a["samples"] == 6000
+    # plateaus 200..220 -> the mean curve reaches about 210
+    assert a["maximum_torque_Nmm"] == pytest.approx(210, abs=8)
+    # time-shifted repeats line up: initial slope close to the 40 N.mm/s used
+    assert a["initial_slope_Nmm_per_s"] == pytest.approx(40, rel=0.15)
+    c = pp.compare_folders(a, b)
+    assert c["average"]["p"] < 1e-3
+    aa = pp.compare_folders(a, a)
+    assert aa["average"]["p"] > 0.99
+
+
+def test_lab_reader_bad_file(tmp_path):
+    from coupling.errors import UserError
+    p = tmp_path / "x" / "specimen.dat"
+    p.parent.mkdir()
+    p.write_text("h\nh\nh\nh\nh\nh\n1,2\n")
+    with pytest.raises(UserError, match="specimen.dat"):
+        pp.process_lab_folder(tmp_path / "x")
+
+
+def test_density_calibration_linear():
+    # torque linear in density: T = 0.013 rho + 1
+    rho = pp.calibrate_density(1522, 0.013 * 1522 + 1, 15220, 0.013 * 15220 + 1, 0.013 * 9000 + 1)
+    assert rho == pytest.approx(9000)
+    # the thesis's App. D estimate with its own numbers and a lab target
+    est = pp.thesis_density_estimate(15220, 201.255, 1522, 16.251, 127.0)
+    assert est == pytest.approx(0.5 * (127 * 15220 / 201.255 + 127 * 1522 / 16.251))
