@@ -60,11 +60,79 @@ def cmd_run(args) -> int:
     cfg, path = load_case(args.case, args.set)
     case_dir = path.parent
     out = Path(args.out) if args.out else case_dir / "output"
+    if cfg["protocol"]["kind"] == "angle-of-repose":
+        from .repose import run_repose
+        if args.resume:
+            raise UserError(f"{path}: --resume is for the rigid-stud cases; rerun the angle-of-repose case")
+        s = run_repose(cfg, out, path, force=args.force, progress=not args.quiet)
+        print(f"{path}: angle of repose {s['angle_of_repose_deg']:.2f} deg (pile {s['pile_height_m'] * 1e3:.1f} mm "
+              f"high, base {s['base_diameter_m'] * 1e3:.1f} mm; lab 37.2-38.8 deg) -> {out}")
+        return 0
     summary = run_case(cfg, out, path, force=args.force, resume=args.resume, progress=not args.quiet)
     key = "average_torque_Nmm" if summary["kind"] == "rotation" else "average_force_N"
     mkey = key.replace("average", "maximum")
     print(f"{path}: {key} = {summary[key]:.4g}, {mkey} = {summary[mkey]:.4g} "
           f"({summary['spheres']} spheres, {summary['steps']} steps, {summary['wall_time_s']:.1f} s) -> {out}")
+    return 0
+
+
+def _floats(name):
+    def conv(s):
+        try:
+            return [float(x) for x in s.split(",") if x.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be comma-separated numbers, got {s!r}") from None
+    return conv
+
+
+def cmd_calibrate(args) -> int:
+    from .calibrate import calibrate
+    if args.target is None and args.lab is None:
+        raise UserError("calibrate: give --target N.mm or --lab FOLDER")
+    target, target_max = args.target, args.target_max
+    if args.lab:
+        from .postprocess import process_lab_folder
+        lab = process_lab_folder(Path(args.lab))
+        target = lab["average_torque_Nmm"] if target is None else target
+        target_max = lab["maximum_torque_Nmm"] if target_max is None else target_max
+    r = calibrate(args.case, args.densities, target, target_max, [int(s) for s in args.seeds], args.set,
+                  args.out, args.force, progress=not args.quiet)
+    print(f"density to use: {r['density_to_use_kg_m3']:.1f} kg/m3 (linear interpolation; the thesis's "
+          f"proportional estimate: {r['thesis_density_to_use_kg_m3']:.1f} kg/m3)")
+    return 0
+
+
+def cmd_lab(args) -> int:
+    from .outputs import atomic_write_json
+    from .postprocess import compare_folders, process_lab_folder
+    a = process_lab_folder(Path(args.folder))
+    res = {k: v for k, v in a.items() if not k.startswith("_")}
+    print(f"{args.folder}: {a['repeats']} repeats, average torque {a['average_torque_Nmm']:.2f} N.mm "
+          f"(sd {a['repeat_average_sd_Nmm']:.2f}), maximum {a['maximum_torque_Nmm']:.2f} N.mm "
+          f"(sd {a['repeat_maximum_sd_Nmm']:.2f})")
+    if args.compare:
+        b = process_lab_folder(Path(args.compare))
+        t = compare_folders(a, b)
+        res["compare"] = {"folder": args.compare, **{k: v for k, v in b.items() if not k.startswith("_")},
+                          "t_test": t}
+        print(f"{args.compare}: average {b['average_torque_Nmm']:.2f} N.mm, maximum {b['maximum_torque_Nmm']:.2f} N.mm; "
+              f"Welch t-test p = {t['average']['p']:.3g} (averages), {t['maximum']['p']:.3g} (maxima)")
+    out = Path(args.out) if args.out else Path(args.folder)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "lab_summary.json", res)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(a["_time"], a["_torque"], label=f"{Path(args.folder).name} (mean of {a['repeats']})")
+    if args.compare:
+        ax.plot(b["_time"], b["_torque"], label=f"{Path(args.compare).name} (mean of {b['repeats']})")
+    ax.set_xlabel("Time [s]")
+    ax.set_ylabel("Torque [N.mm]")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "lab_torque.png", dpi=120)
+    plt.close(fig)
     return 0
 
 
@@ -97,6 +165,25 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--resume", action="store_true", help="continue a killed run from its last checkpoint")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)
+
+    c = sub.add_parser("calibrate", help="density calibration at two densities (thesis App. D)")
+    c.add_argument("case", help="a rotation case folder")
+    c.add_argument("--densities", type=_floats("--densities"), default=[1522.0, 15220.0])
+    c.add_argument("--target", type=float, help="target average torque [N.mm]")
+    c.add_argument("--target-max", type=float, help="target maximum torque [N.mm]")
+    c.add_argument("--lab", help="take the targets from a folder of lab specimen.dat files")
+    c.add_argument("--seeds", type=lambda s: [int(x) for x in s.split(",")], default=[1])
+    c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    c.add_argument("--out", help="output folder (default: <case>/calibration)")
+    c.add_argument("--force", action="store_true", help="rerun runs that already have a summary")
+    c.add_argument("--quiet", action="store_true")
+    c.set_defaults(func=cmd_calibrate)
+
+    lb = sub.add_parser("lab", help="post-process load-frame data (thesis App. D/E)")
+    lb.add_argument("folder", help="folder of repeats: */specimen.dat (or *.dat)")
+    lb.add_argument("--compare", help="a second folder: two-sample t-test against it")
+    lb.add_argument("--out", help="where lab_summary.json and lab_torque.png go (default: the folder)")
+    lb.set_defaults(func=cmd_lab)
     return p
 
 

@@ -19,7 +19,7 @@ from .errors import UserError
 
 CHOICES = {
     "studs.shape": SHAPES,
-    "protocol.kind": ("rotation", "push"),
+    "protocol.kind": ("rotation", "push", "angle-of-repose"),
     "protocol.push_direction": ("two-stud", "three-stud"),
 }
 POSITIVE = {
@@ -28,7 +28,8 @@ POSITIVE = {
     "lower_speed_m_s", "rotation_deg", "rotation_rate_deg_s", "push_speed_m_s", "push_travel_m",
     "fast_factor", "time_step_factor", "settle_ke_per_sphere_J", "wall_travel_fraction",
     "skin_fraction", "sample_rate_hz", "filter_cutoff_hz", "filter_order", "checkpoint_interval_s",
-    "settle_steps_max",
+    "settle_steps_max", "chunk_steps", "pile_height_m", "outlet_radius_m", "funnel_top_radius_m",
+    "funnel_height_m", "spheres", "floor_size_m", "max_steps",
 }
 NON_NEGATIVE = {"lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",
                 "settle_steps_min", "slope_split_s"}

@@ -210,7 +210,7 @@ class Progress:
 
 
 def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, resume=False,
-             progress=True, stop_after_steps: int | None = None, chunk_steps: int = 2000) -> dict | None:
+             progress=True, stop_after_steps: int | None = None) -> dict | None:
     """Run a rigid-stud case into ``out``; returns the summary (None when stopped early by
     ``stop_after_steps``, a test hook that leaves a checkpoint as a kill would)."""
     import numba
@@ -250,6 +250,7 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
     bar.update(sum(p.steps for p in phases[:state.phase_index]) + state.phase_done)
     last_ckpt = time.perf_counter()
     interval = cfg["record"]["checkpoint_interval_s"]
+    chunk_steps = cfg["solver"]["chunk_steps"]
     steps_this_call = 0
     try:
         for pi in range(state.phase_index, len(phases)):

@@ -419,3 +419,38 @@ def _orient_boundary(pts, tets, tri):
     key = {tuple(sorted(t)): t for t in bt.tolist()}
     out = np.array([key[tuple(sorted(t))] for t in tri.tolist()], dtype=np.int64)
     return out.reshape(-1, 3)
+
+
+def funnel_surface(outlet_radius_m: float, top_radius_m: float, height_m: float, z_outlet_m: float,
+                   segments: int = 48, rings: int = 8) -> SurfaceMesh:
+    """Open conical funnel (a frustum's lateral surface, both ends open), axis z, outlet at
+    ``z_outlet_m``; normals point inward (towards the axis, where the infill flows).  Plain
+    numpy: a parametric surface needs no CAD kernel."""
+    th = 2.0 * math.pi * np.arange(segments) / segments
+    pts = []
+    for k in range(rings + 1):
+        f = k / rings
+        r = outlet_radius_m + f * (top_radius_m - outlet_radius_m)
+        z = z_outlet_m + f * height_m
+        pts.append(np.column_stack([r * np.cos(th), r * np.sin(th), np.full(segments, z)]))
+    pts = np.vstack(pts)
+    tris = []
+    for k in range(rings):
+        for j in range(segments):
+            a = k * segments + j
+            b = k * segments + (j + 1) % segments
+            c, d = a + segments, b + segments
+            tris += [[a, c, b], [b, c, d]]
+    m = SurfaceMesh(pts, np.array(tris))
+    n = np.cross(pts[m.triangles[:, 1]] - pts[m.triangles[:, 0]], pts[m.triangles[:, 2]] - pts[m.triangles[:, 0]])
+    c = pts[m.triangles].mean(axis=1)
+    flip = np.einsum("ij,ij->i", n[:, :2], -c[:, :2]) < 0
+    m.triangles[flip] = m.triangles[flip][:, ::-1]
+    return m
+
+
+def floor_surface(size_m: float, z_m: float = 0.0) -> SurfaceMesh:
+    """A square floor of side ``size_m`` centred on the z axis, two triangles, normal +z."""
+    h = size_m / 2.0
+    p = np.array([[-h, -h, z_m], [h, -h, z_m], [h, h, z_m], [-h, h, z_m]])
+    return SurfaceMesh(p, np.array([[0, 1, 2], [0, 2, 3]]))

@@ -13,8 +13,10 @@ def test_lowpass_removes_noise_without_phase_lag():
     f = pp.lowpass(noisy, fs, 20.0, 3)
     core = slice(500, -500)
     assert np.sqrt(np.mean((f[core] - clean[core]) ** 2)) < 1.5
-    # zero lag: the filtered peak sits where the clean one does
-    assert abs(t[np.argmax(f[:2000])] - t[np.argmax(clean[:2000])]) < 2 / fs
+    # zero lag: a smooth pulse plus high-frequency noise keeps its peak where it was
+    pulse = np.exp(-((t - 3.0) / 0.2) ** 2)
+    g = pp.lowpass(pulse + 0.2 * np.sin(2 * np.pi * 180 * t), fs, 20.0, 3)
+    assert abs(t[np.argmax(g)] - 3.0) < 1.5 / fs
 
 
 def test_lowpass_gain_at_cutoff_is_butterworth():

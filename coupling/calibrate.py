@@ -1,0 +1,90 @@
+"""The thesis's density calibration (Appendix D): runs at two densities, linear interpolation
+to a target average (and maximum) torque, and the density to use.
+
+The thesis ran one simulation per density and took, for the average and for the maximum,
+the mean of the two proportional estimates rho_k * target / value_k, then the mean of the
+two (App. D, ``Density_to_use``).  We report that figure and the linear interpolation
+between the two runs (exact for a torque linear in density), each from the mean over the
+seeds given.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from . import postprocess as pp
+from .config import load_case
+from .errors import UserError
+from .outputs import atomic_write_json
+from .rigid import run_case
+
+
+def calibrate(case, densities, target_avg, target_max=None, seeds=(1,), sets=(), out=None, force=False,
+              progress=True) -> dict:
+    if len(densities) != 2 or densities[0] == densities[1]:
+        raise UserError(f"--densities: need two different densities, got {densities}")
+    base_cfg, path = load_case(case, sets)
+    if base_cfg["protocol"]["kind"] != "rotation":
+        raise UserError(f"{path}: calibration uses the rotation protocol (protocol.kind = \"rotation\")")
+    out = Path(out) if out else path.parent / "calibration"
+    runs = []
+    for rho in densities:
+        for seed in seeds:
+            cfg, _ = load_case(case, [*sets, f"materials.infill.density_kg_m3={rho}", f"solver.seed={seed}"])
+            run_out = out / f"rho{rho:g}_seed{seed}"
+            if (run_out / "summary.json").exists() and not force:
+                s = json.loads((run_out / "summary.json").read_text())
+            else:
+                s = run_case(cfg, run_out, path, force=True, progress=progress)
+            runs.append({"density_kg_m3": rho, "seed": seed, "average_torque_Nmm": s["average_torque_Nmm"],
+                         "maximum_torque_Nmm": s["maximum_torque_Nmm"]})
+    mean = {}
+    for rho in densities:
+        r = [x for x in runs if x["density_kg_m3"] == rho]
+        mean[rho] = {k: float(np.mean([x[k] for x in r])) for k in ("average_torque_Nmm", "maximum_torque_Nmm")}
+    (r1, r2) = densities
+    res = {"case": str(path), "densities_kg_m3": list(densities), "seeds": list(seeds), "runs": runs,
+           "means": {str(k): v for k, v in mean.items()}, "target_average_torque_Nmm": target_avg}
+    a1, a2 = mean[r1]["average_torque_Nmm"], mean[r2]["average_torque_Nmm"]
+    res["density_for_average_kg_m3"] = pp.calibrate_density(r1, a1, r2, a2, target_avg)
+    res["thesis_estimate_average_kg_m3"] = pp.thesis_density_estimate(r1, a1, r2, a2, target_avg)
+    use = [res["density_for_average_kg_m3"]]
+    thesis = [res["thesis_estimate_average_kg_m3"]]
+    if target_max is not None:
+        m1, m2 = mean[r1]["maximum_torque_Nmm"], mean[r2]["maximum_torque_Nmm"]
+        res["target_maximum_torque_Nmm"] = target_max
+        res["density_for_maximum_kg_m3"] = pp.calibrate_density(r1, m1, r2, m2, target_max)
+        res["thesis_estimate_maximum_kg_m3"] = pp.thesis_density_estimate(r1, m1, r2, m2, target_max)
+        use.append(res["density_for_maximum_kg_m3"])
+        thesis.append(res["thesis_estimate_maximum_kg_m3"])
+    res["density_to_use_kg_m3"] = float(np.mean(use))
+    res["thesis_density_to_use_kg_m3"] = float(np.mean(thesis))
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "calibration.json", res)
+    _plot(out, res, mean, densities)
+    return res
+
+
+def _plot(out, res, mean, densities):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for key, c in (("average_torque_Nmm", "C0"), ("maximum_torque_Nmm", "C1")):
+        x = np.array(densities, float)
+        y = np.array([mean[d][key] for d in densities])
+        ax.plot(x, y, "o-", color=c, label=key.replace("_", " "))
+        for r in res["runs"]:
+            ax.plot(r["density_kg_m3"], r[key], ".", color=c, alpha=0.5)
+    ax.axhline(res["target_average_torque_Nmm"], color="C0", ls=":", label="target average")
+    if "target_maximum_torque_Nmm" in res:
+        ax.axhline(res["target_maximum_torque_Nmm"], color="C1", ls=":", label="target maximum")
+    ax.axvline(res["density_to_use_kg_m3"], color="k", ls="--", label=f"use {res['density_to_use_kg_m3']:.0f} kg/m3")
+    ax.set_xlabel("Infill density [kg/m3]")
+    ax.set_ylabel("Torque [N.mm]")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "calibration.png", dpi=120)
+    plt.close(fig)

@@ -1,0 +1,139 @@
+"""The angle-of-repose funnel test (thesis section 3.3, Table 3.2), in the DEM.
+
+Infill is poured through a conical funnel whose outlet stands ``repose.pile_height_m``
+(38 mm) above a floor; the pile grows until it reaches the outlet and the flow stops.
+The angle is measured as the thesis measured it: the pile height and the base diameter
+from tangent lines to the base along two perpendicular directions, averaged
+(angle = atan(2 H / D)); spheres that rolled away from the pile (not connected to it
+through contacts) are ignored, as a person drawing tangent lines would.
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dem.packing import random_positions, settle
+from dem.scene import Scene
+from geometry.builders import floor_surface, funnel_surface
+
+from . import __version__
+from .config import to_toml
+from .outputs import atomic_write_json, atomic_write_text, git_commit, prepare_staging, publish, write_csv
+from .rigid import _dt_for, material
+
+LAB_ANGLES_DEG = (38.8, 38.1, 37.2)  # Table 3.2
+
+
+def pile_cluster(pos, radius, pair_i, pair_j, on, floor_z=0.0):
+    """Indices of the spheres connected (through contacts) to those resting on the floor
+    nearest the axis: the pile, without the strays."""
+    n = len(pos)
+    parent = np.arange(n)
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for a, b in zip(pair_i[on.astype(bool)], pair_j[on.astype(bool)]):
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            parent[ra] = rb
+    roots = np.array([find(a) for a in range(n)])
+    on_floor = np.nonzero(pos[:, 2] - radius < floor_z + 0.2 * radius)[0]
+    if len(on_floor) == 0:
+        return np.zeros(0, dtype=int)
+    seed = on_floor[np.argmin(np.linalg.norm(pos[on_floor, :2], axis=1))]
+    return np.nonzero(roots == roots[seed])[0]
+
+
+def measure_angle(pos, radius, members):
+    """(angle [deg], height [m], diameter [m]): tangent-line diameters along x and y, averaged."""
+    p, r = pos[members], radius[members]
+    height = float((p[:, 2] + r).max())
+    dx = float((p[:, 0] + r).max() - (p[:, 0] - r).min())
+    dy = float((p[:, 1] + r).max() - (p[:, 1] - r).min())
+    d = 0.5 * (dx + dy)
+    return math.degrees(math.atan2(2.0 * height, d)), height, d
+
+
+def run_repose(cfg: dict, out: Path, case_path=None, force=False, progress=True) -> dict:
+    from dem.jit import set_threads
+    t0 = time.perf_counter()
+    if cfg["solver"]["threads"]:
+        set_threads(cfg["solver"]["threads"])
+    staging = prepare_staging(out, force, False)
+    atomic_write_text(staging / "config.resolved.toml", to_toml(cfg))
+    rp, b, s = cfg["repose"], cfg["bed"], cfg["solver"]
+    r = b["radius_m"]
+    H = rp["pile_height_m"]
+    sc = Scene(damping=s["damping"], skin_fraction=s["skin_fraction"])
+    mi = sc.add_material(material(cfg, "infill"))
+    ms = sc.add_material(material(cfg, "steel"))
+    sc.add_wall(floor_surface(rp["floor_size_m"]), ms, name="floor")
+    sc.add_wall(funnel_surface(rp["outlet_radius_m"], rp["funnel_top_radius_m"], rp["funnel_height_m"], H), ms,
+                name="funnel")
+    # spheres start in a column above the funnel's outlet, inside the funnel's top radius
+    a = rp["funnel_top_radius_m"] / math.sqrt(2.0) - r
+    col_h = 4.0 / 3.0 * math.pi * r**3 * rp["spheres"] / (0.3 * (2 * a) ** 2)
+    z0 = H + rp["funnel_height_m"] * 0.5
+    pts = random_positions((-a, -a, z0), (a, a, z0 + col_h), r, rp["spheres"], s["seed"])
+    # keep those inside the funnel cone at their height
+    sc.add_spheres(pts, r, mi)
+    half = rp["floor_size_m"] / 2
+    sc.domain = (np.array([-half, -half, -2 * r]), np.array([half, half, z0 + col_h + 0.1]))
+    dt, why = _dt_for(sc, cfg, 0.0)
+    sc.set_time_step(dt)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=rp["max_steps"], unit="step", desc="pour", dynamic_ncols=True)
+    steps = settle(sc, s["settle_ke_per_sphere_J"], rp["max_steps"], min_steps=min(20000, rp["max_steps"]),
+                   chunk=1000, progress=(lambda d: bar.update(d - bar.n)) if bar else None)
+    if bar:
+        bar.close()
+    P = sc._pairs
+    members = pile_cluster(sc.pos, sc.radius, P["i"], P["j"], P["on"])
+    angle, height, diam = measure_angle(sc.pos, sc.radius, members)
+    summary = {"case": str(case_path) if case_path else None, "kind": "angle-of-repose",
+               "angle_of_repose_deg": angle, "pile_height_m": height, "base_diameter_m": diam,
+               "lab_angles_deg": list(LAB_ANGLES_DEG), "pile_spheres": int(len(members)),
+               "spheres": int(sc.n_spheres), "spheres_lost": sc.n_lost, "steps": steps, "dt_s": dt,
+               "dt_limited_by": why, "rolling_friction": cfg["materials"]["infill"]["rolling_friction"],
+               "friction_deg": cfg["materials"]["infill"]["friction_deg"],
+               "wall_time_s": time.perf_counter() - t0, "version": __version__, "git_commit": git_commit()}
+    write_csv(staging / "spheres.csv", {"x_m": sc.pos[:, 0], "y_m": sc.pos[:, 1], "z_m": sc.pos[:, 2],
+                                        "radius_m": sc.radius, "in_pile": np.isin(np.arange(sc.n_spheres), members)})
+    atomic_write_json(staging / "summary.json", summary)
+    if cfg["record"]["plots"]:
+        _plot(staging, sc, members, summary)
+    publish(staging, out)
+    return summary
+
+
+def _plot(folder, sc, members, summary):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4))
+    p = sc.pos
+    sel = np.abs(p[:, 1]) < 2 * sc.radius.max()
+    inpile = np.isin(np.arange(len(p)), members)
+    for k in np.nonzero(sel)[0]:
+        ax.add_patch(plt.Circle((p[k, 0] * 1e3, p[k, 2] * 1e3), sc.radius[k] * 1e3,
+                                color="C0" if inpile[k] else "0.7", alpha=0.8))
+    h, d, ang = summary["pile_height_m"], summary["base_diameter_m"], summary["angle_of_repose_deg"]
+    ax.plot([-d / 2 * 1e3, 0, d / 2 * 1e3], [0, h * 1e3, 0], "k--", lw=1)
+    ax.set_aspect("equal")
+    ax.set_xlim(-0.12e3, 0.12e3)
+    ax.set_ylim(0, 0.12e3)
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("z [mm]")
+    ax.set_title(f"angle of repose {ang:.1f} deg (lab {min(LAB_ANGLES_DEG)}-{max(LAB_ANGLES_DEG)} deg)")
+    fig.tight_layout()
+    fig.savefig(folder / "pile.png", dpi=120)
+    plt.close(fig)

@@ -1,0 +1,133 @@
+"""Case directories: every shipped case in a smoke configuration, config errors, resume, outputs."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coupling.cli import main
+from coupling.config import load_case
+from coupling.errors import UserError
+
+ROOT = Path(__file__).resolve().parents[1]
+CASES = ROOT / "cases"
+SMOKE = ["bed.box_inside_m=0.1", "studs.ring_radius_m=0.015", "bed.fill_height_m=0.02",
+         "solver.settle_steps_min=200", "solver.settle_steps_max=300", "protocol.lower_depth_m=0.006",
+         "protocol.lower_speed_m_s=0.05", "protocol.rotation_deg=4", "protocol.rotation_rate_deg_s=50",
+         "protocol.push_travel_m=0.01", "studs.mesh_size_m=0.004", "record.plots=false"]
+
+
+def smoke_args(extra=()):
+    out = []
+    for s in [*SMOKE, *extra]:
+        out += ["--set", s]
+    return out
+
+
+@pytest.mark.parametrize("case", ["infill-rotation", "infill-push-two-stud", "infill-push-three-stud"])
+def test_shipped_rigid_case_smoke(case, tmp_path):
+    out = tmp_path / "out"
+    assert main(["run", str(CASES / case), "--out", str(out), "--quiet", *smoke_args()]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["spheres"] > 100 and s["steps"] > 0
+    head = (out / "timeseries.csv").read_text().splitlines()[0]
+    assert "torque_z_Nmm" in head and "force_x_N" in head
+    if s["kind"] == "rotation":
+        assert np.isfinite(s["average_torque_Nmm"]) and s["maximum_torque_Nmm"] >= abs(s["average_torque_Nmm"])
+    else:
+        assert s["maximum_force_N"] > 0
+        assert "wall travel" in s["phases"][-1]["dt_limited_by"]  # 2.58 m/s sets dt
+    assert (out / "config.resolved.toml").exists()
+    assert not (tmp_path / "out.partial").exists()
+
+
+def test_shapes_and_turn(tmp_path):
+    for shape in ("wedge", "cross"):
+        out = tmp_path / shape
+        assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet",
+                     *smoke_args([f"studs.shape=\"{shape}\"", "studs.turn_deg=30"])]) == 0
+        assert json.loads((out / "summary.json").read_text())["shape"] == shape
+
+
+@pytest.mark.parametrize("sets, match", [
+    (["bed.radius=0.004"], "unknown key 'bed.radius' (did you mean 'bed.radius_m'?)"),
+    (["bed.radius_m=-0.004"], "'bed.radius_m' = -0.004: must be > 0"),
+    (["bed.radius_m=\"big\""], "expected a number"),
+    (["studs.shape=\"oval\""], "choose one of"),
+    (["protocol.lower_depth_m=0.03"], "deeper than the bed"),
+    (["solver.damping=1.5"], "must lie in"),
+])
+def test_bad_config_one_line_exit_2(sets, match, tmp_path, capsys):
+    args = ["run", str(CASES / "infill-rotation"), "--out", str(tmp_path / "o")]
+    for s in sets:
+        args += ["--set", s]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert match in err and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_bad_case_file(tmp_path, capsys):
+    (tmp_path / "case.toml").write_text("[bed]\nradius_mm = 4\n")
+    assert main(["run", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path / "case.toml") in err and "radius_mm" in err
+    assert main(["run", str(tmp_path / "missing")]) == 2
+
+
+def test_resolved_config_merges_sets():
+    cfg, _ = load_case(CASES / "infill-push-three-stud", ["studs.shape=\"hex\"", "materials.infill.density_kg_m3=15220"])
+    assert cfg["protocol"]["push_direction"] == "three-stud" and cfg["studs"]["shape"] == "hex"
+    assert cfg["materials"]["infill"]["density_kg_m3"] == 15220.0
+    with pytest.raises(UserError):
+        load_case(CASES / "infill-rotation", ["bogus"])
+
+
+def test_no_overwrite_without_force(tmp_path, capsys):
+    out = tmp_path / "o"
+    args = ["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet", *smoke_args()]
+    assert main(args) == 0
+    first = (out / "summary.json").read_text()
+    assert main(args) == 2
+    assert "--force" in capsys.readouterr().err
+    assert (out / "summary.json").read_text() == first
+
+
+def test_killed_run_resumes_to_the_same_time_series(tmp_path):
+    """A real SIGKILL mid-run leaves the earlier outputs whole; --resume ends where an
+    uninterrupted run ends, to the bit."""
+    extra = ["solver.chunk_steps=40", "record.checkpoint_interval_s=0.001", "solver.threads=1",
+             "protocol.rotation_deg=8"]
+    ref = tmp_path / "ref"
+    assert main(["run", str(CASES / "infill-rotation"), "--out", str(ref), "--quiet", *smoke_args(extra)]) == 0
+    out = tmp_path / "killed"
+    # an earlier finished run in the same folder must survive the kill
+    assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet", *smoke_args()]) == 0
+    earlier = (out / "summary.json").read_text()
+    cmd = [sys.executable, "-m", "coupling.cli", "run", str(CASES / "infill-rotation"), "--out", str(out),
+           "--quiet", "--force", *smoke_args(extra)]
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = tmp_path / "killed.partial" / "checkpoint.npz"
+    t0 = time.time()
+    while time.time() - t0 < 120:
+        if ckpt.exists() and p.poll() is None:
+            d = np.load(ckpt)
+            if d["meta"][2] >= 1:  # into the rotation
+                break
+        if p.poll() is not None:
+            break
+        time.sleep(0.05)
+    assert p.poll() is None, "the run finished before it could be killed"
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert (out / "summary.json").read_text() == earlier  # earlier outputs whole
+    assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet", "--resume",
+                 *smoke_args(extra)]) == 0
+    a = np.loadtxt(ref / "timeseries.csv", delimiter=",", skiprows=1)
+    b = np.loadtxt(out / "timeseries.csv", delimiter=",", skiprows=1)
+    assert a.shape == b.shape
+    assert np.array_equal(np.nan_to_num(a[:, 2:]), np.nan_to_num(b[:, 2:]))
