@@ -21,7 +21,7 @@ THESIS = {15220.0: (201.255, 401.39), 1522.0: (16.251, 136.223)}
 YADE_2023 = {15220.0: (212.0, 393.0), 1522.0: (54.0, 133.0)}
 
 
-def run_all(out: Path, densities, seeds, fast: bool, force: bool):
+def run_all(out: Path, densities, seeds, fast: bool, force: bool, threads: int = 0):
     from coupling.config import load_case
     from coupling.rigid import run_case
     case = Path(__file__).resolve().parents[1] / "cases" / "infill-rotation"
@@ -36,7 +36,8 @@ def run_all(out: Path, densities, seeds, fast: bool, force: bool):
                     s = json.loads((d / "summary.json").read_text())
                 else:
                     cfg, path = load_case(case, [f"materials.infill.density_kg_m3={rho}", f"solver.seed={seed}",
-                                                 f"protocol.fast={'true' if fast_ else 'false'}"])
+                                                 f"protocol.fast={'true' if fast_ else 'false'}",
+                                                 f"solver.threads={threads}"])
                     s = run_case(cfg, d, path, force=True)
                 rows.append({"protocol": "fast" if fast_ else "thesis", "density_kg_m3": rho, "seed": seed,
                              "average_torque_Nmm": s["average_torque_Nmm"], "maximum_torque_Nmm": s["maximum_torque_Nmm"],
@@ -72,11 +73,12 @@ def main(argv=None):
     ap.add_argument("--seeds", default="1,2,3")
     ap.add_argument("--fast", action="store_true", help="also run the fast protocol (lowering 10x faster)")
     ap.add_argument("--force", action="store_true")
+    ap.add_argument("--threads", type=int, default=0, help="threads per run (0: all)")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = run_all(out, [float(x) for x in a.densities.split(",")], [int(x) for x in a.seeds.split(",")],
-                   a.fast, a.force)
+                   a.fast, a.force, a.threads)
     table = summarise(rows)
     from coupling.outputs import atomic_write_json, write_csv
     atomic_write_json(out / "validation.json", {"runs": rows, "summary": table})

@@ -195,6 +195,10 @@ def main(argv=None) -> int:
     except UserError as e:
         print(f"studsim: error: {e}", file=sys.stderr)
         return e.exit_code
+    except (ValueError, FloatingPointError) as e:
+        # the run itself failed (a blown-up scene, a packing that does not fit): one line, exit 3
+        print(f"studsim: run failed: {e}", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         print("studsim: interrupted", file=sys.stderr)
         return 130

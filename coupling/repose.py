@@ -51,10 +51,13 @@ def pile_cluster(pos, radius, pair_i, pair_j, on, floor_z=0.0):
     return np.nonzero(roots == roots[seed])[0]
 
 
-def measure_angle(pos, radius, members):
-    """(angle [deg], height [m], diameter [m]): tangent-line diameters along x and y, averaged."""
+def measure_angle(pos, radius, members, outlet_z=np.inf):
+    """(angle [deg], height [m], diameter [m]): the pile is what lies below the funnel outlet
+    (``outlet_z``); its height is its highest sphere top (at most the outlet height, where the
+    pile touches the funnel), its diameter the mean of the tangent-line widths along x and y."""
+    members = members[pos[members, 2] < outlet_z]
     p, r = pos[members], radius[members]
-    height = float((p[:, 2] + r).max())
+    height = float(min((p[:, 2] + r).max(), outlet_z))
     dx = float((p[:, 0] + r).max() - (p[:, 0] - r).min())
     dy = float((p[:, 1] + r).max() - (p[:, 1] - r).min())
     d = 0.5 * (dx + dy)
@@ -79,7 +82,7 @@ def run_repose(cfg: dict, out: Path, case_path=None, force=False, progress=True)
                 name="funnel")
     # spheres start in a column above the funnel's outlet, inside the funnel's top radius
     a = rp["funnel_top_radius_m"] / math.sqrt(2.0) - r
-    col_h = 4.0 / 3.0 * math.pi * r**3 * rp["spheres"] / (0.3 * (2 * a) ** 2)
+    col_h = 4.0 / 3.0 * math.pi * r**3 * rp["spheres"] / (0.15 * (2 * a) ** 2)
     z0 = H + rp["funnel_height_m"] * 0.5
     pts = random_positions((-a, -a, z0), (a, a, z0 + col_h), r, rp["spheres"], s["seed"])
     # keep those inside the funnel cone at their height
@@ -98,10 +101,12 @@ def run_repose(cfg: dict, out: Path, case_path=None, force=False, progress=True)
         bar.close()
     P = sc._pairs
     members = pile_cluster(sc.pos, sc.radius, P["i"], P["j"], P["on"])
-    angle, height, diam = measure_angle(sc.pos, sc.radius, members)
+    angle, height, diam = measure_angle(sc.pos, sc.radius, members, H)
     summary = {"case": str(case_path) if case_path else None, "kind": "angle-of-repose",
                "angle_of_repose_deg": angle, "pile_height_m": height, "base_diameter_m": diam,
                "lab_angles_deg": list(LAB_ANGLES_DEG), "pile_spheres": int(len(members)),
+               "spheres_left_in_funnel": int(np.sum(sc.pos[:, 2] > H)),
+               "pile_reached_outlet": bool(height >= H - 0.5 * r),
                "spheres": int(sc.n_spheres), "spheres_lost": sc.n_lost, "steps": steps, "dt_s": dt,
                "dt_limited_by": why, "rolling_friction": cfg["materials"]["infill"]["rolling_friction"],
                "friction_deg": cfg["materials"]["infill"]["friction_deg"],

@@ -131,3 +131,34 @@ def test_killed_run_resumes_to_the_same_time_series(tmp_path):
     b = np.loadtxt(out / "timeseries.csv", delimiter=",", skiprows=1)
     assert a.shape == b.shape
     assert np.array_equal(np.nan_to_num(a[:, 2:]), np.nan_to_num(b[:, 2:]))
+
+
+def test_angle_of_repose_smoke(tmp_path):
+    out = tmp_path / "aor"
+    assert main(["run", str(CASES / "angle-of-repose"), "--out", str(out), "--quiet", "--set", "repose.spheres=80",
+                 "--set", "repose.max_steps=1500", "--set", "record.plots=false"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert 0 < s["angle_of_repose_deg"] < 90 and s["lab_angles_deg"] == [38.8, 38.1, 37.2]
+
+
+def test_repose_angle_of_a_known_cone():
+    from coupling.repose import measure_angle, pile_cluster
+    # spheres on a cone of 38 mm height and 95 mm base: the tangent-line method gives atan(2H/D)
+    r = 2e-3
+    pts = []
+    for z in np.arange(r, 0.038 - r, 2 * r):
+        R = (0.038 - z - r) / 0.038 * 0.0475 - r
+        for ang in np.linspace(0, 2 * np.pi, 24, endpoint=False):
+            pts.append([max(R, 0) * np.cos(ang), max(R, 0) * np.sin(ang), z])
+    pts = np.array(pts)
+    rad = np.full(len(pts), r)
+    ang, h, d = measure_angle(pts, rad, np.arange(len(pts)))
+    widest = np.abs(pts[:, 0]).max() + r
+    assert d == pytest.approx(2 * widest, rel=1e-9)
+    assert h == pytest.approx(pts[:, 2].max() + r)
+    assert ang == pytest.approx(np.degrees(np.arctan2(2 * h, d)))
+    # the cluster of a pile with one stray sphere leaves the stray out
+    pi, pj = np.array([0, 1]), np.array([1, 2])
+    members = pile_cluster(np.array([[0, 0, r], [2 * r, 0, r], [4 * r, 0, r], [0.1, 0, r]]), np.full(4, r),
+                           pi, pj, np.array([1, 1], np.uint8))
+    assert set(members.tolist()) == {0, 1, 2}
