@@ -162,3 +162,30 @@ def test_repose_angle_of_a_known_cone():
     members = pile_cluster(np.array([[0, 0, r], [2 * r, 0, r], [4 * r, 0, r], [0.1, 0, r]]), np.full(4, r),
                            pi, pj, np.array([1, 1], np.uint8))
     assert set(members.tolist()) == {0, 1, 2}
+
+
+def test_calibrate_smoke(tmp_path):
+    args = ["calibrate", str(CASES / "infill-rotation"), "--densities", "1522,15220", "--target", "5",
+            "--target-max", "20", "--out", str(tmp_path / "cal"), "--quiet"]
+    for s in SMOKE:
+        args += ["--set", s]
+    assert main(args) == 0
+    r = json.loads((tmp_path / "cal" / "calibration.json").read_text())
+    m = r["means"]
+    a1, a2 = m["1522.0"]["average_torque_Nmm"], m["15220.0"]["average_torque_Nmm"]
+    # the density found reproduces the target on the line through the two runs
+    rho = r["density_for_average_kg_m3"]
+    assert a1 + (rho - 1522) * (a2 - a1) / (15220 - 1522) == pytest.approx(5.0)
+    assert (tmp_path / "cal" / "calibration.png").exists()
+
+
+def test_lab_command(tmp_path, capsys):
+    from tests.test_postprocess import _write_specimen
+    rng = np.random.default_rng(2)
+    for k in range(3):
+        _write_specimen(tmp_path / "d17" / f"r{k}" / "specimen.dat", 0.1 * k, 40.0, 150.0 + 3 * k, rng)
+        _write_specimen(tmp_path / "d19" / f"r{k}" / "specimen.dat", 0.1 * k, 40.0, 250.0 + 3 * k, rng)
+    assert main(["lab", str(tmp_path / "d17"), "--compare", str(tmp_path / "d19"), "--out", str(tmp_path / "o")]) == 0
+    s = json.loads((tmp_path / "o" / "lab_summary.json").read_text())
+    assert s["repeats"] == 3 and s["compare"]["t_test"]["maximum"]["p"] < 0.01
+    assert main(["lab", str(tmp_path / "nothing")]) == 2

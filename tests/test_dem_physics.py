@@ -174,3 +174,37 @@ def test_time_step_above_critical_is_refused():
     with pytest.raises(TimeStepError, match="largest safe dt"):
         s.set_time_step(1.01 * crit)
     s.set_time_step(0.2 * s.rayleigh_time_step())
+
+
+def test_closest_point_on_triangle_matches_brute_force():
+    from dem.contact_geometry import FACE, closest_point_triangle
+    rng = np.random.default_rng(7)
+    tri = np.array([[0.0, 0, 0], [1.0, 0.2, 0], [0.3, 0.9, 0.1]])
+    u, v = np.meshgrid(np.linspace(0, 1, 201), np.linspace(0, 1, 201))
+    m = u + v <= 1
+    samples = tri[0] + u[m, None] * (tri[1] - tri[0]) + v[m, None] * (tri[2] - tri[0])
+    for _ in range(60):
+        p = rng.uniform(-1, 2, 3)
+        qx, qy, qz, f, wa, wb, wc = closest_point_triangle(*p, *tri[0], *tri[1], *tri[2])
+        q = np.array([qx, qy, qz])
+        best = samples[np.argmin(np.linalg.norm(samples - p, axis=1))]
+        assert np.linalg.norm(p - q) <= np.linalg.norm(p - best) + 1e-12
+        assert np.allclose(wa * tri[0] + wb * tri[1] + wc * tri[2], q)
+        assert (f == FACE) == (min(wa, wb, wc) > 0)
+
+
+def test_contact_maths_runs_without_jit():
+    """The per-contact functions are plain Python under NUMBA_DISABLE_JIT=1 (dem.jit)."""
+    import subprocess
+    import sys
+    code = ("from dem.contact_geometry import closest_point_triangle as c\n"
+            "from dem.contact_law import shear_update as s\n"
+            "q = c(0.2, 0.2, 1.0, 0, 0, 0, 1, 0, 0, 0, 1, 0)\n"
+            "assert q[3] == 0 and abs(q[2]) < 1e-15\n"
+            "f = s(0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.5, 1.0)\n"
+            "assert f[3] and abs(f[0] + 0.5) < 1e-12\n"
+            "import numba; print(numba.config.DISABLE_JIT)\n")
+    env = dict(__import__("os").environ, NUMBA_DISABLE_JIT="1")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "1"
