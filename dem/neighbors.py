@@ -136,8 +136,16 @@ def build_pairs(pos, radius, skin, lo, cell, dims):
     for i in prange(n):
         a, b = start[i], start[i + 1]
         _scan_pairs(i, pos, radius, skin, cid, cstart, citems, dims, pair_j, a, True)
-        pair_i[a:b] = i
-        pair_j[a:b] = np.sort(pair_j[a:b])
+        # canonical order (increasing j), in place: the segments are short
+        for x in range(a + 1, b):
+            v = pair_j[x]
+            y = x - 1
+            while y >= a and pair_j[y] > v:
+                pair_j[y + 1] = pair_j[y]
+                y -= 1
+            pair_j[y + 1] = v
+        for x in range(a, b):
+            pair_i[x] = i
     return pair_i, pair_j, start
 
 
