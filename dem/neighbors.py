@@ -9,7 +9,7 @@
 Lists are rebuilt by the caller when a sphere has moved more than half the skin
 (or a sphere plus a wall vertex more than the skin) since the last build; contact
 history is carried over by matching (i, j) / (i, triangle) within each sphere's own
-segment (:func:`carry_pairs`, :func:`carry_slots`), so no per-step hashing is needed.
+segment (:func:`carry_history`), so no per-step hashing is needed.
 
 Every parallel loop writes only its own rows; counts are turned into offsets by a
 serial prefix sum, so the lists are the same for any thread count.
@@ -239,9 +239,10 @@ def _scan_tris(i, pos, radius, skin, xv, tris, cid, tcount, titems, out, k0, wri
 
 
 @kernel(parallel=True)
-def carry_pairs(n, new_start, new_j, old_start, old_j, old_fs, old_mr, old_n, old_on):
-    """History of the new pair list from the old one, matched by (i, j)."""
-    m = new_j.shape[0]
+def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old_n, old_on):
+    """Contact history of a new list from the old one, matched per sphere by key (the partner
+    sphere j for pairs, the triangle for sphere-wall slots); both lists are CSR by sphere."""
+    m = new_key.shape[0]
     fs = np.zeros((m, 3))
     mr = np.zeros((m, 3))
     nn = np.zeros((m, 3))
@@ -249,33 +250,9 @@ def carry_pairs(n, new_start, new_j, old_start, old_j, old_fs, old_mr, old_n, ol
     for i in prange(n):
         oa, ob = old_start[i], old_start[i + 1]
         for k in range(new_start[i], new_start[i + 1]):
-            j = new_j[k]
+            key = new_key[k]
             for o in range(oa, ob):
-                if old_j[o] == j:
-                    if old_on[o]:
-                        for d in range(3):
-                            fs[k, d] = old_fs[o, d]
-                            mr[k, d] = old_mr[o, d]
-                            nn[k, d] = old_n[o, d]
-                        on[k] = 1
-                    break
-    return fs, mr, nn, on
-
-
-@kernel(parallel=True)
-def carry_slots(n, new_start, new_tri, old_start, old_tri, old_fs, old_mr, old_n, old_on):
-    """History of the new sphere-triangle slots from the old ones, matched by (i, triangle)."""
-    m = new_tri.shape[0]
-    fs = np.zeros((m, 3))
-    mr = np.zeros((m, 3))
-    nn = np.zeros((m, 3))
-    on = np.zeros(m, dtype=np.uint8)
-    for i in prange(n):
-        oa, ob = old_start[i], old_start[i + 1]
-        for k in range(new_start[i], new_start[i + 1]):
-            t = new_tri[k]
-            for o in range(oa, ob):
-                if old_tri[o] == t:
+                if old_key[o] == key:
                     if old_on[o]:
                         for d in range(3):
                             fs[k, d] = old_fs[o, d]

@@ -292,7 +292,7 @@ class Scene:
         pi, pj, pstart = neighbors.build_pairs(self.pos, self.radius, skin, lo, cell, dims)
         old = getattr(self, "_pairs", None)
         if old is not None and old["start"].shape[0] == n + 1:
-            fs, mr, nn, on = neighbors.carry_pairs(n, pstart, pj, old["start"], old["j"], old["fs"],
+            fs, mr, nn, on = neighbors.carry_history(n, pstart, pj, old["start"], old["j"], old["fs"],
                                                    old["mr"], old["n"], old["on"])
         else:
             m = len(pi)
@@ -310,7 +310,7 @@ class Scene:
             ws_start, ws_tri = np.zeros(n + 1, dtype=np.int64), np.zeros(0, dtype=np.int64)
         oldw = getattr(self, "_slots", None)
         if oldw is not None and oldw["start"].shape[0] == n + 1:
-            wfs, wmr, wn, won = neighbors.carry_slots(n, ws_start, ws_tri, oldw["start"], oldw["tri"],
+            wfs, wmr, wn, won = neighbors.carry_history(n, ws_start, ws_tri, oldw["start"], oldw["tri"],
                                                       oldw["fs"], oldw["mr"], oldw["n"], oldw["on"])
         else:
             s = len(ws_tri)
