@@ -78,21 +78,21 @@ def measure(s, steps: int) -> dict:
             "sphere_contacts": pc, "wall_contacts": wc, "phase_ms": phases}
 
 
-def thesis_scene(seed=1):
+def thesis_scene(seed=1, skin=0.3):
     from dem.materials import RUBBER, STEEL
     from dem.packing import bed_top, grow_pack, settle
     from dem.scene import Scene
     from geometry.builders import BOX_INSIDE_M, BracketSpec, box_surface, bracket_surface
     L = BOX_INSIDE_M
     pts, _ = grow_pack((-L / 2, -L / 2, 0), (L / 2, L / 2, 0.025), 4e-3, 0.50, seed, RUBBER)
-    s = Scene(damping=0.2)
+    s = Scene(damping=0.2, skin_fraction=skin)
     mr, ms = s.add_material(RUBBER), s.add_material(STEEL)
     s.add_wall(box_surface(), ms, name="box")
     s.add_spheres(pts, 4e-3, mr)
     s.set_time_step(0.2 * s.rayleigh_time_step())
     settle(s, 1e-9, 8000, min_steps=1000)
     top = bed_top(s.pos, s.radius, (-L / 2, -L / 2), (L / 2, L / 2))
-    w = s.add_wall(bracket_surface(BracketSpec("round", mesh_size_m=3e-3, curvature_points=32)), ms, name="studs")
+    w = s.add_wall(bracket_surface(BracketSpec("round", facets=32)), ms, name="studs")
     s.move_wall(w, (0, 0, top))
     s.set_wall_motion(w, (0, 0, -0.02))
     s.run(int(0.010 / 0.02 / s.dt))  # 10 mm in quickly
@@ -100,7 +100,7 @@ def thesis_scene(seed=1):
     return s
 
 
-def large_scene(n_target=100_000, r=1e-3, seed=2):
+def large_scene(n_target=100_000, r=1e-3, seed=2, skin=0.3, settle_steps=3000):
     from dem.materials import RUBBER, STEEL
     from dem.scene import Scene
     from geometry.builders import BOX_INSIDE_M, box_surface
@@ -112,12 +112,12 @@ def large_scene(n_target=100_000, r=1e-3, seed=2):
     X, Y, Z = np.meshgrid(g, g, r * 1.1 + np.arange(nz) * a, indexing="ij")
     pts = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])[:n_target]
     pts += np.random.default_rng(seed).uniform(-0.05 * r, 0.05 * r, pts.shape)
-    s = Scene(damping=0.2)
+    s = Scene(damping=0.2, skin_fraction=skin)
     mr, ms = s.add_material(RUBBER), s.add_material(STEEL)
     s.add_wall(box_surface(), ms, name="box")
     s.add_spheres(pts, r, mr)
     s.set_time_step(0.2 * s.rayleigh_time_step())
-    s.run(3000)
+    s.run(settle_steps)
     return s
 
 
@@ -128,15 +128,17 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--spheres", type=int, default=100_000)
+    ap.add_argument("--skin", type=float, default=0.3, help="Verlet skin as a fraction of the smallest radius")
+    ap.add_argument("--settle-steps", type=int, default=3000, help="settling steps of the large bed before timing")
     ap.add_argument("--json", help="also write the figures to this file")
     a = ap.parse_args(argv)
     if a.threads:
         numba.set_num_threads(a.threads)
     out = {"threads": numba.get_num_threads()}
     if a.scene in ("thesis", "both"):
-        out["thesis"] = measure(thesis_scene(), a.steps or 4000)
+        out["thesis"] = measure(thesis_scene(skin=a.skin), a.steps or 4000)
     if a.scene in ("large", "both"):
-        out["large"] = measure(large_scene(a.spheres), a.steps or 300)
+        out["large"] = measure(large_scene(a.spheres, skin=a.skin, settle_steps=a.settle_steps), a.steps or 300)
     for k in ("thesis", "large"):
         if k in out:
             d = out[k]

@@ -31,7 +31,7 @@ POSITIVE = {
     "settle_steps_max", "chunk_steps", "pile_height_m", "outlet_radius_m", "funnel_top_radius_m",
     "funnel_height_m", "spheres", "floor_size_m", "max_steps",
 }
-NON_NEGATIVE = {"lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",
+NON_NEGATIVE = {"facets", "lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",
                 "settle_steps_min", "slope_split_s"}
 RANGES = {"damping": (0.0, 1.0), "packing_fraction": (0.0, 0.74), "restitution": (0.0, 1.0),
           "friction_deg": (0.0, 89.9), "time_step_factor": (0.0, 1.0)}

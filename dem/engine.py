@@ -135,7 +135,8 @@ def _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mprop,
         return
     dist = math.sqrt(d2)
     un = rs - dist
-    nx, ny, nz = dx / dist, dy / dist, dz / dist
+    inv = 1.0 / dist
+    nx, ny, nz = dx * inv, dy * inv, dz * inv
     m1 = mat[i]
     m2 = mat[j]
     kn, ks = sphere_sphere_stiffness(mprop[m1, 0], r1, mprop[m1, 1], mprop[m2, 0], r2, mprop[m2, 1])
@@ -324,7 +325,8 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mprop,
         d = ws_d[s]
         un = r - d
         qx, qy, qz = ws_q[s, 0], ws_q[s, 1], ws_q[s, 2]
-        nx, ny, nz = (px - qx) / d, (py - qy) / d, (pz - qz) / d
+        inv = 1.0 / d
+        nx, ny, nz = (px - qx) * inv, (py - qy) * inv, (pz - qz) * inv
         kn, ks = sphere_sphere_stiffness(mprop[ms, 0], r, mprop[ms, 1], mprop[mw, 0], r, mprop[mw, 1])
         tan_phi = min(mprop[ms, 2], mprop[mw, 2])
         w1x, w1y, w1z = wall_w[w, 0], wall_w[w, 1], wall_w[w, 2]

@@ -119,17 +119,30 @@ def _occ_stadium_wire(occ, length: float, radius: float, z: float) -> int:
     return occ.addWire(curves)
 
 
+def equal_area_polygon(radius: float, n: int) -> np.ndarray:
+    """Regular n-gon with the area of the circle of ``radius`` (circumradius scaled by
+    sqrt(2 pi / (n sin(2 pi / n)))), so a faceted frustum keeps the exact volume."""
+    rc = radius * math.sqrt(2.0 * math.pi / (n * math.sin(2.0 * math.pi / n)))
+    a = 2.0 * math.pi * (np.arange(n) + 0.5) / n
+    return np.column_stack([rc * np.cos(a), rc * np.sin(a)])
+
+
 def add_stud(occ, shape: str, x: float = 0.0, y: float = 0.0, z_tip: float = 0.0,
-             turn_deg: float = 0.0, **dims_kw) -> int:
+             turn_deg: float = 0.0, facets: int = 0, **dims_kw) -> int:
     """Add one stud as an OCC volume: tip face at z_tip, wide end at z_tip + h, axis at (x, y).
 
     ``turn_deg`` turns the stud about its own axis (counter-clockwise seen from above).
+    ``facets`` > 0 builds the round stud as a faceted frustum of that many planar sides with
+    equal-area polygons (exact volume; what a DEM wall needs, in few triangles), 0 a true cone.
     Returns the volume tag.
     """
     d = stud_dims(shape, **dims_kw)
     h = d.height_m
     z0, z1 = z_tip, z_tip + h
-    if shape == "round":
+    if shape == "round" and facets:
+        tag = _occ_polyhedron(occ, equal_area_polygon(d.params["tip_radius_m"], facets),
+                              equal_area_polygon(d.params["base_radius_m"], facets), z0, z1)
+    elif shape == "round":
         tag = occ.addCone(0, 0, z0, 0, 0, h, d.params["tip_radius_m"], d.params["base_radius_m"])
     elif shape == "bladed":
         p = d.params
@@ -182,11 +195,11 @@ def _volume_boundary(gmsh, vol_tag) -> list[int]:
 
 
 def stud_surface(shape: str, mesh_size_m: float = 1.5e-3, turn_deg: float = 0.0,
-                 curvature_points: int = 40, **dims_kw) -> SurfaceMesh:
+                 curvature_points: int = 40, facets: int = 0, **dims_kw) -> SurfaceMesh:
     """Closed, outward surface mesh of one stud in its own frame (tip at z = 0)."""
     with gmsh_session() as gmsh:
         occ = gmsh.model.occ
-        v = add_stud(occ, shape, turn_deg=turn_deg, **dims_kw)
+        v = add_stud(occ, shape, turn_deg=turn_deg, facets=facets, **dims_kw)
         occ.synchronize()
         gmsh.model.addPhysicalGroup(3, [v], name=f"stud_{shape}")
         _mesh_options(gmsh, mesh_size_m, curvature_points)
@@ -212,6 +225,9 @@ class BracketSpec:
     plate_mesh_size_m: float = 5e-3
     #: elements per 2 pi on curved faces; 40 keeps a faceted round stud's volume within 0.3 %
     curvature_points: int = 40
+    #: > 0: studs as their fewest exact triangles (faceted_stud_surface), round ones as equal-area
+    #: frustums of that many planar sides (exact volume); bladed studs are meshed by gmsh regardless
+    facets: int = 0
 
 
 def bracket_surface(spec: BracketSpec | None = None, **kw) -> SurfaceMesh:
@@ -227,8 +243,11 @@ def bracket_surface(spec: BracketSpec | None = None, **kw) -> SurfaceMesh:
     turns = _turns(spec.turn_deg)
     parts, names = [], []
     for k in range(3):
-        s = stud_surface(spec.shape, spec.mesh_size_m, turn_deg=turns[k],
-                         curvature_points=spec.curvature_points)
+        if spec.facets and spec.shape != "bladed":
+            s = faceted_stud_surface(spec.shape, spec.facets, turn_deg=turns[k])
+        else:
+            s = stud_surface(spec.shape, spec.mesh_size_m, turn_deg=turns[k],
+                             curvature_points=spec.curvature_points, facets=spec.facets)
         parts.append(s.transformed(shift=(xy[k, 0], xy[k, 1], 0.0)))
         names.append(f"stud_{k}")
     if spec.include_plate:
@@ -454,3 +473,49 @@ def floor_surface(size_m: float, z_m: float = 0.0) -> SurfaceMesh:
     h = size_m / 2.0
     p = np.array([[-h, -h, z_m], [h, -h, z_m], [h, h, z_m], [-h, h, z_m]])
     return SurfaceMesh(p, np.array([[0, 1, 2], [0, 2, 3]]))
+
+
+def faceted_stud_surface(shape: str, facets: int = 32, turn_deg: float = 0.0, **dims_kw) -> SurfaceMesh:
+    """The fewest triangles that represent a stud's faceted surface exactly (plain numpy):
+    side faces as two triangles each, caps as fans from their centre.  Round studs are
+    equal-area ``facets``-gon frustums (exact volume); square, hex, wedge and cross are
+    polyhedra already.  What a DEM wall needs: planar faces need no refinement there, and
+    every triangle costs contact-candidate work.  Tip at z = 0, wide end at z = h."""
+    if shape == "bladed":
+        raise ValueError("bladed studs have curved ends: use stud_surface (gmsh) for them")
+    d = stud_dims(shape, **dims_kw)
+    h = d.height_m
+    if shape == "round":
+        tip = equal_area_polygon(d.params["tip_radius_m"], facets)
+        base = equal_area_polygon(d.params["base_radius_m"], facets)
+    elif shape == "cross":
+        tip = base = d.tip_polygon()
+    else:
+        tip, base = d.tip_polygon(), d.base_polygon()
+    pts = [np.column_stack([base, np.full(len(base), h)])]
+    nb = len(base)
+    tris = []
+    if len(tip) == 2:  # wedge: an edge on top of a rectangle (-b,-a),(b,-a),(b,a),(-b,a)
+        pts.append(np.column_stack([tip, np.zeros(2)]))
+        e0, e1 = nb, nb + 1
+        tris += [[0, 1, 2], [0, 2, 3]]                 # base
+        tris += [[0, e0, 1]]                            # y = -a end
+        tris += [[1, e0, e1], [1, e1, 2]]               # +x side
+        tris += [[2, e1, 3]]                            # y = +a end
+        tris += [[3, e1, e0], [3, e0, 0]]               # -x side
+    else:
+        pts.append(np.column_stack([tip, np.zeros(len(tip))]))
+        nt = len(tip)
+        pts.append(np.array([[0.0, 0.0, h], [0.0, 0.0, 0.0]]))
+        cb, ct = nb + nt, nb + nt + 1
+        for k in range(nb):
+            a, b = k, (k + 1) % nb
+            ta, tb = nb + k, nb + (k + 1) % nt
+            tris += [[a, b, tb], [a, tb, ta]]
+            tris += [[cb, b, a], [ct, ta, tb]]
+    p = np.vstack(pts)
+    if turn_deg:
+        c, s_ = math.cos(math.radians(turn_deg)), math.sin(math.radians(turn_deg))
+        p = p @ np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]]).T
+    tri = orient_outward(p, np.array(tris))
+    return SurfaceMesh(p, tri)

@@ -186,3 +186,14 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
         main(["geometry", "--shape", "hex", "--out", str(tmp_path), "--mesh-size-mm", "-1"])
     assert e.value.code == 2
     assert "--mesh-size-mm" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("shape", ["round", "square", "hex", "wedge", "cross"])
+def test_faceted_stud_surface_exact_and_minimal(shape):
+    from geometry.builders import faceted_stud_surface
+    m = faceted_stud_surface(shape, 32, turn_deg=17)
+    assert is_closed_manifold(m.triangles) and is_consistently_oriented(m.triangles)
+    # equal-area facets keep the Appendix A volume exactly
+    assert enclosed_volume(m.points, m.triangles) * 1e9 == pytest.approx(3166.37, rel=1e-5)
+    assert m.points[:, 2].min() == pytest.approx(0) and m.points[:, 2].max() == pytest.approx(19.05e-3)
+    assert len(m.triangles) <= {"round": 128, "square": 16, "hex": 24, "wedge": 8, "cross": 64}[shape]
