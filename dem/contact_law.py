@@ -91,3 +91,32 @@ def sphere_sphere_stiffness(E1, r1, nu1, E2, r2, nu2):
     d = b * nu2
     ks = 2.0 * c * d / (c + d)
     return kn, ks
+
+
+@inline
+def frict_law(on, fsx, fsy, fsz, mrx, mry, mrz, nox, noy, noz, nx, ny, nz, twist,
+              un, kn, ks, tan_phi, cn, vn, mur, reff, vx, vy, vz, wx, wy, wz, dt):
+    """One contact's law, the pieces combined (Law2_ScGeom_FrictPhys_CundallStrack + options).
+
+    ``on``: the contact existed last step (its history, carried from normal ``no``, is
+    rotated to ``n`` with the ``twist``); ``un`` overlap; ``kn``, ``ks`` stiffness;
+    ``cn`` dashpot coefficient and ``vn`` normal relative velocity (body 2 w.r.t. 1);
+    ``mur``, ``reff`` rolling friction and radius; ``v`` relative contact velocity,
+    ``w`` relative angular velocity (w1 - w2).  Returns the force on body 1
+    -(Fn n + Fs) and the new shear force and rolling moment:
+    (f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz).
+    """
+    if on:
+        fsx, fsy, fsz = rotate_shear(fsx, fsy, fsz, nox, noy, noz, nx, ny, nz, twist)
+        if mur > 0.0:
+            mrx, mry, mrz = rotate_shear(mrx, mry, mrz, nox, noy, noz, nx, ny, nz, twist)
+    else:
+        fsx = fsy = fsz = 0.0
+        mrx = mry = mrz = 0.0
+    fn_el = kn * un
+    fsx, fsy, fsz, slid = shear_update(fsx, fsy, fsz, ks, vx, vy, vz, nx, ny, nz, dt, fn_el, tan_phi)
+    fn = fn_el - cn * vn
+    if mur > 0.0:
+        kr = 2.25 * kn * mur * mur * reff * reff
+        mrx, mry, mrz = rolling_update(mrx, mry, mrz, kr, wx, wy, wz, nx, ny, nz, dt, mur * reff * fn_el)
+    return -(fn * nx + fsx), -(fn * ny + fsy), -(fn * nz + fsz), fsx, fsy, fsz, mrx, mry, mrz

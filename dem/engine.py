@@ -27,7 +27,7 @@ import math
 import numpy as np
 
 from .contact_geometry import closest_point_triangle, feature_vertices
-from .contact_law import rolling_update, rotate_shear, shear_update, sphere_sphere_stiffness
+from .contact_law import frict_law, sphere_sphere_stiffness
 from .jit import inline, kernel, prange
 
 # bits of the per-sphere ``blocked`` mask (Yade's blockedDOFs)
@@ -143,41 +143,23 @@ def _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mprop,
     tan_phi = min(mprop[m1, 2], mprop[m2, 2])
     w1x, w1y, w1z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
     w2x, w2y, w2z = angvel[j, 0], angvel[j, 1], angvel[j, 2]
-    fsx, fsy, fsz = pair_fs[k, 0], pair_fs[k, 1], pair_fs[k, 2]
-    mrx, mry, mrz = pair_mr[k, 0], pair_mr[k, 1], pair_mr[k, 2]
     mur = min(mprop[m1, 4], mprop[m2, 4])
-    if pair_on[k]:
-        twist = 0.5 * dt * (nx * (w1x + w2x) + ny * (w1y + w2y) + nz * (w1z + w2z))
-        fsx, fsy, fsz = rotate_shear(fsx, fsy, fsz, pair_n[k, 0], pair_n[k, 1], pair_n[k, 2],
-                                     nx, ny, nz, twist)
-        if mur > 0.0:
-            mrx, mry, mrz = rotate_shear(mrx, mry, mrz, pair_n[k, 0], pair_n[k, 1], pair_n[k, 2],
-                                         nx, ny, nz, twist)
-    else:
-        fsx = fsy = fsz = 0.0
-        mrx = mry = mrz = 0.0
+    twist = 0.5 * dt * (nx * (w1x + w2x) + ny * (w1y + w2y) + nz * (w1z + w2z))
     # relative velocity of 2 w.r.t. 1 at the contact, avoidGranularRatcheting (ScGeom.cpp)
     alpha = rs / (rs - un)
     vx = (vel[j, 0] - vel[i, 0]) * alpha + (w2y * (-r2 * nz) - w2z * (-r2 * ny)) - (w1y * (r1 * nz) - w1z * (r1 * ny))
     vy = (vel[j, 1] - vel[i, 1]) * alpha + (w2z * (-r2 * nx) - w2x * (-r2 * nz)) - (w1z * (r1 * nx) - w1x * (r1 * nz))
     vz = (vel[j, 2] - vel[i, 2]) * alpha + (w2x * (-r2 * ny) - w2y * (-r2 * nx)) - (w1x * (r1 * ny) - w1y * (r1 * nx))
-    fn_el = kn * un
-    fsx, fsy, fsz, slid = shear_update(fsx, fsy, fsz, ks, vx, vy, vz, nx, ny, nz, dt, fn_el, tan_phi)
-    fn = fn_el
     e = min(mprop[m1, 3], mprop[m2, 3])
+    cn = 0.0
+    vn = 0.0
     if e < 1.0:
-        meff = mass[i] * mass[j] / (mass[i] + mass[j])
+        cn = _dashpot(e, kn, mass[i] * mass[j] / (mass[i] + mass[j]))
         vn = (vel[j, 0] - vel[i, 0]) * nx + (vel[j, 1] - vel[i, 1]) * ny + (vel[j, 2] - vel[i, 2]) * nz
-        fn = fn_el - _dashpot(e, kn, meff) * vn
-    if mur > 0.0:
-        reff = r1 * r2 / rs
-        kr = 2.25 * kn * mur * mur * reff * reff
-        mrx, mry, mrz = rolling_update(mrx, mry, mrz, kr, w1x - w2x, w1y - w2y, w1z - w2z,
-                                       nx, ny, nz, dt, mur * reff * fn_el)
-    # force on body 1: -(Fn n + Fs)
-    f1x = -(fn * nx + fsx)
-    f1y = -(fn * ny + fsy)
-    f1z = -(fn * nz + fsz)
+    f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz = frict_law(
+        pair_on[k], pair_fs[k, 0], pair_fs[k, 1], pair_fs[k, 2], pair_mr[k, 0], pair_mr[k, 1], pair_mr[k, 2],
+        pair_n[k, 0], pair_n[k, 1], pair_n[k, 2], nx, ny, nz, twist, un, kn, ks, tan_phi, cn, vn,
+        mur, r1 * r2 / rs, vx, vy, vz, w1x - w2x, w1y - w2y, w1z - w2z, dt)
     pf[k, 0] = f1x
     pf[k, 1] = f1y
     pf[k, 2] = f1z
@@ -331,17 +313,8 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mprop,
         tan_phi = min(mprop[ms, 2], mprop[mw, 2])
         w1x, w1y, w1z = wall_w[w, 0], wall_w[w, 1], wall_w[w, 2]
         w2x, w2y, w2z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
-        fsx, fsy, fsz = ws_fs[s, 0], ws_fs[s, 1], ws_fs[s, 2]
-        mrx, mry, mrz = ws_mr[s, 0], ws_mr[s, 1], ws_mr[s, 2]
         mur = min(mprop[ms, 4], mprop[mw, 4])
-        if ws_on[s]:
-            twist = 0.5 * dt * (nx * (w1x + w2x) + ny * (w1y + w2y) + nz * (w1z + w2z))
-            fsx, fsy, fsz = rotate_shear(fsx, fsy, fsz, ws_n[s, 0], ws_n[s, 1], ws_n[s, 2], nx, ny, nz, twist)
-            if mur > 0.0:
-                mrx, mry, mrz = rotate_shear(mrx, mry, mrz, ws_n[s, 0], ws_n[s, 1], ws_n[s, 2], nx, ny, nz, twist)
-        else:
-            fsx = fsy = fsz = 0.0
-            mrx = mry = mrz = 0.0
+        twist = 0.5 * dt * (nx * (w1x + w2x) + ny * (w1y + w2y) + nz * (w1z + w2z))
         # contact point: midway through the overlap (ScGeom contactPoint)
         a2 = r - 0.5 * un
         cx, cy, cz = px - a2 * nx, py - a2 * ny, pz - a2 * nz
@@ -356,19 +329,14 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mprop,
         vsy = vel[i, 1] + (w2z * rcx - w2x * rcz)
         vsz = vel[i, 2] + (w2x * rcy - w2y * rcx)
         vx, vy, vz = vsx - vwx, vsy - vwy, vsz - vwz
-        fn_el = kn * un
-        fsx, fsy, fsz, slid = shear_update(fsx, fsy, fsz, ks, vx, vy, vz, nx, ny, nz, dt, fn_el, tan_phi)
-        fn = fn_el
         e = min(mprop[ms, 3], mprop[mw, 3])
+        cn = 0.0
         if e < 1.0:
-            fn = fn_el - _dashpot(e, kn, mass[i]) * (vx * nx + vy * ny + vz * nz)
-        if mur > 0.0:
-            kr = 2.25 * kn * mur * mur * r * r
-            mrx, mry, mrz = rolling_update(mrx, mry, mrz, kr, w1x - w2x, w1y - w2y, w1z - w2z,
-                                           nx, ny, nz, dt, mur * r * fn_el)
-        f1x = -(fn * nx + fsx)
-        f1y = -(fn * ny + fsy)
-        f1z = -(fn * nz + fsz)
+            cn = _dashpot(e, kn, mass[i])
+        f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz = frict_law(
+            ws_on[s], ws_fs[s, 0], ws_fs[s, 1], ws_fs[s, 2], ws_mr[s, 0], ws_mr[s, 1], ws_mr[s, 2],
+            ws_n[s, 0], ws_n[s, 1], ws_n[s, 2], nx, ny, nz, twist, un, kn, ks, tan_phi, cn,
+            vx * nx + vy * ny + vz * nz, mur, r, vx, vy, vz, w1x - w2x, w1y - w2y, w1z - w2z, dt)
         ws_f[s, 0] = f1x
         ws_f[s, 1] = f1y
         ws_f[s, 2] = f1z

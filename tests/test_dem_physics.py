@@ -78,6 +78,8 @@ def test_rest_on_triangulated_floor_carries_weight_once(where):
     weight = s.mass[0] * G
     assert -rec.wall_force_N[-1, 0, 2] == pytest.approx(weight, rel=1e-3)
     assert np.allclose(rec.wall_force_N[-1, 0, :2], 0, atol=1e-6 * weight)
+    # per-triangle forces add up to the wall's force
+    assert np.allclose(s.triangle_forces().sum(0), rec.wall_force_N[-1, 0], rtol=1e-12, atol=1e-15)
     # per-vertex split conserves force and moment
     vf = s.vertex_forces()
     assert np.allclose(vf.sum(0), rec.wall_force_N[-1, 0], rtol=1e-12, atol=1e-15)
