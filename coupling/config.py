@@ -21,6 +21,7 @@ CHOICES = {
     "studs.shape": SHAPES,
     "protocol.kind": ("rotation", "push", "angle-of-repose"),
     "protocol.push_direction": ("two-stud", "three-stud"),
+    "protocol.start": ("bed-top", "light-contact"),
 }
 POSITIVE = {
     "young_Pa", "poisson", "density_kg_m3", "radius_m", "box_inside_m", "box_wall_height_m",

@@ -57,10 +57,11 @@ class RunState:
     phase_index: int = 0
     phase_done: int = 0
     records: dict = field(default_factory=dict)  # phase name -> list of (F (n,3), T (n,3))
-    bed_top_m: float = 0.0
+    bed_top_m: float = 0.0          # where the tips start [m]
     settle_steps: int = 0
     wall_s_before: float = 0.0
     packing_fraction: float = 0.0
+    bed_level_m: float = 0.0        # the levelled bed top (dem.packing.bed_top) [m]
 
 
 def _dt_for(scene: Scene, cfg, wall_speed_m_s: float):
@@ -123,6 +124,42 @@ def add_studs(scene: Scene, cfg, tip_z: float) -> int:
     return w
 
 
+def touches(scene: Scene, wall: int) -> bool:
+    """Does any sphere overlap ``wall`` now?  (Candidate search with zero skin.)"""
+    from dem import neighbors
+    scene._build_walls()
+    scene._place_vertices()
+    sel = scene.twall == wall
+    lo, cell, dims = neighbors.grid_for(scene.pos, scene.radius, 0.0)
+    start, tri = neighbors.build_wall_slots(scene.pos, scene.radius, 0.0, scene.xv, scene.tris[sel],
+                                            lo, cell, dims, float(scene.radius.max()))
+    return len(tri) > 0
+
+
+def light_contact(scene: Scene, wall: int, z_top: float, tol_m: float = 1e-6) -> float:
+    """Move ``wall`` (its tips at ``z_top``, where spheres may overlap it) up to the height at
+    which it just touches the highest sphere under it (bisection to ``tol_m``); returns the shift."""
+    lo, hi = 0.0, 2.0 * float(scene.radius.max())
+    scene.move_wall(wall, (0.0, 0.0, hi))
+    if touches(scene, wall):
+        scene.move_wall(wall, (0.0, 0.0, -hi))
+        return 0.0
+    scene.move_wall(wall, (0.0, 0.0, -hi))
+    if not touches(scene, wall):
+        return 0.0
+    at = 0.0
+    while hi - lo > tol_m:
+        mid = 0.5 * (lo + hi)
+        scene.move_wall(wall, (0.0, 0.0, mid - at))
+        at = mid
+        if touches(scene, wall):
+            lo = mid
+        else:
+            hi = mid
+    scene.move_wall(wall, (0.0, 0.0, hi - at))
+    return hi
+
+
 def plan_phases(scene: Scene, cfg, stud_wall: int) -> list[Phase]:
     p = cfg["protocol"]
     lower_v = p["lower_speed_m_s"] * (p["fast_factor"] if p["fast"] else 1.0)
@@ -162,7 +199,8 @@ def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str):
             arrs[f"rec_{name}_F"] = np.concatenate([c[0] for c in chunks])
             arrs[f"rec_{name}_T"] = np.concatenate([c[1] for c in chunks])
     meta = np.array([scene.time_s, scene.step_count, state.phase_index, state.phase_done, state.bed_top_m,
-                     state.settle_steps, state.wall_s_before, state.packing_fraction, scene.dt or 0.0])
+                     state.settle_steps, state.wall_s_before, state.packing_fraction, scene.dt or 0.0,
+                     state.bed_level_m])
     atomic_savez(path, meta=meta, config=np.array(cfg_text), **arrs)
 
 
@@ -178,7 +216,8 @@ def load_checkpoint(path: Path, scene: Scene, cfg_text: str) -> RunState:
     meta = d["meta"]
     scene.time_s, scene.step_count = float(meta[0]), int(meta[1])
     scene.dt = float(meta[8]) or None
-    st = RunState(int(meta[2]), int(meta[3]), {}, float(meta[4]), int(meta[5]), float(meta[6]), float(meta[7]))
+    st = RunState(int(meta[2]), int(meta[3]), {}, float(meta[4]), int(meta[5]), float(meta[6]), float(meta[7]),
+                  float(meta[9]))
     for k in d.files:
         if k.startswith("rec_") and k.endswith("_F"):
             name = k[4:-2]
@@ -242,8 +281,11 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
         scene._rebuild()  # fresh lists, the saved contact history carried over
     else:
         scene, top, nset, frac = build_bed(cfg)
-        state = RunState(bed_top_m=top, settle_steps=nset, packing_fraction=frac)
+        level = top
         w = add_studs(scene, cfg, top)
+        if cfg["protocol"]["start"] == "light-contact":
+            top += light_contact(scene, w, top)
+        state = RunState(bed_top_m=top, settle_steps=nset, packing_fraction=frac, bed_level_m=level)
     phases = plan_phases(scene, cfg, w)
     total = sum(p.steps for p in phases)
     bar = Progress(total, progress)
@@ -378,7 +420,8 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         "lowering_final_force_up_N": float(lower["resist_filt"][-1]) if lower is not None else None,
         "spheres": int(scene.n_spheres), "spheres_lost": scene.n_lost,
         "packing_fraction": state.packing_fraction,
-        "bed_top_m": state.bed_top_m, "settle_steps": state.settle_steps,
+        "bed_top_m": state.bed_level_m, "tip_start_m": state.bed_top_m, "start": cfg["protocol"]["start"],
+        "settle_steps": state.settle_steps,
         "phases": [{"name": p.name, "steps": p.steps, "dt_s": p.dt, "dt_limited_by": p.dt_limit} for p in phases],
         "steps": int(state.settle_steps + sum(p.steps for p in phases)),
         "simulated_s": float(sum(p.steps * p.dt for p in phases)),

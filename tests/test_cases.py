@@ -189,3 +189,20 @@ def test_lab_command(tmp_path, capsys):
     s = json.loads((tmp_path / "o" / "lab_summary.json").read_text())
     assert s["repeats"] == 3 and s["compare"]["t_test"]["maximum"]["p"] < 0.01
     assert main(["lab", str(tmp_path / "nothing")]) == 2
+
+
+def test_light_contact_start_touches_without_overlap(tmp_path):
+    from coupling.config import load_case
+    from coupling.rigid import add_studs, build_bed, light_contact, touches
+    cfg, _ = load_case(CASES / "infill-rotation", SMOKE)
+    scene, top, _, _ = build_bed(cfg)
+    w = add_studs(scene, cfg, top)
+    shift = light_contact(scene, w, top, tol_m=1e-7)
+    assert shift >= 0 and not touches(scene, w)
+    scene.move_wall(w, (0, 0, -2e-7))
+    assert touches(scene, w)
+    out = tmp_path / "lc"
+    assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet",
+                 *smoke_args(['protocol.start="light-contact"'])]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["start"] == "light-contact" and s["tip_start_m"] >= s["bed_top_m"]
