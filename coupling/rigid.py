@@ -118,7 +118,7 @@ def add_studs(scene: Scene, cfg, tip_z: float) -> int:
     spec = BracketSpec(shape=st["shape"], ring_radius_m=st["ring_radius_m"], turn_deg=st["turn_deg"],
                        include_plate=st["include_plate"], mesh_size_m=st["mesh_size_m"],
                        curvature_points=st["curvature_points"], facets=st["facets"])
-    ms = scene.materials.index(next(m for m in scene.materials if m.name == "steel"))
+    ms = [m.name for m in scene.materials].index("steel")
     w = scene.add_wall(bracket_surface(spec), ms, name="studs", pivot=(0.0, 0.0, 0.0))
     scene.move_wall(w, (0.0, 0.0, tip_z))
     return w

@@ -46,9 +46,9 @@ class FrictMat:
 
 #: Thesis infill (App. H): r = 4 mm spheres, E 3 MPa, poisson 0.48, 38 degrees, 9615.2 kg/m3.
 RUBBER = FrictMat(3e6, 0.48, 9615.2, 38.0, name="rubber")
-#: Steel, rigid walls (App. H): 200 GPa, 0.3, 8050 kg/m3; frictionAngle left at Yade's default 0.5 rad?
-#: No: Yade's FrictMat default frictionAngle is 0.5 rad, but the contact takes min(phi_a, phi_b)
-#: (see :func:`pair_friction`), so the rubber's 38 degrees governs as long as steel's is larger.
+#: Steel, rigid walls (App. H): 200 GPa, 0.3, 8050 kg/m3.  App. H sets no friction angle, so
+#: Yade's FrictMat default of 0.5 rad (28.6 deg) applies; a contact takes min(phi_a, phi_b)
+#: (:func:`pair_friction`), so sphere-steel contacts slide at 28.6 deg, sphere-sphere at 38.
 STEEL = FrictMat(200e9, 0.3, 8050.0, math.degrees(0.5), name="steel")
 
 

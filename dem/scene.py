@@ -372,10 +372,9 @@ class Scene:
                 self.vertex_force_sum, accumulate_vertex_forces)
             done += k
             self.step_count += k
-            if k == 0 or done < n_steps or True:
-                # the kernel stops when the lists are stale; it also stops at chunk ends
-                if not self._fresh_enough():
-                    self._lists_ok = False
+            # the kernel stops when the lists are stale, or at a chunk's end: check which
+            if not self._fresh_enough():
+                self._lists_ok = False
             if progress is not None:
                 progress(done)
         self.time_s = t0 + n_steps * self.dt
