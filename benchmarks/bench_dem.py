@@ -45,7 +45,7 @@ def _scene_arrays(s):
                              S["valid"], S["f"], s.sphere_force, s.sphere_torque, disp2)
 
     def walls():
-        engine.phase_walls(0, s.tris, s.twall, s.wall_p, P["on"], S["tri"], S["q"], S["valid"], S["f"], rec_f,
+        engine.phase_walls(0, s.tris, s.twall, s.wall_p, s.wall_R, P["on"], S["tri"], S["q"], S["valid"], S["f"], rec_f,
                            rec_t, rec_c, s.vertex_force_sum, False)
 
     return {"contacts + wall vertices": pairs, "wall contacts + integration": spheres, "wall totals": walls}

@@ -68,11 +68,22 @@ def cmd_run(args) -> int:
         print(f"{path}: angle of repose {s['angle_of_repose_deg']:.2f} deg (pile {s['pile_height_m'] * 1e3:.1f} mm "
               f"high, base {s['base_diameter_m'] * 1e3:.1f} mm; lab 37.2-38.8 deg) -> {out}")
         return 0
-    summary = run_case(cfg, out, path, force=args.force, resume=args.resume, progress=not args.quiet)
+    driver = None
+    if cfg["coupling"]["scheme"] != "none":
+        from .coupled import CoupledDriver
+        driver = CoupledDriver(cfg)
+    summary = run_case(cfg, out, path, force=args.force, resume=args.resume, progress=not args.quiet,
+                       driver=driver)
     key = "average_torque_Nmm" if summary["kind"] == "rotation" else "average_force_N"
     mkey = key.replace("average", "maximum")
     print(f"{path}: {key} = {summary[key]:.4g}, {mkey} = {summary[mkey]:.4g} "
           f"({summary['spheres']} spheres, {summary['steps']} steps, {summary['wall_time_s']:.1f} s) -> {out}")
+    return 0
+
+
+def cmd_convergence(args) -> int:
+    from .convergence import run_study
+    run_study(args.case, args.vary, args.set, args.out, force=args.force, progress=not args.quiet)
     return 0
 
 
@@ -178,6 +189,16 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--force", action="store_true", help="rerun runs that already have a summary")
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_calibrate)
+
+    cv = sub.add_parser("convergence", help="coupling convergence study: run a case for each value of a key")
+    cv.add_argument("case", help="case folder or case.toml")
+    cv.add_argument("--vary", required=True, metavar="KEY=V1,V2,...",
+                    help="e.g. coupling.n_sub=1,10,100,1000 or fem.mesh_size_m=0.008,0.006,0.004")
+    cv.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    cv.add_argument("--out", help="study folder (default: <case>/convergence)")
+    cv.add_argument("--force", action="store_true", help="rerun variants that already have a summary")
+    cv.add_argument("--quiet", action="store_true")
+    cv.set_defaults(func=cmd_convergence)
 
     lb = sub.add_parser("lab", help="post-process load-frame data (thesis App. D/E)")
     lb.add_argument("folder", help="folder of repeats: */specimen.dat (or *.dat)")

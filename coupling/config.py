@@ -22,6 +22,9 @@ CHOICES = {
     "protocol.kind": ("rotation", "push", "angle-of-repose"),
     "protocol.push_direction": ("two-stud", "three-stud"),
     "protocol.start": ("bed-top", "light-contact"),
+    "coupling.scheme": ("none", "rigid", "explicit", "implicit"),
+    "fem.order": (1, 2),
+    "fem.backend": ("auto", "pardiso", "superlu"),
 }
 POSITIVE = {
     "young_Pa", "poisson", "density_kg_m3", "radius_m", "box_inside_m", "box_wall_height_m",
@@ -31,8 +34,10 @@ POSITIVE = {
     "skin_fraction", "sample_rate_hz", "filter_cutoff_hz", "filter_order", "checkpoint_interval_s",
     "settle_steps_max", "chunk_steps", "pile_height_m", "outlet_radius_m", "funnel_top_radius_m",
     "funnel_height_m", "spheres", "floor_size_m", "max_steps",
+    "n_sub", "relaxation", "tolerance", "max_iterations", "max_displacement_m", "field_interval_s",
+    "foot_thickness_m",
 }
-NON_NEGATIVE = {"facets", "lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",
+NON_NEGATIVE = {"facets", "tip_mesh_size_m", "lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",
                 "settle_steps_min", "slope_split_s"}
 RANGES = {"damping": (0.0, 1.0), "packing_fraction": (0.0, 0.74), "restitution": (0.0, 1.0),
           "friction_deg": (0.0, 89.9), "time_step_factor": (0.0, 1.0)}
@@ -188,6 +193,13 @@ def validate(cfg: dict, src: str):
     if p["kind"] == "push" and p["push_travel_m"] + reach > b["box_inside_m"] / 2:
         raise UserError(f"{src}: key 'protocol.push_travel_m' = {p['push_travel_m']}: the studs would leave "
                         f"the box (half width {b['box_inside_m'] / 2:.4g} m)")
+    for part in ("stud", "sole", "foot"):
+        nu = cfg["fem"][part]["poisson"]
+        if not nu < 0.5:
+            raise UserError(f"{src}: key 'fem.{part}.poisson' = {nu!r}: a continuum Poisson ratio must be < 0.5")
+    if cfg["coupling"]["scheme"] != "none" and cfg["protocol"]["kind"] == "angle-of-repose":
+        raise UserError(f"{src}: key 'coupling.scheme' = {cfg['coupling']['scheme']!r}: the angle-of-repose "
+                        "test has no studs to couple")
     if st["ring_radius_m"] + 0.02 > b["box_inside_m"] / 2:
         raise UserError(f"{src}: key 'studs.ring_radius_m' = {st['ring_radius_m']}: the bracket does not fit in the box")
 

@@ -248,14 +248,37 @@ class Progress:
             self.bar.close()
 
 
+class RigidDriver:
+    """How a run makes its stud wall and advances the DEM: the rigid bracket.  The coupled
+    runner (``coupling.coupled.CoupledDriver``) replaces these hooks."""
+
+    checkpointable = True
+
+    def add_walls(self, scene: Scene, cfg, tip_z: float) -> int:
+        return add_studs(scene, cfg, tip_z)
+
+    def chunk(self, k: int) -> int:
+        return k
+
+    def run(self, scene: Scene, wall: int, k: int):
+        return scene.run(k)
+
+    def finish(self, staging: Path, cfg, summary: dict, S: dict):
+        """Add outputs and summary keys (called before summary.json is written)."""
+
+
 def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, resume=False,
-             progress=True, stop_after_steps: int | None = None) -> dict | None:
+             progress=True, stop_after_steps: int | None = None, driver: RigidDriver | None = None) -> dict | None:
     """Run a rigid-stud case into ``out``; returns the summary (None when stopped early by
     ``stop_after_steps``, a test hook that leaves a checkpoint as a kill would)."""
     import numba
 
     from dem.jit import set_threads
     t_start = time.perf_counter()
+    driver = driver or RigidDriver()
+    if resume and not driver.checkpointable:
+        raise UserError(f"{out}: this kind of run (coupling.scheme = {cfg['coupling']['scheme']!r}) "
+                        "cannot resume from a checkpoint; run it again with --force")
     if cfg["solver"]["threads"]:
         set_threads(cfg["solver"]["threads"])
     cfg_text = to_toml(cfg)
@@ -282,7 +305,7 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
     else:
         scene, top, nset, frac = build_bed(cfg)
         level = top
-        w = add_studs(scene, cfg, top)
+        w = driver.add_walls(scene, cfg, top)
         if cfg["protocol"]["start"] == "light-contact":
             top += light_contact(scene, w, top)
         state = RunState(bed_top_m=top, settle_steps=nset, packing_fraction=frac, bed_level_m=level)
@@ -305,7 +328,8 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
                 k = min(chunk_steps, ph.steps - state.phase_done)
                 if stop_after_steps is not None:
                     k = min(k, stop_after_steps - steps_this_call)
-                rec = scene.run(k)
+                k = driver.chunk(k)
+                rec = driver.run(scene, w, k)
                 recs.append((rec.wall_force_N[:, w].copy(), rec.wall_torque_Nm[:, w].copy()))
                 state.phase_done += k
                 steps_this_call += k
@@ -316,7 +340,7 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
                     state.wall_s_before += now - t_start
                     save_checkpoint(ckpt, scene, state, cfg_text)
                     return None
-                if now - last_ckpt > interval:
+                if now - last_ckpt > interval and driver.checkpointable:
                     state.phase_index = pi
                     save_checkpoint(ckpt, scene, state, cfg_text)
                     last_ckpt = now
@@ -325,7 +349,8 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
     finally:
         bar.close()
     wall_s = state.wall_s_before + time.perf_counter() - t_start
-    summary = write_outputs(staging, cfg, scene, phases, state, wall_s, numba.get_num_threads(), case_path)
+    summary = write_outputs(staging, cfg, scene, phases, state, wall_s, numba.get_num_threads(), case_path,
+                            driver)
     if ckpt.exists():
         ckpt.unlink()
     publish(staging, out)
@@ -370,7 +395,7 @@ def series(phases, state, cfg):
     return out
 
 
-def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, case_path) -> dict:
+def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, case_path, driver=None) -> dict:
     rec = cfg["record"]
     S = series(phases, state, cfg)
     # timeseries.csv at the record rate
@@ -430,6 +455,8 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         "filter": {"kind": "Butterworth low-pass, zero phase (filtfilt)", "order": rec["filter_order"],
                    "cutoff_hz": rec["filter_cutoff_hz"]},
     }
+    if driver is not None:
+        driver.finish(staging, cfg, summary, S)
     atomic_write_json(staging / "summary.json", summary)
     if rec["plots"]:
         plot_run(staging, S, main, summary)

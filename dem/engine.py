@@ -434,11 +434,13 @@ def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia,
 
 
 @kernel
-def phase_walls(step, tris, twall, wall_p, pair_on, ws_tri, ws_q, ws_valid, ws_f,
+def phase_walls(step, tris, twall, wall_p, wall_R, pair_on, ws_tri, ws_q, ws_valid, ws_f,
                 rec_force, rec_torque, rec_contacts, vertex_force, accumulate_vertex):
     """Serial: each wall's total force and torque about its pivot (taken at the contact
     point on the wall surface, so that the barycentric split onto the vertices conserves
-    force and moment exactly), contact counts, and optionally the per-vertex forces."""
+    force and moment exactly), contact counts, and optionally the per-vertex forces,
+    accumulated in each wall's *body frame* (R^T f: what a co-rotating FEM needs; for a
+    wall that does not turn R = I)."""
     nw = wall_p.shape[0]
     for w in range(nw):
         for d in range(3):
@@ -461,12 +463,15 @@ def phase_walls(step, tris, twall, wall_p, pair_on, ws_tri, ws_q, ws_valid, ws_f
             rec_torque[step, w, 1] += rz * fx - rx * fz
             rec_torque[step, w, 2] += rx * fy - ry * fx
             if accumulate_vertex:
+                bx = wall_R[w, 0, 0] * fx + wall_R[w, 1, 0] * fy + wall_R[w, 2, 0] * fz
+                by = wall_R[w, 0, 1] * fx + wall_R[w, 1, 1] * fy + wall_R[w, 2, 1] * fz
+                bz = wall_R[w, 0, 2] * fx + wall_R[w, 1, 2] * fy + wall_R[w, 2, 2] * fz
                 for c in range(3):
                     wgt = ws_q[s, 3 + c]
                     vtx = tris[t, c]
-                    vertex_force[vtx, 0] += wgt * fx
-                    vertex_force[vtx, 1] += wgt * fy
-                    vertex_force[vtx, 2] += wgt * fz
+                    vertex_force[vtx, 0] += wgt * bx
+                    vertex_force[vtx, 1] += wgt * by
+                    vertex_force[vtx, 2] += wgt * bz
     npc = 0
     for k in range(pair_on.shape[0]):
         npc += pair_on[k]
@@ -512,7 +517,7 @@ def advance(n_steps, dt, gravity, damping, skin,
     Records per step s: rec_force[s, w] and rec_torque[s, w] (force on wall w [N], torque
     about its pivot [N m]), rec_contacts[s, 0/1] (sphere-sphere / sphere-wall contacts).
     With ``accumulate_vertex``, vertex_force (V, 3) accumulates each step's per-vertex
-    wall force (the caller divides by the steps to average).
+    wall force in the wall's body frame (the caller divides by the steps to average).
     """
     disp2 = np.zeros(pos.shape[0])
     done = 0
@@ -524,7 +529,7 @@ def advance(n_steps, dt, gravity, damping, skin,
                       mprop, xv, vv, tris, twall, wall_mat, wall_w, pf, pti, ptj, adj_start, adj_pair, adj_role,
                       ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
                       sphere_force, sphere_torque, disp2)
-        phase_walls(step, tris, twall, wall_p, pair_on, ws_tri, ws_q, ws_valid, ws_f,
+        phase_walls(step, tris, twall, wall_p, wall_R, pair_on, ws_tri, ws_q, ws_valid, ws_f,
                     rec_force, rec_torque, rec_contacts, vertex_force, accumulate_vertex)
         update_wall_poses(dt, wall_R, wall_t, wall_p, wall_v, wall_w)
         done = step + 1

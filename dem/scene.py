@@ -331,7 +331,8 @@ class Scene:
 
         ``progress(steps_done)`` is called between compiled chunks.  With
         ``accumulate_vertex_forces``, :attr:`vertex_force_sum` holds the sum over these
-        steps of the force on each wall vertex [N] (divide by n_steps for the mean).
+        steps of the force on each wall vertex [N] in its wall's body frame (R^T f; divide
+        by n_steps for the mean).
         """
         if self.dt is None:
             raise ValueError("set the time step first (Scene.set_time_step)")
@@ -390,6 +391,28 @@ class Scene:
         else:
             w = 0.0
         return 2.0 * d < self.skin and d + w < self.skin
+
+    # ---------------------------------------------------------------- snapshots
+    _SNAP = ("pos", "vel", "angvel", "wall_R", "wall_t", "wall_p", "wall_v", "wall_w", "u", "du", "lost",
+             "sphere_force", "sphere_torque", "pos_build", "xv_build", "xv", "vv")
+
+    def snapshot(self) -> dict:
+        """In-memory copy of the dynamic state (spheres, walls, contact histories, lists),
+        for :meth:`restore` (the implicit coupling repeats a step from it)."""
+        snap = {k: getattr(self, k).copy() for k in self._SNAP if getattr(self, k, None) is not None}
+        snap["_pairs"] = {k: v.copy() for k, v in self._pairs.items()}
+        snap["_slots"] = {k: v.copy() for k, v in self._slots.items()}
+        snap["_scalars"] = (self.time_s, self.step_count, self.n_rebuilds, self._lists_ok)
+        return snap
+
+    def restore(self, snap: dict):
+        """Return to a :meth:`snapshot` (bitwise: a repeated run gives the same numbers)."""
+        for k in self._SNAP:
+            if k in snap:
+                setattr(self, k, snap[k].copy())
+        self._pairs = {k: v.copy() for k, v in snap["_pairs"].items()}
+        self._slots = {k: v.copy() for k, v in snap["_slots"].items()}
+        self.time_s, self.step_count, self.n_rebuilds, self._lists_ok = snap["_scalars"]
 
     # ---------------------------------------------------------------- queries
     def kinetic_energy(self) -> float:

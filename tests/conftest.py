@@ -33,3 +33,10 @@ def assembly_fixture():
     surfaces = {k[5:]: d[k] for k in d.files if k.startswith("surf_")}
     names = {0: "stud_0", 1: "stud_1", 2: "stud_2", 3: "sole", 4: "foot"}
     return VolumeMesh(d["points"], d["tets"], d["region"], names, surfaces)
+
+
+def pytest_configure(config):
+    # FEM surface compliances are cached on disk: keep the tests' cache out of the user's
+    if "STUDSIM_CACHE" not in os.environ:
+        import tempfile
+        os.environ["STUDSIM_CACHE"] = tempfile.mkdtemp(prefix="studsim-test-cache-")

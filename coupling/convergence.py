@@ -1,0 +1,127 @@
+"""Coupling convergence studies: ``studsim convergence CASE --vary KEY=V1,V2,...``.
+
+Runs the case once per value of KEY (coupling.n_sub, fem.mesh_size_m, coupling.scheme,
+...), each into ``OUT/<KEY>=<V>/`` (an existing finished run is reused), then writes
+``convergence.csv`` / ``convergence.md`` (metrics and their change against the finest
+run: the smallest numeric value, or the first value for words) and
+``convergence.png`` (log-log change against the varied value), and prints the
+observed order (slope of log|change| against log value).
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .config import load_case, parse_set
+from .errors import UserError
+from .outputs import atomic_write_text
+
+METRICS = ("average_torque_Nmm", "maximum_torque_Nmm", "average_force_N", "peak_von_mises_MPa",
+           "max_tip_deflection_mm", "max_foot_force_N", "max_foot_moment_z_Nmm", "wall_time_s")
+
+
+def _metrics(summary: dict) -> dict:
+    c = summary.get("coupling") or {}
+    out = {k: summary.get(k) for k in ("average_torque_Nmm", "maximum_torque_Nmm", "average_force_N")}
+    pk = c.get("peak_von_mises_MPa") or {}
+    out["peak_von_mises_MPa"] = max(pk.values()) if pk else None
+    for k in ("max_tip_deflection_mm", "max_foot_force_N", "max_foot_moment_z_Nmm"):
+        out[k] = c.get(k)
+    out["wall_time_s"] = summary.get("wall_time_s")
+    return out
+
+
+def parse_vary(text: str):
+    if "=" not in text:
+        raise UserError(f"--vary: expected KEY=V1,V2,..., got {text!r}")
+    key, vals = text.split("=", 1)
+    values = [v for _, v in parse_set([f"{key}={v}" for v in vals.split(",")])]
+    if len(values) < 2:
+        raise UserError(f"--vary {key}: give at least two values")
+    return key.strip(), values
+
+
+def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=False, progress=True):
+    from .coupled import CoupledDriver
+    from .rigid import run_case
+    key, values = parse_vary(vary)
+    cfg0, path = load_case(case, list(sets))
+    out = Path(out) if out else path.parent / "convergence"
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for v in values:
+        lit = json.dumps(v) if isinstance(v, str) else repr(v)
+        cfg, _ = load_case(case, [*sets, f"{key}={lit}"])
+        run_dir = out / f"{key}={v}"
+        sfile = run_dir / "summary.json"
+        if sfile.exists() and not force:
+            summary = json.loads(sfile.read_text())
+        else:
+            driver = CoupledDriver(cfg) if cfg["coupling"]["scheme"] != "none" else None
+            summary = run_case(cfg, run_dir, path, force=True, progress=progress, driver=driver)
+        rows.append({key: v, **_metrics(summary)})
+        print(f"{key} = {v}: " + ", ".join(f"{k} {rows[-1][k]:.5g}" for k in METRICS
+                                             if isinstance(rows[-1].get(k), (int, float))), flush=True)
+    numeric = all(isinstance(v, (int, float)) for v in values)
+    finest = int(np.argmin(values)) if numeric else 0
+    orders = {}
+    for m in METRICS:
+        if m == "wall_time_s":
+            continue
+        ref = rows[finest].get(m)
+        if not isinstance(ref, (int, float)):
+            continue
+        for r in rows:
+            r[f"{m}_change_percent"] = (100.0 * (r[m] - ref) / ref) if ref else float("nan")
+        if numeric:
+            xs = [r[key] for i, r in enumerate(rows) if i != finest]
+            ds = [abs(r[m] - ref) for i, r in enumerate(rows) if i != finest]
+            ok = [(x, d) for x, d in zip(xs, ds) if d > 0 and x > 0]
+            if len(ok) >= 2:
+                orders[m] = float(np.polyfit(np.log([x for x, _ in ok]), np.log([d for _, d in ok]), 1)[0])
+    import csv
+    import io
+    names = list(dict.fromkeys(k for r in rows for k in r))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=names)
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(out / "convergence.csv", buf.getvalue())
+    head = [key] + [m for m in METRICS if any(isinstance(r.get(m), (int, float)) for r in rows)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [str(r[key])]
+        for m in head[1:]:
+            v = r.get(m)
+            ch = r.get(f"{m}_change_percent")
+            cells.append("" if v is None else (f"{v:.4g}" + (f" ({ch:+.2f} %)" if ch is not None and
+                                                             math.isfinite(ch) and m != "wall_time_s" else "")))
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(f"finest: {key} = {values[finest]}; observed order (slope of log|change| vs log {key}): "
+                 + (", ".join(f"{m} {o:.2f}" for m, o in orders.items()) if orders else "n/a"))
+    atomic_write_text(out / "convergence.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    if numeric:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for m in head[1:]:
+            if m == "wall_time_s":
+                continue
+            ref = rows[finest][m]
+            pts = [(r[key], abs(r[m] - ref) / abs(ref)) for i, r in enumerate(rows)
+                   if i != finest and isinstance(r.get(m), (int, float)) and r[m] != ref and ref]
+            if pts:
+                ax.loglog(*zip(*pts), "o-", label=m)
+        ax.set_xlabel(key)
+        ax.set_ylabel("|change to finest| / finest")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "convergence.png", dpi=110)
+        plt.close(fig)
+    return rows, orders

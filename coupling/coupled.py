@@ -1,0 +1,410 @@
+"""The staggered DEM-FEM loop: deformable studs on a sole plate and foot proxy in infill.
+
+The DEM wall of the studs is the FEM mesh's stud surface (the same triangles; its
+vertices are FEM nodes), so forces and displacements pass without interpolation.
+The large rigid motion (lowering, rotation, push) is the wall's exact rigid pose; the
+FEM solves only the elastic part, in the body frame (floating frame of reference).
+
+One coupling step of ``n_sub`` DEM steps:
+  1. the DEM advances with the wall vertices at R (X + u) + t and velocities including
+     the elastic rate R du (``dem.scene``);
+  2. the barycentric vertex forces, accumulated per step in the body frame and averaged
+     over the sub-steps (force and moment conserved exactly: ``dem.engine.phase_walls``);
+  3. the FEM gives the elastic displacement of the surface vertices.  The stiffness is
+     condensed once onto these vertices: the surface compliance C = S K^-1 P (S picks
+     vertex displacements, P the consistent load transfer, ``fem.model``), computed with
+     the factorized stiffness and cached on disk, so a step is one dense mat-vec;
+     full fields (stress, von Mises) are recovered by a full back-substitution only at
+     the output interval;
+  4. the new displacement, relaxed by ``coupling.relaxation``, goes back to the DEM.
+
+Schemes (``coupling.scheme``):
+  - ``explicit``: one pass per step.  Stable only while relaxation * (1 + C k_bed) < 2
+    (k_bed the stiffness of the infill contacts on the wall); a soft foot proxy breaks
+    it.  Divergence is detected (displacement above ``coupling.max_displacement_m``,
+    non-finite, or a change that grows while flipping sign for 4 steps) and reported
+    with the step, never left to produce numbers.
+  - ``implicit``: repeat the step from the saved DEM state until the relative change
+    of the displacement is below ``coupling.tolerance``, with Aitken's dynamic relaxation
+    (Kuttler & Wall 2008, Comput. Mech. 43:61, eq. 44).
+  - ``rigid``: the same assembly surface as a rigid wall (no FEM): the rigid limit.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dem.scene import Records, Scene
+from geometry.builders import AssemblySpec, assembly_volume
+from geometry.mesh import SurfaceMesh
+from .errors import UserError
+from .outputs import atomic_savez, atomic_write_json, write_csv
+from .rigid import RigidDriver
+
+
+class CouplingDivergence(UserError):
+    """The explicit scheme diverged."""
+
+
+def fem_materials(cfg) -> dict:
+    from fem.materials import ElasticMaterial
+    f = cfg["fem"]
+    return {k: ElasticMaterial(f[k]["young_Pa"], f[k]["poisson"], f[k]["density_kg_m3"], k)
+            for k in ("stud", "sole", "foot")}
+
+
+def assembly_mesh(cfg):
+    st, f = cfg["studs"], cfg["fem"]
+    spec = AssemblySpec(shape=st["shape"], ring_radius_m=st["ring_radius_m"], turn_deg=st["turn_deg"],
+                        mesh_size_m=f["mesh_size_m"], tip_mesh_size_m=f["tip_mesh_size_m"] or None,
+                        curvature_points=f["curvature_points"], foot_thickness_m=f["foot_thickness_m"])
+    vm = assembly_volume(spec)
+    vm.surfaces["studs"] = np.vstack([vm.surfaces[f"stud_{k}"] for k in range(3)])
+    return vm
+
+
+def cache_dir() -> Path:
+    d = Path(os.environ.get("STUDSIM_CACHE", Path.home() / ".cache" / "studsim"))
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def surface_compliance(model, block: int = 256, progress=None) -> np.ndarray:
+    """Dense compliance (3 n, 3 n) [m/N] of the load nodes: u_i = C_ij F_j, node-major
+    (index 3 node + component), from the factorized stiffness (``block`` RHS at a time)."""
+    if model._factor is None:
+        model.factorize()
+    nl = len(model.load_nodes)
+    n = 3 * nl
+    vd = model.basis.nodal_dofs[:, model.load_nodes].T.ravel()
+    C = np.empty((n, n))
+    for s in range(0, n, block):
+        cols = np.arange(s, min(n, s + block))
+        F = np.zeros((nl, 3, len(cols)))
+        F[cols // 3, cols % 3, np.arange(len(cols))] = 1.0
+        f = model.load_vector(F)
+        U = np.zeros((model.ndofs, len(cols)))
+        U[model.free] = model._factor.solve(f[model.free])
+        C[:, cols] = U[vd]
+        if progress:
+            progress(min(n, s + block), n)
+    return C
+
+
+def _model_key(vm, model, materials) -> str:
+    h = hashlib.sha1()
+    for a in (vm.points, vm.tets, vm.region, model.load_nodes, model.fixed):
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(repr(sorted((k, m.young_Pa, m.poisson) for k, m in materials.items())).encode())
+    h.update(str(model.order).encode())
+    return h.hexdigest()[:16]
+
+
+class CoupledDriver(RigidDriver):
+    """Run hooks of ``coupling.rigid.run_case`` for the deformable assembly."""
+
+    checkpointable = False
+
+    def __init__(self, cfg, log=print, vm=None):
+        self.cfg = cfg
+        c = cfg["coupling"]
+        self.scheme = c["scheme"]
+        self.n_sub = int(c["n_sub"])
+        self.relax = float(c["relaxation"])
+        self.tol = float(c["tolerance"])
+        self.max_iter = int(c["max_iterations"])
+        self.max_u = float(c["max_displacement_m"])
+        self.field_interval_s = float(c["field_interval_s"])
+        self.log = log
+        t0 = time.perf_counter()
+        if vm is None:
+            self.vm = assembly_mesh(cfg)
+        else:
+            self.vm = vm
+            vm.surfaces.setdefault("studs", np.vstack([vm.surfaces[f"stud_{k}"] for k in range(3)]))
+        self.mesh_s = time.perf_counter() - t0
+        self.model = None
+        self.C = None
+        self.fem_setup_s = 0.0
+        if self.scheme != "rigid":
+            self._setup_fem()
+        self.rows = []          # one dict per coupling step
+        self.fields = []        # (time, tip deflection, peak von Mises) at the field interval
+        self._next_field_t = 0.0
+        self.u = None
+        self.u_prev = None
+        self._grow = 0
+        self._last_change = None
+        self.step_index = 0
+        self.solve_s = 0.0
+        self.dem_s = 0.0
+        self.iterations_total = 0
+        self.not_converged = 0
+
+    # ----------------------------------------------------------------- set-up
+    def _setup_fem(self):
+        from fem.model import ElasticModel
+        t0 = time.perf_counter()
+        mats = fem_materials(self.cfg)
+        f = self.cfg["fem"]
+        self.model = ElasticModel(self.vm, mats, order=f["order"], load_surface="studs", backend=f["backend"])
+        key = _model_key(self.vm, self.model, mats)
+        path = cache_dir() / f"compliance-{key}.npy"
+        if path.exists():
+            self.C = np.load(path)
+            self.compliance_cached = True
+        else:
+            self.model.factorize()
+            self.C = surface_compliance(self.model)
+            tmp = path.with_suffix(".tmp.npy")
+            np.save(tmp, self.C)
+            tmp.replace(path)
+            self.compliance_cached = False
+        self.fem_setup_s = time.perf_counter() - t0
+
+    def add_walls(self, scene: Scene, cfg, tip_z: float) -> int:
+        tri = self.vm.surfaces["studs"]
+        nodes = np.unique(tri)
+        local = np.searchsorted(nodes, tri)
+        self.nodes = nodes
+        mesh = SurfaceMesh(self.vm.points[nodes].copy(), local)
+        ms = [m.name for m in scene.materials].index("steel")
+        w = scene.add_wall(mesh, ms, name="studs", pivot=(0.0, 0.0, 0.0))
+        scene.move_wall(w, (0.0, 0.0, tip_z))
+        self.wall = w
+        self.u = np.zeros((len(nodes), 3))
+        self.u_prev = self.u.copy()
+        return w
+
+    def chunk(self, k: int) -> int:
+        return k if k <= self.n_sub else (k // self.n_sub) * self.n_sub
+
+    # ------------------------------------------------------------------ steps
+    def run(self, scene: Scene, wall: int, k: int) -> Records:
+        parts = []
+        done = 0
+        while done < k:
+            m = min(self.n_sub, k - done)
+            parts.append(self._coupling_step(scene, m))
+            done += m
+        return Records(np.concatenate([p.time_s for p in parts]),
+                       np.concatenate([p.wall_force_N for p in parts]),
+                       np.concatenate([p.wall_torque_Nm for p in parts]),
+                       np.concatenate([p.contacts for p in parts]))
+
+    def _dem(self, scene, m, u, du):
+        scene.set_wall_displacement(self.wall, u, du)
+        self.u_applied = np.array(u, copy=True)
+        t0 = time.perf_counter()
+        rec = scene.run(m, accumulate_vertex_forces=True)
+        self.dem_s += time.perf_counter() - t0
+        sl = scene.wall_vertex_slice(self.wall)
+        F = scene.vertex_force_sum[sl] / m
+        return rec, F
+
+    def _fem(self, F):
+        t0 = time.perf_counter()
+        u = (self.C @ F.ravel()).reshape(-1, 3)
+        self.solve_s += time.perf_counter() - t0
+        return u
+
+    def _coupling_step(self, scene: Scene, m: int) -> Records:
+        dtc = m * scene.dt
+        u0 = self.u
+        rate0 = (self.u - self.u_prev) / dtc if self.step_index else np.zeros_like(self.u)
+        it = 1
+        resid = 0.0
+        if self.scheme == "rigid":
+            # the same DEM calls as the coupled schemes, with no elastic part: the rigid limit
+            rec, F = self._dem(scene, m, u0, rate0)
+            self.step_index += 1
+            return rec
+        if self.scheme == "explicit":
+            rec, F = self._dem(scene, m, u0, rate0)
+            u_fem = self._fem(F)
+            u_new = u0 + self.relax * (u_fem - u0)
+            resid = float(np.linalg.norm(u_fem - u0) / max(np.linalg.norm(u_fem), 1e-12))
+            self._check_explicit(u_new, u0, scene)
+        else:  # implicit, Aitken
+            snap = scene.snapshot()
+            uk = u0 + rate0 * dtc  # predictor: extrapolate the last rate
+            omega = self.relax
+            r_old = None
+            while True:
+                rec, F = self._dem(scene, m, uk, (uk - u0) / dtc)
+                u_fem = self._fem(F)
+                r = u_fem - uk
+                nr = float(np.linalg.norm(r))
+                scale = max(float(np.linalg.norm(u_fem)), 1e-9)
+                resid = nr / scale
+                if not np.isfinite(nr):
+                    raise CouplingDivergence(f"coupling.scheme = 'implicit': non-finite displacement at coupling "
+                                             f"step {self.step_index} (t = {scene.time_s:.4g} s)")
+                if resid <= self.tol or nr < 1e-12:
+                    break
+                if it >= self.max_iter:
+                    # the DEM force is not a smooth function of the wall position below its
+                    # noise level: keep the last iterate, count the step, report it
+                    self.not_converged += 1
+                    break
+                if r_old is not None:
+                    dr = (r - r_old).ravel()
+                    den = float(dr @ dr)
+                    if den > 0:
+                        omega = -omega * float(r_old.ravel() @ dr) / den
+                r_old = r
+                uk = uk + omega * r
+                scene.restore(snap)
+                it += 1
+            u_new = uk
+        self.iterations_total += it
+        self.u_prev = self.u
+        self.u = u_new
+        self.step_index += 1
+        self._record(scene, rec, F, resid, it)
+        return rec
+
+    def _check_explicit(self, u_new, u0, scene):
+        umax = float(np.abs(u_new).max()) if u_new.size else 0.0
+        change = u_new - u0
+        where = f"coupling step {self.step_index} (t = {scene.time_s:.4g} s)"
+        hint = "use coupling.scheme = \"implicit\" or a smaller coupling.relaxation"
+        if not np.isfinite(umax):
+            raise CouplingDivergence(f"coupling.scheme = 'explicit' diverged at {where}: non-finite displacement; {hint}")
+        if umax > self.max_u:
+            raise CouplingDivergence(f"coupling.scheme = 'explicit' diverged at {where}: elastic displacement "
+                                     f"{umax * 1e3:.3g} mm exceeds coupling.max_displacement_m = {self.max_u}; {hint}")
+        if self._last_change is not None:
+            a = float(np.linalg.norm(change))
+            b = float(np.linalg.norm(self._last_change))
+            flips = float(change.ravel() @ self._last_change.ravel()) < 0
+            self._grow = self._grow + 1 if (flips and a > 1.5 * b and a > 1e-7) else 0
+            if self._grow >= 4:
+                raise CouplingDivergence(f"coupling.scheme = 'explicit' diverged at {where}: the displacement "
+                                         f"change grows and flips sign every step; {hint}")
+        self._last_change = change
+
+    def _record(self, scene, rec, F, resid, it):
+        R = scene.wall_R[self.wall]
+        X = self.vm.points[self.nodes]
+        force_body = F.sum(axis=0)
+        # the DEM applied F on the wall as it was, X + u: that moment equals the DEM torque
+        moment_body = np.cross(X + self.u_applied, F).sum(axis=0)  # about the pivot
+        # the FEM (small strain) balances F about the reference geometry: the foot top's
+        # reaction moment about its centre (body frame); the difference is O(u F)
+        top = self.vm.points[np.unique(self.vm.surfaces["foot_top"])].mean(axis=0)
+        moment_top = np.cross(X - top, F).sum(axis=0)
+        tips = self.tip_deflection()
+        self.rows.append({
+            "time_s": float(scene.time_s), "iterations": it, "wall_R": R.copy(), "coupling_residual": resid,
+            "dem_force_N": rec.wall_force_N[:, self.wall].mean(axis=0),
+            "dem_torque_Nm": rec.wall_torque_Nm[:, self.wall].mean(axis=0),
+            "fem_force_N": R @ force_body, "fem_moment_Nm": R @ moment_body,
+            "tip_m": tips, "max_u_m": float(np.abs(self.u).max()),
+            # the foot proxy's top carries what the infill puts on the studs (quasi-static
+            # equilibrium, checked in tests/test_fem.py): reaction = -(applied), body frame
+            "foot_force_N": -force_body, "foot_moment_Nm": -moment_top,
+        })
+        if scene.time_s + 1e-12 >= self._next_field_t:
+            self.fields.append(self.full_fields(F, scene.time_s))
+            self._next_field_t = scene.time_s + self.field_interval_s
+
+    def tip_deflection(self) -> np.ndarray:
+        if not hasattr(self, "_tip_local"):
+            self._tip_local = []
+            for k in range(3):
+                rid = [r for r, n in self.vm.region_names.items() if n == f"stud_{k}"][0]
+                nodes = np.unique(self.vm.tets[self.vm.region == rid])
+                z = self.vm.points[nodes, 2]
+                tip = nodes[z < z.min() + 1e-6]
+                self._tip_local.append(np.searchsorted(self.nodes, tip))
+        return np.array([self.u[t].mean(axis=0) for t in self._tip_local])
+
+    def full_fields(self, F, t):
+        """Full FEM solve for the fields at an output time: peak von Mises per region."""
+        if self.model._factor is None:
+            self.model.factorize()
+        t0 = time.perf_counter()
+        u = self.model.solve(F)
+        fl = self.model.fields(u)
+        self.solve_s += time.perf_counter() - t0
+        return {"time_s": float(t), "peak_von_mises_Pa": fl["peak_von_mises_Pa"], "u": u}
+
+    # ---------------------------------------------------------------- outputs
+    def finish(self, staging: Path, cfg, summary: dict, S: dict):
+        summary["coupling"] = {"scheme": self.scheme, "n_sub": self.n_sub, "relaxation": self.relax,
+                               "mesh_s": self.mesh_s}
+        if self.scheme == "rigid" or not self.rows:
+            return
+        rows = self.rows
+        cols = {"time_s": np.array([r["time_s"] for r in rows]),
+                "iterations": np.array([r["iterations"] for r in rows]),
+                "coupling_residual": np.array([r["coupling_residual"] for r in rows]),
+                "max_elastic_displacement_mm": np.array([r["max_u_m"] for r in rows]) * 1e3}
+        tips = np.array([r["tip_m"] for r in rows])  # (n, 3, 3)
+        for k in range(3):
+            for c, ax in enumerate("xyz"):
+                cols[f"tip_{k}_{ax}_mm"] = tips[:, k, c] * 1e3
+        ff = np.array([r["foot_force_N"] for r in rows])
+        fm = np.array([r["foot_moment_Nm"] for r in rows])
+        for c, ax in enumerate("xyz"):
+            cols[f"foot_force_{ax}_N"] = ff[:, c]
+        for c, ax in enumerate("xyz"):
+            cols[f"foot_moment_{ax}_Nmm"] = fm[:, c] * 1e3
+        write_csv(staging / "coupling.csv", cols)
+        regions = sorted(self.fields[0]["peak_von_mises_Pa"]) if self.fields else []
+        fc = {"time_s": np.array([f["time_s"] for f in self.fields])}
+        for r in regions:
+            fc[f"peak_von_mises_{r}_MPa"] = np.array([f["peak_von_mises_Pa"][r] for f in self.fields]) * 1e-6
+        write_csv(staging / "fem_fields.csv", fc)
+        if self.fields:
+            atomic_savez(staging / "fem_displacement.npz", time_s=fc["time_s"],
+                         u=np.array([f["u"] for f in self.fields]))
+        tipmag = np.linalg.norm(tips, axis=2)
+        peak = {r: float(fc[f"peak_von_mises_{r}_MPa"].max()) for r in regions}
+        summary["coupling"].update({
+            "coupling_steps": len(rows), "iterations_mean": float(cols["iterations"].mean()),
+            "residual_max": float(cols["coupling_residual"].max()),
+            "steps_not_converged": self.not_converged,
+            "max_tip_deflection_mm": float(tipmag.max() * 1e3),
+            "average_tip_deflection_mm": float(tipmag.mean() * 1e3),
+            "peak_von_mises_MPa": peak,
+            "max_foot_force_N": float(np.linalg.norm(ff, axis=1).max()),
+            "max_foot_moment_z_Nmm": float(np.abs(fm[:, 2]).max() * 1e3),
+            "fem": self.model.summary() if self.model else None,
+            "compliance_cached": getattr(self, "compliance_cached", None),
+            "fem_setup_s": self.fem_setup_s, "fem_solve_s": self.solve_s, "dem_s": self.dem_s,
+        })
+        if cfg["record"]["plots"]:
+            self._plot(staging, cols, fc, regions)
+
+    def _plot(self, folder, cols, fc, regions):
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
+        t = cols["time_s"]
+        for k in range(3):
+            mag = np.sqrt(sum(cols[f"tip_{k}_{a}_mm"] ** 2 for a in "xyz"))
+            ax[0].plot(t, mag, label=f"stud {k}")
+        ax[0].set_ylabel("tip deflection [mm]")
+        ax[0].legend(fontsize=8)
+        for r in regions:
+            ax[1].plot(fc["time_s"], fc[f"peak_von_mises_{r}_MPa"], label=r)
+        ax[1].set_ylabel("peak von Mises [MPa]")
+        ax[1].legend(fontsize=8)
+        ax[2].plot(t, cols["foot_moment_z_Nmm"], label="foot moment z [N.mm]")
+        ax[2].plot(t, cols["foot_force_z_N"] * 10, label="foot force z x10 [N]")
+        ax[2].legend(fontsize=8)
+        for a in ax:
+            a.set_xlabel("Time [s]")
+        fig.tight_layout()
+        tmp = folder / "coupling.tmp.png"
+        fig.savefig(tmp, dpi=110)
+        plt.close(fig)
+        tmp.replace(folder / "coupling.png")

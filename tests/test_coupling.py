@@ -1,0 +1,92 @@
+"""The DEM-FEM coupling: conservation, the rigid limit, explicit divergence detected where
+the implicit scheme converges, the convergence-study CLI."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coupling.cli import main
+from coupling.config import load_case
+from coupling.coupled import CoupledDriver
+from coupling.rigid import run_case
+
+from .conftest import needs_gmsh
+
+ROOT = Path(__file__).resolve().parents[1]
+CASE = ROOT / "cases" / "coupled-rotation"
+SMOKE = ["bed.box_inside_m=0.1", "studs.ring_radius_m=0.015", "bed.fill_height_m=0.02",
+         "solver.settle_steps_min=200", "solver.settle_steps_max=300", "protocol.lower_depth_m=0.006",
+         "protocol.lower_speed_m_s=0.05", "protocol.rotation_deg=4", "protocol.rotation_rate_deg_s=50",
+         "record.plots=false", "fem.mesh_size_m=0.01", "fem.curvature_points=10", "solver.threads=1"]
+STIFF = ["fem.stud.young_Pa=1e12", "fem.sole.young_Pa=1e12", "fem.foot.young_Pa=1e12", "fem.foot.poisson=0.3"]
+
+
+def _run(tmp_path, name, sets):
+    cfg, path = load_case(CASE, SMOKE + sets)
+    d = CoupledDriver(cfg)
+    s = run_case(cfg, tmp_path / name, path, force=True, progress=False, driver=d)
+    return s, d
+
+
+@needs_gmsh
+def test_conservation_every_coupling_step(tmp_path):
+    """The nodal forces handed to the FEM sum to the DEM's wall force and their moment
+    (at the wall's positions) is the DEM's wall torque, to round-off, every step (those of
+    the lowering, where the body frame is the world frame)."""
+    s, d = _run(tmp_path, "c", ['coupling.scheme="explicit"'])
+    rows = [r for r in d.rows if np.allclose(r["wall_R"], np.eye(3))]
+    assert len(rows) >= 5
+    fmax = max(np.abs(r["dem_force_N"]).max() for r in rows)
+    tmax = max(np.abs(r["dem_torque_Nm"]).max() for r in rows)
+    for r in rows:
+        assert np.abs(r["dem_force_N"] - r["fem_force_N"]).max() < 1e-12 * fmax
+        assert np.abs(r["dem_torque_Nm"] - r["fem_moment_Nm"]).max() < 1e-10 * tmax
+    assert (tmp_path / "c" / "coupling.csv").exists() and (tmp_path / "c" / "fem_fields.csv").exists()
+    c = s["coupling"]
+    assert c["max_tip_deflection_mm"] > 0 and set(c["peak_von_mises_MPa"]) >= {"stud_0", "sole", "foot"}
+
+
+@needs_gmsh
+def test_rigid_limit(tmp_path):
+    """E = 1e12 Pa: the coupled torque and force follow the rigid run of the same assembly.
+    A DEM run is chaotic (a 1e-20 m change of the wall moves a smoke run's average torque
+    by ~2 %), so the comparison is over the lowering's first 400 steps, before round-off
+    has grown; over long runs the rigid limit holds in the statistical sense only."""
+    _, dr = _run(tmp_path, "rigid", ['coupling.scheme="rigid"'])
+    _, ds = _run(tmp_path, "stiff", ['coupling.scheme="explicit"', *STIFF])
+    assert ds.rows and max(r["max_u_m"] for r in ds.rows) < 1e-7
+    a = np.loadtxt(tmp_path / "rigid" / "timeseries.csv", delimiter=",", skiprows=1)
+    b = np.loadtxt(tmp_path / "stiff" / "timeseries.csv", delimiter=",", skiprows=1)
+    head = (tmp_path / "rigid" / "timeseries.csv").read_text().splitlines()[0].split(",")
+    fz = head.index("force_z_N")
+    n = 4  # rows at 200 Hz: 4 x 100 steps
+    scale = np.abs(a[:n, fz]).max()
+    assert scale > 0
+    assert np.abs(a[:n, fz] - b[:n, fz]).max() < 0.01 * scale
+
+
+@needs_gmsh
+def test_explicit_divergence_is_reported_where_implicit_converges(tmp_path, capsys):
+    soft = ["fem.foot.young_Pa=1e5", "coupling.n_sub=10"]
+    args = ["run", str(CASE), "--out", str(tmp_path / "e"), "--quiet"]
+    for s in SMOKE + soft + ['coupling.scheme="explicit"']:
+        args += ["--set", s]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "diverged at coupling step" in err and "implicit" in err
+    assert not (tmp_path / "e").exists()  # nothing published
+    s, d = _run(tmp_path, "i", soft + ['coupling.scheme="implicit"'])
+    assert np.isfinite(s["average_torque_Nmm"])
+    assert s["coupling"]["max_tip_deflection_mm"] < 5.0
+
+
+@needs_gmsh
+def test_convergence_study_writes_table(tmp_path):
+    args = ["convergence", str(CASE), "--vary", "coupling.n_sub=25,50", "--out", str(tmp_path), "--quiet"]
+    for s in SMOKE + ['coupling.scheme="explicit"', "protocol.rotation_deg=2"]:
+        args += ["--set", s]
+    assert main(args) == 0
+    md = (tmp_path / "convergence.md").read_text()
+    assert "coupling.n_sub" in md and "average_torque_Nmm" in md
+    assert (tmp_path / "convergence.csv").read_text().count("\n") == 3
