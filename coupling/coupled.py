@@ -198,8 +198,11 @@ class CoupledDriver(RigidDriver):
                        np.concatenate([p.contacts for p in parts]))
 
     def _dem(self, scene, m, u, du):
+        """m DEM steps with the offsets starting at u and moving at du [m/s]."""
         scene.set_wall_displacement(self.wall, u, du)
         self.u_applied = np.array(u, copy=True)
+        self.du_applied = np.array(du, copy=True)
+        self.dt_applied = m * scene.dt
         t0 = time.perf_counter()
         rec = scene.run(m, accumulate_vertex_forces=True)
         self.dem_s += time.perf_counter() - t0
@@ -214,29 +217,35 @@ class CoupledDriver(RigidDriver):
         return u
 
     def _coupling_step(self, scene: Scene, m: int) -> Records:
+        """One coupling step.  The wall's elastic offsets move linearly over the step, from
+        where they are (u_now) to the step's target, at the rate the DEM also uses for the
+        vertex velocities, so positions and velocities agree (the engine integrates u)."""
         dtc = m * scene.dt
-        u0 = self.u
-        rate0 = (self.u - self.u_prev) / dtc if self.step_index else np.zeros_like(self.u)
+        sl = scene.wall_vertex_slice(self.wall)
+        u_now = scene.u[sl].copy()
         it = 1
         resid = 0.0
         if self.scheme == "rigid":
             # the same DEM calls as the coupled schemes, with no elastic part: the rigid limit
-            rec, F = self._dem(scene, m, u0, rate0)
+            rec, F = self._dem(scene, m, u_now, np.zeros_like(u_now))
             self.step_index += 1
             return rec
         if self.scheme == "explicit":
-            rec, F = self._dem(scene, m, u0, rate0)
+            # move toward the last FEM answer (one step behind), then solve for the next
+            target = self.u
+            rec, F = self._dem(scene, m, u_now, (target - u_now) / dtc)
             u_fem = self._fem(F)
-            u_new = u0 + self.relax * (u_fem - u0)
-            resid = float(np.linalg.norm(u_fem - u0) / max(np.linalg.norm(u_fem), 1e-12))
-            self._check_explicit(u_new, u0, scene)
+            u_new = target + self.relax * (u_fem - target)
+            resid = float(np.linalg.norm(u_fem - target) / max(np.linalg.norm(u_fem), 1e-12))
+            self._check_explicit(u_new, target, scene)
         else:  # implicit, Aitken
             snap = scene.snapshot()
-            uk = u0 + rate0 * dtc  # predictor: extrapolate the last rate
+            rate0 = (self.u - self.u_prev) / dtc if self.step_index else np.zeros_like(self.u)
+            uk = u_now + rate0 * dtc  # predictor: extrapolate the last rate
             omega = self.relax
             r_old = None
             while True:
-                rec, F = self._dem(scene, m, uk, (uk - u0) / dtc)
+                rec, F = self._dem(scene, m, u_now, (uk - u_now) / dtc)
                 u_fem = self._fem(F)
                 r = u_fem - uk
                 nr = float(np.linalg.norm(r))
@@ -294,14 +303,24 @@ class CoupledDriver(RigidDriver):
         X = self.vm.points[self.nodes]
         force_body = F.sum(axis=0)
         # the DEM applied F on the wall as it was, X + u: that moment equals the DEM torque
-        moment_body = np.cross(X + self.u_applied, F).sum(axis=0)  # about the pivot
+        moment_body = np.cross(X + self.u_applied + 0.5 * self.du_applied * self.dt_applied, F).sum(axis=0)
+        # the last DEM step exactly: its barycentric vertex forces at the vertices where they
+        # acted, about the pivot where it was (it moved by v dt after the step)
+        sl = scene.wall_vertex_slice(self.wall)
+        fv = scene.vertex_forces()[sl]
+        # (Scene.run placed xv for the next step: undo one step of translation and elastic rate;
+        # exact while the wall does not turn, which is when the test uses it)
+        p_old = scene.wall_p[self.wall] - scene.wall_v[self.wall] * scene.dt
+        x_old = scene.xv[sl] - scene.wall_v[self.wall] * scene.dt - (scene.du[sl] @ R.T) * scene.dt
+        step_check = (fv.sum(axis=0), np.cross(x_old - p_old, fv).sum(axis=0),
+                      rec.wall_force_N[-1, self.wall].copy(), rec.wall_torque_Nm[-1, self.wall].copy())
         # the FEM (small strain) balances F about the reference geometry: the foot top's
         # reaction moment about its centre (body frame); the difference is O(u F)
         top = self.vm.points[np.unique(self.vm.surfaces["foot_top"])].mean(axis=0)
         moment_top = np.cross(X - top, F).sum(axis=0)
         tips = self.tip_deflection()
         self.rows.append({
-            "time_s": float(scene.time_s), "iterations": it, "wall_R": R.copy(), "coupling_residual": resid,
+            "time_s": float(scene.time_s), "iterations": it, "wall_R": R.copy(), "step_check": step_check, "coupling_residual": resid,
             "dem_force_N": rec.wall_force_N[:, self.wall].mean(axis=0),
             "dem_torque_Nm": rec.wall_torque_Nm[:, self.wall].mean(axis=0),
             "fem_force_N": R @ force_body, "fem_moment_Nm": R @ moment_body,

@@ -532,6 +532,9 @@ def advance(n_steps, dt, gravity, damping, skin,
         phase_walls(step, tris, twall, wall_p, wall_R, pair_on, ws_tri, ws_q, ws_valid, ws_f,
                     rec_force, rec_torque, rec_contacts, vertex_force, accumulate_vertex)
         update_wall_poses(dt, wall_R, wall_t, wall_p, wall_v, wall_w)
+        for k in range(u.shape[0]):  # elastic vertex offsets move at their rate (0 for rigid walls)
+            for d in range(3):
+                u[k, d] += du[k, d] * dt
         done = step + 1
         if lists_stale(disp2, xv, xv_build, vv, dt, skin):
             break

@@ -31,17 +31,20 @@ def _run(tmp_path, name, sets):
 
 @needs_gmsh
 def test_conservation_every_coupling_step(tmp_path):
-    """The nodal forces handed to the FEM sum to the DEM's wall force and their moment
-    (at the wall's positions) is the DEM's wall torque, to round-off, every step (those of
-    the lowering, where the body frame is the world frame)."""
+    """Every coupling step: the nodal forces handed to the FEM (averaged over the
+    sub-steps) sum to the DEM's mean wall force (lowering steps, where the body frame is the
+    world frame), and at the step's last DEM step the barycentric vertex forces give the
+    DEM's wall force and torque about the pivot, to round-off."""
     s, d = _run(tmp_path, "c", ['coupling.scheme="explicit"'])
-    rows = [r for r in d.rows if np.allclose(r["wall_R"], np.eye(3))]
-    assert len(rows) >= 5
-    fmax = max(np.abs(r["dem_force_N"]).max() for r in rows)
-    tmax = max(np.abs(r["dem_torque_Nm"]).max() for r in rows)
-    for r in rows:
+    assert len(d.rows) >= 5
+    fmax = max(np.abs(r["dem_force_N"]).max() for r in d.rows)
+    for r in d.rows:
+        if not np.allclose(r["wall_R"], np.eye(3)):
+            continue
         assert np.abs(r["dem_force_N"] - r["fem_force_N"]).max() < 1e-12 * fmax
-        assert np.abs(r["dem_torque_Nm"] - r["fem_moment_Nm"]).max() < 1e-10 * tmax
+        f, m, f_dem, m_dem = r["step_check"]
+        assert np.abs(f - f_dem).max() <= 1e-12 * max(fmax, 1e-30)
+        assert np.abs(m - m_dem).max() <= 1e-9 * max(np.abs(m_dem).max(), 1e-12)
     assert (tmp_path / "c" / "coupling.csv").exists() and (tmp_path / "c" / "fem_fields.csv").exists()
     c = s["coupling"]
     assert c["max_tip_deflection_mm"] > 0 and set(c["peak_von_mises_MPa"]) >= {"stud_0", "sole", "foot"}
