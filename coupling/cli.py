@@ -87,6 +87,35 @@ def cmd_convergence(args) -> int:
     return 0
 
 
+def cmd_render(args) -> int:
+    from .render import render_output
+    try:
+        w, h = (int(x) for x in args.size.split(","))
+    except ValueError:
+        raise UserError(f"--size {args.size!r}: expected W,H in pixels") from None
+    files = render_output(Path(args.output), args.preset, args.frames or None, (w, h), not args.no_gif)
+    print(f"{len(files)} files in {Path(args.output) / 'render'}")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    import csv
+    from .plots import shape_table, shapes_figure, timeseries_figure
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    timeseries_figure(args.runs, args.reference, out / "timeseries.png")
+    print(out / "timeseries.png")
+    rows, _ = shape_table(args.runs)
+    if len(rows) > 1:
+        shapes_figure(args.runs, out / "shapes.png")
+        with open(out / "shapes.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        print(out / "shapes.png")
+    return 0
+
+
 def _floats(name):
     def conv(s):
         try:
@@ -199,6 +228,20 @@ def build_parser() -> argparse.ArgumentParser:
     cv.add_argument("--force", action="store_true", help="rerun variants that already have a summary")
     cv.add_argument("--quiet", action="store_true")
     cv.set_defaults(func=cmd_convergence)
+
+    rd = sub.add_parser("render", help="render a run's field exports off-screen (PNG frames and a GIF)")
+    rd.add_argument("output", help="a run's output folder (with fields/)")
+    rd.add_argument("--preset", action="append", help="studs-below, section, fem-stress (repeatable; default all)")
+    rd.add_argument("--frames", type=int, default=24, help="at most this many frames, evenly spaced (0: all)")
+    rd.add_argument("--size", default="800,600", help="image size W,H in pixels")
+    rd.add_argument("--no-gif", action="store_true")
+    rd.set_defaults(func=cmd_render)
+
+    pl = sub.add_parser("plot", help="thesis-style plots of finished runs: time series and shape bar charts")
+    pl.add_argument("runs", nargs="+", help="run output folders")
+    pl.add_argument("--reference", action="append", default=[], help="CSV (time_s, value) to overlay")
+    pl.add_argument("--out", default=".", help="folder for timeseries.png, shapes.png, shapes.csv")
+    pl.set_defaults(func=cmd_plot)
 
     lb = sub.add_parser("lab", help="post-process load-frame data (thesis App. D/E)")
     lb.add_argument("folder", help="folder of repeats: */specimen.dat (or *.dat)")

@@ -34,10 +34,10 @@ POSITIVE = {
     "skin_fraction", "sample_rate_hz", "filter_cutoff_hz", "filter_order", "checkpoint_interval_s",
     "settle_steps_max", "chunk_steps", "pile_height_m", "outlet_radius_m", "funnel_top_radius_m",
     "funnel_height_m", "spheres", "floor_size_m", "max_steps",
-    "n_sub", "relaxation", "tolerance", "max_iterations", "max_displacement_m", "field_interval_s",
+    "n_sub", "relaxation", "tolerance", "max_iterations", "max_displacement_m",
     "foot_thickness_m",
 }
-NON_NEGATIVE = {"facets", "tip_mesh_size_m", "lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",
+NON_NEGATIVE = {"facets", "tip_mesh_size_m", "field_interval_s", "lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",
                 "settle_steps_min", "slope_split_s"}
 RANGES = {"damping": (0.0, 1.0), "packing_fraction": (0.0, 0.74), "restitution": (0.0, 1.0),
           "friction_deg": (0.0, 89.9), "time_step_factor": (0.0, 1.0)}

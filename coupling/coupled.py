@@ -120,6 +120,7 @@ class CoupledDriver(RigidDriver):
         self.max_iter = int(c["max_iterations"])
         self.max_u = float(c["max_displacement_m"])
         self.field_interval_s = float(c["field_interval_s"])
+        self.elastic_rate = bool(c["elastic_rate"])
         self.log = log
         t0 = time.perf_counter()
         if vm is None:
@@ -198,7 +199,12 @@ class CoupledDriver(RigidDriver):
                        np.concatenate([p.contacts for p in parts]))
 
     def _dem(self, scene, m, u, du):
-        """m DEM steps with the offsets starting at u and moving at du [m/s]."""
+        """m DEM steps with the offsets starting at u and moving at du [m/s].  With
+        ``coupling.elastic_rate = false`` the offsets jump to their end value at the step's
+        start and do not move (no elastic velocity in the contact law): a diagnostic."""
+        if not self.elastic_rate:
+            u = u + du * (m * scene.dt)
+            du = np.zeros_like(du)
         scene.set_wall_displacement(self.wall, u, du)
         self.u_applied = np.array(u, copy=True)
         self.du_applied = np.array(du, copy=True)
@@ -275,6 +281,7 @@ class CoupledDriver(RigidDriver):
         self.u_prev = self.u
         self.u = u_new
         self.step_index += 1
+        self.last_F = F
         self._record(scene, rec, F, resid, it)
         return rec
 

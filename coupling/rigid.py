@@ -310,6 +310,18 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
             top += light_contact(scene, w, top)
         state = RunState(bed_top_m=top, settle_steps=nset, packing_fraction=frac, bed_level_m=level)
     phases = plan_phases(scene, cfg, w)
+    from .fields import FieldWriter
+    fields = FieldWriter(staging / "fields", cfg["record"]["field_interval_s"], cfg["record"]["contact_network"],
+                         static_walls=[i for i, n in enumerate(scene.wall_names) if n == "box"])
+    t_motion0 = scene.time_s - sum(p.steps * p.dt for p in phases[:state.phase_index]) - state.phase_done * (
+        phases[state.phase_index].dt if state.phase_index < len(phases) else 0.0)
+    if fields.enabled:
+        last = fields.resume(scene) if resume else None
+        if last is None:
+            fields.start_motion(scene)
+            fields.maybe_write(scene, 0.0, driver)
+        else:
+            fields.next_t = t_motion0 + last + fields.interval_s
     total = sum(p.steps for p in phases)
     bar = Progress(total, progress)
     bar.update(sum(p.steps for p in phases[:state.phase_index]) + state.phase_done)
@@ -334,6 +346,7 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
                 state.phase_done += k
                 steps_this_call += k
                 bar.update(k)
+                fields.maybe_write(scene, scene.time_s - t_motion0, driver)
                 now = time.perf_counter()
                 if stop_after_steps is not None and steps_this_call >= stop_after_steps:
                     state.phase_index = pi
@@ -348,6 +361,9 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
             state.phase_done = 0
     finally:
         bar.close()
+    if fields.enabled and fields.entries["particles"] and \
+            fields.entries["particles"][-1][0] < scene.time_s - t_motion0 - 1e-9:
+        fields.maybe_write(scene, scene.time_s - t_motion0, driver, force=True)  # the final state
     wall_s = state.wall_s_before + time.perf_counter() - t_start
     summary = write_outputs(staging, cfg, scene, phases, state, wall_s, numba.get_num_threads(), case_path,
                             driver)

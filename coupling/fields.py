@@ -1,0 +1,222 @@
+"""Field exports for ParaView: VTK XML files and one ``.pvd`` collection per kind.
+
+Every ``record.field_interval_s`` of simulated time (0: off) the run writes, under
+``<output>/fields/``:
+
+- ``particles_NNNNN.vtp`` (points): ``radius_m``, ``velocity_m_s``, ``angular_velocity_rad_s``,
+  ``force_N`` (last step's contact force), ``contacts`` (number of contacts),
+  ``displacement_m`` (since the driven motion started);
+- ``contacts_NNNNN.vtp`` (optional, ``record.contact_network``): lines between the centres of
+  touching spheres, ``normal_force_N``, ``shear_force_N``;
+- ``walls_NNNNN.vtu`` (triangles of the moving walls, at their current pose):
+  ``pressure_Pa`` (normal force over area, + pushing into the wall), ``shear_traction_Pa``,
+  ``wall_id``; walls that never move (the box) are written once, ``walls_static.vtu``;
+- ``fem_NNNNN.vtu`` (coupled runs, tetrahedra at the current rigid pose): ``displacement_m``
+  (elastic, world frame), cell ``strain``, ``stress_Pa`` (3x3 tensors, world frame),
+  ``von_mises_Pa``, ``region``.
+
+Binary, zlib-compressed (VTK's XML writers through pyvista).  ``particles.pvd``,
+``contacts.pvd``, ``walls.pvd``, ``fem.pvd`` list the files with their simulated time
+(``timestep``); they are rewritten atomically after each frame, so a killed run leaves a
+readable collection of the frames it finished.  Fibres (polylines) join when the grass
+lands (issue 7).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+from geometry.mesh import triangle_areas, triangle_normals
+
+
+def _save(mesh, path: Path):
+    tmp = path.with_name(path.stem + ".part" + path.suffix)
+    try:
+        mesh.save(tmp, binary=True, compression="zlib")
+    except TypeError:  # older pyvista: no compression argument (VTK compresses by default)
+        mesh.save(tmp, binary=True)
+    os.replace(tmp, path)
+
+
+def write_pvd(path: Path, entries):
+    """``entries``: [(time_s, relative file name)]."""
+    lines = ['<?xml version="1.0"?>',
+             '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">', "  <Collection>"]
+    for t, f in entries:
+        lines.append(f'    <DataSet timestep="{t:.9g}" group="" part="0" file={quoteattr(str(f))}/>')
+    lines += ["  </Collection>", "</VTKFile>", ""]
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("\n".join(lines))
+    os.replace(tmp, path)
+
+
+def read_pvd(path: Path):
+    """[(time_s, absolute path)] of a ``.pvd`` collection."""
+    import xml.etree.ElementTree as ET
+    root = ET.parse(path).getroot()
+    out = []
+    for ds in root.iter("DataSet"):
+        out.append((float(ds.get("timestep")), Path(path).parent / ds.get("file")))
+    return out
+
+
+def sphere_contact_counts(scene) -> np.ndarray:
+    n = scene.n_spheres
+    c = np.zeros(n, dtype=np.int64)
+    P = scene._pairs
+    on = P["on"].astype(bool)
+    np.add.at(c, P["i"][on], 1)
+    np.add.at(c, P["j"][on], 1)
+    S = scene._slots
+    v = S["valid"].astype(bool)
+    sph = np.repeat(np.arange(n), np.diff(S["start"]))
+    np.add.at(c, sph[v], 1)
+    return c
+
+
+class FieldWriter:
+    """Writes the frames of one run (see the module docstring)."""
+
+    def __init__(self, folder: Path, interval_s: float, contact_network: bool = False, static_walls=()):
+        self.folder = Path(folder)
+        self.static_walls = set(static_walls)
+        self.interval_s = float(interval_s)
+        self.contact_network = bool(contact_network)
+        self.entries = {"particles": [], "contacts": [], "walls": [], "fem": []}
+        self.frame = 0
+        self.next_t = None
+        self.pos0 = None
+        self.static_written = False
+        self.bytes_written = 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.interval_s > 0
+
+    def start_motion(self, scene):
+        """Reference positions for the particles' displacement (the driven motion starts)."""
+        if self.pos0 is None:
+            self.pos0 = scene.pos.copy()
+            self.next_t = scene.time_s
+
+    def maybe_write(self, scene, t_run_s: float, driver=None, force: bool = False):
+        if not self.enabled or self.next_t is None:
+            return False
+        if not force and scene.time_s + 1e-12 < self.next_t:
+            return False
+        self.write(scene, t_run_s, driver)
+        self.next_t = scene.time_s + self.interval_s
+        return True
+
+    def resume(self, scene):
+        """Continue the collections a killed run left in its staging folder."""
+        import pyvista as pv
+        for kind in self.entries:
+            p = self.folder / f"{kind}.pvd"
+            if p.exists():
+                self.entries[kind] = [(t, f.name) for t, f in read_pvd(p)]
+        parts = self.entries["particles"]
+        if parts:
+            first = pv.read(self.folder / parts[0][1])
+            self.pos0 = np.asarray(first.points, dtype=float)
+            self.frame = len(parts)
+            self.next_t = None  # set by the caller from the last frame's time
+            self.static_written = (self.folder / "walls_static.vtu").exists()
+            return parts[-1][0]
+        return None
+
+    # ----------------------------------------------------------------- frames
+    def write(self, scene, t_run_s: float, driver=None):
+        import pyvista as pv
+        self.folder.mkdir(parents=True, exist_ok=True)
+        k = self.frame
+        # particles
+        cloud = pv.PolyData(np.ascontiguousarray(scene.pos))
+        cloud["radius_m"] = scene.radius
+        cloud["velocity_m_s"] = scene.vel
+        cloud["angular_velocity_rad_s"] = scene.angvel
+        sf = getattr(scene, "sphere_force", None)
+        cloud["force_N"] = sf if sf is not None and len(sf) == scene.n_spheres else np.zeros((scene.n_spheres, 3))
+        cloud["contacts"] = sphere_contact_counts(scene)
+        cloud["displacement_m"] = scene.pos - (self.pos0 if self.pos0 is not None else scene.pos)
+        self._add("particles", cloud, f"particles_{k:05d}.vtp", t_run_s)
+        if self.contact_network:
+            P = scene._pairs
+            on = P["on"].astype(bool)
+            i, j = P["i"][on], P["j"][on]
+            n = len(i)
+            lines = np.column_stack([np.full(n, 2), i, j]).ravel()
+            net = pv.PolyData(np.ascontiguousarray(scene.pos), lines=lines if n else None)
+            fn = np.abs(np.einsum("ij,ij->i", P["pf"][on], P["n"][on]))
+            net.cell_data["normal_force_N"] = fn
+            net.cell_data["shear_force_N"] = np.linalg.norm(P["fs"][on], axis=1)
+            self._add("contacts", net, f"contacts_{k:05d}.vtp", t_run_s)
+        # walls
+        scene._place_vertices()
+        moving = [w for w in range(len(scene.wall_names)) if w not in self.static_walls]
+        static = [w for w in range(len(scene.wall_names)) if w not in moving]
+        tf = scene.triangle_forces()
+        if static and not self.static_written:
+            m = self._wall_mesh(scene, static, tf, pressures=False)
+            _save(m, self.folder / "walls_static.vtu")
+            self.static_written = True
+        if moving:
+            m = self._wall_mesh(scene, moving, tf, pressures=True)
+            self._add("walls", m, f"walls_{k:05d}.vtu", t_run_s)
+        # FEM
+        if driver is not None and getattr(driver, "model", None) is not None and driver.rows:
+            self._add("fem", self._fem_mesh(scene, driver), f"fem_{k:05d}.vtu", t_run_s)
+        for kind, ent in self.entries.items():
+            if ent:
+                write_pvd(self.folder / f"{kind}.pvd", ent)
+        self.frame += 1
+
+    def _add(self, kind, mesh, name, t):
+        p = self.folder / name
+        _save(mesh, p)
+        self.bytes_written += p.stat().st_size
+        self.entries[kind].append((t, name))
+
+    @staticmethod
+    def _wall_mesh(scene, walls, tf, pressures=True):
+        import pyvista as pv
+        sel = np.isin(scene.twall, walls)
+        tri = scene.tris[sel]
+        used, inv = np.unique(tri, return_inverse=True)
+        pts = scene.xv[used]
+        local = inv.reshape(-1, 3)
+        faces = np.column_stack([np.full(len(local), 3), local]).ravel()
+        m = pv.PolyData(np.ascontiguousarray(pts), faces).cast_to_unstructured_grid()
+        m.cell_data["wall_id"] = scene.twall[sel]
+        if pressures:
+            f = tf[sel]
+            nrm = triangle_normals(pts, local)
+            area = triangle_areas(pts, local)
+            fn = np.einsum("ij,ij->i", f, nrm)
+            # wall normals point out of the body: a sphere pushing in gives f . n < 0
+            m.cell_data["pressure_Pa"] = -fn / area
+            m.cell_data["shear_traction_Pa"] = np.linalg.norm(f - fn[:, None] * nrm, axis=1) / area
+        return m
+
+    @staticmethod
+    def _fem_mesh(scene, driver):
+        import pyvista as pv
+        vm = driver.vm
+        R = scene.wall_R[driver.wall]
+        t = scene.wall_t[driver.wall]
+        fl = driver.model.fields(driver.model.solve(driver.last_F))
+        pts = vm.points @ R.T + t
+        cells = np.column_stack([np.full(len(vm.tets), 4), vm.tets]).ravel()
+        g = pv.UnstructuredGrid(cells, np.full(len(vm.tets), pv.CellType.TETRA, dtype=np.uint8),
+                                np.ascontiguousarray(pts))
+        g.point_data["displacement_m"] = fl["displacement_m"] @ R.T
+        rot = lambda a: np.einsum("ab,ebc,dc->ead", R, a, R)  # noqa: E731  R A R^T
+        g.cell_data["strain"] = rot(fl["strain"]).reshape(-1, 9)
+        g.cell_data["stress_Pa"] = rot(fl["stress_Pa"]).reshape(-1, 9)
+        g.cell_data["von_mises_Pa"] = fl["von_mises_Pa"]
+        g.point_data["von_mises_nodal_Pa"] = fl["von_mises_nodal_Pa"]
+        g.cell_data["region"] = vm.region
+        return g

@@ -1,0 +1,130 @@
+"""Plots like the thesis's figures, from finished runs' outputs.
+
+- ``timeseries_figure``: torque (rotation) or force (push) against time, raw and
+  filtered, for one or more runs, with reference curves overlaid (lab data or the
+  thesis's curves as CSV files of ``time_s`` and one value column) — as Figs 4.12-4.15.
+- ``shapes_figure``: bar charts of average and maximum torque or force by stud shape,
+  with the percent difference to round on each bar (mean and standard deviation over
+  repeats of a shape) — as Figs 4.5-4.10, 4.16, 4.17.
+
+``studsim plot RUN_DIR ... [--reference CSV ...] [--out DIR]`` writes ``timeseries.png``
+and, when the runs hold more than one shape, ``shapes.png`` and ``shapes.csv``.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .errors import UserError
+
+SHAPE_ORDER = ("round", "square", "hex", "wedge", "cross", "bladed")
+
+
+def _read_run(d: Path):
+    s = Path(d) / "summary.json"
+    if not s.exists():
+        raise UserError(f"{d}: no summary.json (not a finished run folder)")
+    summary = json.loads(s.read_text())
+    data = np.genfromtxt(Path(d) / "timeseries.csv", delimiter=",", names=True)
+    return summary, data
+
+
+def _main_rows(summary, data):
+    code = 1 if "lower" in [p["name"] for p in summary["phases"]] else 0
+    m = data["phase"] == code
+    return data[m]
+
+
+def read_reference(path: Path):
+    """(time [s], value) from a CSV with a header; the first column is time, the second the value."""
+    try:
+        a = np.genfromtxt(path, delimiter=",", names=True)
+    except OSError:
+        raise UserError(f"{path}: cannot read the reference file") from None
+    names = a.dtype.names or ()
+    if len(names) < 2:
+        raise UserError(f"{path}: a reference needs two columns (time_s, value), found {names}")
+    return np.asarray(a[names[0]], float), np.asarray(a[names[1]], float), names[1]
+
+
+def timeseries_figure(run_dirs, references=(), out: Path | None = None):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    unit = None
+    for k, d in enumerate(run_dirs):
+        summary, data = _read_run(d)
+        rows = _main_rows(summary, data)
+        rot = summary["kind"] == "rotation"
+        unit = "Torque [N.mm]" if rot else "Force [N]"
+        label = f"{summary['shape']} ({Path(d).name})"
+        ax.plot(rows["phase_time_s"], rows["resisting_raw"], color=f"C{k}", lw=0.4, alpha=0.35)
+        ax.plot(rows["phase_time_s"], rows["resisting_filtered"], color=f"C{k}", lw=1.6, label=label + " filtered")
+    for j, r in enumerate(references):
+        t, v, name = read_reference(Path(r))
+        ax.plot(t, v, color="k", ls=["--", ":", "-."][j % 3], lw=1.4, label=f"{Path(r).stem} ({name})")
+    ax.set_xlabel("Time [s]")
+    ax.set_ylabel(unit or "")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    if out:
+        fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def shape_table(run_dirs):
+    """Rows per shape: n, mean and std of average and maximum, percent difference to round."""
+    by = {}
+    kind = None
+    for d in run_dirs:
+        s, _ = _read_run(d)
+        key = "torque_Nmm" if s["kind"] == "rotation" else "force_N"
+        if kind and kind != key:
+            raise UserError(f"{d}: mixes rotation and push runs")
+        kind = key
+        by.setdefault(s["shape"], []).append((s[f"average_{key}"], s[f"maximum_{key}"]))
+    rows = []
+    for shape in [s for s in SHAPE_ORDER if s in by] + [s for s in by if s not in SHAPE_ORDER]:
+        a = np.array(by[shape])
+        rows.append({"shape": shape, "n": len(a), "average_mean": float(a[:, 0].mean()),
+                     "average_std": float(a[:, 0].std(ddof=1)) if len(a) > 1 else 0.0,
+                     "maximum_mean": float(a[:, 1].mean()),
+                     "maximum_std": float(a[:, 1].std(ddof=1)) if len(a) > 1 else 0.0})
+    ref = next((r for r in rows if r["shape"] == "round"), None)
+    for r in rows:
+        for m in ("average", "maximum"):
+            r[f"{m}_vs_round_percent"] = (100 * (r[f"{m}_mean"] / ref[f"{m}_mean"] - 1)
+                                          if ref and ref[f"{m}_mean"] else float("nan"))
+    return rows, kind
+
+
+def shapes_figure(run_dirs, out: Path | None = None):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows, kind = shape_table(run_dirs)
+    unit = "Torque [N.mm]" if kind == "torque_Nmm" else "Force [N]"
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, m in zip(axes, ("average", "maximum")):
+        x = np.arange(len(rows))
+        y = [r[f"{m}_mean"] for r in rows]
+        e = [r[f"{m}_std"] for r in rows]
+        bars = ax.bar(x, y, yerr=e, capsize=3, color=["0.55" if r["shape"] == "round" else "C0" for r in rows])
+        for b, r in zip(bars, rows):
+            p = r[f"{m}_vs_round_percent"]
+            if r["shape"] != "round" and np.isfinite(p):
+                ax.annotate(f"{p:+.0f} %", (b.get_x() + b.get_width() / 2, b.get_height()),
+                            ha="center", va="bottom", fontsize=8, xytext=(0, 3), textcoords="offset points")
+        ax.set_xticks(x, [f"{r['shape']}\n(n={r['n']})" for r in rows])
+        ax.set_ylabel(f"{m.capitalize()} {unit}")
+        ax.set_title(f"{m} by stud shape (% vs round)")
+    fig.tight_layout()
+    if out:
+        fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return rows

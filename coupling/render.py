@@ -1,0 +1,149 @@
+"""Off-screen rendering of a run's field exports (pyvista; no display needed).
+
+``studsim render OUTPUT [--preset NAME ...] [--frames N] [--size W,H] [--no-gif]`` writes
+``OUTPUT/render/<preset>_NNNNN.png`` for (up to N evenly spaced) frames of
+``OUTPUT/fields/*.pvd`` and an animated ``<preset>.gif``.  Presets:
+
+- ``studs-below``: the studs seen from below, the bed cut away below the stud tips, the
+  remaining particles coloured by displacement since the motion started;
+- ``section``: a vertical slice through the bed (the plane x = 0, one sphere diameter
+  thick) seen from +x, particles coloured by displacement;
+- ``fem-stress``: the FEM assembly (coupled runs) warped by its elastic displacement
+  (scaled, the factor printed on the image) and coloured by von Mises stress.
+
+The studs are drawn in ``STUD_RGB`` (a test looks for them in the image).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .errors import UserError
+from .fields import read_pvd
+
+PRESETS = ("studs-below", "section", "fem-stress")
+STUD_RGB = (220, 30, 30)
+
+
+def _frames(folder: Path, kind: str):
+    p = folder / "fields" / f"{kind}.pvd"
+    return read_pvd(p) if p.exists() else []
+
+
+def _pick(n_total: int, n_max: int | None):
+    if not n_max or n_total <= n_max:
+        return list(range(n_total))
+    return sorted(set(np.linspace(0, n_total - 1, n_max).round().astype(int).tolist()))
+
+
+def _spheres(cloud, mask):
+    import pyvista as pv
+    sub = pv.PolyData(np.asarray(cloud.points)[mask])
+    for name in ("radius_m", "displacement_m"):
+        sub[name] = np.asarray(cloud[name])[mask]
+    sub["displacement_mm"] = np.linalg.norm(sub["displacement_m"], axis=1) * 1e3
+    sub["diameter_m"] = 2.0 * sub["radius_m"]
+    return sub.glyph(scale="diameter_m", geom=pv.Sphere(radius=0.5, theta_resolution=12, phi_resolution=12),
+                     orient=False)
+
+
+def render_frame(preset: str, particles=None, walls=None, static=None, fem=None, size=(800, 600),
+                 title: str = "", clim_mm=None):
+    """One image (H, W, 3) uint8 of a preset."""
+    import pyvista as pv
+    pl = pv.Plotter(off_screen=True, window_size=list(size))
+    pl.set_background("white")
+    stud_color = [c / 255 for c in STUD_RGB]
+    bar = dict(title="displacement [mm]", color="black", vertical=True, position_x=0.86, position_y=0.2)
+    if preset == "fem-stress":
+        if fem is None:
+            raise UserError("fem-stress: the run has no FEM fields (fields/fem.pvd): not a coupled run")
+        u = np.asarray(fem["displacement_m"])
+        umax = float(np.abs(u).max()) or 1.0
+        scale = 2e-3 / umax
+        g = fem.copy()
+        g.points = np.asarray(fem.points) + scale * u
+        g.cell_data["von_mises_MPa"] = np.asarray(fem.cell_data["von_mises_Pa"]) * 1e-6
+        pl.add_mesh(g, scalars="von_mises_MPa", cmap="viridis", show_edges=False,
+                    scalar_bar_args=dict(title="von Mises [MPa]", color="black", vertical=True,
+                                         position_x=0.86, position_y=0.2))
+        pl.add_text(f"{title}  displacement x{scale:.3g}", font_size=9, color="black")
+        c = np.asarray(g.center)
+        pl.camera_position = [tuple(c + np.array([0.12, -0.16, -0.10])), tuple(c), (0, 0, 1)]
+    else:
+        tip_z = float(np.asarray(walls.points)[:, 2].min()) if walls is not None else 0.0
+        if particles is not None:
+            P = np.asarray(particles.points)
+            r = np.asarray(particles["radius_m"])
+            if preset == "studs-below":
+                mask = P[:, 2] > tip_z
+            else:
+                mask = np.abs(P[:, 0]) < r
+            if mask.any():
+                glyphs = _spheres(particles, mask)
+                pl.add_mesh(glyphs, scalars="displacement_mm", cmap="plasma", clim=clim_mm, scalar_bar_args=bar)
+        if walls is not None:
+            pl.add_mesh(walls, color=stud_color, show_edges=False, lighting=True)
+        if static is not None and preset == "section":
+            pl.add_mesh(static, color="lightgrey", opacity=0.15)
+        pl.add_text(title, font_size=9, color="black")
+        if preset == "studs-below":
+            pl.camera_position = [(0.0, -0.02, tip_z - 0.16), (0.0, 0.0, tip_z + 0.01), (0, 1, 0)]
+        else:
+            zc = tip_z + 0.01
+            pl.camera_position = [(0.25, 0.0, zc), (0.0, 0.0, zc), (0, 0, 1)]
+    img = pl.screenshot(return_img=True)
+    pl.close()
+    return img
+
+
+def render_output(folder: Path, presets=None, frames: int | None = 24, size=(800, 600), gif: bool = True,
+                  progress=None) -> list[Path]:
+    """Render the presets of a run's output folder; returns the files written."""
+    import pyvista as pv
+    from PIL import Image
+    folder = Path(folder)
+    if not (folder / "fields" / "particles.pvd").exists():
+        raise UserError(f"{folder}: no fields/particles.pvd (run with record.field_interval_s > 0)")
+    presets = list(presets or PRESETS)
+    for p in presets:
+        if p not in PRESETS:
+            raise UserError(f"--preset {p!r}: choose from {', '.join(PRESETS)}")
+    parts = _frames(folder, "particles")
+    walls = dict(_frames(folder, "walls"))
+    fems = _frames(folder, "fem")
+    if "fem-stress" in presets and not fems:
+        presets.remove("fem-stress")
+    static_p = folder / "fields" / "walls_static.vtu"
+    static = pv.read(static_p) if static_p.exists() else None
+    out_dir = folder / "render"
+    out_dir.mkdir(exist_ok=True)
+    written = []
+    # one colour range over the frames shown, so the animation does not flicker
+    idx = _pick(len(parts), frames)
+    last = pv.read(parts[idx[-1]][1])
+    dmax = float(np.linalg.norm(np.asarray(last["displacement_m"]), axis=1).max() * 1e3) or 1.0
+    for preset in presets:
+        images = []
+        seq = idx if preset != "fem-stress" else _pick(len(fems), frames)
+        for n, k in enumerate(seq):
+            if preset == "fem-stress":
+                t, f = fems[k]
+                img = render_frame(preset, fem=pv.read(f), size=size, title=f"t = {t:.2f} s")
+            else:
+                t, f = parts[k]
+                wf = walls.get(t)
+                img = render_frame(preset, particles=pv.read(f), walls=pv.read(wf) if wf else None,
+                                   static=static, size=size, title=f"t = {t:.2f} s", clim_mm=(0.0, dmax))
+            p = out_dir / f"{preset}_{n:05d}.png"
+            Image.fromarray(img).save(p)
+            written.append(p)
+            images.append(Image.fromarray(img))
+            if progress:
+                progress(preset, n + 1, len(seq))
+        if gif and len(images) > 1:
+            g = out_dir / f"{preset}.gif"
+            images[0].save(g, save_all=True, append_images=images[1:], duration=150, loop=0)
+            written.append(g)
+    return written
