@@ -40,12 +40,23 @@ def calibrate(case, densities, target_avg, target_max=None, seeds=(1,), sets=(),
                 s = run_case(cfg, run_out, path, force=True, progress=progress)
             runs.append({"density_kg_m3": rho, "seed": seed, "average_torque_Nmm": s["average_torque_Nmm"],
                          "maximum_torque_Nmm": s["maximum_torque_Nmm"]})
+    res, mean = calibration_from_runs(runs, densities, target_avg, target_max)
+    res = {"case": str(path), **res}
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "calibration.json", res)
+    _plot(out, res, mean, densities)
+    return res
+
+
+def calibration_from_runs(runs, densities, target_avg, target_max=None):
+    """The calibration from run results ``[{density_kg_m3, seed, average_torque_Nmm,
+    maximum_torque_Nmm}]`` at two densities: (result dict, seed means per density)."""
     mean = {}
     for rho in densities:
         r = [x for x in runs if x["density_kg_m3"] == rho]
         mean[rho] = {k: float(np.mean([x[k] for x in r])) for k in ("average_torque_Nmm", "maximum_torque_Nmm")}
     (r1, r2) = densities
-    res = {"case": str(path), "densities_kg_m3": list(densities), "seeds": list(seeds), "runs": runs,
+    res = {"densities_kg_m3": list(densities), "seeds": sorted({x["seed"] for x in runs}), "runs": runs,
            "means": {str(k): v for k, v in mean.items()}, "target_average_torque_Nmm": target_avg}
     a1, a2 = mean[r1]["average_torque_Nmm"], mean[r2]["average_torque_Nmm"]
     res["density_for_average_kg_m3"] = pp.calibrate_density(r1, a1, r2, a2, target_avg)
@@ -61,10 +72,7 @@ def calibrate(case, densities, target_avg, target_max=None, seeds=(1,), sets=(),
         thesis.append(res["thesis_estimate_maximum_kg_m3"])
     res["density_to_use_kg_m3"] = float(np.mean(use))
     res["thesis_density_to_use_kg_m3"] = float(np.mean(thesis))
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "calibration.json", res)
-    _plot(out, res, mean, densities)
-    return res
+    return res, mean
 
 
 def _plot(out, res, mean, densities):

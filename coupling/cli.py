@@ -116,6 +116,21 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from .sweep import run_sweep
+    if args.scheduler and args.workers:
+        raise UserError("sweep: give --scheduler ADDRESS or --workers N, not both")
+    r = run_sweep(args.sweep, args.out, args.scheduler, args.workers, args.threads_per_run, args.force,
+                  progress=not args.quiet, limit=args.limit)
+    a = r["analysis"]
+    print(f"{a['done']} of {len(r['rows'])} runs done, {a['failed']} failed ({len(r['ran'])} run now) -> "
+          f"{r['out'] / 'sweep.csv'}")
+    for row in r["rows"]:
+        if row["status"] == "failed":
+            print(f"  failed: {row['run_id']}: {row['error']}")
+    return 0 if a["failed"] == 0 else 4
+
+
 def _floats(name):
     def conv(s):
         try:
@@ -242,6 +257,17 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--reference", action="append", default=[], help="CSV (time_s, value) to overlay")
     pl.add_argument("--out", default=".", help="folder for timeseries.png, shapes.png, shapes.csv")
     pl.set_defaults(func=cmd_plot)
+
+    sw = sub.add_parser("sweep", help="a parameter sweep of case runs on Dask distributed (sweep.toml)")
+    sw.add_argument("sweep", help="a sweep file (cases/<sweep>/sweep.toml) or its folder")
+    sw.add_argument("--scheduler", help="address of a running Dask scheduler (default: a LocalCluster here)")
+    sw.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core)")
+    sw.add_argument("--threads-per-run", type=int, help="Numba threads of each run (default: cores / workers)")
+    sw.add_argument("--out", help="output folder (default: next to the sweep file, output/)")
+    sw.add_argument("--limit", type=int, help="run at most this many new runs this time")
+    sw.add_argument("--force", action="store_true", help="rerun finished runs")
+    sw.add_argument("--quiet", action="store_true")
+    sw.set_defaults(func=cmd_sweep)
 
     lb = sub.add_parser("lab", help="post-process load-frame data (thesis App. D/E)")
     lb.add_argument("folder", help="folder of repeats: */specimen.dat (or *.dat)")

@@ -15,7 +15,8 @@ Every ``record.field_interval_s`` of simulated time (0: off) the run writes, und
   (elastic, world frame), cell ``strain``, ``stress_Pa`` (3x3 tensors, world frame),
   ``von_mises_Pa``, ``region``.
 
-Binary, zlib-compressed (VTK's XML writers through pyvista).  ``particles.pvd``,
+Binary (raw appended data), zlib-compressed; particle and wall arrays in single precision
+(float32: ParaView needs no more, and it halves the files), FEM arrays in double.  ``particles.pvd``,
 ``contacts.pvd``, ``walls.pvd``, ``fem.pvd`` list the files with their simulated time
 (``timestep``); they are rewritten atomically after each frame, so a killed run leaves a
 readable collection of the frames it finished.  Fibres (polylines) join when the grass
@@ -33,11 +34,18 @@ from geometry.mesh import triangle_areas, triangle_normals
 
 
 def _save(mesh, path: Path):
+    """VTK XML, raw appended binary data, zlib-compressed (no base64), written to a temporary
+    name and moved into place."""
+    import vtk
     tmp = path.with_name(path.stem + ".part" + path.suffix)
-    try:
-        mesh.save(tmp, binary=True, compression="zlib")
-    except TypeError:  # older pyvista: no compression argument (VTK compresses by default)
-        mesh.save(tmp, binary=True)
+    w = vtk.vtkXMLPolyDataWriter() if path.suffix == ".vtp" else vtk.vtkXMLUnstructuredGridWriter()
+    w.SetInputData(mesh)
+    w.SetFileName(str(tmp))
+    w.SetDataModeToAppended()
+    w.EncodeAppendedDataOff()
+    w.SetCompressorTypeToZLib()
+    if not w.Write():
+        raise OSError(f"{path}: VTK could not write the file")
     os.replace(tmp, path)
 
 
@@ -134,14 +142,15 @@ class FieldWriter:
         self.folder.mkdir(parents=True, exist_ok=True)
         k = self.frame
         # particles
-        cloud = pv.PolyData(np.ascontiguousarray(scene.pos))
-        cloud["radius_m"] = scene.radius
-        cloud["velocity_m_s"] = scene.vel
-        cloud["angular_velocity_rad_s"] = scene.angvel
+        f4 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
+        cloud = pv.PolyData(f4(scene.pos))
+        cloud["radius_m"] = f4(scene.radius)
+        cloud["velocity_m_s"] = f4(scene.vel)
+        cloud["angular_velocity_rad_s"] = f4(scene.angvel)
         sf = getattr(scene, "sphere_force", None)
-        cloud["force_N"] = sf if sf is not None and len(sf) == scene.n_spheres else np.zeros((scene.n_spheres, 3))
-        cloud["contacts"] = sphere_contact_counts(scene)
-        cloud["displacement_m"] = scene.pos - (self.pos0 if self.pos0 is not None else scene.pos)
+        cloud["force_N"] = f4(sf if sf is not None and len(sf) == scene.n_spheres else np.zeros((scene.n_spheres, 3)))
+        cloud["contacts"] = sphere_contact_counts(scene).astype(np.int32)
+        cloud["displacement_m"] = f4(scene.pos - (self.pos0 if self.pos0 is not None else scene.pos))
         self._add("particles", cloud, f"particles_{k:05d}.vtp", t_run_s)
         if self.contact_network:
             P = scene._pairs
@@ -149,7 +158,7 @@ class FieldWriter:
             i, j = P["i"][on], P["j"][on]
             n = len(i)
             lines = np.column_stack([np.full(n, 2), i, j]).ravel()
-            net = pv.PolyData(np.ascontiguousarray(scene.pos), lines=lines if n else None)
+            net = pv.PolyData(np.ascontiguousarray(scene.pos, dtype=np.float32), lines=lines if n else None)
             fn = np.abs(np.einsum("ij,ij->i", P["pf"][on], P["n"][on]))
             net.cell_data["normal_force_N"] = fn
             net.cell_data["shear_force_N"] = np.linalg.norm(P["fs"][on], axis=1)

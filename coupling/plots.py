@@ -78,16 +78,24 @@ def timeseries_figure(run_dirs, references=(), out: Path | None = None):
 
 
 def shape_table(run_dirs):
-    """Rows per shape: n, mean and std of average and maximum, percent difference to round."""
+    """Rows per shape from run folders (see ``shape_rows``)."""
+    return shape_rows([_read_run(d)[0] for d in run_dirs], [str(d) for d in run_dirs])
+
+
+def shape_rows(summaries, names=None):
+    """Rows per shape: n, mean and std of average and maximum, percent difference to round.
+    ``summaries``: run summaries (dicts with kind, shape, average_*/maximum_* metric)."""
     by = {}
     kind = None
-    for d in run_dirs:
-        s, _ = _read_run(d)
+    for k, s in enumerate(summaries):
         key = "torque_Nmm" if s["kind"] == "rotation" else "force_N"
         if kind and kind != key:
-            raise UserError(f"{d}: mixes rotation and push runs")
+            raise UserError(f"{names[k] if names else s.get('run_id', k)}: mixes rotation and push runs")
         kind = key
-        by.setdefault(s["shape"], []).append((s[f"average_{key}"], s[f"maximum_{key}"]))
+        a, m = s.get(f"average_{key}"), s.get(f"maximum_{key}")
+        if a is None or m is None or not (np.isfinite(a) and np.isfinite(m)):
+            continue
+        by.setdefault(s["shape"], []).append((a, m))
     rows = []
     for shape in [s for s in SHAPE_ORDER if s in by] + [s for s in by if s not in SHAPE_ORDER]:
         a = np.array(by[shape])
@@ -104,10 +112,16 @@ def shape_table(run_dirs):
 
 
 def shapes_figure(run_dirs, out: Path | None = None):
+    rows, kind = shape_table(run_dirs)
+    shapes_plot(rows, kind, out)
+    return rows
+
+
+def shapes_plot(rows, kind, out: Path | None = None, title: str = ""):
+    """Bar charts of average and maximum by shape (mean ± sd), percent to round on each bar."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    rows, kind = shape_table(run_dirs)
     unit = "Torque [N.mm]" if kind == "torque_Nmm" else "Force [N]"
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for ax, m in zip(axes, ("average", "maximum")):
@@ -122,9 +136,8 @@ def shapes_figure(run_dirs, out: Path | None = None):
                             ha="center", va="bottom", fontsize=8, xytext=(0, 3), textcoords="offset points")
         ax.set_xticks(x, [f"{r['shape']}\n(n={r['n']})" for r in rows])
         ax.set_ylabel(f"{m.capitalize()} {unit}")
-        ax.set_title(f"{m} by stud shape (% vs round)")
+        ax.set_title(f"{title + ': ' if title else ''}{m} by stud shape (% vs round)", fontsize=10)
     fig.tight_layout()
     if out:
         fig.savefig(out, dpi=120)
     plt.close(fig)
-    return rows

@@ -1,0 +1,502 @@
+"""Parameter sweeps on Dask distributed: ``studsim sweep cases/<sweep>/sweep.toml``.
+
+A sweep is many independent case runs.  Each run is one task on ``dask.distributed``
+(a ``LocalCluster`` of worker processes by default, an existing scheduler when an address
+is given, so the same sweep scales to a cluster without code changes).
+
+The sweep file (TOML; paths relative to it)::
+
+    description = "..."
+    base = "../infill-rotation"     # the case every run starts from
+    seeds = [1, 2, 3]               # or: repeats = 10  (seeds 1..10)
+    set = ["protocol.fast=true"]    # overrides common to every run (as --set)
+    analysis = "shapes"             # shapes | calibration | particle-size | table (default)
+
+    [grid]                          # the cartesian product of these values (TOML values)
+    "studs.shape" = ["round", "square"]
+
+    [[variant]]                     # optional named variants: each its own base and/or set
+    name = "rotation"
+    base = "../infill-rotation"
+    set = ["protocol.rotation_deg=30"]
+
+    [calibration]                   # analysis = "calibration" (grid over the infill density)
+    target_average_torque_Nmm = 127.0
+    target_maximum_torque_Nmm = 250.0
+
+Runs are variants x grid x seeds.  Each writes its own case output under
+``OUT/runs/<run id>/`` (the rigid or coupled case outputs, atomic as any run).  After every
+finished run the table is rewritten (atomically): ``OUT/sweep.csv`` (one row per run:
+variant, parameters, seed, status, error, the summary metrics) and ``OUT/sweep.json`` (the
+rows and the analysis), with figures (``sweep.png``; per analysis, see below).
+
+Resumable: a run whose folder holds a ``summary.json`` and a ``sweep_run.json`` with the
+same parameters is not run again.  A run that fails (a bad override, an exception in
+the run, a worker that died) is recorded with its error (``status = failed``) and the
+others go on; the next start retries it.  Progress: one bar of runs, with done, running
+and failed counts and an ETA.
+
+Analyses:
+
+- ``shapes``: per variant (protocol) and stud shape, mean and standard deviation of the
+  average and maximum torque or force over the seeds, percent difference to round, the
+  ranking (``shapes_<variant>.png``, the thesis's Figs 4.5-4.10, 4.16, 4.17).
+- ``calibration``: the thesis's two-density calibration (App. D) from the seed means
+  (``calibration.png``; as ``studsim calibrate``, each evaluation a task).
+- ``particle-size``: torque and wall time against the sphere radius, with a power-law fit
+  of wall time and its extrapolation to the radii not run (``particle_size.png``).
+"""
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from .config import _toml_value, load_case
+from .errors import UserError
+from .outputs import atomic_write_json, atomic_write_text
+
+SWEEP_KEYS = {"description", "base", "seeds", "repeats", "set", "analysis", "grid", "variant", "calibration"}
+VARIANT_KEYS = {"name", "base", "set"}
+ANALYSES = ("table", "shapes", "calibration", "particle-size")
+METRICS = ("kind", "shape", "push_direction", "average_torque_Nmm", "maximum_torque_Nmm", "average_force_N",
+           "maximum_force_N", "time_of_maximum_s", "initial_slope_Nmm_per_s", "descending_slope_Nmm_per_s",
+           "spheres", "spheres_lost", "packing_fraction", "steps", "simulated_s", "wall_time_s", "threads")
+
+
+# ------------------------------------------------------------------ the sweep file
+def _sets(src, key, v):
+    if v is None:
+        return []
+    if isinstance(v, dict):
+        return [f"{k}={_toml_value(x)}" for k, x in v.items()]
+    if not isinstance(v, list) or not all(isinstance(x, str) and "=" in x for x in v):
+        raise UserError(f"{src}: '{key}' = {v!r}: expected a list of \"key=value\" strings or a table")
+    return list(v)
+
+
+def load_sweep(path: str | Path) -> dict:
+    """Parse and check a sweep file; the list of runs (variant, grid point, seed) included."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "sweep.toml"
+    if not path.exists():
+        raise UserError(f"{path}: no such sweep file")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"{path}: not valid TOML: {e}") from None
+    for k in data:
+        if k not in SWEEP_KEYS:
+            raise UserError(f"{path}: unknown key '{k}' (known: {', '.join(sorted(SWEEP_KEYS))})")
+    analysis = data.get("analysis", "table")
+    if analysis not in ANALYSES:
+        raise UserError(f"{path}: 'analysis' = {analysis!r}: expected one of {', '.join(ANALYSES)}")
+    if "seeds" in data and "repeats" in data:
+        raise UserError(f"{path}: give 'seeds' or 'repeats', not both")
+    if "repeats" in data:
+        n = data["repeats"]
+        if not isinstance(n, int) or n < 1:
+            raise UserError(f"{path}: 'repeats' = {n!r}: must be a positive integer")
+        seeds = list(range(1, n + 1))
+    else:
+        seeds = data.get("seeds", [1])
+        if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) for s in seeds):
+            raise UserError(f"{path}: 'seeds' = {seeds!r}: must be a list of integers")
+        if len(set(seeds)) != len(seeds):
+            raise UserError(f"{path}: 'seeds' = {seeds!r}: repeated seed")
+    grid = data.get("grid", {})
+    if not isinstance(grid, dict):
+        raise UserError(f"{path}: 'grid' must be a table of key = [values]")
+    for k, v in grid.items():
+        if not isinstance(v, list) or not v:
+            raise UserError(f"{path}: 'grid.{k}' = {v!r}: must be a non-empty list of values")
+    common = _sets(path, "set", data.get("set"))
+    base = data.get("base")
+    variants = data.get("variant", [])
+    if not isinstance(variants, list):
+        raise UserError(f"{path}: 'variant' must be an array of tables ([[variant]])")
+    if not variants:
+        if base is None:
+            raise UserError(f"{path}: 'base' missing: the case the runs start from")
+        variants = [{"name": "", "base": base}]
+    out_variants = []
+    names = set()
+    for i, v in enumerate(variants):
+        for k in v:
+            if k not in VARIANT_KEYS:
+                raise UserError(f"{path}: unknown key 'variant[{i}].{k}' (known: {', '.join(sorted(VARIANT_KEYS))})")
+        name = str(v.get("name", f"v{i}"))
+        if name in names:
+            raise UserError(f"{path}: 'variant[{i}].name' = {name!r}: repeated")
+        names.add(name)
+        b = v.get("base", base)
+        if b is None:
+            raise UserError(f"{path}: 'variant[{i}].base' missing and no top-level 'base'")
+        bpath = (path.parent / b).resolve()
+        if not (bpath / "case.toml").exists() and not bpath.is_file():
+            raise UserError(f"{path}: 'base' = {b!r}: no case.toml at {bpath}")
+        out_variants.append({"name": name, "base": str(bpath), "set": _sets(path, f"variant[{i}].set", v.get("set"))})
+    cal = data.get("calibration", {})
+    if analysis == "calibration":
+        if "target_average_torque_Nmm" not in cal:
+            raise UserError(f"{path}: analysis = \"calibration\" needs calibration.target_average_torque_Nmm")
+        dens = grid.get("materials.infill.density_kg_m3")
+        if not dens or len(dens) != 2:
+            raise UserError(f"{path}: analysis = \"calibration\" needs grid.\"materials.infill.density_kg_m3\" "
+                            f"with two densities, got {dens!r}")
+    if analysis == "particle-size" and "bed.radius_m" not in grid:
+        raise UserError(f"{path}: analysis = \"particle-size\" needs grid.\"bed.radius_m\"")
+    keys = list(grid)
+    runs = []
+    for v in out_variants:
+        for combo in itertools.product(*[grid[k] for k in keys]):
+            params = dict(zip(keys, combo))
+            for seed in seeds:
+                rid = "__".join([x for x in [v["name"]] if x] + [f"{k.split('.')[-1]}={_short(val)}"
+                                                                  for k, val in params.items()] + [f"seed{seed}"])
+                sets = [*common, *v["set"], *[f"{k}={_toml_value(val)}" for k, val in params.items()],
+                        f"solver.seed={seed}"]
+                runs.append({"run_id": rid, "variant": v["name"], "base": v["base"], "params": params,
+                             "seed": seed, "sets": sets})
+    ids = [r["run_id"] for r in runs]
+    if len(set(ids)) != len(ids):
+        raise UserError(f"{path}: two runs get the same name; give the grid values distinct short forms")
+    return {"path": path, "description": data.get("description", ""), "analysis": analysis, "grid_keys": keys,
+            "seeds": seeds, "variants": out_variants, "runs": runs, "calibration": cal}
+
+
+def _short(v):
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v).replace("/", "_").replace(" ", "")
+
+
+# ------------------------------------------------------------------ one run (a Dask task)
+def run_one(run: dict, out_dir: str, threads: int) -> dict:
+    """Run one case of the sweep into ``out_dir``; returns its table row (never raises)."""
+    t0 = time.perf_counter()
+    row = _row_head(run)
+    try:
+        from .rigid import run_case
+        cfg, path = load_case(run["base"], run["sets"])
+        if cfg["solver"]["threads"] == 0:
+            cfg["solver"]["threads"] = int(threads)
+        driver = None
+        if cfg["coupling"]["scheme"] != "none":
+            from .coupled import CoupledDriver
+            driver = CoupledDriver(cfg)
+        if cfg["protocol"]["kind"] == "angle-of-repose":
+            from .repose import run_repose
+            summary = run_repose(cfg, Path(out_dir), path, force=True, progress=False)
+        else:
+            summary = run_case(cfg, Path(out_dir), path, force=True, progress=False, driver=driver)
+        atomic_write_json(Path(out_dir) / "sweep_run.json", _marker(run))
+        row.update(status="done", error="", **{k: summary.get(k) for k in METRICS})
+        if "angle_of_repose_deg" in summary:
+            row["angle_of_repose_deg"] = summary["angle_of_repose_deg"]
+    except BaseException as e:  # a failing run is recorded, the sweep goes on
+        if isinstance(e, KeyboardInterrupt):
+            raise
+        msg = str(e).splitlines()[0] if str(e) else ""
+        row.update(status="failed", error=f"{type(e).__name__}: {msg}"[:500])
+    row["task_s"] = time.perf_counter() - t0
+    return row
+
+
+def _marker(run):
+    return {"run_id": run["run_id"], "variant": run["variant"], "base": run["base"], "params": run["params"],
+            "seed": run["seed"], "sets": run["sets"]}
+
+
+def _row_head(run):
+    return {"run_id": run["run_id"], "variant": run["variant"], **run["params"], "seed": run["seed"]}
+
+
+def finished_row(run: dict, out_dir: Path):
+    """The row of a run that finished in an earlier start, or None (not run, or other parameters)."""
+    s, m = out_dir / "summary.json", out_dir / "sweep_run.json"
+    if not (s.exists() and m.exists()):
+        return None
+    try:
+        marker = json.loads(m.read_text())
+        summary = json.loads(s.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if marker.get("sets") != run["sets"] or marker.get("base") != run["base"]:
+        return None
+    row = _row_head(run)
+    row.update(status="done", error="", **{k: summary.get(k) for k in METRICS})
+    if "angle_of_repose_deg" in summary:
+        row["angle_of_repose_deg"] = summary["angle_of_repose_deg"]
+    row["task_s"] = 0.0
+    return row
+
+
+# ------------------------------------------------------------------ the sweep
+class _Bar:
+    def __init__(self, total, enabled):
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, unit="run", dynamic_ncols=True, smoothing=0.0)
+
+    def show(self, done, running, failed, n=0):
+        if self.bar:
+            self.bar.set_postfix_str(f"done {done}, running {running}, failed {failed}")
+            self.bar.update(n)
+
+    def close(self):
+        if self.bar:
+            self.bar.close()
+
+
+def run_sweep(sweep_file, out=None, scheduler=None, workers=None, threads_per_run=None, force=False,
+              progress=True, limit=None, log=print) -> dict:
+    """Run (or resume) a sweep; returns {"rows", "analysis", "ran"} (``ran``: run ids run now).
+
+    ``limit``: run at most this many new runs, then stop as if interrupted (for tests and
+    for slicing a long sweep)."""
+    sw = load_sweep(sweep_file)
+    out = Path(out) if out else sw["path"].parent / "output"
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    rows = {}
+    todo = []
+    for r in sw["runs"]:
+        d = out / "runs" / r["run_id"]
+        row = None if force else finished_row(r, d)
+        if row is not None:
+            rows[r["run_id"]] = row
+            continue
+        try:  # a bad override fails here, before any task: recorded, the others go on
+            load_case(r["base"], r["sets"])
+        except UserError as e:
+            rows[r["run_id"]] = {**_row_head(r), "status": "failed",
+                                 "error": f"UserError: {sw['path']}: run {r['run_id']}: {e}"[:500], "task_s": 0.0}
+            continue
+        todo.append(r)
+    if limit is not None:
+        todo = todo[:limit]
+    n_fail0 = sum(1 for x in rows.values() if x["status"] == "failed")
+    log(f"{sw['path']}: {len(sw['runs'])} runs, {len(rows) - n_fail0} finished before, {n_fail0} failed "
+        f"before starting, {len(todo)} to run -> {out}")
+    ran = []
+    if todo:
+        ran = _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress)
+    return {"rows": _ordered(sw, rows), "analysis": _write(sw, out, rows), "ran": ran, "out": out}
+
+
+def _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress):
+    from dask.distributed import Client, LocalCluster, as_completed
+    ncpu = os.cpu_count() or 1
+    cluster = None
+    if scheduler:
+        client = Client(scheduler)
+        nthreads = sum(client.nthreads().values()) or 1
+    else:
+        n = int(workers) if workers else max(1, min(len(todo), ncpu))
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=40)
+        client = Client(cluster)
+        nthreads = n
+    tpr = int(threads_per_run) if threads_per_run else max(1, ncpu // nthreads) if not scheduler else 1
+    ran = []
+    bar = _Bar(len(todo), progress)
+    failed = 0
+    try:
+        futs = {client.submit(run_one, r, str(out / "runs" / r["run_id"]), tpr, key=f"run-{r['run_id']}",
+                              pure=False): r for r in todo}
+        bar.show(0, min(len(futs), nthreads), 0)
+        done = 0
+        for fut in as_completed(futs):
+            r = futs[fut]
+            try:
+                row = fut.result()
+            except Exception as e:  # the worker died (killed, out of memory)
+                row = {**_row_head(r), "status": "failed", "error": f"{type(e).__name__}: {e}"[:500], "task_s": 0.0}
+            rows[r["run_id"]] = row
+            ran.append(r["run_id"])
+            done += 1
+            failed += row["status"] == "failed"
+            _write(sw, out, rows)
+            bar.show(done - failed, min(len(futs) - done, nthreads), failed, 1)
+    finally:
+        bar.close()
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return ran
+
+
+def _ordered(sw, rows):
+    return [rows[r["run_id"]] for r in sw["runs"] if r["run_id"] in rows]
+
+
+def _write(sw, out: Path, rows: dict):
+    ordered = _ordered(sw, rows)
+    cols = ["run_id", "variant", *sw["grid_keys"], "seed", "status", "error", *METRICS, "task_s"]
+    extra = sorted({k for r in ordered for k in r} - set(cols))
+    cols += extra
+    lines = [",".join(cols)]
+    for r in ordered:
+        lines.append(",".join(_csv(r.get(c)) for c in cols))
+    atomic_write_text(out / "sweep.csv", "\n".join(lines) + "\n")
+    analysis = analyse(sw, ordered, out)
+    atomic_write_json(out / "sweep.json", {"sweep": str(sw["path"]), "description": sw["description"],
+                                           "analysis_kind": sw["analysis"], "runs": ordered,
+                                           "analysis": analysis})
+    return analysis
+
+
+def _csv(v):
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return repr(v)
+    s = str(v)
+    if any(c in s for c in ',"\n'):
+        s = '"' + s.replace('"', '""') + '"'
+    return s
+
+
+# ------------------------------------------------------------------ analyses
+def _metric_key(rows):
+    kinds = {r.get("kind") for r in rows}
+    return "torque_Nmm" if kinds <= {"rotation"} else "force_N"
+
+
+def analyse(sw, rows, out: Path) -> dict:
+    ok = [r for r in rows if r["status"] == "done"]
+    res = {"runs": len(rows), "done": len(ok), "failed": len(rows) - len(ok)}
+    if not ok:
+        return res
+    try:
+        if sw["analysis"] == "shapes":
+            res["shapes"] = shapes_analysis(ok, out)
+        elif sw["analysis"] == "calibration":
+            res["calibration"] = calibration_analysis(sw, ok, out)
+        elif sw["analysis"] == "particle-size":
+            res["particle_size"] = particle_size_analysis(ok, out)
+        else:
+            res["groups"] = group_table(sw, ok)
+    except (ValueError, ZeroDivisionError, KeyError) as e:  # too few runs yet for the analysis
+        res["note"] = f"analysis incomplete: {type(e).__name__}: {e}"
+    return res
+
+
+def _stats(vals):
+    a = np.array([v for v in vals if v is not None and np.isfinite(v)], float)
+    if not len(a):
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": float(a.mean()), "std": float(a.std(ddof=1)) if len(a) > 1 else 0.0, "n": int(len(a))}
+
+
+def group_table(sw, rows):
+    """Mean and spread over the seeds of each (variant, grid point)."""
+    groups = {}
+    for r in rows:
+        key = (r["variant"], *[json.dumps(r.get(k)) for k in sw["grid_keys"]])
+        groups.setdefault(key, []).append(r)
+    out = []
+    for key, rs in groups.items():
+        mk = _metric_key(rs)
+        g = {"variant": key[0], **{k: rs[0].get(k) for k in sw["grid_keys"]}, "n": len(rs)}
+        for m in ("average", "maximum"):
+            st = _stats([r.get(f"{m}_{mk}") for r in rs])
+            g[f"{m}_{mk}_mean"], g[f"{m}_{mk}_std"] = st["mean"], st["std"]
+        g["wall_time_s_mean"] = _stats([r.get("wall_time_s") for r in rs])["mean"]
+        out.append(g)
+    return out
+
+
+def shapes_analysis(rows, out: Path):
+    """Per variant: mean and std by shape, percent to round, ranking, the spread across
+    shapes; a bar chart each (``shapes_<variant>.png``)."""
+    from .plots import shape_rows, shapes_plot
+    res = {}
+    for variant in dict.fromkeys(r["variant"] for r in rows):
+        rs = [r for r in rows if r["variant"] == variant]
+        table, mk = shape_rows(rs)
+        if not table:
+            continue
+        ranking = {m: [t["shape"] for t in sorted(table, key=lambda t: t[f"{m}_mean"])] for m in ("average", "maximum")}
+        spread = {}
+        for m in ("average", "maximum"):
+            v = [t[f"{m}_mean"] for t in table]
+            spread[f"{m}_percent"] = 100 * (max(v) - min(v)) / min(v) if min(v) > 0 else None
+        res[variant or "all"] = {"metric": mk, "table": table, "ranking_low_to_high": ranking,
+                                 "spread_across_shapes": spread}
+        shapes_plot(table, mk, out / f"shapes_{variant or 'all'}.png", title=variant)
+    return res
+
+
+def calibration_analysis(sw, rows, out: Path):
+    from .calibrate import calibration_from_runs, _plot
+    key = "materials.infill.density_kg_m3"
+    densities = [float(x) for x in dict.fromkeys(r[key] for r in rows)]
+    runs = [{"density_kg_m3": float(r[key]), "seed": r["seed"], "average_torque_Nmm": r["average_torque_Nmm"],
+             "maximum_torque_Nmm": r["maximum_torque_Nmm"]} for r in rows]
+    if len(densities) != 2:
+        raise ValueError(f"calibration needs runs at two densities, have {densities}")
+    cal = sw["calibration"]
+    res, mean = calibration_from_runs(runs, densities, float(cal["target_average_torque_Nmm"]),
+                                      cal.get("target_maximum_torque_Nmm"))
+    res["case"] = sw["variants"][0]["base"]
+    _plot(out, res, mean, densities)
+    return res
+
+
+def particle_size_analysis(rows, out: Path):
+    """Torque and wall time against the radius; wall time ~ a r^b fitted in log-log."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    mk = _metric_key(rows)
+    radii = sorted({float(r["bed.radius_m"]) for r in rows}, reverse=True)
+    table = []
+    for rad in radii:
+        sel = [r for r in rows if float(r["bed.radius_m"]) == rad]
+        a, m = _stats([r.get(f"average_{mk}") for r in sel]), _stats([r.get(f"maximum_{mk}") for r in sel])
+        w = _stats([r.get("wall_time_s") for r in sel])
+        table.append({"radius_mm": rad * 1e3, "n": a["n"], "spheres": int(np.mean([r["spheres"] for r in sel])),
+                      "steps": int(np.mean([r["steps"] for r in sel])), "average_mean": a["mean"],
+                      "average_std": a["std"], "maximum_mean": m["mean"], "maximum_std": m["std"],
+                      "wall_time_s": w["mean"]})
+    res = {"metric": mk, "table": table}
+    if len(table) >= 2:
+        x = np.log([t["radius_mm"] for t in table])
+        y = np.log([t["wall_time_s"] for t in table])
+        b, a0 = np.polyfit(x, y, 1)
+        res["wall_time_fit"] = {"exponent": float(b), "coefficient_s": float(math.exp(a0)),
+                                "form": "wall_time_s = coefficient_s * radius_mm ** exponent"}
+        res["wall_time_extrapolated_s"] = {f"{r:g}": float(math.exp(a0) * r ** b) for r in (4, 3, 2, 1)}
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    r = [t["radius_mm"] for t in table]
+    unit = "torque [N.mm]" if mk == "torque_Nmm" else "force [N]"
+    axes[0].errorbar(r, [t["average_mean"] for t in table], yerr=[t["average_std"] for t in table], fmt="o-",
+                     label="average", capsize=3)
+    axes[0].errorbar(r, [t["maximum_mean"] for t in table], yerr=[t["maximum_std"] for t in table], fmt="s-",
+                     label="maximum", capsize=3)
+    axes[0].set_xlabel("Sphere radius [mm]")
+    axes[0].set_ylabel(unit.capitalize())
+    axes[0].legend()
+    axes[1].loglog(r, [t["wall_time_s"] for t in table], "o", label="measured")
+    if "wall_time_fit" in res:
+        rr = np.array([1.0, 4.0])
+        f = res["wall_time_fit"]
+        axes[1].loglog(rr, f["coefficient_s"] * rr ** f["exponent"], "--",
+                       label=f"fit: r^{f['exponent']:.2f}")
+    axes[1].axhline(7 * 86400, color="k", ls=":", lw=1, label="thesis 1 mm: over a week")
+    axes[1].set_xlabel("Sphere radius [mm]")
+    axes[1].set_ylabel("Wall time [s]")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "particle_size.png", dpi=120)
+    plt.close(fig)
+    return res

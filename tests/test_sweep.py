@@ -1,0 +1,100 @@
+"""Sweeps on dask.distributed: one row per run with the right parameters, stop and resume
+without rerunning finished runs, a failing run recorded while the others complete."""
+import csv
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from coupling.cli import main
+from coupling.errors import UserError
+from coupling.sweep import load_sweep, run_sweep
+
+from .test_cases import CASES, SMOKE
+
+METRIC_COLS = ("average_torque_Nmm", "maximum_torque_Nmm", "spheres", "steps", "packing_fraction")
+
+
+def _write_sweep(folder: Path, shapes=("round", "square"), seeds=(1, 2)):
+    folder.mkdir(parents=True, exist_ok=True)
+    sets = ", ".join(json.dumps(s) for s in [*SMOKE, "record.field_interval_s=0", "solver.threads=1"])
+    (folder / "sweep.toml").write_text(
+        f'base = "{(CASES / "infill-rotation").as_posix()}"\nseeds = {list(seeds)}\nset = [{sets}]\n'
+        f'analysis = "shapes"\n[grid]\n"studs.shape" = {json.dumps(list(shapes))}\n')
+    return folder / "sweep.toml"
+
+
+def _table(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.fixture(scope="module")
+def full_sweep(tmp_path_factory):
+    f = _write_sweep(tmp_path_factory.mktemp("sweep_full"))
+    r = run_sweep(f, workers=2, progress=False, log=lambda *a: None)
+    return f, r
+
+
+def test_tiny_sweep_one_row_per_run_with_its_parameters(full_sweep):
+    f, r = full_sweep
+    rows = _table(r["out"] / "sweep.csv")
+    assert len(rows) == 4 and sorted(r["ran"]) == sorted(x["run_id"] for x in rows)
+    assert {(x["studs.shape"], x["seed"]) for x in rows} == {(s, str(k)) for s in ("round", "square") for k in (1, 2)}
+    for x in rows:
+        assert x["status"] == "done" and x["shape"] == x["studs.shape"]
+        cfg = tomllib.loads((r["out"] / "runs" / x["run_id"] / "config.resolved.toml").read_text())
+        assert cfg["studs"]["shape"] == x["studs.shape"] and cfg["solver"]["seed"] == int(x["seed"])
+        assert float(x["average_torque_Nmm"]) == json.loads(
+            (r["out"] / "runs" / x["run_id"] / "summary.json").read_text())["average_torque_Nmm"]
+    a = json.loads((r["out"] / "sweep.json").read_text())["analysis"]["shapes"]["all"]
+    assert [t["shape"] for t in a["table"]] == ["round", "square"] and all(t["n"] == 2 for t in a["table"])
+    assert a["table"][0]["average_vs_round_percent"] == 0.0
+    assert (r["out"] / "shapes_all.png").exists()
+
+
+def test_stop_and_resume_skips_finished_runs_same_table(full_sweep, tmp_path):
+    f, full = full_sweep
+    f2 = _write_sweep(tmp_path / "s")
+    first = run_sweep(f2, workers=2, progress=False, limit=2, log=lambda *a: None)
+    assert len(first["ran"]) == 2 and len(_table(first["out"] / "sweep.csv")) == 2
+    stamps = {rid: (first["out"] / "runs" / rid / "summary.json").stat().st_mtime_ns for rid in first["ran"]}
+    second = run_sweep(f2, workers=2, progress=False, log=lambda *a: None)
+    assert sorted(second["ran"]) == sorted(set(x["run_id"] for x in second["rows"]) - set(first["ran"]))
+    for rid, t in stamps.items():  # not run again
+        assert (second["out"] / "runs" / rid / "summary.json").stat().st_mtime_ns == t
+    a, b = _table(full["out"] / "sweep.csv"), _table(second["out"] / "sweep.csv")
+    assert [x["run_id"] for x in a] == [x["run_id"] for x in b]
+    for x, y in zip(a, b):
+        for c in METRIC_COLS:
+            assert x[c] == y[c], (x["run_id"], c)
+
+
+def test_failing_run_is_recorded_and_the_others_complete(tmp_path, capsys):
+    f = _write_sweep(tmp_path / "s", shapes=("round", "oval"), seeds=(1,))
+    assert main(["sweep", str(f), "--workers", "1", "--quiet"]) == 4  # some runs failed
+    rows = {x["studs.shape"]: x for x in _table(tmp_path / "s" / "output" / "sweep.csv")}
+    assert rows["round"]["status"] == "done" and rows["round"]["error"] == ""
+    assert rows["oval"]["status"] == "failed" and "'oval'" in rows["oval"]["error"] and "studs.shape" in rows["oval"]["error"]
+    assert "failed: shape=oval__seed1" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("text, match", [
+    ('base = "x"\nseed = [1]\n', "unknown key 'seed'"),
+    ('base = "nowhere"\n', "no case.toml"),
+    (f'base = "{CASES.as_posix()}/infill-rotation"\nanalysis = "pie"\n', "'analysis' = 'pie'"),
+    (f'base = "{CASES.as_posix()}/infill-rotation"\nrepeats = 0\n', "'repeats' = 0"),
+    (f'base = "{CASES.as_posix()}/infill-rotation"\n[grid]\n"bed.radius_m" = 0.004\n', "grid.bed.radius_m"),
+])
+def test_bad_sweep_file_one_line_error(tmp_path, text, match):
+    (tmp_path / "sweep.toml").write_text(text)
+    with pytest.raises(UserError, match=match.replace("(", r"\(").replace(".", r"\.")):
+        load_sweep(tmp_path / "sweep.toml")
+
+
+@pytest.mark.parametrize("name", ["stud-shapes", "calibrate-density", "particle-size"])
+def test_shipped_sweeps_parse(name):
+    sw = load_sweep(CASES / name / "sweep.toml")
+    n = {"stud-shapes": 6 * 3 * 10, "calibrate-density": 2 * 3, "particle-size": 4}[name]
+    assert len(sw["runs"]) == n
