@@ -28,6 +28,7 @@ import numpy as np
 
 from .contact_geometry import closest_point_triangle, feature_vertices
 from .contact_law import frict_law, sphere_sphere_stiffness
+from .fibres import fibre_sphere_gather, fibre_step, fibre_wall_records
 from .jit import inline, kernel, prange
 
 # bits of the per-sphere ``blocked`` mask (Yade's blockedDOFs)
@@ -380,8 +381,9 @@ def phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
 def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
                   mprop, xv, vv, tris, twall, wall_mat, wall_w, pf, pti, ptj, adj_start, adj_pair, adj_role,
                   ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
-                  sphere_force, sphere_torque, disp2):
-    """Parallel region 2, per sphere: its wall contacts, the gather of its pair forces,
+                  sphere_force, sphere_torque, disp2, ext_f, ext_t, has_ext):
+    """Parallel region 2, per sphere: its wall contacts, the gather of its pair forces
+    (and, with ``has_ext``, of ``ext_f``/``ext_t``: its fibre contacts this step),
     Newton's law with Cundall damping (Yade cundallDamp2nd, gravity damped) and the
     leapfrog update; disp2[i] = squared displacement since the last list build."""
     n = pos.shape[0]
@@ -406,6 +408,13 @@ def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia,
                 tx += ptj[k, 0]
                 ty += ptj[k, 1]
                 tz += ptj[k, 2]
+        if has_ext:
+            fx += ext_f[i, 0]
+            fy += ext_f[i, 1]
+            fz += ext_f[i, 2]
+            tx += ext_t[i, 0]
+            ty += ext_t[i, 1]
+            tz += ext_t[i, 2]
         sphere_force[i, 0] = fx
         sphere_force[i, 1] = fy
         sphere_force[i, 2] = fz
@@ -511,8 +520,15 @@ def advance(n_steps, dt, gravity, damping, skin,
             adj_start, adj_pair, adj_role,
             ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
             sphere_force, sphere_torque, rec_force, rec_torque, rec_contacts,
-            vertex_force, accumulate_vertex):
+            vertex_force, accumulate_vertex, fib, fib_par, fib_slots, fib_ext_f, fib_ext_t, fwall):
     """Run up to ``n_steps`` steps; returns the number done (fewer when the lists need a rebuild).
+
+    Fibres (``dem.fibres``; ``fib`` empty arrays when there are none): ``fib_par`` =
+    (material id, radius [m], sub-steps per step, damping, skin [m]); ``fib_slots`` =
+    the sphere-segment contact slots (by tuft) and their sphere CSR; ``fwall`` the
+    node-wall contacts (:func:`dem.fibres.fibre_step`), added to the wall records.  Each step, after the
+    pair forces, the tufts advance over dt in sub-steps against the spheres (moving at
+    their velocity), and each sphere gets the sub-step average of its fibre forces.
 
     Records per step s: rec_force[s, w] and rec_torque[s, w] (force on wall w [N], torque
     about its pivot [N m]), rec_contacts[s, 0/1] (sphere-sphere / sphere-wall contacts).
@@ -521,16 +537,28 @@ def advance(n_steps, dt, gravity, damping, skin,
     """
     disp2 = np.zeros(pos.shape[0])
     done = 0
+    has_fib = fib[0].shape[0] > 0
+    fmat, frad, fsub, fdamp, fskin = int(fib_par[0]), fib_par[1], int(fib_par[2]), fib_par[3], fib_par[4]
+    fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, sph_start, sph_slot, fx_build \
+        = fib_slots
     for step in range(n_steps):
         phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
                     pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, pf, pti, ptj,
                     Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
+        if has_fib:
+            fibre_step(dt, fsub, gravity, fdamp, fib, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
+                       fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
+                       xv, vv, tris, twall, wall_mat, wall_w, fwall)
+            fibre_sphere_gather(pos.shape[0], fs_sph, fs_f, fs_t, sph_start, sph_slot, fib_ext_f, fib_ext_t)
         phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
                       mprop, xv, vv, tris, twall, wall_mat, wall_w, pf, pti, ptj, adj_start, adj_pair, adj_role,
                       ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
-                      sphere_force, sphere_torque, disp2)
+                      sphere_force, sphere_torque, disp2, fib_ext_f, fib_ext_t, has_fib)
         phase_walls(step, tris, twall, wall_p, wall_R, pair_on, ws_tri, ws_q, ws_valid, ws_f,
                     rec_force, rec_torque, rec_contacts, vertex_force, accumulate_vertex)
+        if has_fib:
+            fibre_wall_records(step, tris, wall_p, wall_R, fwall, rec_force, rec_torque, vertex_force,
+                               accumulate_vertex)
         update_wall_poses(dt, wall_R, wall_t, wall_p, wall_v, wall_w)
         for k in range(u.shape[0]):  # elastic vertex offsets move at their rate (0 for rigid walls)
             for d in range(3):
@@ -538,4 +566,32 @@ def advance(n_steps, dt, gravity, damping, skin,
         done = step + 1
         if lists_stale(disp2, xv, xv_build, vv, dt, skin):
             break
+        if has_fib and fibres_stale(disp2, fib[0], fx_build, xv, xv_build, vv, dt, fskin):
+            break
     return done
+
+
+@kernel
+def fibres_stale(disp2, x, x_build, xv, xv_build, vv, dt, skin):
+    """The sphere-segment and node-wall lists hold while d_node + max(d_sphere, d_wall) <
+    skin (they kept every candidate within r + r_fibre + skin)."""
+    dmax2 = 0.0
+    for i in range(disp2.shape[0]):
+        if disp2[i] > dmax2:
+            dmax2 = disp2[i]
+    nmax2 = 0.0
+    for k in range(x.shape[0]):
+        d2 = (x[k, 0] - x_build[k, 0]) ** 2 + (x[k, 1] - x_build[k, 1]) ** 2 + (x[k, 2] - x_build[k, 2]) ** 2
+        if d2 > nmax2:
+            nmax2 = d2
+    wmax2 = 0.0
+    vmax2 = 0.0
+    for k in range(xv.shape[0]):
+        dv2 = (xv[k, 0] - xv_build[k, 0]) ** 2 + (xv[k, 1] - xv_build[k, 1]) ** 2 + (xv[k, 2] - xv_build[k, 2]) ** 2
+        if dv2 > wmax2:
+            wmax2 = dv2
+        sp2 = vv[k, 0] ** 2 + vv[k, 1] ** 2 + vv[k, 2] ** 2
+        if sp2 > vmax2:
+            vmax2 = sp2
+    dw = math.sqrt(wmax2) + 1.01 * math.sqrt(vmax2) * dt
+    return math.sqrt(nmax2) + max(math.sqrt(dmax2), dw) >= skin

@@ -74,6 +74,10 @@ class Scene:
         self._lists_ok = False
         #: optional (lo, hi) box [m]: a sphere found outside it is frozen and counted lost
         self.domain = None
+        #: grass (dem.fibres.FibreSet) or None; fibre sub-steps per DEM step (set with dt)
+        self.fibres = None
+        self.fibre_substeps = 1
+        self.max_fibre_substeps = 2000
         self.lost = np.zeros(0, dtype=bool)
 
     # ---------------------------------------------------------------- building
@@ -139,6 +143,35 @@ class Scene:
         self._walls_dirty = True
         self._lists_ok = False
         return len(self.wall_names) - 1
+
+    def add_fibres(self, fibres, max_substeps: int = 2000):
+        """Add the grass (a :class:`dem.fibres.FibreSet` whose ``material`` is a material id of
+        this scene).  ``max_substeps``: the most fibre sub-steps per DEM step accepted."""
+        if not 0 <= fibres.material < len(self.materials):
+            raise ValueError(f"unknown fibre material id {fibres.material}")
+        if self.fibres is not None:
+            raise ValueError("the scene has fibres already (one FibreSet per scene)")
+        self.fibres = fibres
+        self.max_fibre_substeps = int(max_substeps)
+        self._lists_ok = False
+
+    def _fibre_contact_kn(self) -> float:
+        """Largest normal stiffness on a fibre node [N/m]: sphere-fibre over the sphere
+        materials present, and node-wall (radius r_fibre on both sides) over the walls."""
+        f = self.fibres
+        mf = self.materials[f.material]
+        best = 0.0
+        rf = f.spec.radius_m
+        for w in np.unique(self.wall_mat):
+            mw = self.materials[w]
+            kn, _ = contact_stiffness(mf.young_Pa, rf, mf.poisson, mw.young_Pa, rf, mw.poisson)
+            best = max(best, kn)
+        for k in np.unique(self.mat):
+            mk = self.materials[k]
+            r = float(self.radius[self.mat == k].max())
+            kn, _ = contact_stiffness(mk.young_Pa, r, mk.poisson, mf.young_Pa, rf, mf.poisson)
+            best = max(best, kn)
+        return best
 
     def set_wall_motion(self, wall: int, velocity_m_s=(0.0, 0.0, 0.0), angular_velocity_rad_s=(0.0, 0.0, 0.0)):
         """Prescribed rigid motion from now on: pivot velocity and angular velocity about the pivot."""
@@ -242,6 +275,13 @@ class Scene:
             dt = critical_time_step(m[i] / 2.0, inertia[i] / 2.0, r, kn, ks)
             if self.n_spheres > 1 and dt < best[0]:
                 best = (dt, f"sphere {i} (radius {r:.4g} m, material {mk.name or k}) against a sphere")
+            if self.fibres is not None:
+                f = self.fibres
+                mf = self.materials[f.material]
+                kn, ks = contact_stiffness(mk.young_Pa, r, mk.poisson, mf.young_Pa, f.spec.radius_m, mf.poisson)
+                dt = critical_time_step(m[i], inertia[i], r, kn, ks)
+                if dt < best[0]:
+                    best = (dt, f"sphere {i} (radius {r:.4g} m, material {mk.name or k}) against a fibre")
             for w in range(len(self.wall_names)):
                 mw = self.materials[self.wall_mat[w]]
                 kn, ks = contact_stiffness(mk.young_Pa, r, mk.poisson, mw.young_Pa, r, mw.poisson)
@@ -257,6 +297,16 @@ class Scene:
         if dt > crit:
             raise TimeStepError(f"time step {dt:.4g} s is above the critical step {crit:.4g} s of {who}; "
                                 f"largest safe dt is {crit:.4g} s")
+        if self.fibres is not None:
+            from .fibres import substeps_needed
+            h = self.fibres.critical_substep(self._fibre_contact_kn())
+            n = substeps_needed(dt, h)
+            if n > self.max_fibre_substeps:
+                raise TimeStepError(
+                    f"the fibres need {n} sub-steps per DEM step of {dt:.4g} s (critical fibre step "
+                    f"{h:.4g} s), above the limit of {self.max_fibre_substeps}: raise the fibre density or "
+                    f"the segment length, stiffen less, or raise the sub-step limit")
+            self.fibre_substeps = n
         self.dt = float(dt)
 
     # ---------------------------------------------------------------- lists
@@ -319,10 +369,65 @@ class Scene:
         self._slots = dict(start=ws_start, tri=ws_tri, fs=wfs, mr=wmr, n=wn, on=won,
                            q=np.zeros((s, 6)), d=np.zeros(s), feat=np.zeros(s, np.int64),
                            k=np.zeros((s, 2), np.int64), valid=np.zeros(s, np.uint8), f=np.zeros((s, 3)))
+        self._rebuild_fibre_slots(skin)
         self.pos_build = self.pos.copy()
         self.xv_build = self.xv.copy()
         self._lists_ok = True
         self.n_rebuilds += 1
+
+    def _rebuild_fibre_slots(self, skin):
+        from . import fibres as fb
+        f = self.fibres
+        n = self.n_spheres
+        if f is None:
+            z3 = np.zeros((0, 3))
+            self._fslots = dict(seg=np.zeros(0, np.int64), sph=np.zeros(0, np.int64), fs=z3, mr=z3.copy(),
+                                n=z3.copy(), on=np.zeros(0, np.uint8), valid=np.zeros(0, np.int64), f=z3.copy(),
+                                t=z3.copy(), tuft_start=np.zeros(1, np.int64), sph_start=np.zeros(n + 1, np.int64),
+                                sph_slot=np.zeros(0, np.int64), x_build=z3.copy())
+            self._fwall = fb.empty_wall_slots(0, len(self.wall_names))
+            return
+        rf = f.spec.radius_m
+        reach = float(self.radius.max()) + rf + skin
+        lo, cell, dims, cstart, citems = fb.bin_segments(f.x, f.seg_a, f.seg_b, reach)
+        seg, sph, tstart = fb.build_fibre_slots(self.pos, self.radius, skin, f.x, f.seg_a, f.seg_b, rf, f.seg_tuft,
+                                                f.n_tufts, lo, cell, dims, cstart, citems)
+        m = len(seg)
+        fs, mr, nn, on = np.zeros((m, 3)), np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m, np.uint8)
+        old = getattr(self, "_fslots", None)
+        if old is not None and len(old["seg"]) and m:
+            key_old = old["sph"] * f.n_segments + old["seg"]
+            key_new = sph * f.n_segments + seg
+            order = np.argsort(key_old)
+            pos_ = np.searchsorted(key_old[order], key_new)
+            pos_ = np.minimum(pos_, len(order) - 1)
+            hit = key_old[order][pos_] == key_new
+            src = order[pos_[hit]]
+            keep = old["on"][src].astype(bool)
+            dst = np.nonzero(hit)[0][keep]
+            src = src[keep]
+            fs[dst], mr[dst], nn[dst], on[dst] = old["fs"][src], old["mr"][src], old["n"][src], 1
+        order = np.argsort(sph, kind="stable")
+        sph_start = np.concatenate([[0], np.cumsum(np.bincount(sph, minlength=n))]).astype(np.int64)
+        self._fslots = dict(seg=seg, sph=sph, fs=fs, mr=mr, n=nn, on=on, valid=np.zeros(m, np.int64),
+                            f=np.zeros((m, 3)), t=np.zeros((m, 3)), tuft_start=tstart, sph_start=sph_start,
+                            sph_slot=order.astype(np.int64), x_build=f.x.copy())
+        # node-wall candidates (the fibre nodes as spheres of radius rf), node CSR
+        nn_ = len(f.x)
+        nwall = len(self.wall_names)
+        old_fw = getattr(self, "_fwall", None)
+        if len(self.tris) and not f.rigid:
+            rfa = np.full(nn_, rf)
+            glo, gcell, gdims = neighbors.grid_for(f.x, rfa, skin)
+            nstart, ntri = neighbors.build_wall_slots(f.x, rfa, skin, self.xv, self.tris, glo, gcell, gdims,
+                                                      rf + skin)
+        else:
+            nstart, ntri = np.zeros(nn_ + 1, np.int64), np.zeros(0, np.int64)
+        fw = fb.empty_wall_slots(nn_, nwall)
+        if old_fw is not None and old_fw[2].shape == fw[2].shape:  # per (node, wall) history carries over
+            for k in range(2, 9):
+                fw[k][...] = old_fw[k]
+        self._fwall = (nstart, ntri) + fw[2:]
 
     # ---------------------------------------------------------------- running
     def run(self, n_steps: int, accumulate_vertex_forces: bool = False, progress=None,
@@ -355,10 +460,15 @@ class Scene:
         t0 = self.time_s
         done = 0
         wall_R = self.wall_R if nw else np.zeros((0, 3, 3))
+        fib, fib_par = self._fibre_args()
+        self.fibre_force = np.zeros((self.n_spheres, 3))
+        self.fibre_torque = np.zeros((self.n_spheres, 3))
         while done < n_steps:
             if not self._lists_ok:
                 self._rebuild()
-            P, S = self._pairs, self._slots
+            P, S, Q = self._pairs, self._slots, self._fslots
+            fib_slots = (Q["seg"], Q["sph"], Q["fs"], Q["mr"], Q["n"], Q["on"], Q["valid"], Q["f"], Q["t"],
+                         Q["tuft_start"], Q["sph_start"], Q["sph_slot"], Q["x_build"])
             k = engine.advance(
                 min(n_steps - done, chunk_steps), self.dt, self.gravity, self.damping, self.skin,
                 self.pos, self.vel, self.angvel, self.radius, mass, inertia, self.mat, self.blocked, self.pos_build,
@@ -370,7 +480,8 @@ class Scene:
                 S["start"], S["tri"], S["fs"], S["mr"], S["n"], S["on"], S["q"], S["d"], S["feat"], S["k"],
                 S["valid"], S["f"],
                 self.sphere_force, self.sphere_torque, rec_f[done:], rec_t[done:], rec_c[done:],
-                self.vertex_force_sum, accumulate_vertex_forces)
+                self.vertex_force_sum, accumulate_vertex_forces, fib, fib_par, fib_slots,
+                self.fibre_force, self.fibre_torque, self._fwall)
             done += k
             self.step_count += k
             # the kernel stops when the lists are stale, or at a chunk's end: check which
@@ -382,8 +493,20 @@ class Scene:
         time = t0 + self.dt * np.arange(1, n_steps + 1)
         return Records(time, rec_f[:, :nw], rec_t[:, :nw], rec_c)
 
+    def _fibre_args(self):
+        f = self.fibres
+        if f is None:
+            from .fibres import empty_arrays
+            return empty_arrays(), np.array([0.0, 0.0, 1.0, 0.0, 0.0])
+        return f.arrays(), np.array([float(f.material), f.spec.radius_m, float(self.fibre_substeps), f.damping,
+                                     self.skin])
+
     def _fresh_enough(self) -> bool:
         d = np.sqrt(((self.pos - self.pos_build) ** 2).sum(axis=1)).max()
+        if self.fibres is not None:
+            dn = np.sqrt(((self.fibres.x - self._fslots["x_build"]) ** 2).sum(axis=1)).max()
+            if d + dn >= self.skin:
+                return False
         if len(self.xv):
             self._place_vertices()
             w = np.sqrt(((self.xv - self.xv_build) ** 2).sum(axis=1)).max()
@@ -403,6 +526,10 @@ class Scene:
         snap["_pairs"] = {k: v.copy() for k, v in self._pairs.items()}
         snap["_slots"] = {k: v.copy() for k, v in self._slots.items()}
         snap["_scalars"] = (self.time_s, self.step_count, self.n_rebuilds, self._lists_ok)
+        if self.fibres is not None:
+            snap["_fib"] = (self.fibres.x.copy(), self.fibres.v.copy())
+            snap["_fslots"] = {k: v.copy() for k, v in self._fslots.items()}
+            snap["_fwall"] = tuple(a.copy() for a in self._fwall)
         return snap
 
     def restore(self, snap: dict):
@@ -413,6 +540,11 @@ class Scene:
         self._pairs = {k: v.copy() for k, v in snap["_pairs"].items()}
         self._slots = {k: v.copy() for k, v in snap["_slots"].items()}
         self.time_s, self.step_count, self.n_rebuilds, self._lists_ok = snap["_scalars"]
+        if "_fib" in snap:  # in place: the compiled step holds these arrays
+            self.fibres.x[:] = snap["_fib"][0]
+            self.fibres.v[:] = snap["_fib"][1]
+            self._fslots = {k: v.copy() for k, v in snap["_fslots"].items()}
+            self._fwall = tuple(a.copy() for a in snap["_fwall"])
 
     # ---------------------------------------------------------------- queries
     def kinetic_energy(self) -> float:

@@ -1,0 +1,696 @@
+"""Flexible grass: elastic fibre tufts rooted in the backing, sub-cycled inside the DEM step.
+
+The fibre model
+---------------
+Each tuft is a chain of nodes (translational DOF, lumped masses rho A l) joined by
+cylindrical segments of radius ``radius_m``, clamped at the backing: the root node is
+fixed and a fixed *ghost* node one segment length below it holds the root tangent.
+
+* Stretching: a linear spring per segment, k_s = E A / l0, force k_s (|e| - l0) e/|e|.
+* Bending: at every interior node (and at the root, through the ghost node) a turning-angle
+  spring with energy V = k_b (1 - cos theta), cos theta = e1.e2 / (|e1| |e2|), k_b = E I / l,
+  l the node's Voronoi length (l0 inside, l0 / 2 at the root).  For small theta, V = (E I / l) theta^2 / 2, the
+  discrete bending energy of a naturally straight isotropic rod (Bergou et al. 2008,
+  "Discrete elastic rods", ACM TOG 27:63, eq. 3 with the curvature 2 tan(theta/2) replaced
+  by 2 sin(theta/2); the two agree to O(theta^3) per node, and the difference vanishes as
+  the chain is refined).  Forces are the exact gradient of V, so the model conserves
+  energy under a symplectic integrator.
+* Twisting: for a naturally straight rod of circular section, twist decouples from the
+  centreline (Bergou et al. 2008, sec. 4.2: the twist is then uniform and quasistatic and
+  exerts no force on the centreline).  The torsional stiffness G J is therefore computed
+  and reported but has no DOF to act on; the consequence is that a contact's friction
+  moment about the fibre axis is not resisted by the fibre (it acts on the sphere only).
+* Sphere-fibre contacts: capsule geometry (closest point on the segment axis, overlap
+  r_sphere + r_fibre - distance), the same Cundall-Strack law as sphere-wall contacts,
+  with Ip2_FrictMat_FrictMat_FrictPhys stiffness from the sphere and fibre radii (as Yade
+  does for Ig2_Sphere_GridConnection, Effeindzourou et al. 2016, Geotextiles and
+  Geomembranes 44:143).  Where two segments meet at a node, one contact: the contact at a
+  shared node belongs to the lower segment, kept only if the upper segment's closest point
+  is that node too.  The force on the fibre is split onto the segment's two nodes by the
+  linear weights of the closest point (force conserved; the moment too, since the point
+  lies on the segment).
+* Fibre-fibre contacts are not modelled: tufts stand 9 mm apart (x) and 19 mm (y) with
+  diameters of 1.2-2.4 mm and meet only when bent over by a stud; they then pass through
+  each other (a known limit, said in the README).
+
+Stability (the thesis's failure, section 5.2 and App. J)
+---------------------------------------------------------
+An explicit fibre at the sphere time step is unstable: its critical step is
+2 / omega_max with omega_max^2 <= max_node (sum_j |K_ij|) / m_i (Gershgorin), orders of
+magnitude below the sphere step for E ~ 1 GPa (and worse at the thesis's 10 kg/m3).  Each
+DEM step therefore advances the fibres in ``n_sub`` sub-steps of dt / n_sub (leapfrog),
+with their sphere contacts evaluated at every sub-step against the spheres moving at their
+current velocity; each sphere then receives the sub-step average of its fibre forces in
+the DEM step.  :func:`substeps_needed` picks n_sub from the critical step (contact stiffness
+included) with a safety factor, and :class:`FibreSet` refuses a setting that needs more
+than ``max_substeps``.
+
+Units: SI.  Layout per thesis section 3.3 and Appendix J (see :func:`tuft_layout`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .contact_geometry import closest_point_triangle
+from .contact_law import frict_law, sphere_sphere_stiffness
+from .jit import inline, kernel, prange
+
+#: polyethylene monofilament, the usual artificial-grass fibre: E about 0.8-1.2 GPa,
+#: density 915-940 kg/m3 (e.g. Sanchez-Soto et al. on PE turf yarns; LDPE/LLDPE data in
+#: Mark, "Physical Properties of Polymers Handbook", 2007, ch. 30: E 0.1-1.2 GPa,
+#: rho 0.92 g/cm3).  Defaults: E = 1 GPa, rho = 920 kg/m3, G = E / (2 (1 + 0.4)).
+PE_YOUNG_PA = 1.0e9
+PE_DENSITY_KG_M3 = 920.0
+#: the thesis's frozen-grass script values (App. J): E = 3 GPa, density 10 kg/m3
+THESIS_YOUNG_PA = 3.0e9
+THESIS_DENSITY_KG_M3 = 10.0
+
+
+@dataclass
+class FibreSpec:
+    """One tuft's mechanics.  ``radius_m``: segment (capsule) radius; the thesis text
+    gives a lumped tuft diameter of 2.3812 mm (radius 1.1906 mm), its script a radius of
+    0.6 mm; the default follows the script (one fibre bundle of 1.2 mm)."""
+
+    young_Pa: float = PE_YOUNG_PA
+    density_kg_m3: float = PE_DENSITY_KG_M3
+    radius_m: float = 0.6e-3
+    poisson_continuum: float = 0.4
+    height_m: float = 22e-3
+    segments: int = 10
+
+    @property
+    def area_m2(self):
+        return math.pi * self.radius_m ** 2
+
+    @property
+    def second_moment_m4(self):
+        return math.pi * self.radius_m ** 4 / 4.0
+
+    @property
+    def shear_modulus_Pa(self):
+        return self.young_Pa / (2.0 * (1.0 + self.poisson_continuum))
+
+    @property
+    def torsion_stiffness_Nm2(self):
+        """G J, J = pi r^4 / 2 (reported; twist decouples, see the module docstring)."""
+        return self.shear_modulus_Pa * math.pi * self.radius_m ** 4 / 2.0
+
+
+def tuft_layout(box_inside_m: float, dx_m: float = 9e-3, dy_m: float = 19.05e-3):
+    """Root positions (x, y) of the tufts: rows ``dx_m`` apart along x and ``dy_m`` along y,
+    centred in the box (thesis section 3.3, App. J: 9 mm and 19.05 mm)."""
+    half = box_inside_m / 2.0
+    nx = int(math.floor((box_inside_m - 1e-9) / dx_m))
+    ny = int(math.floor((box_inside_m - 1e-9) / dy_m))
+    xs = (np.arange(nx + 1) - nx / 2.0) * dx_m
+    ys = (np.arange(ny + 1) - ny / 2.0) * dy_m
+    xs = xs[np.abs(xs) < half - 1e-9]
+    ys = ys[np.abs(ys) < half - 1e-9]
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    return np.column_stack([X.ravel(), Y.ravel()])
+
+
+class FibreSet:
+    """Tufts as arrays for the compiled step.
+
+    Per tuft q: nodes ``node_start[q] .. node_start[q+1]`` (ghost, root, free nodes to the
+    tip), segments ``seg_start[q] ..`` (root to tip; ``seg_a``, ``seg_b`` node ids), bends
+    ``bend_start[q] ..`` (node triples).  ``free``: 1 where the node moves (0: ghost, root,
+    and every node in rigid mode).
+    """
+
+    def __init__(self, roots, spec: FibreSpec, material: int, direction=(0.0, 0.0, 1.0), rigid: bool = False,
+                 damping: float = 0.0):
+        roots = np.atleast_2d(np.asarray(roots, dtype=np.float64))
+        if roots.shape[1] == 2:
+            roots = np.column_stack([roots, np.zeros(len(roots))])
+        if spec.segments < 2:
+            raise ValueError(f"a tuft needs at least 2 segments, got {spec.segments}")
+        for name in ("young_Pa", "density_kg_m3", "radius_m", "height_m"):
+            if not getattr(spec, name) > 0:
+                raise ValueError(f"fibre {name} must be > 0, got {getattr(spec, name)}")
+        self.spec = spec
+        self.material = int(material)
+        self.rigid = bool(rigid)
+        self.damping = float(damping)
+        d = np.asarray(direction, dtype=np.float64)
+        d = d / np.linalg.norm(d)
+        n = spec.segments
+        l0 = spec.height_m / n
+        nq = len(roots)
+        npt = n + 2  # ghost, root, n free
+        s = np.arange(-1, n + 1) * l0
+        X = (roots[:, None, :] + s[None, :, None] * d[None, None, :]).reshape(-1, 3)
+        self.x = np.ascontiguousarray(X)
+        self.x0 = self.x.copy()
+        self.v = np.zeros_like(self.x)
+        self.node_start = np.arange(nq + 1, dtype=np.int64) * npt
+        free = np.zeros((nq, npt), dtype=np.uint8)
+        if not rigid:
+            free[:, 2:] = 1
+        self.free = free.ravel()
+        A = spec.area_m2
+        m = np.zeros((nq, npt))
+        m[:, 2:-1] = spec.density_kg_m3 * A * l0
+        m[:, -1] = spec.density_kg_m3 * A * l0 / 2.0
+        m[:, :2] = spec.density_kg_m3 * A * l0  # fixed nodes: any positive mass
+        self.mass = m.ravel()
+        base = self.node_start[:-1, None]
+        k = np.arange(n)
+        self.seg_a = (base + 1 + k[None, :]).ravel().astype(np.int64)
+        self.seg_b = self.seg_a + 1
+        self.seg_start = np.arange(nq + 1, dtype=np.int64) * n
+        self.seg_tuft = np.repeat(np.arange(nq), n).astype(np.int64)
+        self.seg_l0 = np.full(nq * n, l0)
+        self.seg_ks = np.full(nq * n, spec.young_Pa * A / l0)
+        prev = np.tile(np.arange(n) - 1, nq) + np.repeat(self.seg_start[:-1], n)
+        nxt = np.tile(np.arange(n) + 1, nq) + np.repeat(self.seg_start[:-1], n)
+        first = np.tile(np.arange(n) == 0, nq)
+        last = np.tile(np.arange(n) == n - 1, nq)
+        self.seg_prev = np.where(first, -1, prev).astype(np.int64)
+        self.seg_next = np.where(last, -1, nxt).astype(np.int64)
+        j = np.arange(n)  # bends centred on the root (j = 0) .. the last interior node
+        self.bend = np.column_stack([(base + j[None, :]).ravel(), (base + 1 + j[None, :]).ravel(),
+                                     (base + 2 + j[None, :]).ravel()]).astype(np.int64)
+        self.bend_start = np.arange(nq + 1, dtype=np.int64) * n
+        # k_b = E I / l_j, l_j the node's Voronoi length: l0 inside, l0 / 2 at the root (the ghost
+        # segment is not fibre): the discrete tip deflection is then the trapezoid rule of the
+        # beam's, O(1/n^2) (with l0 at the root it would be O(1/n))
+        kb = np.full((nq, n), spec.young_Pa * spec.second_moment_m4 / l0)
+        kb[:, 0] *= 2.0
+        self.bend_kb = kb.ravel()
+        self.ext = np.zeros_like(self.x)  # external force on nodes (tests: tip loads) [N]
+        self.x_build = self.x.copy()
+
+    @property
+    def n_tufts(self) -> int:
+        return len(self.node_start) - 1
+
+    @property
+    def n_segments(self) -> int:
+        return len(self.seg_a)
+
+    def tip_nodes(self) -> np.ndarray:
+        return self.node_start[1:] - 1
+
+    def energy(self, gravity=(0.0, 0.0, 0.0)) -> dict:
+        """Kinetic, stretching, bending and gravitational energy [J] (free nodes' kinetic)."""
+        return fibre_energy(self.x, self.v, self.mass, self.free, self.seg_a, self.seg_b, self.seg_l0, self.seg_ks,
+                            self.bend, self.bend_kb, np.asarray(gravity, float))
+
+    def critical_substep(self, contact_kn: float = 0.0, contacts_per_node: float = 2.0) -> float:
+        """2 / omega_max [s] of the free fibre nodes (Gershgorin bound of the stiffness,
+        stretching, bending and ``contacts_per_node`` sphere contacts of stiffness kn)."""
+        if self.rigid:
+            return math.inf
+        row = np.zeros(len(self.x))
+        np.add.at(row, self.seg_a, 2.0 * self.seg_ks)
+        np.add.at(row, self.seg_b, 2.0 * self.seg_ks)
+        kb = self.bend_kb / self.seg_l0[0] ** 2
+        np.add.at(row, self.bend[:, 0], 4.0 * kb)
+        np.add.at(row, self.bend[:, 1], 8.0 * kb)
+        np.add.at(row, self.bend[:, 2], 4.0 * kb)
+        row += contacts_per_node * contact_kn
+        f = self.free.astype(bool)
+        w2 = (row[f] / self.mass[f]).max()
+        return 2.0 / math.sqrt(w2)
+
+    def arrays(self):
+        """The tuple the compiled step takes (see :func:`fibre_step`)."""
+        return (self.x, self.v, self.mass, self.free, self.node_start, self.seg_a, self.seg_b, self.seg_l0,
+                self.seg_ks, self.seg_prev, self.seg_next, self.seg_start, self.bend, self.bend_kb, self.bend_start,
+                self.ext)
+
+
+def substeps_needed(dt: float, h_crit: float, safety: float = 0.5) -> int:
+    """Sub-steps per DEM step so that each is at most ``safety`` x the critical fibre step."""
+    if not math.isfinite(h_crit):
+        return 1
+    return max(1, int(math.ceil(dt / (safety * h_crit))))
+
+
+# ---------------------------------------------------------------------------- kernels
+@inline
+def _closest_on_segment(px, py, pz, ax, ay, az, bx, by, bz):
+    """Parameter t in [0, 1] of the point of segment ab closest to p, and that point."""
+    ex, ey, ez = bx - ax, by - ay, bz - az
+    ee = ex * ex + ey * ey + ez * ez
+    t = ((px - ax) * ex + (py - ay) * ey + (pz - az) * ez) / ee
+    if t < 0.0:
+        t = 0.0
+    elif t > 1.0:
+        t = 1.0
+    return t, ax + t * ex, ay + t * ey, az + t * ez
+
+
+@inline
+def segment_contact_owned(p, x, seg_a, seg_b, seg_prev, seg_next, s):
+    """(valid, t, qx, qy, qz) of the contact of the sphere centred at p with segment s:
+    one contact where two segments meet (see the module docstring)."""
+    a, b = seg_a[s], seg_b[s]
+    t, qx, qy, qz = _closest_on_segment(p[0], p[1], p[2], x[a, 0], x[a, 1], x[a, 2], x[b, 0], x[b, 1], x[b, 2])
+    ok = True
+    if t <= 0.0 and seg_prev[s] >= 0:
+        ok = False  # the node is the lower segment's (or that segment is closer)
+    elif t >= 1.0 and seg_next[s] >= 0:
+        n = seg_next[s]
+        a2, b2 = seg_a[n], seg_b[n]
+        t2, _, _, _ = _closest_on_segment(p[0], p[1], p[2], x[a2, 0], x[a2, 1], x[a2, 2], x[b2, 0], x[b2, 1],
+                                          x[b2, 2])
+        ok = t2 <= 0.0
+    return ok, t, qx, qy, qz
+
+
+@kernel(parallel=True)
+def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, radius, mass, mat, mprop,
+               fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
+               xv, vv, tris, twall, wall_mat, wall_w, fwall):
+    """Advance every tuft over one DEM step dt in ``n_sub`` leapfrog sub-steps, parallel
+    over tufts (each writes only its own nodes and contact slots).
+
+    Contact slots are ordered by tuft (``fs_tuft_start``); at each sub-step a slot's sphere
+    is at pos + vel tau (tau the time into the step).  ``fs_f``/``fs_t`` receive the
+    sub-step average force and torque *on the sphere*; ``fs_valid`` the number of sub-steps
+    the contact was active.  ``fib``: :meth:`FibreSet.arrays`; ``fmat``, ``rf``: the
+    fibres' material id and radius [m].
+
+    Node-wall contacts (studs, box): each free node is a sphere of radius rf against the
+    walls' triangles (vertices at xv + vv tau); per node and wall one contact, at the
+    closest point of that wall's candidate triangles (``fwall``: node CSR of candidate
+    triangles, and per node and wall the shear history, the sub-step average force *on
+    the wall* and the last contact point, triangle and barycentric weights).  ``damping``: Cundall's non-viscous damping on the fibre nodes.
+    """
+    x, v, m, free, node_start, seg_a, seg_b, seg_l0, seg_ks, seg_prev, seg_next, seg_start, bend, bend_kb, \
+        bend_start, ext = fib
+    nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt = fwall
+    n_walls = fw_on.shape[1]
+    nq = node_start.shape[0] - 1
+    h = dt / n_sub
+    for q in prange(nq):
+        n0, n1 = node_start[q], node_start[q + 1]
+        c0, c1 = fs_tuft_start[q], fs_tuft_start[q + 1]
+        F = np.zeros((n1 - n0, 3))
+        for c in range(c0, c1):
+            for d in range(3):
+                fs_f[c, d] = 0.0
+                fs_t[c, d] = 0.0
+            fs_valid[c] = 0
+        p = np.empty(3)
+        for g in range(n0, n1):
+            for w in range(n_walls):
+                fw_f[g, w, 0] = 0.0
+                fw_f[g, w, 1] = 0.0
+                fw_f[g, w, 2] = 0.0
+        for sub in range(n_sub):
+            tau = sub * h
+            for a in range(n1 - n0):
+                F[a, 0] = ext[n0 + a, 0] + m[n0 + a] * gravity[0]
+                F[a, 1] = ext[n0 + a, 1] + m[n0 + a] * gravity[1]
+                F[a, 2] = ext[n0 + a, 2] + m[n0 + a] * gravity[2]
+            for s in range(seg_start[q], seg_start[q + 1]):
+                a, b = seg_a[s], seg_b[s]
+                ex, ey, ez = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
+                L = math.sqrt(ex * ex + ey * ey + ez * ez)
+                f = seg_ks[s] * (L - seg_l0[s]) / L
+                F[a - n0, 0] += f * ex
+                F[a - n0, 1] += f * ey
+                F[a - n0, 2] += f * ez
+                F[b - n0, 0] -= f * ex
+                F[b - n0, 1] -= f * ey
+                F[b - n0, 2] -= f * ez
+            for bb in range(bend_start[q], bend_start[q + 1]):
+                _bend_local(F, x, n0, bend[bb, 0], bend[bb, 1], bend[bb, 2], bend_kb[bb])
+            # sphere contacts at this sub-step
+            for c in range(c0, c1):
+                i = fs_sph[c]
+                s = fs_seg[c]
+                r = radius[i]
+                for d in range(3):
+                    p[d] = pos[i, d] + vel[i, d] * tau
+                ok, t, qx, qy, qz = segment_contact_owned(p, x, seg_a, seg_b, seg_prev, seg_next, s)
+                dx, dy, dz = p[0] - qx, p[1] - qy, p[2] - qz
+                dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+                un = r + rf - dist
+                if not ok or un <= 0.0 or dist <= 1e-12 * r:
+                    if fs_on[c]:
+                        fs_on[c] = 0
+                        for d in range(3):
+                            fs_fs[c, d] = 0.0
+                            fs_mr[c, d] = 0.0
+                    continue
+                inv = 1.0 / dist
+                nx, ny, nz = dx * inv, dy * inv, dz * inv
+                ms = mat[i]
+                kn, ks = sphere_sphere_stiffness(mprop[ms, 0], r, mprop[ms, 1], mprop[fmat, 0], rf, mprop[fmat, 1])
+                tan_phi = min(mprop[ms, 2], mprop[fmat, 2])
+                mur = min(mprop[ms, 4], mprop[fmat, 4])
+                w2x, w2y, w2z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
+                twist = 0.5 * h * (nx * w2x + ny * w2y + nz * w2z)
+                a2 = r - 0.5 * un
+                cx, cy, cz = p[0] - a2 * nx, p[1] - a2 * ny, p[2] - a2 * nz
+                a, b = seg_a[s], seg_b[s]
+                vfx = (1.0 - t) * v[a, 0] + t * v[b, 0]
+                vfy = (1.0 - t) * v[a, 1] + t * v[b, 1]
+                vfz = (1.0 - t) * v[a, 2] + t * v[b, 2]
+                rcx, rcy, rcz = cx - p[0], cy - p[1], cz - p[2]
+                vx = vel[i, 0] + (w2y * rcz - w2z * rcy) - vfx
+                vy = vel[i, 1] + (w2z * rcx - w2x * rcz) - vfy
+                vz = vel[i, 2] + (w2x * rcy - w2y * rcx) - vfz
+                e = min(mprop[ms, 3], mprop[fmat, 3])
+                cn = 0.0
+                if e < 1.0:
+                    meff = m[b] * mass[i] / (m[b] + mass[i])
+                    le = math.log(e)
+                    cn = 2.0 * (-le / math.sqrt(math.pi * math.pi + le * le)) * math.sqrt(meff * kn)
+                f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz = frict_law(
+                    fs_on[c], fs_fs[c, 0], fs_fs[c, 1], fs_fs[c, 2], fs_mr[c, 0], fs_mr[c, 1], fs_mr[c, 2],
+                    fs_n[c, 0], fs_n[c, 1], fs_n[c, 2], nx, ny, nz, twist, un, kn, ks, tan_phi, cn,
+                    vx * nx + vy * ny + vz * nz, mur, r, vx, vy, vz, -w2x, -w2y, -w2z, h)
+                fs_fs[c, 0], fs_fs[c, 1], fs_fs[c, 2] = fsx, fsy, fsz
+                fs_mr[c, 0], fs_mr[c, 1], fs_mr[c, 2] = mrx, mry, mrz
+                fs_n[c, 0], fs_n[c, 1], fs_n[c, 2] = nx, ny, nz
+                fs_on[c] = 1
+                fs_valid[c] += 1
+                wa, wb = 1.0 - t, t
+                F[a - n0, 0] += wa * f1x
+                F[a - n0, 1] += wa * f1y
+                F[a - n0, 2] += wa * f1z
+                F[b - n0, 0] += wb * f1x
+                F[b - n0, 1] += wb * f1y
+                F[b - n0, 2] += wb * f1z
+                inv_n = 1.0 / n_sub
+                fs_f[c, 0] -= f1x * inv_n
+                fs_f[c, 1] -= f1y * inv_n
+                fs_f[c, 2] -= f1z * inv_n
+                fs_t[c, 0] += (a2 * (ny * f1z - nz * f1y) - mrx) * inv_n
+                fs_t[c, 1] += (a2 * (nz * f1x - nx * f1z) - mry) * inv_n
+                fs_t[c, 2] += (a2 * (nx * f1y - ny * f1x) - mrz) * inv_n
+            # node-wall contacts at this sub-step
+            if n_walls > 0:
+                for g in range(n0, n1):
+                    if free[g] and nw_start[g + 1] > nw_start[g]:
+                        _node_walls(g, g - n0, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twall,
+                                    wall_mat, wall_w, nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri,
+                                    fw_wt)
+            # leapfrog with Cundall damping on the free nodes
+            for a in range(n1 - n0):
+                g = n0 + a
+                if free[g]:
+                    im = 1.0 / m[g]
+                    for d in range(3):
+                        acc = F[a, d] * im
+                        if damping > 0.0:
+                            vh = v[g, d] + 0.5 * h * acc
+                            sg = 1.0 if acc * vh > 0.0 else (-1.0 if acc * vh < 0.0 else 0.0)
+                            acc *= 1.0 - damping * sg
+                        v[g, d] += h * acc
+                        x[g, d] += h * v[g, d]
+
+
+@inline
+def _node_walls(g, a, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twall, wall_mat, wall_w,
+                nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt):
+    """Contacts of fibre node g (row a of the tuft's F) with each wall: the closest point
+    of the wall's candidate triangles, a sphere of radius rf there (wall = body 1)."""
+    px, py, pz = x[g, 0], x[g, 1], x[g, 2]
+    for w in range(fw_on.shape[1]):
+        best = 1e300
+        bt = -1
+        bqx = bqy = bqz = 0.0
+        bwa = bwb = bwc = 0.0
+        for k in range(nw_start[g], nw_start[g + 1]):
+            t = nw_tri[k]
+            if twall[t] != w:
+                continue
+            ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
+            qx, qy, qz, f, wa, wb, wc = closest_point_triangle(
+                px, py, pz, xv[ia, 0] + tau * vv[ia, 0], xv[ia, 1] + tau * vv[ia, 1], xv[ia, 2] + tau * vv[ia, 2],
+                xv[ib, 0] + tau * vv[ib, 0], xv[ib, 1] + tau * vv[ib, 1], xv[ib, 2] + tau * vv[ib, 2],
+                xv[ic, 0] + tau * vv[ic, 0], xv[ic, 1] + tau * vv[ic, 1], xv[ic, 2] + tau * vv[ic, 2])
+            d2 = (px - qx) ** 2 + (py - qy) ** 2 + (pz - qz) ** 2
+            if d2 < best:
+                best = d2
+                bt = t
+                bqx, bqy, bqz = qx, qy, qz
+                bwa, bwb, bwc = wa, wb, wc
+        d = math.sqrt(best) if bt >= 0 else 1e300
+        un = rf - d
+        if bt < 0 or un <= 0.0 or d <= 1e-12 * rf:
+            if fw_on[g, w]:
+                fw_on[g, w] = 0
+                for dd in range(3):
+                    fw_fs[g, w, dd] = 0.0
+            continue
+        inv = 1.0 / d
+        nx, ny, nz = (px - bqx) * inv, (py - bqy) * inv, (pz - bqz) * inv
+        mw = wall_mat[w]
+        kn, ks = sphere_sphere_stiffness(mprop[fmat, 0], rf, mprop[fmat, 1], mprop[mw, 0], rf, mprop[mw, 1])
+        tan_phi = min(mprop[fmat, 2], mprop[mw, 2])
+        w1x, w1y, w1z = wall_w[w, 0], wall_w[w, 1], wall_w[w, 2]
+        twist = 0.5 * h * (nx * w1x + ny * w1y + nz * w1z)
+        ia, ib, ic = tris[bt, 0], tris[bt, 1], tris[bt, 2]
+        vx = v[g, 0] - (bwa * vv[ia, 0] + bwb * vv[ib, 0] + bwc * vv[ic, 0])
+        vy = v[g, 1] - (bwa * vv[ia, 1] + bwb * vv[ib, 1] + bwc * vv[ic, 1])
+        vz = v[g, 2] - (bwa * vv[ia, 2] + bwb * vv[ib, 2] + bwc * vv[ic, 2])
+        f1x, f1y, f1z, fsx, fsy, fsz, _, _, _ = frict_law(
+            fw_on[g, w], fw_fs[g, w, 0], fw_fs[g, w, 1], fw_fs[g, w, 2], 0.0, 0.0, 0.0,
+            fw_n[g, w, 0], fw_n[g, w, 1], fw_n[g, w, 2], nx, ny, nz, twist, un, kn, ks, tan_phi, 0.0, 0.0,
+            0.0, rf, vx, vy, vz, w1x, w1y, w1z, h)
+        fw_fs[g, w, 0], fw_fs[g, w, 1], fw_fs[g, w, 2] = fsx, fsy, fsz
+        fw_n[g, w, 0], fw_n[g, w, 1], fw_n[g, w, 2] = nx, ny, nz
+        fw_on[g, w] = 1
+        F[a, 0] -= f1x
+        F[a, 1] -= f1y
+        F[a, 2] -= f1z
+        fw_f[g, w, 0] += f1x / n_sub
+        fw_f[g, w, 1] += f1y / n_sub
+        fw_f[g, w, 2] += f1z / n_sub
+        fw_q[g, w, 0], fw_q[g, w, 1], fw_q[g, w, 2] = bqx, bqy, bqz
+        fw_tri[g, w] = bt
+        fw_wt[g, w, 0], fw_wt[g, w, 1], fw_wt[g, w, 2] = bwa, bwb, bwc
+
+
+@kernel
+def fibre_wall_records(step, tris, wall_p, wall_R, fwall, rec_force, rec_torque, vertex_force, accumulate_vertex):
+    """Serial: add the fibres' sub-step average forces on each wall to its force and torque
+    record (about its pivot, at the contact point) and, on request, to the vertex forces
+    (body frame, barycentric weights of the last sub-step's point)."""
+    nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt = fwall
+    for g in range(fw_on.shape[0]):
+        for w in range(fw_on.shape[1]):
+            fx, fy, fz = fw_f[g, w, 0], fw_f[g, w, 1], fw_f[g, w, 2]
+            if fx == 0.0 and fy == 0.0 and fz == 0.0:
+                continue
+            rx, ry, rz = fw_q[g, w, 0] - wall_p[w, 0], fw_q[g, w, 1] - wall_p[w, 1], fw_q[g, w, 2] - wall_p[w, 2]
+            rec_force[step, w, 0] += fx
+            rec_force[step, w, 1] += fy
+            rec_force[step, w, 2] += fz
+            rec_torque[step, w, 0] += ry * fz - rz * fy
+            rec_torque[step, w, 1] += rz * fx - rx * fz
+            rec_torque[step, w, 2] += rx * fy - ry * fx
+            if accumulate_vertex and fw_tri[g, w] >= 0:
+                t = fw_tri[g, w]
+                bx = wall_R[w, 0, 0] * fx + wall_R[w, 1, 0] * fy + wall_R[w, 2, 0] * fz
+                by = wall_R[w, 0, 1] * fx + wall_R[w, 1, 1] * fy + wall_R[w, 2, 1] * fz
+                bz = wall_R[w, 0, 2] * fx + wall_R[w, 1, 2] * fy + wall_R[w, 2, 2] * fz
+                for c in range(3):
+                    vtx = tris[t, c]
+                    vertex_force[vtx, 0] += fw_wt[g, w, c] * bx
+                    vertex_force[vtx, 1] += fw_wt[g, w, c] * by
+                    vertex_force[vtx, 2] += fw_wt[g, w, c] * bz
+
+
+@inline
+def _bend_local(F, x, n0, i, j, k, kb):
+    """Bending forces of the node triple (i, j, k), V = kb (1 - cos theta):
+    F_n = kb d(cos theta)/dx_n, added to the tuft-local force array F (rows offset by n0)."""
+    e1x, e1y, e1z = x[j, 0] - x[i, 0], x[j, 1] - x[i, 1], x[j, 2] - x[i, 2]
+    e2x, e2y, e2z = x[k, 0] - x[j, 0], x[k, 1] - x[j, 1], x[k, 2] - x[j, 2]
+    l1 = math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
+    l2 = math.sqrt(e2x * e2x + e2y * e2y + e2z * e2z)
+    u1x, u1y, u1z = e1x / l1, e1y / l1, e1z / l1
+    u2x, u2y, u2z = e2x / l2, e2y / l2, e2z / l2
+    c = u1x * u2x + u1y * u2y + u1z * u2z
+    # d c / d e1 = (u2 - c u1) / l1 ; d c / d e2 = (u1 - c u2) / l2 ; e1 = x_j - x_i, e2 = x_k - x_j
+    g1x, g1y, g1z = kb * (u2x - c * u1x) / l1, kb * (u2y - c * u1y) / l1, kb * (u2z - c * u1z) / l1
+    g2x, g2y, g2z = kb * (u1x - c * u2x) / l2, kb * (u1y - c * u2y) / l2, kb * (u1z - c * u2z) / l2
+    i -= n0
+    j -= n0
+    k -= n0
+    F[i, 0] -= g1x
+    F[i, 1] -= g1y
+    F[i, 2] -= g1z
+    F[j, 0] += g1x - g2x
+    F[j, 1] += g1y - g2y
+    F[j, 2] += g1z - g2z
+    F[k, 0] += g2x
+    F[k, 1] += g2y
+    F[k, 2] += g2z
+
+
+@kernel
+def fibre_energy(x, v, m, free, seg_a, seg_b, seg_l0, seg_ks, bend, bend_kb, gravity):
+    ke = 0.0
+    pg = 0.0
+    for g in range(x.shape[0]):
+        if free[g]:
+            ke += 0.5 * m[g] * (v[g, 0] ** 2 + v[g, 1] ** 2 + v[g, 2] ** 2)
+            pg -= m[g] * (gravity[0] * x[g, 0] + gravity[1] * x[g, 1] + gravity[2] * x[g, 2])
+    es = 0.0
+    for s in range(seg_a.shape[0]):
+        a, b = seg_a[s], seg_b[s]
+        L = math.sqrt((x[b, 0] - x[a, 0]) ** 2 + (x[b, 1] - x[a, 1]) ** 2 + (x[b, 2] - x[a, 2]) ** 2)
+        es += 0.5 * seg_ks[s] * (L - seg_l0[s]) ** 2
+    eb = 0.0
+    for k in range(bend.shape[0]):
+        i, j, l = bend[k, 0], bend[k, 1], bend[k, 2]
+        e1 = x[j] - x[i]
+        e2 = x[l] - x[j]
+        c = (e1[0] * e2[0] + e1[1] * e2[1] + e1[2] * e2[2]) / math.sqrt(
+            (e1 ** 2).sum() * (e2 ** 2).sum())
+        eb += bend_kb[k] * (1.0 - c)
+    return {"kinetic_J": ke, "stretch_J": es, "bend_J": eb, "gravity_J": pg}
+
+
+@kernel(parallel=True)
+def build_fibre_slots(pos, radius, skin, x, seg_a, seg_b, rf, seg_tuft, n_tufts, cell_lo, cell, dims, cell_start,
+                      cell_items):
+    """Sphere-segment candidates closer than r + rf + skin, ordered by tuft then sphere:
+    (slot_seg, slot_sph, tuft_start).  Segments are binned by the (x, y) column of their
+    midpoint (``cell_*``: a 2-D grid, cells larger than a segment plus the reach)."""
+    n = pos.shape[0]
+    counts = np.zeros(n, dtype=np.int64)
+    for i in prange(n):
+        counts[i] = _scan_segments(i, pos, radius, skin, x, seg_a, seg_b, rf, cell_lo, cell, dims, cell_start,
+                                   cell_items, counts, 0, False)
+    start = np.zeros(n + 1, dtype=np.int64)
+    for i in range(n):
+        start[i + 1] = start[i] + counts[i]
+    tmp = np.empty(start[n], dtype=np.int64)
+    for i in prange(n):
+        _scan_segments(i, pos, radius, skin, x, seg_a, seg_b, rf, cell_lo, cell, dims, cell_start, cell_items,
+                       tmp, start[i], True)
+    m = start[n]
+    sph = np.empty(m, dtype=np.int64)
+    for i in range(n):
+        for k in range(start[i], start[i + 1]):
+            sph[k] = i
+    # order by tuft (counting sort, stable: by tuft, then sphere, then segment)
+    tc = np.zeros(n_tufts + 1, dtype=np.int64)
+    for k in range(m):
+        tc[seg_tuft[tmp[k]] + 1] += 1
+    for q in range(n_tufts):
+        tc[q + 1] += tc[q]
+    fill = tc[:-1].copy()
+    out_seg = np.empty(m, dtype=np.int64)
+    out_sph = np.empty(m, dtype=np.int64)
+    for k in range(m):
+        q = seg_tuft[tmp[k]]
+        out_seg[fill[q]] = tmp[k]
+        out_sph[fill[q]] = sph[k]
+        fill[q] += 1
+    return out_seg, out_sph, tc
+
+
+@kernel
+def _scan_segments(i, pos, radius, skin, x, seg_a, seg_b, rf, cell_lo, cell, dims, cell_start, cell_items, out, k0,
+                   write):
+    k = k0
+    rr = radius[i] + rf + skin
+    px, py, pz = pos[i, 0], pos[i, 1], pos[i, 2]
+    cx = int(math.floor((px - cell_lo[0]) / cell))
+    cy = int(math.floor((py - cell_lo[1]) / cell))
+    for gx in range(max(cx - 1, 0), min(cx + 2, dims[0])):
+        for gy in range(max(cy - 1, 0), min(cy + 2, dims[1])):
+            c = gx * dims[1] + gy
+            for a in range(cell_start[c], cell_start[c + 1]):
+                s = cell_items[a]
+                ia, ib = seg_a[s], seg_b[s]
+                t, qx, qy, qz = _closest_on_segment(px, py, pz, x[ia, 0], x[ia, 1], x[ia, 2], x[ib, 0], x[ib, 1],
+                                                    x[ib, 2])
+                if (px - qx) ** 2 + (py - qy) ** 2 + (pz - qz) ** 2 < rr * rr:
+                    if write:
+                        out[k] = s
+                    k += 1
+    return k - k0
+
+
+def bin_segments(x, seg_a, seg_b, reach):
+    """2-D (x, y) grid of segment midpoints: (lo, cell, dims, cell_start, cell_items).
+    The cell is at least the longest segment plus ``reach``, so a sphere's 3 x 3 columns
+    hold every segment within reach of it."""
+    mid = 0.5 * (x[seg_a] + x[seg_b])
+    seglen = np.linalg.norm(x[seg_b] - x[seg_a], axis=1).max() if len(seg_a) else 0.0
+    cell = max(seglen + 2.0 * reach, 1e-6)
+    lo = mid[:, :2].min(axis=0) - cell
+    dims = np.maximum(np.ceil((mid[:, :2].max(axis=0) + cell - lo) / cell).astype(np.int64), 1)
+    ij = np.floor((mid[:, :2] - lo) / cell).astype(np.int64)
+    cid = ij[:, 0] * dims[1] + ij[:, 1]
+    order = np.argsort(cid, kind="stable")
+    counts = np.bincount(cid, minlength=int(dims[0] * dims[1]))
+    cell_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return lo, float(cell), dims, cell_start, order.astype(np.int64)
+
+
+@kernel(parallel=True)
+def fibre_sphere_gather(n, fs_sph, fs_f, fs_t, sph_start, sph_slot, out_f, out_t):
+    """Per sphere, the sum of its fibre slots' (sub-step averaged) force and torque."""
+    for i in prange(n):
+        fx = fy = fz = tx = ty = tz = 0.0
+        for a in range(sph_start[i], sph_start[i + 1]):
+            c = sph_slot[a]
+            fx += fs_f[c, 0]
+            fy += fs_f[c, 1]
+            fz += fs_f[c, 2]
+            tx += fs_t[c, 0]
+            ty += fs_t[c, 1]
+            tz += fs_t[c, 2]
+        out_f[i, 0] = fx
+        out_f[i, 1] = fy
+        out_f[i, 2] = fz
+        out_t[i, 0] = tx
+        out_t[i, 1] = ty
+        out_t[i, 2] = tz
+
+
+def empty_arrays():
+    """:meth:`FibreSet.arrays` of no fibres (same types, zero length)."""
+    z3 = np.zeros((0, 3))
+    zi = np.zeros(0, np.int64)
+    return (z3, z3.copy(), np.zeros(0), np.zeros(0, np.uint8), np.zeros(1, np.int64), zi, zi.copy(), np.zeros(0),
+            np.zeros(0), zi.copy(), zi.copy(), np.zeros(1, np.int64), np.zeros((0, 3), np.int64), np.zeros(0),
+            np.zeros(1, np.int64), z3.copy())
+
+
+def empty_wall_slots(n_nodes, n_walls):
+    """Node-wall contact state with no candidates (``fwall`` of :func:`fibre_step`)."""
+    return (np.zeros(n_nodes + 1, np.int64), np.zeros(0, np.int64), np.zeros((n_nodes, n_walls, 3)),
+            np.zeros((n_nodes, n_walls, 3)), np.zeros((n_nodes, n_walls), np.uint8),
+            np.zeros((n_nodes, n_walls, 3)), np.zeros((n_nodes, n_walls, 3)),
+            np.full((n_nodes, n_walls), -1, np.int64), np.zeros((n_nodes, n_walls, 3)))
+
+
+def _no_slots(n_tufts):
+    z3 = np.zeros((0, 3))
+    return (np.zeros(0, np.int64), np.zeros(0, np.int64), z3, z3.copy(), z3.copy(), np.zeros(0, np.uint8),
+            np.zeros(0, np.int64), z3.copy(), z3.copy(), np.zeros(n_tufts + 1, np.int64))
+
+
+def advance_alone(fibres: FibreSet, dt: float, n_steps: int, n_sub: int, gravity=(0.0, 0.0, 0.0),
+                  damping: float | None = None):
+    """Advance the tufts with no spheres (verification: cantilevers, vibration, energy)."""
+    g = np.asarray(gravity, dtype=np.float64)
+    d = fibres.damping if damping is None else float(damping)
+    mprop = np.zeros((1, 5))
+    z = np.zeros((0, 3))
+    zi = np.zeros(0, np.int64)
+    slots = _no_slots(fibres.n_tufts)
+    arr = fibres.arrays()
+    fw = empty_wall_slots(len(fibres.x), 0)
+    for _ in range(n_steps):
+        fibre_step(dt, n_sub, g, d, arr, 0, fibres.spec.radius_m, z, z, z, np.zeros(0), np.zeros(0), zi, mprop,
+                   *slots, z, z, np.zeros((0, 3), np.int64), zi, zi, z, fw)
