@@ -22,6 +22,7 @@ CHOICES = {
     "protocol.kind": ("rotation", "push", "angle-of-repose"),
     "protocol.push_direction": ("two-stud", "three-stud"),
     "protocol.start": ("bed-top", "light-contact"),
+    "grass.mode": ("none", "rigid", "flexible"),
     "coupling.scheme": ("none", "rigid", "explicit", "implicit"),
     "fem.order": (1, 2),
     "fem.backend": ("auto", "pardiso", "superlu"),
@@ -35,11 +36,11 @@ POSITIVE = {
     "settle_steps_max", "chunk_steps", "pile_height_m", "outlet_radius_m", "funnel_top_radius_m",
     "funnel_height_m", "spheres", "floor_size_m", "max_steps",
     "n_sub", "relaxation", "tolerance", "max_iterations", "max_displacement_m",
-    "foot_thickness_m",
+    "foot_thickness_m", "height_m", "spacing_x_m", "spacing_y_m", "segments", "poisson_continuum", "max_substeps", "mass_scaling",
 }
 NON_NEGATIVE = {"facets", "tip_mesh_size_m", "field_interval_s", "lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",
                 "settle_steps_min", "slope_split_s"}
-RANGES = {"damping": (0.0, 1.0), "packing_fraction": (0.0, 0.74), "restitution": (0.0, 1.0),
+RANGES = {"poisson_continuum": (0.0, 0.4999), "damping": (0.0, 1.0), "packing_fraction": (0.0, 0.74), "restitution": (0.0, 1.0),
           "friction_deg": (0.0, 89.9), "time_step_factor": (0.0, 1.0)}
 
 

@@ -19,8 +19,10 @@ Binary (raw appended data), zlib-compressed; particle and wall arrays in single 
 (float32: ParaView needs no more, and it halves the files), FEM arrays in double.  ``particles.pvd``,
 ``contacts.pvd``, ``walls.pvd``, ``fem.pvd`` list the files with their simulated time
 (``timestep``); they are rewritten atomically after each frame, so a killed run leaves a
-readable collection of the frames it finished.  Fibres (polylines) join when the grass
-lands (issue 7).
+readable collection of the frames it finished.
+
+- ``fibres_NNNNN.vtp`` (grass runs, polylines): node ``velocity_m_s``, ``displacement_m``,
+  segment ``bending_moment_Nm``, ``tuft``.
 """
 from __future__ import annotations
 
@@ -31,6 +33,10 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from geometry.mesh import triangle_areas, triangle_normals
+
+
+def _f4(a):
+    return np.ascontiguousarray(a, dtype=np.float32)
 
 
 def _save(mesh, path: Path):
@@ -93,7 +99,8 @@ class FieldWriter:
         self.static_walls = set(static_walls)
         self.interval_s = float(interval_s)
         self.contact_network = bool(contact_network)
-        self.entries = {"particles": [], "contacts": [], "walls": [], "fem": []}
+        self.entries = {"particles": [], "contacts": [], "walls": [], "fibres": [], "fem": []}
+        self.last_t = None
         self.frame = 0
         self.next_t = None
         self.pos0 = None
@@ -126,43 +133,27 @@ class FieldWriter:
             p = self.folder / f"{kind}.pvd"
             if p.exists():
                 self.entries[kind] = [(t, f.name) for t, f in read_pvd(p)]
+        frames = max(self.entries.values(), key=len)
+        if not frames:
+            return None
         parts = self.entries["particles"]
         if parts:
             first = pv.read(self.folder / parts[0][1])
             self.pos0 = np.asarray(first.points, dtype=float)
-            self.frame = len(parts)
-            self.next_t = None  # set by the caller from the last frame's time
-            self.static_written = (self.folder / "walls_static.vtu").exists()
-            return parts[-1][0]
-        return None
+        self.frame = len(frames)
+        self.next_t = None  # set by the caller from the last frame's time
+        self.static_written = (self.folder / "walls_static.vtu").exists()
+        self.last_t = frames[-1][0]
+        return self.last_t
 
     # ----------------------------------------------------------------- frames
     def write(self, scene, t_run_s: float, driver=None):
-        import pyvista as pv
         self.folder.mkdir(parents=True, exist_ok=True)
         k = self.frame
-        # particles
-        f4 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
-        cloud = pv.PolyData(f4(scene.pos))
-        cloud["radius_m"] = f4(scene.radius)
-        cloud["velocity_m_s"] = f4(scene.vel)
-        cloud["angular_velocity_rad_s"] = f4(scene.angvel)
-        sf = getattr(scene, "sphere_force", None)
-        cloud["force_N"] = f4(sf if sf is not None and len(sf) == scene.n_spheres else np.zeros((scene.n_spheres, 3)))
-        cloud["contacts"] = sphere_contact_counts(scene).astype(np.int32)
-        cloud["displacement_m"] = f4(scene.pos - (self.pos0 if self.pos0 is not None else scene.pos))
-        self._add("particles", cloud, f"particles_{k:05d}.vtp", t_run_s)
-        if self.contact_network:
-            P = scene._pairs
-            on = P["on"].astype(bool)
-            i, j = P["i"][on], P["j"][on]
-            n = len(i)
-            lines = np.column_stack([np.full(n, 2), i, j]).ravel()
-            net = pv.PolyData(np.ascontiguousarray(scene.pos, dtype=np.float32), lines=lines if n else None)
-            fn = np.abs(np.einsum("ij,ij->i", P["pf"][on], P["n"][on]))
-            net.cell_data["normal_force_N"] = fn
-            net.cell_data["shear_force_N"] = np.linalg.norm(P["fs"][on], axis=1)
-            self._add("contacts", net, f"contacts_{k:05d}.vtp", t_run_s)
+        if scene.n_spheres:
+            self._particles(scene, k, t_run_s)
+        if scene.fibres is not None:
+            self._add("fibres", self._fibre_mesh(scene.fibres), f"fibres_{k:05d}.vtp", t_run_s)
         # walls
         scene._place_vertices()
         moving = [w for w in range(len(scene.wall_names)) if w not in self.static_walls]
@@ -182,6 +173,52 @@ class FieldWriter:
             if ent:
                 write_pvd(self.folder / f"{kind}.pvd", ent)
         self.frame += 1
+        self.last_t = t_run_s
+
+    def _particles(self, scene, k, t_run_s):
+        import pyvista as pv
+        cloud = pv.PolyData(_f4(scene.pos))
+        cloud["radius_m"] = _f4(scene.radius)
+        cloud["velocity_m_s"] = _f4(scene.vel)
+        cloud["angular_velocity_rad_s"] = _f4(scene.angvel)
+        sf = getattr(scene, "sphere_force", None)
+        cloud["force_N"] = _f4(sf if sf is not None and len(sf) == scene.n_spheres else np.zeros((scene.n_spheres, 3)))
+        cloud["contacts"] = sphere_contact_counts(scene).astype(np.int32)
+        cloud["displacement_m"] = _f4(scene.pos - (self.pos0 if self.pos0 is not None else scene.pos))
+        self._add("particles", cloud, f"particles_{k:05d}.vtp", t_run_s)
+        if self.contact_network:
+            P = scene._pairs
+            on = P["on"].astype(bool)
+            i, j = P["i"][on], P["j"][on]
+            n = len(i)
+            lines = np.column_stack([np.full(n, 2), i, j]).ravel()
+            net = pv.PolyData(_f4(scene.pos), lines=lines if n else None)
+            fn = np.abs(np.einsum("ij,ij->i", P["pf"][on], P["n"][on]))
+            net.cell_data["normal_force_N"] = fn
+            net.cell_data["shear_force_N"] = np.linalg.norm(P["fs"][on], axis=1)
+            self._add("contacts", net, f"contacts_{k:05d}.vtp", t_run_s)
+
+    @staticmethod
+    def _fibre_mesh(f):
+        """Tufts as polylines (root to tip; the ghost nodes left out): node velocity and
+        displacement, and per segment the bending moment [N m], the mean of its end nodes'
+        k_b theta (0 at the tip), and the tuft id."""
+        import pyvista as pv
+        M = np.zeros(len(f.x))
+        e1 = f.x[f.bend[:, 1]] - f.x[f.bend[:, 0]]
+        e2 = f.x[f.bend[:, 2]] - f.x[f.bend[:, 1]]
+        c = np.einsum("ij,ij->i", e1, e2) / (np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1))
+        M[f.bend[:, 1]] = f.bend_kb * np.arccos(np.clip(c, -1.0, 1.0))
+        keep = np.ones(len(f.x), bool)
+        keep[f.node_start[:-1]] = False  # ghost nodes
+        idx = np.cumsum(keep) - 1
+        lines = np.column_stack([np.full(f.n_segments, 2), idx[f.seg_a], idx[f.seg_b]]).ravel()
+        m = pv.PolyData(_f4(f.x[keep]), lines=lines)
+        m.point_data["velocity_m_s"] = _f4(f.v[keep])
+        m.point_data["displacement_m"] = _f4((f.x - f.x0)[keep])
+        m.cell_data["bending_moment_Nm"] = _f4(0.5 * (M[f.seg_a] + M[f.seg_b]))
+        m.cell_data["tuft"] = np.repeat(np.arange(f.n_tufts), np.diff(f.seg_start)).astype(np.int32)
+        return m
 
     def _add(self, kind, mesh, name, t):
         p = self.folder / name

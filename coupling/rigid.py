@@ -67,11 +67,19 @@ class RunState:
 def _dt_for(scene: Scene, cfg, wall_speed_m_s: float):
     """dt = min(factor x Rayleigh, wall-travel limit); refuses above the critical step."""
     s = cfg["solver"]
-    dt_r = s["time_step_factor"] * scene.rayleigh_time_step()
+    if scene.n_spheres:
+        dt_r = s["time_step_factor"] * scene.rayleigh_time_step()
+        rmin = float(scene.radius.min())
+    else:  # bare fibres: the step the infill would have (same sub-cycling as a grass+infill run)
+        from dem.materials import rayleigh_time_step
+        m = cfg["materials"]["infill"]
+        rmin = cfg["bed"]["radius_m"]
+        dt_r = s["time_step_factor"] * rayleigh_time_step(np.array([rmin]), np.array([m["density_kg_m3"]]),
+                                                           np.array([m["young_Pa"]]), np.array([m["poisson"]]))
     reason = f"{s['time_step_factor']} x Rayleigh time step"
     dt = dt_r
     if wall_speed_m_s > 0:
-        dt_w = s["wall_travel_fraction"] * float(scene.radius.min()) / wall_speed_m_s
+        dt_w = s["wall_travel_fraction"] * rmin / wall_speed_m_s
         if dt_w < dt:
             dt = dt_w
             reason = (f"wall travel: {wall_speed_m_s:.4g} m/s may move {s['wall_travel_fraction']} "
@@ -83,19 +91,46 @@ def _dt_for(scene: Scene, cfg, wall_speed_m_s: float):
     return dt, reason
 
 
-def build_bed(cfg, progress=None):
-    """Packed and settled bed: (scene, bed top [m], settle steps, packing fraction)."""
+def base_scene(cfg) -> Scene:
+    """The scene before the bed: materials (infill 0, steel 1, fibre 2 with grass), the box,
+    the grass (``grass.mode`` rigid or flexible), the domain."""
     b, s = cfg["bed"], cfg["solver"]
-    L = b["box_inside_m"]
-    infill = material(cfg, "infill")
-    pts, frac = grow_pack((-L / 2, -L / 2, 0.0), (L / 2, L / 2, b["fill_height_m"]), b["radius_m"],
-                          b["packing_fraction"], s["seed"], infill)
     scene = Scene(damping=s["damping"], skin_fraction=s["skin_fraction"])
-    mi = scene.add_material(infill)
+    scene.add_material(material(cfg, "infill"))
     ms = scene.add_material(material(cfg, "steel"))
-    scene.add_wall(box_surface(L, b["box_wall_height_m"]), ms, name="box")
-    scene.add_spheres(pts, b["radius_m"], mi)
+    scene.add_wall(box_surface(b["box_inside_m"], b["box_wall_height_m"]), ms, name="box")
+    g = cfg["grass"]
+    if g["mode"] != "none":
+        from dem.fibres import FibreSet, FibreSpec, tuft_layout
+        mf = scene.add_material(material(cfg, "fibre"))
+        fm = cfg["materials"]["fibre"]
+        spec = FibreSpec(young_Pa=fm["young_Pa"], density_kg_m3=fm["density_kg_m3"], radius_m=g["radius_m"],
+                         poisson_continuum=g["poisson_continuum"], height_m=g["height_m"], segments=int(g["segments"]))
+        if spec.segments < 1 or (g["mode"] == "flexible" and spec.segments < 2):
+            raise UserError(f"grass.segments = {g['segments']}: a flexible tuft needs at least 2 segments")
+        roots = tuft_layout(b["box_inside_m"], g["spacing_x_m"], g["spacing_y_m"])
+        scene.add_fibres(FibreSet(roots, spec, mf, rigid=g["mode"] == "rigid", damping=g["damping"],
+                                  mass_scaling=g["mass_scaling"]), max_substeps=int(g["max_substeps"]))
     scene.domain = domain_of(cfg)
+    return scene
+
+
+def build_bed(cfg, progress=None):
+    """Packed and settled bed: (scene, bed top [m], settle steps, packing fraction).
+
+    With grass the infill is packed above the tufts (from ``grass.height_m`` +
+    ``grass.infill_gap_m``, ``bed.fill_height_m`` thick) and settles into them, as App. J."""
+    b, s, g = cfg["bed"], cfg["solver"], cfg["grass"]
+    L = b["box_inside_m"]
+    scene = base_scene(cfg)
+    z0 = g["height_m"] + g["infill_gap_m"] if g["mode"] != "none" else 0.0
+    if g["mode"] != "none" and not g["infill"]:  # bare fibres: the tuft tops are the "bed"
+        dt, _ = _dt_for(scene, cfg, 0.0)
+        scene.set_time_step(dt)
+        return scene, g["height_m"], 0, 0.0
+    pts, frac = grow_pack((-L / 2, -L / 2, z0), (L / 2, L / 2, z0 + b["fill_height_m"]), b["radius_m"],
+                          b["packing_fraction"], s["seed"], scene.materials[0])
+    scene.add_spheres(pts, b["radius_m"], 0)
     dt, _ = _dt_for(scene, cfg, 0.0)
     scene.set_time_step(dt)
     n = settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"], s["settle_steps_min"],
@@ -194,6 +229,13 @@ def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str):
         arrs[f"pairs_{k}"] = scene._pairs[k]
     for k in ("start", "tri", "fs", "mr", "n", "on"):
         arrs[f"slots_{k}"] = scene._slots[k]
+    if scene.fibres is not None:
+        arrs["fibre_x"], arrs["fibre_v"] = scene.fibres.x, scene.fibres.v
+        arrs["fibre_substeps"] = np.array(scene.fibre_substeps)
+        for k in ("seg", "sph", "fs", "mr", "n", "on"):
+            arrs[f"fslots_{k}"] = scene._fslots[k]
+        for k, a in enumerate(scene._fwall):
+            arrs[f"fwall_{k}"] = a
     for name, chunks in state.records.items():
         if chunks:
             arrs[f"rec_{name}_F"] = np.concatenate([c[0] for c in chunks])
@@ -212,6 +254,12 @@ def load_checkpoint(path: Path, scene: Scene, cfg_text: str) -> RunState:
         setattr(scene, k, np.ascontiguousarray(d[f"scene_{k}"]))
     scene._pairs = {k: d[f"pairs_{k}"].copy() for k in ("i", "j", "start", "fs", "mr", "n", "on")}
     scene._slots = {k: d[f"slots_{k}"].copy() for k in ("start", "tri", "fs", "mr", "n", "on")}
+    if scene.fibres is not None:
+        scene.fibres.x[:] = d["fibre_x"]
+        scene.fibres.v[:] = d["fibre_v"]
+        scene.fibre_substeps = int(d["fibre_substeps"])
+        scene._fslots = {k: d[f"fslots_{k}"].copy() for k in ("seg", "sph", "fs", "mr", "n", "on")}
+        scene._fwall = tuple(d[f"fwall_{k}"].copy() for k in range(9))
     scene._lists_ok = False
     meta = d["meta"]
     scene.time_s, scene.step_count = float(meta[0]), int(meta[1])
@@ -288,15 +336,11 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
         atomic_write_text(staging / "config.resolved.toml", cfg_text)
     if resume:
         # rebuild the static parts (walls) deterministically, then load the dynamic state
-        b = cfg["bed"]
-        scene = Scene(damping=cfg["solver"]["damping"], skin_fraction=cfg["solver"]["skin_fraction"])
-        scene.add_material(material(cfg, "infill"))
-        ms = scene.add_material(material(cfg, "steel"))
-        scene.add_wall(box_surface(b["box_inside_m"], b["box_wall_height_m"]), ms, name="box")
-        scene.domain = domain_of(cfg)
+        scene = base_scene(cfg)
         d = np.load(ckpt)
         top = float(d["meta"][4])
-        scene.add_spheres(np.zeros((len(d["scene_radius"]), 3)), 1.0, 0)
+        if len(d["scene_radius"]):
+            scene.add_spheres(np.zeros((len(d["scene_radius"]), 3)), 1.0, 0)
         w = add_studs(scene, cfg, top)
         scene._build_walls()
         state = load_checkpoint(ckpt, scene, cfg_text)
@@ -333,7 +377,7 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
         for pi in range(state.phase_index, len(phases)):
             ph = phases[pi]
             bar.phase(ph.name)
-            scene.dt = ph.dt
+            scene.set_time_step(ph.dt)  # (also the fibre sub-steps for this dt)
             scene.set_wall_motion(w, ph.velocity, ph.omega)
             recs = state.records.setdefault(ph.name, [])
             while state.phase_done < ph.steps:
@@ -361,8 +405,7 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
             state.phase_done = 0
     finally:
         bar.close()
-    if fields.enabled and fields.entries["particles"] and \
-            fields.entries["particles"][-1][0] < scene.time_s - t_motion0 - 1e-9:
+    if fields.enabled and fields.last_t is not None and fields.last_t < scene.time_s - t_motion0 - 1e-9:
         fields.maybe_write(scene, scene.time_s - t_motion0, driver, force=True)  # the final state
     wall_s = state.wall_s_before + time.perf_counter() - t_start
     summary = write_outputs(staging, cfg, scene, phases, state, wall_s, numba.get_num_threads(), case_path,
@@ -471,12 +514,31 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         "filter": {"kind": "Butterworth low-pass, zero phase (filtfilt)", "order": rec["filter_order"],
                    "cutoff_hz": rec["filter_cutoff_hz"]},
     }
+    if scene.fibres is not None:
+        summary["grass"] = grass_summary(scene, cfg)
     if driver is not None:
         driver.finish(staging, cfg, summary, S)
     atomic_write_json(staging / "summary.json", summary)
     if rec["plots"]:
         plot_run(staging, S, main, summary)
     return summary
+
+
+def grass_summary(scene, cfg) -> dict:
+    """What the grass was and how it ran: tufts, segments, the fibre sub-steps per DEM step
+    and the critical fibre step, the largest tip deflection at the end of the run."""
+    f = scene.fibres
+    tips = f.tip_nodes()
+    defl = np.linalg.norm(f.x[tips] - f.x0[tips], axis=1)
+    return {"mode": cfg["grass"]["mode"], "tufts": int(f.n_tufts), "segments_per_tuft": int(f.spec.segments),
+            "radius_m": f.spec.radius_m, "young_Pa": f.spec.young_Pa, "density_kg_m3": f.spec.density_kg_m3,
+            "bending_stiffness_EI_Nm2": f.spec.young_Pa * f.spec.second_moment_m4,
+            "torsion_stiffness_GJ_Nm2": f.spec.torsion_stiffness_Nm2,
+            "mass_scaling": f.mass_scaling, "substeps_per_step": int(scene.fibre_substeps),
+            "critical_substep_s": (f.critical_substep(scene._fibre_contact_kn()) if not f.rigid else None),
+            "max_tip_deflection_mm": float(defl.max() * 1e3), "mean_tip_deflection_mm": float(defl.mean() * 1e3),
+            "sphere_fibre_contacts": int((scene._fslots["valid"] > 0).sum()),
+            "fibre_wall_contacts": int((scene._fwall[4] > 0).sum())}
 
 
 def plot_run(folder: Path, S, main, summary):

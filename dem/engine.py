@@ -524,7 +524,7 @@ def advance(n_steps, dt, gravity, damping, skin,
     """Run up to ``n_steps`` steps; returns the number done (fewer when the lists need a rebuild).
 
     Fibres (``dem.fibres``; ``fib`` empty arrays when there are none): ``fib_par`` =
-    (material id, radius [m], sub-steps per step, damping, skin [m]); ``fib_slots`` =
+    (material id, radius [m], sub-steps per step, damping, skin [m], 1 / mass scaling); ``fib_slots`` =
     the sphere-segment contact slots (by tuft) and their sphere CSR; ``fwall`` the
     node-wall contacts (:func:`dem.fibres.fibre_step`), added to the wall records.  Each step, after the
     pair forces, the tufts advance over dt in sub-steps against the spheres (moving at
@@ -539,6 +539,7 @@ def advance(n_steps, dt, gravity, damping, skin,
     done = 0
     has_fib = fib[0].shape[0] > 0
     fmat, frad, fsub, fdamp, fskin = int(fib_par[0]), fib_par[1], int(fib_par[2]), fib_par[3], fib_par[4]
+    fgrav = gravity * fib_par[5]  # the fibres' weight is the physical one when their inertia is scaled
     fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, sph_start, sph_slot, fx_build \
         = fib_slots
     for step in range(n_steps):
@@ -546,7 +547,7 @@ def advance(n_steps, dt, gravity, damping, skin,
                     pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, pf, pti, ptj,
                     Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
         if has_fib:
-            fibre_step(dt, fsub, gravity, fdamp, fib, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
+            fibre_step(dt, fsub, fgrav, fdamp, fib, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
                        fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
                        xv, vv, tris, twall, wall_mat, wall_w, fwall)
             fibre_sphere_gather(pos.shape[0], fs_sph, fs_f, fs_t, sph_start, sph_slot, fib_ext_f, fib_ext_t)

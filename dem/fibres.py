@@ -124,16 +124,19 @@ class FibreSet:
     """
 
     def __init__(self, roots, spec: FibreSpec, material: int, direction=(0.0, 0.0, 1.0), rigid: bool = False,
-                 damping: float = 0.0):
+                 damping: float = 0.0, mass_scaling: float = 1.0):
         roots = np.atleast_2d(np.asarray(roots, dtype=np.float64))
         if roots.shape[1] == 2:
             roots = np.column_stack([roots, np.zeros(len(roots))])
-        if spec.segments < 2:
-            raise ValueError(f"a tuft needs at least 2 segments, got {spec.segments}")
+        if spec.segments < 1 or (spec.segments < 2 and not rigid):
+            raise ValueError(f"a tuft needs at least {1 if rigid else 2} segments, got {spec.segments}")
         for name in ("young_Pa", "density_kg_m3", "radius_m", "height_m"):
             if not getattr(spec, name) > 0:
                 raise ValueError(f"fibre {name} must be > 0, got {getattr(spec, name)}")
+        if not mass_scaling >= 1.0:
+            raise ValueError(f"fibre mass scaling must be >= 1, got {mass_scaling}")
         self.spec = spec
+        self.mass_scaling = float(mass_scaling)
         self.material = int(material)
         self.rigid = bool(rigid)
         self.damping = float(damping)
@@ -158,7 +161,8 @@ class FibreSet:
         m[:, 2:-1] = spec.density_kg_m3 * A * l0
         m[:, -1] = spec.density_kg_m3 * A * l0 / 2.0
         m[:, :2] = spec.density_kg_m3 * A * l0  # fixed nodes: any positive mass
-        self.mass = m.ravel()
+        #: inertial node masses [kg] (x mass_scaling); the weight stays the physical one
+        self.mass = m.ravel() * self.mass_scaling
         base = self.node_start[:-1, None]
         k = np.arange(n)
         self.seg_a = (base + 1 + k[None, :]).ravel().astype(np.int64)
@@ -202,9 +206,10 @@ class FibreSet:
         return fibre_energy(self.x, self.v, self.mass, self.free, self.seg_a, self.seg_b, self.seg_l0, self.seg_ks,
                             self.bend, self.bend_kb, np.asarray(gravity, float))
 
-    def critical_substep(self, contact_kn: float = 0.0, contacts_per_node: float = 2.0) -> float:
-        """2 / omega_max [s] of the free fibre nodes (Gershgorin bound of the stiffness,
-        stretching, bending and ``contacts_per_node`` sphere contacts of stiffness kn)."""
+    def critical_substep(self, contact_kn: float = 0.0) -> float:
+        """2 / omega_max [s] of the free fibre nodes: omega_max^2 <= max_i (sum_j |K_ij| +
+        contact_kn) / m_i, the Gershgorin bound of the stretching and bending stiffness plus
+        the contact stiffness a node may carry (``contact_kn``, N/m)."""
         if self.rigid:
             return math.inf
         row = np.zeros(len(self.x))
@@ -214,7 +219,7 @@ class FibreSet:
         np.add.at(row, self.bend[:, 0], 4.0 * kb)
         np.add.at(row, self.bend[:, 1], 8.0 * kb)
         np.add.at(row, self.bend[:, 2], 4.0 * kb)
-        row += contacts_per_node * contact_kn
+        row += contact_kn
         f = self.free.astype(bool)
         w2 = (row[f] / self.mass[f]).max()
         return 2.0 / math.sqrt(w2)
@@ -226,8 +231,9 @@ class FibreSet:
                 self.ext)
 
 
-def substeps_needed(dt: float, h_crit: float, safety: float = 0.5) -> int:
-    """Sub-steps per DEM step so that each is at most ``safety`` x the critical fibre step."""
+def substeps_needed(dt: float, h_crit: float, safety: float = 0.8) -> int:
+    """Sub-steps per DEM step so that each is at most ``safety`` x the critical fibre step
+    (the Gershgorin bound already over-estimates omega_max)."""
     if not math.isfinite(h_crit):
         return 1
     return max(1, int(math.ceil(dt / (safety * h_crit))))

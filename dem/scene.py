@@ -156,22 +156,23 @@ class Scene:
         self._lists_ok = False
 
     def _fibre_contact_kn(self) -> float:
-        """Largest normal stiffness on a fibre node [N/m]: sphere-fibre over the sphere
-        materials present, and node-wall (radius r_fibre on both sides) over the walls."""
+        """Contact stiffness a fibre node may carry [N/m]: the stiffest node-wall contact
+        (radius r_fibre on both sides) plus two of the stiffest sphere-fibre contacts."""
         f = self.fibres
         mf = self.materials[f.material]
         best = 0.0
         rf = f.spec.radius_m
+        kw = 0.0
         for w in np.unique(self.wall_mat):
             mw = self.materials[w]
             kn, _ = contact_stiffness(mf.young_Pa, rf, mf.poisson, mw.young_Pa, rf, mw.poisson)
-            best = max(best, kn)
+            kw = max(kw, kn)
         for k in np.unique(self.mat):
             mk = self.materials[k]
             r = float(self.radius[self.mat == k].max())
             kn, _ = contact_stiffness(mk.young_Pa, r, mk.poisson, mf.young_Pa, rf, mf.poisson)
             best = max(best, kn)
-        return best
+        return kw + 2.0 * best
 
     def set_wall_motion(self, wall: int, velocity_m_s=(0.0, 0.0, 0.0), angular_velocity_rad_s=(0.0, 0.0, 0.0)):
         """Prescribed rigid motion from now on: pivot velocity and angular velocity about the pivot."""
@@ -312,6 +313,8 @@ class Scene:
     # ---------------------------------------------------------------- lists
     @property
     def skin(self) -> float:
+        if not self.n_spheres:  # bare fibres: the fibre radius sets the scale
+            return self.skin_fraction * (self.fibres.spec.radius_m if self.fibres is not None else 1e-3)
         return self.skin_fraction * float(self.radius.min())
 
     def _freeze_escaped(self):
@@ -338,7 +341,10 @@ class Scene:
         self._place_vertices()
         n = self.n_spheres
         skin = self.skin
-        lo, cell, dims = neighbors.grid_for(self.pos, self.radius, skin)
+        if n == 0:  # bare fibres: a one-cell grid over nothing
+            lo, cell, dims = np.zeros(3), 1.0, np.ones(3, dtype=np.int64)
+        else:
+            lo, cell, dims = neighbors.grid_for(self.pos, self.radius, skin)
         pi, pj, pstart = neighbors.build_pairs(self.pos, self.radius, skin, lo, cell, dims)
         old = getattr(self, "_pairs", None)
         if old is not None and old["start"].shape[0] == n + 1:
@@ -352,7 +358,7 @@ class Scene:
         self._pairs = dict(i=pi, j=pj, start=pstart, fs=fs, mr=mr, n=nn, on=on,
                            pf=np.zeros((m, 3)), pti=np.zeros((m, 3)), ptj=np.zeros((m, 3)),
                            adj_start=adj_start, adj_pair=adj_pair, adj_role=adj_role)
-        if len(self.tris):
+        if len(self.tris) and n:
             reach = float(self.radius.max()) + skin
             ws_start, ws_tri = neighbors.build_wall_slots(self.pos, self.radius, skin, self.xv, self.tris,
                                                           lo, cell, dims, reach)
@@ -388,7 +394,7 @@ class Scene:
             self._fwall = fb.empty_wall_slots(0, len(self.wall_names))
             return
         rf = f.spec.radius_m
-        reach = float(self.radius.max()) + rf + skin
+        reach = (float(self.radius.max()) if n else 0.0) + rf + skin
         lo, cell, dims, cstart, citems = fb.bin_segments(f.x, f.seg_a, f.seg_b, reach)
         seg, sph, tstart = fb.build_fibre_slots(self.pos, self.radius, skin, f.x, f.seg_a, f.seg_b, rf, f.seg_tuft,
                                                 f.n_tufts, lo, cell, dims, cstart, citems)
@@ -441,8 +447,8 @@ class Scene:
         """
         if self.dt is None:
             raise ValueError("set the time step first (Scene.set_time_step)")
-        if self.n_spheres == 0:
-            raise ValueError("the scene has no spheres")
+        if self.n_spheres == 0 and self.fibres is None:
+            raise ValueError("the scene has no spheres (and no fibres)")
         if self._walls_dirty:
             self._build_walls()
             self._lists_ok = False
@@ -497,12 +503,12 @@ class Scene:
         f = self.fibres
         if f is None:
             from .fibres import empty_arrays
-            return empty_arrays(), np.array([0.0, 0.0, 1.0, 0.0, 0.0])
+            return empty_arrays(), np.array([0.0, 0.0, 1.0, 0.0, 0.0, 1.0])
         return f.arrays(), np.array([float(f.material), f.spec.radius_m, float(self.fibre_substeps), f.damping,
-                                     self.skin])
+                                     self.skin, 1.0 / f.mass_scaling])
 
     def _fresh_enough(self) -> bool:
-        d = np.sqrt(((self.pos - self.pos_build) ** 2).sum(axis=1)).max()
+        d = np.sqrt(((self.pos - self.pos_build) ** 2).sum(axis=1)).max() if self.n_spheres else 0.0
         if self.fibres is not None:
             dn = np.sqrt(((self.fibres.x - self._fslots["x_build"]) ** 2).sum(axis=1)).max()
             if d + dn >= self.skin:
@@ -554,7 +560,9 @@ class Scene:
     def wall_contact_forces(self):
         """Last step's sphere-wall contacts: (sphere ids, triangle ids, point on wall (k, 3),
         force on wall (k, 3))."""
-        S = self._slots
+        S = getattr(self, "_slots", None)
+        if S is None:  # nothing has run yet
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
         v = S["valid"].astype(bool)
         sph = np.repeat(np.arange(self.n_spheres), np.diff(S["start"]))
         return sph[v], S["tri"][v], S["q"][v, :3].copy(), S["f"][v].copy()
@@ -564,6 +572,10 @@ class Scene:
         _, tri, _, f = self.wall_contact_forces()
         out = np.zeros((len(self.tris), 3))
         np.add.at(out, tri, f)
+        fw = getattr(self, "_fwall", None)
+        if self.fibres is not None and fw is not None and fw[7].size:  # fibre nodes on walls (step average)
+            on = fw[7] >= 0
+            np.add.at(out, fw[7][on], fw[5][on])
         return out
 
     def vertex_forces(self) -> np.ndarray:

@@ -90,8 +90,8 @@ def test_first_bending_frequency_within_3_percent_of_euler_bernoulli():
                          ids=["polyethylene", "thesis-3GPa-10kg"])
 def test_energy_bounded_at_the_sphere_time_step_with_subcycling(spec):
     """Bent and released, no damping: total energy bounded over many periods, the DEM step
-    being the thesis's sphere step (0.2 x Rayleigh of 4 mm rubber, 5.1e-5 s)."""
-    dt = 0.2 * 2.5636e-4
+    being the thesis's sphere step (0.2 x Rayleigh of 4 mm rubber at 9615.2 kg/m3, App. F)."""
+    dt = 2.5636e-4
     f = FibreSet([[0.0, 0.0]], spec, material=0)
     EI = spec.young_Pa * spec.second_moment_m4
     L = spec.height_m
@@ -117,8 +117,11 @@ def test_energy_bounded_at_the_sphere_time_step_with_subcycling(spec):
 
 def test_unsafe_substep_refused():
     f = FibreSet([[0.0, 0.0]], FibreSpec(young_Pa=3e9, density_kg_m3=10.0), material=0)
-    assert substeps_needed(5e-5, f.critical_substep()) > 100
-    assert substeps_needed(5e-5, FibreSet([[0, 0]], FibreSpec(), 0, rigid=True).critical_substep()) == 1
+    assert substeps_needed(2.5636e-4, f.critical_substep()) > 1000  # the thesis's fibre at its sphere step
+    assert substeps_needed(2.5636e-4, FibreSet([[0, 0]], FibreSpec(), 0, rigid=True).critical_substep()) == 1
+    heavy = FibreSet([[0.0, 0.0]], FibreSpec(), material=0, mass_scaling=100.0)
+    light = FibreSet([[0.0, 0.0]], FibreSpec(), material=0)
+    assert heavy.critical_substep() == pytest.approx(10 * light.critical_substep(), rel=1e-12)
 
 
 def _scene_with_tuft(direction=(1.0, 0.0, 0.0), segments=10, gravity=(0.0, 0.0, -9.81), rigid=False):
@@ -182,3 +185,33 @@ def test_scene_refuses_a_fibre_needing_too_many_substeps():
     sc.add_spheres([[0.01, 0.0, 0.04]], 0.004, rub)
     with pytest.raises(TimeStepError, match="sub-steps per DEM step"):
         sc.set_time_step(0.2 * sc.rayleigh_time_step())
+
+
+def test_wall_pushed_into_a_tuft_feels_its_bending_resistance():
+    """A vertical plate (triangle wall) moving along +x into a tuft: the tuft bends and
+    pushes back (force on the wall along -x), growing with the tip deflection at the rate
+    of the cantilever stiffness 3 E I / a^3 for a contact at height a."""
+    from dem.materials import FrictMat
+    from dem.scene import Scene
+    from geometry.mesh import SurfaceMesh
+    sc = Scene(gravity_m_s2=(0.0, 0.0, 0.0), damping=0.0)
+    steel = sc.add_material(FrictMat(young_Pa=200e9, poisson=0.3, density_kg_m3=8050.0, friction_deg=0.0, name="steel"))
+    pe = sc.add_material(FrictMat(young_Pa=1e9, poisson=0.3, density_kg_m3=920.0, friction_deg=0.0, name="fibre"))
+    spec = FibreSpec(segments=10)
+    f = FibreSet([[0.0, 0.0, 0.0]], spec, pe, damping=0.5)
+    sc.add_fibres(f)
+    a = 0.0154  # the plate's lower edge: it touches the tuft from this height to the tip
+    pts = np.array([[-0.002, -0.01, a], [-0.002, 0.01, a], [-0.002, 0.01, 0.03], [-0.002, -0.01, 0.03]])
+    w = sc.add_wall(SurfaceMesh(pts, np.array([[0, 1, 2], [0, 2, 3]]), np.zeros(2, np.int64)), steel, name="plate")
+    sc.set_time_step(2e-5)
+    v = 0.05
+    sc.set_wall_motion(w, velocity_m_s=(v, 0.0, 0.0))
+    rec = sc.run(2000)  # 40 ms: the plate travels 2 mm, the last 1.4 mm against the tuft
+    fx = rec.wall_force_N[:, w, 0]
+    assert fx[:100].max() == 0.0 and fx[-1] < 0.0
+    travel = v * 2000 * sc.dt - (0.002 - spec.radius_m)
+    EI = spec.young_Pa * spec.second_moment_m4
+    # the contact slides up the bent tuft to its tip region; bounds: a load at the tip (softest)
+    # and at the plate's edge (stiffest)
+    k_tip, k_edge = 3 * EI / spec.height_m ** 3, 3 * EI / a ** 3
+    assert k_tip * travel * 0.8 < -fx[-1] < k_edge * travel * 1.2

@@ -1,0 +1,78 @@
+"""Grass cases: bare flexible tufts (grass-only), frozen and flexible grass under infill,
+resume of a grass run to the bit, and what the summary reports."""
+import json
+
+import numpy as np
+import pytest
+
+from coupling.cli import main
+from coupling.config import load_case
+from coupling.errors import UserError
+from coupling.rigid import run_case
+
+from .test_cases import CASES, SMOKE
+
+GRASS_SMOKE = [*SMOKE, "solver.settle_steps_min=1200", "solver.settle_steps_max=1500", "solver.threads=1",
+               "grass.segments=4", "protocol.rotation_deg=6"]
+
+
+def _run(tmp_path, case, extra=(), name="out"):
+    out = tmp_path / name
+    args = ["run", str(CASES / case), "--out", str(out), "--quiet"]
+    for s in [*GRASS_SMOKE, *extra]:
+        args += ["--set", s]
+    assert main(args) == 0
+    return out, json.loads((out / "summary.json").read_text())
+
+
+def test_grass_only_studs_bend_the_tufts(tmp_path):
+    out, s = _run(tmp_path, "grass-only-rotation", ["record.field_interval_s=0.05"])
+    g = s["grass"]
+    assert s["spheres"] == 0 and g["mode"] == "flexible" and g["tufts"] > 10
+    assert g["substeps_per_step"] > 1 and g["mass_scaling"] == 100.0
+    assert g["max_tip_deflection_mm"] > 1.0  # the studs pushed tufts aside
+    assert np.isfinite(s["average_torque_Nmm"])
+    import pyvista as pv
+
+    from coupling.fields import read_pvd
+    fr = read_pvd(out / "fields" / "fibres.pvd")
+    m = pv.read(fr[-1][1])
+    assert m.n_cells == g["tufts"] * 4 and {"bending_moment_Nm", "tuft"} <= set(m.cell_data)
+    assert m["bending_moment_Nm"].max() > 0 and "velocity_m_s" in m.point_data
+
+
+@pytest.mark.parametrize("mode", ["rigid", "flexible"])
+def test_grass_infill_smoke(tmp_path, mode):
+    out, s = _run(tmp_path, "grass-infill-rotation", [f'grass.mode="{mode}"'])
+    g = s["grass"]
+    assert s["spheres"] > 100 and g["mode"] == mode
+    assert g["sphere_fibre_contacts"] > 10  # the infill rests on and among the tufts
+    if mode == "rigid":
+        assert g["substeps_per_step"] == 1 and g["max_tip_deflection_mm"] == 0.0
+    else:
+        assert g["substeps_per_step"] > 1 and g["max_tip_deflection_mm"] > 0.0
+
+
+def test_grass_run_resumes_to_the_same_time_series(tmp_path):
+    sets = [*GRASS_SMOKE, 'grass.mode="flexible"', "solver.chunk_steps=40", "record.field_interval_s=0"]
+    cfg, path = load_case(CASES / "grass-infill-rotation", sets)
+    ref = run_case(cfg, tmp_path / "ref", path, force=True, progress=False)
+    assert run_case(cfg, tmp_path / "cut", path, force=True, progress=False, stop_after_steps=200) is None
+    res = run_case(cfg, tmp_path / "cut", path, resume=True, progress=False)
+    a = np.loadtxt(tmp_path / "ref" / "timeseries.csv", delimiter=",", skiprows=1)
+    b = np.loadtxt(tmp_path / "cut" / "timeseries.csv", delimiter=",", skiprows=1)
+    assert a.shape == b.shape and np.array_equal(np.nan_to_num(a[:, 2:]), np.nan_to_num(b[:, 2:]))
+    assert res["grass"]["max_tip_deflection_mm"] == ref["grass"]["max_tip_deflection_mm"]
+
+
+@pytest.mark.parametrize("sets, match", [
+    (['grass.mode="bendy"'], "choose one of none, rigid, flexible"),
+    (['grass.mode="flexible"', "grass.segments=1"], "at least 2 segments"),
+    (['grass.mode="flexible"', "grass.max_substeps=3"], "sub-steps per DEM step"),
+    (["grass.poisson_continuum=0.5"], "must lie in"),
+])
+def test_bad_grass_settings_refused(tmp_path, sets, match):
+    cfg_sets = [*GRASS_SMOKE, *sets]
+    with pytest.raises((UserError, ValueError), match=match):
+        cfg, path = load_case(CASES / "grass-infill-rotation", cfg_sets)
+        run_case(cfg, tmp_path / "x", path, force=True, progress=False)
