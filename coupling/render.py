@@ -8,6 +8,7 @@
   remaining particles coloured by displacement since the motion started;
 - ``section``: a vertical slice through the bed (the plane x = 0, one sphere diameter
   thick) seen from +x, particles coloured by displacement;
+- grass runs draw the tufts (green tubes) in both;
 - ``fem-stress``: the FEM assembly (coupled runs) warped by its elastic displacement
   (scaled, the factor printed on the image) and coloured by von Mises stress.
 
@@ -24,6 +25,8 @@ from .fields import read_pvd
 
 PRESETS = ("studs-below", "section", "fem-stress")
 STUD_RGB = (220, 30, 30)
+FIBRE_RGB_F = (0.1, 0.55, 0.2)
+FIBRE_DRAW_RADIUS_M = 0.6e-3
 
 
 def _frames(folder: Path, kind: str):
@@ -49,7 +52,7 @@ def _spheres(cloud, mask):
 
 
 def render_frame(preset: str, particles=None, walls=None, static=None, fem=None, size=(800, 600),
-                 title: str = "", clim_mm=None):
+                 title: str = "", clim_mm=None, fibres=None):
     """One image (H, W, 3) uint8 of a preset."""
     import pyvista as pv
     pl = pv.Plotter(off_screen=True, window_size=list(size))
@@ -83,6 +86,12 @@ def render_frame(preset: str, particles=None, walls=None, static=None, fem=None,
             if mask.any():
                 glyphs = _spheres(particles, mask)
                 pl.add_mesh(glyphs, scalars="displacement_mm", cmap="plasma", clim=clim_mm, scalar_bar_args=bar)
+        if fibres is not None:
+            fb = fibres
+            if preset == "section":  # the tufts within a slice around x = 0
+                fb = fibres.clip_box([-0.006, 0.006, -1, 1, -1, 1], invert=False)
+            if fb.n_points:
+                pl.add_mesh(fb.tube(radius=FIBRE_DRAW_RADIUS_M) if fb.n_cells else fb, color=FIBRE_RGB_F)
         if walls is not None:
             pl.add_mesh(walls, color=stud_color, show_edges=False, lighting=True)
         if static is not None and preset == "section":
@@ -104,14 +113,16 @@ def render_output(folder: Path, presets=None, frames: int | None = 24, size=(800
     import pyvista as pv
     from PIL import Image
     folder = Path(folder)
-    if not (folder / "fields" / "particles.pvd").exists():
-        raise UserError(f"{folder}: no fields/particles.pvd (run with record.field_interval_s > 0)")
+    if not (folder / "fields" / "walls.pvd").exists():
+        raise UserError(f"{folder}: no fields/walls.pvd (run with record.field_interval_s > 0)")
     presets = list(presets or PRESETS)
     for p in presets:
         if p not in PRESETS:
             raise UserError(f"--preset {p!r}: choose from {', '.join(PRESETS)}")
-    parts = _frames(folder, "particles")
-    walls = dict(_frames(folder, "walls"))
+    parts = dict(_frames(folder, "particles"))
+    fibres = dict(_frames(folder, "fibres"))
+    wall_frames = _frames(folder, "walls")
+    walls = dict(wall_frames)
     fems = _frames(folder, "fem")
     if "fem-stress" in presets and not fems:
         presets.remove("fem-stress")
@@ -121,9 +132,12 @@ def render_output(folder: Path, presets=None, frames: int | None = 24, size=(800
     out_dir.mkdir(exist_ok=True)
     written = []
     # one colour range over the frames shown, so the animation does not flicker
-    idx = _pick(len(parts), frames)
-    last = pv.read(parts[idx[-1]][1])
-    dmax = float(np.linalg.norm(np.asarray(last["displacement_m"]), axis=1).max() * 1e3) or 1.0
+    idx = _pick(len(wall_frames), frames)
+    t_last = wall_frames[idx[-1]][0]
+    dmax = 1.0
+    if t_last in parts:
+        last = pv.read(parts[t_last])
+        dmax = float(np.linalg.norm(np.asarray(last["displacement_m"]), axis=1).max() * 1e3) or 1.0
     for preset in presets:
         images = []
         seq = idx if preset != "fem-stress" else _pick(len(fems), frames)
@@ -132,10 +146,11 @@ def render_output(folder: Path, presets=None, frames: int | None = 24, size=(800
                 t, f = fems[k]
                 img = render_frame(preset, fem=pv.read(f), size=size, title=f"t = {t:.2f} s")
             else:
-                t, f = parts[k]
-                wf = walls.get(t)
-                img = render_frame(preset, particles=pv.read(f), walls=pv.read(wf) if wf else None,
-                                   static=static, size=size, title=f"t = {t:.2f} s", clim_mm=(0.0, dmax))
+                t, wf = wall_frames[k]
+                pf, ff = parts.get(t), fibres.get(t)
+                img = render_frame(preset, particles=pv.read(pf) if pf else None, walls=pv.read(wf),
+                                   static=static, size=size, title=f"t = {t:.2f} s", clim_mm=(0.0, dmax),
+                                   fibres=pv.read(ff) if ff else None)
             p = out_dir / f"{preset}_{n:05d}.png"
             Image.fromarray(img).save(p)
             written.append(p)

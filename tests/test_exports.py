@@ -79,7 +79,7 @@ def test_offscreen_render_is_not_blank_and_shows_studs(coupled_run):
 
 def test_render_refuses_a_run_without_fields(tmp_path, capsys):
     assert main(["render", str(tmp_path)]) == 2
-    assert "no fields/particles.pvd" in capsys.readouterr().err
+    assert "no fields/walls.pvd" in capsys.readouterr().err
 
 
 @needs_gmsh
