@@ -104,15 +104,18 @@ def test_energy_bounded_at_the_sphere_time_step_with_subcycling(spec):
     f.v[:] = 0.0
     e0 = sum(f.energy().values())
     f1 = 1.875104 ** 2 / (2 * math.pi) * math.sqrt(EI / (spec.density_kg_m3 * spec.area_m2 * L ** 4))
-    steps = int(50 / f1 / dt)  # 50 periods
+    steps = max(int(math.ceil(50 / f1 / dt)), 300)  # at least 50 periods and 300 DEM steps
+    chunks = min(100, steps)
     es = []
-    for _ in range(100):
-        advance_alone(f, dt, steps // 100, n_sub, damping=0.0)
+    for _ in range(chunks):
+        advance_alone(f, dt, steps // chunks, n_sub, damping=0.0)
         es.append(sum(f.energy().values()))
     es = np.array(es)
+    assert np.abs(es / e0 - 1).max() > 0  # it moved
     assert np.all(np.isfinite(es))
     assert np.abs(es / e0 - 1).max() < 0.01
-    assert abs(es[-10:].mean() / es[:10].mean() - 1) < 0.002  # no drift
+    k = max(1, len(es) // 10)
+    assert abs(es[-k:].mean() / es[:k].mean() - 1) < 0.002  # no drift
 
 
 def test_unsafe_substep_refused():
