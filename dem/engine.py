@@ -488,10 +488,10 @@ def phase_walls(step, tris, twall, wall_p, wall_R, pair_on, ws_tri, ws_q, ws_val
     rec_contacts[step, 1] = nwc
 
 
-@kernel
-def lists_stale(disp2, xv, xv_build, vv, dt, skin):
-    """Verlet criterion: rebuild when 2 d_sphere >= skin or d_sphere + d_wall >= skin, the
-    wall's displacement counted one step ahead (it is placed at the start of the next step)."""
+@inline
+def _moved(disp2, xv, xv_build, vv, dt):
+    """(largest sphere displacement since the build, largest wall-vertex displacement with
+    the coming step's travel) [m]."""
     dmax2 = 0.0
     for i in range(disp2.shape[0]):
         if disp2[i] > dmax2:
@@ -505,8 +505,14 @@ def lists_stale(disp2, xv, xv_build, vv, dt, skin):
         sp2 = vv[k, 0] ** 2 + vv[k, 1] ** 2 + vv[k, 2] ** 2
         if sp2 > vmax2:
             vmax2 = sp2
-    ds = math.sqrt(dmax2)
-    dw = math.sqrt(wmax2) + 1.01 * math.sqrt(vmax2) * dt
+    return math.sqrt(dmax2), math.sqrt(wmax2) + 1.01 * math.sqrt(vmax2) * dt
+
+
+@kernel
+def lists_stale(disp2, xv, xv_build, vv, dt, skin):
+    """Verlet criterion: rebuild when 2 d_sphere >= skin or d_sphere + d_wall >= skin, the
+    wall's displacement counted one step ahead (it is placed at the start of the next step)."""
+    ds, dw = _moved(disp2, xv, xv_build, vv, dt)
     return 2.0 * ds >= skin or ds + dw >= skin
 
 
@@ -576,23 +582,10 @@ def advance(n_steps, dt, gravity, damping, skin,
 def fibres_stale(disp2, x, x_build, xv, xv_build, vv, dt, skin):
     """The sphere-segment and node-wall lists hold while d_node + max(d_sphere, d_wall) <
     skin (they kept every candidate within r + r_fibre + skin)."""
-    dmax2 = 0.0
-    for i in range(disp2.shape[0]):
-        if disp2[i] > dmax2:
-            dmax2 = disp2[i]
+    ds, dw = _moved(disp2, xv, xv_build, vv, dt)
     nmax2 = 0.0
     for k in range(x.shape[0]):
         d2 = (x[k, 0] - x_build[k, 0]) ** 2 + (x[k, 1] - x_build[k, 1]) ** 2 + (x[k, 2] - x_build[k, 2]) ** 2
         if d2 > nmax2:
             nmax2 = d2
-    wmax2 = 0.0
-    vmax2 = 0.0
-    for k in range(xv.shape[0]):
-        dv2 = (xv[k, 0] - xv_build[k, 0]) ** 2 + (xv[k, 1] - xv_build[k, 1]) ** 2 + (xv[k, 2] - xv_build[k, 2]) ** 2
-        if dv2 > wmax2:
-            wmax2 = dv2
-        sp2 = vv[k, 0] ** 2 + vv[k, 1] ** 2 + vv[k, 2] ** 2
-        if sp2 > vmax2:
-            vmax2 = sp2
-    dw = math.sqrt(wmax2) + 1.01 * math.sqrt(vmax2) * dt
-    return math.sqrt(nmax2) + max(math.sqrt(dmax2), dw) >= skin
+    return math.sqrt(nmax2) + max(ds, dw) >= skin
