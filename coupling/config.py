@@ -21,7 +21,7 @@ CHOICES = {
     "studs.shape": SHAPES,
     "protocol.kind": ("rotation", "push", "angle-of-repose"),
     "protocol.push_direction": ("two-stud", "three-stud"),
-    "protocol.start": ("bed-top", "light-contact"),
+    "protocol.start": ("bed-top", "light-contact", "height"),
     "grass.mode": ("none", "rigid", "flexible"),
     "coupling.scheme": ("none", "rigid", "explicit", "implicit"),
     "fem.order": (1, 2),

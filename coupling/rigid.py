@@ -349,6 +349,8 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
     else:
         scene, top, nset, frac = build_bed(cfg)
         level = top
+        if cfg["protocol"]["start"] == "height":  # App. J: the studs start at a set height
+            top = cfg["protocol"]["start_height_m"]
         w = driver.add_walls(scene, cfg, top)
         if cfg["protocol"]["start"] == "light-contact":
             top += light_contact(scene, w, top)
