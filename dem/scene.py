@@ -528,6 +528,10 @@ class Scene:
     def snapshot(self) -> dict:
         """In-memory copy of the dynamic state (spheres, walls, contact histories, lists),
         for :meth:`restore` (the implicit coupling repeats a step from it)."""
+        if getattr(self, "_pairs", None) is None:  # nothing has run yet: build the lists first
+            if self._walls_dirty:
+                self._build_walls()
+            self._rebuild()
         snap = {k: getattr(self, k).copy() for k in self._SNAP if getattr(self, k, None) is not None}
         snap["_pairs"] = {k: v.copy() for k, v in self._pairs.items()}
         snap["_slots"] = {k: v.copy() for k, v in self._slots.items()}

@@ -93,3 +93,45 @@ def test_convergence_study_writes_table(tmp_path):
     md = (tmp_path / "convergence.md").read_text()
     assert "coupling.n_sub" in md and "average_torque_Nmm" in md
     assert (tmp_path / "convergence.csv").read_text().count("\n") == 3
+
+
+@needs_gmsh
+def test_static_sphere_on_a_stud_tip_matches_the_fem_alone():
+    """One sphere, held fixed, pressed 0.1 mm into stud 0's tip: the implicit coupling
+    settles where the contact force and the stud's elastic give agree, and the tip
+    displacement the DEM wall has then is the FEM's alone under that force (full solve,
+    not the condensed compliance), and the force is the contact law's at the remaining
+    overlap."""
+    from dem.engine import BLOCK_ALL
+    from dem.materials import contact_stiffness
+    from dem.scene import Scene
+    from coupling.rigid import material
+    cfg, _ = load_case(CASE, SMOKE + ['coupling.scheme="implicit"', "coupling.n_sub=50", "coupling.max_iterations=40",
+                                      "coupling.tolerance=1e-4"])
+    d = CoupledDriver(cfg)
+    sc = Scene(gravity_m_s2=(0.0, 0.0, 0.0), damping=0.2)
+    sc.add_material(material(cfg, "infill"))
+    sc.add_material(material(cfg, "steel"))
+    z0 = 0.01
+    w = d.add_walls(sc, cfg, z0)
+    tip = d.model.tip_nodes(0)
+    c = d.vm.points[tip].mean(axis=0) + np.array([0.0, 0.0, z0])
+    r, delta = 0.004, 1e-4
+    sc.add_spheres([c - np.array([0.0, 0.0, r - delta])], r, 0, blocked=BLOCK_ALL)
+    sc.set_time_step(0.2 * sc.rayleigh_time_step())
+    for _ in range(30):
+        d.run(sc, w, 50)
+    F = d.last_F
+    Fz = F[:, 2].sum()
+    assert Fz > 0  # the sphere below pushes the stud up
+    u_full = d.model.solve(F)
+    tip_alone = d.model.tip_deflection(u_full)[0]
+    local = np.searchsorted(d.nodes, tip)
+    tip_dem = sc.u[sc.wall_vertex_slice(w)][local].mean(axis=0)
+    assert tip_dem == pytest.approx(tip_alone, rel=1e-3, abs=1e-3 * abs(tip_alone).max())
+    assert 0 < tip_alone[2] < delta  # pushed back, not through
+    E = cfg["materials"]["infill"]
+    kn, _ = contact_stiffness(E["young_Pa"], r, E["poisson"], cfg["materials"]["steel"]["young_Pa"], r,
+                              cfg["materials"]["steel"]["poisson"])
+    gap = delta - tip_dem[2]  # the remaining overlap (the tip moved up by tip_dem, the sphere is fixed)
+    assert Fz == pytest.approx(kn * gap, rel=0.05)
