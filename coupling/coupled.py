@@ -108,7 +108,7 @@ def _model_key(vm, model, materials) -> str:
 class CoupledDriver(RigidDriver):
     """Run hooks of ``coupling.rigid.run_case`` for the deformable assembly."""
 
-    checkpointable = False
+    checkpointable = True
 
     def __init__(self, cfg, log=print, vm=None):
         self.cfg = cfg
@@ -339,6 +339,16 @@ class CoupledDriver(RigidDriver):
         if scene.time_s + 1e-12 >= self._next_field_t:
             self.fields.append(self.full_fields(F, scene.time_s))
             self._next_field_t = scene.time_s + self.field_interval_s
+
+    _STATE = ("u", "u_prev", "rows", "fields", "_next_field_t", "_grow", "_last_change", "step_index", "solve_s",
+              "dem_s", "iterations_total", "not_converged", "last_F")
+
+    def state(self):
+        return {k: getattr(self, k, None) for k in self._STATE}
+
+    def load_state(self, state):
+        for k, v in state.items():
+            setattr(self, k, v)
 
     def tip_deflection(self) -> np.ndarray:
         if not hasattr(self, "_tip_local"):

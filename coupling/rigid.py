@@ -246,6 +246,35 @@ def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str):
     atomic_savez(path, meta=meta, config=np.array(cfg_text), **arrs)
 
 
+def _save_driver_state(staging: Path, driver, scene: Scene):
+    """The driver's state (coupled runs), written before the scene's checkpoint and stamped
+    with the scene time, so that a kill between the two writes is detected on resume."""
+    st = driver.state()
+    if st is None:
+        return
+    import pickle
+    path = staging / "driver_state.pkl"
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as fh:
+        pickle.dump({"time_s": scene.time_s, "state": st}, fh, protocol=pickle.HIGHEST_PROTOCOL)
+    tmp.replace(path)
+
+
+def _load_driver_state(staging: Path, driver, scene: Scene):
+    path = staging / "driver_state.pkl"
+    if driver.state() is None and not path.exists():
+        return
+    import pickle
+    if not path.exists():
+        raise UserError(f"{path}: missing (the checkpoint of a coupled run needs it); run again with --force")
+    with open(path, "rb") as fh:
+        d = pickle.load(fh)
+    if abs(d["time_s"] - scene.time_s) > 1e-12:
+        raise UserError(f"{path}: written at t = {d['time_s']:.6g} s, the checkpoint at t = {scene.time_s:.6g} s "
+                        "(the run was killed between the two writes); run again with --force")
+    driver.load_state(d["state"])
+
+
 def load_checkpoint(path: Path, scene: Scene, cfg_text: str) -> RunState:
     d = np.load(path, allow_pickle=False)
     if str(d["config"]) != cfg_text:
@@ -314,6 +343,13 @@ class RigidDriver:
     def finish(self, staging: Path, cfg, summary: dict, S: dict):
         """Add outputs and summary keys (called before summary.json is written)."""
 
+    def state(self):
+        """The driver's own state for a checkpoint (picklable), or None."""
+        return None
+
+    def load_state(self, state):
+        """Continue from :meth:`state` (after the scene's checkpoint was loaded)."""
+
 
 def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, resume=False,
              progress=True, stop_after_steps: int | None = None, driver: RigidDriver | None = None) -> dict | None:
@@ -341,9 +377,10 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
         top = float(d["meta"][4])
         if len(d["scene_radius"]):
             scene.add_spheres(np.zeros((len(d["scene_radius"]), 3)), 1.0, 0)
-        w = add_studs(scene, cfg, top)
+        w = driver.add_walls(scene, cfg, top)
         scene._build_walls()
         state = load_checkpoint(ckpt, scene, cfg_text)
+        _load_driver_state(staging, driver, scene)
         scene.lost = np.asarray(d["scene_lost"], dtype=bool)
         scene._rebuild()  # fresh lists, the saved contact history carried over
     else:
@@ -397,10 +434,12 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
                 if stop_after_steps is not None and steps_this_call >= stop_after_steps:
                     state.phase_index = pi
                     state.wall_s_before += now - t_start
+                    _save_driver_state(staging, driver, scene)
                     save_checkpoint(ckpt, scene, state, cfg_text)
                     return None
                 if now - last_ckpt > interval and driver.checkpointable:
                     state.phase_index = pi
+                    _save_driver_state(staging, driver, scene)
                     save_checkpoint(ckpt, scene, state, cfg_text)
                     last_ckpt = now
             state.phase_index = pi + 1

@@ -135,3 +135,23 @@ def test_static_sphere_on_a_stud_tip_matches_the_fem_alone():
                               cfg["materials"]["steel"]["poisson"])
     gap = delta - tip_dem[2]  # the remaining overlap (the tip moved up by tip_dem, the sphere is fixed)
     assert Fz == pytest.approx(kn * gap, rel=0.05)
+
+
+@needs_gmsh
+def test_coupled_run_resumes_to_the_same_time_series(tmp_path):
+    """A coupled run stopped mid-way (as a kill leaves it: a checkpoint of the DEM and of
+    the coupling state) and resumed ends with the same time series and coupling record."""
+    sets = SMOKE + ['coupling.scheme="explicit"', "solver.chunk_steps=100", "record.field_interval_s=0"]
+    cfg, path = load_case(CASE, sets)
+    ref = run_case(cfg, tmp_path / "ref", path, force=True, progress=False, driver=CoupledDriver(cfg))
+    # a kill leaves the checkpoint of a finished chunk: stop at one of the uninterrupted run's
+    # chunk ends (lowering, then one chunk into the rotation)
+    cut = ref["phases"][0]["steps"] + 100
+    assert run_case(cfg, tmp_path / "cut", path, force=True, progress=False, driver=CoupledDriver(cfg),
+                    stop_after_steps=cut) is None
+    res = run_case(cfg, tmp_path / "cut", path, resume=True, progress=False, driver=CoupledDriver(cfg))
+    for name in ("timeseries.csv", "coupling.csv"):
+        a = np.loadtxt(tmp_path / "ref" / name, delimiter=",", skiprows=1)
+        b = np.loadtxt(tmp_path / "cut" / name, delimiter=",", skiprows=1)
+        assert a.shape == b.shape and np.array_equal(np.nan_to_num(a[:, 2:]), np.nan_to_num(b[:, 2:])), name
+    assert res["coupling"]["coupling_steps"] == ref["coupling"]["coupling_steps"]
