@@ -40,7 +40,7 @@ POSITIVE = {
 }
 NON_NEGATIVE = {"facets", "tip_mesh_size_m", "field_interval_s", "lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",
                 "settle_steps_min", "slope_split_s"}
-RANGES = {"poisson_continuum": (0.0, 0.4999), "damping": (0.0, 1.0), "packing_fraction": (0.0, 0.74), "restitution": (0.0, 1.0),
+RANGES = {"lean_deg": (0.0, 45.0), "poisson_continuum": (0.0, 0.4999), "damping": (0.0, 1.0), "packing_fraction": (0.0, 0.74), "restitution": (0.0, 1.0),
           "friction_deg": (0.0, 89.9), "time_step_factor": (0.0, 1.0)}
 
 

@@ -101,7 +101,7 @@ def base_scene(cfg) -> Scene:
     scene.add_wall(box_surface(b["box_inside_m"], b["box_wall_height_m"]), ms, name="box")
     g = cfg["grass"]
     if g["mode"] != "none":
-        from dem.fibres import FibreSet, FibreSpec, tuft_layout
+        from dem.fibres import FibreSet, FibreSpec, lean_directions, tuft_layout
         mf = scene.add_material(material(cfg, "fibre"))
         fm = cfg["materials"]["fibre"]
         spec = FibreSpec(young_Pa=fm["young_Pa"], density_kg_m3=fm["density_kg_m3"], radius_m=g["radius_m"],
@@ -109,7 +109,9 @@ def base_scene(cfg) -> Scene:
         if spec.segments < 1 or (g["mode"] == "flexible" and spec.segments < 2):
             raise UserError(f"grass.segments = {g['segments']}: a flexible tuft needs at least 2 segments")
         roots = tuft_layout(b["box_inside_m"], g["spacing_x_m"], g["spacing_y_m"])
-        scene.add_fibres(FibreSet(roots, spec, mf, rigid=g["mode"] == "rigid", damping=g["damping"],
+        # flexible tufts lean (they must be able to buckle); frozen ones stand plumb as App. J's
+        dirs = lean_directions(len(roots), g["lean_deg"] if g["mode"] == "flexible" else 0.0, s["seed"])
+        scene.add_fibres(FibreSet(roots, spec, mf, direction=dirs, rigid=g["mode"] == "rigid", damping=g["damping"],
                                   mass_scaling=g["mass_scaling"]), max_substeps=int(g["max_substeps"]))
     scene.domain = domain_of(cfg)
     return scene

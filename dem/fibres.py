@@ -100,6 +100,17 @@ class FibreSpec:
         return self.shear_modulus_Pa * math.pi * self.radius_m ** 4 / 2.0
 
 
+def lean_directions(n: int, lean_deg: float, seed: int) -> np.ndarray:
+    """Rest directions (n, 3) of tufts leaning ``lean_deg`` from vertical towards random
+    azimuths (seeded).  Real tufts are never plumb; a perfectly straight vertical column under
+    a flat stud face would carry its axial stiffness (50 kN/m per tuft) instead of buckling
+    at its Euler load (0.5 N for the default polyethylene tuft)."""
+    rng = np.random.default_rng(seed)
+    phi = rng.uniform(0.0, 2.0 * math.pi, n)
+    a = math.radians(lean_deg)
+    return np.column_stack([math.sin(a) * np.cos(phi), math.sin(a) * np.sin(phi), np.full(n, math.cos(a))])
+
+
 def tuft_layout(box_inside_m: float, dx_m: float = 9e-3, dy_m: float = 19.05e-3):
     """Root positions (x, y) of the tufts: rows ``dx_m`` apart along x and ``dy_m`` along y,
     centred in the box (thesis section 3.3, App. J: 9 mm and 19.05 mm)."""
@@ -117,6 +128,7 @@ def tuft_layout(box_inside_m: float, dx_m: float = 9e-3, dy_m: float = 19.05e-3)
 class FibreSet:
     """Tufts as arrays for the compiled step.
 
+    ``direction``: the tufts' straight rest direction, one for all or one per tuft (n, 3).
     Per tuft q: nodes ``node_start[q] .. node_start[q+1]`` (ghost, root, free nodes to the
     tip), segments ``seg_start[q] ..`` (root to tip; ``seg_a``, ``seg_b`` node ids), bends
     ``bend_start[q] ..`` (node triples).  ``free``: 1 where the node moves (0: ghost, root,
@@ -140,14 +152,14 @@ class FibreSet:
         self.material = int(material)
         self.rigid = bool(rigid)
         self.damping = float(damping)
-        d = np.asarray(direction, dtype=np.float64)
-        d = d / np.linalg.norm(d)
+        nq = len(roots)
+        d = np.broadcast_to(np.asarray(direction, dtype=np.float64), (nq, 3))
+        d = d / np.linalg.norm(d, axis=1)[:, None]
         n = spec.segments
         l0 = spec.height_m / n
-        nq = len(roots)
         npt = n + 2  # ghost, root, n free
         s = np.arange(-1, n + 1) * l0
-        X = (roots[:, None, :] + s[None, :, None] * d[None, None, :]).reshape(-1, 3)
+        X = (roots[:, None, :] + s[None, :, None] * d[:, None, :]).reshape(-1, 3)
         self.x = np.ascontiguousarray(X)
         self.x0 = self.x.copy()
         self.v = np.zeros_like(self.x)

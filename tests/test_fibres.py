@@ -218,3 +218,35 @@ def test_wall_pushed_into_a_tuft_feels_its_bending_resistance():
     # and at the plate's edge (stiffest)
     k_tip, k_edge = 3 * EI / spec.height_m ** 3, 3 * EI / a ** 3
     assert k_tip * travel * 0.8 < -fx[-1] < k_edge * travel * 1.2
+
+
+@pytest.mark.parametrize("lean_deg, plumb", [(0.0, True), (3.0, False)])
+def test_flat_stud_face_on_a_tuft_buckles_it_unless_plumb(lean_deg, plumb):
+    """A flat face (friction holds the tip) pressed 9 mm down onto a 22 mm tuft: a leaning
+    tuft buckles and carries about the clamped-pinned Euler load 2.046 pi^2 E I / L^2; a
+    plumb one (no imperfection) is compressed along its axis at E A / L (which is why the
+    grass cases lean their flexible tufts)."""
+    from dem.fibres import lean_directions
+    from dem.materials import FrictMat
+    from dem.scene import Scene
+    from geometry.mesh import SurfaceMesh
+    sc = Scene(gravity_m_s2=(0.0, 0.0, 0.0), damping=0.0)
+    steel = sc.add_material(FrictMat(young_Pa=200e9, poisson=0.3, density_kg_m3=8050.0, friction_deg=28.6, name="steel"))
+    pe = sc.add_material(FrictMat(young_Pa=1e9, poisson=0.3, density_kg_m3=920.0, friction_deg=33.0, name="fibre"))
+    spec = FibreSpec(segments=10)
+    f = FibreSet([[0.0, 0.0, 0.0]], spec, pe, direction=lean_directions(1, lean_deg, 1), damping=0.2,
+                 mass_scaling=100.0)
+    sc.add_fibres(f)
+    z = spec.height_m + 0.0005
+    pts = np.array([[-0.01, -0.01, z], [0.01, -0.01, z], [0.01, 0.01, z], [-0.01, 0.01, z]])
+    w = sc.add_wall(SurfaceMesh(pts, np.array([[0, 2, 1], [0, 3, 2]]), np.zeros(2, np.int64)), steel, name="plate")
+    sc.set_time_step(2.56e-4)
+    sc.set_wall_motion(w, velocity_m_s=(0.0, 0.0, -0.00444))
+    rec = sc.run(8000)  # 9.1 mm down
+    fz = rec.wall_force_N[-1, w, 2]
+    EI = spec.young_Pa * spec.second_moment_m4
+    euler = 2.046 * math.pi ** 2 * EI / spec.height_m ** 2
+    if plumb:
+        assert fz > 50 * euler
+    else:
+        assert fz == pytest.approx(euler, rel=0.5)  # post-buckling: near the Euler load, not the axial one
