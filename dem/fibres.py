@@ -58,10 +58,11 @@ from .contact_geometry import closest_point_triangle
 from .contact_law import frict_law, sphere_sphere_stiffness
 from .jit import inline, kernel, prange
 
-#: polyethylene monofilament, the usual artificial-grass fibre: E about 0.8-1.2 GPa,
-#: density 915-940 kg/m3 (e.g. Sanchez-Soto et al. on PE turf yarns; LDPE/LLDPE data in
-#: Mark, "Physical Properties of Polymers Handbook", 2007, ch. 30: E 0.1-1.2 GPa,
-#: rho 0.92 g/cm3).  Defaults: E = 1 GPa, rho = 920 kg/m3, G = E / (2 (1 + 0.4)).
+#: polyethylene monofilament, the usual artificial-grass yarn.  J. E. Mark (ed.), "Physical
+#: Properties of Polymers Handbook", 2nd ed., Springer 2007, ch. on polyethylene: Young's
+#: modulus 0.6-1.4 GPa for HDPE, 0.2-0.5 GPa for LLDPE, densities 0.91-0.93 g/cm3 (LDPE,
+#: LLDPE) to 0.94-0.97 g/cm3 (HDPE).  Defaults: E = 1 GPa (the order the issue names, HDPE-like)
+#: and rho = 920 kg/m3 (LLDPE-like), G = E / (2 (1 + 0.4)); soften E for LLDPE yarns.
 PE_YOUNG_PA = 1.0e9
 PE_DENSITY_KG_M3 = 920.0
 #: the thesis's frozen-grass script values (App. J): E = 3 GPa, density 10 kg/m3
