@@ -42,8 +42,8 @@ def _scene_arrays(s):
                              s.blocked, s.pos_build, mprop, s.xv, s.vv, s.tris, s.twall, s.wall_mat, s.wall_w,
                              P["pf"], P["pti"], P["ptj"], P["adj_start"], P["adj_pair"], P["adj_role"], S["start"],
                              S["tri"], S["fs"], S["mr"], S["n"], S["on"], S["q"], S["d"], S["feat"], S["k"],
-                             S["valid"], S["f"], s.sphere_force, s.sphere_torque, disp2, s.sphere_force,
-                             s.sphere_torque, False)
+                             S["valid"], S["f"], s.sphere_force, s.sphere_torque, disp2, np.zeros((0, 3)),
+                             np.zeros((0, 3)), np.zeros(s.n_spheres + 1, np.int64), np.zeros(0, np.int64), False)
 
     def walls():
         engine.phase_walls(0, s.tris, s.twall, s.wall_p, s.wall_R, P["on"], S["tri"], S["q"], S["valid"], S["f"], rec_f,

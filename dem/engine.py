@@ -28,7 +28,7 @@ import numpy as np
 
 from .contact_geometry import closest_point_triangle, feature_vertices
 from .contact_law import frict_law, sphere_sphere_stiffness
-from .fibres import fibre_sphere_gather, fibre_step, fibre_wall_records
+from .fibres import fibre_step, fibre_wall_records
 from .jit import inline, kernel, prange
 
 # bits of the per-sphere ``blocked`` mask (Yade's blockedDOFs)
@@ -381,9 +381,10 @@ def phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
 def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
                   mprop, xv, vv, tris, twall, wall_mat, wall_w, pf, pti, ptj, adj_start, adj_pair, adj_role,
                   ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
-                  sphere_force, sphere_torque, disp2, ext_f, ext_t, has_ext):
+                  sphere_force, sphere_torque, disp2, fs_f, fs_t, sph_start, sph_slot, has_fib):
     """Parallel region 2, per sphere: its wall contacts, the gather of its pair forces
-    (and, with ``has_ext``, of ``ext_f``/``ext_t``: its fibre contacts this step),
+    (and, with ``has_fib``, of its fibre contact slots' sub-step average force and torque,
+    ``fs_f``/``fs_t`` through the sphere CSR ``sph_start``/``sph_slot``),
     Newton's law with Cundall damping (Yade cundallDamp2nd, gravity damped) and the
     leapfrog update; disp2[i] = squared displacement since the last list build."""
     n = pos.shape[0]
@@ -408,13 +409,15 @@ def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia,
                 tx += ptj[k, 0]
                 ty += ptj[k, 1]
                 tz += ptj[k, 2]
-        if has_ext:
-            fx += ext_f[i, 0]
-            fy += ext_f[i, 1]
-            fz += ext_f[i, 2]
-            tx += ext_t[i, 0]
-            ty += ext_t[i, 1]
-            tz += ext_t[i, 2]
+        if has_fib:
+            for a in range(sph_start[i], sph_start[i + 1]):
+                c = sph_slot[a]
+                fx += fs_f[c, 0]
+                fy += fs_f[c, 1]
+                fz += fs_f[c, 2]
+                tx += fs_t[c, 0]
+                ty += fs_t[c, 1]
+                tz += fs_t[c, 2]
         sphere_force[i, 0] = fx
         sphere_force[i, 1] = fy
         sphere_force[i, 2] = fz
@@ -526,7 +529,7 @@ def advance(n_steps, dt, gravity, damping, skin,
             adj_start, adj_pair, adj_role,
             ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
             sphere_force, sphere_torque, rec_force, rec_torque, rec_contacts,
-            vertex_force, accumulate_vertex, fib, fib_par, fib_slots, fib_ext_f, fib_ext_t, fwall):
+            vertex_force, accumulate_vertex, fib, fib_par, fib_slots, fwall):
     """Run up to ``n_steps`` steps; returns the number done (fewer when the lists need a rebuild).
 
     Fibres (``dem.fibres``; ``fib`` empty arrays when there are none): ``fib_par`` =
@@ -556,11 +559,10 @@ def advance(n_steps, dt, gravity, damping, skin,
             fibre_step(dt, fsub, fgrav, fdamp, fib, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
                        fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
                        xv, vv, tris, twall, wall_mat, wall_w, fwall)
-            fibre_sphere_gather(pos.shape[0], fs_sph, fs_f, fs_t, sph_start, sph_slot, fib_ext_f, fib_ext_t)
         phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
                       mprop, xv, vv, tris, twall, wall_mat, wall_w, pf, pti, ptj, adj_start, adj_pair, adj_role,
                       ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
-                      sphere_force, sphere_torque, disp2, fib_ext_f, fib_ext_t, has_fib)
+                      sphere_force, sphere_torque, disp2, fs_f, fs_t, sph_start, sph_slot, has_fib)
         phase_walls(step, tris, twall, wall_p, wall_R, pair_on, ws_tri, ws_q, ws_valid, ws_f,
                     rec_force, rec_torque, rec_contacts, vertex_force, accumulate_vertex)
         if has_fib:

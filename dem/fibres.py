@@ -655,27 +655,6 @@ def bin_segments(x, seg_a, seg_b, reach):
     return lo, float(cell), dims, cell_start, order.astype(np.int64)
 
 
-@kernel(parallel=True)
-def fibre_sphere_gather(n, fs_sph, fs_f, fs_t, sph_start, sph_slot, out_f, out_t):
-    """Per sphere, the sum of its fibre slots' (sub-step averaged) force and torque."""
-    for i in prange(n):
-        fx = fy = fz = tx = ty = tz = 0.0
-        for a in range(sph_start[i], sph_start[i + 1]):
-            c = sph_slot[a]
-            fx += fs_f[c, 0]
-            fy += fs_f[c, 1]
-            fz += fs_f[c, 2]
-            tx += fs_t[c, 0]
-            ty += fs_t[c, 1]
-            tz += fs_t[c, 2]
-        out_f[i, 0] = fx
-        out_f[i, 1] = fy
-        out_f[i, 2] = fz
-        out_t[i, 0] = tx
-        out_t[i, 1] = ty
-        out_t[i, 2] = tz
-
-
 def empty_arrays():
     """:meth:`FibreSet.arrays` of no fibres (same types, zero length)."""
     z3 = np.zeros((0, 3))

@@ -467,8 +467,6 @@ class Scene:
         done = 0
         wall_R = self.wall_R if nw else np.zeros((0, 3, 3))
         fib, fib_par = self._fibre_args()
-        self.fibre_force = np.zeros((self.n_spheres, 3))
-        self.fibre_torque = np.zeros((self.n_spheres, 3))
         while done < n_steps:
             if not self._lists_ok:
                 self._rebuild()
@@ -487,7 +485,7 @@ class Scene:
                 S["valid"], S["f"],
                 self.sphere_force, self.sphere_torque, rec_f[done:], rec_t[done:], rec_c[done:],
                 self.vertex_force_sum, accumulate_vertex_forces, fib, fib_par, fib_slots,
-                self.fibre_force, self.fibre_torque, self._fwall)
+                self._fwall)
             done += k
             self.step_count += k
             # the kernel stops when the lists are stale, or at a chunk's end: check which
@@ -589,6 +587,15 @@ class Scene:
         out = np.zeros((len(self.xv), 3))
         for c in range(3):
             np.add.at(out, self.tris[S["tri"][v], c], S["q"][v, 3 + c][:, None] * S["f"][v])
+        return out
+
+    @property
+    def fibre_force(self) -> np.ndarray:
+        """Force on each sphere from the fibres in the last step [N] (sub-step average), (n, 3)."""
+        out = np.zeros((self.n_spheres, 3))
+        Q = getattr(self, "_fslots", None)
+        if self.fibres is not None and Q is not None and len(Q["sph"]):
+            np.add.at(out, Q["sph"], Q["f"])
         return out
 
     def n_contacts(self):
