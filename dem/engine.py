@@ -30,6 +30,7 @@ from .contact_geometry import closest_point_triangle, feature_vertices
 from .contact_law import frict_law, sphere_sphere_stiffness
 from .fibres import fibre_step, fibre_wall_records
 from .jit import inline, kernel, prange
+from .wall_loads import add_wall_load
 
 # bits of the per-sphere ``blocked`` mask (Yade's blockedDOFs)
 BLOCK_X, BLOCK_Y, BLOCK_Z, BLOCK_RX, BLOCK_RY, BLOCK_RZ = 1, 2, 4, 8, 16, 32
@@ -463,27 +464,9 @@ def phase_walls(step, tris, twall, wall_p, wall_R, pair_on, ws_tri, ws_q, ws_val
         if ws_valid[s]:
             nwc += 1
             t = ws_tri[s]
-            w = twall[t]
-            fx, fy, fz = ws_f[s, 0], ws_f[s, 1], ws_f[s, 2]
-            rx = ws_q[s, 0] - wall_p[w, 0]
-            ry = ws_q[s, 1] - wall_p[w, 1]
-            rz = ws_q[s, 2] - wall_p[w, 2]
-            rec_force[step, w, 0] += fx
-            rec_force[step, w, 1] += fy
-            rec_force[step, w, 2] += fz
-            rec_torque[step, w, 0] += ry * fz - rz * fy
-            rec_torque[step, w, 1] += rz * fx - rx * fz
-            rec_torque[step, w, 2] += rx * fy - ry * fx
-            if accumulate_vertex:
-                bx = wall_R[w, 0, 0] * fx + wall_R[w, 1, 0] * fy + wall_R[w, 2, 0] * fz
-                by = wall_R[w, 0, 1] * fx + wall_R[w, 1, 1] * fy + wall_R[w, 2, 1] * fz
-                bz = wall_R[w, 0, 2] * fx + wall_R[w, 1, 2] * fy + wall_R[w, 2, 2] * fz
-                for c in range(3):
-                    wgt = ws_q[s, 3 + c]
-                    vtx = tris[t, c]
-                    vertex_force[vtx, 0] += wgt * bx
-                    vertex_force[vtx, 1] += wgt * by
-                    vertex_force[vtx, 2] += wgt * bz
+            add_wall_load(step, twall[t], t, ws_f[s, 0], ws_f[s, 1], ws_f[s, 2], ws_q[s, 0], ws_q[s, 1], ws_q[s, 2],
+                          ws_q[s, 3], ws_q[s, 4], ws_q[s, 5], tris, wall_p, wall_R, rec_force, rec_torque,
+                          vertex_force, accumulate_vertex)
     npc = 0
     for k in range(pair_on.shape[0]):
         npc += pair_on[k]

@@ -57,6 +57,7 @@ import numpy as np
 from .contact_geometry import closest_point_triangle
 from .contact_law import frict_law, sphere_sphere_stiffness
 from .jit import inline, kernel, prange
+from .wall_loads import add_wall_load
 
 #: polyethylene monofilament, the usual artificial-grass yarn.  J. E. Mark (ed.), "Physical
 #: Properties of Polymers Handbook", 2nd ed., Springer 2007, ch. on polyethylene: Young's
@@ -504,23 +505,9 @@ def fibre_wall_records(step, tris, wall_p, wall_R, fwall, rec_force, rec_torque,
             fx, fy, fz = fw_f[g, w, 0], fw_f[g, w, 1], fw_f[g, w, 2]
             if fx == 0.0 and fy == 0.0 and fz == 0.0:
                 continue
-            rx, ry, rz = fw_q[g, w, 0] - wall_p[w, 0], fw_q[g, w, 1] - wall_p[w, 1], fw_q[g, w, 2] - wall_p[w, 2]
-            rec_force[step, w, 0] += fx
-            rec_force[step, w, 1] += fy
-            rec_force[step, w, 2] += fz
-            rec_torque[step, w, 0] += ry * fz - rz * fy
-            rec_torque[step, w, 1] += rz * fx - rx * fz
-            rec_torque[step, w, 2] += rx * fy - ry * fx
-            if accumulate_vertex and fw_tri[g, w] >= 0:
-                t = fw_tri[g, w]
-                bx = wall_R[w, 0, 0] * fx + wall_R[w, 1, 0] * fy + wall_R[w, 2, 0] * fz
-                by = wall_R[w, 0, 1] * fx + wall_R[w, 1, 1] * fy + wall_R[w, 2, 1] * fz
-                bz = wall_R[w, 0, 2] * fx + wall_R[w, 1, 2] * fy + wall_R[w, 2, 2] * fz
-                for c in range(3):
-                    vtx = tris[t, c]
-                    vertex_force[vtx, 0] += fw_wt[g, w, c] * bx
-                    vertex_force[vtx, 1] += fw_wt[g, w, c] * by
-                    vertex_force[vtx, 2] += fw_wt[g, w, c] * bz
+            add_wall_load(step, w, fw_tri[g, w], fx, fy, fz, fw_q[g, w, 0], fw_q[g, w, 1], fw_q[g, w, 2],
+                          fw_wt[g, w, 0], fw_wt[g, w, 1], fw_wt[g, w, 2], tris, wall_p, wall_R, rec_force, rec_torque,
+                          vertex_force, accumulate_vertex)
 
 
 @inline
