@@ -13,6 +13,8 @@ import tomllib
 from importlib.resources import files
 from pathlib import Path
 
+import numpy as np
+
 from geometry.studs import SHAPES
 
 from .errors import UserError
@@ -22,6 +24,7 @@ CHOICES = {
     "protocol.kind": ("rotation", "push", "angle-of-repose"),
     "protocol.push_direction": ("two-stud", "three-stud"),
     "protocol.start": ("bed-top", "light-contact", "height"),
+    "bed.packing": ("cut", "grow", "file"),
     "grass.mode": ("none", "rigid", "flexible"),
     "coupling.scheme": ("none", "rigid", "explicit", "implicit"),
     "fem.order": (1, 2),
@@ -178,7 +181,34 @@ def load_case(case_dir: str | Path, sets=None) -> tuple[dict, Path]:
     cfg = merge(defaults(), data, str(path))
     cfg = merge(cfg, parse_set(sets), "--set")
     validate(cfg, str(path))
+    _resolve_packing_file(cfg, path)
     return cfg, path
+
+
+def _resolve_packing_file(cfg: dict, path: Path):
+    """``bed.packing = "file"``: the file, relative to the case folder, must exist and read."""
+    b = cfg["bed"]
+    if b["packing"] != "file":
+        return
+    p = Path(b["packing_file"])
+    where = f"{path}: key 'bed.packing_file' = {b['packing_file']!r}"
+    if not b["packing_file"]:
+        raise UserError(f"{path}: key 'bed.packing' = 'file' needs bed.packing_file")
+    if not p.is_absolute():
+        p = path.parent / p
+    if not p.is_file():
+        raise UserError(f"{where}: no such file")
+    from dem.packing import load_packing
+    try:
+        pos, r = load_packing(p)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{where}: {e}") from None
+    half = b["box_inside_m"] / 2
+    out = (np.abs(pos[:, :2]) + r[:, None] > half * (1 + 1e-9)).any(axis=1) | (pos[:, 2] - r < -1e-9)
+    if out.any():
+        k = int(np.argmax(out))
+        raise UserError(f"{where}: sphere {k + 1} at {pos[k].round(5).tolist()} m does not lie inside the box")
+    b["packing_file"] = str(p.resolve())
 
 
 def validate(cfg: dict, src: str):
@@ -190,6 +220,9 @@ def validate(cfg: dict, src: str):
     if p["lower_depth_m"] >= b["fill_height_m"]:
         raise UserError(f"{src}: key 'protocol.lower_depth_m' = {p['lower_depth_m']}: the stud would go deeper "
                         f"than the bed (fill height {b['fill_height_m']} m)")
+    if p["start"] == "height" and p["kind"] != "angle-of-repose" and p["lower_depth_m"] >= p["start_height_m"]:
+        raise UserError(f"{src}: key 'protocol.lower_depth_m' = {p['lower_depth_m']}: the tips would end at or below "
+                        f"the floor (they start at protocol.start_height_m = {p['start_height_m']} m)")
     reach = st["ring_radius_m"] + 0.02
     if p["kind"] == "push" and p["push_travel_m"] + reach > b["box_inside_m"] / 2:
         raise UserError(f"{src}: key 'protocol.push_travel_m' = {p['push_travel_m']}: the studs would leave "

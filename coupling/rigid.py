@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from dem.materials import FrictMat
-from dem.packing import bed_top, grow_pack, settle
+from dem.packing import bed_top, cut_pack, grow_pack, load_packing, settle
 from dem.scene import Scene, TimeStepError
 from geometry.builders import BracketSpec, box_surface, bracket_surface
 
@@ -130,9 +130,15 @@ def build_bed(cfg, progress=None):
         dt, _ = _dt_for(scene, cfg, 0.0)
         scene.set_time_step(dt)
         return scene, g["height_m"], 0, 0.0
-    pts, frac = grow_pack((-L / 2, -L / 2, z0), (L / 2, L / 2, z0 + b["fill_height_m"]), b["radius_m"],
-                          b["packing_fraction"], s["seed"], scene.materials[0])
-    scene.add_spheres(pts, b["radius_m"], 0)
+    if b["packing"] == "file":
+        pts, radii = load_packing(b["packing_file"])
+        frac = float(np.sum(4.0 / 3.0 * math.pi * radii**3)) / (L * L * b["fill_height_m"])
+    else:
+        pack = cut_pack if b["packing"] == "cut" else grow_pack
+        pts, frac = pack((-L / 2, -L / 2, z0), (L / 2, L / 2, z0 + b["fill_height_m"]), b["radius_m"],
+                         b["packing_fraction"], s["seed"], scene.materials[0])
+        radii = b["radius_m"]
+    scene.add_spheres(pts, radii, 0)
     dt, _ = _dt_for(scene, cfg, 0.0)
     scene.set_time_step(dt)
     n = settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"], s["settle_steps_min"],
@@ -393,6 +399,10 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
         w = driver.add_walls(scene, cfg, top)
         if cfg["protocol"]["start"] == "light-contact":
             top += light_contact(scene, w, top)
+        if cfg["protocol"]["kind"] != "angle-of-repose" and cfg["protocol"]["lower_depth_m"] >= top:
+            raise UserError(f"key 'protocol.lower_depth_m' = {cfg['protocol']['lower_depth_m']}: the tips would end "
+                            f"at or below the floor (protocol.start = {cfg['protocol']['start']!r} puts them at "
+                            f"{top * 1e3:.2f} mm)")
         state = RunState(bed_top_m=top, settle_steps=nset, packing_fraction=frac, bed_level_m=level)
     phases = plan_phases(scene, cfg, w)
     from .fields import FieldWriter

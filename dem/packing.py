@@ -109,6 +109,71 @@ def grow_pack(lo, hi, radius: float, fraction: float, seed: int, material: Frict
     return sc.pos.copy(), achieved
 
 
+def cut_pack(lo, hi, radius: float, fraction: float, seed: int, material: FrictMat, margin_xy_radii: float = 2.0,
+             margin_z_radii: float = 6.0, progress=None):
+    """A packing cut out of a larger one, as Yade's ``pack.randomDensePack`` does (thesis App. H):
+    a random packing of solid fraction ``fraction`` is grown (:func:`grow_pack`) in the region
+    [lo, hi] enlarged by ``margin_xy_radii`` radii at the sides and ``margin_z_radii`` radii below
+    and above, and the spheres lying wholly inside [lo, hi] are kept.  The walls of the growth
+    region layer the spheres next to them; the layering dies out within about three diameters,
+    so the default vertical margin keeps a thin bed clear of it (the sides of the kept region
+    are the box walls, which layer the bed anyway).  The kept spheres fill the region at ``fraction`` in its
+    interior, with no layering at its faces (a cut is not a wall) and an emptier shell one
+    radius deep at each face, where the spheres that crossed it were dropped.
+
+    With the thesis's region (212.3 x 212.3 x 25 mm, r = 4 mm) Yade 2023's
+    ``randomDensePack(inAlignedBox(...), spheresInCell=2732, radius=.004)`` keeps 1486 spheres,
+    centres spread evenly from 4.0 to 21.0 mm in height at a centre density that is a solid
+    fraction of 0.561 (``benchmarks/yade_crosscheck.py``); hence the default ``fraction``.
+    Returns (centres (n, 3), solid fraction of the kept spheres over the whole region)."""
+    lo = np.asarray(lo, float)
+    hi = np.asarray(hi, float)
+    m = np.array([margin_xy_radii, margin_xy_radii, margin_z_radii]) * radius
+    pts, _ = grow_pack(lo - m, hi + m, radius, fraction, seed, material, progress=progress)
+    keep = np.all((pts >= lo + radius) & (pts <= hi - radius), axis=1)
+    pts = pts[keep]
+    frac = len(pts) * 4.0 / 3.0 * math.pi * radius**3 / float(np.prod(hi - lo))
+    return pts, frac
+
+
+PACKING_HEADER = "x_m,y_m,z_m,radius_m"
+
+
+def save_packing(path, pos, radius) -> None:
+    """Write a packing as CSV: a header line ``x_m,y_m,z_m,radius_m``, one sphere a row [m]."""
+    pos = np.asarray(pos, float)
+    r = np.broadcast_to(np.asarray(radius, float), (len(pos),))
+    np.savetxt(path, np.column_stack([pos, r]), delimiter=",", header=PACKING_HEADER, comments="", fmt="%.9e")
+
+
+def load_packing(path):
+    """Read a packing written by :func:`save_packing` (or any CSV of x, y, z, radius in metres,
+    z up; ``#`` comment lines and a non-numeric header line are skipped).  Returns
+    (centres (n, 3), radii (n,)); raises ValueError naming what is wrong."""
+    rows = []
+    with open(path) as f:
+        for k, line in enumerate(f, 1):
+            t = line.strip()
+            if not t or t.startswith("#"):
+                continue
+            parts = t.replace(";", ",").split(",")
+            try:
+                vals = [float(p) for p in parts]
+            except ValueError:
+                if not rows:  # a header line
+                    continue
+                raise ValueError(f"line {k}: not four numbers: {t[:60]!r}") from None
+            if len(vals) != 4:
+                raise ValueError(f"line {k}: {len(vals)} values, expected x, y, z, radius")
+            rows.append(vals)
+    if not rows:
+        raise ValueError("no spheres")
+    a = np.array(rows)
+    if np.any(~np.isfinite(a)) or np.any(a[:, 3] <= 0):
+        raise ValueError("radii must be > 0 and every value finite")
+    return a[:, :3].copy(), a[:, 3].copy()
+
+
 def _rayleigh_for(radius, mat: FrictMat):
     from .materials import rayleigh_time_step
     return rayleigh_time_step(radius, mat.density_kg_m3, mat.young_Pa, mat.poisson)
