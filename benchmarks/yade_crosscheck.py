@@ -114,7 +114,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="out/yade-crosscheck")
     ap.add_argument("--density", type=float, default=15220.0, help="infill density [kg/m3] (App. D: 15220, 1522)")
-    ap.add_argument("--packing", choices=("yade", "cut"), default="yade")
+    ap.add_argument("--packing", choices=("yade", "cut", "grow"), default="yade",
+                    help="yade: Yade's randomDensePack as App. H; cut / grow: studsim's bed.packing with --seed")
     ap.add_argument("--seed", type=int, default=1, help="--packing cut: the packing seed")
     ap.add_argument("--facets", type=int, default=32, help="studs.facets (0: gmsh meshes)")
     ap.add_argument("--fast", action="store_true", help="lower ten times faster (protocol.fast)")
@@ -125,10 +126,10 @@ def main(argv=None):
     from coupling import postprocess as pp
     from coupling.config import load_case
     from coupling.rigid import base_scene, plan_phases, run_case
-    from dem.packing import bed_top, cut_pack, load_packing, save_packing
+    from dem.packing import bed_top, cut_pack, grow_pack, load_packing, save_packing
     from geometry.builders import BracketSpec, box_surface, bracket_surface
 
-    tag = f"rho{a.density:g}_{a.packing}{a.seed if a.packing == 'cut' else ''}_f{a.facets}" + ("_fast" if a.fast else "") + (
+    tag = f"rho{a.density:g}_{a.packing}{a.seed if a.packing != 'yade' else ''}_f{a.facets}" + ("_fast" if a.fast else "") + (
         f"_rot{a.rotation_deg:g}" if a.rotation_deg != 60 else "")
     out = (Path(a.out) / tag).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -145,8 +146,10 @@ def main(argv=None):
             b = cfg["bed"]
             L = b["box_inside_m"]
             scene = base_scene(cfg)
-            pts, _ = cut_pack((-L / 2, -L / 2, 0), (L / 2, L / 2, b["fill_height_m"]), b["radius_m"],
-                              b["packing_fraction"], a.seed, scene.materials[0])
+            pack = cut_pack if a.packing == "cut" else grow_pack
+            frac = b["packing_fraction"] if a.packing == "cut" else 0.50  # grow: the earlier default bed
+            pts, _ = pack((-L / 2, -L / 2, 0), (L / 2, L / 2, b["fill_height_m"]), b["radius_m"],
+                          frac, a.seed, scene.materials[0])
             save_packing(packing, pts, b["radius_m"])
     cfg, path = load_case(CASE, sets + ["bed.packing=\"file\"", f"bed.packing_file=\"{packing}\""])
     pos0, r0 = load_packing(packing)
@@ -203,7 +206,7 @@ def main(argv=None):
               "studsim_N": float(low["force_z_N"][np.abs(low["depth_mm"] - b) < 1].mean())} for b in bins]
     ys = np.load(out / "yade_settled.npy")
     ymeta = json.loads((out / "yade_meta.json").read_text())
-    res = {"density_kg_m3": a.density, "packing": a.packing, "seed": a.seed if a.packing == "cut" else None,
+    res = {"density_kg_m3": a.density, "packing": a.packing, "seed": a.seed if a.packing != "yade" else None,
            "facets": a.facets, "fast": a.fast, "spheres": len(pos0), "dt_s": dt, "tip_start_m": tip,
            "stud_triangles": len(br.triangles),
            "yade": {"version": ymeta["version"], "average_torque_Nmm": my["average"], "maximum_torque_Nmm": my["maximum"],

@@ -123,8 +123,12 @@ def cut_pack(lo, hi, radius: float, fraction: float, seed: int, material: FrictM
 
     With the thesis's region (212.3 x 212.3 x 25 mm, r = 4 mm) Yade 2023's
     ``randomDensePack(inAlignedBox(...), spheresInCell=2732, radius=.004)`` keeps 1486 spheres,
-    centres spread evenly from 4.0 to 21.0 mm in height at a centre density that is a solid
-    fraction of 0.561 (``benchmarks/yade_crosscheck.py``); hence the default ``fraction``.
+    centres spread evenly from 4.0 to 21.0 mm in height, a solid fraction of 0.56 counted over
+    the volume the centres can take (``benchmarks/yade_crosscheck.py`` writes that packing).
+    Grown to ``fraction`` = 0.54 (the growth region's walls take their share), this function
+    keeps 1482, 1498 and 1499 spheres for seeds 1-3, and after the thesis's 8000 settling steps
+    at 15220 kg/m3 both Yade and this DEM level the bed at 16.9 mm (Yade's own packing: 16.95 mm
+    in Yade, 17.06 mm here).
     Returns (centres (n, 3), solid fraction of the kept spheres over the whole region)."""
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)

@@ -61,6 +61,8 @@ def test_shapes_and_turn(tmp_path):
     (["studs.shape=\"oval\""], "choose one of"),
     (["protocol.lower_depth_m=0.03"], "deeper than the bed"),
     (["solver.damping=1.5"], "must lie in"),
+    (["protocol.start_height_m=0.015"], "the tips would end at or below the floor"),
+    (["bed.packing=\"dense\""], "choose one of"),
 ])
 def test_bad_config_one_line_exit_2(sets, match, tmp_path, capsys):
     args = ["run", str(CASES / "infill-rotation"), "--out", str(tmp_path / "o")]
@@ -69,6 +71,30 @@ def test_bad_config_one_line_exit_2(sets, match, tmp_path, capsys):
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
     assert match in err and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_packing_file_errors_name_the_file_and_key(tmp_path, capsys):
+    args = ["run", str(CASES / "infill-rotation"), "--out", str(tmp_path / "o"), "--set", "bed.packing=\"file\""]
+    assert main(args + ["--set", "bed.packing_file=\"nowhere.csv\""]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "'bed.packing_file' = 'nowhere.csv': no such file" in err and len(err.splitlines()) == 1
+    (tmp_path / "p.csv").write_text("x_m,y_m,z_m,radius_m\n0.2,0,0.01,0.004\n")
+    assert main(args + ["--set", f"bed.packing_file=\"{tmp_path / 'p.csv'}\""]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "does not lie inside the box" in err and str(tmp_path / "p.csv") in err
+
+
+def test_run_from_a_packing_file(tmp_path):
+    """A packing written by one run's engine is the bed of the next (bed.packing = "file")."""
+    from dem.packing import cut_pack, save_packing
+    from dem.materials import FrictMat
+    p, _ = cut_pack((-0.05, -0.05, 0), (0.05, 0.05, 0.02), 0.004, 0.54, 5, FrictMat(3e6, 0.48, 9615.2, 0.66))
+    save_packing(tmp_path / "bed.csv", p, 0.004)
+    out = tmp_path / "out"
+    assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet", *smoke_args(
+        ["bed.packing=\"file\"", f"bed.packing_file=\"{tmp_path / 'bed.csv'}\""])]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["spheres"] == len(p)
 
 
 def test_bad_case_file(tmp_path, capsys):

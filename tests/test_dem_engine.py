@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dem.materials import RUBBER, STEEL, FrictMat
-from dem.packing import bed_top, grow_pack, random_positions
+from dem.packing import bed_top, cut_pack, grow_pack, load_packing, random_positions, save_packing
 from dem.scene import Scene
 from tests.dem_scenes import plane_mesh
 
@@ -84,6 +84,36 @@ def test_grow_pack_is_reproducible_and_non_overlapping():
     d = np.linalg.norm(p1[:, None] - p1[None], axis=2) + np.eye(len(p1))
     assert d.min() > 2 * 4e-3 * 0.97  # overlaps below 3 % of a diameter
     assert p1[:, 2].min() > 4e-3 * 0.97 and p1[:, 2].max() < 0.025 - 4e-3 * 0.97
+
+
+def test_cut_pack_has_no_wall_layer_at_its_faces():
+    """randomDensePack's cut (App. H): the kept spheres lie wholly inside the region, and next to
+    the floor there is no layer of spheres resting on it, as a packing grown against a wall has."""
+    r = 4e-3
+    lo, hi = (-0.03, -0.03, 0.0), (0.03, 0.03, 0.025)
+    p, f = cut_pack(lo, hi, r, 0.54, seed=2, material=RUBBER)
+    q, _ = cut_pack(lo, hi, r, 0.54, seed=2, material=RUBBER)
+    assert np.array_equal(p, q) and len(p) > 40
+    assert np.all(p >= np.add(lo, r) - 1e-12) and np.all(p <= np.subtract(hi, r) + 1e-12)
+    d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(len(p))
+    assert d.min() > 2 * r * 0.97
+    assert f == pytest.approx(len(p) * 4 / 3 * np.pi * r**3 / (0.06 * 0.06 * 0.025))
+    g, _ = grow_pack(lo, hi, r, 0.45, seed=2, material=RUBBER)
+    near = lambda x: np.mean(x[:, 2] < 1.15 * r)  # noqa: E731  centres within 0.15 r of touching the floor
+    assert near(g) > 0.15 and near(p) < 0.5 * near(g)
+
+
+def test_packing_file_round_trip_and_errors(tmp_path):
+    pos = np.array([[0.0, 0.0, 0.004], [0.01, -0.02, 0.012]])
+    save_packing(tmp_path / "p.csv", pos, [0.004, 0.003])
+    p, r = load_packing(tmp_path / "p.csv")
+    assert np.allclose(p, pos, rtol=1e-8) and np.allclose(r, [0.004, 0.003])
+    (tmp_path / "bad.csv").write_text("x,y,z,r\n0,0,0.004,0.004\n0,0,0.01\n")
+    with pytest.raises(ValueError, match="line 3: 3 values"):
+        load_packing(tmp_path / "bad.csv")
+    (tmp_path / "neg.csv").write_text("0,0,0.004,-0.004\n")
+    with pytest.raises(ValueError, match="radii must be > 0"):
+        load_packing(tmp_path / "neg.csv")
 
 
 def test_bed_top_of_a_square_layer():
