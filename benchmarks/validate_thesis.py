@@ -6,7 +6,8 @@
 
 Round studs, rotation protocol (App. H): the thesis reports (App. D) average / maximum
 filtered torque 201.255 / 401.39 N.mm at 15220 kg/m3 and 16.251 / 136.223 N.mm at 1522 kg/m3;
-Yade 2023 with the reference bracket gave 212 / 393 and 54 / 133 (issue 4).  Each run is a
+the issue quotes Yade 2023 with the reference bracket at 212 / 393 and 54 / 133; Yade 2023.02a here,
+on the thesis's own packing (``benchmarks/yade_crosscheck.py``), gives 94.7 / 147.7 at 15220 kg/m3.  Each run is a
 full case run (``coupling.rigid.run_case``); finished runs are reused unless ``--force``.
 """
 from __future__ import annotations
