@@ -400,7 +400,7 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
         if cfg["protocol"]["start"] == "light-contact":
             top += light_contact(scene, w, top)
         if cfg["protocol"]["kind"] != "angle-of-repose" and cfg["protocol"]["lower_depth_m"] >= top:
-            raise UserError(f"key 'protocol.lower_depth_m' = {cfg['protocol']['lower_depth_m']}: the tips would end "
+            raise UserError(f"{case_path}: key 'protocol.lower_depth_m' = {cfg['protocol']['lower_depth_m']}: the tips would end "
                             f"at or below the floor (protocol.start = {cfg['protocol']['start']!r} puts them at "
                             f"{top * 1e3:.2f} mm)")
         state = RunState(bed_top_m=top, settle_steps=nset, packing_fraction=frac, bed_level_m=level)
