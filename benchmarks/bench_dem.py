@@ -10,9 +10,12 @@
 (b) ``large``: about 100,000 smaller spheres (r = 1 mm) dropped from a jittered lattice
     into the same box, settled for a while, then timed.
 
-Particle-steps per second = spheres x steps / wall seconds, after compilation.  The phase
-split times each compiled phase on its own from Python (it includes a few microseconds of
-call overhead per phase), and the list rebuilds over the timed run.
+Particle-steps per second = spheres x steps / wall seconds, after compilation, list
+rebuilds included (also reported apart: their count, time each, and the time per step
+without them).  The phase split calls each compiled phase from Python in step order for
+20 steps after a rebuild (a few microseconds of call overhead per phase); timing a phase
+by repeating it alone would be wrong (the sphere phase would apply the same forces again
+and again, and blow the bed apart).
 """
 from __future__ import annotations
 
@@ -34,15 +37,15 @@ def _scene_arrays(s):
 
     def pairs():
         engine.phase_pairs(s.dt, s.pos, s.vel, s.angvel, s.radius, mass, s.mat, mprop, P["i"], P["j"], P["fs"],
-                           P["mr"], P["n"], P["on"], P["pf"], P["pti"], P["ptj"], s.Xref, s.u, s.du, s.vwall, s.xv,
+                           P["mr"], P["n"], P["on"], P["res"], s.Xref, s.u, s.du, s.vwall, s.xv,
                            s.vv, s.wall_R, s.wall_t, s.wall_p, s.wall_v, s.wall_w)
 
     def spheres():
         engine.phase_spheres(s.dt, s.gravity, s.damping, s.pos, s.vel, s.angvel, s.radius, mass, inertia, s.mat,
                              s.blocked, s.pos_build, mprop, s.xv, s.vv, s.tris, s.twall, s.wall_mat, s.wall_w,
-                             P["pf"], P["pti"], P["ptj"], P["adj_start"], P["adj_pair"], P["adj_role"], S["start"],
+                             P["on"], P["res"], P["mr"], False, P["start"], P["tr_start"], P["tr_pair"], S["start"],
                              S["tri"], S["fs"], S["mr"], S["n"], S["on"], S["q"], S["d"], S["feat"], S["k"],
-                             S["valid"], S["f"], s.sphere_force, s.sphere_torque, disp2, np.zeros((0, 3)),
+                             S["valid"], S["f"], s.sphere_force, s.sphere_torque, True, disp2, np.zeros((0, 3)),
                              np.zeros((0, 3)), np.zeros(s.n_spheres + 1, np.int64), np.zeros(0, np.int64), False)
 
     def walls():
@@ -53,30 +56,48 @@ def _scene_arrays(s):
 
 
 def measure(s, steps: int) -> dict:
+    """Time ``steps`` steps of the scene as a case runs them (``Scene.run``), with the time in
+    list rebuilds counted apart; then split one step into its compiled phases, called in
+    step order (pairs, spheres, walls, list check) for 20 steps after a rebuild."""
+    from dem import engine
+    from dem.scene import Scene
     s.run(50)  # compile / warm
     r0 = s.n_rebuilds
-    t = time.perf_counter()
-    s.run(steps)
-    wall = time.perf_counter() - t
-    rebuilds = s.n_rebuilds - r0
-    t = time.perf_counter()
-    for _ in range(3):
-        s._rebuild()
-    t_rebuild = (time.perf_counter() - t) / 3
-    phases = {}
-    for name, fn in _scene_arrays(s).items():
-        fn()
-        reps = 50
+    t_reb = [0.0]
+    orig = Scene._rebuild
+
+    def timed_rebuild(self):
+        t1 = time.perf_counter()
+        orig(self)
+        t_reb[0] += time.perf_counter() - t1
+
+    s._rebuild = timed_rebuild.__get__(s)
+    try:
         t = time.perf_counter()
-        for _ in range(reps):
+        s.run(steps)
+        wall = time.perf_counter() - t
+    finally:
+        del s._rebuild
+    rebuilds = s.n_rebuilds - r0
+    s._rebuild()
+    phases = _scene_arrays(s)
+    disp2 = np.zeros(s.n_spheres)
+    phases["list check"] = lambda: engine.lists_stale(disp2, s.xv, s.xv_build, s.vv, s.dt, s.skin)
+    acc = dict.fromkeys(phases, 0.0)
+    reps = 20
+    for _ in range(reps):
+        for name, fn in phases.items():
+            t = time.perf_counter()
             fn()
-        phases[name] = (time.perf_counter() - t) / reps * 1e3
-    per_step = wall / steps * 1e3
-    phases["list rebuilds (amortised)"] = t_rebuild * rebuilds / steps * 1e3
+            acc[name] += time.perf_counter() - t
+    ph = {name: v / reps * 1e3 for name, v in acc.items()}
+    ph["list rebuilds (amortised)"] = t_reb[0] / steps * 1e3
     pc, wc = s.n_contacts()
-    return {"spheres": s.n_spheres, "steps": steps, "wall_s": wall, "ms_per_step": per_step,
+    return {"spheres": s.n_spheres, "steps": steps, "wall_s": wall, "ms_per_step": wall / steps * 1e3,
             "particle_steps_per_s": s.n_spheres * steps / wall, "rebuilds": rebuilds,
-            "sphere_contacts": pc, "wall_contacts": wc, "phase_ms": phases}
+            "ms_per_rebuild": t_reb[0] / max(rebuilds, 1) * 1e3,
+            "stepping_ms_per_step": (wall - t_reb[0]) / steps * 1e3,
+            "sphere_contacts": pc, "wall_contacts": wc, "phase_ms": ph}
 
 
 def thesis_scene(seed=1, skin=0.3):
@@ -145,7 +166,8 @@ def main(argv=None):
             d = out[k]
             print(f"[{k}] {d['spheres']} spheres, {d['steps']} steps on {out['threads']} threads: "
                   f"{d['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, {d['ms_per_step']:.3f} ms/step, "
-                  f"{d['rebuilds']} rebuilds, {d['sphere_contacts']} sphere and {d['wall_contacts']} wall contacts")
+                  f"{d['rebuilds']} rebuilds ({d['ms_per_rebuild']:.1f} ms each; {d['stepping_ms_per_step']:.3f} "
+                  f"ms/step without them), {d['sphere_contacts']} sphere and {d['wall_contacts']} wall contacts")
             for name, ms in d["phase_ms"].items():
                 print(f"      {name:32s} {ms:8.3f} ms")
     if a.json:

@@ -193,7 +193,7 @@ class FieldWriter:
             n = len(i)
             lines = np.column_stack([np.full(n, 2), i, j]).ravel()
             net = pv.PolyData(_f4(scene.pos), lines=lines if n else None)
-            fn = np.abs(np.einsum("ij,ij->i", P["pf"][on], P["n"][on]))
+            fn = np.abs(np.einsum("ij,ij->i", P["res"][on, 0:3], P["n"][on]))
             net.cell_data["normal_force_N"] = fn
             net.cell_data["shear_force_N"] = np.linalg.norm(P["fs"][on], axis=1)
             self._add("contacts", net, f"contacts_{k:05d}.vtp", t_run_s)

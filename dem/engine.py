@@ -39,11 +39,8 @@ BLOCK_ALL = 63
 
 @inline
 def _sign(x):
-    if x > 0.0:
-        return 1.0
-    if x < 0.0:
-        return -1.0
-    return 0.0
+    """sign(x) in {-1, 0, 1}, without branches (the signs in Cundall damping are random)."""
+    return (1.0 if x > 0.0 else 0.0) - (1.0 if x < 0.0 else 0.0)
 
 
 @inline
@@ -112,9 +109,13 @@ def _place_vertex(k, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v,
 
 @inline
 def _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mprop,
-                pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, pf, pti, ptj):
+                pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, res):
     """Sphere-sphere contact k: Ig2_Sphere_Sphere_ScGeom + Ip2_FrictMat_FrictMat_FrictPhys +
-    Law2_ScGeom_FrictPhys_CundallStrack.  Writes the force on i (body 1) and both torques."""
+    Law2_ScGeom_FrictPhys_CundallStrack.  Writes res[k] = (force F1 on i (body 1), n x F1,
+    overlap), zero while not in contact: one short row, so that the gather reads one cache
+    line per pair and makes the torques (r - un/2) n x F1 (+ the rolling moment, from the
+    history) itself.
+    The rolling moment's history is neither read nor written when rolling friction is off."""
     i = pair_i[k]
     j = pair_j[k]
     dx = pos[j, 0] - pos[i, 0]
@@ -125,15 +126,15 @@ def _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mprop,
     rs = r1 + r2
     d2 = dx * dx + dy * dy + dz * dz
     if d2 >= rs * rs:
+        # no contact: the history and the result row are cleared once, when the contact
+        # ends (rows start at zero), so that the gather adds every row without a branch
         if pair_on[k]:
             pair_on[k] = 0
             for d in range(3):
                 pair_fs[k, d] = 0.0
                 pair_mr[k, d] = 0.0
-        for d in range(3):
-            pf[k, d] = 0.0
-            pti[k, d] = 0.0
-            ptj[k, d] = 0.0
+            for d in range(7):
+                res[k, d] = 0.0
         return
     dist = math.sqrt(d2)
     un = rs - dist
@@ -158,30 +159,31 @@ def _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mprop,
     if e < 1.0:
         cn = _dashpot(e, kn, mass[i] * mass[j] / (mass[i] + mass[j]))
         vn = (vel[j, 0] - vel[i, 0]) * nx + (vel[j, 1] - vel[i, 1]) * ny + (vel[j, 2] - vel[i, 2]) * nz
+    m0 = m1r = m2r = 0.0
+    if mur > 0.0:
+        m0, m1r, m2r = pair_mr[k, 0], pair_mr[k, 1], pair_mr[k, 2]
+    on = pair_on[k]
+    n0 = n1 = n2 = s0 = s1 = s2 = 0.0
+    if on:
+        n0, n1, n2 = pair_n[k, 0], pair_n[k, 1], pair_n[k, 2]
+        s0, s1, s2 = pair_fs[k, 0], pair_fs[k, 1], pair_fs[k, 2]
     f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz = frict_law(
-        pair_on[k], pair_fs[k, 0], pair_fs[k, 1], pair_fs[k, 2], pair_mr[k, 0], pair_mr[k, 1], pair_mr[k, 2],
-        pair_n[k, 0], pair_n[k, 1], pair_n[k, 2], nx, ny, nz, twist, un, kn, ks, tan_phi, cn, vn,
+        on, s0, s1, s2, m0, m1r, m2r, n0, n1, n2, nx, ny, nz, twist, un, kn, ks, tan_phi, cn, vn,
         mur, r1 * r2 / rs, vx, vy, vz, w1x - w2x, w1y - w2y, w1z - w2z, dt)
-    pf[k, 0] = f1x
-    pf[k, 1] = f1y
-    pf[k, 2] = f1z
-    cx = ny * f1z - nz * f1y
-    cy = nz * f1x - nx * f1z
-    cz = nx * f1y - ny * f1x
-    a1 = r1 - 0.5 * un
-    a2 = r2 - 0.5 * un
-    pti[k, 0] = a1 * cx + mrx
-    pti[k, 1] = a1 * cy + mry
-    pti[k, 2] = a1 * cz + mrz
-    ptj[k, 0] = a2 * cx - mrx
-    ptj[k, 1] = a2 * cy - mry
-    ptj[k, 2] = a2 * cz - mrz
+    res[k, 0] = f1x
+    res[k, 1] = f1y
+    res[k, 2] = f1z
+    res[k, 3] = ny * f1z - nz * f1y
+    res[k, 4] = nz * f1x - nx * f1z
+    res[k, 5] = nx * f1y - ny * f1x
+    res[k, 6] = un
     pair_fs[k, 0] = fsx
     pair_fs[k, 1] = fsy
     pair_fs[k, 2] = fsz
-    pair_mr[k, 0] = mrx
-    pair_mr[k, 1] = mry
-    pair_mr[k, 2] = mrz
+    if mur > 0.0:  # without rolling friction the moment stays 0: no traffic
+        pair_mr[k, 0] = mrx
+        pair_mr[k, 1] = mry
+        pair_mr[k, 2] = mrz
     pair_n[k, 0] = nx
     pair_n[k, 1] = ny
     pair_n[k, 2] = nz
@@ -364,7 +366,7 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mprop,
 
 @kernel(parallel=True)
 def phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
-                pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, pf, pti, ptj,
+                pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, res,
                 Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w):
     """Parallel region 1: every sphere pair's contact (one result per pair, no scatter)
     and the placement of every wall vertex at the walls' current pose."""
@@ -373,16 +375,16 @@ def phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
     for k in prange(npair + nv):
         if k < npair:
             _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_i, pair_j, pair_fs, pair_mr,
-                        pair_n, pair_on, pf, pti, ptj)
+                        pair_n, pair_on, res)
         else:
             _place_vertex(k - npair, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
 
 
 @kernel(parallel=True)
 def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
-                  mprop, xv, vv, tris, twall, wall_mat, wall_w, pf, pti, ptj, adj_start, adj_pair, adj_role,
-                  ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
-                  sphere_force, sphere_torque, disp2, fs_f, fs_t, sph_start, sph_slot, has_fib):
+                  mprop, xv, vv, tris, twall, wall_mat, wall_w, pair_on, res, pair_mr, rolling, pair_start,
+                  tr_start, tr_pair, ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
+                  sphere_force, sphere_torque, store_force, disp2, fs_f, fs_t, sph_start, sph_slot, has_fib):
     """Parallel region 2, per sphere: its wall contacts, the gather of its pair forces
     (and, with ``has_fib``, of its fibre contact slots' sub-step average force and torque,
     ``fs_f``/``fs_t`` through the sphere CSR ``sph_start``/``sph_slot``),
@@ -394,22 +396,34 @@ def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia,
             i, dt, pos, vel, angvel, radius, mass, mat, mprop,
             xv, vv, tris, twall, wall_mat, wall_w,
             ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f)
-        for a in range(adj_start[i], adj_start[i + 1]):
-            k = adj_pair[a]
-            if adj_role[a] == 0:
-                fx += pf[k, 0]
-                fy += pf[k, 1]
-                fz += pf[k, 2]
-                tx += pti[k, 0]
-                ty += pti[k, 1]
-                tz += pti[k, 2]
-            else:
-                fx -= pf[k, 0]
-                fy -= pf[k, 1]
-                fz -= pf[k, 2]
-                tx += ptj[k, 0]
-                ty += ptj[k, 1]
-                tz += ptj[k, 2]
+        # pairs (i', i) with i' < i, through the transpose list, then i's own CSR range;
+        # rows of pairs not in contact are zero (see _pair_force): no branch per pair
+        ri = radius[i]
+        for a in range(tr_start[i], tr_start[i + 1]):
+            k = tr_pair[a]
+            fx -= res[k, 0]
+            fy -= res[k, 1]
+            fz -= res[k, 2]
+            a2 = ri - 0.5 * res[k, 6]
+            tx += a2 * res[k, 3]
+            ty += a2 * res[k, 4]
+            tz += a2 * res[k, 5]
+            if rolling:
+                tx -= pair_mr[k, 0]
+                ty -= pair_mr[k, 1]
+                tz -= pair_mr[k, 2]
+        for k in range(pair_start[i], pair_start[i + 1]):
+            fx += res[k, 0]
+            fy += res[k, 1]
+            fz += res[k, 2]
+            a1 = ri - 0.5 * res[k, 6]
+            tx += a1 * res[k, 3]
+            ty += a1 * res[k, 4]
+            tz += a1 * res[k, 5]
+            if rolling:
+                tx += pair_mr[k, 0]
+                ty += pair_mr[k, 1]
+                tz += pair_mr[k, 2]
         if has_fib:
             for a in range(sph_start[i], sph_start[i + 1]):
                 c = sph_slot[a]
@@ -419,12 +433,13 @@ def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia,
                 tx += fs_t[c, 0]
                 ty += fs_t[c, 1]
                 tz += fs_t[c, 2]
-        sphere_force[i, 0] = fx
-        sphere_force[i, 1] = fy
-        sphere_force[i, 2] = fz
-        sphere_torque[i, 0] = tx
-        sphere_torque[i, 1] = ty
-        sphere_torque[i, 2] = tz
+        if store_force:
+            sphere_force[i, 0] = fx
+            sphere_force[i, 1] = fy
+            sphere_force[i, 2] = fz
+            sphere_torque[i, 0] = tx
+            sphere_torque[i, 1] = ty
+            sphere_torque[i, 2] = tz
         b = blocked[i]
         im = 1.0 / mass[i]
         ii = 1.0 / inertia[i]
@@ -467,21 +482,47 @@ def phase_walls(step, tris, twall, wall_p, wall_R, pair_on, ws_tri, ws_q, ws_val
             add_wall_load(step, twall[t], t, ws_f[s, 0], ws_f[s, 1], ws_f[s, 2], ws_q[s, 0], ws_q[s, 1], ws_q[s, 2],
                           ws_q[s, 3], ws_q[s, 4], ws_q[s, 5], tris, wall_p, wall_R, rec_force, rec_torque,
                           vertex_force, accumulate_vertex)
-    npc = 0
-    for k in range(pair_on.shape[0]):
-        npc += pair_on[k]
-    rec_contacts[step, 0] = npc
+    rec_contacts[step, 0] = count_on(pair_on)
     rec_contacts[step, 1] = nwc
+
+
+@kernel(parallel=True)
+def count_on(flags):
+    """Number of non-zero flags (a parallel sum over fixed chunks, the same for any thread count)."""
+    m = flags.shape[0]
+    nch = 64
+    part = np.zeros(nch, dtype=np.int64)
+    for c in prange(nch):
+        a = m * c // nch
+        b = m * (c + 1) // nch
+        s = 0
+        for k in range(a, b):
+            s += flags[k]
+        part[c] = s
+    return part.sum()
+
+
+@kernel(parallel=True)
+def max_of(x):
+    """Largest entry of a non-negative array (0 when empty), over fixed chunks in parallel."""
+    m = x.shape[0]
+    nch = 64
+    part = np.zeros(nch)
+    for c in prange(nch):
+        a = m * c // nch
+        b = m * (c + 1) // nch
+        v = 0.0
+        for k in range(a, b):
+            v = max(v, x[k])
+        part[c] = v
+    return part.max()
 
 
 @inline
 def _moved(disp2, xv, xv_build, vv, dt):
     """(largest sphere displacement since the build, largest wall-vertex displacement with
     the coming step's travel) [m]."""
-    dmax2 = 0.0
-    for i in range(disp2.shape[0]):
-        if disp2[i] > dmax2:
-            dmax2 = disp2[i]
+    dmax2 = max_of(disp2)
     wmax2 = 0.0
     vmax2 = 0.0
     for k in range(xv.shape[0]):
@@ -508,12 +549,12 @@ def advance(n_steps, dt, gravity, damping, skin,
             mprop,
             Xref, u, du, vwall, xv, vv, xv_build, tris, twall,
             wall_mat, wall_R, wall_t, wall_p, wall_v, wall_w,
-            pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, pf, pti, ptj,
-            adj_start, adj_pair, adj_role,
+            pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, res, pair_start, tr_start, tr_pair,
             ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
             sphere_force, sphere_torque, rec_force, rec_torque, rec_contacts,
             vertex_force, accumulate_vertex, fib, fib_par, fib_slots, fwall):
-    """Run up to ``n_steps`` steps; returns the number done (fewer when the lists need a rebuild).
+    """Run up to ``n_steps`` steps; returns (steps done, lists stale): fewer steps when the
+    lists need a rebuild, and ``stale`` true when they do (checked after every step).
 
     Fibres (``dem.fibres``; ``fib`` empty arrays when there are none): ``fib_par`` =
     (material id, radius [m], sub-steps per step, damping, skin [m], 1 / mass scaling); ``fib_slots`` =
@@ -529,6 +570,11 @@ def advance(n_steps, dt, gravity, damping, skin,
     """
     disp2 = np.zeros(pos.shape[0])
     done = 0
+    stale = False
+    rolling = False  # any material with rolling friction: the gather adds the rolling moments
+    for m in range(mprop.shape[0]):
+        if mprop[m, 4] > 0.0:
+            rolling = True
     has_fib = fib[0].shape[0] > 0
     fmat, frad, fsub, fdamp, fskin = int(fib_par[0]), fib_par[1], int(fib_par[2]), fib_par[3], fib_par[4]
     fgrav = gravity * fib_par[5]  # the fibres' weight is the physical one when their inertia is scaled
@@ -536,16 +582,17 @@ def advance(n_steps, dt, gravity, damping, skin,
         = fib_slots
     for step in range(n_steps):
         phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
-                    pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, pf, pti, ptj,
+                    pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, res,
                     Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
         if has_fib:
             fibre_step(dt, fsub, fgrav, fdamp, fib, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
                        fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
                        xv, vv, tris, twall, wall_mat, wall_w, fwall)
         phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
-                      mprop, xv, vv, tris, twall, wall_mat, wall_w, pf, pti, ptj, adj_start, adj_pair, adj_role,
-                      ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
-                      sphere_force, sphere_torque, disp2, fs_f, fs_t, sph_start, sph_slot, has_fib)
+                      mprop, xv, vv, tris, twall, wall_mat, wall_w, pair_on, res, pair_mr, rolling, pair_start,
+                      tr_start, tr_pair, ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
+                      sphere_force, sphere_torque, step == n_steps - 1, disp2, fs_f, fs_t, sph_start, sph_slot,
+                      has_fib)
         phase_walls(step, tris, twall, wall_p, wall_R, pair_on, ws_tri, ws_q, ws_valid, ws_f,
                     rec_force, rec_torque, rec_contacts, vertex_force, accumulate_vertex)
         if has_fib:
@@ -557,10 +604,12 @@ def advance(n_steps, dt, gravity, damping, skin,
                 u[k, d] += du[k, d] * dt
         done = step + 1
         if lists_stale(disp2, xv, xv_build, vv, dt, skin):
+            stale = True
             break
         if has_fib and fibres_stale(disp2, fib[0], fx_build, xv, xv_build, vv, dt, fskin):
+            stale = True
             break
-    return done
+    return done, stale
 
 
 @kernel

@@ -28,18 +28,37 @@ def grid_for(pos, radius, skin, max_cells_per_dim=256):
     """Cell grid over the spheres: (lo (3,), cell size [m], dims (3,) int64).
 
     Raises FloatingPointError naming a sphere whose position is not finite (a blown-up run)."""
-    bad = ~np.isfinite(pos).all(axis=1)
-    if bad.any():
-        i = int(np.nonzero(bad)[0][0])
-        raise FloatingPointError(f"sphere {i} has a non-finite position {pos[i].tolist()}: the run blew up "
+    lo, hi, bad = _bounds(pos)
+    if bad >= 0:
+        raise FloatingPointError(f"sphere {bad} has a non-finite position {pos[bad].tolist()}: the run blew up "
                                  f"(time step too large for the contact stiffness, or a wall moving too fast)")
-    lo = pos.min(axis=0) - 1e-9
-    hi = pos.max(axis=0) + 1e-9
+    lo = lo - 1e-9
+    hi = hi + 1e-9
     rng = 2.0 * float(radius.max()) + skin
     ext = hi - lo
     cell = max(rng, float(ext.max()) / max_cells_per_dim)
     dims = np.maximum(1, np.floor(ext / cell).astype(np.int64) + 1)
     return lo.astype(np.float64), cell, dims
+
+
+@kernel
+def _bounds(pos):
+    """(min (3,), max (3,), first sphere with a non-finite coordinate or -1); (0, 0, -1) for none."""
+    lo = np.zeros(3)
+    hi = np.zeros(3)
+    bad = -1
+    for i in range(pos.shape[0]):
+        for d in range(3):
+            x = pos[i, d]
+            if not math.isfinite(x):
+                if bad < 0:
+                    bad = i
+                continue
+            if i == 0 or x < lo[d]:
+                lo[d] = x
+            if i == 0 or x > hi[d]:
+                hi[d] = x
+    return lo, hi, bad
 
 
 @kernel(parallel=True)
@@ -82,60 +101,87 @@ def _prefix(counts):
 
 
 @kernel
-def _scan_pairs(i, pos, radius, skin, cid, cstart, citems, dims, out_j, k0, write):
-    """Neighbours j > i of sphere i in the 27 cells around it; writes them from out_j[k0]
-    when ``write``; returns their count."""
+def _scan_pairs(i, pos, sx, radius, skin, cid, cstart, citems, dims, nr, out_j, k0, cap, spare):
+    """Neighbours j > i of sphere i in the 27 cells around it, read from the cell-ordered
+    copy ``sx`` (x, y, z, r of the sphere at each cell slot: contiguous per cell); writes
+    the first ``cap`` of them from out_j[k0]; returns their count.
+
+    Branch-free inner loop (the accept test is a coin toss, so a branch on it would be
+    mispredicted half the time): every candidate is written at the next free place, or at
+    ``out_j[spare]`` once ``cap`` are found, and the count advances by the test."""
     c = cid[i]
     ix = c % dims[0]
     iy = (c // dims[0]) % dims[1]
     iz = c // (dims[0] * dims[1])
-    k = k0
-    for dz in range(-1, 2):
+    px, py, pz = pos[i, 0], pos[i, 1], pos[i, 2]
+    ri = radius[i] + skin
+    k = 0
+    for dz in range(-nr, nr + 1):
         z = iz + dz
         if z < 0 or z >= dims[2]:
             continue
-        for dy in range(-1, 2):
+        for dy in range(-nr, nr + 1):
             y = iy + dy
             if y < 0 or y >= dims[1]:
                 continue
-            for dx in range(-1, 2):
-                x = ix + dx
-                if x < 0 or x >= dims[0]:
-                    continue
-                cc = (z * dims[1] + y) * dims[0] + x
-                for a in range(cstart[cc], cstart[cc + 1]):
-                    j = citems[a]
-                    if j <= i:
-                        continue
-                    ddx = pos[j, 0] - pos[i, 0]
-                    ddy = pos[j, 1] - pos[i, 1]
-                    ddz = pos[j, 2] - pos[i, 2]
-                    rr = radius[i] + radius[j] + skin
-                    if ddx * ddx + ddy * ddy + ddz * ddz < rr * rr:
-                        if write:
-                            out_j[k] = j
-                        k += 1
-    return k - k0
+            row = (z * dims[1] + y) * dims[0]
+            x0 = max(ix - nr, 0)
+            x1 = min(ix + nr, dims[0] - 1)
+            # the cells x0..x1 of one row are contiguous in the cell order
+            for a in range(cstart[row + x0], cstart[row + x1 + 1]):
+                j = citems[a]
+                ddx = sx[a, 0] - px
+                ddy = sx[a, 1] - py
+                ddz = sx[a, 2] - pz
+                rr = ri + sx[a, 3]
+                hit = (j > i) & (ddx * ddx + ddy * ddy + ddz * ddz < rr * rr)
+                out_j[k0 + k if k < cap else spare] = j
+                k += 1 if hit else 0
+    return k
 
 
 @kernel(parallel=True)
 def build_pairs(pos, radius, skin, lo, cell, dims):
     """Half Verlet list: (pair_i, pair_j, start) with i < j and |x_i - x_j| < r_i + r_j + skin,
-    CSR by i (start (n+1,)), each sphere's neighbours in increasing j."""
+    CSR by i (start (n+1,)), each sphere's neighbours in increasing j.
+
+    One scan per sphere into a fixed-width buffer (rows that overflow it are scanned
+    again into a buffer of their size), over a copy of the positions in cell order so that
+    a row of three cells is one contiguous run of memory."""
     n = pos.shape[0]
+    rmax = 0.0
+    for i in range(n):
+        rmax = max(rmax, radius[i])
+    nr = max(1, int(math.ceil((2.0 * rmax + skin) / cell * (1.0 - 1e-12))))  # cells to look across
     cid = _cell_of(pos, lo, cell, dims)
     ncell = dims[0] * dims[1] * dims[2]
     cstart, citems = _counting_sort(cid, ncell)
+    sx = np.empty((n, 4))
+    for a in prange(n):
+        i = citems[a]
+        sx[a, 0] = pos[i, 0]
+        sx[a, 1] = pos[i, 1]
+        sx[a, 2] = pos[i, 2]
+        sx[a, 3] = radius[i]
+    cap = 16
+    buf = np.empty(n * (cap + 1), dtype=np.int64)  # each row: cap places + its spare
     counts = np.zeros(n, dtype=np.int64)
-    dummy = np.empty(1, dtype=np.int64)
     for i in prange(n):
-        counts[i] = _scan_pairs(i, pos, radius, skin, cid, cstart, citems, dims, dummy, 0, False)
+        r0 = i * (cap + 1)
+        counts[i] = _scan_pairs(i, pos, sx, radius, skin, cid, cstart, citems, dims, nr, buf, r0, cap, r0 + cap)
     start = _prefix(counts)
     pair_i = np.empty(start[n], dtype=np.int64)
     pair_j = np.empty(start[n], dtype=np.int64)
     for i in prange(n):
         a, b = start[i], start[i + 1]
-        _scan_pairs(i, pos, radius, skin, cid, cstart, citems, dims, pair_j, a, True)
+        if b - a <= cap:
+            for x in range(b - a):
+                pair_j[a + x] = buf[i * (cap + 1) + x]
+        else:
+            big = np.empty(b - a + 1, dtype=np.int64)
+            _scan_pairs(i, pos, sx, radius, skin, cid, cstart, citems, dims, nr, big, 0, b - a, b - a)
+            for x in range(b - a):
+                pair_j[a + x] = big[x]
         # canonical order (increasing j), in place: the segments are short
         for x in range(a + 1, b):
             v = pair_j[x]
@@ -150,27 +196,22 @@ def build_pairs(pos, radius, skin, lo, cell, dims):
 
 
 @kernel
-def build_adjacency(n, pair_i, pair_j):
-    """For the force gather: each sphere's pairs, with its role (0: it is i, 1: it is j)."""
-    m = pair_i.shape[0]
+def build_transpose(n, pair_j):
+    """For the force gather: for each sphere j, the pairs (i, j) with i < j in which it is
+    the second sphere, in increasing pair index: (start (n+1,), pair ids).  (Its pairs as
+    the first sphere are its own CSR range of the half list.)"""
+    m = pair_j.shape[0]
     deg = np.zeros(n, dtype=np.int64)
     for k in range(m):
-        deg[pair_i[k]] += 1
         deg[pair_j[k]] += 1
     start = _prefix(deg)
     fill = start[:-1].copy()
-    adj_pair = np.empty(2 * m, dtype=np.int64)
-    adj_role = np.empty(2 * m, dtype=np.int8)
+    tr = np.empty(m, dtype=np.int64)
     for k in range(m):
-        i = pair_i[k]
-        adj_pair[fill[i]] = k
-        adj_role[fill[i]] = 0
-        fill[i] += 1
         j = pair_j[k]
-        adj_pair[fill[j]] = k
-        adj_role[fill[j]] = 1
+        tr[fill[j]] = k
         fill[j] += 1
-    return start, adj_pair, adj_role
+    return start, tr
 
 
 @kernel(parallel=True)
@@ -208,18 +249,26 @@ def build_wall_slots(pos, radius, skin, xv, tris, lo, cell, dims, reach):
                     fill[c] += 1
     cid = _cell_of(pos, lo, cell, dims)
     counts = np.zeros(n, dtype=np.int64)
-    dummy = np.empty(1, dtype=np.int64)
+    cap = 8  # one scan into a fixed-width buffer; a row that overflows it is scanned again
+    buf = np.empty(n * cap, dtype=np.int64)
     for i in prange(n):
-        counts[i] = _scan_tris(i, pos, radius, skin, xv, tris, cid, tcount, titems, dummy, 0, False)
+        counts[i] = _scan_tris(i, pos, radius, skin, xv, tris, cid, tcount, titems, buf, i * cap, cap)
     start = _prefix(counts)
     slot_tri = np.empty(start[n], dtype=np.int64)
     for i in prange(n):
-        _scan_tris(i, pos, radius, skin, xv, tris, cid, tcount, titems, slot_tri, start[i], True)
+        c = counts[i]
+        if c <= cap:
+            for x in range(c):
+                slot_tri[start[i] + x] = buf[i * cap + x]
+        else:
+            _scan_tris(i, pos, radius, skin, xv, tris, cid, tcount, titems, slot_tri, start[i], c)
     return start, slot_tri
 
 
 @kernel
-def _scan_tris(i, pos, radius, skin, xv, tris, cid, tcount, titems, out, k0, write):
+def _scan_tris(i, pos, radius, skin, xv, tris, cid, tcount, titems, out, k0, cap):
+    """Triangles of sphere i's cell closer than r + skin: the first ``cap`` written from
+    out[k0]; returns their count."""
     c = cid[i]
     k = k0
     rr = radius[i] + skin
@@ -232,32 +281,38 @@ def _scan_tris(i, pos, radius, skin, xv, tris, cid, tcount, titems, out, k0, wri
             xv[ic, 0], xv[ic, 1], xv[ic, 2])
         dx, dy, dz = px - qx, py - qy, pz - qz
         if dx * dx + dy * dy + dz * dz < rr * rr:
-            if write:
+            if k - k0 < cap:
                 out[k] = t
             k += 1
     return k - k0
 
 
 @kernel(parallel=True)
-def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old_n, old_on):
+def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old_n, old_on, rolling=True):
     """Contact history of a new list from the old one, matched per sphere by key (the partner
-    sphere j for pairs, the triangle for sphere-wall slots); both lists are CSR by sphere."""
+    sphere j for pairs, the triangle for sphere-wall slots); both lists are CSR by sphere
+    with increasing keys in each row, so a row is matched by one merge walk.  Without
+    ``rolling`` the rolling moments (all zero) are not copied: the new ``mr`` stays zero."""
     m = new_key.shape[0]
     fs = np.zeros((m, 3))
     mr = np.zeros((m, 3))
     nn = np.zeros((m, 3))
     on = np.zeros(m, dtype=np.uint8)
     for i in prange(n):
-        oa, ob = old_start[i], old_start[i + 1]
+        o = old_start[i]
+        ob = old_start[i + 1]
         for k in range(new_start[i], new_start[i + 1]):
             key = new_key[k]
-            for o in range(oa, ob):
-                if old_key[o] == key:
-                    if old_on[o]:
-                        for d in range(3):
-                            fs[k, d] = old_fs[o, d]
-                            mr[k, d] = old_mr[o, d]
-                            nn[k, d] = old_n[o, d]
-                        on[k] = 1
-                    break
+            while o < ob and old_key[o] < key:
+                o += 1
+            if o == ob:
+                break
+            if old_key[o] == key and old_on[o]:
+                for d in range(3):
+                    fs[k, d] = old_fs[o, d]
+                    nn[k, d] = old_n[o, d]
+                if rolling:
+                    for d in range(3):
+                        mr[k, d] = old_mr[o, d]
+                on[k] = 1
     return fs, mr, nn, on

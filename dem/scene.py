@@ -347,17 +347,19 @@ class Scene:
             lo, cell, dims = neighbors.grid_for(self.pos, self.radius, skin)
         pi, pj, pstart = neighbors.build_pairs(self.pos, self.radius, skin, lo, cell, dims)
         old = getattr(self, "_pairs", None)
+        rolling = any(m.rolling_friction > 0 for m in self.materials)
         if old is not None and old["start"].shape[0] == n + 1:
             fs, mr, nn, on = neighbors.carry_history(n, pstart, pj, old["start"], old["j"], old["fs"],
-                                                   old["mr"], old["n"], old["on"])
+                                                   old["mr"], old["n"], old["on"], rolling)
         else:
             m = len(pi)
             fs, mr, nn, on = np.zeros((m, 3)), np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m, np.uint8)
-        adj_start, adj_pair, adj_role = neighbors.build_adjacency(n, pi, pj)
+        tr_start, tr_pair = neighbors.build_transpose(n, pj)
         m = len(pi)
-        self._pairs = dict(i=pi, j=pj, start=pstart, fs=fs, mr=mr, n=nn, on=on,
-                           pf=np.zeros((m, 3)), pti=np.zeros((m, 3)), ptj=np.zeros((m, 3)),
-                           adj_start=adj_start, adj_pair=adj_pair, adj_role=adj_role)
+        # res: per pair, force F1 on i, n x F1, overlap (zero while not in contact); a row
+        # carried over in contact is rewritten by the next step before it is read
+        self._pairs = dict(i=pi, j=pj, start=pstart, fs=fs, mr=mr, n=nn, on=on, res=np.zeros((m, 7)),
+                           tr_start=tr_start, tr_pair=tr_pair)
         if len(self.tris) and n:
             reach = float(self.radius.max()) + skin
             ws_start, ws_tri = neighbors.build_wall_slots(self.pos, self.radius, skin, self.xv, self.tris,
@@ -367,7 +369,7 @@ class Scene:
         oldw = getattr(self, "_slots", None)
         if oldw is not None and oldw["start"].shape[0] == n + 1:
             wfs, wmr, wn, won = neighbors.carry_history(n, ws_start, ws_tri, oldw["start"], oldw["tri"],
-                                                      oldw["fs"], oldw["mr"], oldw["n"], oldw["on"])
+                                                      oldw["fs"], oldw["mr"], oldw["n"], oldw["on"], rolling)
         else:
             s = len(ws_tri)
             wfs, wmr, wn, won = np.zeros((s, 3)), np.zeros((s, 3)), np.zeros((s, 3)), np.zeros(s, np.uint8)
@@ -473,14 +475,14 @@ class Scene:
             P, S, Q = self._pairs, self._slots, self._fslots
             fib_slots = (Q["seg"], Q["sph"], Q["fs"], Q["mr"], Q["n"], Q["on"], Q["valid"], Q["f"], Q["t"],
                          Q["tuft_start"], Q["sph_start"], Q["sph_slot"], Q["x_build"])
-            k = engine.advance(
+            k, stale = engine.advance(
                 min(n_steps - done, chunk_steps), self.dt, self.gravity, self.damping, self.skin,
                 self.pos, self.vel, self.angvel, self.radius, mass, inertia, self.mat, self.blocked, self.pos_build,
                 mprop,
                 self.Xref, self.u, self.du, self.vwall, self.xv, self.vv, self.xv_build, self.tris, self.twall,
                 self.wall_mat, wall_R, self.wall_t, self.wall_p, self.wall_v, self.wall_w,
-                P["i"], P["j"], P["fs"], P["mr"], P["n"], P["on"], P["pf"], P["pti"], P["ptj"],
-                P["adj_start"], P["adj_pair"], P["adj_role"],
+                P["i"], P["j"], P["fs"], P["mr"], P["n"], P["on"], P["res"], P["start"], P["tr_start"],
+                P["tr_pair"],
                 S["start"], S["tri"], S["fs"], S["mr"], S["n"], S["on"], S["q"], S["d"], S["feat"], S["k"],
                 S["valid"], S["f"],
                 self.sphere_force, self.sphere_torque, rec_f[done:], rec_t[done:], rec_c[done:],
@@ -488,11 +490,13 @@ class Scene:
                 self._fwall)
             done += k
             self.step_count += k
-            # the kernel stops when the lists are stale, or at a chunk's end: check which
-            if not self._fresh_enough():
+            # the kernel stops when the lists are stale (it says so), or at a chunk's end
+            if stale:
                 self._lists_ok = False
             if progress is not None:
                 progress(done)
+        if len(self.xv):
+            self._place_vertices()  # the walls' vertices at the pose reached
         self.time_s = t0 + n_steps * self.dt
         time = t0 + self.dt * np.arange(1, n_steps + 1)
         return Records(time, rec_f[:, :nw], rec_t[:, :nw], rec_c)
@@ -504,20 +508,6 @@ class Scene:
             return empty_arrays(), np.array([0.0, 0.0, 1.0, 0.0, 0.0, 1.0])
         return f.arrays(), np.array([float(f.material), f.spec.radius_m, float(self.fibre_substeps), f.damping,
                                      self.skin, 1.0 / f.mass_scaling])
-
-    def _fresh_enough(self) -> bool:
-        d = np.sqrt(((self.pos - self.pos_build) ** 2).sum(axis=1)).max() if self.n_spheres else 0.0
-        if self.fibres is not None:
-            dn = np.sqrt(((self.fibres.x - self._fslots["x_build"]) ** 2).sum(axis=1)).max()
-            if d + dn >= self.skin:
-                return False
-        if len(self.xv):
-            self._place_vertices()
-            w = np.sqrt(((self.xv - self.xv_build) ** 2).sum(axis=1)).max()
-            w += 1.01 * np.sqrt((self.vv**2).sum(axis=1)).max() * self.dt
-        else:
-            w = 0.0
-        return 2.0 * d < self.skin and d + w < self.skin
 
     # ---------------------------------------------------------------- snapshots
     _SNAP = ("pos", "vel", "angvel", "wall_R", "wall_t", "wall_p", "wall_v", "wall_w", "u", "du", "lost",
