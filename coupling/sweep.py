@@ -31,7 +31,10 @@ variant, parameters, seed, status, error, the summary metrics) and ``OUT/sweep.j
 rows and the analysis), with figures (``sweep.png``; per analysis, see below).
 
 Resumable: a run whose folder holds a ``summary.json`` and a ``sweep_run.json`` with the
-same parameters is not run again.  A run that fails (a bad override, an exception in
+same parameters is not run again, and a run that was killed part-way continues from its
+last checkpoint (``<run>.partial/checkpoint.npz``, written every
+``record.checkpoint_interval_s``) when that was written with the same configuration
+(its row says ``resumed``).  A run that fails (a bad override, an exception in
 the run, a worker that died) is recorded with its error (``status = failed``) and the
 others go on; the next start retries it.  Progress: one bar of runs, with done, running
 and failed counts and an ETA.
@@ -195,6 +198,17 @@ def run_one(run: dict, out_dir: str, threads: int) -> dict:
         if cfg["protocol"]["kind"] == "angle-of-repose":
             from .repose import run_repose
             summary = run_repose(cfg, Path(out_dir), path, force=True, progress=False)
+        elif _can_resume(Path(out_dir), cfg, driver):
+            # a killed sweep: this run left a checkpoint with the same configuration
+            row["resumed"] = True
+            try:
+                summary = run_case(cfg, Path(out_dir), path, resume=True, progress=False, driver=driver)
+            except UserError:  # the checkpoint does not fit after all (e.g. a half-written pair): start again
+                if driver is not None:
+                    from .coupled import CoupledDriver
+                    driver = CoupledDriver(cfg)
+                row["resumed"] = False
+                summary = run_case(cfg, Path(out_dir), path, force=True, progress=False, driver=driver)
         else:
             summary = run_case(cfg, Path(out_dir), path, force=True, progress=False, driver=driver)
         atomic_write_json(Path(out_dir) / "sweep_run.json", _marker(run))
@@ -208,6 +222,20 @@ def run_one(run: dict, out_dir: str, threads: int) -> dict:
         row.update(status="failed", error=f"{type(e).__name__}: {msg}"[:500])
     row["task_s"] = time.perf_counter() - t0
     return row
+
+
+def _can_resume(out: Path, cfg: dict, driver) -> bool:
+    """Whether the run into ``out`` left a checkpoint (``<out>.partial/``) written with this
+    very configuration, and its kind of run can resume from one."""
+    from .config import to_toml
+    staging = out.with_name(out.name + ".partial")
+    if driver is not None and not driver.checkpointable:
+        return False
+    try:
+        return (staging / "checkpoint.npz").is_file() and \
+            (staging / "config.resolved.toml").read_text() == to_toml(cfg)
+    except OSError:
+        return False
 
 
 def _marker(run):

@@ -18,7 +18,8 @@ CASE = ROOT / "cases" / "coupled-rotation"
 SMOKE = ["bed.box_inside_m=0.1", "protocol.start=\"bed-top\"", "bed.packing=\"grow\"", "bed.packing_fraction=0.5", "studs.ring_radius_m=0.015", "bed.fill_height_m=0.02",
          "solver.settle_steps_min=200", "solver.settle_steps_max=300", "protocol.lower_depth_m=0.006",
          "protocol.lower_speed_m_s=0.05", "protocol.rotation_deg=4", "protocol.rotation_rate_deg_s=50",
-         "record.plots=false", "fem.mesh_size_m=0.01", "fem.curvature_points=10", "solver.threads=1"]
+         "record.plots=false", "fem.mesh_size_m=0.01", "fem.curvature_points=10", "solver.threads=1",
+         'coupling.scheme="implicit"']  # the tests were written for the implicit scheme; explicit ones set it
 STIFF = ["fem.stud.young_Pa=1e12", "fem.sole.young_Pa=1e12", "fem.foot.young_Pa=1e12", "fem.foot.poisson=0.3"]
 
 

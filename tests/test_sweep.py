@@ -71,6 +71,26 @@ def test_stop_and_resume_skips_finished_runs_same_table(full_sweep, tmp_path):
             assert x[c] == y[c], (x["run_id"], c)
 
 
+def test_killed_run_continues_from_its_checkpoint(full_sweep, tmp_path):
+    """A run killed part-way (its .partial folder holds a checkpoint) is resumed by the
+    next start of the sweep, and ends with the numbers of an uninterrupted run."""
+    from coupling.config import load_case
+    from coupling.rigid import run_case
+    _, full = full_sweep
+    f = _write_sweep(tmp_path / "s", shapes=("round",), seeds=(1,))
+    run = load_sweep(f)["runs"][0]
+    cfg, path = load_case(run["base"], run["sets"])
+    out_dir = f.parent / "output" / "runs" / run["run_id"]
+    assert run_case(cfg, out_dir, path, force=True, progress=False, stop_after_steps=300) is None
+    assert (out_dir.with_name(out_dir.name + ".partial") / "checkpoint.npz").exists()
+    r = run_sweep(f, workers=1, progress=False, log=lambda *a: None)
+    (row,) = _table(r["out"] / "sweep.csv")
+    assert row["status"] == "done" and row["resumed"] == "True"
+    ref = next(x for x in _table(full["out"] / "sweep.csv") if x["run_id"] == run["run_id"])
+    for c in METRIC_COLS:
+        assert row[c] == ref[c], c
+
+
 def test_failing_run_is_recorded_and_the_others_complete(tmp_path, capsys):
     f = _write_sweep(tmp_path / "s", shapes=("round", "oval"), seeds=(1,))
     assert main(["sweep", str(f), "--workers", "1", "--quiet"]) == 4  # some runs failed
