@@ -83,6 +83,8 @@ def measure(s, steps: int) -> dict:
     phases = _scene_arrays(s)
     disp2 = np.zeros(s.n_spheres)
     phases["list check"] = lambda: engine.lists_stale(disp2, s.xv, s.xv_build, s.vv, s.dt, s.skin)
+    for fn in phases.values():  # load each specialisation (from Numba's cache) before timing
+        fn()
     acc = dict.fromkeys(phases, 0.0)
     reps = 20
     for _ in range(reps):
