@@ -417,6 +417,7 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
             fields.maybe_write(scene, 0.0, driver)
         else:
             fields.next_t = t_motion0 + last + fields.interval_s
+    wall_base = state.wall_s_before  # wall time of the earlier calls of a resumed run [s]
     total = sum(p.steps for p in phases)
     bar = Progress(total, progress)
     bar.update(sum(p.steps for p in phases[:state.phase_index]) + state.phase_done)
@@ -445,12 +446,13 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
                 now = time.perf_counter()
                 if stop_after_steps is not None and steps_this_call >= stop_after_steps:
                     state.phase_index = pi
-                    state.wall_s_before += now - t_start
+                    state.wall_s_before = wall_base + now - t_start
                     _save_driver_state(staging, driver, scene)
                     save_checkpoint(ckpt, scene, state, cfg_text)
                     return None
                 if now - last_ckpt > interval and driver.checkpointable:
                     state.phase_index = pi
+                    state.wall_s_before = wall_base + now - t_start  # a resumed run's wall time counts it
                     _save_driver_state(staging, driver, scene)
                     save_checkpoint(ckpt, scene, state, cfg_text)
                     last_ckpt = now
@@ -460,7 +462,7 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
         bar.close()
     if fields.enabled and fields.last_t is not None and fields.last_t < scene.time_s - t_motion0 - 1e-9:
         fields.maybe_write(scene, scene.time_s - t_motion0, driver, force=True)  # the final state
-    wall_s = state.wall_s_before + time.perf_counter() - t_start
+    wall_s = wall_base + time.perf_counter() - t_start
     summary = write_outputs(staging, cfg, scene, phases, state, wall_s, numba.get_num_threads(), case_path,
                             driver)
     if ckpt.exists():

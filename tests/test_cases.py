@@ -151,12 +151,15 @@ def test_killed_run_resumes_to_the_same_time_series(tmp_path):
     p.send_signal(signal.SIGKILL)
     p.wait()
     assert (out / "summary.json").read_text() == earlier  # earlier outputs whole
+    wall_before = float(np.load(ckpt)["meta"][6])  # the killed call's wall time so far
+    assert wall_before > 0.0
     assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet", "--resume",
                  *smoke_args(extra)]) == 0
     a = np.loadtxt(ref / "timeseries.csv", delimiter=",", skiprows=1)
     b = np.loadtxt(out / "timeseries.csv", delimiter=",", skiprows=1)
     assert a.shape == b.shape
     assert np.array_equal(np.nan_to_num(a[:, 2:]), np.nan_to_num(b[:, 2:]))
+    assert json.loads((out / "summary.json").read_text())["wall_time_s"] > wall_before  # counts both calls
 
 
 def test_angle_of_repose_smoke(tmp_path):
