@@ -383,7 +383,8 @@ def phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
 @kernel(parallel=True)
 def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
                   mprop, xv, vv, tris, twall, wall_mat, wall_w, pair_on, res, pair_mr, rolling, pair_start,
-                  tr_start, tr_pair, ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
+                  tr_start, tr_pair, ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k,
+                  ws_valid, ws_f,
                   sphere_force, sphere_torque, store_force, disp2, fs_f, fs_t, sph_start, sph_slot, has_fib):
     """Parallel region 2, per sphere: its wall contacts, the gather of its pair forces
     (and, with ``has_fib``, of its fibre contact slots' sub-step average force and torque,
@@ -590,7 +591,8 @@ def advance(n_steps, dt, gravity, damping, skin,
                        xv, vv, tris, twall, wall_mat, wall_w, fwall)
         phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
                       mprop, xv, vv, tris, twall, wall_mat, wall_w, pair_on, res, pair_mr, rolling, pair_start,
-                      tr_start, tr_pair, ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
+                      tr_start, tr_pair, ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k,
+                      ws_valid, ws_f,
                       sphere_force, sphere_torque, step == n_steps - 1, disp2, fs_f, fs_t, sph_start, sph_slot,
                       has_fib)
         phase_walls(step, tris, twall, wall_p, wall_R, pair_on, ws_tri, ws_q, ws_valid, ws_f,

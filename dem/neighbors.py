@@ -102,7 +102,7 @@ def _prefix(counts):
 
 @kernel
 def _scan_pairs(i, pos, sx, radius, skin, cid, cstart, citems, dims, nr, out_j, k0, cap, spare):
-    """Neighbours j > i of sphere i in the 27 cells around it, read from the cell-ordered
+    """Neighbours j > i of sphere i in the (2 nr + 1)^3 cells around it, read from the cell-ordered
     copy ``sx`` (x, y, z, r of the sphere at each cell slot: contiguous per cell); writes
     the first ``cap`` of them from out_j[k0]; returns their count.
 
