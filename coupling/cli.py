@@ -82,8 +82,9 @@ def cmd_run(args) -> int:
 
 
 def cmd_convergence(args) -> int:
-    from .convergence import run_study
-    run_study(args.case, args.vary, args.set, args.out, force=args.force, progress=not args.quiet)
+    from .convergence import parse_seeds, run_study
+    run_study(args.case, args.vary, args.set, args.out, force=args.force, progress=not args.quiet,
+              seeds=parse_seeds(args.seeds))
     return 0
 
 
@@ -240,6 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="e.g. coupling.n_sub=1,10,100,1000 or fem.mesh_size_m=0.008,0.006,0.004")
     cv.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     cv.add_argument("--out", help="study folder (default: <case>/convergence)")
+    cv.add_argument("--seeds", metavar="S1,S2,...",
+                    help="run each value with these seeds and compare ensemble means (a DEM run is chaotic)")
     cv.add_argument("--force", action="store_true", help="rerun variants that already have a summary")
     cv.add_argument("--quiet", action="store_true")
     cv.set_defaults(func=cmd_convergence)

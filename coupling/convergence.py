@@ -1,7 +1,10 @@
 """Coupling convergence studies: ``studsim convergence CASE --vary KEY=V1,V2,...``.
 
 Runs the case once per value of KEY (coupling.n_sub, fem.mesh_size_m, coupling.scheme,
-...), each into ``OUT/<KEY>=<V>/`` (an existing finished run is reused), then writes
+...), each into ``OUT/<KEY>=<V>/`` (an existing finished run is reused), or with
+``--seeds 1,2,3`` once per value and seed into ``OUT/<KEY>=<V>/seed<S>/`` (a DEM run is
+chaotic: one run's metrics move with any perturbation by about the seed spread, so a
+coupling parameter's effect shows only in ensemble means), then writes
 ``convergence.csv`` / ``convergence.md`` (metrics and their change against the finest
 run: the smallest numeric value, or the first value for words) and
 ``convergence.png`` (log-log change against the varied value), and prints the
@@ -44,7 +47,26 @@ def parse_vary(text: str):
     return key.strip(), values
 
 
-def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=False, progress=True):
+def parse_seeds(text: str | None):
+    """``--seeds 1,2,3`` -> [1, 2, 3]; None -> None (one run per value, the case's seed)."""
+    if text is None:
+        return None
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UserError(f"--seeds: expected integers like 1,2,3, got {text!r}") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise UserError(f"--seeds: give distinct integers, got {text!r}")
+    return seeds
+
+
+def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=False, progress=True, seeds=None):
+    """Run the case for each value of the varied key (and, with ``seeds``, each seed: an
+    ensemble per value, since one DEM run is chaotic), then write the table, plot and
+    orders.  With seeds, a row holds the mean over the seeds, ``<metric>_std`` (sample
+    standard deviation) and the change of the mean against the finest run with its
+    standard error (``<metric>_change_se_percent``); the observed order uses only changes
+    larger than two standard errors."""
     from .coupled import CoupledDriver
     from .rigid import run_case
     key, values = parse_vary(vary)
@@ -54,15 +76,28 @@ def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=Fals
     rows = []
     for v in values:
         lit = json.dumps(v) if isinstance(v, str) else repr(v)
-        cfg, _ = load_case(case, [*sets, f"{key}={lit}"])
-        run_dir = out / f"{key}={v}"
-        sfile = run_dir / "summary.json"
-        if sfile.exists() and not force:
-            summary = json.loads(sfile.read_text())
-        else:
-            driver = CoupledDriver(cfg) if cfg["coupling"]["scheme"] != "none" else None
-            summary = run_case(cfg, run_dir, path, force=True, progress=progress, driver=driver)
-        rows.append({key: v, **_metrics(summary)})
+        per_seed = []
+        for seed in (seeds or [None]):
+            extra = [f"{key}={lit}"] + ([f"solver.seed={seed}"] if seed is not None else [])
+            cfg, _ = load_case(case, [*sets, *extra])
+            run_dir = out / f"{key}={v}" / (f"seed{seed}" if seed is not None else "")
+            sfile = run_dir / "summary.json"
+            if sfile.exists() and not force:
+                summary = json.loads(sfile.read_text())
+            else:
+                driver = CoupledDriver(cfg) if cfg["coupling"]["scheme"] != "none" else None
+                summary = run_case(cfg, run_dir, path, force=True, progress=progress, driver=driver)
+            per_seed.append(_metrics(summary))
+        row = {key: v, "seeds": len(per_seed)}
+        for m in METRICS:
+            xs = [r[m] for r in per_seed if isinstance(r.get(m), (int, float))]
+            if len(xs) == len(per_seed) and xs:
+                row[m] = float(np.mean(xs))
+                if seeds:
+                    row[f"{m}_std"] = float(np.std(xs, ddof=1)) if len(xs) > 1 else 0.0
+            else:
+                row[m] = None
+        rows.append(row)
         print(f"{key} = {v}: " + ", ".join(f"{k} {rows[-1][k]:.5g}" for k in METRICS
                                              if isinstance(rows[-1].get(k), (int, float))), flush=True)
     numeric = all(isinstance(v, (int, float)) for v in values)
@@ -74,12 +109,21 @@ def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=Fals
         ref = rows[finest].get(m)
         if not isinstance(ref, (int, float)):
             continue
+        se_ref2 = rows[finest].get(f"{m}_std", 0.0) ** 2 / rows[finest]["seeds"]
         for r in rows:
             r[f"{m}_change_percent"] = (100.0 * (r[m] - ref) / ref) if ref else float("nan")
+            if seeds:
+                se = 0.0 if r is rows[finest] else math.sqrt(r[f"{m}_std"] ** 2 / r["seeds"] + se_ref2)
+                r[f"{m}_change_se_percent"] = 100.0 * se / abs(ref) if ref else float("nan")
         if numeric:
-            xs = [r[key] for i, r in enumerate(rows) if i != finest]
-            ds = [abs(r[m] - ref) for i, r in enumerate(rows) if i != finest]
-            ok = [(x, d) for x, d in zip(xs, ds) if d > 0 and x > 0]
+            ok = []
+            for i, r in enumerate(rows):
+                d = abs(r[m] - ref)
+                if i == finest or d <= 0 or r[key] <= 0:
+                    continue
+                if seeds and not d > 2.0 * r[f"{m}_change_se_percent"] * abs(ref) / 100.0:
+                    continue  # within the seed noise: no information on the order
+                ok.append((r[key], d))
             if len(ok) >= 2:
                 orders[m] = float(np.polyfit(np.log([x for x, _ in ok]), np.log([d for _, d in ok]), 1)[0])
     import csv
@@ -96,12 +140,20 @@ def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=Fals
         cells = [str(r[key])]
         for m in head[1:]:
             v = r.get(m)
+            if v is None:
+                cells.append("")
+                continue
+            txt = f"{v:.4g}" + (f" ± {r[f'{m}_std']:.2g}" if seeds else "")
             ch = r.get(f"{m}_change_percent")
-            cells.append("" if v is None else (f"{v:.4g}" + (f" ({ch:+.2f} %)" if ch is not None and
-                                                             math.isfinite(ch) and m != "wall_time_s" else "")))
+            if ch is not None and math.isfinite(ch) and m != "wall_time_s":
+                se = r.get(f"{m}_change_se_percent")
+                txt += f" ({ch:+.2f}" + (f" ± {se:.2f}" if se is not None and math.isfinite(se) else "") + " %)"
+            cells.append(txt)
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
-    lines.append(f"finest: {key} = {values[finest]}; observed order (slope of log|change| vs log {key}): "
+    ens = (f"means over seeds {', '.join(map(str, seeds))} ± sample standard deviation; changes ± their "
+           "standard error; orders from changes above two standard errors only. ") if seeds else ""
+    lines.append(f"{ens}finest: {key} = {values[finest]}; observed order (slope of log|change| vs log {key}): "
                  + (", ".join(f"{m} {o:.2f}" for m, o in orders.items()) if orders else "n/a"))
     atomic_write_text(out / "convergence.md", "\n".join(lines) + "\n")
     print("\n".join(lines))

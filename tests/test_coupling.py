@@ -97,6 +97,28 @@ def test_convergence_study_writes_table(tmp_path):
 
 
 @needs_gmsh
+def test_convergence_study_with_seed_ensembles(tmp_path):
+    """--seeds: each value runs once per seed; a row holds the mean and the sample
+    standard deviation of the seeds' own summaries, and the change carries its error."""
+    import csv
+    args = ["convergence", str(CASE), "--vary", "coupling.n_sub=25,50", "--seeds", "1,2", "--out", str(tmp_path),
+            "--quiet"]
+    for s in SMOKE + ['coupling.scheme="explicit"', "protocol.rotation_deg=2"]:
+        args += ["--set", s]
+    assert main(args) == 0
+    rows = list(csv.DictReader(open(tmp_path / "convergence.csv")))
+    assert [r["coupling.n_sub"] for r in rows] == ["25", "50"] and all(r["seeds"] == "2" for r in rows)
+    for r in rows:
+        got = [json.loads((tmp_path / f"coupling.n_sub={r['coupling.n_sub']}" / f"seed{s}" / "summary.json")
+                          .read_text())["average_torque_Nmm"] for s in (1, 2)]
+        assert float(r["average_torque_Nmm"]) == pytest.approx(np.mean(got), rel=1e-12)
+        assert float(r["average_torque_Nmm_std"]) == pytest.approx(np.std(got, ddof=1), rel=1e-12)
+        assert np.isfinite(float(r["average_torque_Nmm_change_se_percent"]))
+    assert "±" in (tmp_path / "convergence.md").read_text()
+    assert main(["convergence", str(CASE), "--vary", "coupling.n_sub=25,50", "--seeds", "1,x"]) == 2
+
+
+@needs_gmsh
 def test_static_sphere_on_a_stud_tip_matches_the_fem_alone():
     """One sphere, held fixed, pressed 0.1 mm into stud 0's tip: the implicit coupling
     settles where the contact force and the stud's elastic give agree, and the tip
