@@ -489,8 +489,14 @@ def phase_walls(step, tris, twall, wall_p, wall_R, pair_on, ws_tri, ws_q, ws_val
 
 @kernel(parallel=True)
 def count_on(flags):
-    """Number of non-zero flags (a parallel sum over fixed chunks, the same for any thread count)."""
+    """Number of non-zero flags (a parallel sum over fixed chunks, the same for any thread count;
+    serial below 65,536 flags, where starting a parallel region costs more than the sum)."""
     m = flags.shape[0]
+    if m < 65536:
+        s = 0
+        for k in range(m):
+            s += flags[k]
+        return s
     nch = 64
     part = np.zeros(nch, dtype=np.int64)
     for c in prange(nch):
@@ -505,8 +511,14 @@ def count_on(flags):
 
 @kernel(parallel=True)
 def max_of(x):
-    """Largest entry of a non-negative array (0 when empty), over fixed chunks in parallel."""
+    """Largest entry of a non-negative array (0 when empty), over fixed chunks in parallel
+    (serial below 65,536 entries)."""
     m = x.shape[0]
+    if m < 65536:
+        v = 0.0
+        for k in range(m):
+            v = max(v, x[k])
+        return v
     nch = 64
     part = np.zeros(nch)
     for c in prange(nch):
