@@ -27,6 +27,7 @@ CHOICES = {
     "bed.packing": ("cut", "grow", "file"),
     "grass.mode": ("none", "rigid", "flexible"),
     "coupling.scheme": ("none", "rigid", "explicit", "implicit"),
+    "coupling.fallback": ("none", "implicit"),
     "fem.order": (1, 2),
     "fem.backend": ("auto", "pardiso", "superlu"),
 }
@@ -38,7 +39,7 @@ POSITIVE = {
     "skin_fraction", "sample_rate_hz", "filter_cutoff_hz", "filter_order", "checkpoint_interval_s",
     "settle_steps_max", "chunk_steps", "pile_height_m", "outlet_radius_m", "funnel_top_radius_m",
     "funnel_height_m", "spheres", "floor_size_m", "max_steps",
-    "n_sub", "relaxation", "tolerance", "max_iterations", "max_displacement_m",
+    "n_sub", "fallback_steps", "relaxation", "tolerance", "max_iterations", "max_displacement_m",
     "foot_thickness_m", "height_m", "spacing_x_m", "spacing_y_m", "segments", "poisson_continuum", "max_substeps", "mass_scaling",
 }
 NON_NEGATIVE = {"facets", "tip_mesh_size_m", "field_interval_s", "lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",

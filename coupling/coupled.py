@@ -22,8 +22,18 @@ Schemes (``coupling.scheme``):
   - ``explicit``: one pass per step.  Stable only while relaxation * (1 + C k_bed) < 2
     (k_bed the stiffness of the infill contacts on the wall); a soft foot proxy breaks
     it.  Divergence is detected (displacement above ``coupling.max_displacement_m``,
-    non-finite, or a change that grows while flipping sign for 4 steps) and reported
-    with the step, never left to produce numbers.
+    non-finite, a change that grows while flipping sign for 4 steps, or a correction larger
+    than the displacement itself, above 1 micrometre, 3 steps running) and reported
+    with the step, never left to produce numbers.  With ``coupling.fallback =
+    "implicit"`` (the default) the run then rewinds to the start of the coupling step
+    where the growth began (up to 5 steps back, within the current chunk of
+    ``solver.chunk_steps``: the DEM state, the wall's elastic offsets and the loop's
+    records are restored from in-memory snapshots taken at every explicit step), redoes
+    those steps with the implicit scheme and goes on implicitly for
+    ``coupling.fallback_steps`` steps before returning to the explicit one; each further
+    fallback doubles that stretch.  Every fallback is logged and listed in summary.json
+    (``coupling.fallbacks``), and coupling.csv marks the implicit steps.  With
+    ``coupling.fallback = "none"`` the run stops with the error.
   - ``implicit``: repeat the step from the saved DEM state until the relative change
     of the displacement is below ``coupling.tolerance``, with Aitken's dynamic relaxation
     (Kuttler & Wall 2008, Comput. Mech. 43:61, eq. 44).
@@ -31,6 +41,7 @@ Schemes (``coupling.scheme``):
 """
 from __future__ import annotations
 
+import collections
 import hashlib
 import math
 import os
@@ -121,6 +132,8 @@ class CoupledDriver(RigidDriver):
         self.max_u = float(c["max_displacement_m"])
         self.field_interval_s = float(c["field_interval_s"])
         self.elastic_rate = bool(c["elastic_rate"])
+        self.fallback = c["fallback"]
+        self.fallback_steps = int(c["fallback_steps"])
         self.log = log
         t0 = time.perf_counter()
         if vm is None:
@@ -140,12 +153,16 @@ class CoupledDriver(RigidDriver):
         self.u = None
         self.u_prev = None
         self._grow = 0
+        self._over = 0
         self._last_change = None
         self.step_index = 0
         self.solve_s = 0.0
         self.dem_s = 0.0
         self.iterations_total = 0
         self.not_converged = 0
+        self.fallbacks = []        # one dict per fallback of the explicit scheme to the implicit one
+        self._implicit_left = 0    # coupling steps left in the current implicit stretch
+        self._ring = collections.deque(maxlen=self.REWIND_STEPS)  # (parts, steps done, scene, driver) per step
 
     # ----------------------------------------------------------------- set-up
     def _setup_fem(self):
@@ -186,17 +203,60 @@ class CoupledDriver(RigidDriver):
         return k if k <= self.n_sub else (k // self.n_sub) * self.n_sub
 
     # ------------------------------------------------------------------ steps
+    REWIND_STEPS = 5   # a fallback redoes at most this many coupling steps (the growth test needs 4)
+
+    def _rewindable(self) -> bool:
+        return self.scheme == "explicit" and self.fallback == "implicit" and self._implicit_left == 0
+
+    _REWIND = ("u", "u_prev", "_grow", "_over", "_last_change", "step_index", "_next_field_t", "last_F",
+               "iterations_total", "not_converged")
+
     def run(self, scene: Scene, wall: int, k: int) -> Records:
         parts = []
         done = 0
+        # a rewind stays inside this call: the run loop has taken the earlier chunks' records
+        self._ring.clear()
         while done < k:
             m = min(self.n_sub, k - done)
-            parts.append(self._coupling_step(scene, m))
+            if self._rewindable():
+                drv = {a: getattr(self, a, None) for a in self._REWIND}
+                drv["n_rows"], drv["n_fields"] = len(self.rows), len(self.fields)
+                self._ring.append((len(parts), done, scene.snapshot(), drv))
+            try:
+                parts.append(self._coupling_step(scene, m))
+            except CouplingDivergence as e:
+                if not self._ring or not self._rewindable():
+                    raise
+                n_parts, done = self._rewind(scene, str(e))
+                del parts[n_parts:]
+                continue
             done += m
         return Records(np.concatenate([p.time_s for p in parts]),
                        np.concatenate([p.wall_force_N for p in parts]),
                        np.concatenate([p.wall_torque_Nm for p in parts]),
                        np.concatenate([p.contacts for p in parts]))
+
+    def _rewind(self, scene, why: str):
+        """Back to the start of the step where the explicit scheme's trouble began (at most
+        ``REWIND_STEPS`` back, not before this chunk) and on implicitly from there."""
+        failed_step, failed_t = self.step_index, scene.time_s
+        n_parts, done, snap, drv = self._ring[0]
+        self._ring.clear()
+        scene.restore(snap)
+        del self.rows[drv.pop("n_rows"):]
+        del self.fields[drv.pop("n_fields"):]
+        for a, v in drv.items():
+            setattr(self, a, v)
+        self._grow, self._last_change, self._over = 0, None, 0
+        stretch = self.fallback_steps * 2 ** len(self.fallbacks)
+        self._implicit_left = stretch
+        self.fallbacks.append({"diverged_at_step": failed_step, "diverged_at_s": float(failed_t),
+                               "rewound_to_step": self.step_index, "rewound_to_s": float(scene.time_s),
+                               "implicit_steps": stretch, "reason": why.split(": ", 1)[-1].split(";")[0]})
+        self.log(f"coupling: the explicit scheme diverged at coupling step {failed_step} (t = {failed_t:.4g} s); "
+                 f"rewound to step {self.step_index} (t = {scene.time_s:.4g} s), {stretch} steps implicit "
+                 f"(coupling.fallback = \"implicit\")")
+        return n_parts, done
 
     def _dem(self, scene, m, u, du):
         """m DEM steps with the offsets starting at u and moving at du [m/s].  With
@@ -236,14 +296,15 @@ class CoupledDriver(RigidDriver):
             rec, F = self._dem(scene, m, u_now, np.zeros_like(u_now))
             self.step_index += 1
             return rec
-        if self.scheme == "explicit":
+        implicit_now = self.scheme == "implicit" or self._implicit_left > 0
+        if not implicit_now:
             # move toward the last FEM answer (one step behind), then solve for the next
             target = self.u
             rec, F = self._dem(scene, m, u_now, (target - u_now) / dtc)
             u_fem = self._fem(F)
             u_new = target + self.relax * (u_fem - target)
             resid = float(np.linalg.norm(u_fem - target) / max(np.linalg.norm(u_fem), 1e-12))
-            self._check_explicit(u_new, target, scene)
+            self._check_explicit(u_new, target, scene, resid, float(np.abs(u_fem - target).max()))
         else:  # implicit, Aitken
             snap = scene.snapshot()
             rate0 = (self.u - self.u_prev) / dtc if self.step_index else np.zeros_like(self.u)
@@ -277,15 +338,21 @@ class CoupledDriver(RigidDriver):
                 scene.restore(snap)
                 it += 1
             u_new = uk
+            if self._implicit_left > 0:
+                self._implicit_left -= 1   # the fallback's stretch; then explicit again
+                if self._implicit_left == 0:
+                    self._grow, self._last_change, self._over = 0, None, 0
         self.iterations_total += it
         self.u_prev = self.u
         self.u = u_new
         self.step_index += 1
         self.last_F = F
-        self._record(scene, rec, F, resid, it)
+        self._record(scene, rec, F, resid, it, implicit_now)
         return rec
 
-    def _check_explicit(self, u_new, u0, scene):
+    OVER_STEPS = 3   # explicit: this many steps in a row whose correction exceeds the answer is divergence
+
+    def _check_explicit(self, u_new, u0, scene, resid=0.0, correction_m=0.0):
         umax = float(np.abs(u_new).max()) if u_new.size else 0.0
         change = u_new - u0
         where = f"coupling step {self.step_index} (t = {scene.time_s:.4g} s)"
@@ -304,8 +371,16 @@ class CoupledDriver(RigidDriver):
                 raise CouplingDivergence(f"coupling.scheme = 'explicit' diverged at {where}: the displacement "
                                          f"change grows and flips sign every step; {hint}")
         self._last_change = change
+        # a stable explicit step corrects the last FEM answer by a fraction of itself: a
+        # correction above the answer (relative residual > 1, and above 1 micrometre) three
+        # steps running is an iteration that does not converge (the stable coupled-rotation
+        # runs, n_sub 25-400, never have more than two such steps in a row)
+        self._over = self._over + 1 if (resid > 1.0 and correction_m > 1e-6) else 0
+        if self._over >= self.OVER_STEPS:
+            raise CouplingDivergence(f"coupling.scheme = 'explicit' diverged at {where}: the correction exceeded the "
+                                     f"displacement itself {self._over} steps running (residual {resid:.3g}); {hint}")
 
-    def _record(self, scene, rec, F, resid, it):
+    def _record(self, scene, rec, F, resid, it, implicit=False):
         R = scene.wall_R[self.wall]
         X = self.vm.points[self.nodes]
         force_body = F.sum(axis=0)
@@ -327,7 +402,7 @@ class CoupledDriver(RigidDriver):
         moment_top = np.cross(X - top, F).sum(axis=0)
         tips = self.tip_deflection()
         self.rows.append({
-            "time_s": float(scene.time_s), "iterations": it, "wall_R": R.copy(), "step_check": step_check, "coupling_residual": resid,
+            "time_s": float(scene.time_s), "iterations": it, "implicit": bool(implicit), "wall_R": R.copy(), "step_check": step_check, "coupling_residual": resid,
             "dem_force_N": rec.wall_force_N[:, self.wall].mean(axis=0),
             "dem_torque_Nm": rec.wall_torque_Nm[:, self.wall].mean(axis=0),
             "fem_force_N": R @ force_body, "fem_moment_Nm": R @ moment_body,
@@ -340,8 +415,8 @@ class CoupledDriver(RigidDriver):
             self.fields.append(self.full_fields(F, scene.time_s))
             self._next_field_t = scene.time_s + self.field_interval_s
 
-    _STATE = ("u", "u_prev", "rows", "fields", "_next_field_t", "_grow", "_last_change", "step_index", "solve_s",
-              "dem_s", "iterations_total", "not_converged", "last_F")
+    _STATE = ("u", "u_prev", "rows", "fields", "_next_field_t", "_grow", "_over", "_last_change", "step_index", "solve_s",
+              "dem_s", "iterations_total", "not_converged", "last_F", "fallbacks", "_implicit_left")
 
     def state(self):
         return {k: getattr(self, k, None) for k in self._STATE}
@@ -381,6 +456,7 @@ class CoupledDriver(RigidDriver):
         cols = {"time_s": np.array([r["time_s"] for r in rows]),
                 "iterations": np.array([r["iterations"] for r in rows]),
                 "coupling_residual": np.array([r["coupling_residual"] for r in rows]),
+                "implicit": np.array([int(r.get("implicit", self.scheme == "implicit")) for r in rows]),
                 "max_elastic_displacement_mm": np.array([r["max_u_m"] for r in rows]) * 1e3}
         tips = np.array([r["tip_m"] for r in rows])  # (n, 3, 3)
         for k in range(3):
@@ -407,6 +483,7 @@ class CoupledDriver(RigidDriver):
             "coupling_steps": len(rows), "iterations_mean": float(cols["iterations"].mean()),
             "residual_max": float(cols["coupling_residual"].max()),
             "steps_not_converged": self.not_converged,
+            "fallbacks": self.fallbacks, "implicit_steps": int(cols["implicit"].sum()),
             "max_tip_deflection_mm": float(tipmag.max() * 1e3),
             "average_tip_deflection_mm": float(tipmag.mean() * 1e3),
             "peak_von_mises_MPa": peak,

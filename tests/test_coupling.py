@@ -74,15 +74,43 @@ def test_rigid_limit(tmp_path):
 def test_explicit_divergence_is_reported_where_implicit_converges(tmp_path, capsys):
     soft = ["fem.foot.young_Pa=1e5", "coupling.n_sub=10"]
     args = ["run", str(CASE), "--out", str(tmp_path / "e"), "--quiet"]
-    for s in SMOKE + soft + ['coupling.scheme="explicit"']:
+    for s in SMOKE + soft + ['coupling.scheme="explicit"', 'coupling.fallback="none"']:
         args += ["--set", s]
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "diverged at coupling step" in err and "implicit" in err
     assert not (tmp_path / "e").exists()  # nothing published
+    failed_at = int(err.split("diverged at coupling step ")[1].split()[0])
     s, d = _run(tmp_path, "i", soft + ['coupling.scheme="implicit"'])
     assert np.isfinite(s["average_torque_Nmm"])
     assert s["coupling"]["max_tip_deflection_mm"] < 5.0
+    assert s["coupling"]["fallbacks"] == [] and s["coupling"]["implicit_steps"] == s["coupling"]["coupling_steps"]
+
+    # the default fallback: the same explicit run rewinds to where the growth began and goes on
+    # implicitly; it ends with the implicit run's number of coupling steps and a bounded answer
+    s2, d2 = _run(tmp_path, "f", soft + ['coupling.scheme="explicit"', "coupling.fallback_steps=10"])
+    fb = s2["coupling"]["fallbacks"]
+    assert fb and fb[0]["diverged_at_step"] == failed_at
+    assert failed_at - 5 <= fb[0]["rewound_to_step"] < failed_at
+    assert s2["coupling"]["coupling_steps"] == s["coupling"]["coupling_steps"]
+    assert s2["coupling"]["max_tip_deflection_mm"] < 5.0 and np.isfinite(s2["average_torque_Nmm"])
+    # nothing of the diverging explicit steps is kept: the answer is the implicit one's
+    # (the explicit stretches between the fallbacks are where explicit still converges)
+    assert abs(s2["average_torque_Nmm"] - s["average_torque_Nmm"]) < 0.1 * abs(s["average_torque_Nmm"])
+    assert abs(s2["maximum_torque_Nmm"] - s["maximum_torque_Nmm"]) < 0.1 * abs(s["maximum_torque_Nmm"])
+    flag = np.array([r["implicit"] for r in d2.rows])
+    # explicit up to the rewind point, then an implicit stretch of fallback_steps (doubling after)
+    assert not flag[:fb[0]["rewound_to_step"]].any()
+    assert flag[fb[0]["rewound_to_step"]:fb[0]["rewound_to_step"] + 10].all()
+    assert s2["coupling"]["implicit_steps"] == flag.sum() >= 10
+    t = np.array([r["time_s"] for r in d2.rows])
+    assert np.all(np.diff(t) > 0) and np.allclose(t, [r["time_s"] for r in d.rows])  # no step twice, none lost
+    head = (tmp_path / "f" / "coupling.csv").read_text().splitlines()[0].split(",")
+    assert "implicit" in head
+    # the time series has one sample per output interval, none duplicated by the rewind
+    a = np.loadtxt(tmp_path / "f" / "timeseries.csv", delimiter=",", skiprows=1)
+    b = np.loadtxt(tmp_path / "i" / "timeseries.csv", delimiter=",", skiprows=1)
+    assert a.shape == b.shape and np.allclose(a[:, 0], b[:, 0])
 
 
 @needs_gmsh
