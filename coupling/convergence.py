@@ -34,6 +34,10 @@ def _metrics(summary: dict) -> dict:
     for k in ("max_tip_deflection_mm", "max_foot_force_N", "max_foot_moment_z_Nmm"):
         out[k] = c.get(k)
     out["wall_time_s"] = summary.get("wall_time_s")
+    # the explicit scheme's fallbacks to the implicit one (diagnostics, not convergence metrics)
+    out["fallbacks"] = len(c.get("fallbacks") or [])
+    n = c.get("coupling_steps")
+    out["implicit_steps_percent"] = 100.0 * c.get("implicit_steps", 0) / n if n else None
     return out
 
 
@@ -97,6 +101,9 @@ def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=Fals
                     row[f"{m}_std"] = float(np.std(xs, ddof=1)) if len(xs) > 1 else 0.0
             else:
                 row[m] = None
+        row["fallbacks"] = sum(r["fallbacks"] for r in per_seed)
+        imp = [r["implicit_steps_percent"] for r in per_seed if r["implicit_steps_percent"] is not None]
+        row["implicit_steps_percent"] = float(np.mean(imp)) if imp else None
         rows.append(row)
         print(f"{key} = {v}: " + ", ".join(f"{k} {rows[-1][k]:.5g}" for k in METRICS
                                              if isinstance(rows[-1].get(k), (int, float))), flush=True)
@@ -135,7 +142,8 @@ def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=Fals
     w.writerows(rows)
     atomic_write_text(out / "convergence.csv", buf.getvalue())
     head = [key] + [m for m in METRICS if any(isinstance(r.get(m), (int, float)) for r in rows)]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    diag = [d for d in ("fallbacks", "implicit_steps_percent") if any(r.get(d) for r in rows)]
+    lines = ["| " + " | ".join(head + diag) + " |", "|" + "---|" * len(head + diag)]
     for r in rows:
         cells = [str(r[key])]
         for m in head[1:]:
@@ -149,6 +157,7 @@ def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=Fals
                 se = r.get(f"{m}_change_se_percent")
                 txt += f" ({ch:+.2f}" + (f" ± {se:.2f}" if se is not None and math.isfinite(se) else "") + " %)"
             cells.append(txt)
+        cells += [f"{r[d]:.3g}" if r.get(d) is not None else "" for d in diag]
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     ens = (f"means over seeds {', '.join(map(str, seeds))} ± sample standard deviation; changes ± their "

@@ -122,6 +122,9 @@ def test_convergence_study_writes_table(tmp_path):
     md = (tmp_path / "convergence.md").read_text()
     assert "coupling.n_sub" in md and "average_torque_Nmm" in md
     assert (tmp_path / "convergence.csv").read_text().count("\n") == 3
+    import csv
+    rows = list(csv.DictReader((tmp_path / "convergence.csv").open()))
+    assert [int(r["fallbacks"]) for r in rows] == [0, 0]  # the explicit scheme's fallbacks are counted
 
 
 @needs_gmsh
