@@ -26,9 +26,9 @@ Schemes (``coupling.scheme``):
     than the displacement itself, above 1 micrometre, 3 steps running) and reported
     with the step, never left to produce numbers.  With ``coupling.fallback =
     "implicit"`` (the default) the run then rewinds to the start of the coupling step
-    where the growth began (up to 5 steps back, within the current chunk of
-    ``solver.chunk_steps``: the DEM state, the wall's elastic offsets and the loop's
-    records are restored from in-memory snapshots taken at every explicit step), redoes
+    where the trouble began (up to 5 steps back, within the phase: the DEM state, the
+    wall's elastic offsets, the loop's records and the field frames are restored from
+    in-memory snapshots taken at every explicit step), redoes
     those steps with the implicit scheme and goes on implicitly for
     ``coupling.fallback_steps`` steps before returning to the explicit one; each further
     fallback doubles that stretch.  Every fallback is logged and listed in summary.json
@@ -212,35 +212,49 @@ class CoupledDriver(RigidDriver):
                "iterations_total", "not_converged")
 
     def run(self, scene: Scene, wall: int, k: int) -> Records:
-        parts = []
-        done = 0
-        # a rewind stays inside this call: the run loop has taken the earlier chunks' records
-        self._ring.clear()
-        while done < k:
-            m = min(self.n_sub, k - done)
+        """Advance k DEM steps in coupling steps of n_sub.  After a fallback that rewound
+        into an earlier call, the scene still ends k steps after this call's start, the
+        records cover the redone steps too, and ``dropped_steps`` says how many of the run
+        loop's earlier records they replace (the loop trims them; ``rewound_to_s`` is the
+        scene time from which its field frames are stale)."""
+        start = scene.step_count
+        end = start + k
+        parts = []      # (scene step at the part's start, records)
+        self.dropped_steps = 0
+        self.rewound_to_s = None
+        while scene.step_count < end:
+            m = min(self.n_sub, end - scene.step_count)
             if self._rewindable():
                 drv = {a: getattr(self, a, None) for a in self._REWIND}
                 drv["n_rows"], drv["n_fields"] = len(self.rows), len(self.fields)
-                self._ring.append((len(parts), done, scene.snapshot(), drv))
+                self._ring.append((scene.step_count, scene.snapshot(), drv))
+            first = scene.step_count
             try:
-                parts.append(self._coupling_step(scene, m))
+                parts.append((first, self._coupling_step(scene, m)))
             except CouplingDivergence as e:
                 if not self._ring or not self._rewindable():
                     raise
-                n_parts, done = self._rewind(scene, str(e))
-                del parts[n_parts:]
-                continue
-            done += m
-        return Records(np.concatenate([p.time_s for p in parts]),
-                       np.concatenate([p.wall_force_N for p in parts]),
-                       np.concatenate([p.wall_torque_Nm for p in parts]),
-                       np.concatenate([p.contacts for p in parts]))
+                back_to = self._rewind(scene, str(e))
+                parts = [p for p in parts if p[0] < back_to]
+                self.dropped_steps = max(self.dropped_steps, start - back_to)
+                start = min(start, back_to)
+                self.rewound_to_s = scene.time_s if self.rewound_to_s is None else min(self.rewound_to_s, scene.time_s)
+        recs = [p for _, p in parts]
+        return Records(np.concatenate([p.time_s for p in recs]),
+                       np.concatenate([p.wall_force_N for p in recs]),
+                       np.concatenate([p.wall_torque_Nm for p in recs]),
+                       np.concatenate([p.contacts for p in recs]))
+
+    def phase_started(self):
+        """A new phase (other wall motion) starts: no rewind reaches back before it."""
+        self._ring.clear()
 
     def _rewind(self, scene, why: str):
         """Back to the start of the step where the explicit scheme's trouble began (at most
-        ``REWIND_STEPS`` back, not before this chunk) and on implicitly from there."""
+        ``REWIND_STEPS`` back, not before the phase or a resume) and on implicitly from
+        there.  Returns the scene step rewound to."""
         failed_step, failed_t = self.step_index, scene.time_s
-        n_parts, done, snap, drv = self._ring[0]
+        back_to, snap, drv = self._ring[0]
         self._ring.clear()
         scene.restore(snap)
         del self.rows[drv.pop("n_rows"):]
@@ -256,7 +270,7 @@ class CoupledDriver(RigidDriver):
         self.log(f"coupling: the explicit scheme diverged at coupling step {failed_step} (t = {failed_t:.4g} s); "
                  f"rewound to step {self.step_index} (t = {scene.time_s:.4g} s), {stretch} steps implicit "
                  f"(coupling.fallback = \"implicit\")")
-        return n_parts, done
+        return back_to
 
     def _dem(self, scene, m, u, du):
         """m DEM steps with the offsets starting at u and moving at du [m/s].  With

@@ -126,6 +126,27 @@ class FieldWriter:
         self.next_t = scene.time_s + self.interval_s
         return True
 
+    def rewind(self, t_run_s: float, scene_time_s: float):
+        """Drop the frames written after ``t_run_s`` (time since the motion started): a
+        coupled run went back to scene time ``scene_time_s`` and redoes those steps."""
+        if not self.enabled:
+            return
+        cut = False
+        for kind, ents in self.entries.items():
+            keep = [(t, n) for t, n in ents if t <= t_run_s + 1e-12]
+            if len(keep) == len(ents):
+                continue
+            for _, name in ents[len(keep):]:
+                (self.folder / name).unlink(missing_ok=True)
+            self.entries[kind] = keep
+            write_pvd(self.folder / f"{kind}.pvd", keep)
+            cut = True
+        if cut:
+            frames = max(self.entries.values(), key=len)
+            self.frame = len(frames)
+            self.last_t = frames[-1][0] if frames else None
+            self.next_t = scene_time_s  # the dropped frame is written again when reached
+
     def resume(self, scene):
         """Continue the collections a killed run left in its staging folder."""
         import pyvista as pv

@@ -348,6 +348,9 @@ class RigidDriver:
     def run(self, scene: Scene, wall: int, k: int):
         return scene.run(k)
 
+    def phase_started(self):
+        """A phase (a new wall motion) starts."""
+
     def finish(self, staging: Path, cfg, summary: dict, S: dict):
         """Add outputs and summary keys (called before summary.json is written)."""
 
@@ -432,12 +435,17 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
             scene.set_time_step(ph.dt)  # (also the fibre sub-steps for this dt)
             scene.set_wall_motion(w, ph.velocity, ph.omega)
             recs = state.records.setdefault(ph.name, [])
+            driver.phase_started()
             while state.phase_done < ph.steps:
                 k = min(chunk_steps, ph.steps - state.phase_done)
                 if stop_after_steps is not None:
                     k = min(k, stop_after_steps - steps_this_call)
                 k = driver.chunk(k)
                 rec = driver.run(scene, w, k)
+                back = getattr(driver, "dropped_steps", 0)
+                if back:  # a coupled run redid the last `back` steps of earlier chunks
+                    _drop_last(recs, back)
+                    fields.rewind(driver.rewound_to_s - t_motion0, driver.rewound_to_s)
                 recs.append((rec.wall_force_N[:, w].copy(), rec.wall_torque_Nm[:, w].copy()))
                 state.phase_done += k
                 steps_this_call += k
@@ -469,6 +477,18 @@ def run_case(cfg: dict, out: Path, case_path: Path | None = None, force=False, r
         ckpt.unlink()
     publish(staging, out)
     return summary
+
+
+def _drop_last(recs: list, n: int):
+    """Remove the last n steps from a phase's list of per-chunk (force, torque) records."""
+    while n > 0:
+        F, T = recs[-1]
+        if len(F) <= n:
+            recs.pop()
+            n -= len(F)
+        else:
+            recs[-1] = (F[:-n], T[:-n])
+            n = 0
 
 
 def series(phases, state, cfg):

@@ -112,6 +112,22 @@ def test_explicit_divergence_is_reported_where_implicit_converges(tmp_path, caps
     b = np.loadtxt(tmp_path / "i" / "timeseries.csv", delimiter=",", skiprows=1)
     assert a.shape == b.shape and np.allclose(a[:, 0], b[:, 0])
 
+    # rewinds reach back into the run loop's earlier chunks (two coupling steps each here):
+    # the loop's records and the field frames of the redone steps are replaced, and the run
+    # is the same to the bit as with one chunk per phase
+    s3, d3 = _run(tmp_path, "c", soft + ['coupling.scheme="explicit"', "coupling.fallback_steps=10",
+                                         "solver.chunk_steps=20", "record.field_interval_s=0.01"])
+    assert s3["coupling"]["fallbacks"] == fb
+    for name in ("timeseries.csv", "coupling.csv"):
+        assert (tmp_path / "c" / name).read_text() == (tmp_path / "f" / name).read_text()
+    from coupling.fields import read_pvd
+    frames = read_pvd(tmp_path / "c" / "fields" / "particles.pvd")
+    times = [t for t, _ in frames]
+    assert len(times) >= 5 and np.all(np.diff(times) > 0)
+    assert all(f.exists() for _, f in frames)
+    on_disk = sorted(p.name for p in (tmp_path / "c" / "fields").glob("particles_*"))
+    assert on_disk == sorted(f.name for _, f in frames)  # no stale frame left behind
+
 
 @needs_gmsh
 def test_convergence_study_writes_table(tmp_path):
