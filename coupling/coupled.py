@@ -160,6 +160,7 @@ class CoupledDriver(RigidDriver):
         self.dem_s = 0.0
         self.iterations_total = 0
         self.not_converged = 0
+        self.snapshot_s = 0.0      # wall time of the fallback's snapshots [s]
         self.fallbacks = []        # one dict per fallback of the explicit scheme to the implicit one
         self._implicit_left = 0    # coupling steps left in the current implicit stretch
         self._ring = collections.deque(maxlen=self.REWIND_STEPS)  # (parts, steps done, scene, driver) per step
@@ -227,7 +228,9 @@ class CoupledDriver(RigidDriver):
             if self._rewindable():
                 drv = {a: getattr(self, a, None) for a in self._REWIND}
                 drv["n_rows"], drv["n_fields"] = len(self.rows), len(self.fields)
+                t0 = time.perf_counter()
                 self._ring.append((scene.step_count, scene.snapshot(), drv))
+                self.snapshot_s += time.perf_counter() - t0
             first = scene.step_count
             try:
                 parts.append((first, self._coupling_step(scene, m)))
@@ -430,7 +433,7 @@ class CoupledDriver(RigidDriver):
             self._next_field_t = scene.time_s + self.field_interval_s
 
     _STATE = ("u", "u_prev", "rows", "fields", "_next_field_t", "_grow", "_over", "_last_change", "step_index", "solve_s",
-              "dem_s", "iterations_total", "not_converged", "last_F", "fallbacks", "_implicit_left")
+              "dem_s", "iterations_total", "not_converged", "last_F", "fallbacks", "_implicit_left", "snapshot_s")
 
     def state(self):
         return {k: getattr(self, k, None) for k in self._STATE}
@@ -506,6 +509,7 @@ class CoupledDriver(RigidDriver):
             "fem": self.model.summary() if self.model else None,
             "compliance_cached": getattr(self, "compliance_cached", None),
             "fem_setup_s": self.fem_setup_s, "fem_solve_s": self.solve_s, "dem_s": self.dem_s,
+            "snapshot_s": self.snapshot_s,
         })
         if cfg["record"]["plots"]:
             self._plot(staging, cols, fc, regions)
