@@ -130,6 +130,25 @@ def test_explicit_divergence_is_reported_where_implicit_converges(tmp_path, caps
 
 
 @needs_gmsh
+def test_implicit_agrees_with_explicit_where_both_converge(tmp_path):
+    """Default materials, where the explicit scheme is stable: the implicit answer (each step
+    iterated to coupling.tolerance) agrees with the explicit one (lagging one coupling step).
+    The DEM is chaotic, so the torque agrees to the spread that a perturbation of the wall
+    gives a smoke run (~10 %); the elastic response, which the coupling sets, closer."""
+    se, de = _run(tmp_path, "e", ['coupling.scheme="explicit"'])
+    si, di = _run(tmp_path, "i", ['coupling.scheme="implicit"'])
+    assert se["coupling"]["fallbacks"] == [] and si["coupling"]["iterations_mean"] > 1.0
+    assert len(de.rows) == len(di.rows) >= 8
+    ce, ci = se["coupling"], si["coupling"]
+    assert abs(ce["max_tip_deflection_mm"] - ci["max_tip_deflection_mm"]) < 0.05 * ci["max_tip_deflection_mm"]
+    assert abs(ce["max_foot_force_N"] - ci["max_foot_force_N"]) < 0.05 * ci["max_foot_force_N"]
+    tip_e = np.array([np.linalg.norm(r["tip_m"], axis=1).mean() for r in de.rows])
+    tip_i = np.array([np.linalg.norm(r["tip_m"], axis=1).mean() for r in di.rows])
+    assert np.sqrt(np.mean((tip_e - tip_i) ** 2)) < 0.1 * tip_i.max()
+    assert abs(se["average_torque_Nmm"] - si["average_torque_Nmm"]) < 0.2 * abs(si["average_torque_Nmm"])
+
+
+@needs_gmsh
 def test_convergence_study_writes_table(tmp_path):
     args = ["convergence", str(CASE), "--vary", "coupling.n_sub=25,50", "--out", str(tmp_path), "--quiet"]
     for s in SMOKE + ['coupling.scheme="explicit"', "protocol.rotation_deg=2"]:
