@@ -461,7 +461,87 @@ def shapes_analysis(rows, out: Path):
         res[variant or "all"] = {"metric": mk, "table": table, "ranking_low_to_high": ranking,
                                  "spread_across_shapes": spread}
         shapes_plot(table, mk, out / f"shapes_{variant or 'all'}.png", title=variant)
+    checks = thesis_checks(res)
+    if checks:
+        res["thesis_checks"] = checks
+        lines = ["| thesis (sections 4.2-4.3) | here | confirmed | beyond 2 SE |", "|---|---|---|---|"]
+        for c in checks:
+            yes = {True: "yes", False: "no", None: "n/a"}
+            lines.append(f"| {c['claim']} | {c['here']} | {yes[c['confirmed']]} | {yes[c['significant']]} |")
+        atomic_write_text(out / "shapes_thesis_checks.md", "\n".join(lines) + "\n")
     return res
+
+
+def _row(table, shape):
+    return next((t for t in table if t["shape"] == shape), None)
+
+
+def _diff(a, b, m="average"):
+    """Mean of a minus mean of b and its standard error (None without two seeds each)."""
+    d = a[f"{m}_mean"] - b[f"{m}_mean"]
+    if a["n"] < 2 or b["n"] < 2:
+        return d, None
+    return d, math.sqrt(a[f"{m}_std"] ** 2 / a["n"] + b[f"{m}_std"] ** 2 / b["n"])
+
+
+def thesis_checks(res: dict) -> list[dict]:
+    """The thesis's findings on the stud shapes (as the issue lists them, from sections
+    4.2-4.3, Figs 4.5-4.10, 4.16, 4.17), each checked against the seed means of a shapes
+    sweep: ``confirmed`` (the means say what the thesis says) and ``significant`` (the
+    differences that decide it exceed two standard errors of the seed means; None where
+    a shape has fewer than two seeds).  Claims whose shapes did not run are left out."""
+    out = []
+
+    def add(claim, here, confirmed, significant):
+        out.append({"claim": claim, "here": here, "confirmed": bool(confirmed),
+                    "significant": None if significant is None else bool(significant)})
+
+    rot = res.get("rotation", {}).get("table") or []
+    if len(rot) >= 3:
+        order = sorted(rot, key=lambda t: t["average_mean"])
+        names = [t["shape"] for t in order]
+        if _row(rot, "round") and _row(rot, "hex"):
+            low = set(names[:2]) == {"round", "hex"}
+            d, se = _diff(order[2], order[1])
+            add("round and hex lowest in average torque", "lowest: " + ", ".join(names[:2]), low,
+                None if se is None else (low and d > 2 * se))
+        sq = _row(rot, "square")
+        if sq:
+            top = names.index("square") >= len(names) - 2
+            d, se = _diff(sq, order[-3])
+            add("square among the highest in average torque",
+                f"square {names.index('square') + 1}. of {len(names)} from the lowest ({sq['average_mean']:.1f} N·mm)", top,
+                None if se is None else (top and d > 2 * se))
+        cr = _row(rot, "cross")
+        if sq and cr:
+            d, se = _diff(sq, cr)
+            add("cross about 15 N·mm below square in average torque",
+                f"{d:.1f}" + (f" ± {se:.1f}" if se is not None else "") + " N·mm", d > 0 and (se is None or abs(d - 15) <= 2 * se),
+                None if se is None else d > 2 * se)
+        sp = res["rotation"]["spread_across_shapes"]
+        for m, thesis in (("average", 22.0), ("maximum", 38.0)):
+            v = sp.get(f"{m}_percent")
+            if v is not None:
+                add(f"{m} torque differs across shapes by about {thesis:.0f} %", f"{v:.0f} %",
+                    thesis / 1.5 <= v <= thesis * 1.5, None)
+    pushes = [(k, v["table"]) for k, v in res.items() if k.startswith("push") and isinstance(v, dict)]
+    for shape, thesis in (("bladed", 60.0), ("wedge", 50.0)):
+        for name, table in pushes:
+            a, r = _row(table, shape), _row(table, "round")
+            if a and r and r["average_mean"]:
+                d, se = _diff(a, r)
+                pct, pse = 100 * d / r["average_mean"], (None if se is None else 100 * se / r["average_mean"])
+                add(f"{shape} about {thesis:.0f} % more force than round ({name})",
+                    f"{pct:+.0f}" + (f" ± {pse:.0f}" if pse is not None else "") + " %",
+                    pct > 0 and (pse is None or abs(pct - thesis) <= 2 * pse), None if se is None else d > 2 * se)
+    for name, table in pushes:
+        if _row(table, "round") and len(table) >= 2:
+            order = sorted(table, key=lambda t: t["average_mean"])
+            least = order[0]["shape"] == "round"
+            d, se = _diff(order[1], order[0])
+            add(f"round least force ({name})", "least: " + order[0]["shape"], least,
+                None if se is None else (least and d > 2 * se))
+    return out
 
 
 def calibration_analysis(sw, rows, out: Path):

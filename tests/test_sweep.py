@@ -118,3 +118,46 @@ def test_shipped_sweeps_parse(name):
     sw = load_sweep(CASES / name / "sweep.toml")
     n = {"stud-shapes": 6 * 3 * 10, "calibrate-density": 2 * 3, "particle-size": 4}[name]
     assert len(sw["runs"]) == n
+
+
+def _shape_runs(variant, kind, means, spread=0.05, seeds=3):
+    """Synthetic run rows: each shape's seeds at mean x (1 - spread, 1, 1 + spread)."""
+    key = "torque_Nmm" if kind == "rotation" else "force_N"
+    rows = []
+    for shape, m in means.items():
+        for k in range(seeds):
+            f = 1 + spread * (k - (seeds - 1) / 2)
+            rows.append({"variant": variant, "kind": kind, "shape": shape, "seed": k + 1,
+                         f"average_{key}": m * f, f"maximum_{key}": 2 * m * f})
+    return rows
+
+
+def test_thesis_checks_of_the_shape_study(tmp_path):
+    """Each finding of the thesis is confirmed by seed means that say it, and refused by
+    ones that do not; 'beyond 2 SE' needs separations above the seeds' noise."""
+    from coupling.sweep import shapes_analysis
+    # the thesis's picture: round, hex lowest; square highest; cross 15 below square; bladed
+    # +60 %, wedge +50 % force; round least force
+    rot = {"round": 100, "hex": 104, "wedge": 110, "bladed": 112, "cross": 107, "square": 122}
+    push = {"round": 50, "square": 60, "hex": 58, "wedge": 75, "cross": 62, "bladed": 80}
+    rows = _shape_runs("rotation", "rotation", rot) + _shape_runs("push-two-stud", "push", push)
+    res = shapes_analysis(rows, tmp_path)
+    checks = {c["claim"]: c for c in res["thesis_checks"]}
+    for claim in ("round and hex lowest in average torque", "square among the highest in average torque",
+                  "cross about 15 N·mm below square in average torque", "average torque differs across shapes by about 22 %",
+                  "bladed about 60 % more force than round (push-two-stud)",
+                  "wedge about 50 % more force than round (push-two-stud)", "round least force (push-two-stud)"):
+        assert checks[claim]["confirmed"], (claim, checks[claim])
+    assert checks["round least force (push-two-stud)"]["significant"]
+    assert (tmp_path / "shapes_thesis_checks.md").read_text().count("| yes |") >= 7
+    # the opposite picture: square lowest, round the most force
+    rot2 = dict(rot, square=90)
+    push2 = dict(push, round=90)
+    res2 = shapes_analysis(_shape_runs("rotation", "rotation", rot2, spread=0.5)
+                           + _shape_runs("push-two-stud", "push", push2), tmp_path)
+    c2 = {c["claim"]: c for c in res2["thesis_checks"]}
+    assert not c2["round and hex lowest in average torque"]["confirmed"]
+    assert not c2["square among the highest in average torque"]["confirmed"]
+    assert not c2["cross about 15 N·mm below square in average torque"]["confirmed"]
+    assert not c2["round least force (push-two-stud)"]["confirmed"]
+    assert not c2["bladed about 60 % more force than round (push-two-stud)"]["confirmed"]
