@@ -309,6 +309,10 @@ def run_sweep(sweep_file, out=None, scheduler=None, workers=None, threads_per_ru
                                  "error": f"UserError: {sw['path']}: run {r['run_id']}: {e}"[:500], "task_s": 0.0}
             continue
         todo.append(r)
+    # seed by seed: every configuration at the first seed, then at the next, so that a sweep
+    # stopped part-way (or cut by ``limit``) holds whole seed sets across its grid
+    seeds = list(dict.fromkeys(r["seed"] for r in sw["runs"]))
+    todo.sort(key=lambda r: seeds.index(r["seed"]))  # (stable: the listed order within a seed)
     if limit is not None:
         todo = todo[:limit]
     n_fail0 = sum(1 for x in rows.values() if x["status"] == "failed")
@@ -338,8 +342,9 @@ def _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress
     bar = _Bar(len(todo), progress)
     failed = 0
     try:
+        # in the order of ``todo`` (Dask runs the highest priority first)
         futs = {client.submit(run_one, r, str(out / "runs" / r["run_id"]), tpr, key=f"run-{r['run_id']}",
-                              pure=False): r for r in todo}
+                              pure=False, priority=len(todo) - rank): r for rank, r in enumerate(todo)}
         bar.show(0, min(len(futs), nthreads), 0)
         done = 0
         for fut in as_completed(futs):

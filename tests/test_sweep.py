@@ -59,6 +59,8 @@ def test_stop_and_resume_skips_finished_runs_same_table(full_sweep, tmp_path):
     f2 = _write_sweep(tmp_path / "s")
     first = run_sweep(f2, workers=2, progress=False, limit=2, log=lambda *a: None)
     assert len(first["ran"]) == 2 and len(_table(first["out"] / "sweep.csv")) == 2
+    # seed by seed: a sweep cut part-way holds whole seed sets (both shapes at seed 1)
+    assert sorted(first["ran"]) == ["shape=round__seed1", "shape=square__seed1"]
     stamps = {rid: (first["out"] / "runs" / rid / "summary.json").stat().st_mtime_ns for rid in first["ran"]}
     second = run_sweep(f2, workers=2, progress=False, log=lambda *a: None)
     assert sorted(second["ran"]) == sorted(set(x["run_id"] for x in second["rows"]) - set(first["ran"]))
