@@ -20,15 +20,6 @@ from . import engine, neighbors
 from .materials import FrictMat, contact_stiffness, critical_time_step, rayleigh_time_step
 
 
-def _aligned_zeros(m: int, w: int, align: int = 64) -> np.ndarray:
-    """(m, w) float64 zeros whose rows start on ``align``-byte boundaries when w * 8 is a
-    multiple of it: a pair's result row is then one cache line (read by the gather in random
-    order through the transpose list)."""
-    buf = np.zeros(m * w + align // 8)
-    off = (-buf.ctypes.data % align) // 8
-    return buf[off:off + m * w].reshape(m, w)
-
-
 @dataclass
 class Records:
     """Per-step records of one :meth:`Scene.run`: time [s], force and torque on each wall
@@ -367,7 +358,7 @@ class Scene:
         m = len(pi)
         # res: per pair, force F1 on i, n x F1, overlap (zero while not in contact); a row
         # carried over in contact is rewritten by the next step before it is read
-        self._pairs = dict(i=pi, j=pj, start=pstart, fs=fs, mr=mr, n=nn, on=on, res=_aligned_zeros(m, 8),
+        self._pairs = dict(i=pi, j=pj, start=pstart, fs=fs, mr=mr, n=nn, on=on, res=np.zeros((m, 7)),
                            tr_start=tr_start, tr_pair=tr_pair)
         if len(self.tris) and n:
             reach = float(self.radius.max()) + skin
