@@ -163,7 +163,7 @@ class CoupledDriver(RigidDriver):
         self.snapshot_s = 0.0      # wall time of the fallback's snapshots [s]
         self.fallbacks = []        # one dict per fallback of the explicit scheme to the implicit one
         self._implicit_left = 0    # coupling steps left in the current implicit stretch
-        self._ring = collections.deque(maxlen=self.REWIND_STEPS)  # (parts, steps done, scene, driver) per step
+        self._ring = collections.deque(maxlen=self.REWIND_STEPS)  # (scene step, scene snapshot, driver state)
 
     # ----------------------------------------------------------------- set-up
     def _setup_fem(self):
@@ -218,8 +218,8 @@ class CoupledDriver(RigidDriver):
         records cover the redone steps too, and ``dropped_steps`` says how many of the run
         loop's earlier records they replace (the loop trims them; ``rewound_to_s`` is the
         scene time from which its field frames are stale)."""
-        start = scene.step_count
-        end = start + k
+        call_start = scene.step_count
+        end = call_start + k
         parts = []      # (scene step at the part's start, records)
         self.dropped_steps = 0
         self.rewound_to_s = None
@@ -239,8 +239,7 @@ class CoupledDriver(RigidDriver):
                     raise
                 back_to = self._rewind(scene, str(e))
                 parts = [p for p in parts if p[0] < back_to]
-                self.dropped_steps = max(self.dropped_steps, start - back_to)
-                start = min(start, back_to)
+                self.dropped_steps = max(self.dropped_steps, call_start - back_to)
                 self.rewound_to_s = scene.time_s if self.rewound_to_s is None else min(self.rewound_to_s, scene.time_s)
         recs = [p for _, p in parts]
         return Records(np.concatenate([p.time_s for p in recs]),
