@@ -41,12 +41,21 @@ def rotation_metrics(t_s, y) -> dict:
 
 
 def push_metrics(t_s, y) -> dict:
-    """Maximum of |y| and the average of y up to the first negative value after the maximum (App. G)."""
+    """Peak of the filtered resisting force y and the average of y from the push's start up
+    to the first negative value after the peak (App. G).
+
+    App. G's script takes ``max(abs(y))`` and then finds that value in y (``find(y ==
+    max)``), which finds only a positive peak: where the largest |y| is a negative spike
+    (the bed releasing the stud forward as the push starts, as a cross stud's pinched
+    spheres can) its index is empty and the script fails.  So the peak here is the largest
+    resisting value, max(y), the same wherever the script works.  The script also uses the
+    first negative's index counted from the peak as if counted from the start; here the
+    window ends at that value itself."""
     y = np.asarray(y, float)
-    k = int(np.argmax(np.abs(y)))
+    k = int(np.argmax(y))
     neg = np.nonzero(y[k:] < 0)[0]
     end = k + int(neg[0]) + 1 if len(neg) else len(y)
-    return {"average": float(y[:end].mean()), "maximum": float(abs(y[k])),
+    return {"average": float(y[:end].mean()), "maximum": float(y[k]),
             "time_of_maximum_s": float(np.asarray(t_s)[k]), "average_until_s": float(np.asarray(t_s)[end - 1])}
 
 

@@ -50,6 +50,21 @@ def test_push_average_stops_at_first_negative_after_maximum():
     assert m["average"] == pytest.approx(y[:k].mean())
 
 
+def test_push_peak_is_the_largest_resisting_force_not_a_negative_spike():
+    """A negative spike larger than the resisting peak (the bed releasing the stud forward
+    at the push's start) is not the peak: the window runs to the first negative after the
+    positive peak, as App. G's script (which finds only positive peaks) does where it works."""
+    t = np.linspace(0, 1, 1001)
+    y = np.where(t < 0.5, 100 * t, 50 - 200 * (t - 0.5))
+    y[0:3] = -120.0
+    m = pp.push_metrics(t, y)
+    assert m["maximum"] == pytest.approx(50.0, rel=1e-3)
+    assert m["time_of_maximum_s"] == pytest.approx(0.5, abs=2e-3)
+    assert m["average_until_s"] == pytest.approx(0.751, abs=2e-3)
+    k = np.nonzero(t > 0.75)[0][0] + 1
+    assert m["average"] == pytest.approx(y[:k].mean())
+
+
 def _write_specimen(path, t0_shift, slope, plateau, rng, n=8000, dt=0.01):
     t = np.arange(1, n + 1) * dt
     angle = t * 1.0  # 1 deg/s
