@@ -21,11 +21,28 @@ from scipy import signal, stats
 from .errors import UserError
 
 
+SHORT_PERIODS = 10.0  # a series shorter than this many filter periods is filtered with Gustafsson's method
+
+
 def lowpass(x, fs_hz: float, cutoff_hz: float = 20.0, order: int = 3) -> np.ndarray:
-    """Zero-phase Butterworth low-pass of ``x`` sampled at ``fs_hz``."""
+    """Zero-phase Butterworth low-pass of ``x`` sampled at ``fs_hz``.
+
+    A padded forward-backward filter starts from edge states that take a few filter
+    periods (1 / cutoff) to fade: over a series shorter than that — a 2.58 m/s push lasts
+    23 ms, half a period at 20 Hz — they decide the whole output (a ramp's mean came out
+    38 % low, and a 4 ms smoke push's sign flipped).  Series shorter than
+    ``SHORT_PERIODS`` periods are therefore filtered with Gustafsson's initial conditions
+    (``scipy.signal.filtfilt(method="gust")``; Gustafsson 1996, IEEE Trans. Signal Process.
+    44:988), which keep the mean and match the padded filter in the interior of a long
+    series to ~1e-9 relative; longer series (the 60 s rotations) keep the padded filter."""
     x = np.asarray(x, dtype=float)
     if cutoff_hz >= 0.5 * fs_hz:
         return x.copy()
+    if len(x) < SHORT_PERIODS * fs_hz / cutoff_hz:
+        if len(x) < 2:
+            return x.copy()
+        b, a = signal.butter(order, cutoff_hz, btype="low", fs=fs_hz)
+        return signal.filtfilt(b, a, x, method="gust")
     sos = signal.butter(order, cutoff_hz, btype="low", fs=fs_hz, output="sos")
     padlen = min(3 * (2 * len(sos) + 1), len(x) - 1)
     if padlen < 1:

@@ -50,6 +50,22 @@ def test_push_average_stops_at_first_negative_after_maximum():
     assert m["average"] == pytest.approx(y[:k].mean())
 
 
+def test_lowpass_of_a_series_shorter_than_the_filter_keeps_its_mean():
+    """A push lasts less than one period of the 20 Hz filter: the filtered series keeps the
+    raw mean (within 1 %) and its sign, and a long series is filtered as before."""
+    fs = 1 / 3.1e-5
+    rng = np.random.default_rng(0)
+    for n in (125, 750):  # 4 ms (a smoke push) and 23 ms (a thesis push)
+        x = np.linspace(19, 125, n) + rng.normal(0, 10, n)
+        y = pp.lowpass(x, fs, 20.0, 3)
+        assert abs(y.mean() - x.mean()) < 0.01 * x.mean() and y.min() > 0
+    t = np.arange(200_000) / 4000.0
+    x = 100 + 50 * np.sin(2 * np.pi * 0.3 * t) + rng.normal(0, 30, t.size)
+    y = pp.lowpass(x, 4000.0, 20.0, 3)
+    assert abs(y.mean() - x.mean()) < 1e-3 * x.mean()
+    assert np.abs(y - (100 + 50 * np.sin(2 * np.pi * 0.3 * t)))[1000:-1000].max() < 20.0  # raw noise: +-120
+
+
 def test_push_peak_is_the_largest_resisting_force_not_a_negative_spike():
     """A negative spike larger than the resisting peak (the bed releasing the stud forward
     at the push's start) is not the peak: the window runs to the first negative after the
