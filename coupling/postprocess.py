@@ -62,9 +62,9 @@ def push_metrics(t_s, y) -> dict:
     to the first negative value after the peak (App. G).
 
     App. G's script takes ``max(abs(y))`` and then finds that value in y (``find(y ==
-    max)``), which finds only a positive peak: where the largest |y| is a negative spike
-    (the bed releasing the stud forward as the push starts, as a cross stud's pinched
-    spheres can) its index is empty and the script fails.  So the peak here is the largest
+    max)``), which finds only a positive peak: where the largest |y| is negative (as the
+    padded filter's edge states once made the start of a short push, see :func:`lowpass`)
+    its index is empty and the script fails.  So the peak here is the largest
     resisting value, max(y), the same wherever the script works.  The script also uses the
     first negative's index counted from the peak as if counted from the start; here the
     window ends at that value itself."""

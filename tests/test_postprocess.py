@@ -67,9 +67,9 @@ def test_lowpass_of_a_series_shorter_than_the_filter_keeps_its_mean():
 
 
 def test_push_peak_is_the_largest_resisting_force_not_a_negative_spike():
-    """A negative spike larger than the resisting peak (the bed releasing the stud forward
-    at the push's start) is not the peak: the window runs to the first negative after the
-    positive peak, as App. G's script (which finds only positive peaks) does where it works."""
+    """A negative excursion larger than the resisting peak at the push's start is not the
+    peak: the window runs to the first negative after the positive peak, as App. G's
+    script (which finds only positive peaks) does where it works."""
     t = np.linspace(0, 1, 1001)
     y = np.where(t < 0.5, 100 * t, 50 - 200 * (t - 0.5))
     y[0:3] = -120.0
