@@ -36,14 +36,14 @@ def _scene_arrays(s):
     rec_c = np.zeros((1, 2), np.int64)
 
     def pairs():
-        engine.phase_pairs(s.dt, s.pos, s.vel, s.angvel, s.radius, mass, s.mat, mprop, P["i"], P["j"], P["fs"],
-                           P["mr"], P["n"], P["on"], P["res"], s.Xref, s.u, s.du, s.vwall, s.xv,
+        engine.phase_pairs(s.dt, s.pos, s.vel, s.angvel, s.radius, mass, s.mat, mprop, P["start"], P["j"],
+                           P["mr"], P["on"], P["c"], s.Xref, s.u, s.du, s.vwall, s.xv,
                            s.vv, s.wall_R, s.wall_t, s.wall_p, s.wall_v, s.wall_w)
 
     def spheres():
         engine.phase_spheres(s.dt, s.gravity, s.damping, s.pos, s.vel, s.angvel, s.radius, mass, inertia, s.mat,
                              s.blocked, s.pos_build, mprop, s.xv, s.vv, s.tris, s.twall, s.wall_mat, s.wall_w,
-                             P["on"], P["res"], P["mr"], False, P["start"], P["tr_start"], P["tr_pair"], S["start"],
+                             P["on"], P["c"], P["mr"], False, P["start"], P["tr_start"], P["tr_pair"], S["start"],
                              S["tri"], S["fs"], S["mr"], S["n"], S["on"], S["q"], S["d"], S["feat"], S["k"],
                              S["valid"], S["f"], s.sphere_force, s.sphere_torque, True, disp2, np.zeros((0, 3)),
                              np.zeros((0, 3)), np.zeros(s.n_spheres + 1, np.int64), np.zeros(0, np.int64), False)

@@ -208,15 +208,12 @@ class FieldWriter:
         cloud["displacement_m"] = _f4(scene.pos - (self.pos0 if self.pos0 is not None else scene.pos))
         self._add("particles", cloud, f"particles_{k:05d}.vtp", t_run_s)
         if self.contact_network:
-            P = scene._pairs
-            on = P["on"].astype(bool)
-            i, j = P["i"][on], P["j"][on]
+            i, j, _, fn, fs, _ = scene.pair_forces()
             n = len(i)
             lines = np.column_stack([np.full(n, 2), i, j]).ravel()
             net = pv.PolyData(_f4(scene.pos), lines=lines if n else None)
-            fn = np.abs(np.einsum("ij,ij->i", P["res"][on, 0:3], P["n"][on]))
             net.cell_data["normal_force_N"] = fn
-            net.cell_data["shear_force_N"] = np.linalg.norm(P["fs"][on], axis=1)
+            net.cell_data["shear_force_N"] = np.linalg.norm(fs, axis=1)
             self._add("contacts", net, f"contacts_{k:05d}.vtp", t_run_s)
 
     @staticmethod

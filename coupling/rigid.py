@@ -233,7 +233,7 @@ _SCENE_ARRAYS = ("pos", "vel", "angvel", "radius", "mat", "blocked", "wall_R", "
 def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str):
     arrs = {f"scene_{k}": getattr(scene, k) for k in _SCENE_ARRAYS}
     arrs["scene_lost"] = scene.lost
-    for k in ("i", "j", "start", "fs", "mr", "n", "on"):
+    for k in ("i", "j", "start", "c", "mr", "on"):
         arrs[f"pairs_{k}"] = scene._pairs[k]
     for k in ("start", "tri", "fs", "mr", "n", "on"):
         arrs[f"slots_{k}"] = scene._slots[k]
@@ -289,7 +289,13 @@ def load_checkpoint(path: Path, scene: Scene, cfg_text: str) -> RunState:
         raise UserError(f"{path}: the checkpoint was written with another configuration; run without --resume")
     for k in _SCENE_ARRAYS:
         setattr(scene, k, np.ascontiguousarray(d[f"scene_{k}"]))
-    scene._pairs = {k: d[f"pairs_{k}"].copy() for k in ("i", "j", "start", "fs", "mr", "n", "on")}
+    scene._pairs = {k: d[f"pairs_{k}"].copy() for k in ("i", "j", "start", "mr", "on")}
+    if "pairs_c" in d:
+        scene._pairs["c"] = d["pairs_c"].copy()
+    else:  # written before the pair rows (2026-12-15): shear force and normal; the rest is rewritten
+        c = np.zeros((len(scene._pairs["j"]), 8))
+        c[:, 0:3], c[:, 3:6] = d["pairs_fs"], d["pairs_n"]
+        scene._pairs["c"] = c
     scene._slots = {k: d[f"slots_{k}"].copy() for k in ("start", "tri", "fs", "mr", "n", "on")}
     if scene.fibres is not None:
         scene.fibres.x[:] = d["fibre_x"]

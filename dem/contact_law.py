@@ -94,18 +94,11 @@ def sphere_sphere_stiffness(E1, r1, nu1, E2, r2, nu2):
 
 
 @inline
-def frict_law(on, fsx, fsy, fsz, mrx, mry, mrz, nox, noy, noz, nx, ny, nz, twist,
-              un, kn, ks, tan_phi, cn, vn, mur, reff, vx, vy, vz, wx, wy, wz, dt):
-    """One contact's law, the pieces combined (Law2_ScGeom_FrictPhys_CundallStrack + options).
-
-    ``on``: the contact existed last step (its history, carried from normal ``no``, is
-    rotated to ``n`` with the ``twist``); ``un`` overlap; ``kn``, ``ks`` stiffness;
-    ``cn`` dashpot coefficient and ``vn`` normal relative velocity (body 2 w.r.t. 1);
-    ``mur``, ``reff`` rolling friction and radius; ``v`` relative contact velocity,
-    ``w`` relative angular velocity (w1 - w2).  Returns the force on body 1
-    -(Fn n + Fs) and the new shear force and rolling moment:
-    (f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz).
-    """
+def frict_law_parts(on, fsx, fsy, fsz, mrx, mry, mrz, nox, noy, noz, nx, ny, nz, twist,
+                    un, kn, ks, tan_phi, cn, vn, mur, reff, vx, vy, vz, wx, wy, wz, dt):
+    """:func:`frict_law` before the force is put together: returns the normal force fn
+    (kn un - cn vn) and the new shear force and rolling moment
+    (fn, fsx, fsy, fsz, mrx, mry, mrz); the force on body 1 is -(fn n + Fs)."""
     if on:
         fsx, fsy, fsz = rotate_shear(fsx, fsy, fsz, nox, noy, noz, nx, ny, nz, twist)
         if mur > 0.0:
@@ -119,4 +112,23 @@ def frict_law(on, fsx, fsy, fsz, mrx, mry, mrz, nox, noy, noz, nx, ny, nz, twist
     if mur > 0.0:
         kr = 2.25 * kn * mur * mur * reff * reff
         mrx, mry, mrz = rolling_update(mrx, mry, mrz, kr, wx, wy, wz, nx, ny, nz, dt, mur * reff * fn_el)
+    return fn, fsx, fsy, fsz, mrx, mry, mrz
+
+
+@inline
+def frict_law(on, fsx, fsy, fsz, mrx, mry, mrz, nox, noy, noz, nx, ny, nz, twist,
+              un, kn, ks, tan_phi, cn, vn, mur, reff, vx, vy, vz, wx, wy, wz, dt):
+    """One contact's law, the pieces combined (Law2_ScGeom_FrictPhys_CundallStrack + options).
+
+    ``on``: the contact existed last step (its history, carried from normal ``no``, is
+    rotated to ``n`` with the ``twist``); ``un`` overlap; ``kn``, ``ks`` stiffness;
+    ``cn`` dashpot coefficient and ``vn`` normal relative velocity (body 2 w.r.t. 1);
+    ``mur``, ``reff`` rolling friction and radius; ``v`` relative contact velocity,
+    ``w`` relative angular velocity (w1 - w2).  Returns the force on body 1
+    -(Fn n + Fs) and the new shear force and rolling moment:
+    (f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz).
+    """
+    fn, fsx, fsy, fsz, mrx, mry, mrz = frict_law_parts(
+        on, fsx, fsy, fsz, mrx, mry, mrz, nox, noy, noz, nx, ny, nz, twist,
+        un, kn, ks, tan_phi, cn, vn, mur, reff, vx, vy, vz, wx, wy, wz, dt)
     return -(fn * nx + fsx), -(fn * ny + fsy), -(fn * nz + fsz), fsx, fsy, fsz, mrx, mry, mrz

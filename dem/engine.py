@@ -7,8 +7,9 @@ InteractionLoop(geometry, physics, law) -> NewtonIntegrator, plus kinematic engi
 1. walls: each wall's rigid pose advances exactly (translation of its pivot, rotation
    about it); its vertices are placed at R (X_ref + u) + t, u the elastic displacement
    set from outside (coupling), with velocities v + w x (x - p) + R du/dt.
-2. one parallel region over sphere pairs (contact geometry + Cundall-Strack law, one
-   result per pair, no scatter) and wall vertices (step 1's placement);
+2. one parallel region over sphere pairs (contact geometry + Cundall-Strack law; each
+   pair's history and result in one row of 8 doubles, no scatter) and wall vertices
+   (step 1's placement);
 3. one parallel region over spheres: sphere-wall contacts (closest feature, one contact
    per touched feature), gather of the pair forces, Newton's law with Cundall damping,
    leapfrog update;
@@ -27,7 +28,7 @@ import math
 import numpy as np
 
 from .contact_geometry import closest_point_triangle, feature_vertices
-from .contact_law import frict_law, sphere_sphere_stiffness
+from .contact_law import frict_law, frict_law_parts, sphere_sphere_stiffness
 from .fibres import fibre_step, fibre_wall_records
 from .jit import inline, kernel, prange
 from .wall_loads import add_wall_load
@@ -108,15 +109,16 @@ def _place_vertex(k, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v,
 
 
 @inline
-def _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mprop,
-                pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, res):
-    """Sphere-sphere contact k: Ig2_Sphere_Sphere_ScGeom + Ip2_FrictMat_FrictMat_FrictPhys +
-    Law2_ScGeom_FrictPhys_CundallStrack.  Writes res[k] = (force F1 on i (body 1), n x F1,
-    overlap), zero while not in contact: one short row, so that the gather reads one cache
-    line per pair and makes the torques (r - un/2) n x F1 (+ the rolling moment, from the
-    history) itself.
+def _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pair_mr, pair_on, pc):
+    """Sphere-sphere contact k (spheres i < j = pair_j[k]): Ig2_Sphere_Sphere_ScGeom +
+    Ip2_FrictMat_FrictMat_FrictPhys + Law2_ScGeom_FrictPhys_CundallStrack.
+
+    One row of 8 doubles per pair, ``pc[k]`` = (shear force Fs (3), normal n (3), normal
+    force fn, overlap un): the contact's history and its result in one cache line.  The
+    gather (:func:`phase_spheres`) makes the force on i, F1 = -(fn n + Fs), and the
+    torques (r - un/2) n x F1 from it; a pair not in contact has fn = un = 0 and Fs = 0
+    (cleared once, when the contact ends), so the gather adds every row without a branch.
     The rolling moment's history is neither read nor written when rolling friction is off."""
-    i = pair_i[k]
     j = pair_j[k]
     dx = pos[j, 0] - pos[i, 0]
     dy = pos[j, 1] - pos[i, 1]
@@ -126,15 +128,12 @@ def _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mprop,
     rs = r1 + r2
     d2 = dx * dx + dy * dy + dz * dz
     if d2 >= rs * rs:
-        # no contact: the history and the result row are cleared once, when the contact
-        # ends (rows start at zero), so that the gather adds every row without a branch
         if pair_on[k]:
             pair_on[k] = 0
+            for d in range(8):
+                pc[k, d] = 0.0
             for d in range(3):
-                pair_fs[k, d] = 0.0
                 pair_mr[k, d] = 0.0
-            for d in range(7):
-                res[k, d] = 0.0
         return
     dist = math.sqrt(d2)
     un = rs - dist
@@ -165,29 +164,35 @@ def _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mprop,
     on = pair_on[k]
     n0 = n1 = n2 = s0 = s1 = s2 = 0.0
     if on:
-        n0, n1, n2 = pair_n[k, 0], pair_n[k, 1], pair_n[k, 2]
-        s0, s1, s2 = pair_fs[k, 0], pair_fs[k, 1], pair_fs[k, 2]
-    f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz = frict_law(
+        s0, s1, s2 = pc[k, 0], pc[k, 1], pc[k, 2]
+        n0, n1, n2 = pc[k, 3], pc[k, 4], pc[k, 5]
+    fn, fsx, fsy, fsz, mrx, mry, mrz = frict_law_parts(
         on, s0, s1, s2, m0, m1r, m2r, n0, n1, n2, nx, ny, nz, twist, un, kn, ks, tan_phi, cn, vn,
         mur, r1 * r2 / rs, vx, vy, vz, w1x - w2x, w1y - w2y, w1z - w2z, dt)
-    res[k, 0] = f1x
-    res[k, 1] = f1y
-    res[k, 2] = f1z
-    res[k, 3] = ny * f1z - nz * f1y
-    res[k, 4] = nz * f1x - nx * f1z
-    res[k, 5] = nx * f1y - ny * f1x
-    res[k, 6] = un
-    pair_fs[k, 0] = fsx
-    pair_fs[k, 1] = fsy
-    pair_fs[k, 2] = fsz
+    pc[k, 0] = fsx
+    pc[k, 1] = fsy
+    pc[k, 2] = fsz
+    pc[k, 3] = nx
+    pc[k, 4] = ny
+    pc[k, 5] = nz
+    pc[k, 6] = fn
+    pc[k, 7] = un
     if mur > 0.0:  # without rolling friction the moment stays 0: no traffic
         pair_mr[k, 0] = mrx
         pair_mr[k, 1] = mry
         pair_mr[k, 2] = mrz
-    pair_n[k, 0] = nx
-    pair_n[k, 1] = ny
-    pair_n[k, 2] = nz
     pair_on[k] = 1
+
+
+@inline
+def pair_result(pc, k):
+    """Force on sphere i of pair k and n x that force, from its row (see :func:`_pair_force`):
+    (f1x, f1y, f1z, cx, cy, cz, un)."""
+    nx, ny, nz, fn = pc[k, 3], pc[k, 4], pc[k, 5], pc[k, 6]
+    f1x = -(fn * nx + pc[k, 0])
+    f1y = -(fn * ny + pc[k, 1])
+    f1z = -(fn * nz + pc[k, 2])
+    return f1x, f1y, f1z, ny * f1z - nz * f1y, nz * f1x - nx * f1z, nx * f1y - ny * f1x, pc[k, 7]
 
 
 @inline
@@ -366,23 +371,24 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mprop,
 
 @kernel(parallel=True)
 def phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
-                pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, res,
+                pair_start, pair_j, pair_mr, pair_on, pc,
                 Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w):
-    """Parallel region 1: every sphere pair's contact (one result per pair, no scatter)
-    and the placement of every wall vertex at the walls' current pose."""
-    npair = pair_i.shape[0]
+    """Parallel region 1: every sphere pair's contact (one row per pair, no scatter), by
+    sphere i over its CSR range of the half list, and the placement of every wall vertex
+    at the walls' current pose."""
+    n = pos.shape[0]
     nv = xv.shape[0]
-    for k in prange(npair + nv):
-        if k < npair:
-            _pair_force(k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_i, pair_j, pair_fs, pair_mr,
-                        pair_n, pair_on, res)
+    for q in prange(n + nv):
+        if q < n:
+            for k in range(pair_start[q], pair_start[q + 1]):
+                _pair_force(q, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pair_mr, pair_on, pc)
         else:
-            _place_vertex(k - npair, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
+            _place_vertex(q - n, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
 
 
 @kernel(parallel=True)
 def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
-                  mprop, xv, vv, tris, twall, wall_mat, wall_w, pair_on, res, pair_mr, rolling, pair_start,
+                  mprop, xv, vv, tris, twall, wall_mat, wall_w, pair_on, pc, pair_mr, rolling, pair_start,
                   tr_start, tr_pair, ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k,
                   ws_valid, ws_f,
                   sphere_force, sphere_torque, store_force, disp2, fs_f, fs_t, sph_start, sph_slot, has_fib):
@@ -402,25 +408,27 @@ def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia,
         ri = radius[i]
         for a in range(tr_start[i], tr_start[i + 1]):
             k = tr_pair[a]
-            fx -= res[k, 0]
-            fy -= res[k, 1]
-            fz -= res[k, 2]
-            a2 = ri - 0.5 * res[k, 6]
-            tx += a2 * res[k, 3]
-            ty += a2 * res[k, 4]
-            tz += a2 * res[k, 5]
+            f1x, f1y, f1z, cx, cy, cz, un = pair_result(pc, k)
+            fx -= f1x
+            fy -= f1y
+            fz -= f1z
+            a2 = ri - 0.5 * un
+            tx += a2 * cx
+            ty += a2 * cy
+            tz += a2 * cz
             if rolling:
                 tx -= pair_mr[k, 0]
                 ty -= pair_mr[k, 1]
                 tz -= pair_mr[k, 2]
         for k in range(pair_start[i], pair_start[i + 1]):
-            fx += res[k, 0]
-            fy += res[k, 1]
-            fz += res[k, 2]
-            a1 = ri - 0.5 * res[k, 6]
-            tx += a1 * res[k, 3]
-            ty += a1 * res[k, 4]
-            tz += a1 * res[k, 5]
+            f1x, f1y, f1z, cx, cy, cz, un = pair_result(pc, k)
+            fx += f1x
+            fy += f1y
+            fz += f1z
+            a1 = ri - 0.5 * un
+            tx += a1 * cx
+            ty += a1 * cy
+            tz += a1 * cz
             if rolling:
                 tx += pair_mr[k, 0]
                 ty += pair_mr[k, 1]
@@ -562,7 +570,7 @@ def advance(n_steps, dt, gravity, damping, skin,
             mprop,
             Xref, u, du, vwall, xv, vv, xv_build, tris, twall,
             wall_mat, wall_R, wall_t, wall_p, wall_v, wall_w,
-            pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, res, pair_start, tr_start, tr_pair,
+            pair_j, pair_mr, pair_on, pc, pair_start, tr_start, tr_pair,
             ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
             sphere_force, sphere_torque, rec_force, rec_torque, rec_contacts,
             vertex_force, accumulate_vertex, fib, fib_par, fib_slots, fwall):
@@ -595,14 +603,14 @@ def advance(n_steps, dt, gravity, damping, skin,
         = fib_slots
     for step in range(n_steps):
         phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
-                    pair_i, pair_j, pair_fs, pair_mr, pair_n, pair_on, res,
+                    pair_start, pair_j, pair_mr, pair_on, pc,
                     Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
         if has_fib:
             fibre_step(dt, fsub, fgrav, fdamp, fib, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
                        fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
                        xv, vv, tris, twall, wall_mat, wall_w, fwall)
         phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
-                      mprop, xv, vv, tris, twall, wall_mat, wall_w, pair_on, res, pair_mr, rolling, pair_start,
+                      mprop, xv, vv, tris, twall, wall_mat, wall_w, pair_on, pc, pair_mr, rolling, pair_start,
                       tr_start, tr_pair, ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k,
                       ws_valid, ws_f,
                       sphere_force, sphere_torque, step == n_steps - 1, disp2, fs_f, fs_t, sph_start, sph_slot,

@@ -316,3 +316,32 @@ def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old
                         mr[k, d] = old_mr[o, d]
                 on[k] = 1
     return fs, mr, nn, on
+
+
+@kernel(parallel=True)
+def carry_pair_history(n, new_start, new_key, old_start, old_key, old_pc, old_mr, old_on, rolling=True):
+    """:func:`carry_history` for the sphere pairs, whose history lives in the row
+    pc = (shear force (3), normal (3), normal force, overlap) of the engine's pair kernel:
+    the shear force and normal carry over (the other two are rewritten by the next step
+    before they are read).  Returns (pc, mr, on)."""
+    m = new_key.shape[0]
+    pc = np.zeros((m, 8))
+    mr = np.zeros((m, 3))
+    on = np.zeros(m, dtype=np.uint8)
+    for i in prange(n):
+        o = old_start[i]
+        ob = old_start[i + 1]
+        for k in range(new_start[i], new_start[i + 1]):
+            key = new_key[k]
+            while o < ob and old_key[o] < key:
+                o += 1
+            if o == ob:
+                break
+            if old_key[o] == key and old_on[o]:
+                for d in range(6):
+                    pc[k, d] = old_pc[o, d]
+                if rolling:
+                    for d in range(3):
+                        mr[k, d] = old_mr[o, d]
+                on[k] = 1
+    return pc, mr, on

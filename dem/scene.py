@@ -349,17 +349,15 @@ class Scene:
         old = getattr(self, "_pairs", None)
         rolling = any(m.rolling_friction > 0 for m in self.materials)
         if old is not None and old["start"].shape[0] == n + 1:
-            fs, mr, nn, on = neighbors.carry_history(n, pstart, pj, old["start"], old["j"], old["fs"],
-                                                   old["mr"], old["n"], old["on"], rolling)
+            pc, mr, on = neighbors.carry_pair_history(n, pstart, pj, old["start"], old["j"], old["c"], old["mr"],
+                                                      old["on"], rolling)
         else:
             m = len(pi)
-            fs, mr, nn, on = np.zeros((m, 3)), np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m, np.uint8)
+            pc, mr, on = np.zeros((m, 8)), np.zeros((m, 3)), np.zeros(m, np.uint8)
         tr_start, tr_pair = neighbors.build_transpose(n, pj)
-        m = len(pi)
-        # res: per pair, force F1 on i, n x F1, overlap (zero while not in contact); a row
-        # carried over in contact is rewritten by the next step before it is read
-        self._pairs = dict(i=pi, j=pj, start=pstart, fs=fs, mr=mr, n=nn, on=on, res=np.zeros((m, 7)),
-                           tr_start=tr_start, tr_pair=tr_pair)
+        # c: per pair (shear force (3), normal (3), normal force, overlap), see
+        # engine._pair_force; pair_forces() gives the forces
+        self._pairs = dict(i=pi, j=pj, start=pstart, c=pc, mr=mr, on=on, tr_start=tr_start, tr_pair=tr_pair)
         if len(self.tris) and n:
             reach = float(self.radius.max()) + skin
             ws_start, ws_tri = neighbors.build_wall_slots(self.pos, self.radius, skin, self.xv, self.tris,
@@ -481,8 +479,7 @@ class Scene:
                 mprop,
                 self.Xref, self.u, self.du, self.vwall, self.xv, self.vv, self.xv_build, self.tris, self.twall,
                 self.wall_mat, wall_R, self.wall_t, self.wall_p, self.wall_v, self.wall_w,
-                P["i"], P["j"], P["fs"], P["mr"], P["n"], P["on"], P["res"], P["start"], P["tr_start"],
-                P["tr_pair"],
+                P["j"], P["mr"], P["on"], P["c"], P["start"], P["tr_start"], P["tr_pair"],
                 S["start"], S["tri"], S["fs"], S["mr"], S["n"], S["on"], S["q"], S["d"], S["feat"], S["k"],
                 S["valid"], S["f"],
                 self.sphere_force, self.sphere_torque, rec_f[done:], rec_t[done:], rec_c[done:],
@@ -587,6 +584,18 @@ class Scene:
         if self.fibres is not None and Q is not None and len(Q["sph"]):
             np.add.at(out, Q["sph"], Q["f"])
         return out
+
+    def pair_forces(self):
+        """Last step's sphere-sphere contacts: (i ids, j ids, force on j [N] (k, 3), normal
+        force [N] (k,), shear force [N] (k, 3), unit normal from i to j (k, 3))."""
+        P = getattr(self, "_pairs", None)
+        if P is None:
+            z = np.zeros((0, 3))
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), z, np.zeros(0), z.copy(), z.copy()
+        on = P["on"].astype(bool)
+        c = P["c"][on]
+        fs, nrm, fn = c[:, 0:3], c[:, 3:6], c[:, 6]
+        return P["i"][on], P["j"][on], fn[:, None] * nrm + fs, fn, fs.copy(), nrm.copy()
 
     def n_contacts(self):
         """(sphere-sphere, sphere-wall) contacts at the last step."""
