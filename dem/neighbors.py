@@ -166,7 +166,8 @@ def build_pairs(pos, radius, skin, lo, cell, dims):
     cap = 16
     buf = np.empty(n * (cap + 1), dtype=np.int64)  # each row: cap places + its spare
     counts = np.zeros(n, dtype=np.int64)
-    for i in prange(n):
+    for a in prange(n):  # in cell order: consecutive scans read the same cells
+        i = citems[a]
         r0 = i * (cap + 1)
         counts[i] = _scan_pairs(i, pos, sx, radius, skin, cid, cstart, citems, dims, nr, buf, r0, cap, r0 + cap)
     start = _prefix(counts)
