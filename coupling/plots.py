@@ -83,7 +83,10 @@ def shape_table(run_dirs):
 
 
 def shape_rows(summaries, names=None):
-    """Rows per shape: n, mean and std of average and maximum, percent difference to round.
+    """Rows per shape: n, mean, std and median of average and maximum, percent difference to
+    round (of the means).  The median is there because a few runs jam (a sphere pinched
+    under the bracket at the end of the lowering, see the README): it shows what one such
+    run does to the mean.
     ``summaries``: run summaries (dicts with kind, shape, average_*/maximum_* metric)."""
     by = {}
     kind = None
@@ -102,7 +105,8 @@ def shape_rows(summaries, names=None):
         rows.append({"shape": shape, "n": len(a), "average_mean": float(a[:, 0].mean()),
                      "average_std": float(a[:, 0].std(ddof=1)) if len(a) > 1 else 0.0,
                      "maximum_mean": float(a[:, 1].mean()),
-                     "maximum_std": float(a[:, 1].std(ddof=1)) if len(a) > 1 else 0.0})
+                     "maximum_std": float(a[:, 1].std(ddof=1)) if len(a) > 1 else 0.0,
+                     "average_median": float(np.median(a[:, 0])), "maximum_median": float(np.median(a[:, 1]))})
     ref = next((r for r in rows if r["shape"] == "round"), None)
     for r in rows:
         for m in ("average", "maximum"):

@@ -467,13 +467,26 @@ def shapes_analysis(rows, out: Path):
                                  "spread_across_shapes": spread}
         shapes_plot(table, mk, out / f"shapes_{variant or 'all'}.png", title=variant)
     checks = thesis_checks(res)
+    lines = []
     if checks:
         res["thesis_checks"] = checks
         lines = ["| thesis (sections 4.2-4.3) | here | confirmed | beyond 2 SE |", "|---|---|---|---|"]
         for c in checks:
             yes = {True: "yes", False: "no", None: "n/a"}
             lines.append(f"| {c['claim']} | {c['here']} | {yes[c['confirmed']]} | {yes[c['significant']]} |")
-        atomic_write_text(out / "shapes_thesis_checks.md", "\n".join(lines) + "\n")
+    if res:
+        for variant, v in res.items():
+            if not isinstance(v, dict) or "table" not in v:
+                continue
+            unit = "N·mm" if v["metric"] == "torque_Nmm" else "N"
+            lines += ["", f"{variant}: seeds, mean ± standard deviation and median [{unit}], percent to round (means)",
+                      "", "| shape | n | average | median | maximum | median |", "|---|---|---|---|---|---|"]
+            for t in v["table"]:
+                lines.append(f"| {t['shape']} | {t['n']} | {t['average_mean']:.1f} ± {t['average_std']:.1f} "
+                             f"({t['average_vs_round_percent']:+.0f} %) | {t['average_median']:.1f} | "
+                             f"{t['maximum_mean']:.1f} ± {t['maximum_std']:.1f} ({t['maximum_vs_round_percent']:+.0f} %) | "
+                             f"{t['maximum_median']:.1f} |")
+        atomic_write_text(out / "shapes_thesis_checks.md", "\n".join(lines).lstrip("\n") + "\n")
     return res
 
 

@@ -163,3 +163,19 @@ def test_thesis_checks_of_the_shape_study(tmp_path):
     assert not c2["cross about 15 N·mm below square in average torque"]["confirmed"]
     assert not c2["round least force (push-two-stud)"]["confirmed"]
     assert not c2["bladed about 60 % more force than round (push-two-stud)"]["confirmed"]
+
+
+def test_shape_table_median_is_not_moved_by_one_jammed_run(tmp_path):
+    """One seed in five that jams (5x the torque) moves the mean by 80 %, the median not at all;
+    the checks file tabulates both."""
+    from coupling.sweep import shapes_analysis
+    rows = _shape_runs("rotation", "rotation", {"round": 100, "square": 120}, spread=0.02, seeds=5)
+    jam = next(r for r in rows if r["shape"] == "square" and r["seed"] == 5)
+    jam["average_torque_Nmm"] *= 5
+    res = shapes_analysis(rows, tmp_path)
+    sq = next(t for t in res["rotation"]["table"] if t["shape"] == "square")
+    assert sq["average_mean"] > 1.7 * 120
+    assert sq["average_median"] == pytest.approx(120.0)
+    assert sq["maximum_median"] == pytest.approx(240.0)
+    md = (tmp_path / "shapes_thesis_checks.md").read_text()
+    assert "| square | 5 | " in md and "| 120.0 |" in md
