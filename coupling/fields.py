@@ -7,7 +7,8 @@ Every ``record.field_interval_s`` of simulated time (0: off) the run writes, und
   ``force_N`` (last step's contact force), ``contacts`` (number of contacts),
   ``displacement_m`` (since the driven motion started);
 - ``contacts_NNNNN.vtp`` (optional, ``record.contact_network``): lines between the centres of
-  touching spheres, ``normal_force_N``, ``shear_force_N``;
+  touching spheres, ``normal_force_N`` (kn un - cn un_dot, + in compression),
+  ``shear_force_N`` (magnitude);
 - ``walls_NNNNN.vtu`` (triangles of the moving walls, at their current pose):
   ``pressure_Pa`` (normal force over area, + pushing into the wall), ``shear_traction_Pa``,
   ``wall_id``; walls that never move (the box) are written once, ``walls_static.vtu``;
