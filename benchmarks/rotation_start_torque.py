@@ -10,7 +10,8 @@ either sign, which the rotation then works off.  The script writes
 ``rotation_start_torque.csv`` (one row per run) and ``rotation_start_torque.md`` (per shape:
 runs, how many start above the threshold, the mean average / maximum torque of all runs and
 of those below the threshold) into the sweep folder, and prints the table.  Torques in
-N·mm, the filtered series (``torque_z_filtered_Nmm`` of each run's ``timeseries.csv``).
+N·mm, the filtered resisting torque (``start_torque_Nmm`` of the run's summary, or the first
+row of the rotation in its ``timeseries.csv`` for runs from before that key).
 """
 from __future__ import annotations
 
@@ -35,7 +36,9 @@ def run_rows(sweep_out: Path) -> list[dict]:
         m = s.get("metrics", s)
         rows.append({"run_id": d.name, "shape": s.get("shape") or d.name.split("shape=")[1].split("__")[0],
                      "seed": int(d.name.rsplit("seed", 1)[1]),
-                     "start_torque_Nmm": float(rot["torque_z_filtered_Nmm"][0]),
+                     # the summary's value (runs since 2026-12-15), else the first recorded row
+                     "start_torque_Nmm": float(s["start_torque_Nmm"]) if s.get("start_torque_Nmm") is not None
+                     else float(rot["resisting_filtered"][0]),
                      "lowering_end_force_z_N": float(low["force_z_N"][-1]) if len(low) else float("nan"),
                      "lowering_max_abs_torque_Nmm": float(np.abs(low["torque_z_Nmm"]).max()) if len(low) else float("nan"),
                      "average_torque_Nmm": float(m.get("average_torque_Nmm", np.nan)),

@@ -569,7 +569,10 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
     if main == "rotate":
         m = pp.rotation_metrics(d["phase_time_s"], d["resist_filt"])
         metrics = {"average_torque_Nmm": m["average"], "maximum_torque_Nmm": m["maximum"],
-                   "time_of_maximum_s": m["time_of_maximum_s"]}
+                   "time_of_maximum_s": m["time_of_maximum_s"],
+                   # what the lowering leaves on the studs: a large value is a jam that the
+                   # rotation works off, and it sets the maximum (README, stud shapes)
+                   "start_torque_Nmm": float(d["resist_filt"][0]) if len(d["resist_filt"]) else None}
         sl = pp.slopes(d["phase_time_s"], d["resist_filt"], rec["slope_split_s"])
         metrics.update({k.replace("_per_s", "_Nmm_per_s"): v for k, v in sl.items()})
     else:

@@ -69,7 +69,8 @@ SWEEP_KEYS = {"description", "base", "seeds", "repeats", "set", "analysis", "gri
 VARIANT_KEYS = {"name", "base", "set"}
 ANALYSES = ("table", "shapes", "calibration", "particle-size")
 METRICS = ("kind", "shape", "push_direction", "average_torque_Nmm", "maximum_torque_Nmm", "average_force_N",
-           "maximum_force_N", "time_of_maximum_s", "initial_slope_Nmm_per_s", "descending_slope_Nmm_per_s",
+           "maximum_force_N", "time_of_maximum_s", "start_torque_Nmm", "initial_slope_Nmm_per_s",
+           "descending_slope_Nmm_per_s",
            "spheres", "spheres_lost", "packing_fraction", "steps", "simulated_s", "wall_time_s", "threads")
 
 
