@@ -8,7 +8,10 @@
     settled), the three round studs lowered into it at 20 mm/s, then timed while lowering at
     the thesis's 0.444 mm/s.
 (b) ``large``: about 100,000 smaller spheres (r = 1 mm) dropped from a jittered lattice
-    into the same box, settled for a while, then timed.
+    into the same box, settled ``--settle-steps`` (3,000: some spheres still fall at
+    0.3 m/s, and the fastest sets the list rebuild rate of all) and, with ``--settle-vrms``,
+    on until the rms speed is below that (a bed at rest, as the cases settle theirs), then
+    timed.
 
 Particle-steps per second = spheres x steps / wall seconds, after compilation, list
 rebuilds included (also reported apart: their count, time each, and the time per step
@@ -124,7 +127,11 @@ def thesis_scene(seed=1, skin=0.3):
     return s
 
 
-def large_scene(n_target=100_000, r=1e-3, seed=2, skin=0.3, settle_steps=3000):
+def large_scene(n_target=100_000, r=1e-3, seed=2, skin=0.3, settle_steps=3000, settle_vrms_m_s=None,
+                max_settle_steps=60_000):
+    """The (b) bed.  ``settle_vrms_m_s``: settle (after ``settle_steps``) until the root-mean-square
+    sphere speed is below this [m/s], at most ``max_settle_steps`` in all; the cases' criterion
+    (``solver.settle_ke_per_sphere_J`` = 1e-9 J on the 4 mm spheres of 9615.2 kg/m3) is about 0.9 mm/s."""
     from dem.materials import RUBBER, STEEL
     from dem.scene import Scene
     from geometry.builders import BOX_INSIDE_M, box_surface
@@ -142,6 +149,11 @@ def large_scene(n_target=100_000, r=1e-3, seed=2, skin=0.3, settle_steps=3000):
     s.add_spheres(pts, r, mr)
     s.set_time_step(0.2 * s.rayleigh_time_step())
     s.run(settle_steps)
+    s.settle_steps = settle_steps
+    if settle_vrms_m_s:
+        from dem.packing import settle
+        m = float(s.mass.mean())
+        s.settle_steps += settle(s, 0.5 * m * settle_vrms_m_s**2, max(0, max_settle_steps - settle_steps), chunk=1000)
     return s
 
 
@@ -154,6 +166,9 @@ def main(argv=None):
     ap.add_argument("--spheres", type=int, default=100_000)
     ap.add_argument("--skin", type=float, default=0.3, help="Verlet skin as a fraction of the smallest radius")
     ap.add_argument("--settle-steps", type=int, default=3000, help="settling steps of the large bed before timing")
+    ap.add_argument("--settle-vrms", type=float, default=None,
+                    help="then settle the large bed until its rms sphere speed is below this [m/s] "
+                         "(the cases' criterion, 1e-9 J per 4 mm sphere of 9615.2 kg/m3, is about 0.0009)")
     ap.add_argument("--json", help="also write the figures to this file")
     a = ap.parse_args(argv)
     if a.threads:
@@ -162,14 +177,20 @@ def main(argv=None):
     if a.scene in ("thesis", "both"):
         out["thesis"] = measure(thesis_scene(skin=a.skin), a.steps or 4000)
     if a.scene in ("large", "both"):
-        out["large"] = measure(large_scene(a.spheres, skin=a.skin, settle_steps=a.settle_steps), a.steps or 300)
+        sc = large_scene(a.spheres, skin=a.skin, settle_steps=a.settle_steps, settle_vrms_m_s=a.settle_vrms)
+        v = np.sqrt((sc.vel ** 2).sum(1))
+        out["large"] = measure(sc, a.steps or 300)
+        out["large"].update(settle_steps=sc.settle_steps, vrms_m_s_at_start=float(np.sqrt((v ** 2).mean())),
+                            vmax_m_s_at_start=float(v.max()))
     for k in ("thesis", "large"):
         if k in out:
             d = out[k]
             print(f"[{k}] {d['spheres']} spheres, {d['steps']} steps on {out['threads']} threads: "
                   f"{d['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, {d['ms_per_step']:.3f} ms/step, "
                   f"{d['rebuilds']} rebuilds ({d['ms_per_rebuild']:.1f} ms each; {d['stepping_ms_per_step']:.3f} "
-                  f"ms/step without them), {d['sphere_contacts']} sphere and {d['wall_contacts']} wall contacts")
+                  f"ms/step without them), {d['sphere_contacts']} sphere and {d['wall_contacts']} wall contacts"
+                  + (f"; settled {d['settle_steps']} steps, rms / max speed {d['vrms_m_s_at_start'] * 1e3:.2f} / "
+                     f"{d['vmax_m_s_at_start'] * 1e3:.1f} mm/s" if "settle_steps" in d else ""))
             for name, ms in d["phase_ms"].items():
                 print(f"      {name:32s} {ms:8.3f} ms")
     if a.json:
