@@ -378,12 +378,22 @@ def phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
     at the walls' current pose."""
     n = pos.shape[0]
     nv = xv.shape[0]
+    m = min(n, nv)
+    # spheres and vertices interleaved (then the rest of the longer one), so that the
+    # static split of the loop gives each thread its share of both: a stud mesh has about
+    # as many vertices as the thesis bed has spheres, and a vertex is cheap
     for q in prange(n + nv):
-        if q < n:
-            for k in range(pair_start[q], pair_start[q + 1]):
-                _pair_force(q, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pair_mr, pair_on, pc)
+        if q < 2 * m:
+            i = q // 2
+            is_sphere = q % 2 == 0
         else:
-            _place_vertex(q - n, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
+            i = q - m
+            is_sphere = n > nv
+        if is_sphere:
+            for k in range(pair_start[i], pair_start[i + 1]):
+                _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pair_mr, pair_on, pc)
+        else:
+            _place_vertex(i, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
 
 
 @kernel(parallel=True)
