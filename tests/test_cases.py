@@ -158,6 +158,14 @@ def test_killed_run_resumes_to_the_same_time_series(tmp_path):
     assert (out / "summary.json").read_text() == earlier  # earlier outputs whole
     wall_before = float(np.load(ckpt)["meta"][6])  # the killed call's wall time so far
     assert wall_before > 0.0
+    # the same checkpoint as written before the pair rows (shear force and normal apart)
+    import shutil
+    legacy = tmp_path / "legacy"
+    shutil.copytree(tmp_path / "killed.partial", tmp_path / "legacy.partial")
+    d = dict(np.load(tmp_path / "legacy.partial" / "checkpoint.npz"))
+    c = d.pop("pairs_c")
+    d["pairs_fs"], d["pairs_n"] = c[:, 0:3].copy(), c[:, 3:6].copy()
+    np.savez(tmp_path / "legacy.partial" / "checkpoint.npz", **d)
     assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet", "--resume",
                  *smoke_args(extra)]) == 0
     a = np.loadtxt(ref / "timeseries.csv", delimiter=",", skiprows=1)
@@ -165,6 +173,11 @@ def test_killed_run_resumes_to_the_same_time_series(tmp_path):
     assert a.shape == b.shape
     assert np.array_equal(np.nan_to_num(a[:, 2:]), np.nan_to_num(b[:, 2:]))
     assert json.loads((out / "summary.json").read_text())["wall_time_s"] > wall_before  # counts both calls
+    assert main(["run", str(CASES / "infill-rotation"), "--out", str(legacy), "--quiet", "--resume",
+                 *smoke_args(extra)]) == 0
+    b2 = np.loadtxt(legacy / "timeseries.csv", delimiter=",", skiprows=1)
+    assert np.array_equal(np.nan_to_num(a[:, 2:]), np.nan_to_num(b2[:, 2:]))
+    assert json.loads((legacy / "summary.json").read_text())["wall_time_s"] > wall_before  # it resumed
 
 
 def test_angle_of_repose_smoke(tmp_path):
