@@ -289,16 +289,13 @@ def _scan_tris(i, pos, radius, skin, xv, tris, cid, tcount, titems, out, k0, cap
 
 
 @kernel(parallel=True)
-def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old_n, old_on, rolling=True):
-    """Contact history of a new list from the old one, matched per sphere by key (the partner
-    sphere j for pairs, the triangle for sphere-wall slots); both lists are CSR by sphere
-    with increasing keys in each row, so a row is matched by one merge walk.  Without
-    ``rolling`` the rolling moments (all zero) are not copied: the new ``mr`` stays zero."""
+def match_history(n, new_start, new_key, old_start, old_key, old_on):
+    """For each slot of a new list, the slot of the old list that held the same contact in
+    contact (-1 for none): both lists are CSR by sphere with increasing keys (the partner
+    sphere j for pairs, the triangle for sphere-wall slots) in each row, so a row is matched
+    by one merge walk."""
     m = new_key.shape[0]
-    fs = np.zeros((m, 3))
-    mr = np.zeros((m, 3))
-    nn = np.zeros((m, 3))
-    on = np.zeros(m, dtype=np.uint8)
+    src = np.full(m, -1, dtype=np.int64)
     for i in prange(n):
         o = old_start[i]
         ob = old_start[i + 1]
@@ -309,13 +306,31 @@ def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old
             if o == ob:
                 break
             if old_key[o] == key and old_on[o]:
+                src[k] = o
+    return src
+
+
+@kernel(parallel=True)
+def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old_n, old_on, rolling=True):
+    """Contact history of a new list from the old one (sphere-wall slots), matched by
+    :func:`match_history`.  Without ``rolling`` the rolling moments (all zero) are not
+    copied: the new ``mr`` stays zero.  Returns (fs, mr, n, on)."""
+    src = match_history(n, new_start, new_key, old_start, old_key, old_on)
+    m = new_key.shape[0]
+    fs = np.zeros((m, 3))
+    mr = np.zeros((m, 3))
+    nn = np.zeros((m, 3))
+    on = np.zeros(m, dtype=np.uint8)
+    for k in prange(m):
+        o = src[k]
+        if o >= 0:
+            for d in range(3):
+                fs[k, d] = old_fs[o, d]
+                nn[k, d] = old_n[o, d]
+            if rolling:
                 for d in range(3):
-                    fs[k, d] = old_fs[o, d]
-                    nn[k, d] = old_n[o, d]
-                if rolling:
-                    for d in range(3):
-                        mr[k, d] = old_mr[o, d]
-                on[k] = 1
+                    mr[k, d] = old_mr[o, d]
+            on[k] = 1
     return fs, mr, nn, on
 
 
@@ -325,24 +340,18 @@ def carry_pair_history(n, new_start, new_key, old_start, old_key, old_pc, old_mr
     pc = (shear force (3), normal (3), normal force, overlap) of the engine's pair kernel:
     the shear force and normal carry over (the other two are rewritten by the next step
     before they are read).  Returns (pc, mr, on)."""
+    src = match_history(n, new_start, new_key, old_start, old_key, old_on)
     m = new_key.shape[0]
     pc = np.zeros((m, 8))
     mr = np.zeros((m, 3))
     on = np.zeros(m, dtype=np.uint8)
-    for i in prange(n):
-        o = old_start[i]
-        ob = old_start[i + 1]
-        for k in range(new_start[i], new_start[i + 1]):
-            key = new_key[k]
-            while o < ob and old_key[o] < key:
-                o += 1
-            if o == ob:
-                break
-            if old_key[o] == key and old_on[o]:
-                for d in range(6):
-                    pc[k, d] = old_pc[o, d]
-                if rolling:
-                    for d in range(3):
-                        mr[k, d] = old_mr[o, d]
-                on[k] = 1
+    for k in prange(m):
+        o = src[k]
+        if o >= 0:
+            for d in range(6):
+                pc[k, d] = old_pc[o, d]
+            if rolling:
+                for d in range(3):
+                    mr[k, d] = old_mr[o, d]
+            on[k] = 1
     return pc, mr, on
