@@ -37,32 +37,38 @@ def _scene_arrays(s):
     disp2 = np.zeros(s.n_spheres)
     rec_f, rec_t = np.zeros((1, max(1, len(s.wall_names)), 3)), np.zeros((1, max(1, len(s.wall_names)), 3))
     rec_c = np.zeros((1, 2), np.int64)
+    ncontact = [0]
 
     def pairs():
-        engine.phase_pairs(s.dt, s.pos, s.vel, s.angvel, s.radius, mass, s.mat, mprop, P["start"], P["j"],
-                           P["mr"], P["on"], P["c"], s.Xref, s.u, s.du, s.vwall, s.xv,
+        ncontact[0] = engine.phase_pairs(s.dt, s.pos, s.vel, s.angvel, s.radius, mass, s.mat, mprop, P["start"],
+                           P["j"], P["mr"], P["on"], P["c"], s.Xref, s.u, s.du, s.vwall, s.xv,
                            s.vv, s.wall_R, s.wall_t, s.wall_p, s.wall_v, s.wall_w)
 
+    dmax2 = [0.0]
+
     def spheres():
-        engine.phase_spheres(s.dt, s.gravity, s.damping, s.pos, s.vel, s.angvel, s.radius, mass, inertia, s.mat,
+        dmax2[0] = engine.phase_spheres(s.dt, s.gravity, s.damping, s.pos, s.vel, s.angvel, s.radius, mass, inertia, s.mat,
                              s.blocked, s.pos_build, mprop, s.xv, s.vv, s.tris, s.twall, s.wall_mat, s.wall_w,
-                             P["on"], P["c"], P["mr"], False, P["start"], P["tr_start"], P["tr_pair"], S["start"],
+                             P["c"], P["mr"], False, P["start"], P["tr_start"], P["tr_pair"], S["start"],
                              S["tri"], S["fs"], S["mr"], S["n"], S["on"], S["q"], S["d"], S["feat"], S["k"],
                              S["valid"], S["f"], s.sphere_force, s.sphere_torque, True, disp2, np.zeros((0, 3)),
                              np.zeros((0, 3)), np.zeros(s.n_spheres + 1, np.int64), np.zeros(0, np.int64), False)
 
     def walls():
-        engine.phase_walls(0, s.tris, s.twall, s.wall_p, s.wall_R, P["on"], S["tri"], S["q"], S["valid"], S["f"], rec_f,
+        engine.phase_walls(0, s.tris, s.twall, s.wall_p, s.wall_R, ncontact[0], S["tri"], S["q"], S["valid"], S["f"], rec_f,
                            rec_t, rec_c, s.vertex_force_sum, False)
 
-    return {"contacts + wall vertices": pairs, "wall contacts + integration": spheres, "wall totals": walls}
+    def check():
+        engine.lists_stale_max(dmax2[0], s.xv, s.xv_build, s.vv, s.dt, s.skin)
+
+    return {"contacts + wall vertices": pairs, "wall contacts + integration": spheres, "wall totals": walls,
+            "list check": check}
 
 
 def measure(s, steps: int) -> dict:
     """Time ``steps`` steps of the scene as a case runs them (``Scene.run``), with the time in
     list rebuilds counted apart; then split one step into its compiled phases, called in
     step order (pairs, spheres, walls, list check) for 20 steps after a rebuild."""
-    from dem import engine
     from dem.scene import Scene
     s.run(50)  # compile / warm
     r0 = s.n_rebuilds
@@ -84,8 +90,6 @@ def measure(s, steps: int) -> dict:
     rebuilds = s.n_rebuilds - r0
     s._rebuild()
     phases = _scene_arrays(s)
-    disp2 = np.zeros(s.n_spheres)
-    phases["list check"] = lambda: engine.lists_stale(disp2, s.xv, s.xv_build, s.vv, s.dt, s.skin)
     for fn in phases.values():  # load each specialisation (from Numba's cache) before timing
         fn()
     acc = dict.fromkeys(phases, 0.0)

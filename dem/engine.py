@@ -118,7 +118,8 @@ def _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pa
     gather (:func:`phase_spheres`) makes the force on i, F1 = -(fn n + Fs), and the
     torques (r - un/2) n x F1 from it; a pair not in contact has fn = un = 0 and Fs = 0
     (cleared once, when the contact ends), so the gather adds every row without a branch.
-    The rolling moment's history is neither read nor written when rolling friction is off."""
+    The rolling moment's history is neither read nor written when rolling friction is off.
+    Returns whether the spheres touch."""
     j = pair_j[k]
     dx = pos[j, 0] - pos[i, 0]
     dy = pos[j, 1] - pos[i, 1]
@@ -134,7 +135,7 @@ def _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pa
                 pc[k, d] = 0.0
             for d in range(3):
                 pair_mr[k, d] = 0.0
-        return
+        return False
     dist = math.sqrt(d2)
     un = rs - dist
     inv = 1.0 / dist
@@ -182,6 +183,7 @@ def _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pa
         pair_mr[k, 1] = mry
         pair_mr[k, 2] = mrz
     pair_on[k] = 1
+    return True
 
 
 @inline
@@ -375,10 +377,12 @@ def phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
                 Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w):
     """Parallel region 1: every sphere pair's contact (one row per pair, no scatter), by
     sphere i over its CSR range of the half list, and the placement of every wall vertex
-    at the walls' current pose."""
+    at the walls' current pose.  Returns the number of sphere pairs in contact (an integer
+    sum: the same in any order)."""
     n = pos.shape[0]
     nv = xv.shape[0]
     m = min(n, nv)
+    ncontact = 0
     # spheres and vertices interleaved (then the rest of the longer one), so that the
     # static split of the loop gives each thread its share of both: a stud mesh has about
     # as many vertices as the thesis bed has spheres, and a vertex is cheap
@@ -390,15 +394,19 @@ def phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
             i = q - m
             is_sphere = n > nv
         if is_sphere:
+            c = 0
             for k in range(pair_start[i], pair_start[i + 1]):
-                _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pair_mr, pair_on, pc)
+                if _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pair_mr, pair_on, pc):
+                    c += 1
+            ncontact += c
         else:
             _place_vertex(i, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
+    return ncontact
 
 
 @kernel(parallel=True)
 def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
-                  mprop, xv, vv, tris, twall, wall_mat, wall_w, pair_on, pc, pair_mr, rolling, pair_start,
+                  mprop, xv, vv, tris, twall, wall_mat, wall_w, pc, pair_mr, rolling, pair_start,
                   tr_start, tr_pair, ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k,
                   ws_valid, ws_f,
                   sphere_force, sphere_torque, store_force, disp2, fs_f, fs_t, sph_start, sph_slot, has_fib):
@@ -406,8 +414,10 @@ def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia,
     (and, with ``has_fib``, of its fibre contact slots' sub-step average force and torque,
     ``fs_f``/``fs_t`` through the sphere CSR ``sph_start``/``sph_slot``),
     Newton's law with Cundall damping (Yade cundallDamp2nd, gravity damped) and the
-    leapfrog update; disp2[i] = squared displacement since the last list build."""
+    leapfrog update; disp2[i] = squared displacement since the last list build.
+    Returns the largest disp2 [m^2] (a max: the same in any order)."""
     n = pos.shape[0]
+    dmax2 = 0.0
     for i in prange(n):
         fx, fy, fz, tx, ty, tz = wall_contacts(
             i, dt, pos, vel, angvel, radius, mass, mat, mprop,
@@ -478,30 +488,61 @@ def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia,
             pos[i, d] += vel[i, d] * dt
             dd2 += (pos[i, d] - pos_build[i, d]) ** 2
         disp2[i] = dd2
+        dmax2 = max(dmax2, dd2)
+    return dmax2
 
 
-@kernel
-def phase_walls(step, tris, twall, wall_p, wall_R, pair_on, ws_tri, ws_q, ws_valid, ws_f,
+@kernel(parallel=True)
+def phase_walls(step, tris, twall, wall_p, wall_R, ncontact, ws_tri, ws_q, ws_valid, ws_f,
                 rec_force, rec_torque, rec_contacts, vertex_force, accumulate_vertex):
-    """Serial: each wall's total force and torque about its pivot (taken at the contact
-    point on the wall surface, so that the barycentric split onto the vertices conserves
-    force and moment exactly), contact counts, and optionally the per-vertex forces,
-    accumulated in each wall's *body frame* (R^T f: what a co-rotating FEM needs; for a
-    wall that does not turn R = I)."""
+    """Each wall's total force and torque about its pivot (taken at the contact point on
+    the wall surface, so that the barycentric split onto the vertices conserves force and
+    moment exactly), contact counts (``ncontact`` sphere pairs, from :func:`phase_pairs`),
+    and optionally the per-vertex forces, accumulated in each wall's *body frame* (R^T f:
+    what a co-rotating FEM needs; for a wall that does not turn R = I).
+
+    Serial with ``accumulate_vertex`` (the vertex sums scatter) or below 4,096 slots (where
+    starting a parallel region costs more); else in 64 fixed chunks of slots summed in
+    chunk order, the same for any thread count."""
     nw = wall_p.shape[0]
+    nslot = ws_tri.shape[0]
     for w in range(nw):
         for d in range(3):
             rec_force[step, w, d] = 0.0
             rec_torque[step, w, d] = 0.0
     nwc = 0
-    for s in range(ws_tri.shape[0]):
-        if ws_valid[s]:
-            nwc += 1
-            t = ws_tri[s]
-            add_wall_load(step, twall[t], t, ws_f[s, 0], ws_f[s, 1], ws_f[s, 2], ws_q[s, 0], ws_q[s, 1], ws_q[s, 2],
-                          ws_q[s, 3], ws_q[s, 4], ws_q[s, 5], tris, wall_p, wall_R, rec_force, rec_torque,
-                          vertex_force, accumulate_vertex)
-    rec_contacts[step, 0] = count_on(pair_on)
+    if accumulate_vertex or nslot < 4096:
+        for s in range(nslot):
+            if ws_valid[s]:
+                nwc += 1
+                t = ws_tri[s]
+                add_wall_load(step, twall[t], t, ws_f[s, 0], ws_f[s, 1], ws_f[s, 2], ws_q[s, 0], ws_q[s, 1],
+                              ws_q[s, 2], ws_q[s, 3], ws_q[s, 4], ws_q[s, 5], tris, wall_p, wall_R, rec_force,
+                              rec_torque, vertex_force, accumulate_vertex)
+    else:
+        nch = 64
+        part_f = np.zeros((nch, 1, nw, 3))
+        part_t = np.zeros((nch, 1, nw, 3))
+        part_n = np.zeros(nch, dtype=np.int64)
+        for c in prange(nch):
+            a = nslot * c // nch
+            b = nslot * (c + 1) // nch
+            cnt = 0
+            for s in range(a, b):
+                if ws_valid[s]:
+                    cnt += 1
+                    t = ws_tri[s]
+                    add_wall_load(0, twall[t], t, ws_f[s, 0], ws_f[s, 1], ws_f[s, 2], ws_q[s, 0], ws_q[s, 1],
+                                  ws_q[s, 2], ws_q[s, 3], ws_q[s, 4], ws_q[s, 5], tris, wall_p, wall_R, part_f[c],
+                                  part_t[c], vertex_force, False)
+            part_n[c] = cnt
+        for c in range(nch):
+            nwc += part_n[c]
+            for w in range(nw):
+                for d in range(3):
+                    rec_force[step, w, d] += part_f[c, 0, w, d]
+                    rec_torque[step, w, d] += part_t[c, 0, w, d]
+    rec_contacts[step, 0] = ncontact
     rec_contacts[step, 1] = nwc
 
 
@@ -550,10 +591,8 @@ def max_of(x):
 
 
 @inline
-def _moved(disp2, xv, xv_build, vv, dt):
-    """(largest sphere displacement since the build, largest wall-vertex displacement with
-    the coming step's travel) [m]."""
-    dmax2 = max_of(disp2)
+def _wall_moved(xv, xv_build, vv, dt):
+    """Largest wall-vertex displacement since the build, with the coming step's travel [m]."""
     wmax2 = 0.0
     vmax2 = 0.0
     for k in range(xv.shape[0]):
@@ -563,15 +602,35 @@ def _moved(disp2, xv, xv_build, vv, dt):
         sp2 = vv[k, 0] ** 2 + vv[k, 1] ** 2 + vv[k, 2] ** 2
         if sp2 > vmax2:
             vmax2 = sp2
-    return math.sqrt(dmax2), math.sqrt(wmax2) + 1.01 * math.sqrt(vmax2) * dt
+    return math.sqrt(wmax2) + 1.01 * math.sqrt(vmax2) * dt
+
+
+@inline
+def _moved(disp2, xv, xv_build, vv, dt):
+    """(largest sphere displacement since the build, largest wall-vertex displacement with
+    the coming step's travel) [m]."""
+    return math.sqrt(max_of(disp2)), _wall_moved(xv, xv_build, vv, dt)
+
+
+@inline
+def _stale(ds, dw, skin):
+    """Verlet criterion: rebuild when 2 d_sphere >= skin or d_sphere + d_wall >= skin, the
+    wall's displacement counted one step ahead (it is placed at the start of the next step)."""
+    return 2.0 * ds >= skin or ds + dw >= skin
 
 
 @kernel
 def lists_stale(disp2, xv, xv_build, vv, dt, skin):
-    """Verlet criterion: rebuild when 2 d_sphere >= skin or d_sphere + d_wall >= skin, the
-    wall's displacement counted one step ahead (it is placed at the start of the next step)."""
+    """:func:`_stale` from the squared sphere displacements ``disp2``."""
     ds, dw = _moved(disp2, xv, xv_build, vv, dt)
-    return 2.0 * ds >= skin or ds + dw >= skin
+    return _stale(ds, dw, skin)
+
+
+@kernel
+def lists_stale_max(dmax2, xv, xv_build, vv, dt, skin):
+    """:func:`_stale` from the largest squared sphere displacement ``dmax2`` (what
+    :func:`phase_spheres` returns): the check :func:`advance` makes after every step."""
+    return _stale(math.sqrt(dmax2), _wall_moved(xv, xv_build, vv, dt), skin)
 
 
 @kernel
@@ -612,20 +671,21 @@ def advance(n_steps, dt, gravity, damping, skin,
     fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, sph_start, sph_slot, fx_build \
         = fib_slots
     for step in range(n_steps):
-        phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
-                    pair_start, pair_j, pair_mr, pair_on, pc,
-                    Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
+        ncontact = phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
+                               pair_start, pair_j, pair_mr, pair_on, pc,
+                               Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
         if has_fib:
             fibre_step(dt, fsub, fgrav, fdamp, fib, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
                        fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
                        xv, vv, tris, twall, wall_mat, wall_w, fwall)
-        phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
-                      mprop, xv, vv, tris, twall, wall_mat, wall_w, pair_on, pc, pair_mr, rolling, pair_start,
+        dmax2 = phase_spheres(
+                      dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
+                      mprop, xv, vv, tris, twall, wall_mat, wall_w, pc, pair_mr, rolling, pair_start,
                       tr_start, tr_pair, ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k,
                       ws_valid, ws_f,
                       sphere_force, sphere_torque, step == n_steps - 1, disp2, fs_f, fs_t, sph_start, sph_slot,
                       has_fib)
-        phase_walls(step, tris, twall, wall_p, wall_R, pair_on, ws_tri, ws_q, ws_valid, ws_f,
+        phase_walls(step, tris, twall, wall_p, wall_R, ncontact, ws_tri, ws_q, ws_valid, ws_f,
                     rec_force, rec_torque, rec_contacts, vertex_force, accumulate_vertex)
         if has_fib:
             fibre_wall_records(step, tris, wall_p, wall_R, fwall, rec_force, rec_torque, vertex_force,
@@ -635,7 +695,7 @@ def advance(n_steps, dt, gravity, damping, skin,
             for d in range(3):
                 u[k, d] += du[k, d] * dt
         done = step + 1
-        if lists_stale(disp2, xv, xv_build, vv, dt, skin):
+        if lists_stale_max(dmax2, xv, xv_build, vv, dt, skin):
             stale = True
             break
         if has_fib and fibres_stale(disp2, fib[0], fx_build, xv, xv_build, vv, dt, fskin):

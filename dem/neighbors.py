@@ -314,23 +314,21 @@ def match_history(n, new_start, new_key, old_start, old_key, old_on):
 def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old_n, old_on, rolling=True):
     """Contact history of a new list from the old one (sphere-wall slots), matched by
     :func:`match_history`.  Without ``rolling`` the rolling moments (all zero) are not
-    copied: the new ``mr`` stays zero.  Returns (fs, mr, n, on)."""
+    copied: the new ``mr`` stays zero.  Every new slot is written once (copied or zeroed).
+    Returns (fs, mr, n, on)."""
     src = match_history(n, new_start, new_key, old_start, old_key, old_on)
     m = new_key.shape[0]
-    fs = np.zeros((m, 3))
-    mr = np.zeros((m, 3))
-    nn = np.zeros((m, 3))
-    on = np.zeros(m, dtype=np.uint8)
+    fs = np.empty((m, 3))
+    mr = np.empty((m, 3))
+    nn = np.empty((m, 3))
+    on = np.empty(m, dtype=np.uint8)
     for k in prange(m):
         o = src[k]
-        if o >= 0:
-            for d in range(3):
-                fs[k, d] = old_fs[o, d]
-                nn[k, d] = old_n[o, d]
-            if rolling:
-                for d in range(3):
-                    mr[k, d] = old_mr[o, d]
-            on[k] = 1
+        for d in range(3):
+            fs[k, d] = old_fs[o, d] if o >= 0 else 0.0
+            nn[k, d] = old_n[o, d] if o >= 0 else 0.0
+            mr[k, d] = old_mr[o, d] if o >= 0 and rolling else 0.0
+        on[k] = 1 if o >= 0 else 0
     return fs, mr, nn, on
 
 
@@ -339,19 +337,19 @@ def carry_pair_history(n, new_start, new_key, old_start, old_key, old_pc, old_mr
     """:func:`carry_history` for the sphere pairs, whose history lives in the row
     pc = (shear force (3), normal (3), normal force, overlap) of the engine's pair kernel:
     the shear force and normal carry over (the other two are rewritten by the next step
-    before they are read).  Returns (pc, mr, on)."""
+    before they are read).  Every new row is written once (copied or zeroed).  Returns (pc, mr, on)."""
     src = match_history(n, new_start, new_key, old_start, old_key, old_on)
     m = new_key.shape[0]
-    pc = np.zeros((m, 8))
-    mr = np.zeros((m, 3))
-    on = np.zeros(m, dtype=np.uint8)
+    pc = np.empty((m, 8))
+    mr = np.empty((m, 3))
+    on = np.empty(m, dtype=np.uint8)
     for k in prange(m):
         o = src[k]
-        if o >= 0:
-            for d in range(6):
-                pc[k, d] = old_pc[o, d]
-            if rolling:
-                for d in range(3):
-                    mr[k, d] = old_mr[o, d]
-            on[k] = 1
+        for d in range(6):
+            pc[k, d] = old_pc[o, d] if o >= 0 else 0.0
+        pc[k, 6] = 0.0
+        pc[k, 7] = 0.0
+        for d in range(3):
+            mr[k, d] = old_mr[o, d] if o >= 0 and rolling else 0.0
+        on[k] = 1 if o >= 0 else 0
     return pc, mr, on

@@ -133,19 +133,28 @@ def test_explicit_divergence_is_reported_where_implicit_converges(tmp_path, caps
 def test_implicit_agrees_with_explicit_where_both_converge(tmp_path):
     """Default materials, where the explicit scheme is stable: the implicit answer (each step
     iterated to coupling.tolerance) agrees with the explicit one (lagging one coupling step).
-    The DEM is chaotic, so the torque agrees to the spread that a perturbation of the wall
-    gives a smoke run (~10 %); the elastic response, which the coupling sets, closer."""
+
+    The DEM is chaotic: over a coupling step (25 ms here) round-off grows to a different
+    packing, and whether a sphere jams under the bracket during the fast smoke lowering is a
+    coin toss (a jammed run starts the rotation at ~130 N mm, an unjammed one at ~2), so the
+    torque and the per-step extremes of two runs agree only in the statistical sense.  What
+    the coupling sets is checked where chaos has not grown (the first coupling step, from the
+    same packing) and as the run's mean elastic response, which averages over the events."""
     se, de = _run(tmp_path, "e", ['coupling.scheme="explicit"'])
     si, di = _run(tmp_path, "i", ['coupling.scheme="implicit"'])
     assert se["coupling"]["fallbacks"] == [] and si["coupling"]["iterations_mean"] > 1.0
     assert len(de.rows) == len(di.rows) >= 8
-    ce, ci = se["coupling"], si["coupling"]
-    assert abs(ce["max_tip_deflection_mm"] - ci["max_tip_deflection_mm"]) < 0.05 * ci["max_tip_deflection_mm"]
-    assert abs(ce["max_foot_force_N"] - ci["max_foot_force_N"]) < 0.05 * ci["max_foot_force_N"]
     tip_e = np.array([np.linalg.norm(r["tip_m"], axis=1).mean() for r in de.rows])
     tip_i = np.array([np.linalg.norm(r["tip_m"], axis=1).mean() for r in di.rows])
-    assert np.sqrt(np.mean((tip_e - tip_i) ** 2)) < 0.1 * tip_i.max()
-    assert abs(se["average_torque_Nmm"] - si["average_torque_Nmm"]) < 0.2 * abs(si["average_torque_Nmm"])
+    foot_e = np.array([np.linalg.norm(r["foot_force_N"]) for r in de.rows])
+    foot_i = np.array([np.linalg.norm(r["foot_force_N"]) for r in di.rows])
+    assert tip_i[0] > 0 and foot_i[0] > 0
+    # first coupling step: the explicit lag is the only difference
+    assert abs(tip_e[0] - tip_i[0]) < 0.05 * tip_i[0]
+    assert abs(foot_e[0] - foot_i[0]) < 0.05 * foot_i[0]
+    # over the run: the mean elastic response
+    assert abs(tip_e.mean() - tip_i.mean()) < 0.15 * tip_i.mean()
+    assert abs(foot_e.mean() - foot_i.mean()) < 0.15 * foot_i.mean()
 
 
 @needs_gmsh

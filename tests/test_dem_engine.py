@@ -37,6 +37,43 @@ def test_parallel_equals_serial_bitwise():
     assert np.array_equal(r1.wall_force_N, r2.wall_force_N)
 
 
+def _layer(threads):
+    """A layer of 4,900 spheres settling on a triangulated floor: over 4,096 sphere-wall slots,
+    where the wall totals are summed in fixed chunks."""
+    numba.set_num_threads(threads)
+    s = Scene(damping=0.2)
+    m = s.add_material(FrictMat(1e6, 0.4, 2000, 30))
+    s.add_wall(plane_mesh(20, 20, 0.3, 0.3), m)
+    g = (np.arange(70) - 34.5) * 4.2e-3
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    pts = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, 2e-3 - 3e-7)])  # near the static overlap
+    s.add_spheres(pts, 2e-3, m)
+    s.set_time_step(0.2 * s.rayleigh_time_step())
+    return s
+
+
+def test_chunked_wall_totals_match_the_serial_sum_and_any_thread_count():
+    """Above 4,096 slots the wall force is summed in 64 fixed chunks: the same bits on 1 and
+    2 threads, and to round-off the serial sum (taken when vertex forces are accumulated)."""
+    n0 = numba.get_num_threads()
+    try:
+        a, b, c = _layer(1), _layer(max(2, n0)), _layer(1)
+        ra, rb = a.run(300), b.run(300)
+        rc = c.run(300, accumulate_vertex_forces=True)
+    finally:
+        numba.set_num_threads(n0)
+    assert len(a._slots["tri"]) > 4096 and ra.contacts[-1, 1] == 4900
+    assert np.array_equal(ra.wall_force_N, rb.wall_force_N) and np.array_equal(ra.wall_torque_Nm, rb.wall_torque_Nm)
+    assert np.array_equal(a.pos, c.pos)  # the records do not feed back
+    scale = np.abs(rc.wall_force_N).max()
+    assert scale > 0
+    assert np.abs(ra.wall_force_N - rc.wall_force_N).max() < 1e-12 * scale
+    assert np.abs(ra.wall_torque_Nm - rc.wall_torque_Nm).max() < 1e-12 * scale * 0.3
+    assert np.array_equal(ra.contacts, rc.contacts)
+    # the vertex forces (serial path) sum to the wall force of each step, so to their mean
+    assert np.allclose(c.vertex_force_sum.sum(0) / 300, rc.wall_force_N[:, 0].mean(0), rtol=1e-9, atol=1e-12 * scale)
+
+
 def test_same_seed_same_result_and_other_seed_differs():
     a, _ = _pile(1, seed=5)
     b, _ = _pile(1, seed=5)
