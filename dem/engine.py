@@ -492,6 +492,22 @@ def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia,
     return dmax2
 
 
+@inline
+def _book_slots(a, b, step, tris, twall, wall_p, wall_R, ws_tri, ws_q, ws_valid, ws_f, rec_force, rec_torque,
+                vertex_force, accumulate_vertex):
+    """Book the sphere-wall slots a..b-1 in contact onto their walls' records at ``step``
+    (:func:`dem.wall_loads.add_wall_load`); returns how many were in contact."""
+    cnt = 0
+    for s in range(a, b):
+        if ws_valid[s]:
+            cnt += 1
+            t = ws_tri[s]
+            add_wall_load(step, twall[t], t, ws_f[s, 0], ws_f[s, 1], ws_f[s, 2], ws_q[s, 0], ws_q[s, 1], ws_q[s, 2],
+                          ws_q[s, 3], ws_q[s, 4], ws_q[s, 5], tris, wall_p, wall_R, rec_force, rec_torque,
+                          vertex_force, accumulate_vertex)
+    return cnt
+
+
 @kernel(parallel=True)
 def phase_walls(step, tris, twall, wall_p, wall_R, ncontact, ws_tri, ws_q, ws_valid, ws_f,
                 rec_force, rec_torque, rec_contacts, vertex_force, accumulate_vertex):
@@ -512,30 +528,16 @@ def phase_walls(step, tris, twall, wall_p, wall_R, ncontact, ws_tri, ws_q, ws_va
             rec_torque[step, w, d] = 0.0
     nwc = 0
     if accumulate_vertex or nslot < 4096:
-        for s in range(nslot):
-            if ws_valid[s]:
-                nwc += 1
-                t = ws_tri[s]
-                add_wall_load(step, twall[t], t, ws_f[s, 0], ws_f[s, 1], ws_f[s, 2], ws_q[s, 0], ws_q[s, 1],
-                              ws_q[s, 2], ws_q[s, 3], ws_q[s, 4], ws_q[s, 5], tris, wall_p, wall_R, rec_force,
-                              rec_torque, vertex_force, accumulate_vertex)
+        nwc = _book_slots(0, nslot, step, tris, twall, wall_p, wall_R, ws_tri, ws_q, ws_valid, ws_f,
+                          rec_force, rec_torque, vertex_force, accumulate_vertex)
     else:
         nch = 64
         part_f = np.zeros((nch, 1, nw, 3))
         part_t = np.zeros((nch, 1, nw, 3))
         part_n = np.zeros(nch, dtype=np.int64)
         for c in prange(nch):
-            a = nslot * c // nch
-            b = nslot * (c + 1) // nch
-            cnt = 0
-            for s in range(a, b):
-                if ws_valid[s]:
-                    cnt += 1
-                    t = ws_tri[s]
-                    add_wall_load(0, twall[t], t, ws_f[s, 0], ws_f[s, 1], ws_f[s, 2], ws_q[s, 0], ws_q[s, 1],
-                                  ws_q[s, 2], ws_q[s, 3], ws_q[s, 4], ws_q[s, 5], tris, wall_p, wall_R, part_f[c],
-                                  part_t[c], vertex_force, False)
-            part_n[c] = cnt
+            part_n[c] = _book_slots(nslot * c // nch, nslot * (c + 1) // nch, 0, tris, twall, wall_p, wall_R, ws_tri,
+                                    ws_q, ws_valid, ws_f, part_f[c], part_t[c], vertex_force, False)
         for c in range(nch):
             nwc += part_n[c]
             for w in range(nw):
@@ -544,28 +546,6 @@ def phase_walls(step, tris, twall, wall_p, wall_R, ncontact, ws_tri, ws_q, ws_va
                     rec_torque[step, w, d] += part_t[c, 0, w, d]
     rec_contacts[step, 0] = ncontact
     rec_contacts[step, 1] = nwc
-
-
-@kernel(parallel=True)
-def count_on(flags):
-    """Number of non-zero flags (a parallel sum over fixed chunks, the same for any thread count;
-    serial below 65,536 flags, where starting a parallel region costs more than the sum)."""
-    m = flags.shape[0]
-    if m < 65536:
-        s = 0
-        for k in range(m):
-            s += flags[k]
-        return s
-    nch = 64
-    part = np.zeros(nch, dtype=np.int64)
-    for c in prange(nch):
-        a = m * c // nch
-        b = m * (c + 1) // nch
-        s = 0
-        for k in range(a, b):
-            s += flags[k]
-        part[c] = s
-    return part.sum()
 
 
 @kernel(parallel=True)
