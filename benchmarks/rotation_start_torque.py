@@ -25,20 +25,20 @@ import numpy as np
 
 
 def run_rows(sweep_out: Path) -> list[dict]:
+    from coupling.sweep import start_torque_from_timeseries
     rows = []
     for d in sorted((sweep_out / "runs").iterdir()):
         if not (d / "summary.json").exists() or not d.name.startswith("rotation"):
             continue
         s = json.loads((d / "summary.json").read_text())
         ts = np.genfromtxt(d / "timeseries.csv", delimiter=",", names=True)
-        last = ts["phase"].max()
-        rot, low = ts[ts["phase"] == last], ts[ts["phase"] == last - 1]
+        low = ts[ts["phase"] == ts["phase"].max() - 1]
         m = s.get("metrics", s)
         rows.append({"run_id": d.name, "shape": s.get("shape") or d.name.split("shape=")[1].split("__")[0],
                      "seed": int(d.name.rsplit("seed", 1)[1]),
                      # the summary's value (runs since 2026-12-15), else the first recorded row
                      "start_torque_Nmm": float(s["start_torque_Nmm"]) if s.get("start_torque_Nmm") is not None
-                     else float(rot["resisting_filtered"][0]),
+                     else start_torque_from_timeseries(d),
                      "lowering_end_force_z_N": float(low["force_z_N"][-1]) if len(low) else float("nan"),
                      "lowering_max_abs_torque_Nmm": float(np.abs(low["torque_z_Nmm"]).max()) if len(low) else float("nan"),
                      "average_torque_Nmm": float(m.get("average_torque_Nmm", np.nan)),

@@ -262,10 +262,25 @@ def finished_row(run: dict, out_dir: Path):
         return None
     row = _row_head(run)
     row.update(status="done", error="", **{k: summary.get(k) for k in METRICS})
+    if row.get("start_torque_Nmm") is None and summary.get("kind") == "rotation":
+        row["start_torque_Nmm"] = start_torque_from_timeseries(out_dir)
     if "angle_of_repose_deg" in summary:
         row["angle_of_repose_deg"] = summary["angle_of_repose_deg"]
     row["task_s"] = 0.0
     return row
+
+
+def start_torque_from_timeseries(out_dir: Path):
+    """The torque on the studs at the start of a rotation run's rotation [N·mm]: the filtered
+    resisting torque of the first row of its last phase in ``timeseries.csv`` (what
+    ``start_torque_Nmm`` holds in the summaries of runs since 2026-12-15); None without one."""
+    import numpy as np
+    try:
+        ts = np.genfromtxt(Path(out_dir) / "timeseries.csv", delimiter=",", names=True)
+        rot = ts[ts["phase"] == ts["phase"].max()]
+        return float(rot["resisting_filtered"][0])
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 # ------------------------------------------------------------------ the sweep
@@ -449,13 +464,25 @@ def group_table(sw, rows):
     return out
 
 
+JAM_THRESHOLD_NMM = 200.0
+UNJAMMED = "rotation-unjammed"
+
+
 def shapes_analysis(rows, out: Path):
     """Per variant: mean and std by shape, percent to round, ranking, the spread across
-    shapes; a bar chart each (``shapes_<variant>.png``)."""
+    shapes; a bar chart each (``shapes_<variant>.png``).  When every rotation run has its
+    ``start_torque_Nmm``, also the variant ``rotation-unjammed``: the rotations that start
+    with at most ``JAM_THRESHOLD_NMM`` on the studs (the thesis's torque checks are made
+    on both)."""
     from .plots import shape_rows, shapes_plot
     res = {}
-    for variant in dict.fromkeys(r["variant"] for r in rows):
-        rs = [r for r in rows if r["variant"] == variant]
+    groups = {v: [r for r in rows if r["variant"] == v] for v in dict.fromkeys(r["variant"] for r in rows)}
+    rot = groups.get("rotation") or []
+    if rot and all(r.get("start_torque_Nmm") is not None for r in rot):
+        # the lowering can leave spheres pinched under the bracket: such a run starts its
+        # rotation with hundreds of N mm on the studs, which set its maximum (README)
+        groups[UNJAMMED] = [r for r in rot if abs(float(r["start_torque_Nmm"])) <= JAM_THRESHOLD_NMM]
+    for variant, rs in groups.items():
         table, mk = shape_rows(rs)
         if not table:
             continue
@@ -515,34 +542,44 @@ def thesis_checks(res: dict) -> list[dict]:
         out.append({"claim": claim, "here": here, "confirmed": bool(confirmed),
                     "significant": None if significant is None else bool(significant)})
 
-    rot = res.get("rotation", {}).get("table") or []
+    for variant, tail in (("rotation", ""), (UNJAMMED, f" (rotations starting below {JAM_THRESHOLD_NMM:.0f} N·mm)")):
+        _torque_checks(res, variant, tail, add)
+    _force_checks(res, add)
+    return out
+
+
+def _torque_checks(res, variant, tail, add):
+    rot = res.get(variant, {}).get("table") or []
     if len(rot) >= 3:
         order = sorted(rot, key=lambda t: t["average_mean"])
         names = [t["shape"] for t in order]
         if _row(rot, "round") and _row(rot, "hex"):
             low = set(names[:2]) == {"round", "hex"}
             d, se = _diff(order[2], order[1])
-            add("round and hex lowest in average torque", "lowest: " + ", ".join(names[:2]), low,
+            add("round and hex lowest in average torque" + tail, "lowest: " + ", ".join(names[:2]), low,
                 None if se is None else (low and d > 2 * se))
         sq = _row(rot, "square")
         if sq:
             top = names.index("square") >= len(names) - 2
             d, se = _diff(sq, order[-3])
-            add("square among the highest in average torque",
+            add("square among the highest in average torque" + tail,
                 f"square {names.index('square') + 1}. of {len(names)} from the lowest ({sq['average_mean']:.1f} N·mm)", top,
                 None if se is None else (top and d > 2 * se))
         cr = _row(rot, "cross")
         if sq and cr:
             d, se = _diff(sq, cr)
-            add("cross about 15 N·mm below square in average torque",
+            add("cross about 15 N·mm below square in average torque" + tail,
                 f"{d:.1f}" + (f" ± {se:.1f}" if se is not None else "") + " N·mm", d > 0 and (se is None or abs(d - 15) <= 2 * se),
                 None if se is None else d > 2 * se)
-        sp = res["rotation"]["spread_across_shapes"]
+        sp = res[variant]["spread_across_shapes"]
         for m, thesis in (("average", 22.0), ("maximum", 38.0)):
             v = sp.get(f"{m}_percent")
             if v is not None:
-                add(f"{m} torque differs across shapes by about {thesis:.0f} %", f"{v:.0f} %",
+                add(f"{m} torque differs across shapes by about {thesis:.0f} %" + tail, f"{v:.0f} %",
                     thesis / 1.5 <= v <= thesis * 1.5, None)
+
+
+def _force_checks(res, add):
     pushes = [(k, v["table"]) for k, v in res.items() if k.startswith("push") and isinstance(v, dict)]
     for shape, thesis in (("bladed", 60.0), ("wedge", 50.0)):
         for name, table in pushes:
@@ -560,7 +597,6 @@ def thesis_checks(res: dict) -> list[dict]:
             d, se = _diff(order[1], order[0])
             add(f"round least force ({name})", "least: " + order[0]["shape"], least,
                 None if se is None else (least and d > 2 * se))
-    return out
 
 
 def calibration_analysis(sw, rows, out: Path):

@@ -1,6 +1,5 @@
 """Case directories: every shipped case in a smoke configuration, config errors, resume, outputs."""
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -44,6 +43,8 @@ def test_shipped_rigid_case_smoke(case, tmp_path):
         y = rot["resisting_filtered"]  # recorded every record interval: the first row is one interval in at most
         assert abs(s["start_torque_Nmm"] - y[0]) <= abs(y[1] - y[0]) + 1e-6
         assert abs(s["start_torque_Nmm"]) <= s["maximum_torque_Nmm"]
+        from coupling.sweep import start_torque_from_timeseries  # for runs from before the key
+        assert start_torque_from_timeseries(out) == y[0]
     else:
         assert s["maximum_force_N"] > 0
         assert "wall travel" in s["phases"][-1]["dt_limited_by"]  # 2.58 m/s sets dt

@@ -165,6 +165,31 @@ def test_thesis_checks_of_the_shape_study(tmp_path):
     assert not c2["bladed about 60 % more force than round (push-two-stud)"]["confirmed"]
 
 
+def test_unjammed_rotations_are_checked_apart(tmp_path):
+    """Rotations that start with more than 200 N·mm on the studs (a lowering jam) are left
+    out of the ``rotation-unjammed`` variant, on which the torque checks are made again: a
+    jammed round seed hides the thesis's 'round and hex lowest' from the plain means only."""
+    from coupling.sweep import shapes_analysis
+    rows = _shape_runs("rotation", "rotation", {"round": 100, "hex": 102, "square": 115, "wedge": 125}, spread=0.02,
+                       seeds=5)
+    for r in rows:
+        r["start_torque_Nmm"] = 5.0
+    jam = next(r for r in rows if r["shape"] == "round" and r["seed"] == 2)
+    jam["start_torque_Nmm"], jam["average_torque_Nmm"] = -450.0, 300.0
+    res = shapes_analysis(rows, tmp_path)
+    rnd = next(t for t in res["rotation-unjammed"]["table"] if t["shape"] == "round")
+    assert rnd["n"] == 4 and rnd["average_mean"] == pytest.approx(100.0, rel=0.02)
+    checks = {c["claim"]: c for c in res["thesis_checks"]}
+    assert not checks["round and hex lowest in average torque"]["confirmed"]
+    assert checks["round and hex lowest in average torque (rotations starting below 200 N·mm)"]["confirmed"]
+    md = (tmp_path / "shapes_thesis_checks.md").read_text()
+    assert "rotation-unjammed: seeds" in md and (tmp_path / "shapes_rotation-unjammed.png").exists()
+    # without a start torque on every rotation there is no such variant
+    del rows[0]["start_torque_Nmm"]
+    (tmp_path / "b").mkdir()
+    assert "rotation-unjammed" not in shapes_analysis(rows, tmp_path / "b")
+
+
 def test_shape_table_median_is_not_moved_by_one_jammed_run(tmp_path):
     """One seed in five that jams (5x the torque) moves the mean by 80 %, the median not at all;
     the checks file tabulates both."""
