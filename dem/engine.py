@@ -600,13 +600,6 @@ def _stale(ds, dw, skin):
 
 
 @kernel
-def lists_stale(disp2, xv, xv_build, vv, dt, skin):
-    """:func:`_stale` from the squared sphere displacements ``disp2``."""
-    ds, dw = _moved(disp2, xv, xv_build, vv, dt)
-    return _stale(ds, dw, skin)
-
-
-@kernel
 def lists_stale_max(dmax2, xv, xv_build, vv, dt, skin):
     """:func:`_stale` from the largest squared sphere displacement ``dmax2`` (what
     :func:`phase_spheres` returns): the check :func:`advance` makes after every step."""
