@@ -59,7 +59,7 @@ def _scene_arrays(s):
                            rec_t, rec_c, s.vertex_force_sum, False)
 
     def check():
-        engine.lists_stale_max(dmax2[0], s.xv, s.xv_build, s.vv, s.dt, s.skin)
+        engine.lists_stale(dmax2[0], disp2, s.xv, s.xv_build, s.vv, s.dt, s.skin)
 
     return {"contacts + wall vertices": pairs, "wall contacts + integration": spheres, "wall totals": walls,
             "list check": check}

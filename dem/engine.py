@@ -592,18 +592,59 @@ def _moved(disp2, xv, xv_build, vv, dt):
     return math.sqrt(max_of(disp2)), _wall_moved(xv, xv_build, vv, dt)
 
 
-@inline
-def _stale(ds, dw, skin):
-    """Verlet criterion: rebuild when 2 d_sphere >= skin or d_sphere + d_wall >= skin, the
-    wall's displacement counted one step ahead (it is placed at the start of the next step)."""
-    return 2.0 * ds >= skin or ds + dw >= skin
+@kernel(parallel=True)
+def top2_of(x):
+    """The two largest entries (a >= b) of a non-negative array (0 where there are fewer),
+    over 64 fixed chunks in parallel (serial below 65,536 entries)."""
+    m = x.shape[0]
+    nch = 64 if m >= 65536 else 1
+    pa = np.zeros(nch)
+    pb = np.zeros(nch)
+    for c in prange(nch):
+        a = 0.0
+        b = 0.0
+        for k in range(m * c // nch, m * (c + 1) // nch):
+            v = x[k]
+            if v > b:
+                if v > a:
+                    b = a
+                    a = v
+                else:
+                    b = v
+        pa[c] = a
+        pb[c] = b
+    a = 0.0
+    b = 0.0
+    for c in range(nch):
+        for v in (pa[c], pb[c]):
+            if v > b:
+                if v > a:
+                    b = a
+                    a = v
+                else:
+                    b = v
+    return a, b
 
 
 @kernel
-def lists_stale_max(dmax2, xv, xv_build, vv, dt, skin):
-    """:func:`_stale` from the largest squared sphere displacement ``dmax2`` (what
-    :func:`phase_spheres` returns): the check :func:`advance` makes after every step."""
-    return _stale(math.sqrt(dmax2), _wall_moved(xv, xv_build, vv, dt), skin)
+def lists_stale(dmax2, disp2, xv, xv_build, vv, dt, skin):
+    """Verlet criterion, after a step: the lists (every pair closer than r_i + r_j + skin, every
+    sphere-triangle pair closer than r + skin, at the build) still hold every contact while
+    d_1 + d_2 < skin and d_1 + d_wall < skin, d_1 >= d_2 the two largest sphere
+    displacements since the build and d_wall the largest wall-vertex displacement counted
+    one step ahead (a wall is placed at the start of the next step): a pair closes by at
+    most the sum of its two displacements.  ``dmax2`` = d_1^2 (what :func:`phase_spheres`
+    returns); d_2 is looked up in ``disp2`` only once 2 d_1 reaches the skin (the test
+    that cannot fail before d_1 + d_2 does), so a lone fast sphere (a rattler on a
+    settled bed) lets the lists live up to twice as long as the criterion 2 d_1 < skin.
+    Returns True when the lists must be rebuilt before the next step."""
+    ds1 = math.sqrt(dmax2)
+    if ds1 + _wall_moved(xv, xv_build, vv, dt) >= skin:
+        return True
+    if 2.0 * ds1 < skin:
+        return False
+    a, b = top2_of(disp2)
+    return math.sqrt(a) + math.sqrt(b) >= skin
 
 
 @kernel
@@ -668,7 +709,7 @@ def advance(n_steps, dt, gravity, damping, skin,
             for d in range(3):
                 u[k, d] += du[k, d] * dt
         done = step + 1
-        if lists_stale_max(dmax2, xv, xv_build, vv, dt, skin):
+        if lists_stale(dmax2, disp2, xv, xv_build, vv, dt, skin):
             stale = True
             break
         if has_fib and fibres_stale(disp2, fib[0], fx_build, xv, xv_build, vv, dt, fskin):

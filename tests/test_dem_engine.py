@@ -74,6 +74,57 @@ def test_chunked_wall_totals_match_the_serial_sum_and_any_thread_count():
     assert np.allclose(c.vertex_force_sum.sum(0) / 300, rc.wall_force_N[:, 0].mean(0), rtol=1e-9, atol=1e-12 * scale)
 
 
+def _pile_with_skin(skin_fraction):
+    s = Scene(damping=0.2, skin_fraction=skin_fraction)
+    m = s.add_material(FrictMat(1e6, 0.4, 2000, 30))
+    s.add_wall(plane_mesh(3, 3, 0.06, 0.06), m)
+    pts = random_positions((-0.025, -0.025, 0.0), (0.025, 0.025, 0.12), 4e-3, 150, 3)
+    s.add_spheres(pts, np.random.default_rng(3).uniform(3.5e-3, 4.5e-3, 150), m)
+    s.set_time_step(0.2 * s.rayleigh_time_step())
+    return s, s.run(1500)
+
+
+def test_trajectory_does_not_depend_on_the_verlet_skin():
+    """The lists only say which pairs are tested: while they hold every contact (the
+    rebuild criterion's job), a pair not touching adds exact zeros, so a thin skin (many
+    rebuilds) and a thick one (few) give the same bits; a list that missed a contact would not."""
+    a, ra = _pile_with_skin(0.05)
+    b, rb = _pile_with_skin(0.8)
+    assert a.n_rebuilds > 3 * b.n_rebuilds and rb.contacts[:, 0].max() >= 8
+    assert np.array_equal(a.pos, b.pos) and np.array_equal(a.angvel, b.angvel)
+    assert np.array_equal(ra.wall_force_N, rb.wall_force_N) and np.array_equal(ra.contacts, rb.contacts)
+
+
+@pytest.mark.parametrize("n", [50, 100_000])
+def test_lists_go_stale_when_the_two_largest_displacements_reach_the_skin(n):
+    """Verlet criterion d_1 + d_2 < skin (and d_1 + d_wall < skin): one fast sphere alone
+    does not make the lists stale; a second one that closes the sum does.  ``n`` above
+    65,536 takes the chunked parallel search for d_2."""
+    from dem import engine
+    skin, dt = 1e-4, 1e-6
+    disp2 = np.zeros(n)
+    xv = np.zeros((3, 3))
+    still = np.zeros((3, 3))
+
+    def stale(vv=still, xv_now=xv):
+        return engine.lists_stale(disp2.max(), disp2, xv_now, xv, vv, dt, skin)
+
+    disp2[n // 3] = (0.7 * skin) ** 2
+    assert not stale()                       # 0.7: the old criterion 2 d_1 < skin would rebuild here
+    disp2[n - 1] = (0.29 * skin) ** 2
+    assert not stale()
+    disp2[1] = (0.31 * skin) ** 2
+    assert stale()                           # 0.7 + 0.31
+    disp2[1] = disp2[n - 1] = 0.0
+    moved = xv.copy()
+    moved[2, 0] = 0.2 * skin
+    assert not stale(xv_now=moved)           # 0.7 + 0.2
+    assert stale(xv_now=moved, vv=np.full((3, 3), 0.11 * skin / dt / math.sqrt(3)))  # + the coming step's travel
+    disp2[n // 3] = (0.5 * skin) ** 2
+    disp2[0] = (0.5 * skin) ** 2
+    assert stale()                           # two spheres at half the skin each
+
+
 def test_same_seed_same_result_and_other_seed_differs():
     a, _ = _pile(1, seed=5)
     b, _ = _pile(1, seed=5)
