@@ -40,7 +40,8 @@ def _scene_arrays(s):
     ncontact = [0]
 
     def pairs():
-        ncontact[0] = engine.phase_pairs(s.dt, s.pos, s.vel, s.angvel, s.radius, mass, s.mat, mprop, P["start"],
+        plain = bool(np.all(mprop[:, 4] <= 0.0) and np.all(mprop[:, 3] >= 1.0))
+        ncontact[0] = engine.phase_pairs(s.dt, s.pos, s.vel, s.angvel, s.radius, mass, s.mat, mprop, plain, P["i"],
                            P["j"], P["mr"], P["on"], P["c"], s.Xref, s.u, s.du, s.vwall, s.xv,
                            s.vv, s.wall_R, s.wall_t, s.wall_p, s.wall_v, s.wall_w)
 

@@ -45,7 +45,9 @@ def rotate_shear(fx, fy, fz, nox, noy, noz, nx, ny, nz, twist):
 @inline
 def shear_update(fx, fy, fz, ks, vx, vy, vz, nx, ny, nz, dt, fn, tan_phi):
     """Incremental shear force: Fs -= ks * (v_rel tangential) dt, then the Coulomb cap
-    |Fs| <= fn tan(phi).  Returns (fsx, fsy, fsz, sliding)."""
+    |Fs| <= fn tan(phi).  Returns (fsx, fsy, fsz, sliding).  Without branches on the
+    data (a select, and a factor of exactly 1 when not sliding), so that a loop over
+    contacts of it can be vectorised."""
     vn = vx * nx + vy * ny + vz * nz
     tx, ty, tz = vx - vn * nx, vy - vn * ny, vz - vn * nz
     fx -= ks * tx * dt
@@ -53,13 +55,10 @@ def shear_update(fx, fy, fz, ks, vx, vy, vz, nx, ny, nz, dt, fn, tan_phi):
     fz -= ks * tz * dt
     fs2 = fx * fx + fy * fy + fz * fz
     cap = fn * tan_phi
-    if cap < 0.0:
-        cap = 0.0
-    if fs2 > cap * cap:
-        if fs2 > 0.0:
-            ratio = cap / math.sqrt(fs2)
-            return fx * ratio, fy * ratio, fz * ratio, True
-    return fx, fy, fz, False
+    cap = 0.0 if cap < 0.0 else cap
+    slide = fs2 > cap * cap  # implies fs2 > 0
+    ratio = cap / math.sqrt(fs2) if slide else 1.0
+    return fx * ratio, fy * ratio, fz * ratio, slide
 
 
 @inline
@@ -99,12 +98,15 @@ def frict_law_parts(on, fsx, fsy, fsz, mrx, mry, mrz, nox, noy, noz, nx, ny, nz,
     """:func:`frict_law` before the force is put together: returns the normal force fn
     (kn un - cn vn) and the new shear force and rolling moment
     (fn, fsx, fsy, fsz, mrx, mry, mrz); the force on body 1 is -(fn n + Fs)."""
+    # the history carried to the new frame, or none for a new contact (a select, see shear_update)
+    gx, gy, gz = rotate_shear(fsx, fsy, fsz, nox, noy, noz, nx, ny, nz, twist)
+    fsx = gx if on else 0.0
+    fsy = gy if on else 0.0
+    fsz = gz if on else 0.0
     if on:
-        fsx, fsy, fsz = rotate_shear(fsx, fsy, fsz, nox, noy, noz, nx, ny, nz, twist)
         if mur > 0.0:
             mrx, mry, mrz = rotate_shear(mrx, mry, mrz, nox, noy, noz, nx, ny, nz, twist)
     else:
-        fsx = fsy = fsz = 0.0
         mrx = mry = mrz = 0.0
     fn_el = kn * un
     fsx, fsy, fsz, slid = shear_update(fsx, fsy, fsz, ks, vx, vy, vz, nx, ny, nz, dt, fn_el, tan_phi)

@@ -109,9 +109,40 @@ def _place_vertex(k, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v,
 
 
 @inline
+def _pair_kinematics(dx, dy, dz, r1, r2, dvx, dvy, dvz, w1x, w1y, w1z, w2x, w2y, w2z, dt):
+    """Ig2_Sphere_Sphere_ScGeom for spheres 1 and 2 touching (centre 2 - centre 1 = d,
+    v2 - v1 = dv): overlap, unit normal from 1 to 2, the twist dt/2 (w1 + w2).n, and the
+    relative velocity of 2 w.r.t. 1 at the contact with avoidGranularRatcheting
+    (ScGeom.cpp).  Returns (un, nx, ny, nz, twist, vx, vy, vz)."""
+    rs = r1 + r2
+    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+    un = rs - dist
+    inv = 1.0 / dist
+    nx, ny, nz = dx * inv, dy * inv, dz * inv
+    twist = 0.5 * dt * (nx * (w1x + w2x) + ny * (w1y + w2y) + nz * (w1z + w2z))
+    alpha = rs / (rs - un)
+    vx = dvx * alpha + (w2y * (-r2 * nz) - w2z * (-r2 * ny)) - (w1y * (r1 * nz) - w1z * (r1 * ny))
+    vy = dvy * alpha + (w2z * (-r2 * nx) - w2x * (-r2 * nz)) - (w1z * (r1 * nx) - w1x * (r1 * nz))
+    vz = dvz * alpha + (w2x * (-r2 * ny) - w2y * (-r2 * nx)) - (w1x * (r1 * ny) - w1y * (r1 * nx))
+    return un, nx, ny, nz, twist, vx, vy, vz
+
+
+@inline
+def _clear_pair(k, pair_on, pc, pair_mr):
+    """A contact that ended: its row and rolling moment to zero (the gather adds zeros)."""
+    pair_on[k] = 0
+    for d in range(8):
+        pc[k, d] = 0.0
+    for d in range(3):
+        pair_mr[k, d] = 0.0
+
+
+@inline
 def _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pair_mr, pair_on, pc):
     """Sphere-sphere contact k (spheres i < j = pair_j[k]): Ig2_Sphere_Sphere_ScGeom +
-    Ip2_FrictMat_FrictMat_FrictPhys + Law2_ScGeom_FrictPhys_CundallStrack.
+    Ip2_FrictMat_FrictMat_FrictPhys + Law2_ScGeom_FrictPhys_CundallStrack, with every
+    option (dashpot, rolling friction); :func:`_plain_pairs` is the same law, vectorised,
+    for materials without them.
 
     One row of 8 doubles per pair, ``pc[k]`` = (shear force Fs (3), normal n (3), normal
     force fn, overlap un): the contact's history and its result in one cache line.  The
@@ -127,38 +158,26 @@ def _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pa
     r1 = radius[i]
     r2 = radius[j]
     rs = r1 + r2
-    d2 = dx * dx + dy * dy + dz * dz
-    if d2 >= rs * rs:
+    if dx * dx + dy * dy + dz * dz >= rs * rs:
         if pair_on[k]:
-            pair_on[k] = 0
-            for d in range(8):
-                pc[k, d] = 0.0
-            for d in range(3):
-                pair_mr[k, d] = 0.0
+            _clear_pair(k, pair_on, pc, pair_mr)
         return False
-    dist = math.sqrt(d2)
-    un = rs - dist
-    inv = 1.0 / dist
-    nx, ny, nz = dx * inv, dy * inv, dz * inv
+    w1x, w1y, w1z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
+    w2x, w2y, w2z = angvel[j, 0], angvel[j, 1], angvel[j, 2]
+    dvx, dvy, dvz = vel[j, 0] - vel[i, 0], vel[j, 1] - vel[i, 1], vel[j, 2] - vel[i, 2]
+    un, nx, ny, nz, twist, vx, vy, vz = _pair_kinematics(dx, dy, dz, r1, r2, dvx, dvy, dvz,
+                                                         w1x, w1y, w1z, w2x, w2y, w2z, dt)
     m1 = mat[i]
     m2 = mat[j]
     kn, ks = sphere_sphere_stiffness(mprop[m1, 0], r1, mprop[m1, 1], mprop[m2, 0], r2, mprop[m2, 1])
     tan_phi = min(mprop[m1, 2], mprop[m2, 2])
-    w1x, w1y, w1z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
-    w2x, w2y, w2z = angvel[j, 0], angvel[j, 1], angvel[j, 2]
     mur = min(mprop[m1, 4], mprop[m2, 4])
-    twist = 0.5 * dt * (nx * (w1x + w2x) + ny * (w1y + w2y) + nz * (w1z + w2z))
-    # relative velocity of 2 w.r.t. 1 at the contact, avoidGranularRatcheting (ScGeom.cpp)
-    alpha = rs / (rs - un)
-    vx = (vel[j, 0] - vel[i, 0]) * alpha + (w2y * (-r2 * nz) - w2z * (-r2 * ny)) - (w1y * (r1 * nz) - w1z * (r1 * ny))
-    vy = (vel[j, 1] - vel[i, 1]) * alpha + (w2z * (-r2 * nx) - w2x * (-r2 * nz)) - (w1z * (r1 * nx) - w1x * (r1 * nz))
-    vz = (vel[j, 2] - vel[i, 2]) * alpha + (w2x * (-r2 * ny) - w2y * (-r2 * nx)) - (w1x * (r1 * ny) - w1y * (r1 * nx))
     e = min(mprop[m1, 3], mprop[m2, 3])
     cn = 0.0
     vn = 0.0
     if e < 1.0:
         cn = _dashpot(e, kn, mass[i] * mass[j] / (mass[i] + mass[j]))
-        vn = (vel[j, 0] - vel[i, 0]) * nx + (vel[j, 1] - vel[i, 1]) * ny + (vel[j, 2] - vel[i, 2]) * nz
+        vn = dvx * nx + dvy * ny + dvz * nz
     m0 = m1r = m2r = 0.0
     if mur > 0.0:
         m0, m1r, m2r = pair_mr[k, 0], pair_mr[k, 1], pair_mr[k, 2]
@@ -184,6 +203,96 @@ def _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pa
         pair_mr[k, 2] = mrz
     pair_on[k] = 1
     return True
+
+
+# Pairs per block of the vectorised law (:func:`_plain_pairs`): its staging rows lie
+# LANES * 8 = 960 bytes apart, not a multiple of 4 KiB, so that the 34 rows do not fall
+# into the same L1 cache sets; a block's staging (34 x 120 doubles, 33 KB) stays in L1.
+LANES = 120
+NSTAGE = 26  # staged inputs per contact (then the 8 results)
+
+
+@inline
+def _plain_pairs(k0, k1, dt, pos, vel, angvel, radius, mat, mprop, pair_i, pair_j, pair_mr, pair_on, pc):
+    """Pairs k0..k1-1 (k1 - k0 <= LANES) with the plain law (no dashpot, no rolling
+    friction: every material's restitution 1 and rolling friction 0), the same arithmetic
+    as :func:`_pair_force` in three passes: the touching pairs' inputs are gathered into
+    a block of contiguous rows (structure of arrays), the law runs over them in one loop
+    without branches that LLVM vectorises (four contacts per AVX2 instruction; the rows
+    are one allocation with compile-time strides, so it needs no aliasing checks), and
+    the results are stored back into each pair's row.  Returns the contacts."""
+    st = np.empty((NSTAGE + 8, LANES))
+    idx = np.empty(LANES, dtype=np.int64)
+    c = 0
+    for k in range(k0, k1):
+        i = pair_i[k]
+        j = pair_j[k]
+        dx = pos[j, 0] - pos[i, 0]
+        dy = pos[j, 1] - pos[i, 1]
+        dz = pos[j, 2] - pos[i, 2]
+        r1 = radius[i]
+        r2 = radius[j]
+        rs = r1 + r2
+        if dx * dx + dy * dy + dz * dz >= rs * rs:
+            if pair_on[k]:
+                _clear_pair(k, pair_on, pc, pair_mr)
+            continue
+        m1 = mat[i]
+        m2 = mat[j]
+        idx[c] = k
+        st[0, c] = dx
+        st[1, c] = dy
+        st[2, c] = dz
+        st[3, c] = r1
+        st[4, c] = r2
+        st[5, c] = vel[j, 0] - vel[i, 0]
+        st[6, c] = vel[j, 1] - vel[i, 1]
+        st[7, c] = vel[j, 2] - vel[i, 2]
+        st[8, c] = angvel[i, 0]
+        st[9, c] = angvel[i, 1]
+        st[10, c] = angvel[i, 2]
+        st[11, c] = angvel[j, 0]
+        st[12, c] = angvel[j, 1]
+        st[13, c] = angvel[j, 2]
+        st[14, c] = pc[k, 0]
+        st[15, c] = pc[k, 1]
+        st[16, c] = pc[k, 2]
+        st[17, c] = pc[k, 3]
+        st[18, c] = pc[k, 4]
+        st[19, c] = pc[k, 5]
+        st[20, c] = pair_on[k]
+        st[21, c] = mprop[m1, 0]
+        st[22, c] = mprop[m1, 1]
+        st[23, c] = mprop[m2, 0]
+        st[24, c] = mprop[m2, 1]
+        st[25, c] = min(mprop[m1, 2], mprop[m2, 2])
+        c += 1
+    for t in range(c):
+        r1 = st[3, t]
+        r2 = st[4, t]
+        w1x, w1y, w1z = st[8, t], st[9, t], st[10, t]
+        w2x, w2y, w2z = st[11, t], st[12, t], st[13, t]
+        un, nx, ny, nz, twist, vx, vy, vz = _pair_kinematics(
+            st[0, t], st[1, t], st[2, t], r1, r2, st[5, t], st[6, t], st[7, t], w1x, w1y, w1z, w2x, w2y, w2z, dt)
+        kn, ks = sphere_sphere_stiffness(st[21, t], r1, st[22, t], st[23, t], r2, st[24, t])
+        fn, fsx, fsy, fsz, _, _, _ = frict_law_parts(
+            st[20, t] != 0.0, st[14, t], st[15, t], st[16, t], 0.0, 0.0, 0.0, st[17, t], st[18, t], st[19, t],
+            nx, ny, nz, twist, un, kn, ks, st[25, t], 0.0, 0.0, 0.0, r1 * r2 / (r1 + r2), vx, vy, vz,
+            w1x - w2x, w1y - w2y, w1z - w2z, dt)
+        st[NSTAGE, t] = fsx
+        st[NSTAGE + 1, t] = fsy
+        st[NSTAGE + 2, t] = fsz
+        st[NSTAGE + 3, t] = nx
+        st[NSTAGE + 4, t] = ny
+        st[NSTAGE + 5, t] = nz
+        st[NSTAGE + 6, t] = fn
+        st[NSTAGE + 7, t] = un
+    for t in range(c):
+        k = idx[t]
+        for d in range(8):
+            pc[k, d] = st[NSTAGE + d, t]
+        pair_on[k] = 1
+    return c
 
 
 @inline
@@ -372,35 +481,47 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mprop,
 
 
 @kernel(parallel=True)
-def phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
-                pair_start, pair_j, pair_mr, pair_on, pc,
+def phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop, plain,
+                pair_i, pair_j, pair_mr, pair_on, pc,
                 Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w):
-    """Parallel region 1: every sphere pair's contact (one row per pair, no scatter), by
-    sphere i over its CSR range of the half list, and the placement of every wall vertex
-    at the walls' current pose.  Returns the number of sphere pairs in contact (an integer
-    sum: the same in any order)."""
-    n = pos.shape[0]
+    """Parallel region 1: every sphere pair's contact (one row per pair, no scatter), in
+    blocks of LANES pairs of the half list, vectorised (:func:`_plain_pairs`) when
+    ``plain`` (no material with a dashpot or rolling friction), else pair by pair
+    (:func:`_pair_force`); and the placement of every wall vertex at the walls' current
+    pose.  Returns the number of sphere pairs in contact (an integer sum: the same in any
+    order)."""
+    npair = pair_j.shape[0]
     nv = xv.shape[0]
-    m = min(n, nv)
+    nb = (npair + LANES - 1) // LANES
+    nvb = (nv + LANES - 1) // LANES
+    m = min(nb, nvb)
     ncontact = 0
-    # spheres and vertices interleaved (then the rest of the longer one), so that the
-    # static split of the loop gives each thread its share of both: a stud mesh has about
-    # as many vertices as the thesis bed has spheres, and a vertex is cheap
-    for q in prange(n + nv):
+    # pair blocks and vertex blocks interleaved (then the rest of the longer kind), so that
+    # the static split of the loop gives each thread its share of both: a stud mesh has
+    # about as many vertices as the thesis bed has spheres, and a vertex is cheap
+    for q in prange(nb + nvb):
         if q < 2 * m:
-            i = q // 2
-            is_sphere = q % 2 == 0
+            b = q // 2
+            is_pairs = q % 2 == 0
         else:
-            i = q - m
-            is_sphere = n > nv
-        if is_sphere:
-            c = 0
-            for k in range(pair_start[i], pair_start[i + 1]):
-                if _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pair_mr, pair_on, pc):
-                    c += 1
-            ncontact += c
+            b = q - m
+            is_pairs = nb > nvb
+        c = 0
+        if is_pairs:
+            k0 = b * LANES
+            k1 = min(npair, k0 + LANES)
+            if plain:
+                c = _plain_pairs(k0, k1, dt, pos, vel, angvel, radius, mat, mprop, pair_i, pair_j, pair_mr,
+                                 pair_on, pc)
+            else:
+                for k in range(k0, k1):
+                    if _pair_force(pair_i[k], k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pair_mr,
+                                   pair_on, pc):
+                        c += 1
         else:
-            _place_vertex(i, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
+            for k in range(b * LANES, min(nv, (b + 1) * LANES)):
+                _place_vertex(k, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
+        ncontact += c
     return ncontact
 
 
@@ -653,7 +774,7 @@ def advance(n_steps, dt, gravity, damping, skin,
             mprop,
             Xref, u, du, vwall, xv, vv, xv_build, tris, twall,
             wall_mat, wall_R, wall_t, wall_p, wall_v, wall_w,
-            pair_j, pair_mr, pair_on, pc, pair_start, tr_start, tr_pair,
+            pair_i, pair_j, pair_mr, pair_on, pc, pair_start, tr_start, tr_pair,
             ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
             sphere_force, sphere_torque, rec_force, rec_torque, rec_contacts,
             vertex_force, accumulate_vertex, fib, fib_par, fib_slots, fwall):
@@ -676,17 +797,20 @@ def advance(n_steps, dt, gravity, damping, skin,
     done = 0
     stale = False
     rolling = False  # any material with rolling friction: the gather adds the rolling moments
+    plain = True  # no material with a dashpot or rolling friction: the vectorised pair law
     for m in range(mprop.shape[0]):
         if mprop[m, 4] > 0.0:
             rolling = True
+        if mprop[m, 4] > 0.0 or mprop[m, 3] < 1.0:
+            plain = False
     has_fib = fib[0].shape[0] > 0
     fmat, frad, fsub, fdamp, fskin = int(fib_par[0]), fib_par[1], int(fib_par[2]), fib_par[3], fib_par[4]
     fgrav = gravity * fib_par[5]  # the fibres' weight is the physical one when their inertia is scaled
     fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, sph_start, sph_slot, fx_build \
         = fib_slots
     for step in range(n_steps):
-        ncontact = phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop,
-                               pair_start, pair_j, pair_mr, pair_on, pc,
+        ncontact = phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop, plain,
+                               pair_i, pair_j, pair_mr, pair_on, pc,
                                Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
         if has_fib:
             fibre_step(dt, fsub, fgrav, fdamp, fib, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,

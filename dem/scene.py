@@ -479,7 +479,7 @@ class Scene:
                 mprop,
                 self.Xref, self.u, self.du, self.vwall, self.xv, self.vv, self.xv_build, self.tris, self.twall,
                 self.wall_mat, wall_R, self.wall_t, self.wall_p, self.wall_v, self.wall_w,
-                P["j"], P["mr"], P["on"], P["c"], P["start"], P["tr_start"], P["tr_pair"],
+                P["i"], P["j"], P["mr"], P["on"], P["c"], P["start"], P["tr_start"], P["tr_pair"],
                 S["start"], S["tri"], S["fs"], S["mr"], S["n"], S["on"], S["q"], S["d"], S["feat"], S["k"],
                 S["valid"], S["f"],
                 self.sphere_force, self.sphere_torque, rec_f[done:], rec_t[done:], rec_c[done:],

@@ -125,6 +125,36 @@ def test_lists_go_stale_when_the_two_largest_displacements_reach_the_skin(n):
     assert stale()                           # two spheres at half the skin each
 
 
+def test_vectorised_pair_law_equals_the_pair_by_pair_law_bitwise():
+    """The plain law's vectorised blocks (no dashpot, no rolling friction) and the general
+    pair-by-pair law give the same rows to the bit: new, lasting, sliding and ending
+    contacts of a pile mid-fall."""
+    from dem import engine
+    s = Scene(damping=0.2)
+    m = s.add_material(RUBBER)
+    s.add_wall(plane_mesh(3, 3, 0.06, 0.06), s.add_material(STEEL))
+    pts, _ = grow_pack((-0.015, -0.015, 0.0), (0.015, 0.015, 0.02), 2e-3, 0.55, 1, RUBBER)
+    s.add_spheres(pts, 2e-3, m)
+    s.set_time_step(0.2 * s.rayleigh_time_step())
+    s.run(200)
+    P = s._pairs
+    mprop = s._mat_arrays()
+    assert np.all(mprop[:, 3] >= 1.0) and np.all(mprop[:, 4] <= 0.0)
+    s.vel[:] += np.random.default_rng(0).normal(0.0, 0.5, s.vel.shape)  # shear the contacts: some slide
+    rows = {}
+    for plain in (True, False):
+        c, on, mr = P["c"].copy(), P["on"].copy(), P["mr"].copy()
+        n = engine.phase_pairs(s.dt, s.pos, s.vel, s.angvel, s.radius, s.mass, s.mat, mprop, plain, P["i"], P["j"],
+                               mr, on, c, s.Xref, s.u, s.du, s.vwall, s.xv.copy(), s.vv.copy(), s.wall_R,
+                               s.wall_t, s.wall_p, s.wall_v, s.wall_w)
+        rows[plain] = (n, c, on)
+    (na, ca, oa), (nb, cb, ob) = rows[True], rows[False]
+    assert na == nb == int(oa.sum()) > 8 and len(P["j"]) > 2 * engine.LANES
+    assert np.array_equal(ca, cb) and np.array_equal(oa, ob)
+    fs = np.linalg.norm(ca[:, 0:3], axis=1)
+    assert np.any(np.isclose(fs, np.tan(np.radians(RUBBER.friction_deg)) * ca[:, 6], rtol=1e-12) & (ca[:, 6] > 0))
+
+
 def test_same_seed_same_result_and_other_seed_differs():
     a, _ = _pile(1, seed=5)
     b, _ = _pile(1, seed=5)
