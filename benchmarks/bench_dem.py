@@ -8,10 +8,12 @@
     settled), the three round studs lowered into it at 20 mm/s, then timed while lowering at
     the thesis's 0.444 mm/s.
 (b) ``large``: about 100,000 smaller spheres (r = 1 mm) dropped from a jittered lattice
-    into the same box, settled ``--settle-steps`` (3,000: some spheres still fall at
-    0.3 m/s, and the fastest sets the list rebuild rate of all) and, with ``--settle-vrms``,
-    on until the rms speed is below that (a bed at rest, as the cases settle theirs), then
-    timed.
+    into the same box, settled ``--settle-steps`` (3,000) and then on until the rms sphere
+    speed is below ``--settle-vrms`` (default 0.9 mm/s: a bed at rest, as the cases settle
+    theirs; about 25,000 steps, some minutes), then timed.  ``--settle-vrms 0`` times the
+    bed after the first 3,000 steps, while some spheres still fall at 0.3 m/s (the fastest
+    sphere sets the list rebuild rate of all: the rebuilds are then a third of the time).
+    ``--bed FILE`` keeps the settled bed: loaded when FILE exists, else built and saved there.
 
 Particle-steps per second = spheres x steps / wall seconds, after compilation, list
 rebuilds included (also reported apart: their count, time each, and the time per step
@@ -162,6 +164,31 @@ def large_scene(n_target=100_000, r=1e-3, seed=2, skin=0.3, settle_steps=3000, s
     return s
 
 
+def large_bed(path, n_target=100_000, skin=0.3, settle_steps=3000, settle_vrms_m_s=0.0009):
+    """:func:`large_scene`, or its state loaded from ``path`` (.npz: positions, radii, velocities,
+    time step, settling steps), which it is saved to when the file does not exist yet."""
+    import os
+    if path is None or not os.path.exists(path):
+        s = large_scene(n_target, skin=skin, settle_steps=settle_steps, settle_vrms_m_s=settle_vrms_m_s or None)
+        if path is not None:
+            np.savez(path, pos=s.pos, radius=s.radius, vel=s.vel, angvel=s.angvel, dt=s.dt, settle_steps=s.settle_steps)
+        return s
+    from dem.materials import RUBBER, STEEL
+    from dem.scene import Scene
+    from geometry.builders import box_surface
+    d = np.load(path)
+    s = Scene(damping=0.2, skin_fraction=skin)
+    mr, ms = s.add_material(RUBBER), s.add_material(STEEL)
+    s.add_wall(box_surface(), ms, name="box")
+    s.add_spheres(d["pos"], d["radius"], mr)
+    s.vel[:] = d["vel"]
+    s.angvel[:] = d["angvel"]
+    s.set_time_step(float(d["dt"]))
+    s.run(200)  # the contacts' shear history builds up again
+    s.settle_steps = int(d["settle_steps"]) + 200
+    return s
+
+
 def main(argv=None):
     import numba
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -171,9 +198,10 @@ def main(argv=None):
     ap.add_argument("--spheres", type=int, default=100_000)
     ap.add_argument("--skin", type=float, default=0.3, help="Verlet skin as a fraction of the smallest radius")
     ap.add_argument("--settle-steps", type=int, default=3000, help="settling steps of the large bed before timing")
-    ap.add_argument("--settle-vrms", type=float, default=None,
-                    help="then settle the large bed until its rms sphere speed is below this [m/s] "
+    ap.add_argument("--settle-vrms", type=float, default=0.0009,
+                    help="then settle the large bed until its rms sphere speed is below this [m/s] (0: do not) "
                          "(the cases' criterion, 1e-9 J per 4 mm sphere of 9615.2 kg/m3, is about 0.0009)")
+    ap.add_argument("--bed", help="the settled (b) bed: loaded from this .npz file when it exists, else built and saved")
     ap.add_argument("--json", help="also write the figures to this file")
     a = ap.parse_args(argv)
     if a.threads:
@@ -182,7 +210,7 @@ def main(argv=None):
     if a.scene in ("thesis", "both"):
         out["thesis"] = measure(thesis_scene(skin=a.skin), a.steps or 4000)
     if a.scene in ("large", "both"):
-        sc = large_scene(a.spheres, skin=a.skin, settle_steps=a.settle_steps, settle_vrms_m_s=a.settle_vrms)
+        sc = large_bed(a.bed, a.spheres, a.skin, a.settle_steps, a.settle_vrms)
         v = np.sqrt((sc.vel ** 2).sum(1))
         out["large"] = measure(sc, a.steps or 300)
         out["large"].update(settle_steps=sc.settle_steps, vrms_m_s_at_start=float(np.sqrt((v ** 2).mean())),
