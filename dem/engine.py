@@ -7,9 +7,10 @@ InteractionLoop(geometry, physics, law) -> NewtonIntegrator, plus kinematic engi
 1. walls: each wall's rigid pose advances exactly (translation of its pivot, rotation
    about it); its vertices are placed at R (X_ref + u) + t, u the elastic displacement
    set from outside (coupling), with velocities v + w x (x - p) + R du/dt.
-2. one parallel region over sphere pairs (contact geometry + Cundall-Strack law; each
-   pair's history and result in one row of 8 doubles, no scatter) and wall vertices
-   (step 1's placement);
+2. one parallel region over blocks of sphere pairs (contact geometry + Cundall-Strack
+   law, vectorised for materials without dashpot and rolling friction; each pair's
+   history and result in one row of 8 doubles, no scatter) and wall vertices (step 1's
+   placement);
 3. one parallel region over spheres: sphere-wall contacts (closest feature, one contact
    per touched feature), gather of the pair forces, Newton's law with Cundall damping,
    leapfrog update;

@@ -6,8 +6,10 @@
   box grown by (r_max + skin), so a sphere looks only in its own cell; a candidate
   is kept when its exact distance to the sphere centre is below r + skin.
 
-Lists are rebuilt by the caller when a sphere has moved more than half the skin
-(or a sphere plus a wall vertex more than the skin) since the last build; contact
+Lists are rebuilt by the caller when the two largest sphere displacements since the last
+build add up to the skin (or the largest plus a wall vertex's; ``engine.lists_stale``: a
+pair closes by at most the sum of its two displacements, so this is exact, and it lets
+the lists live up to twice as long as "one sphere moved half the skin"); contact
 history is carried over by matching (i, j) / (i, triangle) within each sphere's own
 segment (:func:`carry_history`), so no per-step hashing is needed.
 
