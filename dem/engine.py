@@ -139,6 +139,22 @@ def _clear_pair(k, pair_on, pc, pair_mr):
 
 
 @inline
+def _pair_gap(i, j, k, pos, radius, pair_on, pc, pair_mr):
+    """Pair k = (i, j): centre offset d = x_j - x_i and the radii; a pair that does not touch
+    has its row cleared if it did (:func:`_clear_pair`).  Returns (apart, dx, dy, dz, r1, r2)."""
+    dx = pos[j, 0] - pos[i, 0]
+    dy = pos[j, 1] - pos[i, 1]
+    dz = pos[j, 2] - pos[i, 2]
+    r1 = radius[i]
+    r2 = radius[j]
+    rs = r1 + r2
+    apart = dx * dx + dy * dy + dz * dz >= rs * rs
+    if apart and pair_on[k]:
+        _clear_pair(k, pair_on, pc, pair_mr)
+    return apart, dx, dy, dz, r1, r2
+
+
+@inline
 def _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pair_mr, pair_on, pc):
     """Sphere-sphere contact k (spheres i < j = pair_j[k]): Ig2_Sphere_Sphere_ScGeom +
     Ip2_FrictMat_FrictMat_FrictPhys + Law2_ScGeom_FrictPhys_CundallStrack, with every
@@ -153,16 +169,10 @@ def _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pa
     The rolling moment's history is neither read nor written when rolling friction is off.
     Returns whether the spheres touch."""
     j = pair_j[k]
-    dx = pos[j, 0] - pos[i, 0]
-    dy = pos[j, 1] - pos[i, 1]
-    dz = pos[j, 2] - pos[i, 2]
-    r1 = radius[i]
-    r2 = radius[j]
-    rs = r1 + r2
-    if dx * dx + dy * dy + dz * dz >= rs * rs:
-        if pair_on[k]:
-            _clear_pair(k, pair_on, pc, pair_mr)
+    apart, dx, dy, dz, r1, r2 = _pair_gap(i, j, k, pos, radius, pair_on, pc, pair_mr)
+    if apart:
         return False
+    rs = r1 + r2
     w1x, w1y, w1z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
     w2x, w2y, w2z = angvel[j, 0], angvel[j, 1], angvel[j, 2]
     dvx, dvy, dvz = vel[j, 0] - vel[i, 0], vel[j, 1] - vel[i, 1], vel[j, 2] - vel[i, 2]
@@ -228,15 +238,8 @@ def _plain_pairs(k0, k1, dt, pos, vel, angvel, radius, mat, mprop, pair_i, pair_
     for k in range(k0, k1):
         i = pair_i[k]
         j = pair_j[k]
-        dx = pos[j, 0] - pos[i, 0]
-        dy = pos[j, 1] - pos[i, 1]
-        dz = pos[j, 2] - pos[i, 2]
-        r1 = radius[i]
-        r2 = radius[j]
-        rs = r1 + r2
-        if dx * dx + dy * dy + dz * dz >= rs * rs:
-            if pair_on[k]:
-                _clear_pair(k, pair_on, pc, pair_mr)
+        apart, dx, dy, dz, r1, r2 = _pair_gap(i, j, k, pos, radius, pair_on, pc, pair_mr)
+        if apart:
             continue
         m1 = mat[i]
         m2 = mat[j]
