@@ -40,9 +40,9 @@ def _scene_arrays(s):
     rec_f, rec_t = np.zeros((1, max(1, len(s.wall_names)), 3)), np.zeros((1, max(1, len(s.wall_names)), 3))
     rec_c = np.zeros((1, 2), np.int64)
     ncontact = [0]
+    rolling, plain = engine.law_flags(mprop)
 
     def pairs():
-        plain = bool(np.all(mprop[:, 4] <= 0.0) and np.all(mprop[:, 3] >= 1.0))
         ncontact[0] = engine.phase_pairs(s.dt, s.pos, s.vel, s.angvel, s.radius, mass, s.mat, mprop, plain, P["i"],
                            P["j"], P["mr"], P["on"], P["c"], s.Xref, s.u, s.du, s.vwall, s.xv,
                            s.vv, s.wall_R, s.wall_t, s.wall_p, s.wall_v, s.wall_w)
@@ -52,7 +52,7 @@ def _scene_arrays(s):
     def spheres():
         dmax2[0] = engine.phase_spheres(s.dt, s.gravity, s.damping, s.pos, s.vel, s.angvel, s.radius, mass, inertia, s.mat,
                              s.blocked, s.pos_build, mprop, s.xv, s.vv, s.tris, s.twall, s.wall_mat, s.wall_w,
-                             P["c"], P["mr"], False, P["start"], P["tr_start"], P["tr_pair"], S["start"],
+                             P["c"], P["mr"], rolling, P["start"], P["tr_start"], P["tr_pair"], S["start"],
                              S["tri"], S["fs"], S["mr"], S["n"], S["on"], S["q"], S["d"], S["feat"], S["k"],
                              S["valid"], S["f"], s.sphere_force, s.sphere_torque, True, disp2, np.zeros((0, 3)),
                              np.zeros((0, 3)), np.zeros(s.n_spheres + 1, np.int64), np.zeros(0, np.int64), False)

@@ -717,6 +717,16 @@ def _moved(disp2, xv, xv_build, vv, dt):
     return math.sqrt(max_of(disp2)), _wall_moved(xv, xv_build, vv, dt)
 
 
+@inline
+def _push_top2(a, b, v):
+    """(a, b), the two largest values seen (a >= b), after seeing v."""
+    if v > b:
+        if v > a:
+            return v, a
+        return a, v
+    return a, b
+
+
 @kernel(parallel=True)
 def top2_of(x):
     """The two largest entries (a >= b) of a non-negative array (0 where there are fewer),
@@ -729,25 +739,14 @@ def top2_of(x):
         a = 0.0
         b = 0.0
         for k in range(m * c // nch, m * (c + 1) // nch):
-            v = x[k]
-            if v > b:
-                if v > a:
-                    b = a
-                    a = v
-                else:
-                    b = v
+            a, b = _push_top2(a, b, x[k])
         pa[c] = a
         pb[c] = b
     a = 0.0
     b = 0.0
     for c in range(nch):
-        for v in (pa[c], pb[c]):
-            if v > b:
-                if v > a:
-                    b = a
-                    a = v
-                else:
-                    b = v
+        a, b = _push_top2(a, b, pa[c])
+        a, b = _push_top2(a, b, pb[c])
     return a, b
 
 
@@ -770,6 +769,21 @@ def lists_stale(dmax2, disp2, xv, xv_build, vv, dt, skin):
         return False
     a, b = top2_of(disp2)
     return math.sqrt(a) + math.sqrt(b) >= skin
+
+
+@kernel
+def law_flags(mprop):
+    """(rolling, plain) for the materials ``mprop``: some material has rolling friction (the
+    gather adds the rolling moments); none has a dashpot or rolling friction (the pair phase
+    runs the vectorised plain law)."""
+    rolling = False
+    plain = True
+    for m in range(mprop.shape[0]):
+        if mprop[m, 4] > 0.0:
+            rolling = True
+        if mprop[m, 4] > 0.0 or mprop[m, 3] < 1.0:
+            plain = False
+    return rolling, plain
 
 
 @kernel
@@ -800,13 +814,7 @@ def advance(n_steps, dt, gravity, damping, skin,
     disp2 = np.zeros(pos.shape[0])
     done = 0
     stale = False
-    rolling = False  # any material with rolling friction: the gather adds the rolling moments
-    plain = True  # no material with a dashpot or rolling friction: the vectorised pair law
-    for m in range(mprop.shape[0]):
-        if mprop[m, 4] > 0.0:
-            rolling = True
-        if mprop[m, 4] > 0.0 or mprop[m, 3] < 1.0:
-            plain = False
+    rolling, plain = law_flags(mprop)
     has_fib = fib[0].shape[0] > 0
     fmat, frad, fsub, fdamp, fskin = int(fib_par[0]), fib_par[1], int(fib_par[2]), fib_par[3], fib_par[4]
     fgrav = gravity * fib_par[5]  # the fibres' weight is the physical one when their inertia is scaled
