@@ -34,7 +34,7 @@ def run(size_mm, order, backend, freqs):
     t_load = time.perf_counter() - t
     Fm = rng.normal(size=(len(model.free), 10))
     t = time.perf_counter()
-    model._factor.solve(Fm)
+    model.solve_free(Fm)
     t_multi = time.perf_counter() - t
     row = {"mesh_size_mm": size_mm, "order": order, "backend": model.timings.backend,
            "tetrahedra": int(model.mesh.nelements), "unknowns": int(len(model.free)),

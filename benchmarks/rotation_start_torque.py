@@ -25,7 +25,7 @@ import numpy as np
 
 
 def run_rows(sweep_out: Path) -> list[dict]:
-    from coupling.sweep import start_torque_from_timeseries
+    from studsim.studies.sweep import start_torque_from_timeseries
     rows = []
     for d in sorted((sweep_out / "runs").iterdir()):
         if not (d / "summary.json").exists() or not d.name.startswith("rotation"):
@@ -50,14 +50,14 @@ def run_rows(sweep_out: Path) -> list[dict]:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("sweep_out", type=Path)
-    from coupling.sweep import JAM_THRESHOLD_NMM
+    from studsim.studies.sweep import JAM_THRESHOLD_NMM
     ap.add_argument("--threshold-Nmm", type=float, default=JAM_THRESHOLD_NMM,
                     help="a run whose |torque| at the start of the rotation is above this counts as jammed")
     a = ap.parse_args(argv)
     rows = run_rows(a.sweep_out)
     if not rows:
         raise SystemExit(f"{a.sweep_out}/runs: no finished rotation runs")
-    from coupling.outputs import atomic_write_text
+    from studsim.io.outputs import atomic_write_text
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(rows[0]))
     w.writeheader()

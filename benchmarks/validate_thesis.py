@@ -23,8 +23,8 @@ YADE_2023 = {15220.0: (212.0, 393.0), 1522.0: (54.0, 133.0)}
 
 
 def run_all(out: Path, densities, seeds, fast: bool, force: bool, threads: int = 0):
-    from coupling.config import load_case
-    from coupling.rigid import run_case
+    from studsim.config import load_case
+    from .conftest import run_summary
     case = Path(__file__).resolve().parents[1] / "cases" / "infill-rotation"
     rows = []
     protocols = [False, True] if fast else [False]
@@ -39,7 +39,7 @@ def run_all(out: Path, densities, seeds, fast: bool, force: bool, threads: int =
                     cfg, path = load_case(case, [f"materials.infill.density_kg_m3={rho}", f"solver.seed={seed}",
                                                  f"protocol.fast={'true' if fast_ else 'false'}",
                                                  f"solver.threads={threads}"])
-                    s = run_case(cfg, d, path, force=True)
+                    s = run_summary(cfg, d, force=True)
                 rows.append({"protocol": "fast" if fast_ else "thesis", "density_kg_m3": rho, "seed": seed,
                              "average_torque_Nmm": s["average_torque_Nmm"], "maximum_torque_Nmm": s["maximum_torque_Nmm"],
                              "initial_slope_Nmm_per_s": s.get("initial_slope_Nmm_per_s"),
@@ -81,7 +81,7 @@ def main(argv=None):
     rows = run_all(out, [float(x) for x in a.densities.split(",")], [int(x) for x in a.seeds.split(",")],
                    a.fast, a.force, a.threads)
     table = summarise(rows)
-    from coupling.outputs import atomic_write_json, write_csv
+    from studsim.io.outputs import atomic_write_json, write_csv
     atomic_write_json(out / "validation.json", {"runs": rows, "summary": table})
     write_csv(out / "validation.csv", {k: [t[k] for t in table] for k in table[0] if k != "protocol"})
     for t in table:

@@ -123,8 +123,8 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1, help="studsim threads")
     ap.add_argument("--skip-yade", action="store_true", help="reuse the Yade results already in --out")
     a = ap.parse_args(argv)
-    from coupling import postprocess as pp
-    from coupling.config import load_case
+    from studsim import postprocess as pp
+    from studsim.config import load_case
     from coupling.rigid import base_scene, plan_phases, run_case
     from dem.packing import bed_top, cut_pack, grow_pack, load_packing, save_packing
     from geometry.builders import BracketSpec, box_surface, bracket_surface
@@ -186,7 +186,7 @@ def main(argv=None):
         t = time.time()
         run_yade(str(out / "yade_run.py"), [str(out / "yade_args.json")], out / "yade_run.log")
         print(f"Yade: {time.time() - t:.0f} s")
-    s = run_case(cfg, out / "studsim", path, force=True, progress=False)
+    s = run_summary(cfg, out / "studsim", force=True, progress=False)
 
     # compare
     half = cfg["bed"]["box_inside_m"] / 2

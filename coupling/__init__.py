@@ -1,7 +1,5 @@
-"""Orchestration: case files, the command line and (later) the staggered DEM-FEM loop."""
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("studsim")
-except PackageNotFoundError:  # running from a source tree without install
-    __version__ = "0.0.0+src"
+"""The DEM-FEM coupling: the stud wall drivers (:mod:`.driver`: the interface and the
+kinematic bracket), the staggered loop (:mod:`.staggered`: explicit and implicit
+schemes with Aitken relaxation, the explicit scheme's fallback, the recorder of the coupled
+quantities) and its settings (:mod:`.settings`).  It knows :mod:`dem` and :mod:`fem`;
+neither of them knows it."""

@@ -35,6 +35,19 @@ class TimeStepError(ValueError):
     """dt is above a contact's critical step."""
 
 
+class StateError(ValueError):
+    """A state (:meth:`Scene.from_state`) that does not fit this scene or this version."""
+
+
+#: version of :meth:`Scene.to_state`'s layout; raised whenever a key changes meaning
+STATE_FORMAT = 2
+_STATE_SPHERES = ("pos", "vel", "angvel", "radius", "mat", "blocked", "lost")
+_STATE_WALLS = ("wall_R", "wall_t", "wall_p", "wall_v", "wall_w", "u", "du")
+_STATE_PAIRS = ("i", "j", "start", "c", "mr", "on")
+_STATE_SLOTS = ("start", "tri", "fs", "mr", "n", "on")
+_STATE_FSLOTS = ("seg", "sph", "fs", "mr", "n", "on")
+
+
 class Scene:
     """Spheres and walls.  SI units throughout.
 
@@ -155,7 +168,7 @@ class Scene:
         self.max_fibre_substeps = int(max_substeps)
         self._lists_ok = False
 
-    def _fibre_contact_kn(self) -> float:
+    def fibre_contact_stiffness(self) -> float:
         """Contact stiffness a fibre node may carry [N/m]: the stiffest node-wall contact
         (radius r_fibre on both sides) plus two of the stiffest sphere-fibre contacts."""
         f = self.fibres
@@ -213,7 +226,7 @@ class Scene:
         self.du = np.zeros((nv, 3))
         self.xv = np.zeros((nv, 3))
         self.vv = np.zeros((nv, 3))
-        self._place_vertices()
+        self.place_wall_vertices()
         self._walls_dirty = False
 
     def wall_vertex_slice(self, wall: int) -> slice:
@@ -229,7 +242,8 @@ class Scene:
         self.u[sl] = u_m
         self.du[sl] = 0.0 if du_m_s is None else du_m_s
 
-    def _place_vertices(self):
+    def place_wall_vertices(self):
+        """Place every wall vertex (``xv``) and its velocity (``vv``) at the walls' current pose."""
         X = self.Xref + self.u
         for w in range(len(self.wall_names)):
             m = self.vwall == w
@@ -241,7 +255,7 @@ class Scene:
         """Current vertex positions of a wall [m]."""
         if self._walls_dirty:
             self._build_walls()
-        self._place_vertices()
+        self.place_wall_vertices()
         return self.xv[self.wall_vertex_slice(wall)].copy()
 
     # ---------------------------------------------------------------- time step
@@ -300,7 +314,7 @@ class Scene:
                                 f"largest safe dt is {crit:.4g} s")
         if self.fibres is not None:
             from .fibres import substeps_needed
-            h = self.fibres.critical_substep(self._fibre_contact_kn())
+            h = self.fibres.critical_substep(self.fibre_contact_stiffness())
             n = substeps_needed(dt, h)
             if n > self.max_fibre_substeps:
                 raise TimeStepError(
@@ -338,7 +352,7 @@ class Scene:
         self._freeze_escaped()
         if self._walls_dirty:
             self._build_walls()
-        self._place_vertices()
+        self.place_wall_vertices()
         n = self.n_spheres
         skin = self.skin
         if n == 0:  # bare fibres: a one-cell grid over nothing
@@ -493,7 +507,7 @@ class Scene:
             if progress is not None:
                 progress(done)
         if len(self.xv):
-            self._place_vertices()  # the walls' vertices at the pose reached
+            self.place_wall_vertices()  # the walls' vertices at the pose reached
         self.time_s = t0 + n_steps * self.dt
         time = t0 + self.dt * np.arange(1, n_steps + 1)
         return Records(time, rec_f[:, :nw], rec_t[:, :nw], rec_c)
@@ -540,6 +554,99 @@ class Scene:
             self.fibres.v[:] = snap["_fib"][1]
             self._fslots = {k: v.copy() for k, v in snap["_fslots"].items()}
             self._fwall = tuple(a.copy() for a in snap["_fwall"])
+
+    # ---------------------------------------------------------------- state
+    def to_state(self) -> dict:
+        """The dynamic state as a flat dict of arrays, for a checkpoint on disk: spheres,
+        wall poses and elastic offsets, time, the contact histories (sphere pairs, sphere-wall
+        slots, fibre slots) and the fibres.  Static parts (materials, wall meshes, the fibre
+        layout) are not in it: :meth:`from_state` is called on a scene built the same way.
+        ``format`` is :data:`STATE_FORMAT`."""
+        if getattr(self, "_pairs", None) is None:
+            self._rebuild()
+        st = {"format": np.array(STATE_FORMAT), "time_s": np.array(self.time_s),
+              "step_count": np.array(self.step_count), "dt": np.array(self.dt or 0.0)}
+        for k in _STATE_SPHERES + _STATE_WALLS:
+            st[k] = getattr(self, k)
+        for k in _STATE_PAIRS:
+            st[f"pairs_{k}"] = self._pairs[k]
+        for k in _STATE_SLOTS:
+            st[f"slots_{k}"] = self._slots[k]
+        if self.fibres is not None:
+            st["fibre_x"], st["fibre_v"] = self.fibres.x, self.fibres.v
+            st["fibre_substeps"] = np.array(self.fibre_substeps)
+            for k in _STATE_FSLOTS:
+                st[f"fslots_{k}"] = self._fslots[k]
+            for k, a in enumerate(self._fwall):
+                st[f"fwall_{k}"] = a
+        return st
+
+    def from_state(self, state) -> "Scene":
+        """Continue from a :meth:`to_state` dict (or an opened ``.npz``), on a scene whose
+        static parts (materials, walls, fibres) were built as those of the scene that wrote
+        it.  The neighbour lists are rebuilt and the saved contact history carried over, so
+        the run goes on as it would have.  Raises :class:`StateError` on another format or a
+        state that does not fit (wall vertices, fibres)."""
+        keys = set(state.keys()) if hasattr(state, "keys") else set(state.files)
+        fmt = int(state["format"]) if "format" in keys else None
+        if fmt != STATE_FORMAT:
+            raise StateError(f"scene state format {fmt if fmt is not None else 'unknown'}; this version reads "
+                             f"format {STATE_FORMAT}")
+        if self._walls_dirty:
+            self._build_walls()
+        if state["u"].shape != self.u.shape or state["wall_R"].shape != self.wall_R.shape:
+            raise StateError(f"the state's walls ({len(state['wall_R'])} walls, {len(state['u'])} vertices) "
+                             f"do not fit this scene's ({len(self.wall_R)}, {len(self.u)})")
+        if (self.fibres is not None) != ("fibre_x" in keys):
+            raise StateError("the state has fibres and the scene none, or the other way round")
+        for k in _STATE_SPHERES + _STATE_WALLS:
+            setattr(self, k, np.ascontiguousarray(state[k]))
+        self.lost = np.asarray(self.lost, dtype=bool)
+        self._pairs = {k: np.array(state[f"pairs_{k}"]) for k in _STATE_PAIRS}
+        self._slots = {k: np.array(state[f"slots_{k}"]) for k in _STATE_SLOTS}
+        if self.fibres is not None:
+            if state["fibre_x"].shape != self.fibres.x.shape:
+                raise StateError(f"the state's fibres ({len(state['fibre_x'])} nodes) do not fit this scene's "
+                                 f"({len(self.fibres.x)})")
+            self.fibres.x[:] = state["fibre_x"]  # in place: the fibre set's other arrays index it
+            self.fibres.v[:] = state["fibre_v"]
+            self.fibre_substeps = int(state["fibre_substeps"])
+            self._fslots = {k: np.array(state[f"fslots_{k}"]) for k in _STATE_FSLOTS}
+            self._fwall = tuple(np.array(state[f"fwall_{k}"]) for k in range(9))
+        self.time_s, self.step_count = float(state["time_s"]), int(state["step_count"])
+        self.dt = float(state["dt"]) or None
+        self._lists_ok = False
+        self._rebuild()  # fresh lists, the saved contact history carried over
+        return self
+
+    def wall_touches_spheres(self, wall: int) -> bool:
+        """Does any sphere overlap ``wall`` now?  (Candidate search with zero skin.)"""
+        if self._walls_dirty:
+            self._build_walls()
+        self.place_wall_vertices()
+        if self.n_spheres == 0:
+            return False
+        sel = self.twall == wall
+        lo, cell, dims = neighbors.grid_for(self.pos, self.radius, 0.0)
+        _, tri = neighbors.build_wall_slots(self.pos, self.radius, 0.0, self.xv, self.tris[sel],
+                                            lo, cell, dims, float(self.radius.max()))
+        return len(tri) > 0
+
+    def sphere_contact_counts(self) -> np.ndarray:
+        """Contacts of each sphere at the last step (sphere-sphere and sphere-wall), (n,)."""
+        c = np.zeros(self.n_spheres, dtype=np.int64)
+        i, j = self.pair_forces()[:2]
+        np.add.at(c, i, 1)
+        np.add.at(c, j, 1)
+        np.add.at(c, self.wall_contact_forces()[0], 1)
+        return c
+
+    def fibre_contact_counts(self) -> tuple[int, int]:
+        """(sphere-fibre segment, fibre node-wall) contacts at the last step."""
+        Q, fw = getattr(self, "_fslots", None), getattr(self, "_fwall", None)
+        if self.fibres is None or Q is None:
+            return 0, 0
+        return int((Q["valid"] > 0).sum()), int((fw[4] > 0).sum())
 
     # ---------------------------------------------------------------- queries
     def kinetic_energy(self) -> float:

@@ -164,6 +164,17 @@ class ElasticModel:
         self.timings.backend = self._factor.backend
         return self._factor
 
+    @property
+    def is_factorized(self) -> bool:
+        return self._factor is not None
+
+    def solve_free(self, rhs: np.ndarray) -> np.ndarray:
+        """Back-substitution on the free dofs: K_ff^-1 rhs for one right-hand side (nfree,)
+        or many (nfree, k); factorizes first when needed."""
+        if self._factor is None:
+            self.factorize()
+        return self._factor.solve(rhs)
+
     def mass_matrix(self):
         from skfem import asm
         return asm(_mass_form(), self.basis, rho=self._qp_field(self.rho_e)).tocsr()

@@ -40,3 +40,11 @@ def pytest_configure(config):
     if "STUDSIM_CACHE" not in os.environ:
         import tempfile
         os.environ["STUDSIM_CACHE"] = tempfile.mkdtemp(prefix="studsim-test-cache-")
+
+
+def run_summary(cfg, out, **kw):
+    """:func:`studsim.run` on a resolved config into ``out``: the summary (None when stopped
+    early by ``stop_after_steps``)."""
+    from studsim.runner import run
+    r = run(cfg, out=out, **kw)
+    return None if r is None else r.summary

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coupling.cli import main
-from coupling.config import load_case
-from coupling.errors import UserError
+from studsim.cli import main
+from studsim.config import load_case
+from studsim.errors import UserError
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = ROOT / "cases"
@@ -43,7 +43,7 @@ def test_shipped_rigid_case_smoke(case, tmp_path):
         y = rot["resisting_filtered"]  # recorded every record interval: the first row is one interval in at most
         assert abs(s["start_torque_Nmm"] - y[0]) <= abs(y[1] - y[0]) + 1e-6
         assert abs(s["start_torque_Nmm"]) <= s["maximum_torque_Nmm"]
-        from coupling.sweep import start_torque_from_timeseries  # for runs from before the key
+        from studsim.studies.sweep import start_torque_from_timeseries  # for runs from before the key
         assert start_torque_from_timeseries(out) == y[0]
     else:
         assert s["maximum_force_N"] > 0
@@ -140,7 +140,7 @@ def test_killed_run_resumes_to_the_same_time_series(tmp_path):
     # an earlier finished run in the same folder must survive the kill
     assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet", *smoke_args()]) == 0
     earlier = (out / "summary.json").read_text()
-    cmd = [sys.executable, "-m", "coupling.cli", "run", str(CASES / "infill-rotation"), "--out", str(out),
+    cmd = [sys.executable, "-m", "studsim", "run", str(CASES / "infill-rotation"), "--out", str(out),
            "--quiet", "--force", *smoke_args(extra)]
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ckpt = tmp_path / "killed.partial" / "checkpoint.npz"
@@ -159,14 +159,25 @@ def test_killed_run_resumes_to_the_same_time_series(tmp_path):
     assert (out / "summary.json").read_text() == earlier  # earlier outputs whole
     wall_before = float(np.load(ckpt)["meta"][6])  # the killed call's wall time so far
     assert wall_before > 0.0
-    # the same checkpoint as written before the pair rows (shear force and normal apart)
+    # the same checkpoint in the oldest layout (format 1: the scene's arrays under the runner's
+    # names, before the pair rows: shear force and normal apart)
     import shutil
     legacy = tmp_path / "legacy"
     shutil.copytree(tmp_path / "killed.partial", tmp_path / "legacy.partial")
     d = dict(np.load(tmp_path / "legacy.partial" / "checkpoint.npz"))
-    c = d.pop("pairs_c")
-    d["pairs_fs"], d["pairs_n"] = c[:, 0:3].copy(), c[:, 3:6].copy()
-    np.savez(tmp_path / "legacy.partial" / "checkpoint.npz", **d)
+    assert int(d.pop("checkpoint_format")) == 2
+    v1 = {k: v for k, v in d.items() if not k.startswith("scene.")}
+    for k, v in d.items():
+        if k.startswith("scene."):
+            name = k[len("scene."):]
+            if name in ("pos", "vel", "angvel", "radius", "mat", "blocked", "lost", "wall_R", "wall_t", "wall_p",
+                        "wall_v", "wall_w", "u", "du"):
+                v1[f"scene_{name}"] = v
+            elif name.startswith(("pairs_", "slots_")):
+                v1[name] = v
+    c = v1.pop("pairs_c")
+    v1["pairs_fs"], v1["pairs_n"] = c[:, 0:3].copy(), c[:, 3:6].copy()
+    np.savez(tmp_path / "legacy.partial" / "checkpoint.npz", **v1)
     assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet", "--resume",
                  *smoke_args(extra)]) == 0
     a = np.loadtxt(ref / "timeseries.csv", delimiter=",", skiprows=1)
@@ -190,7 +201,7 @@ def test_angle_of_repose_smoke(tmp_path):
 
 
 def test_repose_angle_of_a_known_cone():
-    from coupling.repose import measure_angle, pile_cluster
+    from studsim.repose_run import measure_angle, pile_cluster
     # spheres on a cone of 38 mm height and 95 mm base: the tangent-line method gives atan(2H/D)
     r = 2e-3
     pts = []
@@ -240,15 +251,16 @@ def test_lab_command(tmp_path, capsys):
 
 
 def test_light_contact_start_touches_without_overlap(tmp_path):
-    from coupling.config import load_case
-    from coupling.rigid import add_studs, build_bed, light_contact, touches
+    from studsim.config import load_case
+    from studsim.runner import make_driver
+    from studsim.scene_build import STEEL, build_bed, light_contact
     cfg, _ = load_case(CASES / "infill-rotation", SMOKE)
     scene, top, _, _ = build_bed(cfg)
-    w = add_studs(scene, cfg, top)
+    w = make_driver(cfg).add_walls(scene, STEEL, top)
     shift = light_contact(scene, w, top, tol_m=1e-7)
-    assert shift >= 0 and not touches(scene, w)
+    assert shift >= 0 and not scene.wall_touches_spheres(w)
     scene.move_wall(w, (0, 0, -2e-7))
-    assert touches(scene, w)
+    assert scene.wall_touches_spheres(w)
     out = tmp_path / "lc"
     assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet",
                  *smoke_args(['protocol.start="light-contact"'])]) == 0

@@ -6,10 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coupling.cli import main
-from coupling.config import load_case
-from coupling.coupled import CoupledDriver
-from coupling.rigid import run_case
+from studsim.cli import main
+from studsim.config import load_case
+from studsim.runner import make_driver
+from .conftest import run_summary
 
 from .conftest import needs_gmsh
 
@@ -25,8 +25,8 @@ STIFF = ["fem.stud.young_Pa=1e12", "fem.sole.young_Pa=1e12", "fem.foot.young_Pa=
 
 def _run(tmp_path, name, sets):
     cfg, path = load_case(CASE, SMOKE + sets)
-    d = CoupledDriver(cfg)
-    s = run_case(cfg, tmp_path / name, path, force=True, progress=False, driver=d)
+    d = make_driver(cfg)
+    s = run_summary(cfg, tmp_path / name, force=True, progress=False, driver=d)
     return s, d
 
 
@@ -120,7 +120,7 @@ def test_explicit_divergence_is_reported_where_implicit_converges(tmp_path, caps
     assert s3["coupling"]["fallbacks"] == fb
     for name in ("timeseries.csv", "coupling.csv"):
         assert (tmp_path / "c" / name).read_text() == (tmp_path / "f" / name).read_text()
-    from coupling.fields import read_pvd
+    from studsim.io.fields import read_pvd
     frames = read_pvd(tmp_path / "c" / "fields" / "particles.pvd")
     times = [t for t, _ in frames]
     assert len(times) >= 5 and np.all(np.diff(times) > 0)
@@ -203,15 +203,15 @@ def test_static_sphere_on_a_stud_tip_matches_the_fem_alone():
     from dem.engine import BLOCK_ALL
     from dem.materials import contact_stiffness
     from dem.scene import Scene
-    from coupling.rigid import material
+    from studsim.specs import material
     cfg, _ = load_case(CASE, SMOKE + ['coupling.scheme="implicit"', "coupling.n_sub=50", "coupling.max_iterations=40",
                                       "coupling.tolerance=1e-4"])
-    d = CoupledDriver(cfg)
+    d = make_driver(cfg)
     sc = Scene(gravity_m_s2=(0.0, 0.0, 0.0), damping=0.2)
     sc.add_material(material(cfg, "infill"))
     sc.add_material(material(cfg, "steel"))
     z0 = 0.01
-    w = d.add_walls(sc, cfg, z0)
+    w = d.add_walls(sc, 1, z0)
     tip = d.model.tip_nodes(0)
     c = d.vm.points[tip].mean(axis=0) + np.array([0.0, 0.0, z0])
     r, delta = 0.004, 1e-4
@@ -241,13 +241,13 @@ def test_coupled_run_resumes_to_the_same_time_series(tmp_path):
     the coupling state) and resumed ends with the same time series and coupling record."""
     sets = SMOKE + ['coupling.scheme="explicit"', "solver.chunk_steps=100", "record.field_interval_s=0"]
     cfg, path = load_case(CASE, sets)
-    ref = run_case(cfg, tmp_path / "ref", path, force=True, progress=False, driver=CoupledDriver(cfg))
+    ref = run_summary(cfg, tmp_path / "ref", force=True, progress=False, driver=make_driver(cfg))
     # a kill leaves the checkpoint of a finished chunk: stop at one of the uninterrupted run's
     # chunk ends (lowering, then one chunk into the rotation)
     cut = ref["phases"][0]["steps"] + 100
-    assert run_case(cfg, tmp_path / "cut", path, force=True, progress=False, driver=CoupledDriver(cfg),
+    assert run_summary(cfg, tmp_path / "cut", force=True, progress=False, driver=make_driver(cfg),
                     stop_after_steps=cut) is None
-    res = run_case(cfg, tmp_path / "cut", path, resume=True, progress=False, driver=CoupledDriver(cfg))
+    res = run_summary(cfg, tmp_path / "cut", resume=True, progress=False, driver=make_driver(cfg))
     for name in ("timeseries.csv", "coupling.csv"):
         a = np.loadtxt(tmp_path / "ref" / name, delimiter=",", skiprows=1)
         b = np.loadtxt(tmp_path / "cut" / name, delimiter=",", skiprows=1)

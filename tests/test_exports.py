@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coupling.cli import main
-from coupling.fields import read_pvd
+from studsim.cli import main
+from studsim.io.fields import read_pvd
 
 from .conftest import needs_gmsh
 from .test_coupling import CASE, SMOKE
@@ -63,7 +63,7 @@ def test_exports_read_back(coupled_run):
 def test_offscreen_render_is_not_blank_and_shows_studs(coupled_run):
     from PIL import Image
 
-    from coupling.render import STUD_RGB
+    from studsim.io.render import STUD_RGB
     assert main(["render", str(coupled_run), "--frames", "2", "--size", "320,240"]) == 0
     r = coupled_run / "render"
     for preset in ("studs-below", "section", "fem-stress"):

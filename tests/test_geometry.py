@@ -171,7 +171,7 @@ def test_assembly_regions_and_surfaces():
 
 @needs_gmsh
 def test_cli_geometry(tmp_path):
-    from coupling.cli import main
+    from studsim.cli import main
     assert main(["geometry", "--shape", "hex", "--out", str(tmp_path), "--no-assembly",
                  "--mesh-size-mm", "3"]) == 0
     import meshio
@@ -181,7 +181,7 @@ def test_cli_geometry(tmp_path):
 
 
 def test_cli_bad_input_exits_2(tmp_path, capsys):
-    from coupling.cli import main
+    from studsim.cli import main
     with pytest.raises(SystemExit) as e:
         main(["geometry", "--shape", "hex", "--out", str(tmp_path), "--mesh-size-mm", "-1"])
     assert e.value.code == 2

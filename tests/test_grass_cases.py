@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from coupling.cli import main
-from coupling.config import load_case
-from coupling.errors import UserError
-from coupling.rigid import run_case
+from studsim.cli import main
+from studsim.config import load_case
+from studsim.errors import UserError
+from .conftest import run_summary
 
 from .test_cases import CASES, SMOKE
 
@@ -34,7 +34,7 @@ def test_grass_only_studs_bend_the_tufts(tmp_path):
     assert np.isfinite(s["average_torque_Nmm"])
     import pyvista as pv
 
-    from coupling.fields import read_pvd
+    from studsim.io.fields import read_pvd
     fr = read_pvd(out / "fields" / "fibres.pvd")
     m = pv.read(fr[-1][1])
     assert m.n_cells == g["tufts"] * 4 and {"bending_moment_Nm", "tuft"} <= set(m.cell_data)
@@ -56,9 +56,9 @@ def test_grass_infill_smoke(tmp_path, mode):
 def test_grass_run_resumes_to_the_same_time_series(tmp_path):
     sets = [*GRASS_SMOKE, 'grass.mode="flexible"', "solver.chunk_steps=40", "record.field_interval_s=0"]
     cfg, path = load_case(CASES / "grass-infill-rotation", sets)
-    ref = run_case(cfg, tmp_path / "ref", path, force=True, progress=False)
-    assert run_case(cfg, tmp_path / "cut", path, force=True, progress=False, stop_after_steps=200) is None
-    res = run_case(cfg, tmp_path / "cut", path, resume=True, progress=False)
+    ref = run_summary(cfg, tmp_path / "ref", force=True, progress=False)
+    assert run_summary(cfg, tmp_path / "cut", force=True, progress=False, stop_after_steps=200) is None
+    res = run_summary(cfg, tmp_path / "cut", resume=True, progress=False)
     a = np.loadtxt(tmp_path / "ref" / "timeseries.csv", delimiter=",", skiprows=1)
     b = np.loadtxt(tmp_path / "cut" / "timeseries.csv", delimiter=",", skiprows=1)
     assert a.shape == b.shape and np.array_equal(np.nan_to_num(a[:, 2:]), np.nan_to_num(b[:, 2:]))
@@ -75,4 +75,4 @@ def test_bad_grass_settings_refused(tmp_path, sets, match):
     cfg_sets = [*GRASS_SMOKE, *sets]
     with pytest.raises((UserError, ValueError), match=match):
         cfg, path = load_case(CASES / "grass-infill-rotation", cfg_sets)
-        run_case(cfg, tmp_path / "x", path, force=True, progress=False)
+        run_summary(cfg, tmp_path / "x", force=True, progress=False)

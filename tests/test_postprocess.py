@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from coupling import postprocess as pp
+from studsim import postprocess as pp
 
 
 def test_lowpass_removes_noise_without_phase_lag():
@@ -114,7 +114,7 @@ def test_lab_folder_reader_and_t_test(tmp_path):
 
 
 def test_lab_reader_bad_file(tmp_path):
-    from coupling.errors import UserError
+    from studsim.errors import UserError
     p = tmp_path / "x" / "specimen.dat"
     p.parent.mkdir()
     p.write_text("h\nh\nh\nh\nh\nh\n1,2\n")

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from coupling.cli import main
-from coupling.errors import UserError
-from coupling.sweep import load_sweep, run_sweep
+from studsim.cli import main
+from studsim.errors import UserError
+from studsim.studies.sweep import load_sweep, run_sweep
 
 from .test_cases import CASES, SMOKE
 
@@ -76,14 +76,14 @@ def test_stop_and_resume_skips_finished_runs_same_table(full_sweep, tmp_path):
 def test_killed_run_continues_from_its_checkpoint(full_sweep, tmp_path):
     """A run killed part-way (its .partial folder holds a checkpoint) is resumed by the
     next start of the sweep, and ends with the numbers of an uninterrupted run."""
-    from coupling.config import load_case
-    from coupling.rigid import run_case
+    from studsim.config import load_case
+    from .conftest import run_summary
     _, full = full_sweep
     f = _write_sweep(tmp_path / "s", shapes=("round",), seeds=(1,))
     run = load_sweep(f)["runs"][0]
     cfg, path = load_case(run["base"], run["sets"])
     out_dir = f.parent / "output" / "runs" / run["run_id"]
-    assert run_case(cfg, out_dir, path, force=True, progress=False, stop_after_steps=300) is None
+    assert run_summary(cfg, out_dir, force=True, progress=False, stop_after_steps=300) is None
     assert (out_dir.with_name(out_dir.name + ".partial") / "checkpoint.npz").exists()
     r = run_sweep(f, workers=1, progress=False, log=lambda *a: None)
     (row,) = _table(r["out"] / "sweep.csv")
@@ -137,7 +137,7 @@ def _shape_runs(variant, kind, means, spread=0.05, seeds=3):
 def test_thesis_checks_of_the_shape_study(tmp_path):
     """Each finding of the thesis is confirmed by seed means that say it, and refused by
     ones that do not; 'beyond 2 SE' needs separations above the seeds' noise."""
-    from coupling.sweep import shapes_analysis
+    from studsim.studies.sweep import shapes_analysis
     # the thesis's picture: round, hex lowest; square highest; cross 15 below square; bladed
     # +60 %, wedge +50 % force; round least force
     rot = {"round": 100, "hex": 104, "wedge": 110, "bladed": 112, "cross": 107, "square": 122}
@@ -169,7 +169,7 @@ def test_unjammed_rotations_are_checked_apart(tmp_path):
     """Rotations that start with more than 200 N·mm on the studs (a lowering jam) are left
     out of the ``rotation-unjammed`` variant, on which the torque checks are made again: a
     jammed round seed hides the thesis's 'round and hex lowest' from the plain means only."""
-    from coupling.sweep import shapes_analysis
+    from studsim.studies.sweep import shapes_analysis
     rows = _shape_runs("rotation", "rotation", {"round": 100, "hex": 102, "square": 115, "wedge": 125}, spread=0.02,
                        seeds=5)
     for r in rows:
@@ -193,7 +193,7 @@ def test_unjammed_rotations_are_checked_apart(tmp_path):
 def test_shape_table_median_is_not_moved_by_one_jammed_run(tmp_path):
     """One seed in five that jams (5x the torque) moves the mean by 80 %, the median not at all;
     the checks file tabulates both."""
-    from coupling.sweep import shapes_analysis
+    from studsim.studies.sweep import shapes_analysis
     rows = _shape_runs("rotation", "rotation", {"round": 100, "square": 120}, spread=0.02, seeds=5)
     jam = next(r for r in rows if r["shape"] == "square" and r["seed"] == 5)
     jam["average_torque_Nmm"] *= 5

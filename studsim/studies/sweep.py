@@ -61,9 +61,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import _toml_value, load_case
-from .errors import UserError
-from .outputs import atomic_write_json, atomic_write_text
+from ..config import _toml_value, load_case
+from ..errors import UserError
+from ..io.outputs import atomic_savefig, atomic_write_json, atomic_write_text
+from ..io.progress import Progress
 
 SWEEP_KEYS = {"description", "base", "seeds", "repeats", "set", "analysis", "grid", "variant", "calibration"}
 VARIANT_KEYS = {"name", "base", "set"}
@@ -188,30 +189,24 @@ def run_one(run: dict, out_dir: str, threads: int) -> dict:
     t0 = time.perf_counter()
     row = _row_head(run)
     try:
-        from .rigid import run_case
-        cfg, path = load_case(run["base"], run["sets"])
-        if cfg["solver"]["threads"] == 0:
-            cfg["solver"]["threads"] = int(threads)
-        driver = None
-        if cfg["coupling"]["scheme"] != "none":
-            from .coupled import CoupledDriver
-            driver = CoupledDriver(cfg)
-        if cfg["protocol"]["kind"] == "angle-of-repose":
-            from .repose import run_repose
-            summary = run_repose(cfg, Path(out_dir), path, force=True, progress=False)
-        elif _can_resume(Path(out_dir), cfg, driver):
+        from ..runner import resolve
+        from ..runner import run as run_case
+        sets = list(run["sets"])
+        cfg, _ = resolve(run["base"], sets)
+        if cfg["solver"]["threads"] == 0:  # the sweep's share of the cores
+            sets.append(f"solver.threads={int(threads)}")
+            cfg, _ = resolve(run["base"], sets)
+        out = Path(out_dir)
+        if _can_resume(out, cfg):
             # a killed sweep: this run left a checkpoint with the same configuration
             row["resumed"] = True
             try:
-                summary = run_case(cfg, Path(out_dir), path, resume=True, progress=False, driver=driver)
+                summary = run_case(run["base"], sets, out, resume=True, progress=False).summary
             except UserError:  # the checkpoint does not fit after all (e.g. a half-written pair): start again
-                if driver is not None:
-                    from .coupled import CoupledDriver
-                    driver = CoupledDriver(cfg)
                 row["resumed"] = False
-                summary = run_case(cfg, Path(out_dir), path, force=True, progress=False, driver=driver)
+                summary = run_case(run["base"], sets, out, force=True, progress=False).summary
         else:
-            summary = run_case(cfg, Path(out_dir), path, force=True, progress=False, driver=driver)
+            summary = run_case(run["base"], sets, out, force=True, progress=False).summary
         atomic_write_json(Path(out_dir) / "sweep_run.json", _marker(run))
         row.update(status="done", error="", **{k: summary.get(k) for k in METRICS})
         if "angle_of_repose_deg" in summary:
@@ -225,13 +220,11 @@ def run_one(run: dict, out_dir: str, threads: int) -> dict:
     return row
 
 
-def _can_resume(out: Path, cfg: dict, driver) -> bool:
+def _can_resume(out: Path, cfg: dict) -> bool:
     """Whether the run into ``out`` left a checkpoint (``<out>.partial/``) written with this
-    very configuration, and its kind of run can resume from one."""
-    from .config import to_toml
+    very configuration."""
+    from ..config import to_toml
     staging = out.with_name(out.name + ".partial")
-    if driver is not None and not driver.checkpointable:
-        return False
     try:
         return (staging / "checkpoint.npz").is_file() and \
             (staging / "config.resolved.toml").read_text() == to_toml(cfg)
@@ -284,23 +277,6 @@ def start_torque_from_timeseries(out_dir: Path):
 
 
 # ------------------------------------------------------------------ the sweep
-class _Bar:
-    def __init__(self, total, enabled):
-        self.bar = None
-        if enabled:
-            from tqdm import tqdm
-            self.bar = tqdm(total=total, unit="run", dynamic_ncols=True, smoothing=0.0)
-
-    def show(self, done, running, failed, n=0):
-        if self.bar:
-            self.bar.set_postfix_str(f"done {done}, running {running}, failed {failed}")
-            self.bar.update(n)
-
-    def close(self):
-        if self.bar:
-            self.bar.close()
-
-
 def run_sweep(sweep_file, out=None, scheduler=None, workers=None, threads_per_run=None, force=False,
               progress=True, limit=None, log=print) -> dict:
     """Run (or resume) a sweep; returns {"rows", "analysis", "ran"} (``ran``: run ids run now).
@@ -355,13 +331,13 @@ def _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress
         nthreads = n
     tpr = int(threads_per_run) if threads_per_run else max(1, ncpu // nthreads) if not scheduler else 1
     ran = []
-    bar = _Bar(len(todo), progress)
+    bar = Progress(len(todo), progress, unit="run", smoothing=0.0)
     failed = 0
     try:
         # in the order of ``todo`` (Dask runs the highest priority first)
         futs = {client.submit(run_one, r, str(out / "runs" / r["run_id"]), tpr, key=f"run-{r['run_id']}",
                               pure=False, priority=len(todo) - rank): r for rank, r in enumerate(todo)}
-        bar.show(0, min(len(futs), nthreads), 0)
+        bar.status(f"done 0, running {min(len(futs), nthreads)}, failed 0")
         done = 0
         for fut in as_completed(futs):
             r = futs[fut]
@@ -374,7 +350,8 @@ def _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress
             done += 1
             failed += row["status"] == "failed"
             _write(sw, out, rows)
-            bar.show(done - failed, min(len(futs) - done, nthreads), failed, 1)
+            bar.status(f"done {done - failed}, running {min(len(futs) - done, nthreads)}, failed {failed}")
+            bar.update(1)
     finally:
         bar.close()
         client.close()
@@ -474,7 +451,7 @@ def shapes_analysis(rows, out: Path):
     ``start_torque_Nmm``, also the variant ``rotation-unjammed``: the rotations that start
     with at most ``JAM_THRESHOLD_NMM`` on the studs (the thesis's torque checks are made
     on both)."""
-    from .plots import shape_rows, shapes_plot
+    from ..io.plots import shape_rows, shapes_plot
     res = {}
     groups = {v: [r for r in rows if r["variant"] == v] for v in dict.fromkeys(r["variant"] for r in rows)}
     rot = groups.get("rotation") or []
@@ -660,6 +637,5 @@ def particle_size_analysis(rows, out: Path):
     axes[1].set_ylabel("Wall time [s]")
     axes[1].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out / "particle_size.png", dpi=120)
-    plt.close(fig)
+    atomic_savefig(fig, out / "particle_size.png", dpi=120)
     return res

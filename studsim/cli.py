@@ -1,6 +1,8 @@
-"""The ``studsim`` command line.
+"""The ``studsim`` command line: ``run``, ``sweep``, ``convergence``, ``calibrate``,
+``geometry``, ``plot``, ``render``, ``lab`` (``studsim -h``).
 
-Sub-commands: ``geometry`` (mesh export).  Each exits 2 with one line on bad input.
+Each sub-command exits 2 with one line on bad input (file, key, value), 3 with one line
+when the run itself fails, 130 when interrupted.
 """
 from __future__ import annotations
 
@@ -9,7 +11,10 @@ import json
 import sys
 from pathlib import Path
 
+from coupling.staggered import CouplingDivergence
+
 from .errors import UserError
+from .io.outputs import atomic_savefig, atomic_write_json
 
 
 def _positive(name):
@@ -28,68 +33,64 @@ def cmd_geometry(args) -> int:
     from geometry import builders
     from geometry.export import write_surface, write_volume
     from geometry.mesh import enclosed_volume
+
+    from .config import defaults, merge
+    from .specs import assembly_spec, bracket_spec
     out = Path(args.out)
-    spec = builders.BracketSpec(shape=args.shape, ring_radius_m=args.ring_radius_mm * 1e-3,
-                                turn_deg=args.turn_deg, include_plate=args.plate,
-                                mesh_size_m=args.mesh_size_mm * 1e-3)
-    bracket = builders.bracket_surface(spec)
-    written = write_surface(bracket, out / f"bracket_{args.shape}")
-    box = builders.box_surface()
+    # the case keys' defaults (defaults.toml), changed by the options given
+    given = {"studs.shape": args.shape, "studs.turn_deg": args.turn_deg, "studs.include_plate": args.plate or None,
+             "studs.facets": 0 if args.mesh_size_mm is not None else None,
+             "studs.ring_radius_m": _mm(args.ring_radius_mm), "studs.mesh_size_m": _mm(args.mesh_size_mm),
+             "fem.mesh_size_m": _mm(args.assembly_mesh_size_mm)}
+    cfg = merge(defaults(), [(k, v) for k, v in given.items() if v is not None], "studsim geometry")
+    bracket = builders.bracket_surface(bracket_spec(cfg))
+    written = write_surface(bracket, out / f"bracket_{cfg['studs']['shape']}")
+    box = builders.box_surface(cfg["bed"]["box_inside_m"], cfg["bed"]["box_wall_height_m"])
     written += write_surface(box, out / "box")
-    info = {"shape": args.shape, "ring_radius_mm": args.ring_radius_mm,
+    info = {"shape": cfg["studs"]["shape"], "ring_radius_mm": cfg["studs"]["ring_radius_m"] * 1e3,
             "bracket_triangles": int(len(bracket.triangles)),
             "stud_volumes_mm3": [enclosed_volume(*_part(bracket, k)) * 1e9 for k in range(3)]}
     if not args.no_assembly:
-        asm = builders.assembly_volume(builders.AssemblySpec(
-            shape=args.shape, ring_radius_m=args.ring_radius_mm * 1e-3, turn_deg=args.turn_deg,
-            mesh_size_m=args.assembly_mesh_size_mm * 1e-3))
-        written += write_volume(asm, out / f"assembly_{args.shape}")
-        written += write_surface(asm.surface_mesh("contact"), out / f"assembly_{args.shape}_contact",
+        asm = builders.assembly_volume(assembly_spec(cfg))
+        written += write_volume(asm, out / f"assembly_{cfg['studs']['shape']}")
+        written += write_surface(asm.surface_mesh("contact"), out / f"assembly_{cfg['studs']['shape']}_contact",
                                  formats=("stl", "vtu"))
         info.update(assembly_nodes=int(len(asm.points)), assembly_tets=int(len(asm.tets)),
                     assembly_volume_mm3=asm.region_volume_m3() * 1e9)
-    (out / f"geometry_{args.shape}.json").write_text(json.dumps(info, indent=2))
+    atomic_write_json(out / f"geometry_{cfg['studs']['shape']}.json", info)
     for p in written:
         print(p)
     return 0
 
 
 def cmd_run(args) -> int:
-    from .config import load_case
-    from .rigid import run_case
-    cfg, path = load_case(args.case, args.set)
-    case_dir = path.parent
-    out = Path(args.out) if args.out else case_dir / "output"
-    if cfg["protocol"]["kind"] == "angle-of-repose":
-        from .repose import run_repose
-        if args.resume:
-            raise UserError(f"{path}: --resume is for the rigid-stud cases; rerun the angle-of-repose case")
-        s = run_repose(cfg, out, path, force=args.force, progress=not args.quiet)
+    from .runner import run
+    r = run(args.case, args.set, args.out, force=args.force, resume=args.resume, progress=not args.quiet)
+    s, out, path = r.summary, r.out, s_case(r)
+    if s["kind"] == "angle-of-repose":
         print(f"{path}: angle of repose {s['angle_of_repose_deg']:.2f} deg (pile {s['pile_height_m'] * 1e3:.1f} mm "
               f"high, base {s['base_diameter_m'] * 1e3:.1f} mm; lab 37.2-38.8 deg) -> {out}")
         return 0
-    driver = None
-    if cfg["coupling"]["scheme"] != "none":
-        from .coupled import CoupledDriver
-        driver = CoupledDriver(cfg)
-    summary = run_case(cfg, out, path, force=args.force, resume=args.resume, progress=not args.quiet,
-                       driver=driver)
-    key = "average_torque_Nmm" if summary["kind"] == "rotation" else "average_force_N"
+    key = "average_torque_Nmm" if s["kind"] == "rotation" else "average_force_N"
     mkey = key.replace("average", "maximum")
-    print(f"{path}: {key} = {summary[key]:.4g}, {mkey} = {summary[mkey]:.4g} "
-          f"({summary['spheres']} spheres, {summary['steps']} steps, {summary['wall_time_s']:.1f} s) -> {out}")
+    print(f"{path}: {key} = {s[key]:.4g}, {mkey} = {s[mkey]:.4g} "
+          f"({s['spheres']} spheres, {s['steps']} steps, {s['wall_time_s']:.1f} s) -> {out}")
     return 0
 
 
+def s_case(r) -> str:
+    return r.summary.get("case") or "case"
+
+
 def cmd_convergence(args) -> int:
-    from .convergence import parse_seeds, run_study
+    from .studies.convergence import parse_seeds, run_study
     run_study(args.case, args.vary, args.set, args.out, force=args.force, progress=not args.quiet,
               seeds=parse_seeds(args.seeds))
     return 0
 
 
 def cmd_render(args) -> int:
-    from .render import render_output
+    from .io.render import render_output
     try:
         w, h = (int(x) for x in args.size.split(","))
     except ValueError:
@@ -101,7 +102,7 @@ def cmd_render(args) -> int:
 
 def cmd_plot(args) -> int:
     import csv
-    from .plots import shape_table, shapes_figure, timeseries_figure
+    from .io.plots import shape_table, shapes_figure, timeseries_figure
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     timeseries_figure(args.runs, args.reference, out / "timeseries.png")
@@ -118,7 +119,7 @@ def cmd_plot(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from .sweep import run_sweep
+    from .studies.sweep import run_sweep
     if args.scheduler and args.workers:
         raise UserError("sweep: give --scheduler ADDRESS or --workers N, not both")
     r = run_sweep(args.sweep, args.out, args.scheduler, args.workers, args.threads_per_run, args.force,
@@ -142,7 +143,7 @@ def _floats(name):
 
 
 def cmd_calibrate(args) -> int:
-    from .calibrate import calibrate
+    from .studies.calibrate import calibrate
     if args.target is None and args.lab is None:
         raise UserError("calibrate: give --target N.mm or --lab FOLDER")
     target, target_max = args.target, args.target_max
@@ -159,7 +160,6 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_lab(args) -> int:
-    from .outputs import atomic_write_json
     from .postprocess import compare_folders, process_lab_folder
     a = process_lab_folder(Path(args.folder))
     res = {k: v for k, v in a.items() if not k.startswith("_")}
@@ -187,9 +187,12 @@ def cmd_lab(args) -> int:
     ax.set_ylabel("Torque [N.mm]")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(out / "lab_torque.png", dpi=120)
-    plt.close(fig)
+    atomic_savefig(fig, out / "lab_torque.png", dpi=120)
     return 0
+
+
+def _mm(v):
+    return None if v is None else v * 1e-3
 
 
 def _part(m, k):
@@ -202,12 +205,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="studsim", description="Football studs in artificial turf: DEM-FEM pipeline.")
     sub = p.add_subparsers(dest="command", required=True)
     g = sub.add_parser("geometry", help="write bracket, box and assembly meshes for a stud shape")
-    g.add_argument("--shape", choices=SHAPES, default="round")
+    g.add_argument("--shape", choices=SHAPES, help="stud shape (default: studs.shape of defaults.toml)")
     g.add_argument("--out", required=True, help="output folder")
-    g.add_argument("--ring-radius-mm", type=_positive("--ring-radius-mm"), default=20.0)
-    g.add_argument("--turn-deg", type=float, default=0.0, help="turn of each stud about its own axis")
-    g.add_argument("--mesh-size-mm", type=_positive("--mesh-size-mm"), default=1.5)
-    g.add_argument("--assembly-mesh-size-mm", type=_positive("--assembly-mesh-size-mm"), default=4.0)
+    g.add_argument("--ring-radius-mm", type=_positive("--ring-radius-mm"), help="default: studs.ring_radius_m")
+    g.add_argument("--turn-deg", type=float, help="turn of each stud about its own axis (default: studs.turn_deg)")
+    g.add_argument("--mesh-size-mm", type=_positive("--mesh-size-mm"),
+                   help="mesh the bracket with gmsh at this size (default: studs.facets, the exact faceted studs)")
+    g.add_argument("--assembly-mesh-size-mm", type=_positive("--assembly-mesh-size-mm"),
+                   help="FEM assembly mesh size (default: fem.mesh_size_m)")
     g.add_argument("--plate", action="store_true", help="include the bracket plate in the DEM wall")
     g.add_argument("--no-assembly", action="store_true", help="skip the FEM tet mesh")
     g.set_defaults(func=cmd_geometry)
@@ -286,6 +291,9 @@ def main(argv=None) -> int:
     try:
         return args.func(args)
     except UserError as e:
+        print(f"studsim: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except CouplingDivergence as e:
         print(f"studsim: error: {e}", file=sys.stderr)
         return e.exit_code
     except (ValueError, FloatingPointError) as e:

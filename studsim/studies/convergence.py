@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import load_case, parse_set
-from .errors import UserError
-from .outputs import atomic_write_text
+from ..config import load_case, parse_set
+from ..errors import UserError
+from ..io.outputs import atomic_savefig, atomic_write_text
 
 METRICS = ("average_torque_Nmm", "maximum_torque_Nmm", "average_force_N", "peak_von_mises_MPa",
            "max_tip_deflection_mm", "max_foot_force_N", "max_foot_moment_z_Nmm", "wall_time_s")
@@ -71,8 +71,7 @@ def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=Fals
     standard deviation) and the change of the mean against the finest run with its
     standard error (``<metric>_change_se_percent``); the observed order uses only changes
     larger than two standard errors."""
-    from .coupled import CoupledDriver
-    from .rigid import run_case
+    from ..runner import run
     key, values = parse_vary(vary)
     cfg0, path = load_case(case, list(sets))
     out = Path(out) if out else path.parent / "convergence"
@@ -83,14 +82,13 @@ def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=Fals
         per_seed = []
         for seed in (seeds or [None]):
             extra = [f"{key}={lit}"] + ([f"solver.seed={seed}"] if seed is not None else [])
-            cfg, _ = load_case(case, [*sets, *extra])
+            load_case(case, [*sets, *extra])  # every variant's keys checked before the first run
             run_dir = out / f"{key}={v}" / (f"seed{seed}" if seed is not None else "")
             sfile = run_dir / "summary.json"
             if sfile.exists() and not force:
                 summary = json.loads(sfile.read_text())
             else:
-                driver = CoupledDriver(cfg) if cfg["coupling"]["scheme"] != "none" else None
-                summary = run_case(cfg, run_dir, path, force=True, progress=progress, driver=driver)
+                summary = run(case, [*sets, *extra], run_dir, force=True, progress=progress).summary
             per_seed.append(_metrics(summary))
         row = {key: v, "seeds": len(per_seed)}
         for m in METRICS:
@@ -183,6 +181,5 @@ def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=Fals
         ax.set_ylabel("|change to finest| / finest")
         ax.legend(fontsize=7)
         fig.tight_layout()
-        fig.savefig(out / "convergence.png", dpi=110)
-        plt.close(fig)
+        atomic_savefig(fig, out / "convergence.png", dpi=110)
     return rows, orders

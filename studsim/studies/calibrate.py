@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import postprocess as pp
-from .config import load_case
-from .errors import UserError
-from .outputs import atomic_write_json
-from .rigid import run_case
+from .. import postprocess as pp
+from ..config import load_case
+from ..errors import UserError
+from ..io.outputs import atomic_savefig, atomic_write_json
+from ..runner import run
 
 
 def calibrate(case, densities, target_avg, target_max=None, seeds=(1,), sets=(), out=None, force=False,
@@ -32,12 +32,12 @@ def calibrate(case, densities, target_avg, target_max=None, seeds=(1,), sets=(),
     runs = []
     for rho in densities:
         for seed in seeds:
-            cfg, _ = load_case(case, [*sets, f"materials.infill.density_kg_m3={rho}", f"solver.seed={seed}"])
+            sets_run = [*sets, f"materials.infill.density_kg_m3={rho}", f"solver.seed={seed}"]
             run_out = out / f"rho{rho:g}_seed{seed}"
             if (run_out / "summary.json").exists() and not force:
                 s = json.loads((run_out / "summary.json").read_text())
-            else:
-                s = run_case(cfg, run_out, path, force=True, progress=progress)
+            else:  # the case's own kind of run (a coupled case calibrates coupled)
+                s = run(case, sets_run, run_out, force=True, progress=progress).summary
             runs.append({"density_kg_m3": rho, "seed": seed, "average_torque_Nmm": s["average_torque_Nmm"],
                          "maximum_torque_Nmm": s["maximum_torque_Nmm"]})
     res, mean = calibration_from_runs(runs, densities, target_avg, target_max)
@@ -94,5 +94,4 @@ def _plot(out, res, mean, densities):
     ax.set_ylabel("Torque [N.mm]")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "calibration.png", dpi=120)
-    plt.close(fig)
+    atomic_savefig(fig, out / "calibration.png", dpi=120)

@@ -21,8 +21,11 @@ from geometry.builders import floor_surface, funnel_surface
 
 from . import __version__
 from .config import to_toml
-from .outputs import atomic_write_json, atomic_write_text, git_commit, prepare_staging, publish, write_csv
-from .rigid import _dt_for, material
+from .io.outputs import (atomic_savefig, atomic_write_json, atomic_write_text, git_commit, prepare_staging, publish,
+                         write_csv)
+from .io.progress import Progress
+from .scene_build import time_step_for
+from .specs import material
 
 LAB_ANGLES_DEG = (38.8, 38.1, 37.2)  # Table 3.2
 
@@ -89,18 +92,13 @@ def run_repose(cfg: dict, out: Path, case_path=None, force=False, progress=True)
     sc.add_spheres(pts, r, mi)
     half = rp["floor_size_m"] / 2
     sc.domain = (np.array([-half, -half, -2 * r]), np.array([half, half, z0 + col_h + 0.1]))
-    dt, why = _dt_for(sc, cfg, 0.0)
+    dt, why = time_step_for(sc, cfg, 0.0)
     sc.set_time_step(dt)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=rp["max_steps"], unit="step", desc="pour", dynamic_ncols=True)
-    steps = settle(sc, s["settle_ke_per_sphere_J"], rp["max_steps"], min_steps=min(20000, rp["max_steps"]),
-                   chunk=1000, progress=(lambda d: bar.update(d - bar.n)) if bar else None)
-    if bar:
-        bar.close()
-    P = sc._pairs
-    members = pile_cluster(sc.pos, sc.radius, P["i"], P["j"], P["on"])
+    with Progress(rp["max_steps"], progress, desc="pour") as bar:
+        steps = settle(sc, s["settle_ke_per_sphere_J"], rp["max_steps"], min_steps=min(20000, rp["max_steps"]),
+                       chunk=1000, progress=bar.update_to if progress else None)
+    pi, pj = sc.pair_forces()[:2]
+    members = pile_cluster(sc.pos, sc.radius, pi, pj, np.ones(len(pi), dtype=bool))
     angle, height, diam = measure_angle(sc.pos, sc.radius, members, H)
     summary = {"case": str(case_path) if case_path else None, "kind": "angle-of-repose",
                "angle_of_repose_deg": angle, "pile_height_m": height, "base_diameter_m": diam,
@@ -140,5 +138,4 @@ def _plot(folder, sc, members, summary):
     ax.set_ylabel("z [mm]")
     ax.set_title(f"angle of repose {ang:.1f} deg (lab {min(LAB_ANGLES_DEG)}-{max(LAB_ANGLES_DEG)} deg)")
     fig.tight_layout()
-    fig.savefig(folder / "pile.png", dpi=120)
-    plt.close(fig)
+    atomic_savefig(fig, folder / "pile.png", dpi=120)

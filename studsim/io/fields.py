@@ -27,13 +27,14 @@ readable collection of the frames it finished.
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
 from geometry.mesh import triangle_areas, triangle_normals
+
+from .outputs import atomic_path, atomic_write_text
 
 
 def _f4(a):
@@ -44,16 +45,15 @@ def _save(mesh, path: Path):
     """VTK XML, raw appended binary data, zlib-compressed (no base64), written to a temporary
     name and moved into place."""
     import vtk
-    tmp = path.with_name(path.stem + ".part" + path.suffix)
-    w = vtk.vtkXMLPolyDataWriter() if path.suffix == ".vtp" else vtk.vtkXMLUnstructuredGridWriter()
-    w.SetInputData(mesh)
-    w.SetFileName(str(tmp))
-    w.SetDataModeToAppended()
-    w.EncodeAppendedDataOff()
-    w.SetCompressorTypeToZLib()
-    if not w.Write():
-        raise OSError(f"{path}: VTK could not write the file")
-    os.replace(tmp, path)
+    with atomic_path(path, path.suffix) as tmp:
+        w = vtk.vtkXMLPolyDataWriter() if path.suffix == ".vtp" else vtk.vtkXMLUnstructuredGridWriter()
+        w.SetInputData(mesh)
+        w.SetFileName(str(tmp))
+        w.SetDataModeToAppended()
+        w.EncodeAppendedDataOff()
+        w.SetCompressorTypeToZLib()
+        if not w.Write():
+            raise OSError(f"{path}: VTK could not write the file")
 
 
 def write_pvd(path: Path, entries):
@@ -63,9 +63,7 @@ def write_pvd(path: Path, entries):
     for t, f in entries:
         lines.append(f'    <DataSet timestep="{t:.9g}" group="" part="0" file={quoteattr(str(f))}/>')
     lines += ["  </Collection>", "</VTKFile>", ""]
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, path)
+    atomic_write_text(path, "\n".join(lines))
 
 
 def read_pvd(path: Path):
@@ -76,20 +74,6 @@ def read_pvd(path: Path):
     for ds in root.iter("DataSet"):
         out.append((float(ds.get("timestep")), Path(path).parent / ds.get("file")))
     return out
-
-
-def sphere_contact_counts(scene) -> np.ndarray:
-    n = scene.n_spheres
-    c = np.zeros(n, dtype=np.int64)
-    P = scene._pairs
-    on = P["on"].astype(bool)
-    np.add.at(c, P["i"][on], 1)
-    np.add.at(c, P["j"][on], 1)
-    S = scene._slots
-    v = S["valid"].astype(bool)
-    sph = np.repeat(np.arange(n), np.diff(S["start"]))
-    np.add.at(c, sph[v], 1)
-    return c
 
 
 class FieldWriter:
@@ -177,7 +161,7 @@ class FieldWriter:
         if scene.fibres is not None:
             self._add("fibres", self._fibre_mesh(scene.fibres), f"fibres_{k:05d}.vtp", t_run_s)
         # walls
-        scene._place_vertices()
+        scene.place_wall_vertices()
         moving = [w for w in range(len(scene.wall_names)) if w not in self.static_walls]
         static = [w for w in range(len(scene.wall_names)) if w not in moving]
         tf = scene.triangle_forces()
@@ -205,7 +189,7 @@ class FieldWriter:
         cloud["angular_velocity_rad_s"] = _f4(scene.angvel)
         sf = getattr(scene, "sphere_force", None)
         cloud["force_N"] = _f4(sf if sf is not None and len(sf) == scene.n_spheres else np.zeros((scene.n_spheres, 3)))
-        cloud["contacts"] = sphere_contact_counts(scene).astype(np.int32)
+        cloud["contacts"] = scene.sphere_contact_counts().astype(np.int32)
         cloud["displacement_m"] = _f4(scene.pos - (self.pos0 if self.pos0 is not None else scene.pos))
         self._add("particles", cloud, f"particles_{k:05d}.vtp", t_run_s)
         if self.contact_network:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import UserError
+from ..errors import UserError
 from .fields import read_pvd
 
 PRESETS = ("studs-below", "section", "fem-stress")

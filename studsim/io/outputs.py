@@ -10,21 +10,38 @@ import json
 import os
 import shutil
 import subprocess
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from .errors import UserError
+from ..errors import UserError
+
+
+@contextmanager
+def atomic_path(path: Path, suffix: str = ""):
+    """The one atomic writer: yields a temporary path beside ``path`` (ending in ``suffix``
+    too, for writers that insist on an extension); when the block ends it is flushed to
+    disk and renamed over ``path``, and on an error it is removed, so ``path`` is always
+    either the old file or the whole new one."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.tmp{suffix}")
+    try:
+        yield tmp
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def atomic_write_text(path: Path, text: str):
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(text)
 
 
 def atomic_write_json(path: Path, obj):
@@ -44,18 +61,30 @@ def _json_default(o):
 
 
 def atomic_savez(path: Path, **arrays):
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    with atomic_path(path, ".npz") as tmp:
+        np.savez(tmp, **arrays)
+
+
+def atomic_pickle(path: Path, obj):
+    import pickle
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        pickle.dump(obj, fh, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def atomic_savefig(fig, path: Path, dpi: int = 120):
+    """Save a matplotlib figure atomically and close it."""
+    import matplotlib.pyplot as plt
+    with atomic_path(path, Path(path).suffix) as tmp:
+        fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
 
 
 def write_csv(path: Path, columns: dict[str, np.ndarray], fmt="%.9g"):
+    """A table of equal-length columns, one header line of the names (units in the names)."""
     names = list(columns)
     data = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
-    tmp = Path(path).with_name(Path(path).name + ".tmp")
-    np.savetxt(tmp, data, delimiter=",", header=",".join(names), comments="", fmt=fmt)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, data, delimiter=",", header=",".join(names), comments="", fmt=fmt)
 
 
 def prepare_staging(out: Path, force: bool, resume: bool) -> Path:

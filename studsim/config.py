@@ -1,6 +1,6 @@
 """Case configuration: package defaults -> case file -> ``--set key=value``.
 
-Strict: every key must exist in the defaults (:file:`coupling/defaults.toml`) with a
+Strict: every key must exist in the defaults (:file:`studsim/defaults.toml`) with a
 value of the same type; unknown keys and bad values raise :class:`UserError` with one
 line that names the file, the key and the value.
 """
@@ -49,7 +49,7 @@ RANGES = {"lean_deg": (0.0, 45.0), "poisson_continuum": (0.0, 0.4999), "damping"
 
 
 def defaults() -> dict:
-    return tomllib.loads(files("coupling").joinpath("defaults.toml").read_text())
+    return tomllib.loads(files("studsim").joinpath("defaults.toml").read_text())
 
 
 def _flatten(d, prefix=""):

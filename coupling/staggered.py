@@ -42,106 +42,57 @@ Schemes (``coupling.scheme``):
 from __future__ import annotations
 
 import collections
-import hashlib
-import math
-import os
 import time
-from pathlib import Path
 
 import numpy as np
 
 from dem.scene import Records, Scene
-from geometry.builders import AssemblySpec, assembly_volume
 from geometry.mesh import SurfaceMesh
-from .errors import UserError
-from .outputs import atomic_savez, atomic_write_json, write_csv
-from .rigid import RigidDriver
+
+from .driver import KinematicDriver
+from .settings import CouplingSettings
 
 
-class CouplingDivergence(UserError):
-    """The explicit scheme diverged."""
+class CouplingDivergence(RuntimeError):
+    """The coupled answer diverged (explicit scheme) or became non-finite (implicit).
+    The message is one line naming the step, the time and what to change."""
+
+    exit_code = 2
 
 
-def fem_materials(cfg) -> dict:
-    from fem.materials import ElasticMaterial
-    f = cfg["fem"]
-    return {k: ElasticMaterial(f[k]["young_Pa"], f[k]["poisson"], f[k]["density_kg_m3"], k)
-            for k in ("stud", "sole", "foot")}
+class StaggeredDriver(KinematicDriver):
+    """The stud wall as the deformable assembly's stud surface, coupled to the FEM.
 
-
-def assembly_mesh(cfg):
-    st, f = cfg["studs"], cfg["fem"]
-    spec = AssemblySpec(shape=st["shape"], ring_radius_m=st["ring_radius_m"], turn_deg=st["turn_deg"],
-                        mesh_size_m=f["mesh_size_m"], tip_mesh_size_m=f["tip_mesh_size_m"] or None,
-                        curvature_points=f["curvature_points"], foot_thickness_m=f["foot_thickness_m"])
-    vm = assembly_volume(spec)
-    vm.surfaces["studs"] = np.vstack([vm.surfaces[f"stud_{k}"] for k in range(3)])
-    return vm
-
-
-def cache_dir() -> Path:
-    d = Path(os.environ.get("STUDSIM_CACHE", Path.home() / ".cache" / "studsim"))
-    d.mkdir(parents=True, exist_ok=True)
-    return d
-
-
-def surface_compliance(model, block: int = 256, progress=None) -> np.ndarray:
-    """Dense compliance (3 n, 3 n) [m/N] of the load nodes: u_i = C_ij F_j, node-major
-    (index 3 node + component), from the factorized stiffness (``block`` RHS at a time)."""
-    if model._factor is None:
-        model.factorize()
-    nl = len(model.load_nodes)
-    n = 3 * nl
-    vd = model.basis.nodal_dofs[:, model.load_nodes].T.ravel()
-    C = np.empty((n, n))
-    for s in range(0, n, block):
-        cols = np.arange(s, min(n, s + block))
-        F = np.zeros((nl, 3, len(cols)))
-        F[cols // 3, cols % 3, np.arange(len(cols))] = 1.0
-        f = model.load_vector(F)
-        U = np.zeros((model.ndofs, len(cols)))
-        U[model.free] = model._factor.solve(f[model.free])
-        C[:, cols] = U[vd]
-        if progress:
-            progress(min(n, s + block), n)
-    return C
-
-
-def _model_key(vm, model, materials) -> str:
-    h = hashlib.sha1()
-    for a in (vm.points, vm.tets, vm.region, model.load_nodes, model.fixed):
-        h.update(np.ascontiguousarray(a).tobytes())
-    h.update(repr(sorted((k, m.young_Pa, m.poisson) for k, m in materials.items())).encode())
-    h.update(str(model.order).encode())
-    return h.hexdigest()[:16]
-
-
-class CoupledDriver(RigidDriver):
-    """Run hooks of ``coupling.rigid.run_case`` for the deformable assembly."""
+    ``settings``: the loop's (:class:`coupling.settings.CouplingSettings`); ``vm``: the
+    assembly's tet mesh (regions ``stud_k``, ``sole``, ``foot``; surfaces ``stud_k``,
+    ``foot_top``); ``materials``: region key -> :class:`fem.materials.ElasticMaterial`;
+    ``fem_order`` and ``fem_backend`` as :class:`fem.model.ElasticModel` takes them;
+    ``mesh_s``: the wall time the mesh took [s] (reported); ``log``: one-line messages
+    (the fallbacks)."""
 
     checkpointable = True
 
-    def __init__(self, cfg, log=print, vm=None):
-        self.cfg = cfg
-        c = cfg["coupling"]
-        self.scheme = c["scheme"]
-        self.n_sub = int(c["n_sub"])
-        self.relax = float(c["relaxation"])
-        self.tol = float(c["tolerance"])
-        self.max_iter = int(c["max_iterations"])
-        self.max_u = float(c["max_displacement_m"])
-        self.field_interval_s = float(c["field_interval_s"])
-        self.elastic_rate = bool(c["elastic_rate"])
-        self.fallback = c["fallback"]
-        self.fallback_steps = int(c["fallback_steps"])
+    def __init__(self, settings: CouplingSettings, vm, materials: dict, fem_order: int = 2,
+                 fem_backend: str = "auto", mesh_s: float = 0.0, log=print):
+        c = settings
+        self.settings = settings
+        self.scheme = c.scheme
+        self.n_sub = c.n_sub
+        self.relax = c.relaxation
+        self.tol = c.tolerance
+        self.max_iter = c.max_iterations
+        self.max_u = c.max_displacement_m
+        self.field_interval_s = c.field_interval_s
+        self.elastic_rate = c.elastic_rate
+        self.fallback = c.fallback
+        self.fallback_steps = c.fallback_steps
         self.log = log
-        t0 = time.perf_counter()
-        if vm is None:
-            self.vm = assembly_mesh(cfg)
-        else:
-            self.vm = vm
-            vm.surfaces.setdefault("studs", np.vstack([vm.surfaces[f"stud_{k}"] for k in range(3)]))
-        self.mesh_s = time.perf_counter() - t0
+        self.vm = vm
+        vm.surfaces.setdefault("studs", np.vstack([vm.surfaces[f"stud_{k}"] for k in range(3)]))
+        self.materials = materials
+        self.fem_order = fem_order
+        self.fem_backend = fem_backend
+        self.mesh_s = mesh_s
         self.model = None
         self.C = None
         self.fem_setup_s = 0.0
@@ -167,34 +118,22 @@ class CoupledDriver(RigidDriver):
 
     # ----------------------------------------------------------------- set-up
     def _setup_fem(self):
+        from fem.condensation import cached_surface_compliance
         from fem.model import ElasticModel
         t0 = time.perf_counter()
-        mats = fem_materials(self.cfg)
-        f = self.cfg["fem"]
-        self.model = ElasticModel(self.vm, mats, order=f["order"], load_surface="studs", backend=f["backend"])
-        key = _model_key(self.vm, self.model, mats)
-        path = cache_dir() / f"compliance-{key}.npy"
-        if path.exists():
-            self.C = np.load(path)
-            self.compliance_cached = True
-        else:
-            self.model.factorize()
-            self.C = surface_compliance(self.model)
-            tmp = path.with_suffix(".tmp.npy")
-            np.save(tmp, self.C)
-            tmp.replace(path)
-            self.compliance_cached = False
+        self.model = ElasticModel(self.vm, self.materials, order=self.fem_order, load_surface="studs",
+                                  backend=self.fem_backend)
+        self.C, self.compliance_cached = cached_surface_compliance(self.vm, self.model, self.materials)
         self.fem_setup_s = time.perf_counter() - t0
 
-    def add_walls(self, scene: Scene, cfg, tip_z: float) -> int:
+    def add_walls(self, scene: Scene, material: int, tip_z_m: float) -> int:
         tri = self.vm.surfaces["studs"]
         nodes = np.unique(tri)
         local = np.searchsorted(nodes, tri)
         self.nodes = nodes
         mesh = SurfaceMesh(self.vm.points[nodes].copy(), local)
-        ms = [m.name for m in scene.materials].index("steel")
-        w = scene.add_wall(mesh, ms, name="studs", pivot=(0.0, 0.0, 0.0))
-        scene.move_wall(w, (0.0, 0.0, tip_z))
+        w = scene.add_wall(mesh, material, name="studs", pivot=(0.0, 0.0, 0.0))
+        scene.move_wall(w, (0.0, 0.0, tip_z_m))
         self.wall = w
         self.u = np.zeros((len(nodes), 3))
         self.u_prev = self.u.copy()
@@ -454,8 +393,6 @@ class CoupledDriver(RigidDriver):
 
     def full_fields(self, F, t):
         """Full FEM solve for the fields at an output time: peak von Mises per region."""
-        if self.model._factor is None:
-            self.model.factorize()
         t0 = time.perf_counter()
         u = self.model.solve(F)
         fl = self.model.fields(u)
@@ -463,11 +400,14 @@ class CoupledDriver(RigidDriver):
         return {"time_s": float(t), "peak_von_mises_Pa": fl["peak_von_mises_Pa"], "u": u}
 
     # ---------------------------------------------------------------- outputs
-    def finish(self, staging: Path, cfg, summary: dict, S: dict):
+    def finish(self, summary: dict) -> dict:
+        """The coupling's keys in ``summary['coupling']``; outputs coupling.csv (per coupling
+        step), fem_fields.csv (peak von Mises per region at the field interval) and
+        fem_displacement.npz (the nodal displacement fields)."""
         summary["coupling"] = {"scheme": self.scheme, "n_sub": self.n_sub, "relaxation": self.relax,
                                "mesh_s": self.mesh_s}
         if self.scheme == "rigid" or not self.rows:
-            return
+            return {}
         rows = self.rows
         cols = {"time_s": np.array([r["time_s"] for r in rows]),
                 "iterations": np.array([r["iterations"] for r in rows]),
@@ -484,15 +424,13 @@ class CoupledDriver(RigidDriver):
             cols[f"foot_force_{ax}_N"] = ff[:, c]
         for c, ax in enumerate("xyz"):
             cols[f"foot_moment_{ax}_Nmm"] = fm[:, c] * 1e3
-        write_csv(staging / "coupling.csv", cols)
         regions = sorted(self.fields[0]["peak_von_mises_Pa"]) if self.fields else []
         fc = {"time_s": np.array([f["time_s"] for f in self.fields])}
         for r in regions:
             fc[f"peak_von_mises_{r}_MPa"] = np.array([f["peak_von_mises_Pa"][r] for f in self.fields]) * 1e-6
-        write_csv(staging / "fem_fields.csv", fc)
+        files = {"coupling.csv": cols, "fem_fields.csv": fc}
         if self.fields:
-            atomic_savez(staging / "fem_displacement.npz", time_s=fc["time_s"],
-                         u=np.array([f["u"] for f in self.fields]))
+            files["fem_displacement.npz"] = {"time_s": fc["time_s"], "u": np.array([f["u"] for f in self.fields])}
         tipmag = np.linalg.norm(tips, axis=2)
         peak = {r: float(fc[f"peak_von_mises_{r}_MPa"].max()) for r in regions}
         summary["coupling"].update({
@@ -510,31 +448,4 @@ class CoupledDriver(RigidDriver):
             "fem_setup_s": self.fem_setup_s, "fem_solve_s": self.solve_s, "dem_s": self.dem_s,
             "snapshot_s": self.snapshot_s,
         })
-        if cfg["record"]["plots"]:
-            self._plot(staging, cols, fc, regions)
-
-    def _plot(self, folder, cols, fc, regions):
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
-        t = cols["time_s"]
-        for k in range(3):
-            mag = np.sqrt(sum(cols[f"tip_{k}_{a}_mm"] ** 2 for a in "xyz"))
-            ax[0].plot(t, mag, label=f"stud {k}")
-        ax[0].set_ylabel("tip deflection [mm]")
-        ax[0].legend(fontsize=8)
-        for r in regions:
-            ax[1].plot(fc["time_s"], fc[f"peak_von_mises_{r}_MPa"], label=r)
-        ax[1].set_ylabel("peak von Mises [MPa]")
-        ax[1].legend(fontsize=8)
-        ax[2].plot(t, cols["foot_moment_z_Nmm"], label="foot moment z [N.mm]")
-        ax[2].plot(t, cols["foot_force_z_N"] * 10, label="foot force z x10 [N]")
-        ax[2].legend(fontsize=8)
-        for a in ax:
-            a.set_xlabel("Time [s]")
-        fig.tight_layout()
-        tmp = folder / "coupling.tmp.png"
-        fig.savefig(tmp, dpi=110)
-        plt.close(fig)
-        tmp.replace(folder / "coupling.png")
+        return files

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import UserError
+from ..errors import UserError
+from .outputs import atomic_savefig
 
 SHAPE_ORDER = ("round", "square", "hex", "wedge", "cross", "bladed")
 
@@ -72,8 +73,7 @@ def timeseries_figure(run_dirs, references=(), out: Path | None = None):
     ax.grid(alpha=0.3)
     fig.tight_layout()
     if out:
-        fig.savefig(out, dpi=120)
-    plt.close(fig)
+        atomic_savefig(fig, out, dpi=120)
     return out
 
 
@@ -143,5 +143,65 @@ def shapes_plot(rows, kind, out: Path | None = None, title: str = ""):
         ax.set_title(f"{title + ': ' if title else ''}{m} by stud shape (% vs round)", fontsize=10)
     fig.tight_layout()
     if out:
-        fig.savefig(out, dpi=120)
-    plt.close(fig)
+        atomic_savefig(fig, out, dpi=120)
+
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def run_figure(path: Path, S, main, summary):
+    """One run's figure: the resisting torque or force of its main phase, raw, filtered
+    and its average; beside it the lowering's vertical force against depth."""
+    plt = _pyplot()
+    d = S[main]
+    fig, axes = plt.subplots(1, 2 if "lower" in S else 1, figsize=(11, 4), squeeze=False)
+    ax = axes[0, 0]
+    unit = "Torque [N.mm]" if main == "rotate" else "Force [N]"
+    ax.plot(d["phase_time_s"], d["resist"], color="0.75", lw=0.5, label="raw")
+    ax.plot(d["phase_time_s"], d["resist_filt"], color="C0", lw=1.5, label="filtered (20 Hz)")
+    key = "average_torque_Nmm" if main == "rotate" else "average_force_N"
+    mkey = key.replace("average", "maximum")
+    ax.axhline(summary[key], color="C1", ls="--", lw=1, label=f"average {summary[key]:.4g}")
+    ax.set_title(f"{summary['shape']} studs, {main}: max {summary[mkey]:.4g}")
+    ax.set_xlabel("Time [s]")
+    ax.set_ylabel(unit)
+    ax.legend(fontsize=8)
+    if "lower" in S:
+        lo = S["lower"]
+        ax2 = axes[0, 1]
+        ax2.plot(lo["depth_m"] * 1e3, lo["resist"], color="0.75", lw=0.5)
+        ax2.plot(lo["depth_m"] * 1e3, lo["resist_filt"], color="C2")
+        ax2.set_xlabel("Depth [mm]")
+        ax2.set_ylabel("Vertical force on studs [N]")
+        ax2.set_title("lowering")
+    fig.tight_layout()
+    atomic_savefig(fig, path, dpi=120)
+
+
+def coupling_figure(path: Path, cols: dict, fc: dict):
+    """A coupled run's figure from its coupling.csv and fem_fields.csv columns: tip
+    deflection of each stud, peak von Mises by region, the foot proxy's moment and force."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
+    t = cols["time_s"]
+    for k in range(3):
+        mag = np.sqrt(sum(cols[f"tip_{k}_{a}_mm"] ** 2 for a in "xyz"))
+        ax[0].plot(t, mag, label=f"stud {k}")
+    ax[0].set_ylabel("tip deflection [mm]")
+    ax[0].legend(fontsize=8)
+    for name in fc:
+        if name.startswith("peak_von_mises_"):
+            ax[1].plot(fc["time_s"], fc[name], label=name[len("peak_von_mises_"):-len("_MPa")])
+    ax[1].set_ylabel("peak von Mises [MPa]")
+    ax[1].legend(fontsize=8)
+    ax[2].plot(t, cols["foot_moment_z_Nmm"], label="foot moment z [N.mm]")
+    ax[2].plot(t, cols["foot_force_z_N"] * 10, label="foot force z x10 [N]")
+    ax[2].legend(fontsize=8)
+    for a in ax:
+        a.set_xlabel("Time [s]")
+    fig.tight_layout()
+    atomic_savefig(fig, path, dpi=110)

@@ -1,0 +1,34 @@
+"""studsim: football studs in artificial turf, DEM infill + FEM studs, after the thesis of
+J. Rittenhouse (WMU 2018).
+
+The application package: the command line (:mod:`studsim.cli`), the case config
+(:mod:`studsim.config`, defaults in ``defaults.toml``), the one run entry point
+(:func:`run`, :mod:`studsim.runner`), the studies (:mod:`studsim.studies`) and the
+outputs (:mod:`studsim.io`).  The physics lives in the libraries beside it:
+:mod:`geometry`, :mod:`dem`, :mod:`fem` and :mod:`coupling`.
+
+    >>> import studsim
+    >>> r = studsim.run("cases/infill-rotation", overrides={"solver.seed": 2}, out="runs/seed2")
+    >>> r.summary["average_torque_Nmm"], r.table()["torque_z_Nmm"]
+"""
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("studsim")
+except PackageNotFoundError:  # running from a source tree without install
+    __version__ = "0.0.0+src"
+
+
+def run(case, overrides=None, out=None, **kw):
+    """Run a case; see :func:`studsim.runner.run`."""
+    from .runner import run as _run
+    return _run(case, overrides, out, **kw)
+
+
+def load_run(folder):
+    """A finished run's :class:`studsim.runner.Result`."""
+    from .runner import load_run as _load
+    return _load(folder)
+
+
+__all__ = ["run", "load_run", "__version__"]

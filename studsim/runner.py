@@ -1,0 +1,136 @@
+"""The one entry point of a run: :func:`run` resolves a case, picks what runs it and returns
+a :class:`Result`.  Every caller (``studsim run``, sweeps, convergence studies, the
+calibration, the validation scripts) comes through here, so a case kind is dispatched in
+one place:
+
+- ``protocol.kind = "angle-of-repose"``: the funnel test (:mod:`studsim.repose_run`);
+- any other kind (rotation, push): the stud protocol (:mod:`studsim.stud_run`) with the
+  stud wall of :func:`make_driver`: ``coupling.scheme = "none"`` the kinematic bracket
+  (:class:`coupling.driver.KinematicDriver`), ``rigid`` / ``explicit`` / ``implicit`` the
+  FEM assembly through the staggered loop (:class:`coupling.staggered.StaggeredDriver`).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import load_case, merge, parse_set, validate
+from .errors import UserError
+
+
+@dataclass
+class Result:
+    """What a run left: ``summary`` (summary.json as a dict), ``out`` (the output folder),
+    ``paths`` (output name -> file), and :meth:`table` (the time series)."""
+
+    summary: dict
+    out: Path
+    paths: dict = field(default_factory=dict)
+    _table: dict | None = field(default=None, repr=False)
+
+    def table(self) -> dict:
+        """timeseries.csv as {column name: array}, units in the names (``pandas.DataFrame(r.table())``)."""
+        if self._table is None:
+            path = self.paths.get("timeseries.csv")
+            if path is None:
+                self._table = {}
+            else:
+                data = np.genfromtxt(path, delimiter=",", names=True)
+                self._table = {n: np.atleast_1d(data[n]) for n in data.dtype.names}
+        return self._table
+
+
+def load_run(folder) -> Result:
+    """A finished run's :class:`Result` from its output folder."""
+    folder = Path(folder)
+    s = folder / "summary.json"
+    if not s.is_file():
+        raise UserError(f"{folder}: no summary.json (not a finished run folder)")
+    paths = {p.name: p for p in sorted(folder.iterdir()) if p.is_file()}
+    return Result(json.loads(s.read_text()), folder, paths)
+
+
+def resolve(case, overrides=None) -> tuple[dict, Path | None]:
+    """(config, case file) of ``case`` (a case folder, a case.toml, or a config dict
+    already resolved) with ``overrides`` ({"studs.shape": "hex"} or ["studs.shape=hex"])."""
+    if isinstance(case, dict):
+        cfg = merge(case, _override_items(overrides), "overrides")
+        validate(cfg, "overrides")
+        return cfg, None
+    if isinstance(overrides, dict):
+        cfg, path = load_case(case)
+        cfg = merge(cfg, _override_items(overrides), "overrides")
+        validate(cfg, str(path))
+        return cfg, path
+    return load_case(case, list(overrides or []))
+
+
+def _override_items(overrides):
+    if overrides is None:
+        return []
+    if isinstance(overrides, dict):
+        return list(overrides.items())
+    return parse_set(overrides)
+
+
+def case_kind(cfg) -> str:
+    """``repose`` or ``studs``: which protocol runs the case."""
+    return "repose" if cfg["protocol"]["kind"] == "angle-of-repose" else "studs"
+
+
+def make_driver(cfg, log=print):
+    """The stud wall's driver for ``coupling.scheme``: the kinematic bracket (``none``) or the
+    FEM assembly in the staggered loop (``rigid``, ``explicit``, ``implicit``)."""
+    from geometry.builders import bracket_surface
+
+    from .specs import bracket_spec
+    if cfg["coupling"]["scheme"] == "none":
+        from coupling.driver import KinematicDriver
+        return KinematicDriver(bracket_surface(bracket_spec(cfg)))
+    from coupling.staggered import StaggeredDriver
+    from geometry.builders import assembly_volume
+
+    from .specs import assembly_spec, coupling_settings, fem_materials
+    t0 = time.perf_counter()
+    vm = assembly_volume(assembly_spec(cfg))
+    mesh_s = time.perf_counter() - t0
+    f = cfg["fem"]
+    return StaggeredDriver(coupling_settings(cfg), vm, fem_materials(cfg), fem_order=f["order"],
+                           fem_backend=f["backend"], mesh_s=mesh_s, log=log)
+
+
+def run(case, overrides=None, out=None, force: bool = False, resume: bool = False, progress: bool = True,
+        driver=None, stop_after_steps: int | None = None) -> Result | None:
+    """Run a case and return its :class:`Result`.
+
+    ``case``: a case folder, its case.toml, or a resolved config dict; ``overrides``: keys
+    to change, as a dict ({"studs.shape": "hex", "solver.seed": 2}) or ``--set`` strings;
+    ``out``: the output folder (default ``<case>/output``); ``force``: replace an earlier
+    run's outputs; ``resume``: continue a killed run from its checkpoint; ``progress``: a
+    progress bar.  ``driver`` (a stud wall driver made by :func:`make_driver`, to inspect
+    it afterwards) and ``stop_after_steps`` (stop and leave a checkpoint, as a kill would;
+    returns None) are for tests."""
+    cfg, path = resolve(case, overrides)
+    if out is None:
+        if path is None:
+            raise UserError("studsim.run: a config dict needs out=FOLDER")
+        out = path.parent / "output"
+    out = Path(out)
+    if case_kind(cfg) == "repose":
+        if resume:
+            raise UserError(f"{path}: --resume is for the stud cases; rerun the angle-of-repose case")
+        from .repose_run import run_repose
+        summary = run_repose(cfg, out, path, force=force, progress=progress)
+    else:
+        from .stud_run import run_stud_case
+        if driver is None:
+            driver = make_driver(cfg)
+        summary = run_stud_case(cfg, out, driver, path, force=force, resume=resume, progress=progress,
+                                stop_after_steps=stop_after_steps)
+        if summary is None:
+            return None
+    return load_run(out) if (out / "summary.json").is_file() else Result(summary, out)

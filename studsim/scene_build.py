@@ -1,0 +1,134 @@
+"""A case's DEM scene from its config: materials, the box, the grass, the settled bed, the
+time step, the studs' start height.
+
+The thesis's set-up (section 3.3, Appendices H and J): spheres packed in the box from the
+floor (or from the tuft tops, with grass) to ``bed.fill_height_m`` and settled under
+gravity; the stud wall placed with its tips at the settled bed top, a set height, or
+lowered until the first sphere touches.  The stud wall itself comes from the run's driver
+(:mod:`coupling.driver`).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from dem.materials import rayleigh_time_step
+from dem.packing import bed_top, cut_pack, grow_pack, load_packing, settle
+from dem.scene import Scene
+from geometry.builders import box_surface
+
+from .errors import UserError
+from .specs import fibre_set, material
+
+#: material ids of every case scene, in the order :func:`base_scene` adds them
+INFILL, STEEL, FIBRE = 0, 1, 2
+
+
+def time_step_for(scene: Scene, cfg, wall_speed_m_s: float) -> tuple[float, str]:
+    """(dt [s], what set it): min(``solver.time_step_factor`` x Rayleigh, the wall-travel
+    limit ``solver.wall_travel_fraction`` x the smallest radius / wall speed); refuses a dt
+    above the critical step of the stiffest contact present."""
+    s = cfg["solver"]
+    if scene.n_spheres:
+        dt_r = s["time_step_factor"] * scene.rayleigh_time_step()
+        rmin = float(scene.radius.min())
+    else:  # bare fibres: the step the infill would have (same sub-cycling as a grass+infill run)
+        m = cfg["materials"]["infill"]
+        rmin = cfg["bed"]["radius_m"]
+        dt_r = s["time_step_factor"] * rayleigh_time_step(np.array([rmin]), np.array([m["density_kg_m3"]]),
+                                                           np.array([m["young_Pa"]]), np.array([m["poisson"]]))
+    reason = f"{s['time_step_factor']} x Rayleigh time step"
+    dt = dt_r
+    if wall_speed_m_s > 0:
+        dt_w = s["wall_travel_fraction"] * rmin / wall_speed_m_s
+        if dt_w < dt:
+            dt = dt_w
+            reason = (f"wall travel: {wall_speed_m_s:.4g} m/s may move {s['wall_travel_fraction']} "
+                      f"of the smallest radius per step")
+    crit, who = scene.critical_time_step()
+    if dt > crit:
+        raise UserError(f"solver.time_step_factor = {s['time_step_factor']}: dt {dt:.4g} s is above the "
+                        f"critical step {crit:.4g} s of {who}; largest safe dt is {crit:.4g} s")
+    return dt, reason
+
+
+def domain_of(cfg):
+    """The box interior grown by two radii (top: the wall height plus two radii): a sphere
+    thrown out of it is frozen and counted lost (reported in the summary)."""
+    b = cfg["bed"]
+    m = 2.0 * b["radius_m"]
+    h = b["box_inside_m"] / 2 + m
+    return (np.array([-h, -h, -m]), np.array([h, h, b["box_wall_height_m"] + m]))
+
+
+def base_scene(cfg) -> Scene:
+    """The scene before the bed: materials (:data:`INFILL`, :data:`STEEL`, :data:`FIBRE`
+    with grass), the box, the grass (``grass.mode`` rigid or flexible), the domain."""
+    b, s = cfg["bed"], cfg["solver"]
+    scene = Scene(damping=s["damping"], skin_fraction=s["skin_fraction"])
+    scene.add_material(material(cfg, "infill"))
+    ms = scene.add_material(material(cfg, "steel"))
+    scene.add_wall(box_surface(b["box_inside_m"], b["box_wall_height_m"]), ms, name="box")
+    g = cfg["grass"]
+    if g["mode"] != "none":
+        mf = scene.add_material(material(cfg, "fibre"))
+        scene.add_fibres(fibre_set(cfg, mf), max_substeps=int(g["max_substeps"]))
+    scene.domain = domain_of(cfg)
+    return scene
+
+
+def build_bed(cfg, progress=None):
+    """Packed and settled bed: (scene, bed top [m], settle steps, packing fraction).
+
+    With grass the infill is packed above the tufts (from ``grass.height_m`` +
+    ``grass.infill_gap_m``, ``bed.fill_height_m`` thick) and settles into them, as App. J.
+    ``progress(steps)`` is called while it settles."""
+    b, s, g = cfg["bed"], cfg["solver"], cfg["grass"]
+    L = b["box_inside_m"]
+    scene = base_scene(cfg)
+    z0 = g["height_m"] + g["infill_gap_m"] if g["mode"] != "none" else 0.0
+    if g["mode"] != "none" and not g["infill"]:  # bare fibres: the tuft tops are the "bed"
+        dt, _ = time_step_for(scene, cfg, 0.0)
+        scene.set_time_step(dt)
+        return scene, g["height_m"], 0, 0.0
+    if b["packing"] == "file":
+        pts, radii = load_packing(b["packing_file"])
+        frac = float(np.sum(4.0 / 3.0 * math.pi * radii**3)) / (L * L * b["fill_height_m"])
+    else:
+        pack = cut_pack if b["packing"] == "cut" else grow_pack
+        pts, frac = pack((-L / 2, -L / 2, z0), (L / 2, L / 2, z0 + b["fill_height_m"]), b["radius_m"],
+                         b["packing_fraction"], s["seed"], scene.materials[INFILL])
+        radii = b["radius_m"]
+    scene.add_spheres(pts, radii, INFILL)
+    dt, _ = time_step_for(scene, cfg, 0.0)
+    scene.set_time_step(dt)
+    n = settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"], s["settle_steps_min"],
+               progress=progress)
+    top = bed_top(scene.pos, scene.radius, (-L / 2, -L / 2), (L / 2, L / 2))
+    return scene, top, n, frac
+
+
+def light_contact(scene: Scene, wall: int, z_top: float, tol_m: float = 1e-6) -> float:
+    """Move ``wall`` (its tips at ``z_top``, where spheres may overlap it) up to the height at
+    which it just touches the highest sphere under it (bisection to ``tol_m``); returns the
+    shift [m] (the lab's "light contact", section 3.2)."""
+    lo, hi = 0.0, 2.0 * float(scene.radius.max())
+    scene.move_wall(wall, (0.0, 0.0, hi))
+    if scene.wall_touches_spheres(wall):
+        scene.move_wall(wall, (0.0, 0.0, -hi))
+        return 0.0
+    scene.move_wall(wall, (0.0, 0.0, -hi))
+    if not scene.wall_touches_spheres(wall):
+        return 0.0
+    at = 0.0
+    while hi - lo > tol_m:
+        mid = 0.5 * (lo + hi)
+        scene.move_wall(wall, (0.0, 0.0, mid - at))
+        at = mid
+        if scene.wall_touches_spheres(wall):
+            lo = mid
+        else:
+            hi = mid
+    scene.move_wall(wall, (0.0, 0.0, hi - at))
+    return hi

@@ -1,0 +1,76 @@
+"""The one place where the resolved config becomes the libraries' specs.
+
+Every other module asks here for a material, a bracket, an assembly, a fibre set or the
+coupling's settings, so a key is read in one place and its default lives in
+:file:`studsim/defaults.toml` only.  Units: SI, as the keys' names say.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from coupling.settings import CouplingSettings
+from dem.materials import FrictMat
+from geometry.builders import AssemblySpec, BracketSpec
+
+from .errors import UserError
+
+#: the push directions of the thesis's two push cases (section 3.3): two studs lead (+x),
+#: or one stud leads and two trail (+y)
+PUSH_DIRECTIONS = {"two-stud": np.array([1.0, 0.0, 0.0]), "three-stud": np.array([0.0, 1.0, 0.0])}
+
+
+def material(cfg, name: str) -> FrictMat:
+    """The DEM material ``materials.<name>`` (Yade's FrictMat and its two extensions)."""
+    m = cfg["materials"][name]
+    return FrictMat(m["young_Pa"], m["poisson"], m["density_kg_m3"], m["friction_deg"],
+                    m["restitution"], m["rolling_friction"], name=name)
+
+
+def bracket_spec(cfg) -> BracketSpec:
+    """The rigid bracket's DEM wall (``studs.*``)."""
+    st = cfg["studs"]
+    return BracketSpec(shape=st["shape"], ring_radius_m=st["ring_radius_m"], turn_deg=st["turn_deg"],
+                       include_plate=st["include_plate"], mesh_size_m=st["mesh_size_m"],
+                       curvature_points=st["curvature_points"], facets=st["facets"])
+
+
+def assembly_spec(cfg) -> AssemblySpec:
+    """The deformable assembly of the FEM (``studs.*`` for the layout, ``fem.*`` for the mesh)."""
+    st, f = cfg["studs"], cfg["fem"]
+    return AssemblySpec(shape=st["shape"], ring_radius_m=st["ring_radius_m"], turn_deg=st["turn_deg"],
+                        mesh_size_m=f["mesh_size_m"], tip_mesh_size_m=f["tip_mesh_size_m"] or None,
+                        curvature_points=f["curvature_points"], foot_thickness_m=f["foot_thickness_m"])
+
+
+def fem_materials(cfg) -> dict:
+    """Linear-elastic materials of the assembly's regions (``fem.stud``, ``fem.sole``, ``fem.foot``)."""
+    from fem.materials import ElasticMaterial
+    f = cfg["fem"]
+    return {k: ElasticMaterial(f[k]["young_Pa"], f[k]["poisson"], f[k]["density_kg_m3"], k)
+            for k in ("stud", "sole", "foot")}
+
+
+def coupling_settings(cfg) -> CouplingSettings:
+    """The staggered loop's settings (``coupling.*``)."""
+    c = cfg["coupling"]
+    return CouplingSettings(scheme=c["scheme"], n_sub=int(c["n_sub"]), relaxation=float(c["relaxation"]),
+                            tolerance=float(c["tolerance"]), max_iterations=int(c["max_iterations"]),
+                            max_displacement_m=float(c["max_displacement_m"]),
+                            field_interval_s=float(c["field_interval_s"]), elastic_rate=bool(c["elastic_rate"]),
+                            fallback=c["fallback"], fallback_steps=int(c["fallback_steps"]))
+
+
+def fibre_set(cfg, material_id: int):
+    """The grass (``grass.*``, ``materials.fibre``) as a :class:`dem.fibres.FibreSet`."""
+    from dem.fibres import FibreSet, FibreSpec, lean_directions, tuft_layout
+    b, g, s = cfg["bed"], cfg["grass"], cfg["solver"]
+    fm = cfg["materials"]["fibre"]
+    spec = FibreSpec(young_Pa=fm["young_Pa"], density_kg_m3=fm["density_kg_m3"], radius_m=g["radius_m"],
+                     poisson_continuum=g["poisson_continuum"], height_m=g["height_m"], segments=int(g["segments"]))
+    if spec.segments < 1 or (g["mode"] == "flexible" and spec.segments < 2):
+        raise UserError(f"grass.segments = {g['segments']}: a flexible tuft needs at least 2 segments")
+    roots = tuft_layout(b["box_inside_m"], g["spacing_x_m"], g["spacing_y_m"])
+    # flexible tufts lean (they must be able to buckle); frozen ones stand plumb as App. J's
+    dirs = lean_directions(len(roots), g["lean_deg"] if g["mode"] == "flexible" else 0.0, s["seed"])
+    return FibreSet(roots, spec, material_id, direction=dirs, rigid=g["mode"] == "rigid", damping=g["damping"],
+                    mass_scaling=g["mass_scaling"])

@@ -1,0 +1,463 @@
+"""Stud-case runs: the thesis's protocol (section 3.3, Appendices H and I), for every
+kind of stud wall (the kinematic bracket or the coupled assembly, :mod:`coupling`).
+
+The bed is built and settled (:mod:`studsim.scene_build`), the driver adds the stud wall
+with its tips at the start height, and the studs are lowered ``protocol.lower_depth_m``
+at ``protocol.lower_speed_m_s``, then rotated about the ring axis (torque recorded) or
+pushed along +x (two-stud) / +y (three-stud) (force recorded).  The loop checkpoints at
+``record.checkpoint_interval_s`` of wall time and resumes from the last checkpoint to
+the same numbers; outputs are written into a staging folder and published whole.
+
+Orchestration only: the physics is in :mod:`dem` and :mod:`coupling`, the formulas of
+the post-processing in :mod:`studsim.postprocess`.
+"""
+from __future__ import annotations
+
+import math
+import pickle
+import time
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from coupling.driver import KinematicDriver
+from dem.scene import STATE_FORMAT, Scene, StateError
+
+from . import __version__
+from . import postprocess as pp
+from .config import to_toml
+from .errors import UserError
+from .io.outputs import (atomic_pickle, atomic_savez, atomic_write_json, atomic_write_text, git_commit, prepare_staging,
+                         publish, write_csv)
+from .io.progress import Progress
+from .scene_build import STEEL, base_scene, build_bed, light_contact, time_step_for
+from .specs import PUSH_DIRECTIONS
+
+#: layout of a run checkpoint (``checkpoint.npz``): the run's own ``meta`` and records
+#: beside the scene's state (:meth:`dem.scene.Scene.to_state`) under ``scene.``; files
+#: without the key are format 1 (the scene's arrays under their former names)
+CHECKPOINT_FORMAT = 2
+
+
+@dataclass
+class Phase:
+    """One driven phase: ``name``, steps, dt [s], wall velocity [m/s] and angular velocity [rad/s]."""
+
+    name: str
+    steps: int
+    dt: float
+    velocity: np.ndarray
+    omega: np.ndarray
+    dt_limit: str = ""
+
+
+@dataclass
+class RunState:
+    """What a checkpoint holds besides the scene."""
+
+    phase_index: int = 0
+    phase_done: int = 0
+    records: dict = field(default_factory=dict)  # phase name -> list of (F (n,3), T (n,3))
+    bed_top_m: float = 0.0          # where the tips start [m]
+    settle_steps: int = 0
+    wall_s_before: float = 0.0
+    packing_fraction: float = 0.0
+    bed_level_m: float = 0.0        # the levelled bed top (dem.packing.bed_top) [m]
+
+
+def plan_phases(scene: Scene, cfg, stud_wall: int) -> list[Phase]:
+    """The driven phases of the protocol (lowering, then rotation or push), each with its dt."""
+    p = cfg["protocol"]
+    lower_v = p["lower_speed_m_s"] * (p["fast_factor"] if p["fast"] else 1.0)
+    phases = []
+    if p["lower_depth_m"] > 0:
+        dt, why = time_step_for(scene, cfg, lower_v)
+        n = int(round(p["lower_depth_m"] / lower_v / dt))
+        phases.append(Phase("lower", n, dt, np.array([0.0, 0.0, -lower_v]), np.zeros(3), why))
+    if p["kind"] == "rotation":
+        w = math.radians(p["rotation_rate_deg_s"])
+        rmax = float(np.max(np.linalg.norm(scene.wall_vertices(stud_wall)[:, :2], axis=1)))
+        dt, why = time_step_for(scene, cfg, w * rmax)
+        n = int(round(math.radians(p["rotation_deg"]) / w / dt))
+        phases.append(Phase("rotate", n, dt, np.zeros(3), np.array([0.0, 0.0, w]), why))
+    else:
+        d = PUSH_DIRECTIONS[p["push_direction"]]
+        dt, why = time_step_for(scene, cfg, p["push_speed_m_s"])
+        n = int(round(p["push_travel_m"] / p["push_speed_m_s"] / dt))
+        phases.append(Phase("push", n, dt, d * p["push_speed_m_s"], np.zeros(3), why))
+    return phases
+
+
+# ----------------------------------------------------------------------------- checkpoints
+_V1_SCENE = {"pos": "scene_pos", "vel": "scene_vel", "angvel": "scene_angvel", "radius": "scene_radius",
+             "mat": "scene_mat", "blocked": "scene_blocked", "lost": "scene_lost", "wall_R": "scene_wall_R",
+             "wall_t": "scene_wall_t", "wall_p": "scene_wall_p", "wall_v": "scene_wall_v",
+             "wall_w": "scene_wall_w", "u": "scene_u", "du": "scene_du"}
+
+
+def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str):
+    """The scene's state, the run's records and position, and the config, in one file
+    (written to a temporary name and renamed)."""
+    arrs = {f"scene.{k}": v for k, v in scene.to_state().items()}
+    for name, chunks in state.records.items():
+        if chunks:
+            arrs[f"rec_{name}_F"] = np.concatenate([c[0] for c in chunks])
+            arrs[f"rec_{name}_T"] = np.concatenate([c[1] for c in chunks])
+    meta = np.array([scene.time_s, scene.step_count, state.phase_index, state.phase_done, state.bed_top_m,
+                     state.settle_steps, state.wall_s_before, state.packing_fraction, scene.dt or 0.0,
+                     state.bed_level_m])
+    atomic_savez(path, checkpoint_format=np.array(CHECKPOINT_FORMAT), meta=meta, config=np.array(cfg_text), **arrs)
+
+
+def _scene_state_v1(d) -> dict:
+    """A format-1 checkpoint's scene as a :meth:`Scene.to_state` dict."""
+    meta = d["meta"]
+    st = {"format": np.array(STATE_FORMAT), "time_s": meta[0], "step_count": meta[1], "dt": meta[8]}
+    for k, old in _V1_SCENE.items():
+        st[k] = d[old]
+    for k in d.files:
+        if k.startswith(("pairs_", "slots_", "fslots_", "fwall_", "fibre_")):
+            st[k] = d[k]
+    if "pairs_c" not in st:  # the pair rows: shear force, normal, the rest rewritten by the next step
+        c = np.zeros((len(st["pairs_j"]), 8))
+        c[:, 0:3], c[:, 3:6] = d["pairs_fs"], d["pairs_n"]
+        st["pairs_c"] = c
+    return st
+
+
+def open_checkpoint(path: Path):
+    """The checkpoint file, opened; a file that does not read is a :class:`UserError`."""
+    try:
+        d = np.load(path, allow_pickle=False)
+        d["meta"], d["config"]  # noqa: B018 -- read now, so that a damaged file fails here
+        return d
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        raise UserError(f"{path}: the checkpoint does not read ({type(e).__name__}: {e}); run again with --force") \
+            from None
+
+
+def checkpoint_wall_time_s(path: Path) -> float:
+    """Wall time [s] the earlier calls of the run had spent when it wrote ``path``."""
+    return float(open_checkpoint(path)["meta"][6])
+
+
+def checkpoint_tip_start_m(path: Path) -> float:
+    """Where the stud tips started [m], as the checkpoint's run recorded it."""
+    return float(open_checkpoint(path)["meta"][4])
+
+
+def load_checkpoint(path: Path, scene: Scene, cfg_text: str) -> RunState:
+    """Continue ``scene`` (built with the run's static parts) from the checkpoint at ``path``;
+    returns the run's state."""
+    d = open_checkpoint(path)
+    if str(d["config"]) != cfg_text:
+        raise UserError(f"{path}: the checkpoint was written with another configuration; run without --resume")
+    fmt = int(d["checkpoint_format"]) if "checkpoint_format" in d.files else 1
+    try:
+        if fmt == 1:
+            scene_state = _scene_state_v1(d)
+        elif fmt == CHECKPOINT_FORMAT:
+            scene_state = {k[6:]: d[k] for k in d.files if k.startswith("scene.")}
+        else:
+            raise UserError(f"{path}: checkpoint format {fmt}, this version reads 1 and {CHECKPOINT_FORMAT}; "
+                            "run again with --force")
+        scene.from_state(scene_state)
+    except (StateError, KeyError, ValueError, zipfile.BadZipFile) as e:
+        if isinstance(e, UserError):
+            raise
+        raise UserError(f"{path}: the checkpoint does not fit this run ({type(e).__name__}: {e}); "
+                        "run again with --force") from None
+    meta = d["meta"]
+    st = RunState(int(meta[2]), int(meta[3]), {}, float(meta[4]), int(meta[5]), float(meta[6]), float(meta[7]),
+                  float(meta[9]))
+    for k in d.files:
+        if k.startswith("rec_") and k.endswith("_F"):
+            name = k[4:-2]
+            st.records[name] = [(d[k].copy(), d[f"rec_{name}_T"].copy())]
+    return st
+
+
+def _save_driver_state(staging: Path, driver, scene: Scene):
+    """The driver's state (coupled runs), written before the scene's checkpoint and stamped
+    with the scene time, so that a kill between the two writes is detected on resume."""
+    st = driver.state()
+    if st is None:
+        return
+    atomic_pickle(staging / "driver_state.pkl", {"time_s": scene.time_s, "state": st})
+
+
+def _load_driver_state(staging: Path, driver, scene: Scene):
+    path = staging / "driver_state.pkl"
+    if driver.state() is None and not path.exists():
+        return
+    if not path.exists():
+        raise UserError(f"{path}: missing (the checkpoint of a coupled run needs it); run again with --force")
+    try:
+        with open(path, "rb") as fh:
+            d = pickle.load(fh)
+    except (OSError, EOFError, pickle.UnpicklingError) as e:
+        raise UserError(f"{path}: does not read ({type(e).__name__}); run again with --force") from None
+    if abs(d["time_s"] - scene.time_s) > 1e-12:
+        raise UserError(f"{path}: written at t = {d['time_s']:.6g} s, the checkpoint at t = {scene.time_s:.6g} s "
+                        "(the run was killed between the two writes); run again with --force")
+    driver.load_state(d["state"])
+
+
+# ----------------------------------------------------------------------------- the run
+def run_stud_case(cfg: dict, out: Path, driver: KinematicDriver, case_path: Path | None = None, force=False,
+                  resume=False, progress=True, stop_after_steps: int | None = None) -> dict | None:
+    """Run a stud case into ``out`` with the stud wall of ``driver``; returns the summary
+    (None when stopped early by ``stop_after_steps``, a test hook that leaves a checkpoint
+    as a kill would).  Callers go through :func:`studsim.run`, which picks the driver."""
+    import numba
+
+    from dem.jit import set_threads
+    t_start = time.perf_counter()
+    if resume and not driver.checkpointable:
+        raise UserError(f"{out}: this kind of run (coupling.scheme = {cfg['coupling']['scheme']!r}) "
+                        "cannot resume from a checkpoint; run it again with --force")
+    if cfg["solver"]["threads"]:
+        set_threads(cfg["solver"]["threads"])
+    cfg_text = to_toml(cfg)
+    staging = prepare_staging(out, force, resume)
+    ckpt = staging / "checkpoint.npz"
+    if not resume:
+        atomic_write_text(staging / "config.resolved.toml", cfg_text)
+    if resume:
+        # rebuild the static parts (walls) deterministically, then load the dynamic state
+        scene = base_scene(cfg)
+        w = driver.add_walls(scene, STEEL, checkpoint_tip_start_m(ckpt))
+        state = load_checkpoint(ckpt, scene, cfg_text)
+        _load_driver_state(staging, driver, scene)
+    else:
+        scene, top, nset, frac = build_bed(cfg)
+        level = top
+        if cfg["protocol"]["start"] == "height":  # App. J: the studs start at a set height
+            top = cfg["protocol"]["start_height_m"]
+        w = driver.add_walls(scene, STEEL, top)
+        if cfg["protocol"]["start"] == "light-contact":
+            top += light_contact(scene, w, top)
+        if cfg["protocol"]["kind"] != "angle-of-repose" and cfg["protocol"]["lower_depth_m"] >= top:
+            raise UserError(f"{case_path}: key 'protocol.lower_depth_m' = {cfg['protocol']['lower_depth_m']}: the tips would end "
+                            f"at or below the floor (protocol.start = {cfg['protocol']['start']!r} puts them at "
+                            f"{top * 1e3:.2f} mm)")
+        state = RunState(bed_top_m=top, settle_steps=nset, packing_fraction=frac, bed_level_m=level)
+    phases = plan_phases(scene, cfg, w)
+    from .io.fields import FieldWriter
+    fields = FieldWriter(staging / "fields", cfg["record"]["field_interval_s"], cfg["record"]["contact_network"],
+                         static_walls=[i for i, n in enumerate(scene.wall_names) if n == "box"])
+    t_motion0 = scene.time_s - sum(p.steps * p.dt for p in phases[:state.phase_index]) - state.phase_done * (
+        phases[state.phase_index].dt if state.phase_index < len(phases) else 0.0)
+    if fields.enabled:
+        last = fields.resume(scene) if resume else None
+        if last is None:
+            fields.start_motion(scene)
+            fields.maybe_write(scene, 0.0, driver)
+        else:
+            fields.next_t = t_motion0 + last + fields.interval_s
+    wall_base = state.wall_s_before  # wall time of the earlier calls of a resumed run [s]
+    total = sum(p.steps for p in phases)
+    bar = Progress(total, progress)
+    bar.update(sum(p.steps for p in phases[:state.phase_index]) + state.phase_done)
+    last_ckpt = time.perf_counter()
+    interval = cfg["record"]["checkpoint_interval_s"]
+    chunk_steps = cfg["solver"]["chunk_steps"]
+    steps_this_call = 0
+    try:
+        for pi in range(state.phase_index, len(phases)):
+            ph = phases[pi]
+            bar.phase(ph.name)
+            scene.set_time_step(ph.dt)  # (also the fibre sub-steps for this dt)
+            scene.set_wall_motion(w, ph.velocity, ph.omega)
+            recs = state.records.setdefault(ph.name, [])
+            driver.phase_started()
+            while state.phase_done < ph.steps:
+                k = min(chunk_steps, ph.steps - state.phase_done)
+                if stop_after_steps is not None:
+                    k = min(k, stop_after_steps - steps_this_call)
+                k = driver.chunk(k)
+                rec = driver.run(scene, w, k)
+                back = driver.dropped_steps
+                if back:  # a coupled run redid the last `back` steps of earlier chunks
+                    _drop_last(recs, back)
+                    fields.rewind(driver.rewound_to_s - t_motion0, driver.rewound_to_s)
+                recs.append((rec.wall_force_N[:, w].copy(), rec.wall_torque_Nm[:, w].copy()))
+                state.phase_done += k
+                steps_this_call += k
+                bar.update(k)
+                fields.maybe_write(scene, scene.time_s - t_motion0, driver)
+                now = time.perf_counter()
+                if stop_after_steps is not None and steps_this_call >= stop_after_steps:
+                    state.phase_index = pi
+                    state.wall_s_before = wall_base + now - t_start
+                    _save_driver_state(staging, driver, scene)
+                    save_checkpoint(ckpt, scene, state, cfg_text)
+                    return None
+                if now - last_ckpt > interval and driver.checkpointable:
+                    state.phase_index = pi
+                    state.wall_s_before = wall_base + now - t_start  # a resumed run's wall time counts it
+                    _save_driver_state(staging, driver, scene)
+                    save_checkpoint(ckpt, scene, state, cfg_text)
+                    last_ckpt = now
+            state.phase_index = pi + 1
+            state.phase_done = 0
+    finally:
+        bar.close()
+    if fields.enabled and fields.last_t is not None and fields.last_t < scene.time_s - t_motion0 - 1e-9:
+        fields.maybe_write(scene, scene.time_s - t_motion0, driver, force=True)  # the final state
+    wall_s = wall_base + time.perf_counter() - t_start
+    summary = write_outputs(staging, cfg, scene, phases, state, wall_s, numba.get_num_threads(), case_path,
+                            driver)
+    if ckpt.exists():
+        ckpt.unlink()
+    publish(staging, out)
+    return summary
+
+
+def _drop_last(recs: list, n: int):
+    """Remove the last n steps from a phase's list of per-chunk (force, torque) records."""
+    while n > 0:
+        F, T = recs[-1]
+        if len(F) <= n:
+            recs.pop()
+            n -= len(F)
+        else:
+            recs[-1] = (F[:-n], T[:-n])
+            n = 0
+
+
+def series(phases, state, cfg):
+    """Per-phase arrays: time, kinematics, force [N], torque [N m], raw and filtered."""
+    out = {}
+    t0 = 0.0
+    rec = cfg["record"]
+    for ph in phases:
+        chunks = state.records.get(ph.name, [])
+        if not chunks:
+            continue
+        F = np.concatenate([c[0] for c in chunks])
+        T = np.concatenate([c[1] for c in chunks])
+        n = len(F)
+        tp = ph.dt * np.arange(1, n + 1)
+        fs = 1.0 / ph.dt
+        filt = lambda y: pp.lowpass(y, fs, rec["filter_cutoff_hz"], rec["filter_order"])  # noqa: E731
+        d = {"time_s": t0 + tp, "phase_time_s": tp, "dt": ph.dt, "F": F, "T": T,
+             "depth_m": None, "angle_deg": None, "displacement_m": None}
+        if ph.name == "lower":
+            d["depth_m"] = -ph.velocity[2] * tp
+            d["resist"] = F[:, 2] * 1.0  # the infill pushes the studs up: +z
+            d["resist_name"] = "force_up_N"
+        elif ph.name == "rotate":
+            d["angle_deg"] = np.degrees(ph.omega[2] * tp)
+            d["resist"] = -np.sign(ph.omega[2]) * T[:, 2] * 1e3
+            d["resist_name"] = "resisting_torque_Nmm"
+        else:
+            v = ph.velocity / np.linalg.norm(ph.velocity)
+            d["displacement_m"] = np.linalg.norm(ph.velocity) * tp
+            d["resist"] = -(F @ v)
+            d["resist_name"] = "resisting_force_N"
+        d["resist_filt"] = filt(d["resist"])
+        d["T_z_filt"] = filt(T[:, 2])
+        d["F_filt"] = np.column_stack([filt(F[:, k]) for k in range(3)])
+        out[ph.name] = d
+        t0 += n * ph.dt
+    return out
+
+
+def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, case_path, driver=None) -> dict:
+    rec = cfg["record"]
+    S = series(phases, state, cfg)
+    # timeseries.csv at the record rate
+    cols = {k: [] for k in ("phase", "time_s", "phase_time_s", "depth_mm", "angle_deg", "displacement_mm",
+                            "force_x_N", "force_y_N", "force_z_N", "torque_z_Nmm",
+                            "force_x_filtered_N", "force_y_filtered_N", "force_z_filtered_N",
+                            "torque_z_filtered_Nmm", "resisting_raw", "resisting_filtered")}
+    for code, ph in enumerate(phases):
+        if ph.name not in S:
+            continue
+        d = S[ph.name]
+        step = max(1, int(round(1.0 / (rec["sample_rate_hz"] * ph.dt))))
+        idx = np.arange(step - 1, len(d["time_s"]), step)
+        nan = np.full(len(idx), np.nan)
+        cols["phase"].append(np.full(len(idx), code))
+        cols["time_s"].append(d["time_s"][idx])
+        cols["phase_time_s"].append(d["phase_time_s"][idx])
+        cols["depth_mm"].append(d["depth_m"][idx] * 1e3 if d["depth_m"] is not None else nan)
+        cols["angle_deg"].append(d["angle_deg"][idx] if d["angle_deg"] is not None else nan)
+        cols["displacement_mm"].append(d["displacement_m"][idx] * 1e3 if d["displacement_m"] is not None else nan)
+        for k, ax in enumerate("xyz"):
+            cols[f"force_{ax}_N"].append(d["F"][idx, k])
+            cols[f"force_{ax}_filtered_N"].append(d["F_filt"][idx, k])
+        cols["torque_z_Nmm"].append(d["T"][idx, 2] * 1e3)
+        cols["torque_z_filtered_Nmm"].append(d["T_z_filt"][idx] * 1e3)
+        cols["resisting_raw"].append(d["resist"][idx])
+        cols["resisting_filtered"].append(d["resist_filt"][idx])
+    write_csv(staging / "timeseries.csv", {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()})
+    main = "rotate" if cfg["protocol"]["kind"] == "rotation" else "push"
+    d = S[main]
+    if main == "rotate":
+        m = pp.rotation_metrics(d["phase_time_s"], d["resist_filt"])
+        metrics = {"average_torque_Nmm": m["average"], "maximum_torque_Nmm": m["maximum"],
+                   "time_of_maximum_s": m["time_of_maximum_s"],
+                   # what the lowering leaves on the studs: a large value is a jam that the
+                   # rotation works off, and it sets the maximum (README, stud shapes)
+                   "start_torque_Nmm": float(d["resist_filt"][0]) if len(d["resist_filt"]) else None}
+        sl = pp.slopes(d["phase_time_s"], d["resist_filt"], rec["slope_split_s"])
+        metrics.update({k.replace("_per_s", "_Nmm_per_s"): v for k, v in sl.items()})
+    else:
+        m = pp.push_metrics(d["phase_time_s"], d["resist_filt"])
+        metrics = {"average_force_N": m["average"], "maximum_force_N": m["maximum"],
+                   "time_of_maximum_s": m["time_of_maximum_s"], "average_until_s": m["average_until_s"]}
+    lower = S.get("lower")
+    summary = {
+        "case": str(case_path) if case_path else None,
+        "kind": cfg["protocol"]["kind"], "shape": cfg["studs"]["shape"],
+        "push_direction": cfg["protocol"]["push_direction"] if main == "push" else None,
+        **metrics,
+        "lowering_final_force_up_N": float(lower["resist_filt"][-1]) if lower is not None else None,
+        "spheres": int(scene.n_spheres), "spheres_lost": scene.n_lost,
+        "packing_fraction": state.packing_fraction,
+        "bed_top_m": state.bed_level_m, "tip_start_m": state.bed_top_m, "start": cfg["protocol"]["start"],
+        "settle_steps": state.settle_steps,
+        "phases": [{"name": p.name, "steps": p.steps, "dt_s": p.dt, "dt_limited_by": p.dt_limit} for p in phases],
+        "steps": int(state.settle_steps + sum(p.steps for p in phases)),
+        "simulated_s": float(sum(p.steps * p.dt for p in phases)),
+        "wall_time_s": wall_s, "threads": threads,
+        "version": __version__, "git_commit": git_commit(),
+        "filter": {"kind": "Butterworth low-pass, zero phase (filtfilt)", "order": rec["filter_order"],
+                   "cutoff_hz": rec["filter_cutoff_hz"]},
+    }
+    if scene.fibres is not None:
+        summary["grass"] = grass_summary(scene, cfg)
+    files = driver.finish(summary) if driver is not None else {}
+    for name, arrays in files.items():
+        if name.endswith(".csv"):
+            write_csv(staging / name, arrays)
+        else:
+            atomic_savez(staging / name, **arrays)
+    atomic_write_json(staging / "summary.json", summary)
+    if rec["plots"]:
+        from .io.plots import coupling_figure, run_figure
+        run_figure(staging / f"{main}.png", S, main, summary)
+        if "coupling.csv" in files:
+            coupling_figure(staging / "coupling.png", files["coupling.csv"], files["fem_fields.csv"])
+    return summary
+
+
+def grass_summary(scene, cfg) -> dict:
+    """What the grass was and how it ran: tufts, segments, the fibre sub-steps per DEM step
+    and the critical fibre step, the largest tip deflection at the end of the run."""
+    f = scene.fibres
+    tips = f.tip_nodes()
+    defl = np.linalg.norm(f.x[tips] - f.x0[tips], axis=1)
+    nsf, nfw = scene.fibre_contact_counts()
+    return {"mode": cfg["grass"]["mode"], "tufts": int(f.n_tufts), "segments_per_tuft": int(f.spec.segments),
+            "radius_m": f.spec.radius_m, "young_Pa": f.spec.young_Pa, "density_kg_m3": f.spec.density_kg_m3,
+            "bending_stiffness_EI_Nm2": f.spec.young_Pa * f.spec.second_moment_m4,
+            "torsion_stiffness_GJ_Nm2": f.spec.torsion_stiffness_Nm2,
+            "mass_scaling": f.mass_scaling, "substeps_per_step": int(scene.fibre_substeps),
+            "critical_substep_s": (f.critical_substep(scene.fibre_contact_stiffness()) if not f.rigid else None),
+            "max_tip_deflection_mm": float(defl.max() * 1e3), "mean_tip_deflection_mm": float(defl.mean() * 1e3),
+            "sphere_fibre_contacts": nsf, "fibre_wall_contacts": nfw}
