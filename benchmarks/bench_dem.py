@@ -34,35 +34,29 @@ import numpy as np
 
 def _scene_arrays(s):
     from dem import engine
-    P, S = s._pairs, s._slots
-    mprop, mass, inertia = s._mat_arrays(), s.mass, s.inertia
+    v = s.engine_views()
     disp2 = np.zeros(s.n_spheres)
-    rec_f, rec_t = np.zeros((1, max(1, len(s.wall_names)), 3)), np.zeros((1, max(1, len(s.wall_names)), 3))
-    rec_c = np.zeros((1, 2), np.int64)
+    nw = max(1, len(s.wall_names))
+    rec = engine.StepRecords(np.zeros((1, nw, 3)), np.zeros((1, nw, 3)), np.zeros((1, 2), np.int64),
+                             np.zeros_like(v.walls.xv))
     ncontact = [0]
-    rolling, plain = engine.law_flags(mprop)
+    rolling, plain = engine.law_flags(v.mprop)
+    no_fib = engine.FibreState(v.fibres.arrays, v.fibres.par, v.fibres.slots, v.fibres.wall)
 
     def pairs():
-        ncontact[0] = engine.phase_pairs(s.dt, s.pos, s.vel, s.angvel, s.radius, mass, s.mat, mprop, plain, P["i"],
-                           P["j"], P["mr"], P["on"], P["c"], s.Xref, s.u, s.du, s.vwall, s.xv,
-                           s.vv, s.wall_R, s.wall_t, s.wall_p, s.wall_v, s.wall_w)
+        ncontact[0] = engine.phase_pairs(v.ctl.dt, v.spheres, v.mprop, plain, v.pairs, v.walls)
 
     dmax2 = [0.0]
 
     def spheres():
-        dmax2[0] = engine.phase_spheres(s.dt, s.gravity, s.damping, s.pos, s.vel, s.angvel, s.radius, mass, inertia, s.mat,
-                             s.blocked, s.pos_build, mprop, s.xv, s.vv, s.tris, s.twall, s.wall_mat, s.wall_w,
-                             P["c"], P["mr"], rolling, P["start"], P["tr_start"], P["tr_pair"], S["start"],
-                             S["tri"], S["fs"], S["mr"], S["n"], S["on"], S["q"], S["d"], S["feat"], S["k"],
-                             S["valid"], S["f"], s.sphere_force, s.sphere_torque, True, disp2, np.zeros((0, 3)),
-                             np.zeros((0, 3)), np.zeros(s.n_spheres + 1, np.int64), np.zeros(0, np.int64), False)
+        dmax2[0] = engine.phase_spheres(v.ctl, v.spheres, v.mprop, v.walls, v.pairs, v.slots, rolling, True, disp2,
+                                        no_fib.slots, False)
 
     def walls():
-        engine.phase_walls(0, s.tris, s.twall, s.wall_p, s.wall_R, ncontact[0], S["tri"], S["q"], S["valid"], S["f"], rec_f,
-                           rec_t, rec_c, s.vertex_force_sum, False)
+        engine.phase_walls(0, v.walls, ncontact[0], v.slots, rec, False)
 
     def check():
-        engine.lists_stale(dmax2[0], disp2, s.xv, s.xv_build, s.vv, s.dt, s.skin)
+        engine.lists_stale(dmax2[0], disp2, v.walls.xv, v.walls.xv_build, v.walls.vv, v.ctl.dt, v.ctl.skin)
 
     return {"contacts + wall vertices": pairs, "wall contacts + integration": spheres, "wall totals": walls,
             "list check": check}
@@ -72,26 +66,14 @@ def measure(s, steps: int) -> dict:
     """Time ``steps`` steps of the scene as a case runs them (``Scene.run``), with the time in
     list rebuilds counted apart; then split one step into its compiled phases, called in
     step order (pairs, spheres, walls, list check) for 20 steps after a rebuild."""
-    from dem.scene import Scene
     s.run(50)  # compile / warm
-    r0 = s.n_rebuilds
-    t_reb = [0.0]
-    orig = Scene._rebuild
-
-    def timed_rebuild(self):
-        t1 = time.perf_counter()
-        orig(self)
-        t_reb[0] += time.perf_counter() - t1
-
-    s._rebuild = timed_rebuild.__get__(s)
-    try:
-        t = time.perf_counter()
-        s.run(steps)
-        wall = time.perf_counter() - t
-    finally:
-        del s._rebuild
+    r0, tr0 = s.n_rebuilds, s.rebuild_time_s
+    t = time.perf_counter()
+    s.run(steps)
+    wall = time.perf_counter() - t
     rebuilds = s.n_rebuilds - r0
-    s._rebuild()
+    t_reb = [s.rebuild_time_s - tr0]
+    s.rebuild_lists()
     phases = _scene_arrays(s)
     for fn in phases.values():  # load each specialisation (from Numba's cache) before timing
         fn()

@@ -25,11 +25,13 @@ sign(a_k (v_k + dt a_k / 2)), gravity damped too, Yade's default ``dampGravity``
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 from .contact_geometry import closest_point_triangle, feature_vertices
 from .contact_law import frict_law, frict_law_parts, sphere_sphere_stiffness
+from .contact_physics import POISSON, RESTITUTION, ROLLING, YOUNG, contact_properties, dashpot, mixed_friction
 from .fibres import fibre_step, fibre_wall_records
 from .jit import inline, kernel, prange
 from .wall_loads import add_wall_load
@@ -39,20 +41,125 @@ BLOCK_X, BLOCK_Y, BLOCK_Z, BLOCK_RX, BLOCK_RY, BLOCK_RZ = 1, 2, 4, 8, 16, 32
 BLOCK_ALL = 63
 
 
+# ------------------------------------------------------------------ the kernels' structures
+# What :func:`advance` takes: a handful of named groups of arrays (Numba compiles a
+# NamedTuple's fields as if they were separate arguments).  :class:`dem.scene.Scene` owns
+# the arrays and builds these views of them for each call.
+class Controls(NamedTuple):
+    """The run's scalars: time step ``dt`` [s], ``gravity`` [m/s^2] (3,), Cundall ``damping``,
+    Verlet ``skin`` [m], ``accumulate_vertex`` (sum the per-vertex wall forces)."""
+
+    dt: float
+    gravity: np.ndarray
+    damping: float
+    skin: float
+    accumulate_vertex: bool
+
+
+class Spheres(NamedTuple):
+    """Per sphere: position, velocity [m, m/s] (n, 3), angular velocity [rad/s], radius [m],
+    mass [kg], inertia [kg m^2], material id, ``blocked`` DOF mask, position at the last list
+    build, and the last step's force [N] and torque [N m] on it (n, 3)."""
+
+    pos: np.ndarray
+    vel: np.ndarray
+    angvel: np.ndarray
+    radius: np.ndarray
+    mass: np.ndarray
+    inertia: np.ndarray
+    mat: np.ndarray
+    blocked: np.ndarray
+    pos_build: np.ndarray
+    force: np.ndarray
+    torque: np.ndarray
+
+
+class Walls(NamedTuple):
+    """Every wall's vertices (one global array: reference positions ``Xref``, elastic offset
+    ``u`` and its rate ``du`` in the body frame, owning wall ``vwall``, placed positions
+    ``xv`` and velocities ``vv``, positions at the last build ``xv_build``), triangles
+    ``tris`` and their wall ``twall``; per wall its material ``mat``, pose (``R``, ``t``,
+    pivot ``p``) and motion (pivot velocity ``v``, angular velocity ``w`` about ``p``)."""
+
+    Xref: np.ndarray
+    u: np.ndarray
+    du: np.ndarray
+    vwall: np.ndarray
+    xv: np.ndarray
+    vv: np.ndarray
+    xv_build: np.ndarray
+    tris: np.ndarray
+    twall: np.ndarray
+    mat: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    w: np.ndarray
+
+
+class Pairs(NamedTuple):
+    """The sphere-pair half list (i < j, CSR by i: ``start``; its transpose ``tr_start``,
+    ``tr_pair``) with each pair's history: rolling moment ``mr`` (m, 3), in-contact flag
+    ``on``, and its row ``c`` (m, 8) = shear force (3), normal (3), normal force, overlap."""
+
+    i: np.ndarray
+    j: np.ndarray
+    mr: np.ndarray
+    on: np.ndarray
+    c: np.ndarray
+    start: np.ndarray
+    tr_start: np.ndarray
+    tr_pair: np.ndarray
+
+
+class WallSlots(NamedTuple):
+    """Sphere-triangle candidates (CSR by sphere: ``start``, triangle ``tri``) with the
+    contact history (shear force ``fs``, rolling moment ``mr``, normal ``n``, ``on``) and the
+    step's results (closest point and barycentric weights ``q`` (s, 6), distance ``d``,
+    feature ``feat`` and its vertices ``k``, ``valid`` contact, force ``f`` on the wall)."""
+
+    start: np.ndarray
+    tri: np.ndarray
+    fs: np.ndarray
+    mr: np.ndarray
+    n: np.ndarray
+    on: np.ndarray
+    q: np.ndarray
+    d: np.ndarray
+    feat: np.ndarray
+    k: np.ndarray
+    valid: np.ndarray
+    f: np.ndarray
+
+
+class StepRecords(NamedTuple):
+    """Per step s: ``force[s, w]`` and ``torque[s, w]`` on wall w [N, N m about its pivot],
+    ``contacts[s]`` (sphere-sphere, sphere-wall); ``vertex_force`` (V, 3), the per-vertex
+    wall force summed over the steps in each wall's body frame (with accumulate_vertex)."""
+
+    force: np.ndarray
+    torque: np.ndarray
+    contacts: np.ndarray
+    vertex_force: np.ndarray
+
+
+class FibreState(NamedTuple):
+    """The grass (:mod:`dem.fibres`; empty arrays when there is none): ``arrays``
+    (:meth:`dem.fibres.FibreSet.arrays`), ``par`` = (material id, radius [m], sub-steps per
+    step, damping, skin [m], 1 / mass scaling), ``slots`` (the sphere-segment contact slots
+    by tuft and their sphere CSR), ``wall`` (the node-wall contacts)."""
+
+    arrays: tuple
+    par: np.ndarray
+    slots: tuple
+    wall: tuple
+
+
 @inline
 def _sign(x):
     """sign(x) in {-1, 0, 1}, without branches (the signs in Cundall damping are random)."""
     return (1.0 if x > 0.0 else 0.0) - (1.0 if x < 0.0 else 0.0)
-
-
-@inline
-def _dashpot(e, kn, meff):
-    """Normal dashpot coefficient cn = 2 zeta sqrt(m_eff kn) for restitution e (1: none)."""
-    if e >= 1.0:
-        return 0.0
-    le = math.log(e)
-    zeta = -le / math.sqrt(math.pi * math.pi + le * le)
-    return 2.0 * zeta * math.sqrt(meff * kn)
 
 
 @kernel
@@ -180,14 +287,11 @@ def _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pa
                                                          w1x, w1y, w1z, w2x, w2y, w2z, dt)
     m1 = mat[i]
     m2 = mat[j]
-    kn, ks = sphere_sphere_stiffness(mprop[m1, 0], r1, mprop[m1, 1], mprop[m2, 0], r2, mprop[m2, 1])
-    tan_phi = min(mprop[m1, 2], mprop[m2, 2])
-    mur = min(mprop[m1, 4], mprop[m2, 4])
-    e = min(mprop[m1, 3], mprop[m2, 3])
+    kn, ks, tan_phi, e, mur = contact_properties(mprop, m1, r1, m2, r2)
     cn = 0.0
     vn = 0.0
     if e < 1.0:
-        cn = _dashpot(e, kn, mass[i] * mass[j] / (mass[i] + mass[j]))
+        cn = dashpot(e, kn, mass[i] * mass[j] / (mass[i] + mass[j]))
         vn = dvx * nx + dvy * ny + dvz * nz
     m0 = m1r = m2r = 0.0
     if mur > 0.0:
@@ -265,11 +369,12 @@ def _plain_pairs(k0, k1, dt, pos, vel, angvel, radius, mat, mprop, pair_i, pair_
         st[18, c] = pc[k, 4]
         st[19, c] = pc[k, 5]
         st[20, c] = pair_on[k]
-        st[21, c] = mprop[m1, 0]
-        st[22, c] = mprop[m1, 1]
-        st[23, c] = mprop[m2, 0]
-        st[24, c] = mprop[m2, 1]
-        st[25, c] = min(mprop[m1, 2], mprop[m2, 2])
+        # the stiffness is mixed in the vectorised pass below (contact_properties' formula)
+        st[21, c] = mprop[m1, YOUNG]
+        st[22, c] = mprop[m1, POISSON]
+        st[23, c] = mprop[m2, YOUNG]
+        st[24, c] = mprop[m2, POISSON]
+        st[25, c] = mixed_friction(mprop, m1, m2)
         c += 1
     for t in range(c):
         r1 = st[3, t]
@@ -327,7 +432,7 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mprop,
     the mesh), and only once; a face contact is always kept (coincident points once).
     Contact history follows a contact that moves onto a neighbouring triangle.
     Returns the force and torque on the sphere (fx, fy, fz, tx, ty, tz).
-    ``mprop`` (materials, 5): young, poisson (ks/kn), tan(friction), restitution, rolling friction.
+    ``mprop``: the material table (:mod:`dem.contact_physics`).
     """
     s0 = ws_start[i]
     s1 = ws_start[i + 1]
@@ -433,11 +538,9 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mprop,
         qx, qy, qz = ws_q[s, 0], ws_q[s, 1], ws_q[s, 2]
         inv = 1.0 / d
         nx, ny, nz = (px - qx) * inv, (py - qy) * inv, (pz - qz) * inv
-        kn, ks = sphere_sphere_stiffness(mprop[ms, 0], r, mprop[ms, 1], mprop[mw, 0], r, mprop[mw, 1])
-        tan_phi = min(mprop[ms, 2], mprop[mw, 2])
+        kn, ks, tan_phi, e, mur = contact_properties(mprop, ms, r, mw, r)
         w1x, w1y, w1z = wall_w[w, 0], wall_w[w, 1], wall_w[w, 2]
         w2x, w2y, w2z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
-        mur = min(mprop[ms, 4], mprop[mw, 4])
         twist = 0.5 * dt * (nx * (w1x + w2x) + ny * (w1y + w2y) + nz * (w1z + w2z))
         # contact point: midway through the overlap (ScGeom contactPoint)
         a2 = r - 0.5 * un
@@ -453,10 +556,9 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mprop,
         vsy = vel[i, 1] + (w2z * rcx - w2x * rcz)
         vsz = vel[i, 2] + (w2x * rcy - w2y * rcx)
         vx, vy, vz = vsx - vwx, vsy - vwy, vsz - vwz
-        e = min(mprop[ms, 3], mprop[mw, 3])
         cn = 0.0
         if e < 1.0:
-            cn = _dashpot(e, kn, mass[i])
+            cn = dashpot(e, kn, mass[i])
         f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz = frict_law(
             ws_on[s], ws_fs[s, 0], ws_fs[s, 1], ws_fs[s, 2], ws_mr[s, 0], ws_mr[s, 1], ws_mr[s, 2],
             ws_n[s, 0], ws_n[s, 1], ws_n[s, 2], nx, ny, nz, twist, un, kn, ks, tan_phi, cn,
@@ -485,15 +587,17 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mprop,
 
 
 @kernel(parallel=True)
-def phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop, plain,
-                pair_i, pair_j, pair_mr, pair_on, pc,
-                Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w):
+def phase_pairs(dt, sph, mprop, plain, pairs, walls):
     """Parallel region 1: every sphere pair's contact (one row per pair, no scatter), in
     blocks of LANES pairs of the half list, vectorised (:func:`_plain_pairs`) when
     ``plain`` (no material with a dashpot or rolling friction), else pair by pair
     (:func:`_pair_force`); and the placement of every wall vertex at the walls' current
     pose.  Returns the number of sphere pairs in contact (an integer sum: the same in any
     order)."""
+    pos, vel, angvel, radius, mass, mat = sph.pos, sph.vel, sph.angvel, sph.radius, sph.mass, sph.mat
+    pair_i, pair_j, pair_mr, pair_on, pc = pairs.i, pairs.j, pairs.mr, pairs.on, pairs.c
+    Xref, u, du, vwall, xv, vv = walls.Xref, walls.u, walls.du, walls.vwall, walls.xv, walls.vv
+    wall_R, wall_t, wall_p, wall_v, wall_w = walls.R, walls.t, walls.p, walls.v, walls.w
     npair = pair_j.shape[0]
     nv = xv.shape[0]
     nb = (npair + LANES - 1) // LANES
@@ -530,17 +634,21 @@ def phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop, plain,
 
 
 @kernel(parallel=True)
-def phase_spheres(dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
-                  mprop, xv, vv, tris, twall, wall_mat, wall_w, pc, pair_mr, rolling, pair_start,
-                  tr_start, tr_pair, ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k,
-                  ws_valid, ws_f,
-                  sphere_force, sphere_torque, store_force, disp2, fs_f, fs_t, sph_start, sph_slot, has_fib):
+def phase_spheres(ctl, sph, mprop, walls, pairs, slots, rolling, store_force, disp2, fib_slots, has_fib):
     """Parallel region 2, per sphere: its wall contacts, the gather of its pair forces
     (and, with ``has_fib``, of its fibre contact slots' sub-step average force and torque,
     ``fs_f``/``fs_t`` through the sphere CSR ``sph_start``/``sph_slot``),
     Newton's law with Cundall damping (Yade cundallDamp2nd, gravity damped) and the
     leapfrog update; disp2[i] = squared displacement since the last list build.
     Returns the largest disp2 [m^2] (a max: the same in any order)."""
+    dt, gravity, damping = ctl.dt, ctl.gravity, ctl.damping
+    pos, vel, angvel, radius, mass, inertia = sph.pos, sph.vel, sph.angvel, sph.radius, sph.mass, sph.inertia
+    mat, blocked, pos_build, sphere_force, sphere_torque = sph.mat, sph.blocked, sph.pos_build, sph.force, sph.torque
+    xv, vv, tris, twall, wall_mat, wall_w = walls.xv, walls.vv, walls.tris, walls.twall, walls.mat, walls.w
+    pc, pair_mr, pair_start, tr_start, tr_pair = pairs.c, pairs.mr, pairs.start, pairs.tr_start, pairs.tr_pair
+    ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on = slots.start, slots.tri, slots.fs, slots.mr, slots.n, slots.on
+    ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f = slots.q, slots.d, slots.feat, slots.k, slots.valid, slots.f
+    fs_f, fs_t, sph_start, sph_slot = fib_slots[7], fib_slots[8], fib_slots[10], fib_slots[11]
     n = pos.shape[0]
     dmax2 = 0.0
     for i in prange(n):
@@ -634,8 +742,7 @@ def _book_slots(a, b, step, tris, twall, wall_p, wall_R, ws_tri, ws_q, ws_valid,
 
 
 @kernel(parallel=True)
-def phase_walls(step, tris, twall, wall_p, wall_R, ncontact, ws_tri, ws_q, ws_valid, ws_f,
-                rec_force, rec_torque, rec_contacts, vertex_force, accumulate_vertex):
+def phase_walls(step, walls, ncontact, slots, rec, accumulate_vertex):
     """Each wall's total force and torque about its pivot (taken at the contact point on
     the wall surface, so that the barycentric split onto the vertices conserves force and
     moment exactly), contact counts (``ncontact`` sphere pairs, from :func:`phase_pairs`),
@@ -645,6 +752,9 @@ def phase_walls(step, tris, twall, wall_p, wall_R, ncontact, ws_tri, ws_q, ws_va
     Serial with ``accumulate_vertex`` (the vertex sums scatter) or below 4,096 slots (where
     starting a parallel region costs more); else in 64 fixed chunks of slots summed in
     chunk order, the same for any thread count."""
+    tris, twall, wall_p, wall_R = walls.tris, walls.twall, walls.p, walls.R
+    ws_tri, ws_q, ws_valid, ws_f = slots.tri, slots.q, slots.valid, slots.f
+    rec_force, rec_torque, rec_contacts, vertex_force = rec.force, rec.torque, rec.contacts, rec.vertex_force
     nw = wall_p.shape[0]
     nslot = ws_tri.shape[0]
     for w in range(nw):
@@ -779,66 +889,50 @@ def law_flags(mprop):
     rolling = False
     plain = True
     for m in range(mprop.shape[0]):
-        if mprop[m, 4] > 0.0:
+        if mprop[m, ROLLING] > 0.0:
             rolling = True
-        if mprop[m, 4] > 0.0 or mprop[m, 3] < 1.0:
+        if mprop[m, ROLLING] > 0.0 or mprop[m, RESTITUTION] < 1.0:
             plain = False
     return rolling, plain
 
 
 @kernel
-def advance(n_steps, dt, gravity, damping, skin,
-            pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
-            mprop,
-            Xref, u, du, vwall, xv, vv, xv_build, tris, twall,
-            wall_mat, wall_R, wall_t, wall_p, wall_v, wall_w,
-            pair_i, pair_j, pair_mr, pair_on, pc, pair_start, tr_start, tr_pair,
-            ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f,
-            sphere_force, sphere_torque, rec_force, rec_torque, rec_contacts,
-            vertex_force, accumulate_vertex, fib, fib_par, fib_slots, fwall):
+def advance(n_steps, ctl, sph, mprop, walls, pairs, slots, rec, fib):
     """Run up to ``n_steps`` steps; returns (steps done, lists stale): fewer steps when the
     lists need a rebuild, and ``stale`` true when they do (checked after every step).
 
-    Fibres (``dem.fibres``; ``fib`` empty arrays when there are none): ``fib_par`` =
-    (material id, radius [m], sub-steps per step, damping, skin [m], 1 / mass scaling); ``fib_slots`` =
-    the sphere-segment contact slots (by tuft) and their sphere CSR; ``fwall`` the
-    node-wall contacts (:func:`dem.fibres.fibre_step`), added to the wall records.  Each step, after the
-    pair forces, the tufts advance over dt in sub-steps against the spheres (moving at
-    their velocity), and each sphere gets the sub-step average of its fibre forces.
-
-    Records per step s: rec_force[s, w] and rec_torque[s, w] (force on wall w [N], torque
-    about its pivot [N m]), rec_contacts[s, 0/1] (sphere-sphere / sphere-wall contacts).
-    With ``accumulate_vertex``, vertex_force (V, 3) accumulates each step's per-vertex
-    wall force in the wall's body frame (the caller divides by the steps to average).
-    """
+    ``ctl`` :class:`Controls`, ``sph`` :class:`Spheres`, ``mprop`` the material table
+    (:mod:`dem.contact_physics`), ``walls`` :class:`Walls`, ``pairs`` :class:`Pairs`,
+    ``slots`` :class:`WallSlots`, ``rec`` :class:`StepRecords` (rows from this call's first
+    step), ``fib`` :class:`FibreState`.  Each step, after the pair forces, the tufts advance
+    over dt in sub-steps against the spheres (moving at their velocity), and each sphere
+    gets the sub-step average of its fibre forces; the fibre nodes' wall contacts are added
+    to the wall records."""
+    dt, gravity, skin, accumulate_vertex = ctl.dt, ctl.gravity, ctl.skin, ctl.accumulate_vertex
+    pos, vel, angvel, radius, mass, mat = sph.pos, sph.vel, sph.angvel, sph.radius, sph.mass, sph.mat
+    xv, vv, xv_build, tris, twall, wall_mat = walls.xv, walls.vv, walls.xv_build, walls.tris, walls.twall, walls.mat
+    wall_R, wall_t, wall_p, wall_v, wall_w, u, du = walls.R, walls.t, walls.p, walls.v, walls.w, walls.u, walls.du
+    fibs, fib_par, fib_slots, fwall = fib.arrays, fib.par, fib.slots, fib.wall
     disp2 = np.zeros(pos.shape[0])
     done = 0
     stale = False
     rolling, plain = law_flags(mprop)
-    has_fib = fib[0].shape[0] > 0
+    has_fib = fibs[0].shape[0] > 0
     fmat, frad, fsub, fdamp, fskin = int(fib_par[0]), fib_par[1], int(fib_par[2]), fib_par[3], fib_par[4]
     fgrav = gravity * fib_par[5]  # the fibres' weight is the physical one when their inertia is scaled
     fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, sph_start, sph_slot, fx_build \
         = fib_slots
     for step in range(n_steps):
-        ncontact = phase_pairs(dt, pos, vel, angvel, radius, mass, mat, mprop, plain,
-                               pair_i, pair_j, pair_mr, pair_on, pc,
-                               Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
+        ncontact = phase_pairs(dt, sph, mprop, plain, pairs, walls)
         if has_fib:
-            fibre_step(dt, fsub, fgrav, fdamp, fib, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
+            fibre_step(dt, fsub, fgrav, fdamp, fibs, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
                        fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
                        xv, vv, tris, twall, wall_mat, wall_w, fwall)
-        dmax2 = phase_spheres(
-                      dt, gravity, damping, pos, vel, angvel, radius, mass, inertia, mat, blocked, pos_build,
-                      mprop, xv, vv, tris, twall, wall_mat, wall_w, pc, pair_mr, rolling, pair_start,
-                      tr_start, tr_pair, ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on, ws_q, ws_d, ws_feat, ws_k,
-                      ws_valid, ws_f,
-                      sphere_force, sphere_torque, step == n_steps - 1, disp2, fs_f, fs_t, sph_start, sph_slot,
-                      has_fib)
-        phase_walls(step, tris, twall, wall_p, wall_R, ncontact, ws_tri, ws_q, ws_valid, ws_f,
-                    rec_force, rec_torque, rec_contacts, vertex_force, accumulate_vertex)
+        dmax2 = phase_spheres(ctl, sph, mprop, walls, pairs, slots, rolling, step == n_steps - 1, disp2, fib_slots,
+                              has_fib)
+        phase_walls(step, walls, ncontact, slots, rec, accumulate_vertex)
         if has_fib:
-            fibre_wall_records(step, tris, wall_p, wall_R, fwall, rec_force, rec_torque, vertex_force,
+            fibre_wall_records(step, tris, wall_p, wall_R, fwall, rec.force, rec.torque, rec.vertex_force,
                                accumulate_vertex)
         update_wall_poses(dt, wall_R, wall_t, wall_p, wall_v, wall_w)
         for k in range(u.shape[0]):  # elastic vertex offsets move at their rate (0 for rigid walls)
@@ -848,7 +942,7 @@ def advance(n_steps, dt, gravity, damping, skin,
         if lists_stale(dmax2, disp2, xv, xv_build, vv, dt, skin):
             stale = True
             break
-        if has_fib and fibres_stale(disp2, fib[0], fx_build, xv, xv_build, vv, dt, fskin):
+        if has_fib and fibres_stale(disp2, fibs[0], fx_build, xv, xv_build, vv, dt, fskin):
             stale = True
             break
     return done, stale

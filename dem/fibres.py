@@ -55,7 +55,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .contact_geometry import closest_point_triangle
-from .contact_law import frict_law, sphere_sphere_stiffness
+from .contact_law import frict_law
+from .contact_physics import contact_properties, dashpot
 from .jit import inline, kernel, prange
 from .wall_loads import add_wall_load
 
@@ -365,9 +366,7 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
                 inv = 1.0 / dist
                 nx, ny, nz = dx * inv, dy * inv, dz * inv
                 ms = mat[i]
-                kn, ks = sphere_sphere_stiffness(mprop[ms, 0], r, mprop[ms, 1], mprop[fmat, 0], rf, mprop[fmat, 1])
-                tan_phi = min(mprop[ms, 2], mprop[fmat, 2])
-                mur = min(mprop[ms, 4], mprop[fmat, 4])
+                kn, ks, tan_phi, e, mur = contact_properties(mprop, ms, r, fmat, rf)
                 w2x, w2y, w2z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
                 twist = 0.5 * h * (nx * w2x + ny * w2y + nz * w2z)
                 a2 = r - 0.5 * un
@@ -380,12 +379,9 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
                 vx = vel[i, 0] + (w2y * rcz - w2z * rcy) - vfx
                 vy = vel[i, 1] + (w2z * rcx - w2x * rcz) - vfy
                 vz = vel[i, 2] + (w2x * rcy - w2y * rcx) - vfz
-                e = min(mprop[ms, 3], mprop[fmat, 3])
                 cn = 0.0
                 if e < 1.0:
-                    meff = m[b] * mass[i] / (m[b] + mass[i])
-                    le = math.log(e)
-                    cn = 2.0 * (-le / math.sqrt(math.pi * math.pi + le * le)) * math.sqrt(meff * kn)
+                    cn = dashpot(e, kn, m[b] * mass[i] / (m[b] + mass[i]))
                 f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz = frict_law(
                     fs_on[c], fs_fs[c, 0], fs_fs[c, 1], fs_fs[c, 2], fs_mr[c, 0], fs_mr[c, 1], fs_mr[c, 2],
                     fs_n[c, 0], fs_n[c, 1], fs_n[c, 2], nx, ny, nz, twist, un, kn, ks, tan_phi, cn,
@@ -468,8 +464,7 @@ def _node_walls(g, a, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twa
         inv = 1.0 / d
         nx, ny, nz = (px - bqx) * inv, (py - bqy) * inv, (pz - bqz) * inv
         mw = wall_mat[w]
-        kn, ks = sphere_sphere_stiffness(mprop[fmat, 0], rf, mprop[fmat, 1], mprop[mw, 0], rf, mprop[mw, 1])
-        tan_phi = min(mprop[fmat, 2], mprop[mw, 2])
+        kn, ks, tan_phi, _, _ = contact_properties(mprop, fmat, rf, mw, rf)
         w1x, w1y, w1z = wall_w[w, 0], wall_w[w, 1], wall_w[w, 2]
         twist = 0.5 * h * (nx * w1x + ny * w1y + nz * w1z)
         ia, ib, ic = tris[bt, 0], tris[bt, 1], tris[bt, 2]

@@ -12,11 +12,14 @@ v and w; a deformable wall (the coupling) also sets u and du between calls.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from . import engine, neighbors
+from .contact_physics import material_table
 from .materials import FrictMat, contact_stiffness, critical_time_step, rayleigh_time_step
 
 
@@ -29,6 +32,18 @@ class Records:
     wall_force_N: np.ndarray
     wall_torque_Nm: np.ndarray
     contacts: np.ndarray
+
+
+class EngineViews(NamedTuple):
+    """The arguments of :func:`dem.engine.advance` but the step count and the records."""
+
+    ctl: engine.Controls
+    spheres: engine.Spheres
+    mprop: np.ndarray
+    walls: engine.Walls
+    pairs: engine.Pairs
+    slots: engine.WallSlots
+    fibres: engine.FibreState
 
 
 class TimeStepError(ValueError):
@@ -46,6 +61,9 @@ _STATE_WALLS = ("wall_R", "wall_t", "wall_p", "wall_v", "wall_w", "u", "du")
 _STATE_PAIRS = ("i", "j", "start", "c", "mr", "on")
 _STATE_SLOTS = ("start", "tri", "fs", "mr", "n", "on")
 _STATE_FSLOTS = ("seg", "sph", "fs", "mr", "n", "on")
+#: the fibre slots in the order :func:`dem.fibres.fibre_step` takes them
+_FIBRE_SLOT_FIELDS = ("seg", "sph", "fs", "mr", "n", "on", "valid", "f", "t", "tuft_start", "sph_start", "sph_slot",
+                      "x_build")
 
 
 class Scene:
@@ -67,6 +85,8 @@ class Scene:
         self.step_count = 0
         self.dt: float | None = None
         self.n_rebuilds = 0
+        #: wall time spent building neighbour lists [s] (benchmarks report it apart)
+        self.rebuild_time_s = 0.0
         # spheres
         self.pos = np.zeros((0, 3))
         self.vel = np.zeros((0, 3))
@@ -259,13 +279,46 @@ class Scene:
         return self.xv[self.wall_vertex_slice(wall)].copy()
 
     # ---------------------------------------------------------------- time step
-    def _mat_arrays(self):
-        E = np.array([m.young_Pa for m in self.materials], dtype=np.float64)
-        nu = np.array([m.poisson for m in self.materials], dtype=np.float64)
-        tp = np.array([math.tan(math.radians(m.friction_deg)) for m in self.materials], dtype=np.float64)
-        e = np.array([m.restitution for m in self.materials], dtype=np.float64)
-        mur = np.array([m.rolling_friction for m in self.materials], dtype=np.float64)
-        return np.ascontiguousarray(np.column_stack([E, nu, tp, e, mur]))
+    def material_table(self) -> np.ndarray:
+        """The materials as the kernels take them (:func:`dem.contact_physics.material_table`)."""
+        return material_table(self.materials)
+
+    def engine_views(self, accumulate_vertex_forces: bool = False) -> EngineViews:
+        """The scene's arrays as the compiled kernels take them (:mod:`dem.engine`'s
+        structures; views, not copies: a kernel called on them advances this scene), with
+        the neighbour lists built.  For benchmarks and tests that call a phase alone;
+        :meth:`run` is the way to advance a scene."""
+        if self.dt is None:
+            raise ValueError("set the time step first (Scene.set_time_step)")
+        if self._walls_dirty:
+            self._build_walls()
+            self._lists_ok = False
+        if not self._lists_ok:
+            self._rebuild()
+        self._ensure_force_arrays()
+        ctl = engine.Controls(float(self.dt), self.gravity, float(self.damping), float(self.skin),
+                              bool(accumulate_vertex_forces))
+        return self._views(ctl, self.mass, self.inertia, self.material_table())
+
+    def _views(self, ctl, mass, inertia, mprop) -> EngineViews:
+        fib, fib_par = self._fibre_args()
+        return EngineViews(
+            ctl, engine.Spheres(self.pos, self.vel, self.angvel, self.radius, mass, inertia, self.mat, self.blocked,
+                                self.pos_build, self.sphere_force, self.sphere_torque),
+            mprop,
+            engine.Walls(self.Xref, self.u, self.du, self.vwall, self.xv, self.vv, self.xv_build, self.tris,
+                         self.twall, self.wall_mat, self.wall_R, self.wall_t, self.wall_p, self.wall_v, self.wall_w),
+            engine.Pairs(*(self._pairs[f] for f in engine.Pairs._fields)),
+            engine.WallSlots(*(self._slots[f] for f in engine.WallSlots._fields)),
+            engine.FibreState(fib, fib_par, tuple(self._fslots[f] for f in _FIBRE_SLOT_FIELDS), self._fwall))
+
+    def _ensure_force_arrays(self):
+        if getattr(self, "vertex_force_sum", None) is None or len(self.vertex_force_sum) != len(self.xv):
+            self.vertex_force_sum = np.zeros_like(self.xv)
+        self.sphere_force = getattr(self, "sphere_force", None)
+        if self.sphere_force is None or len(self.sphere_force) != self.n_spheres:
+            self.sphere_force = np.zeros((self.n_spheres, 3))
+            self.sphere_torque = np.zeros((self.n_spheres, 3))
 
     def rayleigh_time_step(self) -> float:
         """Yade's RayleighWaveTimeStep over the spheres [s]."""
@@ -348,7 +401,13 @@ class Scene:
     def n_lost(self) -> int:
         return int(self.lost.sum())
 
+    def rebuild_lists(self):
+        """Rebuild the neighbour lists now (the contact history carries over); :meth:`run`
+        does it by itself whenever the Verlet criterion asks."""
+        self._rebuild()
+
     def _rebuild(self):
+        t_start = time.perf_counter()
         self._freeze_escaped()
         if self._walls_dirty:
             self._build_walls()
@@ -394,6 +453,7 @@ class Scene:
         self.xv_build = self.xv.copy()
         self._lists_ok = True
         self.n_rebuilds += 1
+        self.rebuild_time_s += time.perf_counter() - t_start
 
     def _rebuild_fibre_slots(self, skin):
         from . import fibres as fb
@@ -471,34 +531,20 @@ class Scene:
         rec_t = np.zeros((n_steps, max(nw, 1), 3))
         rec_c = np.zeros((n_steps, 2), dtype=np.int64)
         self.vertex_force_sum = np.zeros_like(self.xv)
-        self.sphere_force = getattr(self, "sphere_force", None)
-        if self.sphere_force is None or len(self.sphere_force) != self.n_spheres:
-            self.sphere_force = np.zeros((self.n_spheres, 3))
-            self.sphere_torque = np.zeros((self.n_spheres, 3))
+        self._ensure_force_arrays()
         mass, inertia = self.mass, self.inertia
-        mprop = self._mat_arrays()
+        mprop = self.material_table()
+        ctl = engine.Controls(float(self.dt), self.gravity, float(self.damping), float(self.skin),
+                              bool(accumulate_vertex_forces))
         t0 = self.time_s
         done = 0
-        wall_R = self.wall_R if nw else np.zeros((0, 3, 3))
-        fib, fib_par = self._fibre_args()
         while done < n_steps:
             if not self._lists_ok:
                 self._rebuild()
-            P, S, Q = self._pairs, self._slots, self._fslots
-            fib_slots = (Q["seg"], Q["sph"], Q["fs"], Q["mr"], Q["n"], Q["on"], Q["valid"], Q["f"], Q["t"],
-                         Q["tuft_start"], Q["sph_start"], Q["sph_slot"], Q["x_build"])
-            k, stale = engine.advance(
-                min(n_steps - done, chunk_steps), self.dt, self.gravity, self.damping, self.skin,
-                self.pos, self.vel, self.angvel, self.radius, mass, inertia, self.mat, self.blocked, self.pos_build,
-                mprop,
-                self.Xref, self.u, self.du, self.vwall, self.xv, self.vv, self.xv_build, self.tris, self.twall,
-                self.wall_mat, wall_R, self.wall_t, self.wall_p, self.wall_v, self.wall_w,
-                P["i"], P["j"], P["mr"], P["on"], P["c"], P["start"], P["tr_start"], P["tr_pair"],
-                S["start"], S["tri"], S["fs"], S["mr"], S["n"], S["on"], S["q"], S["d"], S["feat"], S["k"],
-                S["valid"], S["f"],
-                self.sphere_force, self.sphere_torque, rec_f[done:], rec_t[done:], rec_c[done:],
-                self.vertex_force_sum, accumulate_vertex_forces, fib, fib_par, fib_slots,
-                self._fwall)
+            v = self._views(ctl, mass, inertia, mprop)
+            k, stale = engine.advance(min(n_steps - done, chunk_steps), v.ctl, v.spheres, v.mprop, v.walls, v.pairs,
+                                      v.slots, engine.StepRecords(rec_f[done:], rec_t[done:], rec_c[done:],
+                                                                  self.vertex_force_sum), v.fibres)
             done += k
             self.step_count += k
             # the kernel stops when the lists are stale (it says so), or at a chunk's end
@@ -631,6 +677,15 @@ class Scene:
         _, tri = neighbors.build_wall_slots(self.pos, self.radius, 0.0, self.xv, self.tris[sel],
                                             lo, cell, dims, float(self.radius.max()))
         return len(tri) > 0
+
+    def contact_lists(self) -> dict:
+        """Read access to the neighbour lists and their contact state, as of the last step:
+        ``pairs`` (i, j, start, c (shear force, normal, normal force, overlap), mr, on, ...),
+        ``wall_slots`` (start, tri, q, d, valid, f, ...), ``fibre_slots`` (seg, sph, valid,
+        f, ...) and ``fibre_wall`` (the node-wall tuple of :func:`dem.fibres.fibre_step`).
+        The arrays are the scene's own: do not write to them."""
+        return {"pairs": self._pairs, "wall_slots": self._slots, "fibre_slots": getattr(self, "_fslots", None),
+                "fibre_wall": getattr(self, "_fwall", None)}
 
     def sphere_contact_counts(self) -> np.ndarray:
         """Contacts of each sphere at the last step (sphere-sphere and sphere-wall), (n,)."""

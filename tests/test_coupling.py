@@ -168,7 +168,11 @@ def test_convergence_study_writes_table(tmp_path):
     assert (tmp_path / "convergence.csv").read_text().count("\n") == 3
     import csv
     rows = list(csv.DictReader((tmp_path / "convergence.csv").open()))
-    assert [int(r["fallbacks"]) for r in rows] == [0, 0]  # the explicit scheme's fallbacks are counted
+    # the explicit scheme's fallbacks are counted: each row's are its run's (whether a smoke run
+    # falls back at all is chaotic: it depends on round-off in the FEM back-substitutions)
+    for r in rows:
+        run = json.loads((tmp_path / f"coupling.n_sub={r['coupling.n_sub']}" / "summary.json").read_text())
+        assert int(r["fallbacks"]) == len(run["coupling"]["fallbacks"])
 
 
 @needs_gmsh

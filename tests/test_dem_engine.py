@@ -62,7 +62,7 @@ def test_chunked_wall_totals_match_the_serial_sum_and_any_thread_count():
         rc = c.run(300, accumulate_vertex_forces=True)
     finally:
         numba.set_num_threads(n0)
-    assert len(a._slots["tri"]) > 4096 and ra.contacts[-1, 1] == 4900
+    assert len(a.contact_lists()["wall_slots"]["tri"]) > 4096 and ra.contacts[-1, 1] == 4900
     assert np.array_equal(ra.wall_force_N, rb.wall_force_N) and np.array_equal(ra.wall_torque_Nm, rb.wall_torque_Nm)
     assert np.array_equal(a.pos, c.pos)  # the records do not feed back
     scale = np.abs(rc.wall_force_N).max()
@@ -130,6 +130,7 @@ def test_vectorised_pair_law_equals_the_pair_by_pair_law_bitwise():
     pair-by-pair law give the same rows to the bit: new, lasting, sliding and ending
     contacts of a pile mid-fall."""
     from dem import engine
+    from dem.contact_physics import RESTITUTION, ROLLING
     s = Scene(damping=0.2)
     m = s.add_material(RUBBER)
     s.add_wall(plane_mesh(3, 3, 0.06, 0.06), s.add_material(STEEL))
@@ -137,19 +138,21 @@ def test_vectorised_pair_law_equals_the_pair_by_pair_law_bitwise():
     s.add_spheres(pts, 2e-3, m)
     s.set_time_step(0.2 * s.rayleigh_time_step())
     s.run(200)
-    P = s._pairs
-    mprop = s._mat_arrays()
-    assert np.all(mprop[:, 3] >= 1.0) and np.all(mprop[:, 4] <= 0.0)
+    v = s.engine_views()
+    P, mprop = v.pairs, v.mprop
+    assert np.all(mprop[:, RESTITUTION] >= 1.0) and np.all(mprop[:, ROLLING] <= 0.0)
     s.vel[:] += np.random.default_rng(0).normal(0.0, 0.5, s.vel.shape)  # shear the contacts: some slide
     rows = {}
     for plain in (True, False):
-        c, on, mr = P["c"].copy(), P["on"].copy(), P["mr"].copy()
-        n = engine.phase_pairs(s.dt, s.pos, s.vel, s.angvel, s.radius, s.mass, s.mat, mprop, plain, P["i"], P["j"],
-                               mr, on, c, s.Xref, s.u, s.du, s.vwall, s.xv.copy(), s.vv.copy(), s.wall_R,
-                               s.wall_t, s.wall_p, s.wall_v, s.wall_w)
+        c, on, mr = P.c.copy(), P.on.copy(), P.mr.copy()
+        W = v.walls
+        walls = engine.Walls(W.Xref, W.u, W.du, W.vwall, W.xv.copy(), W.vv.copy(), W.xv_build, W.tris, W.twall,
+                             W.mat, W.R, W.t, W.p, W.v, W.w)
+        pairs = engine.Pairs(P.i, P.j, mr, on, c, P.start, P.tr_start, P.tr_pair)
+        n = engine.phase_pairs(s.dt, v.spheres, mprop, plain, pairs, walls)
         rows[plain] = (n, c, on)
     (na, ca, oa), (nb, cb, ob) = rows[True], rows[False]
-    assert na == nb == int(oa.sum()) > 8 and len(P["j"]) > 2 * engine.LANES
+    assert na == nb == int(oa.sum()) > 8 and len(P.j) > 2 * engine.LANES
     assert np.array_equal(ca, cb) and np.array_equal(oa, ob)
     fs = np.linalg.norm(ca[:, 0:3], axis=1)
     assert np.any(np.isclose(fs, np.tan(np.radians(RUBBER.friction_deg)) * ca[:, 6], rtol=1e-12) & (ca[:, 6] > 0))

@@ -151,7 +151,7 @@ def test_sphere_dropped_on_a_tuft_bends_it_and_rebounds():
         sc.run(5)
         vz.append(sc.vel[0, 2])
         tz.append(f.x[tip, 2] - z_tip0)
-        nc.append(int((sc._fslots["valid"] > 0).sum()))
+        nc.append(sc.fibre_contact_counts()[0])
     vz, tz = np.array(vz), np.array(tz)
     hit = int(np.argmax(np.array(nc) > 0))
     assert hit > 0 and vz[hit - 1] < -0.05  # falling when it touched
@@ -170,7 +170,7 @@ def test_sphere_resting_where_two_segments_meet_gets_one_contact(where, rigid):
     sc.add_spheres([[x, 0.0, 0.02 + f.spec.radius_m + r - 1e-5]], r, rub)
     sc.set_time_step(0.2 * sc.rayleigh_time_step())
     sc.run(1)
-    Q = sc._fslots
+    Q = sc.contact_lists()["fibre_slots"]
     assert len(Q["seg"]) >= 2  # both neighbouring segments were candidates
     # ``valid`` counts the sub-steps each slot was in contact: never two at once
     # (at a node of a flexible tuft the owner may pass from one segment to the other)

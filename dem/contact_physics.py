@@ -1,0 +1,68 @@
+"""Contact physics (Yade's Ip2 step): two materials and two radii mixed into one contact's
+properties, in one place, for every kind of contact (sphere-sphere, sphere-wall,
+sphere-fibre, fibre-wall).
+
+The material table (:func:`material_table`) has one row per material and the columns
+named below; kernels index it by these names only.  The mixing is
+Ip2_FrictMat_FrictMat_FrictPhys (Yade pkg/dem/FrictPhys.cpp; thesis eq. 2.1):
+
+* kn = 2 E1 R1 E2 R2 / (E1 R1 + E2 R2), ks the same with E_i nu_i (Yade's ``poisson`` is
+  the ks/kn ratio, see :mod:`dem.materials`);  for a contact with a wall, R1 = R2;
+* tan(phi) = min(tan phi1, tan phi2) (the contact takes the smaller friction angle);
+
+and, for this project's two extensions, the same rule as friction:
+* restitution e = min(e1, e2) (the more dissipative one; 1 = no dashpot);
+* rolling friction mu_r = min(mu_r1, mu_r2) (0 = none).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .contact_law import sphere_sphere_stiffness
+from .jit import inline
+
+#: columns of the material table
+YOUNG, POISSON, TAN_FRICTION, RESTITUTION, ROLLING = 0, 1, 2, 3, 4
+N_COLUMNS = 5
+
+
+def material_table(materials) -> np.ndarray:
+    """The (materials, :data:`N_COLUMNS`) table of :class:`dem.materials.FrictMat` rows:
+    E [Pa], ks/kn ratio, tan(friction angle), restitution, rolling friction."""
+    t = np.zeros((len(materials), N_COLUMNS))
+    for k, m in enumerate(materials):
+        t[k, YOUNG] = m.young_Pa
+        t[k, POISSON] = m.poisson
+        t[k, TAN_FRICTION] = math.tan(math.radians(m.friction_deg))
+        t[k, RESTITUTION] = m.restitution
+        t[k, ROLLING] = m.rolling_friction
+    return np.ascontiguousarray(t)
+
+
+@inline
+def mixed_friction(mprop, m1, m2):
+    """tan(phi) of a contact between materials m1 and m2: min(tan phi1, tan phi2)."""
+    return min(mprop[m1, TAN_FRICTION], mprop[m2, TAN_FRICTION])
+
+
+@inline
+def contact_properties(mprop, m1, r1, m2, r2):
+    """(kn [N/m], ks [N/m], tan(phi), restitution, rolling friction) of a contact between a
+    body of material m1 and radius r1 [m] and one of m2, r2 (Ip2, see the module doc)."""
+    kn, ks = sphere_sphere_stiffness(mprop[m1, YOUNG], r1, mprop[m1, POISSON], mprop[m2, YOUNG], r2,
+                                     mprop[m2, POISSON])
+    return (kn, ks, mixed_friction(mprop, m1, m2), min(mprop[m1, RESTITUTION], mprop[m2, RESTITUTION]),
+            min(mprop[m1, ROLLING], mprop[m2, ROLLING]))
+
+
+@inline
+def dashpot(e, kn, meff):
+    """Normal dashpot coefficient [N s/m] giving restitution e for a contact of stiffness kn
+    and effective mass meff: 2 zeta sqrt(meff kn), zeta = -ln e / sqrt(pi^2 + ln^2 e)
+    (Tsuji et al. 1992; 0 for e = 1)."""
+    if e >= 1.0:
+        return 0.0
+    le = math.log(e)
+    return 2.0 * (-le / math.sqrt(math.pi * math.pi + le * le)) * math.sqrt(meff * kn)
