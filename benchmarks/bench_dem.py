@@ -1,4 +1,4 @@
-"""DEM speed benchmark (issue 3): particle-steps per second and time per step by phase.
+"""DEM speed benchmark: particle-steps per second and time per step by phase.
 
     python benchmarks/bench_dem.py                 # both scenes, all cores
     python benchmarks/bench_dem.py --scene thesis --threads 1
@@ -53,7 +53,7 @@ def _scene_arrays(s):
                                         no_fib.slots, False)
 
     def walls():
-        engine.phase_walls(0, v.walls, ncontact[0], v.slots, rec, False)
+        engine.phase_walls(0, v.walls, v.slots, rec, False)
 
     def check():
         engine.lists_stale(dmax2[0], disp2, v.walls.xv, v.walls.xv_build, v.walls.vv, v.ctl.dt, v.ctl.skin)

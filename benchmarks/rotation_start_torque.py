@@ -36,7 +36,7 @@ def run_rows(sweep_out: Path) -> list[dict]:
         m = s.get("metrics", s)
         rows.append({"run_id": d.name, "shape": s.get("shape") or d.name.split("shape=")[1].split("__")[0],
                      "seed": int(d.name.rsplit("seed", 1)[1]),
-                     # the summary's value (runs since 2026-12-15), else the first recorded row
+                     # the summary's value, else (summaries without the key) the first recorded row
                      "start_torque_Nmm": float(s["start_torque_Nmm"]) if s.get("start_torque_Nmm") is not None
                      else start_torque_from_timeseries(d),
                      "lowering_end_force_z_N": float(low["force_z_N"][-1]) if len(low) else float("nan"),

@@ -1,4 +1,4 @@
-"""Reproduce the thesis's rigid-stud DEM figures (issue 4) and write a table and a figure.
+"""Reproduce the thesis's rigid-stud DEM figures and write a table and a figure.
 
     python benchmarks/validate_thesis.py --out out/validation            # both densities, seeds 1-3
     python benchmarks/validate_thesis.py --out out/validation --fast     # also the fast protocol
@@ -6,9 +6,9 @@
 
 Round studs, rotation protocol (App. H): the thesis reports (App. D) average / maximum
 filtered torque 201.255 / 401.39 N.mm at 15220 kg/m3 and 16.251 / 136.223 N.mm at 1522 kg/m3;
-the issue quotes Yade 2023 with the reference bracket at 212 / 393 and 54 / 133; Yade 2023.02a here,
+Yade 2023.02a here,
 on the thesis's own packing (``benchmarks/yade_crosscheck.py``), gives 94.7 / 147.7 at 15220 kg/m3.  Each run is a
-full case run (``coupling.rigid.run_case``); finished runs are reused unless ``--force``.
+full case run (:func:`studsim.run`); finished runs are reused unless ``--force``.
 """
 from __future__ import annotations
 
@@ -23,8 +23,7 @@ YADE_2023 = {15220.0: (212.0, 393.0), 1522.0: (54.0, 133.0)}
 
 
 def run_all(out: Path, densities, seeds, fast: bool, force: bool, threads: int = 0):
-    from studsim.config import load_case
-    from .conftest import run_summary
+    from studsim.runner import run
     case = Path(__file__).resolve().parents[1] / "cases" / "infill-rotation"
     rows = []
     protocols = [False, True] if fast else [False]
@@ -36,10 +35,9 @@ def run_all(out: Path, densities, seeds, fast: bool, force: bool, threads: int =
                 if (d / "summary.json").exists() and not force:
                     s = json.loads((d / "summary.json").read_text())
                 else:
-                    cfg, path = load_case(case, [f"materials.infill.density_kg_m3={rho}", f"solver.seed={seed}",
-                                                 f"protocol.fast={'true' if fast_ else 'false'}",
-                                                 f"solver.threads={threads}"])
-                    s = run_summary(cfg, d, force=True)
+                    s = run(case, [f"materials.infill.density_kg_m3={rho}", f"solver.seed={seed}",
+                                   f"protocol.fast={'true' if fast_ else 'false'}", f"solver.threads={threads}"],
+                            d, force=True).summary
                 rows.append({"protocol": "fast" if fast_ else "thesis", "density_kg_m3": rho, "seed": seed,
                              "average_torque_Nmm": s["average_torque_Nmm"], "maximum_torque_Nmm": s["maximum_torque_Nmm"],
                              "initial_slope_Nmm_per_s": s.get("initial_slope_Nmm_per_s"),

@@ -1,4 +1,4 @@
-"""Cross-check the DEM against Yade on the thesis's rotation case (issues 3 and 4).
+"""Cross-check the DEM against Yade on the thesis's rotation case.
 
 Runs the same scene in Yade and in ``studsim``: the same packing, box and stud triangles,
 materials, time step, 8000 settling steps (App. H's ``spheres_fall``), tips at 22 mm, lowering
@@ -125,9 +125,12 @@ def main(argv=None):
     a = ap.parse_args(argv)
     from studsim import postprocess as pp
     from studsim.config import load_case
-    from coupling.rigid import base_scene, plan_phases, run_case
+    from studsim.runner import run
+    from studsim.scene_build import INFILL, STEEL, base_scene, time_step_for
+    from studsim.specs import bracket_spec
+    from studsim.stud_run import plan_phases
     from dem.packing import bed_top, cut_pack, grow_pack, load_packing, save_packing
-    from geometry.builders import BracketSpec, box_surface, bracket_surface
+    from geometry.builders import box_surface, bracket_surface
 
     tag = f"rho{a.density:g}_{a.packing}{a.seed if a.packing != 'yade' else ''}_f{a.facets}" + ("_fast" if a.fast else "") + (
         f"_rot{a.rotation_deg:g}" if a.rotation_deg != 60 else "")
@@ -149,24 +152,20 @@ def main(argv=None):
             pack = cut_pack if a.packing == "cut" else grow_pack
             frac = b["packing_fraction"] if a.packing == "cut" else 0.50  # grow: the earlier default bed
             pts, _ = pack((-L / 2, -L / 2, 0), (L / 2, L / 2, b["fill_height_m"]), b["radius_m"],
-                          frac, a.seed, scene.materials[0])
+                          frac, a.seed, scene.materials[INFILL])
             save_packing(packing, pts, b["radius_m"])
     cfg, path = load_case(CASE, sets + ["bed.packing=\"file\"", f"bed.packing_file=\"{packing}\""])
     pos0, r0 = load_packing(packing)
 
     # the scene both engines run: time step and phases from studsim's own planning
-    st = cfg["studs"]
-    br = bracket_surface(BracketSpec(shape=st["shape"], ring_radius_m=st["ring_radius_m"], turn_deg=st["turn_deg"],
-                                     include_plate=st["include_plate"], mesh_size_m=st["mesh_size_m"],
-                                     curvature_points=st["curvature_points"], facets=st["facets"]))
+    br = bracket_surface(bracket_spec(cfg))
     scene = base_scene(cfg)
-    scene.add_spheres(pos0, r0, 0)
+    scene.add_spheres(pos0, r0, INFILL)
     box = box_surface(cfg["bed"]["box_inside_m"], cfg["bed"]["box_wall_height_m"])
-    w = scene.add_wall(br, 1, name="studs", pivot=(0.0, 0.0, 0.0))
+    w = scene.add_wall(br, STEEL, name="studs", pivot=(0.0, 0.0, 0.0))
     tip = cfg["protocol"]["start_height_m"]
     scene.move_wall(w, (0.0, 0.0, tip))
-    from coupling.rigid import _dt_for
-    dt, _ = _dt_for(scene, cfg, 0.0)
+    dt, _ = time_step_for(scene, cfg, 0.0)
     scene.set_time_step(dt)
     phases = {p.name: p for p in plan_phases(scene, cfg, w)}
     geom = out / "geometry.npz"
@@ -186,7 +185,7 @@ def main(argv=None):
         t = time.time()
         run_yade(str(out / "yade_run.py"), [str(out / "yade_args.json")], out / "yade_run.log")
         print(f"Yade: {time.time() - t:.0f} s")
-    s = run_summary(cfg, out / "studsim", force=True, progress=False)
+    s = run(cfg, out=out / "studsim", force=True, progress=False).summary
 
     # compare
     half = cfg["bed"]["box_inside_m"] / 2

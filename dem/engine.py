@@ -742,19 +742,18 @@ def _book_slots(a, b, step, tris, twall, wall_p, wall_R, ws_tri, ws_q, ws_valid,
 
 
 @kernel(parallel=True)
-def phase_walls(step, walls, ncontact, slots, rec, accumulate_vertex):
+def phase_walls(step, walls, slots, rec, accumulate_vertex):
     """Each wall's total force and torque about its pivot (taken at the contact point on
     the wall surface, so that the barycentric split onto the vertices conserves force and
-    moment exactly), contact counts (``ncontact`` sphere pairs, from :func:`phase_pairs`),
-    and optionally the per-vertex forces, accumulated in each wall's *body frame* (R^T f:
+    moment exactly), and optionally the per-vertex forces, accumulated in each wall's *body frame* (R^T f:
     what a co-rotating FEM needs; for a wall that does not turn R = I).
 
     Serial with ``accumulate_vertex`` (the vertex sums scatter) or below 4,096 slots (where
     starting a parallel region costs more); else in 64 fixed chunks of slots summed in
-    chunk order, the same for any thread count."""
+    chunk order, the same for any thread count.  Returns the sphere-wall contacts."""
     tris, twall, wall_p, wall_R = walls.tris, walls.twall, walls.p, walls.R
     ws_tri, ws_q, ws_valid, ws_f = slots.tri, slots.q, slots.valid, slots.f
-    rec_force, rec_torque, rec_contacts, vertex_force = rec.force, rec.torque, rec.contacts, rec.vertex_force
+    rec_force, rec_torque, vertex_force = rec.force, rec.torque, rec.vertex_force
     nw = wall_p.shape[0]
     nslot = ws_tri.shape[0]
     for w in range(nw):
@@ -779,8 +778,7 @@ def phase_walls(step, walls, ncontact, slots, rec, accumulate_vertex):
                 for d in range(3):
                     rec_force[step, w, d] += part_f[c, 0, w, d]
                     rec_torque[step, w, d] += part_t[c, 0, w, d]
-    rec_contacts[step, 0] = ncontact
-    rec_contacts[step, 1] = nwc
+    return nwc
 
 
 @kernel(parallel=True)
@@ -930,7 +928,10 @@ def advance(n_steps, ctl, sph, mprop, walls, pairs, slots, rec, fib):
                        xv, vv, tris, twall, wall_mat, wall_w, fwall)
         dmax2 = phase_spheres(ctl, sph, mprop, walls, pairs, slots, rolling, step == n_steps - 1, disp2, fib_slots,
                               has_fib)
-        phase_walls(step, walls, ncontact, slots, rec, accumulate_vertex)
+        # the counts are written here, in the serial kernel: written inside the parallel
+        # one (Numba 0.68) they came back 0
+        rec.contacts[step, 0] = ncontact
+        rec.contacts[step, 1] = phase_walls(step, walls, slots, rec, accumulate_vertex)
         if has_fib:
             fibre_wall_records(step, tris, wall_p, wall_R, fwall, rec.force, rec.torque, rec.vertex_force,
                                accumulate_vertex)

@@ -31,7 +31,7 @@ fixed and a fixed *ghost* node one segment length below it holds the root tangen
   lies on the segment).
 * Fibre-fibre contacts are not modelled: tufts stand 9 mm apart (x) and 19 mm (y) with
   diameters of 1.2-2.4 mm and meet only when bent over by a stud; they then pass through
-  each other (a known limit, said in the README).
+  each other (a known limit, docs/study-grass.md).
 
 Stability (the thesis's failure, section 5.2 and App. J)
 ---------------------------------------------------------
@@ -63,7 +63,7 @@ from .wall_loads import add_wall_load
 #: polyethylene monofilament, the usual artificial-grass yarn.  J. E. Mark (ed.), "Physical
 #: Properties of Polymers Handbook", 2nd ed., Springer 2007, ch. on polyethylene: Young's
 #: modulus 0.6-1.4 GPa for HDPE, 0.2-0.5 GPa for LLDPE, densities 0.91-0.93 g/cm3 (LDPE,
-#: LLDPE) to 0.94-0.97 g/cm3 (HDPE).  Defaults: E = 1 GPa (the order the issue names, HDPE-like)
+#: LLDPE) to 0.94-0.97 g/cm3 (HDPE).  Defaults: E = 1 GPa (HDPE-like)
 #: and rho = 920 kg/m3 (LLDPE-like), G = E / (2 (1 + 0.4)); soften E for LLDPE yarns.
 PE_YOUNG_PA = 1.0e9
 PE_DENSITY_KG_M3 = 920.0

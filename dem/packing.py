@@ -97,7 +97,7 @@ def grow_pack(lo, hi, radius: float, fraction: float, seed: int, material: Frict
     for k in range(1, stages + 1):
         s = s0 + (1.0 - s0) * k / stages
         sc.radius[:] = s * radius
-        sc._lists_ok = False
+        sc.invalidate_lists()
         sc.dt = min(dt_full, 0.2 * sc.rayleigh_time_step())
         sc.run(steps_per_stage)
         sc.vel[:] = 0.0

@@ -401,6 +401,11 @@ class Scene:
     def n_lost(self) -> int:
         return int(self.lost.sum())
 
+    def invalidate_lists(self):
+        """The neighbour lists no longer hold (e.g. radii changed in place): :meth:`run`
+        rebuilds them before its first step."""
+        self._lists_ok = False
+
     def rebuild_lists(self):
         """Rebuild the neighbour lists now (the contact history carries over); :meth:`run`
         does it by itself whenever the Verlet criterion asks."""

@@ -8,8 +8,8 @@ datasheet values for a given product should set them in the case file):
 
 - ``stud``: thermoplastic polyurethane (TPU) of football studs, Shore ~60D.
   E = 200 MPa, nu = 0.45.  TPU datasheets for 55D-64D grades list tensile / flexural
-  moduli of about 100-300 MPa (e.g. BASF Elastollan, Covestro Desmopan families);
-  the issue asks for this order.  TPU is rubbery: nu 0.45-0.48.
+  moduli of about 100-300 MPa (e.g. BASF Elastollan, Covestro Desmopan families).
+  TPU is rubbery: nu 0.45-0.48.
 - ``sole``: polyamide (PA 11/12) sole plate, E = 1.5 GPa, nu = 0.40 (PA12 datasheets,
   e.g. Evonik VESTAMID L, tensile modulus 1.1-1.8 GPa; nu of semicrystalline
   polyamides about 0.4).  Stiffer than the studs, as the plates of football boots are.

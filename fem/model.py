@@ -302,7 +302,7 @@ class ElasticModel:
         f = np.zeros(self.ndofs) if load_vector is None else load_vector
         r = (self.K @ u - f)[self.fixed]  # K u = f + r: r is what the support adds
         x = self.basis.doflocs[:, self.fixed].T
-        comp = self.fixed % 3 if self.order == 1 else self._dof_component(self.fixed)
+        comp = self.fixed % 3 if self.order == 1 else self.dof_component(self.fixed)
         R = np.zeros(3)
         np.add.at(R, comp, r)
         p0 = self.fixed_centroid() if point_m is None else np.asarray(point_m, float)
@@ -311,7 +311,8 @@ class ElasticModel:
         M = np.cross(x - p0, fr).sum(axis=0)
         return R, M
 
-    def _dof_component(self, dofs):
+    def dof_component(self, dofs):
+        """The displacement component (0 x, 1 y, 2 z) of each of ``dofs``."""
         comp = np.empty(self.ndofs, dtype=np.int64)
         for c in range(3):
             comp[self.basis.nodal_dofs[c]] = c

@@ -43,10 +43,9 @@ class PardisoFactor:
 
     def solve(self, b):
         b = np.asarray(b, dtype=float)
-        s = self._s
-        s.set_phase(33)  # solve with the stored factor, no re-check of the matrix
-        x = s._call_pardiso(self._A, np.asfortranarray(b) if b.ndim == 2 else b)
-        return x
+        # pypardiso's public solve: it finds the matrix factorized (hash check) and runs
+        # PARDISO's solve phase with the stored factor
+        return self._s.solve(self._A, np.asfortranarray(b) if b.ndim == 2 else b)
 
     def __del__(self):
         try:

@@ -21,14 +21,13 @@ import numpy as np
 from .mesh import SurfaceMesh, VolumeMesh, compact, merge, orient_outward, tet_volumes
 from .studs import HEIGHT_M, stud_dims
 
-#: Ring radius of the reference bracket [m].  The thesis gives none; 20 mm makes
-#: the thesis's rotation protocol in Yade 2023 (round studs, density 15220 kg/m3)
-#: give about its reported 201 N.mm average torque (212 N.mm average, 393 max
-#: against 201 / 401; rings of 17 and 30 mm gave 154 and 317 N.mm): see issue 2.
+#: Ring radius of the reference bracket [m].  The thesis gives none; 20 mm puts the studs
+#: 34.6 mm apart, a boot forefoot's spacing (the ring-radius sensitivity of the torque is in
+#: docs/validation-thesis.md).  Library default; a case's comes from studsim/defaults.toml.
 DEFAULT_RING_RADIUS_M = 20e-3
 #: Angular positions of the three studs [deg from +x], one stud on +y.
 STUD_ANGLES_DEG = (90.0, 210.0, 330.0)
-#: Bracket plate: steel disc radius and thickness [m] (issue 2; 1/4 inch plate).
+#: Bracket plate: steel disc radius and thickness [m] (a 1/4 inch plate).
 PLATE_RADIUS_M = 35e-3
 PLATE_THICKNESS_M = 6.35e-3
 #: Box inside length [m]: 112.5 + 112.5 - 6.35 - 6.35 mm (Appendix C); wall height ours.

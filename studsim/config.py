@@ -266,3 +266,76 @@ def _toml_value(v):
     if isinstance(v, float):
         return repr(v)
     return str(v)
+
+
+# ------------------------------------------------------------------ the keys' reference
+_SECTION_NOTES = {
+    "materials": "DEM materials (Yade FrictMat; `poisson` is Yade's ks/kn ratio, not a continuum Poisson ratio). "
+                 "A case may add `[materials.<name>]` sections with the keys of `materials.infill`.",
+}
+
+
+def keys_markdown() -> str:
+    """docs/case-keys.md: every key of :file:`defaults.toml` with its default, its comment
+    (source or reason) and what the strict check accepts, section by section.  Generated so
+    that it cannot go stale (``python docs/make_case_keys.py``; a test compares)."""
+    text = files("studsim").joinpath("defaults.toml").read_text()
+    flat = _flatten(defaults())
+    out = ["# Case keys", "",
+           "Every key a case file (`cases/<name>/case.toml`) or `--set key=value` may set, with its default, "
+           "its source or reason, and what the strict check accepts.  Generated from `studsim/defaults.toml` by "
+           "`python docs/make_case_keys.py`; do not edit by hand.", "",
+           "Values parse as TOML (`--set studs.shape=\\\"hex\\\"`); units are in the names (SI).  Unknown keys, "
+           "values of another type and values outside the accepted range stop the run with one line naming the "
+           "file, the key and the value (exit code 2).", ""]
+    section, rows, note = None, [], ""
+    noted = set()
+
+    def flush():
+        if section is None:
+            return
+        out.extend([f"## `[{section}]`", ""])
+        top = section.split(".")[0]
+        general = _SECTION_NOTES.get(top, "") if top not in noted else ""
+        noted.add(top)
+        extra = " ".join(x for x in (general, note) if x)
+        if extra:
+            out.extend([extra, ""])
+        out.extend(["| key | default | accepted | source / meaning |", "|---|---|---|---|"])
+        for key, default, comment in rows:
+            acc = _accepted(f"{section}.{key}", flat[f"{section}.{key}"])
+            out.append(f"| `{key}` | `{default}` | {acc} | {comment.replace('|', '/')} |")
+        out.append("")
+
+    for raw in text.splitlines():
+        line = raw.strip()
+        if line.startswith("[") and "]" in line:
+            flush()
+            section = line[1:line.index("]")]
+            note = line.split("#", 1)[1].strip() if "#" in line else ""
+            rows = []
+        elif line.startswith("#"):
+            if section is not None and rows and raw.startswith(" "):  # a comment continued
+                k, d, c = rows[-1]
+                rows[-1] = (k, d, f"{c} {line[1:].strip()}")
+        elif "=" in line and section is not None:
+            body, _, comment = line.partition("#")
+            key, _, value = body.partition("=")
+            rows.append((key.strip(), value.strip(), comment.strip()))
+    flush()
+    return "\n".join(out).rstrip() + "\n"
+
+
+def _accepted(key: str, default) -> str:
+    leaf = key.split(".")[-1]
+    if key in CHOICES:
+        return ", ".join(f"`{c}`" for c in CHOICES[key])
+    kind = {bool: "true / false", int: "integer", float: "number", str: "text"}[type(default)]
+    if leaf in RANGES:
+        lo, hi = RANGES[leaf]
+        return f"{kind} in [{lo:g}, {hi:g}]"
+    if leaf in POSITIVE:
+        return f"{kind} > 0"
+    if leaf in NON_NEGATIVE:
+        return f"{kind} >= 0"
+    return kind

@@ -402,7 +402,7 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         metrics = {"average_torque_Nmm": m["average"], "maximum_torque_Nmm": m["maximum"],
                    "time_of_maximum_s": m["time_of_maximum_s"],
                    # what the lowering leaves on the studs: a large value is a jam that the
-                   # rotation works off, and it sets the maximum (README, stud shapes)
+                   # rotation works off, and it sets the maximum (docs/study-stud-shapes.md)
                    "start_torque_Nmm": float(d["resist_filt"][0]) if len(d["resist_filt"]) else None}
         sl = pp.slopes(d["phase_time_s"], d["resist_filt"], rec["slope_split_s"])
         metrics.update({k.replace("_per_s", "_Nmm_per_s"): v for k, v in sl.items()})

@@ -1,4 +1,4 @@
-"""DEM physics checks against analytic solutions (issue 3)."""
+"""DEM physics checks against analytic solutions."""
 import math
 
 import numpy as np

@@ -22,7 +22,7 @@ def test_patch_test_linear_field_reproduced(order):
     A = np.array([[1e-3, 2e-3, -1e-3], [0.5e-3, -2e-3, 1e-3], [3e-3, 1e-3, 1.5e-3]])
     b = np.array([1e-4, -2e-4, 3e-4])
     x = model.basis.doflocs  # (3, ndofs)
-    comp = model._dof_component(np.arange(model.ndofs))
+    comp = model.dof_component(np.arange(model.ndofs))
     exact = (A @ x + b[:, None])[comp, np.arange(model.ndofs)]
     u = model.solve_dirichlet(exact[model.fixed])
     assert len(model.free) > 0
@@ -119,7 +119,7 @@ def test_assembly_equilibrium_and_load_transfer(assembly_fixture, order):
     f = model.load_vector(F)
     Fa, Ma = model.applied_resultant(F)
     # the load vector carries the vertex forces' resultant force and moment unchanged
-    comp = model._dof_component(np.arange(model.ndofs))
+    comp = model.dof_component(np.arange(model.ndofs))
     fv = np.zeros((model.ndofs, 3))
     fv[np.arange(model.ndofs), comp] = f
     x = model.basis.doflocs.T - model.fixed_centroid()

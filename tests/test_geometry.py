@@ -9,7 +9,7 @@ from geometry.mesh import (boundary_triangles, enclosed_volume, is_closed_manifo
                            is_consistently_oriented, orient_outward, tet_volumes)
 from tests.conftest import needs_gmsh
 
-REF_MM3 = 3166.6  # issue 2 / Appendix A
+REF_MM3 = 3166.6  # Appendix A
 
 
 def test_reference_volume_is_the_round_frustum():

@@ -1,4 +1,4 @@
-"""Post-processing on signals with known answers (issue 4)."""
+"""Post-processing on signals with known answers."""
 import numpy as np
 import pytest
 

@@ -85,7 +85,7 @@ def shape_table(run_dirs):
 def shape_rows(summaries, names=None):
     """Rows per shape: n, mean, std and median of average and maximum, percent difference to
     round (of the means).  The median is there because a few runs jam (a sphere pinched
-    under the bracket at the end of the lowering, see the README): it shows what one such
+    under the bracket at the end of the lowering, see docs/known-limits.md): it shows what one such
     run does to the mean.
     ``summaries``: run summaries (dicts with kind, shape, average_*/maximum_* metric)."""
     by = {}

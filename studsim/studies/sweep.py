@@ -266,7 +266,8 @@ def finished_row(run: dict, out_dir: Path):
 def start_torque_from_timeseries(out_dir: Path):
     """The torque on the studs at the start of a rotation run's rotation [N·mm]: the filtered
     resisting torque of the first row of its last phase in ``timeseries.csv`` (what
-    ``start_torque_Nmm`` holds in the summaries of runs since 2026-12-15); None without one."""
+    ``start_torque_Nmm`` holds in the summaries; for runs whose summary lacks the key); None
+    without one."""
     import numpy as np
     try:
         ts = np.genfromtxt(Path(out_dir) / "timeseries.csv", delimiter=",", names=True)
@@ -457,7 +458,7 @@ def shapes_analysis(rows, out: Path):
     rot = groups.get("rotation") or []
     if rot and all(r.get("start_torque_Nmm") is not None for r in rot):
         # the lowering can leave spheres pinched under the bracket: such a run starts its
-        # rotation with hundreds of N mm on the studs, which set its maximum (README)
+        # rotation with hundreds of N mm on the studs, which set its maximum (docs/study-stud-shapes.md)
         groups[UNJAMMED] = [r for r in rot if abs(float(r["start_torque_Nmm"])) <= JAM_THRESHOLD_NMM]
     for variant, rs in groups.items():
         table, mk = shape_rows(rs)
@@ -508,7 +509,7 @@ def _diff(a, b, m="average"):
 
 
 def thesis_checks(res: dict) -> list[dict]:
-    """The thesis's findings on the stud shapes (as the issue lists them, from sections
+    """The thesis's findings on the stud shapes (from sections
     4.2-4.3, Figs 4.5-4.10, 4.16, 4.17), each checked against the seed means of a shapes
     sweep: ``confirmed`` (the means say what the thesis says) and ``significant`` (the
     differences that decide it exceed two standard errors of the seed means; None where
