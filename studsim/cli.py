@@ -7,7 +7,6 @@ when the run itself fails, 130 when interrupted.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 

@@ -168,16 +168,21 @@ def parse_set(items) -> list[tuple[str, str]]:
     return out
 
 
+def read_toml(path: Path, what: str) -> dict:
+    """The TOML file ``path`` (a ``what``: case file, sweep file) as a dict; one-line errors."""
+    if not path.exists():
+        raise UserError(f"{path}: no such {what}")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"{path}: not valid TOML: {e}") from None
+
+
 def load_case(case_dir: str | Path, sets=None) -> tuple[dict, Path]:
     """Resolved config of ``case_dir`` (its case.toml over the package defaults, then ``sets``)."""
     case_dir = Path(case_dir)
     path = case_dir / "case.toml" if case_dir.is_dir() else case_dir
-    if not path.exists():
-        raise UserError(f"{path}: no such case file")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise UserError(f"{path}: not valid TOML: {e}") from None
+    data = read_toml(path, "case file")
     data.pop("description", None)
     cfg = merge(defaults(), data, str(path))
     cfg = merge(cfg, parse_set(sets), "--set")
@@ -248,7 +253,7 @@ def to_toml(cfg: dict) -> str:
         if scalars:
             lines.append(f"[{prefix}]")
             for k, v in scalars.items():
-                lines.append(f"{k} = {_toml_value(v)}")
+                lines.append(f"{k} = {toml_value(v)}")
             lines.append("")
         for k, v in d.items():
             if isinstance(v, dict):
@@ -258,7 +263,7 @@ def to_toml(cfg: dict) -> str:
     return "\n".join(lines)
 
 
-def _toml_value(v):
+def toml_value(v):
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):

@@ -56,12 +56,11 @@ import json
 import math
 import os
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from ..config import _toml_value, load_case
+from ..config import load_case, read_toml, toml_value
 from ..errors import UserError
 from ..io.outputs import atomic_savefig, atomic_write_json, atomic_write_text
 from ..io.progress import Progress
@@ -80,7 +79,7 @@ def _sets(src, key, v):
     if v is None:
         return []
     if isinstance(v, dict):
-        return [f"{k}={_toml_value(x)}" for k, x in v.items()]
+        return [f"{k}={toml_value(x)}" for k, x in v.items()]
     if not isinstance(v, list) or not all(isinstance(x, str) and "=" in x for x in v):
         raise UserError(f"{src}: '{key}' = {v!r}: expected a list of \"key=value\" strings or a table")
     return list(v)
@@ -91,12 +90,7 @@ def load_sweep(path: str | Path) -> dict:
     path = Path(path)
     if path.is_dir():
         path = path / "sweep.toml"
-    if not path.exists():
-        raise UserError(f"{path}: no such sweep file")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise UserError(f"{path}: not valid TOML: {e}") from None
+    data = read_toml(path, "sweep file")
     for k in data:
         if k not in SWEEP_KEYS:
             raise UserError(f"{path}: unknown key '{k}' (known: {', '.join(sorted(SWEEP_KEYS))})")
@@ -166,7 +160,7 @@ def load_sweep(path: str | Path) -> dict:
             for seed in seeds:
                 rid = "__".join([x for x in [v["name"]] if x] + [f"{k.split('.')[-1]}={_short(val)}"
                                                                   for k, val in params.items()] + [f"seed{seed}"])
-                sets = [*common, *v["set"], *[f"{k}={_toml_value(val)}" for k, val in params.items()],
+                sets = [*common, *v["set"], *[f"{k}={toml_value(val)}" for k, val in params.items()],
                         f"solver.seed={seed}"]
                 runs.append({"run_id": rid, "variant": v["name"], "base": v["base"], "params": params,
                              "seed": seed, "sets": sets})
