@@ -298,10 +298,9 @@ class Scene:
         self._ensure_force_arrays()
         ctl = engine.Controls(float(self.dt), self.gravity, float(self.damping), float(self.skin),
                               bool(accumulate_vertex_forces))
-        return self._views(ctl, self.mass, self.inertia, self.material_table())
+        return self._views(ctl, self.mass, self.inertia, self.material_table(), *self._fibre_args())
 
-    def _views(self, ctl, mass, inertia, mprop) -> EngineViews:
-        fib, fib_par = self._fibre_args()
+    def _views(self, ctl, mass, inertia, mprop, fib, fib_par) -> EngineViews:
         return EngineViews(
             ctl, engine.Spheres(self.pos, self.vel, self.angvel, self.radius, mass, inertia, self.mat, self.blocked,
                                 self.pos_build, self.sphere_force, self.sphere_torque),
@@ -541,12 +540,13 @@ class Scene:
         mprop = self.material_table()
         ctl = engine.Controls(float(self.dt), self.gravity, float(self.damping), float(self.skin),
                               bool(accumulate_vertex_forces))
+        fib, fib_par = self._fibre_args()
         t0 = self.time_s
         done = 0
         while done < n_steps:
             if not self._lists_ok:
                 self._rebuild()
-            v = self._views(ctl, mass, inertia, mprop)
+            v = self._views(ctl, mass, inertia, mprop, fib, fib_par)
             k, stale = engine.advance(min(n_steps - done, chunk_steps), v.ctl, v.spheres, v.mprop, v.walls, v.pairs,
                                       v.slots, engine.StepRecords(rec_f[done:], rec_t[done:], rec_c[done:],
                                                                   self.vertex_force_sum), v.fibres)

@@ -65,7 +65,7 @@ def cmd_geometry(args) -> int:
 def cmd_run(args) -> int:
     from .runner import run
     r = run(args.case, args.set, args.out, force=args.force, resume=args.resume, progress=not args.quiet)
-    s, out, path = r.summary, r.out, s_case(r)
+    s, out, path = r.summary, r.out, r.summary["case"]
     if s["kind"] == "angle-of-repose":
         print(f"{path}: angle of repose {s['angle_of_repose_deg']:.2f} deg (pile {s['pile_height_m'] * 1e3:.1f} mm "
               f"high, base {s['base_diameter_m'] * 1e3:.1f} mm; lab 37.2-38.8 deg) -> {out}")
@@ -75,10 +75,6 @@ def cmd_run(args) -> int:
     print(f"{path}: {key} = {s[key]:.4g}, {mkey} = {s[mkey]:.4g} "
           f"({s['spheres']} spheres, {s['steps']} steps, {s['wall_time_s']:.1f} s) -> {out}")
     return 0
-
-
-def s_case(r) -> str:
-    return r.summary.get("case") or "case"
 
 
 def cmd_convergence(args) -> int:

@@ -153,7 +153,10 @@ def merge(base: dict, overrides: dict, src: str, allow_new_sections=("materials.
 
 
 def parse_set(items) -> list[tuple[str, str]]:
-    """``["a.b=1", ...]`` -> [("a.b", value)], value parsed as TOML when it parses, else a string."""
+    """``["a.b=1", ...]`` -> [("a.b", value)], value parsed as TOML when it parses, else a
+    string; a dict ({"a.b": 1} or nested) gives its items as they are."""
+    if isinstance(items, dict):
+        return list(_flatten(items).items())
     out = []
     for it in items or []:
         if "=" not in it:

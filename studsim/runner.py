@@ -58,23 +58,10 @@ def resolve(case, overrides=None) -> tuple[dict, Path | None]:
     """(config, case file) of ``case`` (a case folder, a case.toml, or a config dict
     already resolved) with ``overrides`` ({"studs.shape": "hex"} or ["studs.shape=hex"])."""
     if isinstance(case, dict):
-        cfg = merge(case, _override_items(overrides), "overrides")
+        cfg = merge(case, parse_set(overrides), "overrides")
         validate(cfg, "overrides")
         return cfg, None
-    if isinstance(overrides, dict):
-        cfg, path = load_case(case)
-        cfg = merge(cfg, _override_items(overrides), "overrides")
-        validate(cfg, str(path))
-        return cfg, path
-    return load_case(case, list(overrides or []))
-
-
-def _override_items(overrides):
-    if overrides is None:
-        return []
-    if isinstance(overrides, dict):
-        return list(overrides.items())
-    return parse_set(overrides)
+    return load_case(case, overrides)
 
 
 def case_kind(cfg) -> str:

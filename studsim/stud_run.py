@@ -138,11 +138,6 @@ def open_checkpoint(path: Path):
             from None
 
 
-def checkpoint_wall_time_s(path: Path) -> float:
-    """Wall time [s] the earlier calls of the run had spent when it wrote ``path``."""
-    return float(open_checkpoint(path)["meta"][6])
-
-
 def checkpoint_tip_start_m(path: Path) -> float:
     """Where the stud tips started [m], as the checkpoint's run recorded it."""
     return float(open_checkpoint(path)["meta"][4])
@@ -165,8 +160,6 @@ def load_checkpoint(path: Path, scene: Scene, cfg_text: str) -> RunState:
                             "run again with --force")
         scene.from_state(scene_state)
     except (StateError, KeyError, ValueError, zipfile.BadZipFile) as e:
-        if isinstance(e, UserError):
-            raise
         raise UserError(f"{path}: the checkpoint does not fit this run ({type(e).__name__}: {e}); "
                         "run again with --force") from None
     meta = d["meta"]
