@@ -151,31 +151,81 @@ def save_packing(path, pos, radius) -> None:
 
 
 def load_packing(path):
-    """Read a packing written by :func:`save_packing` (or any CSV of x, y, z, radius in metres,
-    z up; ``#`` comment lines and a non-numeric header line are skipped).  Returns
-    (centres (n, 3), radii (n,)); raises ValueError naming what is wrong."""
-    rows = []
-    with open(path) as f:
+    """Read a packing written by :func:`save_packing`: a header line naming the columns
+    ``x_m``, ``y_m``, ``z_m``, ``radius_m`` (any order; ``#`` comment lines before it are
+    skipped), then one sphere a row [m], z up.  Returns (centres (n, 3), radii (n,));
+    raises ValueError naming the line and what is wrong with it."""
+    names = PACKING_HEADER.split(",")
+    rows, cols = [], None
+    with open(path, encoding="utf-8") as f:
         for k, line in enumerate(f, 1):
             t = line.strip()
             if not t or t.startswith("#"):
                 continue
-            parts = t.replace(";", ",").split(",")
+            parts = [x.strip() for x in t.replace(";", ",").split(",")]
+            if cols is None:
+                if sorted(parts) != sorted(names):
+                    raise ValueError(f"line {k}: the header must name the columns {PACKING_HEADER} "
+                                     f"(got {t[:60]!r})")
+                cols = [parts.index(n) for n in names]
+                continue
+            if len(parts) != len(names):
+                raise ValueError(f"line {k}: {len(parts)} values, expected {len(names)} ({PACKING_HEADER})")
             try:
-                vals = [float(p) for p in parts]
+                vals = [float(parts[c]) for c in cols]
             except ValueError:
-                if not rows:  # a header line
-                    continue
                 raise ValueError(f"line {k}: not four numbers: {t[:60]!r}") from None
-            if len(vals) != 4:
-                raise ValueError(f"line {k}: {len(vals)} values, expected x, y, z, radius")
+            if not all(math.isfinite(v) for v in vals):
+                raise ValueError(f"line {k}: every value must be finite: {t[:60]!r}")
+            if not vals[3] > 0:
+                raise ValueError(f"line {k}: radii must be > 0: {t[:60]!r}")
             rows.append(vals)
-    if not rows:
+    if cols is None or not rows:
         raise ValueError("no spheres")
     a = np.array(rows)
-    if np.any(~np.isfinite(a)) or np.any(a[:, 3] <= 0):
-        raise ValueError("radii must be > 0 and every value finite")
     return a[:, :3].copy(), a[:, 3].copy()
+
+
+#: the largest overlap of two spheres of a packing file, as a fraction of the smaller radius:
+#: a settled DEM packing overlaps by ~1e-3 r; more is a packing that would explode
+MAX_OVERLAP_FRACTION = 0.05
+
+
+def packing_defects(pos, radius, box_inside_m: float, wall_height_m: float,
+                    max_overlap_fraction: float = MAX_OVERLAP_FRACTION) -> str | None:
+    """What is wrong with a packing for a box of inside width ``box_inside_m`` centred on
+    the z axis, floor at z = 0, walls ``wall_height_m`` high (one line naming the first
+    offending sphere or pair, numbered from 1 as the file's data rows), or None."""
+    from scipy.spatial import cKDTree
+    pos = np.asarray(pos, float)
+    radius = np.asarray(radius, float)
+    half = box_inside_m / 2
+    tol = 1e-9
+    outside = (np.abs(pos[:, :2]) + radius[:, None] > half + tol).any(axis=1) | (pos[:, 2] - radius < -tol)
+    if outside.any():
+        k = int(np.argmax(outside))
+        return f"sphere {k + 1} at {pos[k].round(5).tolist()} m (radius {radius[k]:.4g}) does not lie inside the box"
+    above = pos[:, 2] + radius > wall_height_m + tol
+    if above.any():
+        k = int(np.argmax(above))
+        return (f"sphere {k + 1} at {pos[k].round(5).tolist()} m (radius {radius[k]:.4g}) reaches above the box "
+                f"walls ({wall_height_m} m)")
+    tree = cKDTree(pos)
+    pairs = tree.query_pairs(2.0 * float(radius.max()), output_type="ndarray")
+    if len(pairs):
+        i, j = pairs[:, 0], pairs[:, 1]
+        d = np.linalg.norm(pos[i] - pos[j], axis=1)
+        rmin = np.minimum(radius[i], radius[j])
+        ov = (radius[i] + radius[j] - d) / rmin
+        bad = np.nonzero(ov > max_overlap_fraction)[0]
+        if len(bad):
+            b = bad[np.lexsort((j[bad], i[bad]))[0]]
+            a, c = sorted((int(i[b]) + 1, int(j[b]) + 1))
+            if d[b] < 1e-12 * rmin[b]:
+                return f"spheres {a} and {c} are the same sphere (duplicated at {pos[i[b]].round(5).tolist()} m)"
+            return (f"spheres {a} and {c} overlap by {ov[b]:.3g} of the smaller radius (at most "
+                    f"{max_overlap_fraction} allowed)")
+    return None
 
 
 def _rayleigh_for(radius, mat: FrictMat):

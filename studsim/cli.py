@@ -295,6 +295,16 @@ def main(argv=None) -> int:
         # the run itself failed (a blown-up scene, a packing that does not fit): one line, exit 3
         print(f"studsim: run failed: {e}", file=sys.stderr)
         return 3
+    except OSError as e:
+        # a read-only or full disk, a file where a folder should be: the writers leave no
+        # temporary files, the staging folder keeps the last checkpoint
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"studsim: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 3
+    except MemoryError:
+        print("studsim: run failed: out of memory (solver.max_memory_GiB bounds the estimate made before the run)",
+              file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         print("studsim: interrupted", file=sys.stderr)
         return 130

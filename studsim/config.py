@@ -13,8 +13,6 @@ import tomllib
 from importlib.resources import files
 from pathlib import Path
 
-import numpy as np
-
 from geometry.studs import SHAPES
 
 from .errors import UserError
@@ -43,9 +41,19 @@ POSITIVE = {
     "foot_thickness_m", "height_m", "spacing_x_m", "spacing_y_m", "segments", "poisson_continuum", "max_substeps", "mass_scaling",
 }
 NON_NEGATIVE = {"facets", "tip_mesh_size_m", "field_interval_s", "lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",
-                "settle_steps_min", "slope_split_s"}
-RANGES = {"lean_deg": (0.0, 45.0), "poisson_continuum": (0.0, 0.4999), "damping": (0.0, 1.0), "packing_fraction": (0.0, 0.74), "restitution": (0.0, 1.0),
-          "friction_deg": (0.0, 89.9), "time_step_factor": (0.0, 1.0)}
+                "settle_steps_min", "slope_split_s", "seed", "max_memory_GiB", "infill_gap_m", "turn_deg"}
+RANGES = {"lean_deg": (0.0, 45.0), "poisson_continuum": (0.0, 0.4999), "damping": (0.0, 1.0), "packing_fraction": (0.0, 0.74),
+          "restitution": (1e-6, 1.0),  # 0 would be an infinite dashpot (log 0 in its coefficient)
+          "friction_deg": (0.0, 89.9), "time_step_factor": (0.0, 1.0),
+          # no engineering material is stiffer than diamond (1.2e12 Pa) or denser than osmium x mass scaling
+          "young_Pa": (1.0, 1e13), "density_kg_m3": (0.1, 1e8),
+          "poisson": (0.0, 1.0),  # DEM: Yade's ks/kn (a shear stiffness above the normal one is not a contact law)
+          # Butterworth orders above 5 lose accuracy in the short-series (transfer-function) filter
+          "filter_order": (1, 5),
+          "seed": (0, 2**32 - 1),  # numpy's seed range
+          # a wall faster than this is no longer a stud in turf (a 35 mm reach at 1e6 deg/s moves at 611 m/s)
+          "lower_speed_m_s": (0.0, 1000.0), "push_speed_m_s": (0.0, 1000.0), "rotation_rate_deg_s": (0.0, 1e6),
+          "turn_deg": (0.0, 360.0), "rolling_friction": (0.0, 1.0), "mass_scaling": (1.0, 1e6)}
 
 
 def defaults() -> dict:
@@ -131,21 +139,16 @@ def _unknown(src, key, known):
     return UserError(f"{src}: unknown key '{key}'{hint}")
 
 
-def merge(base: dict, overrides: dict, src: str, allow_new_sections=("materials.",)) -> dict:
+def merge(base: dict, overrides: dict, src: str) -> dict:
     """``base`` updated with the flat or nested ``overrides``, checked against ``base``'s types.
-    New material sections (``materials.<name>``) may be added with the keys of ``materials.infill``."""
+    Every section and key must exist in ``base`` (a misspelled ``[materials.infil]`` is an
+    error, not a new material)."""
     out = copy.deepcopy(base)
     flat_base = _flatten(base)
     for key, value in _flatten(overrides).items() if isinstance(overrides, dict) else overrides:
         if key not in flat_base:
-            parts = key.split(".")
-            if len(parts) == 3 and parts[0] == "materials" and f"materials.infill.{parts[2]}" in flat_base:
-                out["materials"].setdefault(parts[1], copy.deepcopy(base["materials"]["infill"]))
-                default = flat_base[f"materials.infill.{parts[2]}"]
-            else:
-                raise _unknown(src, key, list(flat_base))
-        else:
-            default = flat_base[key]
+            raise _unknown(src, key, list(flat_base))
+        default = flat_base[key]
         v = _coerce(src, key, value, default)
         _check_value(src, key, v)
         _set(out, key, v)
@@ -175,8 +178,15 @@ def read_toml(path: Path, what: str) -> dict:
     """The TOML file ``path`` (a ``what``: case file, sweep file) as a dict; one-line errors."""
     if not path.exists():
         raise UserError(f"{path}: no such {what}")
+    if not path.is_file():
+        raise UserError(f"{path}: is not a file (a {what} is a TOML file)")
     try:
-        return tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise UserError(f"{path}: not UTF-8 text (byte {e.start}: {e.object[e.start:e.start + 1]!r}); "
+                        f"save the {what} as UTF-8") from None
+    except OSError as e:
+        raise UserError(f"{path}: cannot read the {what} ({e.strerror})") from None
     except tomllib.TOMLDecodeError as e:
         raise UserError(f"{path}: not valid TOML: {e}") from None
 
@@ -207,16 +217,16 @@ def _resolve_packing_file(cfg: dict, path: Path):
         p = path.parent / p
     if not p.is_file():
         raise UserError(f"{where}: no such file")
-    from dem.packing import load_packing
+    from dem.packing import load_packing, packing_defects
     try:
         pos, r = load_packing(p)
+    except UnicodeDecodeError:
+        raise UserError(f"{where}: not UTF-8 text") from None
     except (OSError, ValueError) as e:
         raise UserError(f"{where}: {e}") from None
-    half = b["box_inside_m"] / 2
-    out = (np.abs(pos[:, :2]) + r[:, None] > half * (1 + 1e-9)).any(axis=1) | (pos[:, 2] - r < -1e-9)
-    if out.any():
-        k = int(np.argmax(out))
-        raise UserError(f"{where}: sphere {k + 1} at {pos[k].round(5).tolist()} m does not lie inside the box")
+    bad = packing_defects(pos, r, b["box_inside_m"], b["box_wall_height_m"])
+    if bad:
+        raise UserError(f"{where}: {bad}")
     b["packing_file"] = str(p.resolve())
 
 
@@ -243,6 +253,15 @@ def validate(cfg: dict, src: str):
     if cfg["coupling"]["scheme"] != "none" and cfg["protocol"]["kind"] == "angle-of-repose":
         raise UserError(f"{src}: key 'coupling.scheme' = {cfg['coupling']['scheme']!r}: the angle-of-repose "
                         "test has no studs to couple")
+    if 0 < st["facets"] < 3:
+        raise UserError(f"{src}: key 'studs.facets' = {st['facets']}: a faceted stud needs at least 3 sides "
+                        "(0: gmsh meshes)")
+    g = cfg["grass"]
+    floor = g["height_m"] + g["infill_gap_m"] if g["mode"] != "none" else 0.0
+    if p["kind"] != "angle-of-repose" and b["box_wall_height_m"] < floor + b["fill_height_m"]:
+        raise UserError(f"{src}: key 'bed.box_wall_height_m' = {b['box_wall_height_m']}: the box walls must reach "
+                        f"the top of the fill region ({(floor + b['fill_height_m']) * 1e3:.4g} mm), or the "
+                        "spheres above them are lost")
     if st["ring_radius_m"] + 0.02 > b["box_inside_m"] / 2:
         raise UserError(f"{src}: key 'studs.ring_radius_m' = {st['ring_radius_m']}: the bracket does not fit in the box")
 
@@ -278,8 +297,8 @@ def toml_value(v):
 
 # ------------------------------------------------------------------ the keys' reference
 _SECTION_NOTES = {
-    "materials": "DEM materials (Yade FrictMat; `poisson` is Yade's ks/kn ratio, not a continuum Poisson ratio). "
-                 "A case may add `[materials.<name>]` sections with the keys of `materials.infill`.",
+    "materials": "DEM materials (Yade FrictMat; `poisson` is Yade's ks/kn ratio, not a continuum Poisson ratio): "
+                 "`infill`, `steel` (studs, bracket, box) and `fibre` (grass); other section names are errors.",
 }
 
 

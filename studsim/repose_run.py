@@ -21,9 +21,10 @@ from geometry.builders import floor_surface, funnel_surface
 
 from . import __version__
 from .config import to_toml
-from .io.outputs import (atomic_savefig, atomic_write_json, atomic_write_text, git_commit, prepare_staging, publish,
+from .io.outputs import (atomic_savefig, atomic_write_json, atomic_write_text, git_commit,
                          write_csv)
 from .io.progress import Progress
+from .io.rundir import RunFolder
 from .scene_build import time_step_for
 from .specs import material
 
@@ -68,11 +69,17 @@ def measure_angle(pos, radius, members, outlet_z=np.inf):
 
 
 def run_repose(cfg: dict, out: Path, case_path=None, force=False, progress=True) -> dict:
+    with RunFolder(out, force, False, case_path) as rf:
+        summary = _repose_in(rf.staging, cfg, case_path, progress)
+        rf.publish()
+    return summary
+
+
+def _repose_in(staging: Path, cfg: dict, case_path, progress) -> dict:
     from dem.jit import set_threads
     t0 = time.perf_counter()
     if cfg["solver"]["threads"]:
         set_threads(cfg["solver"]["threads"])
-    staging = prepare_staging(out, force, False)
     atomic_write_text(staging / "config.resolved.toml", to_toml(cfg))
     rp, b, s = cfg["repose"], cfg["bed"], cfg["solver"]
     r = b["radius_m"]
@@ -114,7 +121,6 @@ def run_repose(cfg: dict, out: Path, case_path=None, force=False, progress=True)
     atomic_write_json(staging / "summary.json", summary)
     if cfg["record"]["plots"]:
         _plot(staging, sc, members, summary)
-    publish(staging, out)
     return summary
 
 

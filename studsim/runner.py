@@ -102,6 +102,12 @@ def run(case, overrides=None, out=None, force: bool = False, resume: bool = Fals
     it afterwards) and ``stop_after_steps`` (stop and leave a checkpoint, as a kill would;
     returns None) are for tests."""
     cfg, path = resolve(case, overrides)
+    from .preflight import check
+    radii = None
+    if cfg["bed"]["packing"] == "file" and cfg["protocol"]["kind"] != "angle-of-repose":
+        from dem.packing import load_packing
+        radii = load_packing(cfg["bed"]["packing_file"])[1]
+    check(cfg, str(path) if path else "overrides", radii)
     if out is None:
         if path is None:
             raise UserError("studsim.run: a config dict needs out=FOLDER")

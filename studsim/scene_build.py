@@ -78,12 +78,12 @@ def base_scene(cfg) -> Scene:
     return scene
 
 
-def build_bed(cfg, progress=None):
+def build_bed(cfg, progress=None, src: str = "config"):
     """Packed and settled bed: (scene, bed top [m], settle steps, packing fraction).
 
     With grass the infill is packed above the tufts (from ``grass.height_m`` +
     ``grass.infill_gap_m``, ``bed.fill_height_m`` thick) and settles into them, as App. J.
-    ``progress(steps)`` is called while it settles."""
+    ``progress(steps)`` is called while it settles; ``src`` names the case in errors."""
     b, s, g = cfg["bed"], cfg["solver"], cfg["grass"]
     L = b["box_inside_m"]
     scene = base_scene(cfg)
@@ -100,6 +100,9 @@ def build_bed(cfg, progress=None):
         pts, frac = pack((-L / 2, -L / 2, z0), (L / 2, L / 2, z0 + b["fill_height_m"]), b["radius_m"],
                          b["packing_fraction"], s["seed"], scene.materials[INFILL])
         radii = b["radius_m"]
+    from .preflight import check_bed_depth
+    vol = float(np.sum(4.0 / 3.0 * math.pi * np.broadcast_to(radii, (len(pts),)) ** 3))
+    check_bed_depth(cfg, src, vol, z0)
     scene.add_spheres(pts, radii, INFILL)
     dt, _ = time_step_for(scene, cfg, 0.0)
     scene.set_time_step(dt)

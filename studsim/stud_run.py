@@ -13,10 +13,13 @@ the post-processing in :mod:`studsim.postprocess`.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import pickle
 import time
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,17 +31,19 @@ from dem.scene import STATE_FORMAT, Scene, StateError
 from . import __version__
 from . import postprocess as pp
 from .config import to_toml
-from .errors import UserError
-from .io.outputs import (atomic_pickle, atomic_savez, atomic_write_json, atomic_write_text, git_commit, prepare_staging,
-                         publish, write_csv)
+from .errors import CheckpointDamaged, UserError
+from .io.outputs import atomic_path, atomic_savez, atomic_write_json, atomic_write_text, git_commit, write_csv
+from .io.rundir import RunFolder, crash_point
 from .io.progress import Progress
 from .scene_build import STEEL, base_scene, build_bed, light_contact, time_step_for
 from .specs import PUSH_DIRECTIONS
 
 #: layout of a run checkpoint (``checkpoint.npz``): the run's own ``meta`` and records
-#: beside the scene's state (:meth:`dem.scene.Scene.to_state`) under ``scene.``; files
-#: without the key are format 1 (the scene's arrays under their former names)
-CHECKPOINT_FORMAT = 2
+#: beside the scene's state (:meth:`dem.scene.Scene.to_state`) under ``scene.``, and a
+#: SHA-256 ``checksum`` over every array (format 3); format 2 is the same without the
+#: checksum, format 1 (no ``checkpoint_format`` key) has the scene's arrays under their
+#: former names.  All three read.
+CHECKPOINT_FORMAT = 3
 
 
 @dataclass
@@ -97,9 +102,20 @@ _V1_SCENE = {"pos": "scene_pos", "vel": "scene_vel", "angvel": "scene_angvel", "
              "wall_w": "scene_wall_w", "u": "scene_u", "du": "scene_du"}
 
 
-def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str):
+def _digest(arrays: dict) -> str:
+    """SHA-256 over the arrays' names, dtypes, shapes and bytes, in name order."""
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes() if a.dtype.kind != "U" else str(a).encode())
+    return h.hexdigest()
+
+
+def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str, driver_sha256: str = ""):
     """The scene's state, the run's records and position, and the config, in one file
-    (written to a temporary name and renamed)."""
+    (written to a temporary name and renamed), with a checksum over all of it and the
+    checksum of the driver's state file written just before it (coupled runs)."""
     arrs = {f"scene.{k}": v for k, v in scene.to_state().items()}
     for name, chunks in state.records.items():
         if chunks:
@@ -108,7 +124,10 @@ def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str):
     meta = np.array([scene.time_s, scene.step_count, state.phase_index, state.phase_done, state.bed_top_m,
                      state.settle_steps, state.wall_s_before, state.packing_fraction, scene.dt or 0.0,
                      state.bed_level_m])
-    atomic_savez(path, checkpoint_format=np.array(CHECKPOINT_FORMAT), meta=meta, config=np.array(cfg_text), **arrs)
+    arrs.update(checkpoint_format=np.array(CHECKPOINT_FORMAT), meta=meta, config=np.array(cfg_text),
+                driver_state_sha256=np.array(driver_sha256))
+    atomic_savez(path, checksum=np.array(_digest(arrs)), **arrs)
+    crash_point("checkpoint:written")
 
 
 def _scene_state_v1(d) -> dict:
@@ -117,7 +136,7 @@ def _scene_state_v1(d) -> dict:
     st = {"format": np.array(STATE_FORMAT), "time_s": meta[0], "step_count": meta[1], "dt": meta[8]}
     for k, old in _V1_SCENE.items():
         st[k] = d[old]
-    for k in d.files:
+    for k in d:
         if k.startswith(("pairs_", "slots_", "fslots_", "fwall_", "fibre_")):
             st[k] = d[k]
     if "pairs_c" not in st:  # the pair rows: shear force, normal, the rest rewritten by the next step
@@ -127,36 +146,37 @@ def _scene_state_v1(d) -> dict:
     return st
 
 
-def open_checkpoint(path: Path):
-    """The checkpoint file, opened; a file that does not read is a :class:`UserError`."""
+def open_checkpoint(path: Path) -> dict:
+    """Every array of the checkpoint file, read and checked against its checksum (format 3);
+    a file that does not read whole is :class:`CheckpointDamaged`."""
     try:
-        d = np.load(path, allow_pickle=False)
-        d["meta"], d["config"]  # noqa: B018 -- read now, so that a damaged file fails here
-        return d
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-        raise UserError(f"{path}: the checkpoint does not read ({type(e).__name__}: {e}); run again with --force") \
-            from None
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+        d["meta"], d["config"]  # noqa: B018 -- every checkpoint has them
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        raise CheckpointDamaged(path, f"{type(e).__name__}: {e}") from None
+    fmt = int(d["checkpoint_format"]) if "checkpoint_format" in d else 1
+    if fmt >= 3:
+        want = str(d.pop("checksum", ""))
+        if _digest(d) != want:
+            raise CheckpointDamaged(path, "its checksum does not match")
+    return d
 
 
-def checkpoint_tip_start_m(path: Path) -> float:
-    """Where the stud tips started [m], as the checkpoint's run recorded it."""
-    return float(open_checkpoint(path)["meta"][4])
-
-
-def load_checkpoint(path: Path, scene: Scene, cfg_text: str) -> RunState:
-    """Continue ``scene`` (built with the run's static parts) from the checkpoint at ``path``;
-    returns the run's state."""
-    d = open_checkpoint(path)
+def load_checkpoint(path: Path, scene: Scene, cfg_text: str, d: dict | None = None) -> RunState:
+    """Continue ``scene`` (built with the run's static parts) from the checkpoint at ``path``
+    (``d``: its arrays, when already read by :func:`open_checkpoint`); returns the run's state."""
+    d = open_checkpoint(path) if d is None else d
     if str(d["config"]) != cfg_text:
         raise UserError(f"{path}: the checkpoint was written with another configuration; run without --resume")
-    fmt = int(d["checkpoint_format"]) if "checkpoint_format" in d.files else 1
+    fmt = int(d["checkpoint_format"]) if "checkpoint_format" in d else 1
     try:
         if fmt == 1:
             scene_state = _scene_state_v1(d)
-        elif fmt == CHECKPOINT_FORMAT:
-            scene_state = {k[6:]: d[k] for k in d.files if k.startswith("scene.")}
+        elif fmt in (2, CHECKPOINT_FORMAT):
+            scene_state = {k[6:]: d[k] for k in d if k.startswith("scene.")}
         else:
-            raise UserError(f"{path}: checkpoint format {fmt}, this version reads 1 and {CHECKPOINT_FORMAT}; "
+            raise UserError(f"{path}: checkpoint format {fmt}, this version reads 1 to {CHECKPOINT_FORMAT}; "
                             "run again with --force")
         scene.from_state(scene_state)
     except (StateError, KeyError, ValueError, zipfile.BadZipFile) as e:
@@ -165,36 +185,45 @@ def load_checkpoint(path: Path, scene: Scene, cfg_text: str) -> RunState:
     meta = d["meta"]
     st = RunState(int(meta[2]), int(meta[3]), {}, float(meta[4]), int(meta[5]), float(meta[6]), float(meta[7]),
                   float(meta[9]))
-    for k in d.files:
+    for k in d:
         if k.startswith("rec_") and k.endswith("_F"):
             name = k[4:-2]
             st.records[name] = [(d[k].copy(), d[f"rec_{name}_T"].copy())]
     return st
 
 
-def _save_driver_state(staging: Path, driver, scene: Scene):
-    """The driver's state (coupled runs), written before the scene's checkpoint and stamped
-    with the scene time, so that a kill between the two writes is detected on resume."""
+def _save_driver_state(staging: Path, driver, scene: Scene) -> str:
+    """The driver's state (coupled runs), written before the scene's checkpoint, which keeps
+    its checksum: a kill between the two writes, or a damaged file, is detected on resume.
+    Returns the file's SHA-256 ("" when the driver has no state)."""
     st = driver.state()
     if st is None:
-        return
-    atomic_pickle(staging / "driver_state.pkl", {"time_s": scene.time_s, "state": st})
+        return ""
+    blob = pickle.dumps({"time_s": scene.time_s, "state": st}, protocol=pickle.HIGHEST_PROTOCOL)
+    with atomic_path(staging / "driver_state.pkl") as tmp:
+        Path(tmp).write_bytes(blob)
+    return hashlib.sha256(blob).hexdigest()
 
 
-def _load_driver_state(staging: Path, driver, scene: Scene):
+def _load_driver_state(staging: Path, driver, scene: Scene, want_sha256: str):
     path = staging / "driver_state.pkl"
     if driver.state() is None and not path.exists():
         return
     if not path.exists():
-        raise UserError(f"{path}: missing (the checkpoint of a coupled run needs it); run again with --force")
+        raise CheckpointDamaged(path, "missing: the checkpoint of a coupled run needs it")
     try:
-        with open(path, "rb") as fh:
-            d = pickle.load(fh)
-    except (OSError, EOFError, pickle.UnpicklingError) as e:
-        raise UserError(f"{path}: does not read ({type(e).__name__}); run again with --force") from None
+        blob = path.read_bytes()
+    except OSError as e:
+        raise CheckpointDamaged(path, e.strerror) from None
+    if want_sha256 and hashlib.sha256(blob).hexdigest() != want_sha256:
+        raise CheckpointDamaged(path, "it does not match the checkpoint (damaged, or written after it)")
+    try:
+        d = pickle.loads(blob)
+    except Exception as e:  # a damaged pickle raises almost anything
+        raise CheckpointDamaged(path, type(e).__name__) from None
     if abs(d["time_s"] - scene.time_s) > 1e-12:
-        raise UserError(f"{path}: written at t = {d['time_s']:.6g} s, the checkpoint at t = {scene.time_s:.6g} s "
-                        "(the run was killed between the two writes); run again with --force")
+        raise CheckpointDamaged(path, f"written at t = {d['time_s']:.6g} s, the checkpoint at t = {scene.time_s:.6g} s "
+                                      "(the run was killed between the two writes)")
     driver.load_state(d["state"])
 
 
@@ -204,28 +233,38 @@ def run_stud_case(cfg: dict, out: Path, driver: KinematicDriver, case_path: Path
     """Run a stud case into ``out`` with the stud wall of ``driver``; returns the summary
     (None when stopped early by ``stop_after_steps``, a test hook that leaves a checkpoint
     as a kill would).  Callers go through :func:`studsim.run`, which picks the driver."""
+    if resume and not driver.checkpointable:
+        raise UserError(f"{out}: this kind of run (coupling.scheme = {cfg['coupling']['scheme']!r}) "
+                        "cannot resume from a checkpoint; run it again with --force")
+    with RunFolder(out, force, resume, case_path) as rf:
+        if rf.finished:
+            return json.loads((rf.out / "summary.json").read_text())
+        summary = _run_in(rf.staging, cfg, driver, case_path, resume, progress, stop_after_steps)
+        if summary is not None:
+            rf.publish()
+        return summary
+
+
+def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_after_steps):
     import numba
 
     from dem.jit import set_threads
     t_start = time.perf_counter()
-    if resume and not driver.checkpointable:
-        raise UserError(f"{out}: this kind of run (coupling.scheme = {cfg['coupling']['scheme']!r}) "
-                        "cannot resume from a checkpoint; run it again with --force")
     if cfg["solver"]["threads"]:
         set_threads(cfg["solver"]["threads"])
     cfg_text = to_toml(cfg)
-    staging = prepare_staging(out, force, resume)
     ckpt = staging / "checkpoint.npz"
     if not resume:
         atomic_write_text(staging / "config.resolved.toml", cfg_text)
     if resume:
         # rebuild the static parts (walls) deterministically, then load the dynamic state
         scene = base_scene(cfg)
-        w = driver.add_walls(scene, STEEL, checkpoint_tip_start_m(ckpt))
-        state = load_checkpoint(ckpt, scene, cfg_text)
-        _load_driver_state(staging, driver, scene)
+        d = open_checkpoint(ckpt)
+        w = driver.add_walls(scene, STEEL, float(d["meta"][4]))  # where the tips started
+        state = load_checkpoint(ckpt, scene, cfg_text, d)
+        _load_driver_state(staging, driver, scene, str(d.get("driver_state_sha256", "")))
     else:
-        scene, top, nset, frac = build_bed(cfg)
+        scene, top, nset, frac = build_bed(cfg, src=str(case_path) if case_path else "config")
         level = top
         if cfg["protocol"]["start"] == "height":  # App. J: the studs start at a set height
             top = cfg["protocol"]["start_height_m"]
@@ -285,14 +324,12 @@ def run_stud_case(cfg: dict, out: Path, driver: KinematicDriver, case_path: Path
                 if stop_after_steps is not None and steps_this_call >= stop_after_steps:
                     state.phase_index = pi
                     state.wall_s_before = wall_base + now - t_start
-                    _save_driver_state(staging, driver, scene)
-                    save_checkpoint(ckpt, scene, state, cfg_text)
+                    save_checkpoint(ckpt, scene, state, cfg_text, _save_driver_state(staging, driver, scene))
                     return None
                 if now - last_ckpt > interval and driver.checkpointable:
                     state.phase_index = pi
                     state.wall_s_before = wall_base + now - t_start  # a resumed run's wall time counts it
-                    _save_driver_state(staging, driver, scene)
-                    save_checkpoint(ckpt, scene, state, cfg_text)
+                    save_checkpoint(ckpt, scene, state, cfg_text, _save_driver_state(staging, driver, scene))
                     last_ckpt = now
             state.phase_index = pi + 1
             state.phase_done = 0
@@ -303,9 +340,8 @@ def run_stud_case(cfg: dict, out: Path, driver: KinematicDriver, case_path: Path
     wall_s = wall_base + time.perf_counter() - t_start
     summary = write_outputs(staging, cfg, scene, phases, state, wall_s, numba.get_num_threads(), case_path,
                             driver)
-    if ckpt.exists():
-        ckpt.unlink()
-    publish(staging, out)
+    for p in (ckpt, staging / "driver_state.pkl"):
+        p.unlink(missing_ok=True)
     return summary
 
 

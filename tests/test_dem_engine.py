@@ -229,12 +229,19 @@ def test_packing_file_round_trip_and_errors(tmp_path):
     save_packing(tmp_path / "p.csv", pos, [0.004, 0.003])
     p, r = load_packing(tmp_path / "p.csv")
     assert np.allclose(p, pos, rtol=1e-8) and np.allclose(r, [0.004, 0.003])
-    (tmp_path / "bad.csv").write_text("x,y,z,r\n0,0,0.004,0.004\n0,0,0.01\n")
+    (tmp_path / "bad.csv").write_text("x_m,y_m,z_m,radius_m\n0,0,0.004,0.004\n0,0,0.01\n")
     with pytest.raises(ValueError, match="line 3: 3 values"):
         load_packing(tmp_path / "bad.csv")
-    (tmp_path / "neg.csv").write_text("0,0,0.004,-0.004\n")
+    (tmp_path / "neg.csv").write_text("x_m,y_m,z_m,radius_m\n0,0,0.004,-0.004\n")
     with pytest.raises(ValueError, match="radii must be > 0"):
         load_packing(tmp_path / "neg.csv")
+    # the header is required, and columns are read by name
+    (tmp_path / "nohead.csv").write_text("0,0,0.004,0.004\n")
+    with pytest.raises(ValueError, match="header must name"):
+        load_packing(tmp_path / "nohead.csv")
+    (tmp_path / "order.csv").write_text("radius_m,z_m,y_m,x_m\n0.004,0.005,0.002,0.001\n")
+    p, r = load_packing(tmp_path / "order.csv")
+    assert p.tolist() == [[0.001, 0.002, 0.005]] and r.tolist() == [0.004]
 
 
 def test_bed_top_of_a_square_layer():

@@ -1,21 +1,16 @@
-"""Atomic output writing and the run's output folder life cycle.
-
-A run writes into a staging folder ``<out>.partial`` (checkpoints live there too); only
-when everything is written is the staging folder swapped in for ``<out>``.  A killed run
-therefore never leaves a half-written summary, and earlier outputs stay whole.
-"""
+"""Atomic output writing: every file a run writes is either the old file or the whole new
+one, and a failed write (a full or read-only disk) leaves no temporary file behind.  The
+output folder's life cycle (staging, lock, publish) is :mod:`studsim.io.rundir`."""
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import UserError
 
 
 @contextmanager
@@ -85,35 +80,6 @@ def write_csv(path: Path, columns: dict[str, np.ndarray], fmt="%.9g"):
     data = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
     with atomic_path(path) as tmp:
         np.savetxt(tmp, data, delimiter=",", header=",".join(names), comments="", fmt=fmt)
-
-
-def prepare_staging(out: Path, force: bool, resume: bool) -> Path:
-    """The staging folder for a run into ``out``; refuses to clobber a finished run without ``force``."""
-    out = Path(out)
-    staging = out.with_name(out.name + ".partial")
-    if resume:
-        if not (staging / "checkpoint.npz").exists():
-            raise UserError(f"{staging}: no checkpoint to resume from")
-        return staging
-    if (out / "summary.json").exists() and not force:
-        raise UserError(f"{out}: holds the outputs of an earlier run; use --force to replace them")
-    if staging.exists():
-        shutil.rmtree(staging)
-    staging.mkdir(parents=True)
-    return staging
-
-
-def publish(staging: Path, out: Path):
-    """Swap the finished staging folder in for ``out`` (the old one is removed after the swap)."""
-    out = Path(out)
-    old = out.with_name(out.name + ".old")
-    if old.exists():
-        shutil.rmtree(old)
-    if out.exists():
-        os.replace(out, old)
-    os.replace(staging, out)
-    if old.exists():
-        shutil.rmtree(old)
 
 
 def git_commit() -> str | None:

@@ -34,7 +34,8 @@ Resumable: a run whose folder holds a ``summary.json`` and a ``sweep_run.json`` 
 same parameters is not run again, and a run that was killed part-way continues from its
 last checkpoint (``<run>.partial/checkpoint.npz``, written every
 ``record.checkpoint_interval_s``) when that was written with the same configuration
-(its row says ``resumed``).  A run that fails (a bad override, an exception in
+(its row says ``resumed``); a checkpoint that is damaged or does not fit is dropped and the
+run started afresh (its row says why, under ``restarted``).  A run that fails (a bad override, an exception in
 the run, a worker that died) is recorded with its error (``status = failed``) and the
 others go on; the next start retries it.  Progress: one bar of runs, with done, running
 and failed counts and an ETA.
@@ -196,8 +197,9 @@ def run_one(run: dict, out_dir: str, threads: int) -> dict:
             row["resumed"] = True
             try:
                 summary = run_case(run["base"], sets, out, resume=True, progress=False).summary
-            except UserError:  # the checkpoint does not fit after all (e.g. a half-written pair): start again
+            except UserError as e:  # a damaged checkpoint, or one that does not fit after all: start again
                 row["resumed"] = False
+                row["restarted"] = str(e)[:300]
                 summary = run_case(run["base"], sets, out, force=True, progress=False).summary
         else:
             summary = run_case(run["base"], sets, out, force=True, progress=False).summary

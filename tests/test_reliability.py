@@ -1,0 +1,376 @@
+"""Reliability: a run never deletes what it did not write, one writer per output folder, a
+publish that a kill at any step cannot strand, damaged checkpoints and bad packings refused,
+bad values stopped before any work with one line naming the key.
+
+Each test is one of the probes of a careless or hostile user; the run-level ones use the
+smoke configuration of ``test_cases`` (a few seconds each)."""
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dem.packing import save_packing
+from studsim.cli import main
+from studsim.io.rundir import MARKER, RunLock, aside_of, recover, staging_of
+
+ROOT = Path(__file__).resolve().parents[1]
+CASE = ROOT / "cases" / "infill-rotation"
+SMOKE = ["bed.box_inside_m=0.1", "protocol.start=\"bed-top\"", "studs.ring_radius_m=0.015", "bed.fill_height_m=0.02",
+         "solver.settle_steps_min=200", "solver.settle_steps_max=300", "protocol.lower_depth_m=0.006",
+         "protocol.lower_speed_m_s=0.05", "protocol.rotation_deg=4", "protocol.rotation_rate_deg_s=50",
+         "record.plots=false", "record.field_interval_s=0"]
+
+
+def sets(*extra):
+    out = []
+    for s in [*SMOKE, *extra]:
+        out += ["--set", s]
+    return out
+
+
+def cli(capsys, *args):
+    """(exit code, stderr) of ``studsim ARGS``, in this process."""
+    rc = main([str(a) for a in args])
+    return rc, capsys.readouterr().err.strip()
+
+
+def run_cli(capsys, out, *extra, case=CASE, flags=()):
+    return cli(capsys, "run", case, "--out", out, "--quiet", *flags, *sets(*extra))
+
+
+def one_line(err: str) -> str:
+    assert err.count("\n") == 0 and "Traceback" not in err, err
+    return err
+
+
+# ----------------------------------------------------------------------- 1. data loss
+def test_out_holding_foreign_files_is_refused_and_kept(tmp_path, capsys):
+    d = tmp_path / "d"
+    (d / "sub").mkdir(parents=True)
+    (d / "notes.txt").write_text("x")
+    for flags in ((), ("--force",)):
+        rc, err = run_cli(capsys, d, flags=flags)
+        assert rc == 2 and "holds files that studsim did not write (notes.txt, sub/)" in one_line(err)
+    assert (d / "notes.txt").read_text() == "x" and (d / "sub").is_dir()
+    assert not staging_of(d).exists() and not (tmp_path / "d.lock").exists()
+
+
+def test_out_equal_to_the_case_folder_or_a_file_is_refused(tmp_path, capsys):
+    case = tmp_path / "case"
+    case.mkdir()
+    (case / "case.toml").write_text((CASE / "case.toml").read_text())
+    rc, err = run_cli(capsys, case, case=case, flags=("--force",))
+    assert rc == 2 and "case.toml" in one_line(err)
+    assert (case / "case.toml").is_file()
+    f = tmp_path / "afile"
+    f.write_text("keep")
+    rc, err = run_cli(capsys, f)
+    assert rc == 2 and "is a file, not a folder" in one_line(err) and f.read_text() == "keep"
+    rc, err = run_cli(capsys, f / "below")
+    assert rc == 2 and "is a file, not a folder" in one_line(err)
+    rc, err = run_cli(capsys, ".")
+    assert rc == 2 and "holds files that studsim did not write" in one_line(err)
+
+
+def test_force_replaces_a_run_folder_and_an_older_versions_run_folder(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert run_cli(capsys, out)[0] == 0
+    m = json.loads((out / MARKER).read_text())
+    assert m["tool"] == "studsim" and m["state"] == "finished"
+    rc, err = run_cli(capsys, out)
+    assert rc == 2 and "earlier run" in one_line(err)
+    (out / MARKER).unlink()  # a run folder written before the marker existed
+    assert run_cli(capsys, out, flags=("--force",))[0] == 0
+    assert (out / MARKER).is_file() and not aside_of(out).exists() and not staging_of(out).exists()
+
+
+# ----------------------------------------------------------------------- 2. two runs, one folder
+def test_a_second_writer_is_refused(tmp_path, capsys):
+    out = tmp_path / "r"
+    lock = RunLock(out.resolve()).acquire()  # a run in progress (flock: per open file, so in-process too)
+    try:
+        rc, err = run_cli(capsys, out)
+        assert rc == 2 and f"another run is writing there (PID {os.getpid()}" in one_line(err)
+        assert not out.exists() and not staging_of(out).exists()
+    finally:
+        lock.release()
+    # a lock file left by a killed run is not held: the next run takes it
+    (tmp_path / "r.lock").write_text(json.dumps({"pid": 999999, "host": "elsewhere", "since": "then"}))
+    assert run_cli(capsys, out)[0] == 0 and not (tmp_path / "r.lock").exists()
+
+
+def test_two_processes_one_folder(tmp_path):
+    """Started together into one folder: one runs, the other is refused before writing."""
+    out = tmp_path / "r"
+    cmd = [sys.executable, "-m", "studsim", "run", str(CASE), "--out", str(out), "--quiet", *sets()]
+    procs = [subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    res = sorted((p.wait(timeout=300), p.stderr.read()) for p in procs)
+    assert res[0][0] == 0 and res[1][0] == 2, res
+    assert "another run is writing there" in res[1][1] or "earlier run" in res[1][1]
+    cfg = (out / "config.resolved.toml").read_text()
+    assert "seed = 1" in cfg and json.loads((out / "summary.json").read_text())["steps"] > 0
+
+
+# ----------------------------------------------------------------------- 3. misspelled sections
+def test_misspelled_material_section_is_refused(tmp_path, capsys):
+    rc, err = run_cli(capsys, tmp_path / "o", "materials.infil.density_kg_m3=15220")
+    assert rc == 2 and "unknown key 'materials.infil.density_kg_m3'" in one_line(err)
+    assert "did you mean 'materials.infill.density_kg_m3'" in err
+    case = tmp_path / "c.toml"
+    case.write_text("[materials.rubber]\ndensity_kg_m3 = 1522.0\n")
+    rc, err = cli(capsys, "run", case, "--out", tmp_path / "o", "--quiet")
+    assert rc == 2 and "unknown key 'materials.rubber.density_kg_m3'" in one_line(err)
+
+
+# ----------------------------------------------------------------------- 4. damaged checkpoints
+def _killed_run(tmp_path, capsys, *extra):
+    from studsim import run
+    out = tmp_path / "k"
+    assert run(CASE, SMOKE + ["solver.chunk_steps=200", *extra], out, progress=False, stop_after_steps=600) is None
+    ckpt = staging_of(out) / "checkpoint.npz"
+    assert ckpt.is_file()
+    return out, ckpt
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "flipped"])
+def test_damaged_checkpoint_is_one_line_and_force_starts_again(tmp_path, capsys, damage):
+    out, ckpt = _killed_run(tmp_path, capsys)
+    b = ckpt.read_bytes()
+    if damage == "truncated":
+        b = b[: len(b) // 2]
+    elif damage == "empty":
+        b = b""
+    else:  # one bit in the middle of the file: zip's CRC or the checksum catches it
+        k = len(b) // 2
+        b = b[:k] + bytes([b[k] ^ 0x10]) + b[k + 1:]
+    ckpt.write_bytes(b)
+    rc, err = run_cli(capsys, out, "solver.chunk_steps=200", flags=("--resume",))
+    assert rc == 2 and f"checkpoint {ckpt} is damaged" in one_line(err)
+    assert "start again with --force or delete it" in err
+    assert run_cli(capsys, out, "solver.chunk_steps=200", flags=("--force",))[0] == 0
+
+
+def test_checksum_catches_a_changed_array(tmp_path, capsys):
+    """A checkpoint rewritten whole (valid zip, valid CRCs) with one value changed."""
+    out, ckpt = _killed_run(tmp_path, capsys)
+    d = dict(np.load(ckpt))
+    d["scene.pos"] = d["scene.pos"] + 1e-9
+    np.savez(ckpt, **d)
+    rc, err = run_cli(capsys, out, "solver.chunk_steps=200", flags=("--resume",))
+    assert rc == 2 and "checksum does not match" in one_line(err)
+
+
+def test_sweep_restarts_a_run_with_a_damaged_checkpoint(tmp_path, capsys):
+    from studsim.studies.sweep import run_one
+    out, ckpt = _killed_run(tmp_path, capsys, "solver.threads=1")
+    ckpt.write_bytes(ckpt.read_bytes()[:100])
+    run = {"run_id": "r", "variant": "v", "base": str(CASE), "params": {}, "seed": 1,
+           "sets": SMOKE + ["solver.chunk_steps=200", "solver.threads=1"]}
+    row = run_one(run, str(out), threads=1)
+    assert row["status"] == "done", row
+    assert "is damaged" in row["restarted"] and row["resumed"] is False
+
+
+# ----------------------------------------------------------------------- 5. the publish window
+def _fake_run(folder: Path, label: str, state: str):
+    folder.mkdir()
+    (folder / "summary.json").write_text(json.dumps({"label": label}))
+    (folder / MARKER).write_text(json.dumps({"tool": "studsim", "state": state}))
+
+
+@pytest.mark.parametrize("point", ["publish:marked", "publish:aside", "publish:in"])
+def test_publish_killed_at_each_step_is_completed_by_the_next_call(tmp_path, point):
+    out = tmp_path / "r"
+    _fake_run(out, "earlier", "finished")
+    _fake_run(staging_of(out), "new", "running")
+    code = ("import sys; from pathlib import Path; from studsim.io.rundir import publish; "
+            "publish(Path(sys.argv[1]), Path(sys.argv[2]))")
+    p = subprocess.run([sys.executable, "-c", code, str(staging_of(out)), str(out)], cwd=ROOT,
+                       env={**os.environ, "STUDSIM_CRASH_AT": point})
+    assert p.returncode == 86  # killed at that point
+    labels = {f.name: json.loads((f / "summary.json").read_text())["label"]
+              for f in (out, staging_of(out), aside_of(out)) if (f / "summary.json").is_file()}
+    assert "new" in labels.values() and ("earlier" in labels.values() or point == "publish:in")
+    recover(out)
+    assert json.loads((out / "summary.json").read_text())["label"] == "new"
+    assert not staging_of(out).exists() and not aside_of(out).exists()
+
+
+def test_publish_rolls_back_when_only_the_aside_copy_is_left(tmp_path):
+    out = tmp_path / "r"
+    _fake_run(aside_of(out), "earlier", "finished")
+    assert "restored" in recover(out)
+    assert json.loads((out / "summary.json").read_text())["label"] == "earlier"
+
+
+def test_a_real_run_killed_in_its_publish(tmp_path, capsys):
+    """Killed between moving the earlier run aside and moving the new one in: ``--resume``
+    finishes the publish, and a plain rerun afterwards refuses to replace it."""
+    out = tmp_path / "r"
+    assert run_cli(capsys, out)[0] == 0
+    cmd = [sys.executable, "-m", "studsim", "run", str(CASE), "--out", str(out), "--quiet", "--force",
+           *sets("solver.seed=2")]
+    p = subprocess.run(cmd, cwd=ROOT, env={**os.environ, "STUDSIM_CRASH_AT": "publish:aside"})
+    assert p.returncode == 86 and not out.exists() and aside_of(out).is_dir()
+    rc, err = run_cli(capsys, out, "solver.seed=2", flags=("--resume",))
+    assert rc == 0, err
+    assert "seed = 2" in (out / "config.resolved.toml").read_text()
+    assert not aside_of(out).exists() and not staging_of(out).exists()
+    rc, err = run_cli(capsys, out, "solver.seed=2")
+    assert rc == 2 and "earlier run" in err
+
+
+# ----------------------------------------------------------------------- 6. packing files
+def _packing_case(tmp_path, pos, r, header=None):
+    f = tmp_path / "pack.csv"
+    save_packing(f, pos, r)
+    if header is not None:
+        lines = f.read_text().splitlines()
+        f.write_text("\n".join([header, *lines[1:]]) + "\n")
+    case = tmp_path / "case.toml"
+    case.write_text('[bed]\npacking = "file"\npacking_file = "pack.csv"\nbox_inside_m = 0.1\nfill_height_m = 0.02\n'
+                    '[protocol]\nstart = "bed-top"\nlower_depth_m = 0.001\n[studs]\nring_radius_m = 0.015\n')
+    return case
+
+
+def _grid(n=4, r=0.004):
+    g = (np.arange(n) - (n - 1) / 2) * 2.2 * r
+    x, y = np.meshgrid(g, g)
+    return np.column_stack([x.ravel(), y.ravel(), np.full(x.size, r)]), np.full(x.size, r)
+
+
+@pytest.mark.parametrize("defect, message", [
+    ("overlap", "spheres 1 and 2 overlap by"),
+    ("duplicate", "spheres 1 and 2 are the same sphere"),
+    ("above", "reaches above the box walls"),
+    ("outside", "does not lie inside the box"),
+    ("header", "the header must name the columns"),
+    ("nan", "every value must be finite"),
+])
+def test_bad_packing_files_are_refused(tmp_path, capsys, defect, message):
+    pos, r = _grid()
+    header = None
+    if defect == "overlap":
+        pos[1] = pos[0] + [0.004, 0, 0]
+    elif defect == "duplicate":
+        pos[1] = pos[0]
+    elif defect == "above":
+        pos[3, 2] = 0.049
+    elif defect == "outside":
+        pos[3, 0] = 0.2
+    elif defect == "header":
+        header = "z_m,y_m,x_m"
+    else:
+        pos[2, 1] = np.nan
+    case = _packing_case(tmp_path, pos, r, header)
+    rc, err = cli(capsys, "run", case, "--out", tmp_path / "o", "--quiet")
+    assert rc == 2 and message in one_line(err) and "bed.packing_file" in err
+
+
+def test_packing_columns_are_read_by_name(tmp_path):
+    from studsim.config import load_case
+    pos, r = _grid()
+    pos[0] = [0.03, 0.035, 0.005]
+    case = _packing_case(tmp_path, pos, r)
+    lines = (tmp_path / "pack.csv").read_text().splitlines()
+    swapped = ["radius_m,z_m,y_m,x_m"] + [",".join(reversed(ln.split(","))) for ln in lines[1:]]
+    (tmp_path / "pack.csv").write_text("\n".join(swapped) + "\n")
+    from dem.packing import load_packing
+    cfg, _ = load_case(case)
+    p, rr = load_packing(cfg["bed"]["packing_file"])
+    assert np.allclose(p[0], [0.03, 0.035, 0.005]) and np.allclose(rr, r)
+
+
+# ----------------------------------------------------------------------- 7. values stopped before any work
+def _threads_over():
+    from numba import config
+    return int(config.NUMBA_NUM_THREADS) + 1
+
+
+PROBES = [
+    ("protocol.filter_order", "record.filter_order=60", "must lie in"),
+    ("protocol.rotation_deg", "protocol.rotation_deg=1e-9", "it needs at least"),
+    ("protocol.rotation_rate_deg_s", "protocol.rotation_rate_deg_s=1e300", "must lie in"),
+    ("bed.box_inside_m", "bed.box_inside_m=1e300", "solver.max_memory_GiB"),
+    ("bed.radius_m", "bed.radius_m=1e-5", "solver.max_memory_GiB"),
+    ("solver.threads", f"solver.threads={_threads_over()}", "at most"),
+    ("solver.seed", "solver.seed=-1", ">= 0"),
+    ("studs.facets", "studs.facets=1", "at least 3 sides"),
+    ("studs.facets", "studs.facets=2", "at least 3 sides"),
+    ("materials.infill.restitution", "materials.infill.restitution=0", "must lie in"),
+    ("materials.infill.young_Pa", "materials.infill.young_Pa=1e300", "must lie in"),
+    ("materials.infill.poisson", "materials.infill.poisson=1e300", "must lie in"),
+    ("materials.infill.density_kg_m3", "materials.infill.density_kg_m3=1e-300", "must lie in"),
+    ("protocol.rotation_deg", "protocol.rotation_deg=1e300", "solver.max_total_steps"),
+    ("solver.settle_steps_max", "solver.settle_steps_max=1e300", "solver.max_total_steps"),
+    ("time_step_factor", "solver.time_step_factor=1e-12", "solver.max_total_steps"),
+    ("protocol.lower_speed_m_s", "protocol.lower_speed_m_s=1e-300", "solver.max_total_steps"),
+    ("record.sample_rate_hz", "record.sample_rate_hz=1e-6", "rows in timeseries.csv"),
+    ("bed.box_wall_height_m", "bed.box_wall_height_m=0.001", "must reach"),
+    ("time_step_factor", "solver.time_step_factor=0.9", "infill-infill contact needs dt"),
+]
+
+
+@pytest.mark.parametrize("key, setting, message", PROBES, ids=[p[1] for p in PROBES])
+def test_bad_values_are_refused_before_any_work(tmp_path, capsys, monkeypatch, key, setting, message):
+    import studsim.scene_build
+    monkeypatch.setattr(studsim.scene_build, "base_scene", lambda *a: pytest.fail("work started"))
+    rc, err = run_cli(capsys, tmp_path / "o", setting)
+    assert rc == 2, err
+    one_line(err)
+    assert key.split(".")[-1] in err and message in err, err
+    assert not (tmp_path / "o").exists() and not staging_of(tmp_path / "o").exists()
+
+
+def test_stud_deeper_than_the_bed_can_settle_is_refused_before_settling(tmp_path, capsys, monkeypatch):
+    import studsim.scene_build
+    monkeypatch.setattr(studsim.scene_build, "settle", lambda *a, **k: pytest.fail("settling started"))
+    rc, err = run_cli(capsys, tmp_path / "o", "bed.packing=\"grow\"", "bed.packing_fraction=0.1",
+                      "protocol.lower_depth_m=0.015")
+    assert rc == 2 and "settle to a top of at most" in one_line(err) and "lower_depth_m" in err
+
+
+def test_case_files_that_do_not_read(tmp_path, capsys):
+    d = tmp_path / "c"
+    (d / "case.toml").mkdir(parents=True)
+    rc, err = cli(capsys, "run", d, "--out", tmp_path / "o", "--quiet")
+    assert rc == 2 and "is not a file" in one_line(err)
+    f = tmp_path / "latin1.toml"
+    f.write_bytes('description = "r\xe9sum\xe9"\n'.encode("latin-1"))
+    rc, err = cli(capsys, "run", f, "--out", tmp_path / "o", "--quiet")
+    assert rc == 2 and "not UTF-8" in one_line(err)
+
+
+# ----------------------------------------------------------------------- OS errors
+def test_a_full_disk_is_one_line_and_leaves_no_temporary_files(tmp_path):
+    """RLIMIT_FSIZE stands in for a full disk (writes past it fail with EFBIG)."""
+    import resource
+    out = tmp_path / "r"
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+
+    cmd = [sys.executable, "-m", "studsim", "run", str(CASE), "--out", str(out), "--quiet",
+           *sets("record.sample_rate_hz=20000")]
+    p = subprocess.run(cmd, cwd=ROOT, preexec_fn=limit, capture_output=True, text=True)
+    assert p.returncode == 3, p.stderr
+    err = p.stderr.strip().splitlines()
+    assert len(err) == 1 and "File too large" in err[0], p.stderr
+    left = [q for q in tmp_path.rglob("*") if ".tmp" in q.name]
+    assert not left and not out.exists()
+
+
+def test_a_read_only_folder_is_one_line(tmp_path, capsys, monkeypatch):
+    import errno
+
+    def refuse(self, *a, **k):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(self))
+    monkeypatch.setattr(Path, "mkdir", refuse)
+    rc, err = run_cli(capsys, tmp_path / "new" / "r")
+    assert rc == 2 and "Read-only file system" in one_line(err)
