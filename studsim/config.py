@@ -130,7 +130,7 @@ def _check_value(src, key, v):
     if leaf in RANGES:
         lo, hi = RANGES[leaf]
         if not lo <= v <= hi:
-            raise UserError(f"{src}: key '{key}' = {v!r}: must lie in [{lo}, {hi}]")
+            raise UserError(f"{src}: key '{key}' = {v!r}: must lie in [{lo:g}, {hi:g}]")
 
 
 def _unknown(src, key, known):

@@ -100,9 +100,10 @@ def check(cfg, src: str, packing_radii=None):
     mem = n_sph * BYTES_PER_SPHERE
     limit = memory_limit_bytes(cfg)
     if not mem <= limit:
-        raise UserError(f"{src}: the bed would hold about {n_sph:.3g} spheres (bed.radius_m = {b['radius_m']}, "
-                        f"bed.box_inside_m = {b['box_inside_m']}, bed.fill_height_m = {b['fill_height_m']}), about "
-                        f"{mem / 2**30:.3g} GiB, above solver.max_memory_GiB ({limit / 2**30:.3g} GiB); "
+        many = f"about {n_sph:.3g} spheres" if math.isfinite(n_sph) else "more spheres than can be counted"
+        raise UserError(f"{src}: the bed would hold {many} (bed.radius_m = {b['radius_m']}, "
+                        f"bed.box_inside_m = {b['box_inside_m']}, bed.fill_height_m = {b['fill_height_m']}), "
+                        f"needing {mem / 2**30:.3g} GiB, above solver.max_memory_GiB ({limit / 2**30:.3g} GiB); "
                         "raise that key if the machine has the memory")
     m = cfg["materials"]["infill"]
     dt = infill_time_step(cfg, r_min)

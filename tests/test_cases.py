@@ -18,7 +18,8 @@ CASES = ROOT / "cases"
 SMOKE = ["bed.box_inside_m=0.1", "protocol.start=\"bed-top\"", "studs.ring_radius_m=0.015", "bed.fill_height_m=0.02",
          "solver.settle_steps_min=200", "solver.settle_steps_max=300", "protocol.lower_depth_m=0.006",
          "protocol.lower_speed_m_s=0.05", "protocol.rotation_deg=4", "protocol.rotation_rate_deg_s=50",
-         "protocol.push_travel_m=0.01", "studs.mesh_size_m=0.004", "record.plots=false"]
+         "protocol.push_travel_m=0.01", "studs.mesh_size_m=0.004", "record.plots=false",
+         "record.sample_rate_hz=2000"]  # the 3.9 ms smoke push needs it for rows in timeseries.csv
 
 
 def smoke_args(extra=()):
@@ -165,7 +166,8 @@ def test_killed_run_resumes_to_the_same_time_series(tmp_path):
     legacy = tmp_path / "legacy"
     shutil.copytree(tmp_path / "killed.partial", tmp_path / "legacy.partial")
     d = dict(np.load(tmp_path / "legacy.partial" / "checkpoint.npz"))
-    assert int(d.pop("checkpoint_format")) == 2
+    assert int(d.pop("checkpoint_format")) == 3
+    d.pop("checksum"), d.pop("driver_state_sha256")
     v1 = {k: v for k, v in d.items() if not k.startswith("scene.")}
     for k, v in d.items():
         if k.startswith("scene."):

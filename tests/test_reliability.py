@@ -192,7 +192,7 @@ def test_publish_killed_at_each_step_is_completed_by_the_next_call(tmp_path, poi
             "publish(Path(sys.argv[1]), Path(sys.argv[2]))")
     p = subprocess.run([sys.executable, "-c", code, str(staging_of(out)), str(out)], cwd=ROOT,
                        env={**os.environ, "STUDSIM_CRASH_AT": point})
-    assert p.returncode == 86  # killed at that point
+    assert p.returncode == -signal.SIGKILL  # killed at that point
     labels = {f.name: json.loads((f / "summary.json").read_text())["label"]
               for f in (out, staging_of(out), aside_of(out)) if (f / "summary.json").is_file()}
     assert "new" in labels.values() and ("earlier" in labels.values() or point == "publish:in")
@@ -216,7 +216,7 @@ def test_a_real_run_killed_in_its_publish(tmp_path, capsys):
     cmd = [sys.executable, "-m", "studsim", "run", str(CASE), "--out", str(out), "--quiet", "--force",
            *sets("solver.seed=2")]
     p = subprocess.run(cmd, cwd=ROOT, env={**os.environ, "STUDSIM_CRASH_AT": "publish:aside"})
-    assert p.returncode == 86 and not out.exists() and aside_of(out).is_dir()
+    assert p.returncode == -signal.SIGKILL and not out.exists() and aside_of(out).is_dir()
     rc, err = run_cli(capsys, out, "solver.seed=2", flags=("--resume",))
     assert rc == 0, err
     assert "seed = 2" in (out / "config.resolved.toml").read_text()

@@ -30,6 +30,7 @@ import fcntl
 import json
 import os
 import shutil
+import signal
 import socket
 import time
 from pathlib import Path
@@ -45,10 +46,10 @@ _RUN_DIRS = ("fields", "frames")
 
 
 def crash_point(name: str):
-    """End the process here (exit status 86, no clean-up) when ``STUDSIM_CRASH_AT`` names this
-    point: the tests' stand-in for a kill at an exact instant."""
+    """Kill the process here (SIGKILL: no clean-up, as ``kill -9``) when ``STUDSIM_CRASH_AT``
+    names this point: the tests' kill at an exact instant."""
     if os.environ.get("STUDSIM_CRASH_AT") == name:
-        os._exit(86)
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def staging_of(out: Path) -> Path:
