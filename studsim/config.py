@@ -71,6 +71,14 @@ def _flatten(d, prefix=""):
     return out
 
 
+def _empty_tables(d, prefix=""):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            if not v:
+                yield f"{prefix}{k}"
+            yield from _empty_tables(v, f"{prefix}{k}.")
+
+
 def _set(d, dotted, value):
     parts = dotted.split(".")
     for p in parts[:-1]:
@@ -133,10 +141,10 @@ def _check_value(src, key, v):
             raise UserError(f"{src}: key '{key}' = {v!r}: must lie in [{lo:g}, {hi:g}]")
 
 
-def _unknown(src, key, known):
+def _unknown(src, key, known, what="key"):
     near = difflib.get_close_matches(key, known, n=1)
     hint = f" (did you mean '{near[0]}'?)" if near else ""
-    return UserError(f"{src}: unknown key '{key}'{hint}")
+    return UserError(f"{src}: unknown {what} '{key}'{hint}")
 
 
 def merge(base: dict, overrides: dict, src: str) -> dict:
@@ -145,6 +153,10 @@ def merge(base: dict, overrides: dict, src: str) -> dict:
     error, not a new material)."""
     out = copy.deepcopy(base)
     flat_base = _flatten(base)
+    if isinstance(overrides, dict):
+        for key in _empty_tables(overrides):  # a section with no keys: still a name to check
+            if not any(k.startswith(key + ".") for k in flat_base):
+                raise _unknown(src, key, sorted({k.rsplit(".", 1)[0] for k in flat_base}), "section")
     for key, value in _flatten(overrides).items() if isinstance(overrides, dict) else overrides:
         if key not in flat_base:
             raise _unknown(src, key, list(flat_base))

@@ -105,15 +105,27 @@ def test_a_second_writer_is_refused(tmp_path, capsys):
 
 
 def test_two_processes_one_folder(tmp_path):
-    """Started together into one folder: one runs, the other is refused before writing."""
+    """Started together into one folder with different seeds: one runs, the other is refused
+    before writing, and the published folder is wholly the winner's."""
     out = tmp_path / "r"
-    cmd = [sys.executable, "-m", "studsim", "run", str(CASE), "--out", str(out), "--quiet", *sets()]
-    procs = [subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True) for _ in range(2)]
-    res = sorted((p.wait(timeout=300), p.stderr.read()) for p in procs)
-    assert res[0][0] == 0 and res[1][0] == 2, res
-    assert "another run is writing there" in res[1][1] or "earlier run" in res[1][1]
-    cfg = (out / "config.resolved.toml").read_text()
-    assert "seed = 1" in cfg and json.loads((out / "summary.json").read_text())["steps"] > 0
+    procs = [subprocess.Popen([sys.executable, "-m", "studsim", "run", str(CASE), "--out", str(out), "--quiet",
+                               *sets(f"solver.seed={seed}")], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+             for seed in (1, 2)]
+    res = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
+    assert sorted(rc for rc, _ in res) == [0, 2], res
+    winner = 1 + [rc for rc, _ in res].index(0)
+    loser_err = res[2 - winner][1]
+    assert "another run is writing there" in loser_err or "earlier run" in loser_err
+    assert f"seed = {winner}" in (out / "config.resolved.toml").read_text()
+    assert json.loads((out / MARKER).read_text())["pid"] == procs[winner - 1].pid
+    assert not staging_of(out).exists()
+
+
+def test_an_empty_out_folder_is_used_and_nothing_is_left_beside_it(tmp_path, capsys):
+    out = tmp_path / "r"
+    out.mkdir()
+    assert run_cli(capsys, out)[0] == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]
 
 
 # ----------------------------------------------------------------------- 3. misspelled sections
@@ -125,6 +137,9 @@ def test_misspelled_material_section_is_refused(tmp_path, capsys):
     case.write_text("[materials.rubber]\ndensity_kg_m3 = 1522.0\n")
     rc, err = cli(capsys, "run", case, "--out", tmp_path / "o", "--quiet")
     assert rc == 2 and "unknown key 'materials.rubber.density_kg_m3'" in one_line(err)
+    case.write_text("[materials.infil]\n")  # a section with no keys is a name to check too
+    rc, err = cli(capsys, "run", case, "--out", tmp_path / "o", "--quiet")
+    assert rc == 2 and "unknown section 'materials.infil' (did you mean 'materials.infill'?)" in one_line(err)
 
 
 # ----------------------------------------------------------------------- 4. damaged checkpoints

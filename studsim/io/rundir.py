@@ -111,10 +111,13 @@ def _legacy_staging(folder: Path) -> bool:
 
 def classify(folder: Path) -> str:
     """``absent``, ``empty``, ``run`` (a studsim run's folder, finished or not), ``file`` (not
-    a folder), or ``foreign`` (a folder with things studsim did not write)."""
+    a folder), ``link`` (a symbolic link), or ``foreign`` (a folder with things studsim did
+    not write)."""
     if not os.path.lexists(folder):
         return "absent"
-    if folder.is_symlink() or not folder.is_dir():
+    if folder.is_symlink():
+        return "link"
+    if not folder.is_dir():
         return "file"
     try:
         entries = list(folder.iterdir())
@@ -143,6 +146,8 @@ def _refuse_foreign(folder: Path, what: str):
     kind = classify(folder)
     if kind == "file":
         raise UserError(f"{folder}: is a file, not a folder; choose another {what}")
+    if kind == "link":
+        raise UserError(f"{folder}: is a symbolic link; give the folder it points to ({os.path.realpath(folder)})")
     if kind == "foreign":
         raise UserError(f"{folder}: holds files that studsim did not write ({_describe(folder)}); "
                         f"choose a new or empty folder as {what}")
@@ -224,14 +229,21 @@ def recover(out: Path) -> str | None:
         publish(staging, out)
         return f"{out}: finished the publish of a run that was stopped while publishing"
     if os.path.lexists(old):
-        if _refuse_foreign(old, "--out") != "run":
-            return None
-        if os.path.lexists(out):
-            shutil.rmtree(old)
+        kind = _refuse_foreign(old, "--out")
+        if os.path.lexists(out) or kind == "empty":
+            _remove(old, kind)
             return None
         os.replace(old, out)
         return f"{out}: restored the earlier run from {old.name}"
     return None
+
+
+def _remove(folder: Path, kind: str):
+    """Remove a folder that is a run's own (``run``) or empty; anything else stays."""
+    if kind == "run":
+        shutil.rmtree(folder)
+    elif kind == "empty":
+        os.rmdir(folder)
 
 
 def publish(staging: Path, out: Path):
@@ -240,15 +252,15 @@ def publish(staging: Path, out: Path):
     if not is_finished_staging(staging):
         write_marker(staging, "finished")
     crash_point("publish:marked")
-    if os.path.lexists(old) and _refuse_foreign(old, "--out") == "run":
-        shutil.rmtree(old)
+    if os.path.lexists(old):
+        _remove(old, _refuse_foreign(old, "--out"))
     if os.path.lexists(out):
         os.replace(out, old)
     crash_point("publish:aside")
     os.replace(staging, out)
     crash_point("publish:in")
     if os.path.lexists(old):
-        shutil.rmtree(old)
+        _remove(old, classify(old))
 
 
 class RunFolder:
