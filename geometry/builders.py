@@ -210,9 +210,20 @@ def stud_surface(shape: str, mesh_size_m: float = 1.5e-3, turn_deg: float = 0.0,
     return m
 
 
+class LayoutError(ValueError):
+    """A stud layout that cannot be built (studs that overlap)."""
+
+
 @dataclass
 class BracketSpec:
-    """The reference bracket: stud shape, ring radius [m], stud turn [deg], plate switch."""
+    """The bracket: stud shape (or a stud file), ring radius [m] (or a layout), stud turn
+    [deg], plate switch.
+
+    ``layout``: ((x_m, y_m, turn_deg), ...) stud axes in the bracket frame (the rotation
+    axis is its z axis; pushes go along +x or +y of it); empty: three studs on the ring at
+    90, 210 and 330 degrees (:func:`stud_positions`), turned by ``turn_deg``.
+    ``mesh_file``: a stud design from CAD (:func:`geometry.stud_files.load_stud`, in
+    ``mesh_unit``, tip end ``mesh_tip``) placed at every position instead of ``shape``."""
 
     shape: str = "round"
     ring_radius_m: float = DEFAULT_RING_RADIUS_M
@@ -227,28 +238,59 @@ class BracketSpec:
     #: > 0: studs as their fewest exact triangles (faceted_stud_surface), round ones as equal-area
     #: frustums of that many planar sides (exact volume); bladed studs are meshed by gmsh regardless
     facets: int = 0
+    layout: tuple = ()
+    mesh_file: str = ""
+    mesh_unit: str = "mm"
+    mesh_tip: str = "auto"
+
+    def placements(self) -> list[tuple[float, float, float]]:
+        """(x_m, y_m, turn_deg) of every stud."""
+        if self.layout:
+            return [(float(p[0]), float(p[1]), float(p[2]) if len(p) > 2 else 0.0) for p in self.layout]
+        xy = stud_positions(self.ring_radius_m)
+        return [(float(x), float(y), t) for (x, y), t in zip(xy, _turns(self.turn_deg))]
+
+
+def stud_design_surface(spec: BracketSpec, turn_deg: float = 0.0) -> SurfaceMesh:
+    """One stud of the bracket in its own frame (tip at z = 0, axis on z), turned by ``turn_deg``."""
+    if spec.mesh_file:
+        from .stud_files import load_stud
+        s = load_stud(spec.mesh_file, spec.mesh_unit, spec.mesh_tip, spec.mesh_size_m)
+        if turn_deg:
+            a = math.radians(turn_deg)
+            rot = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+            s = s.transformed(rotation=rot)
+        return s
+    if spec.facets and spec.shape != "bladed":
+        return faceted_stud_surface(spec.shape, spec.facets, turn_deg=turn_deg)
+    return stud_surface(spec.shape, spec.mesh_size_m, turn_deg=turn_deg, curvature_points=spec.curvature_points,
+                        facets=spec.facets)
 
 
 def bracket_surface(spec: BracketSpec | None = None, **kw) -> SurfaceMesh:
-    """DEM wall of the bracket: three closed stud surfaces (parts 0, 1, 2) and,
-    when ``include_plate``, the plate's closed surface (part 3).  Tips at z = 0,
-    ring centred on the z axis.
+    """DEM wall of the bracket: one closed surface per stud (parts 0 .. n-1, named
+    ``stud_k``) and, when ``include_plate``, the plate's closed surface (the last part).
+    Tips at z = 0, the layout's origin on the z axis.
 
     The studs are meshed separately (not fused to the plate): each is a closed
-    surface, as the thesis's studs.mesh (App. H imports the studs alone).
+    surface, as the thesis's studs.mesh (App. H imports the studs alone).  Studs of a
+    layout whose footprints overlap are refused (:class:`LayoutError`).
     """
     spec = spec or BracketSpec(**kw)
-    xy = stud_positions(spec.ring_radius_m)
-    turns = _turns(spec.turn_deg)
-    parts, names = [], []
-    for k in range(3):
-        if spec.facets and spec.shape != "bladed":
-            s = faceted_stud_surface(spec.shape, spec.facets, turn_deg=turns[k])
-        else:
-            s = stud_surface(spec.shape, spec.mesh_size_m, turn_deg=turns[k],
-                             curvature_points=spec.curvature_points, facets=spec.facets)
-        parts.append(s.transformed(shift=(xy[k, 0], xy[k, 1], 0.0)))
+    places = spec.placements()
+    parts, names, cache = [], [], {}
+    for k, (x, y, turn) in enumerate(places):
+        if turn not in cache:
+            cache[turn] = stud_design_surface(spec, turn)
+        parts.append(cache[turn].transformed(shift=(x, y, 0.0)))
         names.append(f"stud_{k}")
+    reach = max(float(np.linalg.norm(m.points[:, :2], axis=1).max()) for m in cache.values())
+    xy = np.array([(x, y) for x, y, _ in places])
+    for i in range(len(xy)):
+        for j in range(i + 1, len(xy)):
+            if np.linalg.norm(xy[i] - xy[j]) < 2.0 * reach * 0.999:
+                raise LayoutError(f"studs {i + 1} and {j + 1} of the layout are {np.linalg.norm(xy[i] - xy[j]) * 1e3:.4g} "
+                                 f"mm apart; the stud reaches {reach * 1e3:.4g} mm from its axis, so they would overlap")
     if spec.include_plate:
         parts.append(plate_surface(spec.plate_radius_m, spec.plate_thickness_m, HEIGHT_M,
                                    spec.plate_mesh_size_m))

@@ -19,6 +19,8 @@ from .errors import UserError
 
 CHOICES = {
     "studs.shape": SHAPES,
+    "studs.mesh_unit": ("mm", "cm", "m", "in"),
+    "studs.mesh_tip": ("auto", "-z", "+z"),
     "protocol.kind": ("rotation", "push", "angle-of-repose"),
     "protocol.push_direction": ("two-stud", "three-stud"),
     "protocol.start": ("bed-top", "light-contact", "height"),
@@ -124,7 +126,26 @@ def _coerce(src, key, value, default):
         if not isinstance(value, str):
             raise UserError(f"{src}: key '{key}' = {value!r}: expected a string")
         return value
+    if isinstance(default, list):  # studs.layout: rows of 2 or 3 numbers
+        return _coerce_rows(src, key, value)
     raise UserError(f"{src}: key '{key}': unsupported value {value!r}")  # pragma: no cover
+
+
+def _coerce_rows(src, key, value):
+    """A list of [x_m, y_m] or [x_m, y_m, turn_deg] rows as [[x, y, turn], ...] floats."""
+    want = "a list of [x_m, y_m] or [x_m, y_m, turn_deg] rows"
+    if not isinstance(value, list):
+        raise UserError(f"{src}: key '{key}' = {value!r}: expected {want}")
+    rows = []
+    for k, row in enumerate(value, 1):
+        if not (isinstance(row, list) and len(row) in (2, 3)
+                and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in row)):
+            raise UserError(f"{src}: key '{key}' row {k} = {row!r}: expected [x_m, y_m] or [x_m, y_m, turn_deg]")
+        r = [float(x) for x in row] + ([0.0] if len(row) == 2 else [])
+        if not all(math.isfinite(x) for x in r):
+            raise UserError(f"{src}: key '{key}' row {k} = {row!r}: expected finite numbers")
+        rows.append(r)
+    return rows
 
 
 def _check_value(src, key, v):
@@ -213,6 +234,7 @@ def load_case(case_dir: str | Path, sets=None) -> tuple[dict, Path]:
     cfg = merge(cfg, parse_set(sets), "--set")
     validate(cfg, str(path))
     _resolve_packing_file(cfg, path)
+    resolve_stud_files(cfg, path)
     return cfg, path
 
 
@@ -242,6 +264,73 @@ def _resolve_packing_file(cfg: dict, path: Path):
     b["packing_file"] = str(p.resolve())
 
 
+def resolve_stud_files(cfg: dict, path: Path | None):
+    """``studs.mesh_file`` and ``studs.layout_file``, relative to the case folder: the stud
+    file must give a stud (:func:`geometry.stud_files.load_stud`), the layout file's rows
+    become ``studs.layout``; both are then absolute paths."""
+    st = cfg["studs"]
+    base = path.parent if path is not None else Path.cwd()
+    src = str(path) if path is not None else "config"
+    if st["layout_file"]:
+        f = Path(st["layout_file"])
+        f = f if f.is_absolute() else base / f
+        rows = _coerce_rows(f"{src}: key 'studs.layout_file' = {st['layout_file']!r}", "studs.layout",
+                            read_layout(f, src))
+        if st["layout"] and st["layout"] != rows:  # (a config resolved before holds the file's rows)
+            raise UserError(f"{src}: key 'studs.layout_file' = {st['layout_file']!r}: give studs.layout or "
+                            "studs.layout_file, not both")
+        st["layout"] = rows
+        st["layout_file"] = str(f.resolve())
+        validate(cfg, src)
+    if st["mesh_file"]:
+        f = Path(st["mesh_file"])
+        f = f if f.is_absolute() else base / f
+        where = f"{src}: key 'studs.mesh_file' = {st['mesh_file']!r}"
+        if not f.is_file():
+            raise UserError(f"{where}: no such file")
+        from geometry.stud_files import StudFileError, load_stud
+        try:
+            load_stud(f, st["mesh_unit"], st["mesh_tip"], st["mesh_size_m"])
+        except StudFileError as e:
+            raise UserError(f"{where}: {e}") from None
+        st["mesh_file"] = str(f.resolve())
+
+
+def read_layout(f: Path, src: str) -> list:
+    """Rows [x_m, y_m(, turn_deg)] of a layout CSV with a header naming its columns."""
+    where = f"{src}: key 'studs.layout_file' = {str(f)!r}"
+    if not f.is_file():
+        raise UserError(f"{where}: no such file")
+    try:
+        lines = [ln.strip() for ln in f.read_text(encoding="utf-8").splitlines()
+                 if ln.strip() and not ln.strip().startswith("#")]
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f"{where}: does not read ({e})") from None
+    if not lines:
+        raise UserError(f"{where}: empty")
+    head = [h.strip() for h in lines[0].split(",")]
+    if head not in (["x_m", "y_m"], ["x_m", "y_m", "turn_deg"]):
+        raise UserError(f"{where}: the header must be x_m,y_m or x_m,y_m,turn_deg (got {lines[0]!r})")
+    rows = []
+    for k, ln in enumerate(lines[1:], 2):
+        try:
+            rows.append([float(x) for x in ln.split(",")])
+        except ValueError:
+            raise UserError(f"{where}: row {k}: not numbers: {ln!r}") from None
+        if len(rows[-1]) != len(head):
+            raise UserError(f"{where}: row {k}: {len(rows[-1])} values, the header names {len(head)}")
+    return rows
+
+
+def stud_reach_m(cfg) -> float:
+    """How far the studs reach from the rotation axis, at most [m] (the layout's farthest axis
+    or the ring, plus 20 mm for the stud itself)."""
+    st = cfg["studs"]
+    if st["layout"]:
+        return max(math.hypot(r[0], r[1]) for r in st["layout"]) + 0.02
+    return st["ring_radius_m"] + 0.02
+
+
 def validate(cfg: dict, src: str):
     """Cross-key checks that need more than one value."""
     b, p, st = cfg["bed"], cfg["protocol"], cfg["studs"]
@@ -254,7 +343,7 @@ def validate(cfg: dict, src: str):
     if p["start"] == "height" and p["kind"] != "angle-of-repose" and p["lower_depth_m"] >= p["start_height_m"]:
         raise UserError(f"{src}: key 'protocol.lower_depth_m' = {p['lower_depth_m']}: the tips would end at or below "
                         f"the floor (they start at protocol.start_height_m = {p['start_height_m']} m)")
-    reach = st["ring_radius_m"] + 0.02
+    reach = stud_reach_m(cfg)
     if p["kind"] == "push" and p["push_travel_m"] + reach > b["box_inside_m"] / 2:
         raise UserError(f"{src}: key 'protocol.push_travel_m' = {p['push_travel_m']}: the studs would leave "
                         f"the box (half width {b['box_inside_m'] / 2:.4g} m)")
@@ -274,8 +363,16 @@ def validate(cfg: dict, src: str):
         raise UserError(f"{src}: key 'bed.box_wall_height_m' = {b['box_wall_height_m']}: the box walls must reach "
                         f"the top of the fill region ({(floor + b['fill_height_m']) * 1e3:.4g} mm), or the "
                         "spheres above them are lost")
-    if st["ring_radius_m"] + 0.02 > b["box_inside_m"] / 2:
+    if not st["layout"] and st["ring_radius_m"] + 0.02 > b["box_inside_m"] / 2:
         raise UserError(f"{src}: key 'studs.ring_radius_m' = {st['ring_radius_m']}: the bracket does not fit in the box")
+    for k, (x, y, _) in enumerate(st["layout"], 1):
+        if max(abs(x), abs(y)) + 0.015 > b["box_inside_m"] / 2:
+            raise UserError(f"{src}: key 'studs.layout' row {k} = [{x}, {y}]: the stud does not fit in the box "
+                            f"(half width {b['box_inside_m'] / 2:.4g} m, less 15 mm for the stud)")
+    if cfg["coupling"]["scheme"] != "none" and (st["layout"] or st["layout_file"] or st["mesh_file"]):
+        raise UserError(f"{src}: key 'coupling.scheme' = {cfg['coupling']['scheme']!r}: the FEM assembly is the "
+                        "reference bracket's three built-in studs; studs.mesh_file and studs.layout run with the "
+                        "rigid bracket (coupling.scheme = \"none\")")
 
 
 def to_toml(cfg: dict) -> str:
@@ -298,6 +395,8 @@ def to_toml(cfg: dict) -> str:
 
 
 def toml_value(v):
+    if isinstance(v, list):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
@@ -369,7 +468,8 @@ def _accepted(key: str, default) -> str:
     leaf = key.split(".")[-1]
     if key in CHOICES:
         return ", ".join(f"`{c}`" for c in CHOICES[key])
-    kind = {bool: "true / false", int: "integer", float: "number", str: "text"}[type(default)]
+    kind = {bool: "true / false", int: "integer", float: "number", str: "text",
+            list: "rows [x_m, y_m, turn_deg]"}[type(default)]
     if leaf in RANGES:
         lo, hi = RANGES[leaf]
         return f"{kind} in [{lo:g}, {hi:g}]"

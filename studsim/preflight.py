@@ -160,7 +160,8 @@ def planned_phases(cfg, dt_rayleigh: float, r_min: float):
                     steps(dur, v), dur))
     if p["kind"] == "rotation":
         w = math.radians(p["rotation_rate_deg_s"])
-        reach = cfg["studs"]["ring_radius_m"] + 0.02  # the studs' farthest point from the axis, at most
+        from .config import stud_reach_m
+        reach = stud_reach_m(cfg)  # the studs' farthest point from the axis, at most
         dur = math.radians(p["rotation_deg"]) / w
         n = steps(dur, w * reach)
         out.append(("rotation", "protocol.rotation_deg", p["rotation_deg"], n, dur))

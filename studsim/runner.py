@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import load_case, merge, parse_set, validate
+from .config import load_case, merge, parse_set, resolve_stud_files, validate
 from .errors import UserError
 
 
@@ -60,6 +60,7 @@ def resolve(case, overrides=None) -> tuple[dict, Path | None]:
     if isinstance(case, dict):
         cfg = merge(case, parse_set(overrides), "overrides")
         validate(cfg, "overrides")
+        resolve_stud_files(cfg, None)
         return cfg, None
     return load_case(case, overrides)
 
@@ -72,12 +73,15 @@ def case_kind(cfg) -> str:
 def make_driver(cfg, log=print):
     """The stud wall's driver for ``coupling.scheme``: the kinematic bracket (``none``) or the
     FEM assembly in the staggered loop (``rigid``, ``explicit``, ``implicit``)."""
-    from geometry.builders import bracket_surface
+    from geometry.builders import LayoutError, bracket_surface
 
     from .specs import bracket_spec
     if cfg["coupling"]["scheme"] == "none":
         from coupling.driver import KinematicDriver
-        return KinematicDriver(bracket_surface(bracket_spec(cfg)))
+        try:
+            return KinematicDriver(bracket_surface(bracket_spec(cfg)))
+        except LayoutError as e:
+            raise UserError(f"key 'studs.layout' = {cfg['studs']['layout']}: {e}") from None
     from coupling.staggered import StaggeredDriver
     from geometry.builders import assembly_volume
 

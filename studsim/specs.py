@@ -31,7 +31,9 @@ def bracket_spec(cfg) -> BracketSpec:
     st = cfg["studs"]
     return BracketSpec(shape=st["shape"], ring_radius_m=st["ring_radius_m"], turn_deg=st["turn_deg"],
                        include_plate=st["include_plate"], mesh_size_m=st["mesh_size_m"],
-                       curvature_points=st["curvature_points"], facets=st["facets"])
+                       curvature_points=st["curvature_points"], facets=st["facets"],
+                       layout=tuple(tuple(r) for r in st["layout"]), mesh_file=st["mesh_file"],
+                       mesh_unit=st["mesh_unit"], mesh_tip=st["mesh_tip"])
 
 
 def assembly_spec(cfg) -> AssemblySpec:

@@ -442,7 +442,8 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
     lower = S.get("lower")
     summary = {
         "case": str(case_path) if case_path else None,
-        "kind": cfg["protocol"]["kind"], "shape": cfg["studs"]["shape"],
+        "kind": cfg["protocol"]["kind"], "shape": cfg["studs"]["shape"] if not cfg["studs"]["mesh_file"] else f"file:{Path(cfg['studs']['mesh_file']).stem}",
+        "seed": cfg["solver"]["seed"], "infill_density_kg_m3": cfg["materials"]["infill"]["density_kg_m3"],
         "push_direction": cfg["protocol"]["push_direction"] if main == "push" else None,
         **metrics,
         "lowering_final_force_up_N": float(lower["resist_filt"][-1]) if lower is not None else None,
@@ -458,6 +459,7 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         "filter": {"kind": "Butterworth low-pass, zero phase (filtfilt)", "order": rec["filter_order"],
                    "cutoff_hz": rec["filter_cutoff_hz"]},
     }
+    summary["studs"] = studs_summary(cfg)
     if scene.fibres is not None:
         summary["grass"] = grass_summary(scene, cfg)
     files = driver.finish(summary) if driver is not None else {}
@@ -473,6 +475,22 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         if "coupling.csv" in files:
             coupling_figure(staging / "coupling.png", files["coupling.csv"], files["fem_fields.csv"])
     return summary
+
+
+def studs_summary(cfg) -> dict:
+    """The stud design and layout: shape or file, the positions and turns, and the design's
+    volume, height, flat tip area, base area and reach (:func:`geometry.stud_files.stud_metrics`),
+    so that designs can be compared at equal volume."""
+    from geometry.builders import stud_design_surface
+    from geometry.stud_files import stud_metrics
+
+    from .specs import bracket_spec
+    st = cfg["studs"]
+    spec = bracket_spec(cfg)
+    places = spec.placements()
+    return {"shape": st["shape"] if not st["mesh_file"] else None, "mesh_file": st["mesh_file"] or None,
+            "count": len(places), "ring_radius_m": None if st["layout"] else st["ring_radius_m"],
+            "layout": [[x, y, t] for x, y, t in places], **stud_metrics(stud_design_surface(spec))}
 
 
 def grass_summary(scene, cfg) -> dict:
