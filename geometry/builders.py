@@ -284,18 +284,37 @@ def bracket_surface(spec: BracketSpec | None = None, **kw) -> SurfaceMesh:
             cache[turn] = stud_design_surface(spec, turn)
         parts.append(cache[turn].transformed(shift=(x, y, 0.0)))
         names.append(f"stud_{k}")
-    reach = max(float(np.linalg.norm(m.points[:, :2], axis=1).max()) for m in cache.values())
-    xy = np.array([(x, y) for x, y, _ in places])
-    for i in range(len(xy)):
-        for j in range(i + 1, len(xy)):
-            if np.linalg.norm(xy[i] - xy[j]) < 2.0 * reach * 0.999:
-                raise LayoutError(f"studs {i + 1} and {j + 1} of the layout are {np.linalg.norm(xy[i] - xy[j]) * 1e3:.4g} "
-                                 f"mm apart; the stud reaches {reach * 1e3:.4g} mm from its axis, so they would overlap")
+    hulls = [_footprint(p) for p in parts]
+    for i in range(len(hulls)):
+        for j in range(i + 1, len(hulls)):
+            if _convex_overlap(hulls[i], hulls[j]):
+                d = math.hypot(places[i][0] - places[j][0], places[i][1] - places[j][1])
+                raise LayoutError(f"studs {i + 1} and {j + 1} of the layout overlap (their axes are {d * 1e3:.4g} mm "
+                                  "apart and their footprints' convex hulls intersect)")
     if spec.include_plate:
         parts.append(plate_surface(spec.plate_radius_m, spec.plate_thickness_m, HEIGHT_M,
                                    spec.plate_mesh_size_m))
         names.append("plate")
     return merge(parts, names)
+
+
+def _footprint(m: SurfaceMesh) -> np.ndarray:
+    """The convex hull of a stud's xy footprint, counter-clockwise (k, 2)."""
+    from scipy.spatial import ConvexHull
+    xy = m.points[:, :2]
+    return xy[ConvexHull(xy).vertices]
+
+
+def _convex_overlap(a: np.ndarray, b: np.ndarray, tol: float = 1e-9) -> bool:
+    """Whether two convex polygons overlap by more than ``tol`` [m] (separating axes)."""
+    for poly in (a, b):
+        edges = np.roll(poly, -1, axis=0) - poly
+        normals = np.column_stack([edges[:, 1], -edges[:, 0]])
+        normals /= np.linalg.norm(normals, axis=1)[:, None]
+        pa, pb = a @ normals.T, b @ normals.T
+        if np.any((pa.max(axis=0) < pb.min(axis=0) + tol) | (pb.max(axis=0) < pa.min(axis=0) + tol)):
+            return False
+    return True
 
 
 def plate_surface(radius_m=PLATE_RADIUS_M, thickness_m=PLATE_THICKNESS_M, z_bottom_m=HEIGHT_M,

@@ -31,4 +31,12 @@ def load_run(folder):
     return _load(folder)
 
 
-__all__ = ["run", "load_run", "__version__"]
+def table(folders) -> dict:
+    """A table of finished runs (a dict of columns: ``pandas.DataFrame(studsim.table(folders))``):
+    the run folder, the config keys that differ between the runs, every scalar of their
+    summaries; see :func:`studsim.tables.table`."""
+    from .tables import table as _table
+    return _table(folders)
+
+
+__all__ = ["run", "load_run", "table", "__version__"]

@@ -113,6 +113,17 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def cmd_table(args) -> int:
+    from .io.outputs import write_csv_rows
+    from .tables import format_table, main_columns, run_table
+    t, keys = run_table(args.runs)
+    print(format_table(t, main_columns(t, keys)))
+    if args.out:
+        write_csv_rows(Path(args.out), t)
+        print(args.out)
+    return 0
+
+
 def cmd_sweep(args) -> int:
     from .studies.sweep import run_sweep
     if args.scheduler and args.workers:
@@ -195,11 +206,47 @@ def _part(m, k):
     return s.points, s.triangles
 
 
+class _Help(argparse.RawDescriptionHelpFormatter):
+    """Help with each option's default (where it has one the help does not already give)
+    and the examples of the epilog as written."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if "default" in h or action.default in (None, False, [], argparse.SUPPRESS):
+            return h
+        return h + " (default: %(default)s)"
+
+
+class _Parser(argparse.ArgumentParser):
+    """Sub-command parsers: defaults shown in --help."""
+
+    def __init__(self, *a, **kw):
+        kw.setdefault("formatter_class", _Help)
+        super().__init__(*a, **kw)
+
+
+def cmd_config(args) -> int:
+    from .config import key_rows
+    rows = [r for r in key_rows() if not args.key or r[0] == args.key or r[0].startswith(args.key + ".")]
+    if not rows:
+        raise UserError(f"studsim config show: no key {args.key!r} (studsim config show lists them all)")
+    w = max(len(r[0]) + len(r[1]) for r in rows) + 3
+    for key, default, accepted, source in rows:
+        print(f"{(key + ' = ' + default).ljust(w)}  # {accepted}; {source}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from geometry.studs import SHAPES
-    p = argparse.ArgumentParser(prog="studsim", description="Football studs in artificial turf: DEM-FEM pipeline.")
-    sub = p.add_subparsers(dest="command", required=True)
-    g = sub.add_parser("geometry", help="write bracket, box and assembly meshes for a stud shape")
+    from . import __version__
+    p = argparse.ArgumentParser(prog="studsim", description="Football studs in artificial turf: DEM-FEM pipeline.",
+                                epilog="example: studsim run cases/infill-rotation --force   "
+                                       "(studsim COMMAND -h for each command)")
+    p.add_argument("--version", action="version", version=f"studsim {__version__}")
+    p.add_argument("-v", "--verbose", action="store_true", help="more messages (debug)")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    g = sub.add_parser("geometry", help="write bracket, box and assembly meshes for a stud shape",
+                       epilog="example: studsim geometry --shape wedge --out meshes/wedge")
     g.add_argument("--shape", choices=SHAPES, help="stud shape (default: studs.shape of defaults.toml)")
     g.add_argument("--out", required=True, help="output folder")
     g.add_argument("--ring-radius-mm", type=_positive("--ring-radius-mm"), help="default: studs.ring_radius_m")
@@ -212,7 +259,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-assembly", action="store_true", help="skip the FEM tet mesh")
     g.set_defaults(func=cmd_geometry)
 
-    r = sub.add_parser("run", help="run a case directory (cases/<name>/case.toml)")
+    cf = sub.add_parser("config", help="the case keys: default, accepted values, unit and source",
+                        epilog="example: studsim config show protocol   (or one key: studsim config show bed.radius_m)")
+    cf.add_argument("action", choices=["show"])
+    cf.add_argument("key", nargs="?", help="a key or a section (default: all)")
+    cf.set_defaults(func=cmd_config)
+
+    r = sub.add_parser("run", help="run a case directory (cases/<name>/case.toml)",
+                       epilog='example: studsim run cases/infill-rotation --set studs.shape=\"hex\" --out runs/hex')
     r.add_argument("case", help="case folder or case.toml")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set studs.shape=hex (repeatable)")
@@ -222,20 +276,25 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)
 
-    c = sub.add_parser("calibrate", help="density calibration at two densities (thesis App. D)")
+    c = sub.add_parser("calibrate", help="density calibration at two densities (thesis App. D)",
+                       epilog="example: studsim calibrate cases/infill-rotation --seeds 1,2,3,4,5")
     c.add_argument("case", help="a rotation case folder")
-    c.add_argument("--densities", type=_floats("--densities"), default=[1522.0, 15220.0])
+    c.add_argument("--densities", type=_floats("--densities"), default=[1522.0, 15220.0],
+                   help="infill densities [kg/m3] to run, comma-separated")
     c.add_argument("--target", type=float, help="target average torque [N.mm]")
     c.add_argument("--target-max", type=float, help="target maximum torque [N.mm]")
     c.add_argument("--lab", help="take the targets from a folder of lab specimen.dat files")
-    c.add_argument("--seeds", type=lambda s: [int(x) for x in s.split(",")], default=[1])
+    c.add_argument("--seeds", type=lambda s: [int(x) for x in s.split(",")], default=[1],
+                   help="seeds to run at each density, comma-separated")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     c.add_argument("--out", help="output folder (default: <case>/calibration)")
     c.add_argument("--force", action="store_true", help="rerun runs that already have a summary")
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_calibrate)
 
-    cv = sub.add_parser("convergence", help="coupling convergence study: run a case for each value of a key")
+    cv = sub.add_parser("convergence", help="coupling convergence study: run a case for each value of a key",
+                        epilog="example: studsim convergence cases/coupled-rotation --vary coupling.n_sub=10,100 "
+                               "--seeds 1,2,3")
     cv.add_argument("case", help="case folder or case.toml")
     cv.add_argument("--vary", required=True, metavar="KEY=V1,V2,...",
                     help="e.g. coupling.n_sub=1,10,100,1000 or fem.mesh_size_m=0.008,0.006,0.004")
@@ -247,7 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
     cv.add_argument("--quiet", action="store_true")
     cv.set_defaults(func=cmd_convergence)
 
-    rd = sub.add_parser("render", help="render a run's field exports off-screen (PNG frames and a GIF)")
+    rd = sub.add_parser("render", help="render a run's field exports off-screen (PNG frames and a GIF)",
+                        epilog="example: studsim render cases/infill-rotation/output --preset studs-below")
     rd.add_argument("output", help="a run's output folder (with fields/)")
     rd.add_argument("--preset", action="append", help="studs-below, section, fem-stress (repeatable; default all)")
     rd.add_argument("--frames", type=int, default=24, help="at most this many frames, evenly spaced (0: all)")
@@ -255,13 +315,21 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--no-gif", action="store_true")
     rd.set_defaults(func=cmd_render)
 
-    pl = sub.add_parser("plot", help="thesis-style plots of finished runs: time series and shape bar charts")
+    pl = sub.add_parser("plot", help="thesis-style plots of finished runs: time series and shape bar charts",
+                        epilog="example: studsim plot runs/round runs/hex --out figures")
     pl.add_argument("runs", nargs="+", help="run output folders")
     pl.add_argument("--reference", action="append", default=[], help="CSV (time_s, value) to overlay")
     pl.add_argument("--out", default=".", help="folder for timeseries.png, shapes.png, shapes.csv")
     pl.set_defaults(func=cmd_plot)
 
-    sw = sub.add_parser("sweep", help="a parameter sweep of case runs on Dask distributed (sweep.toml)")
+    tb = sub.add_parser("table", help="one table of finished runs: what differs between them and their metrics",
+                        epilog="example: studsim table runs/* --out runs.csv")
+    tb.add_argument("runs", nargs="+", help="run output folders")
+    tb.add_argument("--out", help="also write every column to this CSV")
+    tb.set_defaults(func=cmd_table)
+
+    sw = sub.add_parser("sweep", help="a parameter sweep of case runs on Dask distributed (sweep.toml)",
+                        epilog="example: studsim sweep cases/stud-shapes-quick --workers 2")
     sw.add_argument("sweep", help="a sweep file (cases/<sweep>/sweep.toml) or its folder")
     sw.add_argument("--scheduler", help="address of a running Dask scheduler (default: a LocalCluster here)")
     sw.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core)")
@@ -272,7 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--quiet", action="store_true")
     sw.set_defaults(func=cmd_sweep)
 
-    lb = sub.add_parser("lab", help="post-process load-frame data (thesis App. D/E)")
+    lb = sub.add_parser("lab", help="post-process load-frame data (thesis App. D/E)",
+                        epilog="example: studsim lab examples/lab/round --compare examples/lab/wedge")
     lb.add_argument("folder", help="folder of repeats: */specimen.dat (or *.dat)")
     lb.add_argument("--compare", help="a second folder: two-sample t-test against it")
     lb.add_argument("--out", help="where lab_summary.json and lab_torque.png go (default: the folder)")
@@ -281,8 +350,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    import logging
+
+    from .io.log import configure
     parser = build_parser()
     args = parser.parse_args(argv)
+    configure(logging.DEBUG if args.verbose else logging.WARNING if getattr(args, "quiet", False) else logging.INFO)
     try:
         return args.func(args)
     except UserError as e:

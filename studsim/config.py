@@ -413,25 +413,48 @@ _SECTION_NOTES = {
 }
 
 
+def _sections() -> list[tuple[str, str, list[tuple[str, str, str]]]]:
+    """(section, section comment, [(key, default as written, comment)]) of defaults.toml."""
+    text = files("studsim").joinpath("defaults.toml").read_text()
+    out = []
+    for raw in text.splitlines():
+        line = raw.strip()
+        if line.startswith("[") and "]" in line:
+            out.append((line[1:line.index("]")], line.split("#", 1)[1].strip() if "#" in line else "", []))
+        elif line.startswith("#"):
+            rows = out[-1][2] if out else None
+            if rows and raw.startswith(" "):  # a comment continued
+                k, d, c = rows[-1]
+                rows[-1] = (k, d, f"{c} {line[1:].strip()}")
+        elif "=" in line and out:
+            body, _, comment = line.partition("#")
+            key, _, value = body.partition("=")
+            out[-1][2].append((key.strip(), value.strip(), comment.strip()))
+    return out
+
+
+def key_rows() -> list[tuple[str, str, str, str]]:
+    """(dotted key, default, what the check accepts, source / meaning) of every key
+    (``studsim config show``)."""
+    flat = _flatten(defaults())
+    return [(f"{sec}.{k}", d, _accepted(f"{sec}.{k}", flat[f"{sec}.{k}"]).replace("`", ""), c)
+            for sec, _, rows in _sections() for k, d, c in rows]
+
+
 def keys_markdown() -> str:
     """docs/case-keys.md: every key of :file:`defaults.toml` with its default, its comment
     (source or reason) and what the strict check accepts, section by section.  Generated so
     that it cannot go stale (``python docs/make_case_keys.py``; a test compares)."""
-    text = files("studsim").joinpath("defaults.toml").read_text()
     flat = _flatten(defaults())
     out = ["# Case keys", "",
            "Every key a case file (`cases/<name>/case.toml`) or `--set key=value` may set, with its default, "
            "its source or reason, and what the strict check accepts.  Generated from `studsim/defaults.toml` by "
-           "`python docs/make_case_keys.py`; do not edit by hand.", "",
+           "`python docs/make_case_keys.py`; do not edit by hand (`studsim config show [KEY]` prints the same).", "",
            "Values parse as TOML (`--set studs.shape=\\\"hex\\\"`); units are in the names (SI).  Unknown keys, "
            "values of another type and values outside the accepted range stop the run with one line naming the "
            "file, the key and the value (exit code 2).", ""]
-    section, rows, note = None, [], ""
     noted = set()
-
-    def flush():
-        if section is None:
-            return
+    for section, note, rows in _sections():
         out.extend([f"## `[{section}]`", ""])
         top = section.split(".")[0]
         general = _SECTION_NOTES.get(top, "") if top not in noted else ""
@@ -444,23 +467,6 @@ def keys_markdown() -> str:
             acc = _accepted(f"{section}.{key}", flat[f"{section}.{key}"])
             out.append(f"| `{key}` | `{default}` | {acc} | {comment.replace('|', '/')} |")
         out.append("")
-
-    for raw in text.splitlines():
-        line = raw.strip()
-        if line.startswith("[") and "]" in line:
-            flush()
-            section = line[1:line.index("]")]
-            note = line.split("#", 1)[1].strip() if "#" in line else ""
-            rows = []
-        elif line.startswith("#"):
-            if section is not None and rows and raw.startswith(" "):  # a comment continued
-                k, d, c = rows[-1]
-                rows[-1] = (k, d, f"{c} {line[1:].strip()}")
-        elif "=" in line and section is not None:
-            body, _, comment = line.partition("#")
-            key, _, value = body.partition("=")
-            rows.append((key.strip(), value.strip(), comment.strip()))
-    flush()
     return "\n".join(out).rstrip() + "\n"
 
 

@@ -64,6 +64,16 @@ def expected_spheres(cfg, packing_radii=None) -> float:
         return float(f * vol / (4.0 / 3.0 * math.pi * r**3))
 
 
+def expected_kept_spheres(cfg) -> float:
+    """About how many spheres the settled bed holds (for messages; ``cut`` keeps those of its
+    growth region wholly inside the fill region, at its solid fraction)."""
+    b = cfg["bed"]
+    if b["packing"] != "cut" or cfg["protocol"]["kind"] == "angle-of-repose":
+        return expected_spheres(cfg)
+    r, L, H, f = b["radius_m"], b["box_inside_m"], b["fill_height_m"], b["packing_fraction"]
+    return f * max(L - 2 * r, 0.0) ** 2 * max(H - 2 * r, 0.0) / (4.0 / 3.0 * math.pi * r**3)
+
+
 def infill_time_step(cfg, r_min: float) -> float:
     """solver.time_step_factor x the infill's Rayleigh time step at the smallest radius [s]."""
     m = cfg["materials"]["infill"]

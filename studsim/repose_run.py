@@ -23,6 +23,7 @@ from . import __version__
 from .config import to_toml
 from .io.outputs import (atomic_savefig, atomic_write_json, atomic_write_text, git_commit,
                          write_csv)
+from .io.log import logger, run_log
 from .io.progress import Progress
 from .io.rundir import RunFolder
 from .scene_build import time_step_for
@@ -69,8 +70,10 @@ def measure_angle(pos, radius, members, outlet_z=np.inf):
 
 
 def run_repose(cfg: dict, out: Path, case_path=None, force=False, progress=True) -> dict:
-    with RunFolder(out, force, False, case_path) as rf:
-        summary = _repose_in(rf.staging, cfg, case_path, progress)
+    with RunFolder(out, force, False, case_path, log=logger.info) as rf:
+        with run_log(rf.staging):
+            logger.info(f"pouring {cfg['repose']['spheres']} spheres for the angle of repose into {rf.out}")
+            summary = _repose_in(rf.staging, cfg, case_path, progress)
         rf.publish()
     return summary
 

@@ -34,6 +34,7 @@ from .config import to_toml
 from .errors import CheckpointDamaged, UserError
 from .io.outputs import atomic_path, atomic_savez, atomic_write_json, atomic_write_text, git_commit, write_csv
 from .io.rundir import RunFolder, crash_point
+from .io.log import logger, run_log
 from .io.progress import Progress
 from .scene_build import STEEL, base_scene, build_bed, light_contact, time_step_for
 from .specs import PUSH_DIRECTIONS
@@ -236,12 +237,17 @@ def run_stud_case(cfg: dict, out: Path, driver: KinematicDriver, case_path: Path
     if resume and not driver.checkpointable:
         raise UserError(f"{out}: this kind of run (coupling.scheme = {cfg['coupling']['scheme']!r}) "
                         "cannot resume from a checkpoint; run it again with --force")
-    with RunFolder(out, force, resume, case_path) as rf:
+    with RunFolder(out, force, resume, case_path, log=logger.info) as rf:
         if rf.finished:
+            logger.info(f"{rf.out}: the run had finished; nothing to resume")
             return json.loads((rf.out / "summary.json").read_text())
-        summary = _run_in(rf.staging, cfg, driver, case_path, resume, progress, stop_after_steps)
+        with run_log(rf.staging):
+            logger.info(f"{'resuming' if resume else 'running'} {case_path or 'a config'} into {rf.out} "
+                        f"(staging {rf.staging.name})")
+            summary = _run_in(rf.staging, cfg, driver, case_path, resume, progress, stop_after_steps)
         if summary is not None:
             rf.publish()
+            logger.info(f"published {rf.out}")
         return summary
 
 
@@ -264,7 +270,17 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
         state = load_checkpoint(ckpt, scene, cfg_text, d)
         _load_driver_state(staging, driver, scene, str(d.get("driver_state_sha256", "")))
     else:
-        scene, top, nset, frac = build_bed(cfg, src=str(case_path) if case_path else "config")
+        from .preflight import expected_kept_spheres
+        b = cfg["bed"]
+        logger.info(f"building the bed: about {expected_kept_spheres(cfg):.0f} spheres of radius {b['radius_m'] * 1e3:g} mm "
+                    f"(bed.packing = {b['packing']!r}), then settling for at most {cfg['solver']['settle_steps_max']} "
+                    "steps; a first run compiles the DEM kernels before that (about 2 minutes, cached after)")
+        t_bed = time.perf_counter()
+        with Progress(cfg["solver"]["settle_steps_max"], progress, desc="settle") as sbar:
+            scene, top, nset, frac = build_bed(cfg, progress=sbar.update_to,
+                                               src=str(case_path) if case_path else "config")
+        logger.info(f"bed settled: {scene.n_spheres} spheres, levelled top {top * 1e3:.2f} mm, {nset} settling steps, "
+                    f"{time.perf_counter() - t_bed:.1f} s")
         level = top
         if cfg["protocol"]["start"] == "height":  # App. J: the studs start at a set height
             top = cfg["protocol"]["start_height_m"]
@@ -291,6 +307,8 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
             fields.next_t = t_motion0 + last + fields.interval_s
     wall_base = state.wall_s_before  # wall time of the earlier calls of a resumed run [s]
     total = sum(p.steps for p in phases)
+    for ph in phases:
+        logger.info(f"{ph.name}: {ph.steps} steps of {ph.dt:.4g} s ({ph.dt_limit})")
     bar = Progress(total, progress)
     bar.update(sum(p.steps for p in phases[:state.phase_index]) + state.phase_done)
     last_ckpt = time.perf_counter()

@@ -57,7 +57,8 @@ def test_shapes_and_turn(tmp_path):
     for shape in ("wedge", "cross"):
         out = tmp_path / shape
         assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet",
-                     *smoke_args([f"studs.shape=\"{shape}\"", "studs.turn_deg=30"])]) == 0
+                     *smoke_args([f"studs.shape=\"{shape}\"", "studs.turn_deg=30",
+                                  "studs.ring_radius_m=0.02"])]) == 0  # wedges 26 mm apart would overlap
         assert json.loads((out / "summary.json").read_text())["shape"] == shape
 
 

@@ -144,7 +144,7 @@ def test_layout_errors_are_one_line(tmp_path, capsys):
         rc = main(args)
         return rc, capsys.readouterr().err.strip()
     rc, err = run("studs.layout=[[0.02, 0], [0.021, 0]]")
-    assert rc == 2 and "would overlap" in err and len(err.splitlines()) == 1
+    assert rc == 2 and "overlap" in err and "studs.layout" in err and len(err.splitlines()) == 1
     rc, err = run("studs.layout=[[0.2, 0]]")
     assert rc == 2 and "row 1" in err and "does not fit in the box" in err
     rc, err = run("studs.layout=[[0.02]]")

@@ -82,6 +82,21 @@ def write_csv(path: Path, columns: dict[str, np.ndarray], fmt="%.9g"):
         np.savetxt(tmp, data, delimiter=",", header=",".join(names), comments="", fmt=fmt)
 
 
+def write_csv_rows(path: Path, columns: dict[str, list]):
+    """A table of mixed columns (text, numbers, empty for None) as CSV, atomically."""
+    import csv
+    import io
+    names = list(columns)
+    n = len(next(iter(columns.values()))) if columns else 0
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(names)
+    for i in range(n):
+        w.writerow(["" if columns[c][i] is None else (repr(columns[c][i]) if isinstance(columns[c][i], float)
+                                                      else columns[c][i]) for c in names])
+    atomic_write_text(path, buf.getvalue())
+
+
 def git_commit() -> str | None:
     try:
         here = Path(__file__).resolve().parent

@@ -51,9 +51,18 @@ def read_reference(path: Path):
 
 
 def timeseries_figure(run_dirs, references=(), out: Path | None = None):
+    """Resisting torque or force against time of each run, labelled by what differs between
+    the runs; runs of different protocols (:data:`studsim.tables.PROTOCOL_KEYS`) are refused."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from ..tables import labels, protocol_difference, read_run
+    configs = [read_run(d)[1] for d in run_dirs]
+    why = protocol_difference(configs, [Path(d).name for d in run_dirs])
+    if why:
+        raise UserError(f"studsim plot: {why}; plot them apart")
+    names = labels(run_dirs, configs)
     fig, ax = plt.subplots(figsize=(8, 4.5))
     unit = None
     for k, d in enumerate(run_dirs):
@@ -61,7 +70,7 @@ def timeseries_figure(run_dirs, references=(), out: Path | None = None):
         rows = _main_rows(summary, data)
         rot = summary["kind"] == "rotation"
         unit = "Torque [N.mm]" if rot else "Force [N]"
-        label = f"{summary['shape']} ({Path(d).name})"
+        label = names[k]
         ax.plot(rows["phase_time_s"], rows["resisting_raw"], color=f"C{k}", lw=0.4, alpha=0.35)
         ax.plot(rows["phase_time_s"], rows["resisting_filtered"], color=f"C{k}", lw=1.6, label=label + " filtered")
     for j, r in enumerate(references):

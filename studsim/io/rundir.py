@@ -269,9 +269,10 @@ class RunFolder:
     (:attr:`staging`); :meth:`publish` puts the finished run in place; leaving releases the
     lock.  ``finished`` is true when ``resume`` found the run already published."""
 
-    def __init__(self, out, force: bool = False, resume: bool = False, case=None, log=print):
+    def __init__(self, out, force: bool = False, resume: bool = False, case=None, log=None):
         self.out = Path(os.path.abspath(out))
-        self.force, self.resume, self.case, self.log = force, resume, case, log
+        self.force, self.resume, self.case = force, resume, case
+        self.log = log or (lambda msg: None)
         self.staging = staging_of(self.out)
         self.lock = RunLock(self.out)
         self.finished = False

@@ -1,0 +1,96 @@
+"""The researcher's workflow: the README's Python example as written, the ensemble example
+script, run tables, plots that refuse to pool protocols, the CLI's help, version and key
+listing, and the messages a run leaves in run.log."""
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+import studsim
+from studsim.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cases_here(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "cases").symlink_to(ROOT / "cases")
+
+
+def test_the_readme_python_example_runs_as_written(tmp_path, monkeypatch, capsys):
+    block = re.search(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S).group(1)
+    _cases_here(tmp_path, monkeypatch)
+    exec(compile(block, "README.md", "exec"), {})
+    out = capsys.readouterr().out.splitlines()
+    assert out[-1].startswith("[1, 2] [")
+    assert (tmp_path / "runs" / "quick2" / "summary.json").is_file()
+
+
+def test_compare_studs_example_quick(tmp_path, monkeypatch, capsys):
+    import runpy
+    _cases_here(tmp_path, monkeypatch)
+    mod = runpy.run_path(str(ROOT / "examples" / "compare_studs.py"))
+    rows = mod["main"](["--quick", "--out", str(tmp_path / "cmp")])
+    assert [r[0] for r in rows] == ["round", "wedge"] and all(r[3] == 2 for r in rows)
+    text = capsys.readouterr().out
+    assert "2 standard errors" in text and (tmp_path / "cmp" / "compare_studs.png").is_file()
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("runs")
+    for shape in ("round", "hex"):
+        studsim.run(ROOT / "cases" / "quick-rotation", {"studs.shape": shape, "protocol.rotation_deg": 4.0},
+                    out=d / shape, progress=False)
+    return d
+
+
+def test_table_names_what_differs(two_runs, capsys):
+    t = studsim.table([two_runs / "round", two_runs / "hex"])
+    assert t["studs.shape"] == ["round", "hex"] and "solver.seed" not in t
+    assert t["seed"] == [1, 1] and len(t["average_torque_Nmm"]) == 2
+    assert t["studs.volume_mm3"][0] != t["studs.volume_mm3"][1]
+    assert main(["table", str(two_runs / "round"), str(two_runs / "hex"), "--out", str(two_runs / "t.csv")]) == 0
+    printed = capsys.readouterr().out
+    assert "studs.shape" in printed and "average_torque_Nmm" in printed
+    head = (two_runs / "t.csv").read_text().splitlines()[0].split(",")
+    assert head[:2] == ["run", "studs.shape"]
+
+
+def test_plot_labels_by_difference_and_refuses_mixed_protocols(two_runs, tmp_path, capsys):
+    from studsim.tables import labels, read_run
+    folders = [two_runs / "round", two_runs / "hex"]
+    assert labels(folders, [read_run(f)[1] for f in folders]) == ["shape=round", "shape=hex"]
+    other = tmp_path / "other"
+    studsim.run(ROOT / "cases" / "quick-rotation", {"protocol.rotation_deg": 6.0}, out=other, progress=False)
+    rc = main(["plot", str(two_runs / "round"), str(other), "--out", str(tmp_path / "fig")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "differ in 'protocol.rotation_deg'" in err
+
+
+def test_a_run_leaves_its_messages_in_run_log(two_runs):
+    log = (two_runs / "round" / "run.log").read_text()
+    assert "building the bed" in log and "bed settled" in log and "rotate:" in log
+
+
+def test_cli_version_help_and_keys(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.strip() == f"studsim {studsim.__version__}"
+    with pytest.raises(SystemExit):
+        main(["calibrate", "-h"])
+    h = capsys.readouterr().out
+    assert "(default: [1522.0, 15220.0])" in h and "example: studsim calibrate" in h
+    assert main(["config", "show", "bed.radius_m"]) == 0
+    assert capsys.readouterr().out.startswith("bed.radius_m = 0.004")
+    assert main(["config", "show", "bed.radius"]) == 2
+
+
+def test_the_synthetic_lab_samples_run_as_the_docs_say(tmp_path, capsys):
+    lab = ROOT / "examples" / "lab"
+    assert "SYNTHETIC" in (lab / "round" / "repeat1" / "specimen.dat").read_text().splitlines()[0]
+    assert main(["lab", str(lab / "round"), "--compare", str(lab / "wedge"), "--out", str(tmp_path)]) == 0
+    s = json.loads((tmp_path / "lab_summary.json").read_text())
+    assert json.dumps(s)  # written
+    assert "Welch" in capsys.readouterr().out
