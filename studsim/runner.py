@@ -39,7 +39,7 @@ class Result:
             if path is None:
                 self._table = {}
             else:
-                data = np.genfromtxt(path, delimiter=",", names=True)
+                data = np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8")
                 self._table = {n: np.atleast_1d(data[n]) for n in data.dtype.names}
         return self._table
 

@@ -417,10 +417,11 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
     rec = cfg["record"]
     S = series(phases, state, cfg)
     # timeseries.csv at the record rate
-    cols = {k: [] for k in ("phase", "time_s", "phase_time_s", "depth_mm", "angle_deg", "displacement_mm",
-                            "force_x_N", "force_y_N", "force_z_N", "torque_z_Nmm",
+    cols = {k: [] for k in ("phase", "phase_name", "time_s", "phase_time_s", "depth_mm", "angle_deg",
+                            "displacement_mm", "force_x_N", "force_y_N", "force_z_N", "torque_z_Nmm",
                             "force_x_filtered_N", "force_y_filtered_N", "force_z_filtered_N",
-                            "torque_z_filtered_Nmm", "resisting_raw", "resisting_filtered")}
+                            "torque_z_filtered_Nmm", "resisting_force_N", "resisting_force_filtered_N",
+                            "resisting_torque_Nmm", "resisting_torque_filtered_Nmm")}
     for code, ph in enumerate(phases):
         if ph.name not in S:
             continue
@@ -439,8 +440,13 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
             cols[f"force_{ax}_filtered_N"].append(d["F_filt"][idx, k])
         cols["torque_z_Nmm"].append(d["T"][idx, 2] * 1e3)
         cols["torque_z_filtered_Nmm"].append(d["T_z_filt"][idx] * 1e3)
-        cols["resisting_raw"].append(d["resist"][idx])
-        cols["resisting_filtered"].append(d["resist_filt"][idx])
+        # the resisting load: a force [N] while lowering (up) and pushing (against the push), a
+        # torque [N.mm] while rotating; the other pair of columns is empty in that phase
+        torque = ph.name == "rotate"
+        for name, col in (("", "resist"), ("_filtered", "resist_filt")):
+            cols[f"resisting_torque{name}_Nmm"].append(d[col][idx] if torque else nan)
+            cols[f"resisting_force{name}_N"].append(nan if torque else d[col][idx])
+        cols["phase_name"].append(np.full(len(idx), ph.name))
     write_csv(staging / "timeseries.csv", {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()})
     main = "rotate" if cfg["protocol"]["kind"] == "rotation" else "push"
     d = S[main]
@@ -489,7 +495,9 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
     atomic_write_json(staging / "summary.json", summary)
     if rec["plots"]:
         from .io.plots import coupling_figure, run_figure
-        run_figure(staging / f"{main}.png", S, main, summary)
+        p = cfg["protocol"]
+        travel = p["rotation_deg"] if main == "rotate" else p["push_travel_m"] * 1e3
+        run_figure(staging / f"{main}.png", staging / "timeseries.csv", summary, travel)
         if "coupling.csv" in files:
             coupling_figure(staging / "coupling.png", files["coupling.csv"], files["fem_fields.csv"])
     return summary

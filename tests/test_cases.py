@@ -39,9 +39,10 @@ def test_shipped_rigid_case_smoke(case, tmp_path):
     assert "torque_z_Nmm" in head and "force_x_N" in head
     if s["kind"] == "rotation":
         assert np.isfinite(s["average_torque_Nmm"]) and s["maximum_torque_Nmm"] >= abs(s["average_torque_Nmm"])
-        ts = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
+        ts = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
         rot = ts[ts["phase"] == ts["phase"].max()]
-        y = rot["resisting_filtered"]  # recorded every record interval: the first row is one interval in at most
+        assert set(rot["phase_name"]) == {"rotate"} and np.all(np.isnan(rot["resisting_force_N"]))
+        y = rot["resisting_torque_filtered_Nmm"]  # recorded every record interval: the first row is one interval in at most
         assert abs(s["start_torque_Nmm"] - y[0]) <= abs(y[1] - y[0]) + 1e-6
         assert abs(s["start_torque_Nmm"]) <= s["maximum_torque_Nmm"]
         from studsim.studies.sweep import start_torque_from_timeseries  # for runs from before the key

@@ -75,11 +75,18 @@ def atomic_savefig(fig, path: Path, dpi: int = 120):
 
 
 def write_csv(path: Path, columns: dict[str, np.ndarray], fmt="%.9g"):
-    """A table of equal-length columns, one header line of the names (units in the names)."""
+    """A table of equal-length columns, one header line of the names (units in the names);
+    numeric columns in ``fmt``, text columns as they are."""
     names = list(columns)
-    data = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
+    cols = [np.asarray(columns[n]) for n in names]
+    n = len(cols[0]) if cols else 0
+    text = [c.dtype.kind in "US" for c in cols]
+    out = [",".join(names)]
+    if n:
+        parts = [c.astype(str) if t else np.char.mod(fmt, c.astype(float)) for c, t in zip(cols, text)]
+        out.extend(",".join(row) for row in zip(*parts))
     with atomic_path(path) as tmp:
-        np.savetxt(tmp, data, delimiter=",", header=",".join(names), comments="", fmt=fmt)
+        Path(tmp).write_text("\n".join(out) + "\n")
 
 
 def write_csv_rows(path: Path, columns: dict[str, list]):

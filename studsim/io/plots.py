@@ -38,6 +38,55 @@ def _main_rows(summary, data):
     return data[m]
 
 
+def resisting(rows, torque: bool):
+    """(raw, filtered) resisting torque [N.mm] or force [N] of timeseries rows (also the
+    single mixed-unit columns of runs written before the unit-named ones)."""
+    names = rows.dtype.names
+    if "resisting_torque_Nmm" in names:
+        k = "resisting_torque" if torque else "resisting_force"
+        u = "_Nmm" if torque else "_N"
+        return rows[k + u], rows[k + "_filtered" + u]
+    return rows["resisting_raw"], rows["resisting_filtered"]
+
+
+#: the thesis's lab figures for its rotation protocol (60 deg at 1 deg/s, round studs): the
+#: average and maximum torque its App. D formula implies (docs/validation-thesis.md)
+THESIS_LAB_ROTATION_NMM = {"average": 113.6, "maximum": 391.7}
+
+
+def thesis_reference_applies(summary) -> bool:
+    """Whether the run is the thesis's rotation protocol with round studs (the lab figures apply)."""
+    ph = {p["name"]: p for p in summary.get("phases", [])}
+    rot = ph.get("rotate")
+    return bool(rot and summary.get("shape") == "round" and abs(rot["steps"] * rot["dt_s"] - 60.0) < 0.5)
+
+
+def draw_resisting(ax, rows, summary, color="C0", label="", raw=True):
+    """The resisting torque or force of a run's main phase against time: filtered, with the
+    raw signal behind it; the axis is clipped to the filtered signal, and raw samples beyond
+    it are marked at the edge with their count and extreme in the legend."""
+    torque = summary["kind"] == "rotation"
+    r, f = resisting(rows, torque)
+    t = rows["phase_time_s"]
+    lo, hi = float(np.nanmin(f)), float(np.nanmax(f))
+    pad = 0.15 * max(hi - lo, 1e-9)
+    lo, hi = min(lo - pad, 0.0), hi + pad
+    unit = "N.mm" if torque else "N"
+    if raw:
+        ax.plot(t, np.clip(r, lo, hi), color=color, lw=0.4, alpha=0.3)
+        out = (r < lo) | (r > hi)
+        if out.any():
+            worst = r[out][np.argmax(np.abs(r[out]))]
+            ax.plot(t[out], np.clip(r[out], lo, hi), "v" if worst < 0 else "^", color=color, ms=4, alpha=0.6,
+                    label=f"{label + ': ' if label else ''}{int(out.sum())} raw samples off the axis "
+                          f"(extreme {worst:.4g} {unit})")
+    ax.plot(t, f, color=color, lw=1.6, label=f"{label + ': ' if label else ''}filtered (20 Hz)")
+    a, b = ax.get_ylim() if getattr(ax, "studsim_clipped", False) else (lo, hi)
+    ax.set_ylim(min(a, lo), max(b, hi))
+    ax.studsim_clipped = True
+    return unit
+
+
 def read_reference(path: Path):
     """(time [s], value) from a CSV with a header; the first column is time, the second the value."""
     try:
@@ -63,27 +112,41 @@ def timeseries_figure(run_dirs, references=(), out: Path | None = None):
     if why:
         raise UserError(f"studsim plot: {why}; plot them apart")
     names = labels(run_dirs, configs)
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    unit = None
+    fig, ax = plt.subplots(figsize=(8, 5.2))
+    unit, summary = None, None
     for k, d in enumerate(run_dirs):
         summary, data = _read_run(d)
-        rows = _main_rows(summary, data)
-        rot = summary["kind"] == "rotation"
-        unit = "Torque [N.mm]" if rot else "Force [N]"
-        label = names[k]
-        ax.plot(rows["phase_time_s"], rows["resisting_raw"], color=f"C{k}", lw=0.4, alpha=0.35)
-        ax.plot(rows["phase_time_s"], rows["resisting_filtered"], color=f"C{k}", lw=1.6, label=label + " filtered")
+        unit = draw_resisting(ax, _main_rows(summary, data), summary, f"C{k}", names[k], raw=len(run_dirs) == 1)
+    c = configs[-1]
+    if summary and c:
+        summary = {**summary, "_travel": c.get("protocol.rotation_deg") if summary["kind"] == "rotation"
+                   else 1e3 * c.get("protocol.push_travel_m", 0.0)}
     for j, r in enumerate(references):
         t, v, name = read_reference(Path(r))
         ax.plot(t, v, color="k", ls=["--", ":", "-."][j % 3], lw=1.4, label=f"{Path(r).stem} ({name})")
-    ax.set_xlabel("Time [s]")
-    ax.set_ylabel(unit or "")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+        a, b = ax.get_ylim()
+        ax.set_ylim(min(a, float(np.nanmin(v))), max(b, 1.05 * float(np.nanmax(v))))
+    _finish_axes(ax, summary, unit)
     fig.tight_layout()
     if out:
         atomic_savefig(fig, out, dpi=120)
     return out
+
+
+def _finish_axes(ax, summary, unit):
+    rot = summary["kind"] == "rotation"
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(f"resisting {'torque' if rot else 'force'} [{unit}]")
+    ph = {p["name"]: p for p in summary["phases"]}
+    main = ph.get("rotate") or ph.get("push")
+    if main:  # the angle (rotation) or travel (push) on the top axis: both phases run at a constant rate
+        dur = main["steps"] * main["dt_s"]
+        total = summary.get("_travel")
+        if total:
+            ax2 = ax.secondary_xaxis("top", functions=(lambda t: t * total / dur, lambda a: a * dur / total))
+            ax2.set_xlabel("rotation angle [deg]" if rot else "push travel [mm]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3, frameon=False)
 
 
 def shape_table(run_dirs):
@@ -162,31 +225,53 @@ def _pyplot():
     return plt
 
 
-def run_figure(path: Path, S, main, summary):
-    """One run's figure: the resisting torque or force of its main phase, raw, filtered
-    and its average; beside it the lowering's vertical force against depth."""
+def run_figure(path: Path, timeseries: Path, summary: dict, travel: float):
+    """One run's figure from its ``timeseries.csv`` (the data ``studsim plot`` draws): the
+    resisting torque or force of the main phase (filtered, raw behind it, the axis clipped to
+    the filtered signal), its average and maximum, the thesis's lab figures where the
+    protocol is the thesis's, the angle or travel on the top axis; beside it the lowering's
+    vertical force against depth with the bed top marked.  ``travel``: the main phase's
+    angle [deg] or travel [mm]."""
     plt = _pyplot()
-    d = S[main]
-    fig, axes = plt.subplots(1, 2 if "lower" in S else 1, figsize=(11, 4), squeeze=False)
+    data = np.genfromtxt(timeseries, delimiter=",", names=True)
+    lower = "lower" in [p["name"] for p in summary["phases"]]
+    fig, axes = plt.subplots(1, 2 if lower else 1, figsize=(12, 5.0), squeeze=False,
+                             gridspec_kw={"width_ratios": [1.6, 1]} if lower else None)
     ax = axes[0, 0]
-    unit = "Torque [N.mm]" if main == "rotate" else "Force [N]"
-    ax.plot(d["phase_time_s"], d["resist"], color="0.75", lw=0.5, label="raw")
-    ax.plot(d["phase_time_s"], d["resist_filt"], color="C0", lw=1.5, label="filtered (20 Hz)")
-    key = "average_torque_Nmm" if main == "rotate" else "average_force_N"
+    rows = _main_rows(summary, data)
+    rot = summary["kind"] == "rotation"
+    unit = draw_resisting(ax, rows, summary)
+    key = "average_torque_Nmm" if rot else "average_force_N"
     mkey = key.replace("average", "maximum")
-    ax.axhline(summary[key], color="C1", ls="--", lw=1, label=f"average {summary[key]:.4g}")
-    ax.set_title(f"{summary['shape']} studs, {main}: max {summary[mkey]:.4g}")
-    ax.set_xlabel("Time [s]")
-    ax.set_ylabel(unit)
-    ax.legend(fontsize=8)
-    if "lower" in S:
-        lo = S["lower"]
+    ax.axhline(summary[key], color="C1", ls="--", lw=1, label=f"average {summary[key]:.4g} {unit}")
+    if summary.get("time_of_maximum_s") is not None:
+        ax.plot([summary["time_of_maximum_s"]], [summary[mkey]], "o", color="C3", ms=5,
+                label=f"maximum {summary[mkey]:.4g} {unit}")
+    if rot and thesis_reference_applies(summary):
+        for k, ls in (("average", ":"), ("maximum", "-.")):
+            ax.axhline(THESIS_LAB_ROTATION_NMM[k], color="0.3", ls=ls, lw=1,
+                       label=f"thesis lab {k} (App. D) {THESIS_LAB_ROTATION_NMM[k]} {unit}")
+        lo_y, hi_y = ax.get_ylim()
+        ax.set_ylim(lo_y, max(hi_y, 1.08 * THESIS_LAB_ROTATION_NMM["maximum"]))
+    what = summary["shape"] + " studs, " + ("rotation" if rot else f"push ({summary.get('push_direction')})")
+    fig.suptitle(f"{what}: seed {summary.get('seed', '?')}, {summary['spheres']} spheres, "
+                 f"{summary['infill_density_kg_m3'] if 'infill_density_kg_m3' in summary else '?'} kg/m3 infill",
+                 fontsize=10)
+    _finish_axes(ax, {**summary, "_travel": travel}, unit)
+    if lower:
+        lo = data[data["phase"] == 0]
         ax2 = axes[0, 1]
-        ax2.plot(lo["depth_m"] * 1e3, lo["resist"], color="0.75", lw=0.5)
-        ax2.plot(lo["depth_m"] * 1e3, lo["resist_filt"], color="C2")
-        ax2.set_xlabel("Depth [mm]")
-        ax2.set_ylabel("Vertical force on studs [N]")
-        ax2.set_title("lowering")
+        r, f = resisting(lo, False)
+        ax2.plot(lo["depth_mm"], r, color="0.75", lw=0.5, label="raw")
+        ax2.plot(lo["depth_mm"], f, color="C2", label="filtered (20 Hz)")
+        bed = (summary["tip_start_m"] - summary["bed_top_m"]) * 1e3
+        if bed > 0:
+            ax2.axvline(bed, color="0.4", ls="--", lw=1, label=f"bed top ({summary['bed_top_m'] * 1e3:.1f} mm high)")
+        ax2.set_xlabel("stud depth below the start [mm]")
+        ax2.set_ylabel("vertical force on the studs [N]")
+        ax2.set_title(f"lowering: final force {summary['lowering_final_force_up_N']:.4g} N", fontsize=10)
+        ax2.grid(alpha=0.3)
+        ax2.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3, frameon=False)
     fig.tight_layout()
     atomic_savefig(fig, path, dpi=120)
 

@@ -268,7 +268,9 @@ def start_torque_from_timeseries(out_dir: Path):
     try:
         ts = np.genfromtxt(Path(out_dir) / "timeseries.csv", delimiter=",", names=True)
         rot = ts[ts["phase"] == ts["phase"].max()]
-        return float(rot["resisting_filtered"][0])
+        col = "resisting_torque_filtered_Nmm" if "resisting_torque_filtered_Nmm" in ts.dtype.names else \
+            "resisting_filtered"  # runs written before the unit-named columns
+        return float(rot[col][0])
     except (OSError, ValueError, IndexError):
         return None
 
