@@ -19,6 +19,8 @@ class KinematicDriver:
     points [m], tips at z = 0)."""
 
     checkpointable = True
+    #: the run loop may end a chunk at any step (it ends them on the field frames' times)
+    free_chunks = True
     #: steps of earlier chunks that the last :meth:`run` redid (a coupled rewind); the run
     #: loop drops that many of its records
     dropped_steps = 0

@@ -71,6 +71,8 @@ class StaggeredDriver(KinematicDriver):
     (the fallbacks)."""
 
     checkpointable = True
+    #: chunks are whole coupling steps: field frames fall on the first coupling step after their time
+    free_chunks = False
 
     def __init__(self, settings: CouplingSettings, vm, materials: dict, fem_order: int = 2,
                  fem_backend: str = "auto", mesh_s: float = 0.0, log=print):

@@ -41,15 +41,24 @@ def cmd_geometry(args) -> int:
              "studs.facets": 0 if args.mesh_size_mm is not None else None,
              "studs.ring_radius_m": _mm(args.ring_radius_mm), "studs.mesh_size_m": _mm(args.mesh_size_mm),
              "fem.mesh_size_m": _mm(args.assembly_mesh_size_mm)}
+    from .config import parse_set, resolve_stud_files, validate
     cfg = merge(defaults(), [(k, v) for k, v in given.items() if v is not None], "studsim geometry")
-    bracket = builders.bracket_surface(bracket_spec(cfg))
+    cfg = merge(cfg, parse_set(args.set), "--set")  # any case key, in the case keys' units (SI)
+    validate(cfg, "studsim geometry")
+    resolve_stud_files(cfg, None)
+    try:
+        bracket = builders.bracket_surface(bracket_spec(cfg))
+    except builders.LayoutError as e:
+        raise UserError(f"studsim geometry: key 'studs.layout': {e}") from None
     written = write_surface(bracket, out / f"bracket_{cfg['studs']['shape']}")
     box = builders.box_surface(cfg["bed"]["box_inside_m"], cfg["bed"]["box_wall_height_m"])
     written += write_surface(box, out / "box")
     info = {"shape": cfg["studs"]["shape"], "ring_radius_mm": cfg["studs"]["ring_radius_m"] * 1e3,
             "bracket_triangles": int(len(bracket.triangles)),
-            "stud_volumes_mm3": [enclosed_volume(*_part(bracket, k)) * 1e9 for k in range(3)]}
-    if not args.no_assembly:
+            "stud_volumes_mm3": [enclosed_volume(*_part(bracket, k)) * 1e9 for k in range(len(bracket.part_names))
+                                 if bracket.part_names[k].startswith("stud_")]}
+    # the FEM assembly is the reference bracket's built-in studs (docs/running.md)
+    if not args.no_assembly and not (cfg["studs"]["mesh_file"] or cfg["studs"]["layout"]):
         asm = builders.assembly_volume(assembly_spec(cfg))
         written += write_volume(asm, out / f"assembly_{cfg['studs']['shape']}")
         written += write_surface(asm.surface_mesh("contact"), out / f"assembly_{cfg['studs']['shape']}_contact",
@@ -90,7 +99,23 @@ def cmd_render(args) -> int:
         w, h = (int(x) for x in args.size.split(","))
     except ValueError:
         raise UserError(f"--size {args.size!r}: expected W,H in pixels") from None
-    files = render_output(Path(args.output), args.preset, args.frames or None, (w, h), not args.no_gif)
+    from .io.progress import Progress
+    bar = Progress(0, True, unit="frame", desc="render")
+
+    current = []
+
+    def progress(preset, done, total):
+        if bar.bar is not None:
+            if current != [preset]:  # a new preset: the bar starts again over its frames
+                current[:] = [preset]
+                bar.bar.reset(total=total)
+                bar.phase(preset)
+            bar.update_to(done)
+    try:
+        files = render_output(Path(args.output), args.preset, args.frames or None, (w, h), not args.no_gif,
+                              progress=progress, all_frames=args.all_frames)
+    finally:
+        bar.close()
     print(f"{len(files)} files in {Path(args.output) / 'render'}")
     return 0
 
@@ -257,6 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="FEM assembly mesh size (default: fem.mesh_size_m)")
     g.add_argument("--plate", action="store_true", help="include the bracket plate in the DEM wall")
     g.add_argument("--no-assembly", action="store_true", help="skip the FEM tet mesh")
+    g.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="any case key in its own units, as studsim run takes it (e.g. studs.ring_radius_m=0.025, "
+                        "studs.mesh_file=\"my-stud.stl\"); the mm options above are shorthands")
     g.set_defaults(func=cmd_geometry)
 
     cf = sub.add_parser("config", help="the case keys: default, accepted values, unit and source",
@@ -313,6 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--frames", type=int, default=24, help="at most this many frames, evenly spaced (0: all)")
     rd.add_argument("--size", default="800,600", help="image size W,H in pixels")
     rd.add_argument("--no-gif", action="store_true")
+    rd.add_argument("--all-frames", action="store_true", help="also the frames before the studs reach the bed")
     rd.set_defaults(func=cmd_render)
 
     pl = sub.add_parser("plot", help="thesis-style plots of finished runs: time series and shape bar charts",

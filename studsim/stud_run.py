@@ -325,6 +325,9 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
             driver.phase_started()
             while state.phase_done < ph.steps:
                 k = min(chunk_steps, ph.steps - state.phase_done)
+                due = fields.steps_to_next(scene, ph.dt) if driver.free_chunks else None
+                if due is not None:  # end the chunk on the next field frame's time
+                    k = min(k, due)
                 if stop_after_steps is not None:
                     k = min(k, stop_after_steps - steps_this_call)
                 k = driver.chunk(k)
@@ -417,11 +420,12 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
     rec = cfg["record"]
     S = series(phases, state, cfg)
     # timeseries.csv at the record rate
-    cols = {k: [] for k in ("phase", "phase_name", "time_s", "phase_time_s", "depth_mm", "angle_deg",
+    # (phase_name last: the numeric columns before it load with np.loadtxt(..., usecols=range(18)))
+    cols = {k: [] for k in ("phase", "time_s", "phase_time_s", "depth_mm", "angle_deg",
                             "displacement_mm", "force_x_N", "force_y_N", "force_z_N", "torque_z_Nmm",
                             "force_x_filtered_N", "force_y_filtered_N", "force_z_filtered_N",
                             "torque_z_filtered_Nmm", "resisting_force_N", "resisting_force_filtered_N",
-                            "resisting_torque_Nmm", "resisting_torque_filtered_Nmm")}
+                            "resisting_torque_Nmm", "resisting_torque_filtered_Nmm", "phase_name")}
     for code, ph in enumerate(phases):
         if ph.name not in S:
             continue

@@ -54,6 +54,8 @@ def differing_keys(configs: list[dict]) -> list[str]:
 
 def protocol_difference(configs: list[dict], names: list[str]) -> str | None:
     """A line naming the first protocol key that differs between runs, or None."""
+    known = [(n, c) for n, c in zip(names, configs) if c]  # runs without a config.resolved.toml: unknown
+    names, configs = [n for n, _ in known], [c for _, c in known]
     for k in PROTOCOL_KEYS:
         vals = {json.dumps(c.get(k)) for c in configs}
         if len(vals) > 1:

@@ -48,3 +48,10 @@ def run_summary(cfg, out, **kw):
     from studsim.runner import run
     r = run(cfg, out=out, **kw)
     return None if r is None else r.summary
+
+
+def series_array(path):
+    """The numeric columns of a CSV (all but timeseries.csv's text column phase_name) as an array."""
+    head = open(path).readline().strip().split(",")
+    cols = [k for k, name in enumerate(head) if name != "phase_name"]
+    return np.loadtxt(path, delimiter=",", skiprows=1, usecols=cols, ndmin=2)

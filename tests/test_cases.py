@@ -12,6 +12,7 @@ import pytest
 from studsim.cli import main
 from studsim.config import load_case
 from studsim.errors import UserError
+from .conftest import series_array
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = ROOT / "cases"
@@ -184,14 +185,14 @@ def test_killed_run_resumes_to_the_same_time_series(tmp_path):
     np.savez(tmp_path / "legacy.partial" / "checkpoint.npz", **v1)
     assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet", "--resume",
                  *smoke_args(extra)]) == 0
-    a = np.loadtxt(ref / "timeseries.csv", delimiter=",", skiprows=1)
-    b = np.loadtxt(out / "timeseries.csv", delimiter=",", skiprows=1)
+    a = series_array(ref / "timeseries.csv")
+    b = series_array(out / "timeseries.csv")
     assert a.shape == b.shape
     assert np.array_equal(np.nan_to_num(a[:, 2:]), np.nan_to_num(b[:, 2:]))
     assert json.loads((out / "summary.json").read_text())["wall_time_s"] > wall_before  # counts both calls
     assert main(["run", str(CASES / "infill-rotation"), "--out", str(legacy), "--quiet", "--resume",
                  *smoke_args(extra)]) == 0
-    b2 = np.loadtxt(legacy / "timeseries.csv", delimiter=",", skiprows=1)
+    b2 = series_array(legacy / "timeseries.csv")
     assert np.array_equal(np.nan_to_num(a[:, 2:]), np.nan_to_num(b2[:, 2:]))
     assert json.loads((legacy / "summary.json").read_text())["wall_time_s"] > wall_before  # it resumed
 

@@ -9,7 +9,7 @@ import pytest
 from studsim.cli import main
 from studsim.config import load_case
 from studsim.runner import make_driver
-from .conftest import run_summary
+from .conftest import series_array, run_summary
 
 from .conftest import needs_gmsh
 
@@ -60,8 +60,8 @@ def test_rigid_limit(tmp_path):
     _, dr = _run(tmp_path, "rigid", ['coupling.scheme="rigid"'])
     _, ds = _run(tmp_path, "stiff", ['coupling.scheme="explicit"', *STIFF])
     assert ds.rows and max(r["max_u_m"] for r in ds.rows) < 1e-7
-    a = np.loadtxt(tmp_path / "rigid" / "timeseries.csv", delimiter=",", skiprows=1)
-    b = np.loadtxt(tmp_path / "stiff" / "timeseries.csv", delimiter=",", skiprows=1)
+    a = series_array(tmp_path / "rigid" / "timeseries.csv")
+    b = series_array(tmp_path / "stiff" / "timeseries.csv")
     head = (tmp_path / "rigid" / "timeseries.csv").read_text().splitlines()[0].split(",")
     fz = head.index("force_z_N")
     n = 4  # rows at 200 Hz: 4 x 100 steps
@@ -108,8 +108,8 @@ def test_explicit_divergence_is_reported_where_implicit_converges(tmp_path, caps
     head = (tmp_path / "f" / "coupling.csv").read_text().splitlines()[0].split(",")
     assert "implicit" in head
     # the time series has one sample per output interval, none duplicated by the rewind
-    a = np.loadtxt(tmp_path / "f" / "timeseries.csv", delimiter=",", skiprows=1)
-    b = np.loadtxt(tmp_path / "i" / "timeseries.csv", delimiter=",", skiprows=1)
+    a = series_array(tmp_path / "f" / "timeseries.csv")
+    b = series_array(tmp_path / "i" / "timeseries.csv")
     assert a.shape == b.shape and np.allclose(a[:, 0], b[:, 0])
 
     # rewinds reach back into the run loop's earlier chunks (two coupling steps each here):
@@ -253,7 +253,7 @@ def test_coupled_run_resumes_to_the_same_time_series(tmp_path):
                     stop_after_steps=cut) is None
     res = run_summary(cfg, tmp_path / "cut", resume=True, progress=False, driver=make_driver(cfg))
     for name in ("timeseries.csv", "coupling.csv"):
-        a = np.loadtxt(tmp_path / "ref" / name, delimiter=",", skiprows=1)
-        b = np.loadtxt(tmp_path / "cut" / name, delimiter=",", skiprows=1)
+        a = series_array(tmp_path / "ref" / name)
+        b = series_array(tmp_path / "cut" / name)
         assert a.shape == b.shape and np.array_equal(np.nan_to_num(a[:, 2:]), np.nan_to_num(b[:, 2:])), name
     assert res["coupling"]["coupling_steps"] == ref["coupling"]["coupling_steps"]

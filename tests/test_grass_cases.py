@@ -8,7 +8,7 @@ import pytest
 from studsim.cli import main
 from studsim.config import load_case
 from studsim.errors import UserError
-from .conftest import run_summary
+from .conftest import series_array, run_summary
 
 from .test_cases import CASES, SMOKE
 
@@ -59,8 +59,8 @@ def test_grass_run_resumes_to_the_same_time_series(tmp_path):
     ref = run_summary(cfg, tmp_path / "ref", force=True, progress=False)
     assert run_summary(cfg, tmp_path / "cut", force=True, progress=False, stop_after_steps=200) is None
     res = run_summary(cfg, tmp_path / "cut", resume=True, progress=False)
-    a = np.loadtxt(tmp_path / "ref" / "timeseries.csv", delimiter=",", skiprows=1)
-    b = np.loadtxt(tmp_path / "cut" / "timeseries.csv", delimiter=",", skiprows=1)
+    a = series_array(tmp_path / "ref" / "timeseries.csv")
+    b = series_array(tmp_path / "cut" / "timeseries.csv")
     assert a.shape == b.shape and np.array_equal(np.nan_to_num(a[:, 2:]), np.nan_to_num(b[:, 2:]))
     assert res["grass"]["max_tip_deflection_mm"] == ref["grass"]["max_tip_deflection_mm"]
 

@@ -11,7 +11,8 @@ Every ``record.field_interval_s`` of simulated time (0: off) the run writes, und
   ``shear_force_N`` (magnitude);
 - ``walls_NNNNN.vtu`` (triangles of the moving walls, at their current pose):
   ``pressure_Pa`` (normal force over area, + pushing into the wall), ``shear_traction_Pa``,
-  ``wall_id``; walls that never move (the box) are written once, ``walls_static.vtu``;
+  ``wall_id``; walls that never move (the box) are written once, ``walls_static.vtu``
+  (with its own one-frame collection ``walls_static.pvd``);
 - ``fem_NNNNN.vtu`` (coupled runs, tetrahedra at the current rigid pose): ``displacement_m``
   (elastic, world frame), cell ``strain``, ``stress_Pa`` (3x3 tensors, world frame),
   ``von_mises_Pa``, ``region``.
@@ -24,6 +25,11 @@ readable collection of the frames it finished.
 
 - ``fibres_NNNNN.vtp`` (grass runs, polylines): node ``velocity_m_s``, ``displacement_m``,
   segment ``bending_moment_Nm``, ``tuft``.
+
+Frames fall on the asked times (multiples of ``record.field_interval_s`` of motion time, to
+within one time step): the run loop ends its chunks there.  The ``.vtp`` files (particles,
+contacts, fibres) are VTK PolyData, which meshio does not read (it reads ``.vtu``); read
+them with ``pyvista.read`` or VTK, as ParaView does.
 """
 from __future__ import annotations
 
@@ -102,6 +108,13 @@ class FieldWriter:
             self.pos0 = scene.pos.copy()
             self.next_t = scene.time_s
 
+    def steps_to_next(self, scene, dt: float) -> int | None:
+        """Steps until the next frame is due (None: no frame to come), so that the run loop
+        can end a chunk on it."""
+        if not self.enabled or self.next_t is None:
+            return None
+        return max(1, int(np.ceil((self.next_t - scene.time_s) / dt - 1e-9)))
+
     def maybe_write(self, scene, t_run_s: float, driver=None, force: bool = False):
         if not self.enabled or self.next_t is None:
             return False
@@ -168,6 +181,7 @@ class FieldWriter:
         if static and not self.static_written:
             m = self._wall_mesh(scene, static, tf, pressures=False)
             _save(m, self.folder / "walls_static.vtu")
+            write_pvd(self.folder / "walls_static.pvd", [(0.0, "walls_static.vtu")])  # for ParaView's file list
             self.static_written = True
         if moving:
             m = self._wall_mesh(scene, moving, tf, pressures=True)

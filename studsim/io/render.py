@@ -1,8 +1,12 @@
 """Off-screen rendering of a run's field exports (pyvista; no display needed).
 
-``studsim render OUTPUT [--preset NAME ...] [--frames N] [--size W,H] [--no-gif]`` writes
-``OUTPUT/render/<preset>_NNNNN.png`` for (up to N evenly spaced) frames of
-``OUTPUT/fields/*.pvd`` and an animated ``<preset>.gif``.  Presets:
+``studsim render OUTPUT [--preset NAME ...] [--frames N] [--size W,H] [--no-gif] [--all-frames]``
+writes ``OUTPUT/render/<preset>_NNNNN.png`` for (up to N evenly spaced) frames of
+``OUTPUT/fields/*.pvd`` and an animated ``<preset>.gif``.  Frames before the stud tips reach
+the bed are left out unless ``--all-frames``; each frame's title gives the phase and the
+stud depth, angle or travel; the camera is fixed over the frames; the colour range is the
+99th percentile of the displacement over the frames shown (one sphere that rolled away
+does not set it).  Presets:
 
 - ``studs-below``: the studs seen from below, the bed cut away below the stud tips, the
   remaining particles coloured by displacement since the motion started;
@@ -51,14 +55,27 @@ def _spheres(cloud, mask):
                      orient=False)
 
 
+#: the colour bar, horizontal along the image's bottom edge, clear of the scene
+_BAR = dict(color="black", vertical=False, position_x=0.25, position_y=0.03, width=0.5, height=0.06,
+            title_font_size=12, label_font_size=10)
+
+
+def _quiet_vtk():
+    """No VTK warnings on the terminal (an off-screen context warns about the missing display)."""
+    from vtkmodules.vtkCommonCore import vtkObject
+    vtkObject.GlobalWarningDisplayOff()
+
+
 def render_frame(preset: str, particles=None, walls=None, static=None, fem=None, size=(800, 600),
-                 title: str = "", clim_mm=None, fibres=None):
-    """One image (H, W, 3) uint8 of a preset."""
+                 title: str = "", clim_mm=None, fibres=None, focus_z: float | None = None):
+    """One image (H, W, 3) uint8 of a preset; ``focus_z`` [m] fixes the camera's height
+    (default: the stud tips of this frame)."""
     import pyvista as pv
+    _quiet_vtk()
     pl = pv.Plotter(off_screen=True, window_size=list(size))
     pl.set_background("white")
     stud_color = [c / 255 for c in STUD_RGB]
-    bar = dict(title="displacement [mm]", color="black", vertical=True, position_x=0.86, position_y=0.2)
+    bar = dict(title="displacement [mm]", **_BAR)
     if preset == "fem-stress":
         if fem is None:
             raise UserError("fem-stress: the run has no FEM fields (fields/fem.pvd): not a coupled run")
@@ -69,8 +86,7 @@ def render_frame(preset: str, particles=None, walls=None, static=None, fem=None,
         g.points = np.asarray(fem.points) + scale * u
         g.cell_data["von_mises_MPa"] = np.asarray(fem.cell_data["von_mises_Pa"]) * 1e-6
         pl.add_mesh(g, scalars="von_mises_MPa", cmap="viridis", show_edges=False,
-                    scalar_bar_args=dict(title="von Mises [MPa]", color="black", vertical=True,
-                                         position_x=0.86, position_y=0.2))
+                    scalar_bar_args=dict(title="von Mises [MPa]", **_BAR))
         pl.add_text(f"{title}  displacement x{scale:.3g}", font_size=9, color="black")
         c = np.asarray(g.center)
         pl.camera_position = [tuple(c + np.array([0.12, -0.16, -0.10])), tuple(c), (0, 0, 1)]
@@ -97,60 +113,106 @@ def render_frame(preset: str, particles=None, walls=None, static=None, fem=None,
         if static is not None and preset == "section":
             pl.add_mesh(static, color="lightgrey", opacity=0.15)
         pl.add_text(title, font_size=9, color="black")
+        zf = tip_z if focus_z is None else focus_z
         if preset == "studs-below":
-            pl.camera_position = [(0.0, -0.02, tip_z - 0.16), (0.0, 0.0, tip_z + 0.01), (0, 1, 0)]
+            pl.camera_position = [(0.0, -0.02, zf - 0.16), (0.0, 0.0, zf + 0.01), (0, 1, 0)]
         else:
-            zc = tip_z + 0.01
+            zc = zf + 0.01
             pl.camera_position = [(0.25, 0.0, zc), (0.0, 0.0, zc), (0, 0, 1)]
     img = pl.screenshot(return_img=True)
     pl.close()
     return img
 
 
+def frame_label(t: float, summary: dict | None, cfg: dict | None) -> str:
+    """What a frame at motion time ``t`` [s] shows: the phase and the stud depth, angle or travel."""
+    if not summary or not cfg:
+        return f"t = {t:.2f} s"
+    ph = {p["name"]: p for p in summary.get("phases", [])}
+    t_low = ph["lower"]["steps"] * ph["lower"]["dt_s"] if "lower" in ph else 0.0
+    if t <= t_low + 1e-9 and "lower" in ph:
+        depth = cfg.get("protocol.lower_depth_m", 0.0) * t / t_low if t_low else 0.0
+        return f"t = {t:.2f} s  lowering, depth {depth * 1e3:.1f} mm"
+    if "rotate" in ph:
+        return f"t = {t:.2f} s  rotation, {(t - t_low) * cfg.get('protocol.rotation_rate_deg_s', 0.0):.1f} deg"
+    return f"t = {t:.2f} s  push, {(t - t_low) * cfg.get('protocol.push_speed_m_s', 0.0) * 1e3:.1f} mm"
+
+
+def contact_time_s(summary: dict | None, cfg: dict | None) -> float:
+    """When the lowering brings the stud tips to the settled bed top [s] (0: at once)."""
+    if not summary or not cfg:
+        return 0.0
+    ph = {p["name"]: p for p in summary.get("phases", [])}
+    if "lower" not in ph:
+        return 0.0
+    t_low = ph["lower"]["steps"] * ph["lower"]["dt_s"]
+    depth = cfg.get("protocol.lower_depth_m", 0.0)
+    gap = summary.get("tip_start_m", 0.0) - summary.get("bed_top_m", 0.0)
+    return max(0.0, min(t_low, t_low * gap / depth)) if depth > 0 else 0.0
+
+
 def render_output(folder: Path, presets=None, frames: int | None = 24, size=(800, 600), gif: bool = True,
-                  progress=None) -> list[Path]:
-    """Render the presets of a run's output folder; returns the files written."""
+                  progress=None, all_frames: bool = False) -> list[Path]:
+    """Render the presets of a run's output folder; returns the files written.  ``progress(preset,
+    done, total)`` is called after each frame."""
     import pyvista as pv
     from PIL import Image
+
+    from ..tables import read_run
     folder = Path(folder)
     if not (folder / "fields" / "walls.pvd").exists():
         raise UserError(f"{folder}: no fields/walls.pvd (run with record.field_interval_s > 0)")
+    asked = presets is not None
     presets = list(presets or PRESETS)
     for p in presets:
         if p not in PRESETS:
             raise UserError(f"--preset {p!r}: choose from {', '.join(PRESETS)}")
+    try:
+        summary, cfg = read_run(folder)
+    except UserError:  # fields without a finished run: frames by time only
+        summary, cfg = None, None
     parts = dict(_frames(folder, "particles"))
     fibres = dict(_frames(folder, "fibres"))
     wall_frames = _frames(folder, "walls")
     walls = dict(wall_frames)
     fems = _frames(folder, "fem")
     if "fem-stress" in presets and not fems:
+        if asked:
+            raise UserError(f"--preset fem-stress: {folder} has no FEM fields (fields/fem.pvd): not a coupled run")
         presets.remove("fem-stress")
     static_p = folder / "fields" / "walls_static.vtu"
     static = pv.read(static_p) if static_p.exists() else None
     out_dir = folder / "render"
     out_dir.mkdir(exist_ok=True)
     written = []
-    # one colour range over the frames shown, so the animation does not flicker
-    idx = _pick(len(wall_frames), frames)
+    # frames from the studs' contact with the bed on (all of them when asked, or when none is later)
+    t0 = 0.0 if all_frames else contact_time_s(summary, cfg)
+    shown = [k for k, (t, _) in enumerate(wall_frames) if t >= t0 - 1e-9] or list(range(len(wall_frames)))
+    idx = [shown[k] for k in _pick(len(shown), frames)]
+    # one colour range over the frames shown, so the animation does not flicker: the 99th
+    # percentile of the last frame's displacements (a sphere that rolled away does not set it)
     t_last = wall_frames[idx[-1]][0]
     dmax = 1.0
     if t_last in parts:
         last = pv.read(parts[t_last])
-        dmax = float(np.linalg.norm(np.asarray(last["displacement_m"]), axis=1).max() * 1e3) or 1.0
+        d = np.linalg.norm(np.asarray(last["displacement_m"]), axis=1) * 1e3
+        dmax = float(np.percentile(d, 99.0)) if len(d) else 1.0
+        dmax = dmax or 1.0
+    # one camera height over the frames: the stud tips at the last frame shown
+    focus_z = float(np.asarray(pv.read(wall_frames[idx[-1]][1]).points)[:, 2].min())
     for preset in presets:
         images = []
         seq = idx if preset != "fem-stress" else _pick(len(fems), frames)
         for n, k in enumerate(seq):
             if preset == "fem-stress":
                 t, f = fems[k]
-                img = render_frame(preset, fem=pv.read(f), size=size, title=f"t = {t:.2f} s")
+                img = render_frame(preset, fem=pv.read(f), size=size, title=frame_label(t, summary, cfg))
             else:
                 t, wf = wall_frames[k]
                 pf, ff = parts.get(t), fibres.get(t)
                 img = render_frame(preset, particles=pv.read(pf) if pf else None, walls=pv.read(wf),
-                                   static=static, size=size, title=f"t = {t:.2f} s", clim_mm=(0.0, dmax),
-                                   fibres=pv.read(ff) if ff else None)
+                                   static=static, size=size, title=frame_label(t, summary, cfg),
+                                   clim_mm=(0.0, dmax), fibres=pv.read(ff) if ff else None, focus_z=focus_z)
             p = out_dir / f"{preset}_{n:05d}.png"
             Image.fromarray(img).save(p)
             written.append(p)

@@ -41,7 +41,7 @@ from ..errors import UserError
 #: the file that makes a folder a studsim run's own
 MARKER = ".studsim-run.json"
 #: what an older version's run folder may hold besides summary.json and config.resolved.toml
-_RUN_FILE_SUFFIXES = (".csv", ".png", ".json", ".npz", ".toml", ".pkl", ".gif", ".pvd", ".vtu", ".tmp")
+_RUN_FILE_SUFFIXES = (".csv", ".png", ".json", ".npz", ".toml", ".pkl", ".gif", ".pvd", ".vtu", ".tmp", ".log")
 _RUN_DIRS = ("fields", "frames")
 
 
