@@ -55,11 +55,6 @@ def _spheres(cloud, mask):
                      orient=False)
 
 
-#: the colour bar, horizontal along the image's bottom edge, clear of the scene
-_BAR = dict(color="black", vertical=False, position_x=0.25, position_y=0.03, width=0.5, height=0.06,
-            title_font_size=12, label_font_size=10)
-
-
 def _quiet_vtk():
     """No VTK warnings on the terminal (an off-screen context warns about the missing display)."""
     from vtkmodules.vtkCommonCore import vtkObject
@@ -72,10 +67,12 @@ def render_frame(preset: str, particles=None, walls=None, static=None, fem=None,
     (default: the stud tips of this frame)."""
     import pyvista as pv
     _quiet_vtk()
-    pl = pv.Plotter(off_screen=True, window_size=list(size))
+    W, H = int(size[0]), int(size[1])
+    top, bottom = _bands(H)
+    pl = pv.Plotter(off_screen=True, window_size=[W, H - top - bottom])
     pl.set_background("white")
     stud_color = [c / 255 for c in STUD_RGB]
-    bar = dict(title="displacement [mm]", **_BAR)
+    cbar = None
     if preset == "fem-stress":
         if fem is None:
             raise UserError("fem-stress: the run has no FEM fields (fields/fem.pvd): not a coupled run")
@@ -85,9 +82,11 @@ def render_frame(preset: str, particles=None, walls=None, static=None, fem=None,
         g = fem.copy()
         g.points = np.asarray(fem.points) + scale * u
         g.cell_data["von_mises_MPa"] = np.asarray(fem.cell_data["von_mises_Pa"]) * 1e-6
-        pl.add_mesh(g, scalars="von_mises_MPa", cmap="viridis", show_edges=False,
-                    scalar_bar_args=dict(title="von Mises [MPa]", **_BAR))
-        pl.add_text(f"{title}  displacement x{scale:.3g}", font_size=9, color="black")
+        vm = np.asarray(g.cell_data["von_mises_MPa"])
+        lim = (0.0, float(np.percentile(vm, 99.0)) or 1.0)
+        pl.add_mesh(g, scalars="von_mises_MPa", cmap="viridis", clim=lim, show_edges=False, show_scalar_bar=False)
+        title = f"{title}  displacement x{scale:.3g}"
+        cbar = ("viridis", lim, "von Mises stress [MPa]")
         c = np.asarray(g.center)
         pl.camera_position = [tuple(c + np.array([0.12, -0.16, -0.10])), tuple(c), (0, 0, 1)]
     else:
@@ -101,7 +100,9 @@ def render_frame(preset: str, particles=None, walls=None, static=None, fem=None,
                 mask = np.abs(P[:, 0]) < r
             if mask.any():
                 glyphs = _spheres(particles, mask)
-                pl.add_mesh(glyphs, scalars="displacement_mm", cmap="plasma", clim=clim_mm, scalar_bar_args=bar)
+                lim = clim_mm or (0.0, float(np.asarray(glyphs["displacement_mm"]).max()) or 1.0)
+                pl.add_mesh(glyphs, scalars="displacement_mm", cmap="plasma", clim=lim, show_scalar_bar=False)
+                cbar = ("plasma", lim, "displacement since the motion started [mm]")
         if fibres is not None:
             fb = fibres
             if preset == "section":  # the tufts within a slice around x = 0
@@ -112,7 +113,6 @@ def render_frame(preset: str, particles=None, walls=None, static=None, fem=None,
             pl.add_mesh(walls, color=stud_color, show_edges=False, lighting=True)
         if static is not None and preset == "section":
             pl.add_mesh(static, color="lightgrey", opacity=0.15)
-        pl.add_text(title, font_size=9, color="black")
         zf = tip_z if focus_z is None else focus_z
         if preset == "studs-below":
             pl.camera_position = [(0.0, -0.02, zf - 0.16), (0.0, 0.0, zf + 0.01), (0, 1, 0)]
@@ -121,7 +121,42 @@ def render_frame(preset: str, particles=None, walls=None, static=None, fem=None,
             pl.camera_position = [(0.25, 0.0, zc), (0.0, 0.0, zc), (0, 0, 1)]
     img = pl.screenshot(return_img=True)
     pl.close()
-    return img
+    return _compose(img, W, H, title, cbar)
+
+
+def _bands(H: int) -> tuple[int, int]:
+    """Heights [px] of the title band above the scene and the colour-bar band below it."""
+    return max(16, H // 24), max(36, H // 9)
+
+
+def _compose(scene: np.ndarray, W: int, H: int, title: str, cbar) -> np.ndarray:
+    """The frame: a white title band, the scene, and below it a horizontal colour bar with
+    ticks and its label (``cbar`` = (colormap, (lo, hi), label) or None), clear of the scene."""
+    from matplotlib import colormaps
+    from PIL import Image, ImageDraw, ImageFont
+    top, bottom = _bands(H)
+    im = Image.new("RGB", (W, H), "white")
+    im.paste(Image.fromarray(np.asarray(scene)[:, :, :3]), (0, top))
+    d = ImageDraw.Draw(im)
+    fs = max(9, top - 5)
+    font = ImageFont.load_default(size=fs)
+    d.text((6, 2), title, fill="black", font=font)
+    if cbar is not None:
+        cmap, (lo, hi), label = cbar
+        x0, x1 = int(0.2 * W), int(0.8 * W)
+        y0 = H - bottom + 4
+        bh = max(6, bottom // 5)
+        ramp = (colormaps[cmap](np.linspace(0, 1, x1 - x0))[:, :3] * 255).astype(np.uint8)
+        im.paste(Image.fromarray(np.repeat(ramp[None], bh, axis=0)), (x0, y0))
+        small = ImageFont.load_default(size=max(8, fs - 2))
+        for k in range(5):
+            x = x0 + k * (x1 - x0 - 1) // 4
+            v = lo + k * (hi - lo) / 4
+            d.line([(x, y0 + bh), (x, y0 + bh + 3)], fill="black")
+            txt = f"{v:.3g}"
+            d.text((x - d.textlength(txt, font=small) / 2, y0 + bh + 4), txt, fill="black", font=small)
+        d.text(((W - d.textlength(label, font=small)) / 2, y0 + bh + 6 + fs), label, fill="black", font=small)
+    return np.asarray(im)
 
 
 def frame_label(t: float, summary: dict | None, cfg: dict | None) -> str:
@@ -174,7 +209,6 @@ def render_output(folder: Path, presets=None, frames: int | None = 24, size=(800
     parts = dict(_frames(folder, "particles"))
     fibres = dict(_frames(folder, "fibres"))
     wall_frames = _frames(folder, "walls")
-    walls = dict(wall_frames)
     fems = _frames(folder, "fem")
     if "fem-stress" in presets and not fems:
         if asked:
