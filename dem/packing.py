@@ -250,6 +250,18 @@ def settle(scene, ke_per_sphere_J: float, max_steps: int, min_steps: int = 0, ch
     return done
 
 
+def volume_below(pos, radius, z_m: float, floor_m: float = 0.0) -> float:
+    """Solid volume of the spheres between ``floor_m`` and the plane ``z = z_m`` [m3]: a
+    sphere cut by the plane counts the part below it (sphere minus the cap above:
+    pi h^2 (3 r - h) / 3 for a cap of height h)."""
+    z = np.asarray(pos, float)[:, 2]
+    r = np.broadcast_to(np.asarray(radius, float), z.shape)
+    h = np.clip(z + r - z_m, 0.0, 2.0 * r)           # the part above the plane
+    above = np.pi * h * h * (3.0 * r - h) / 3.0
+    full = 4.0 / 3.0 * np.pi * r**3
+    return float(np.sum(full - above)) if z_m > floor_m else 0.0
+
+
 def bed_top(pos, radius, lo_xy, hi_xy, cell: float | None = None, margin: float | None = None) -> float:
     """Height of the bed surface [m]: the mean over a grid of xy cells (size 2 r_max,
     ``margin`` away from the walls) of the highest sphere top (z + r) in each cell;

@@ -39,4 +39,17 @@ def table(folders) -> dict:
     return _table(folders)
 
 
-__all__ = ["run", "load_run", "table", "__version__"]
+def ensemble(case, overrides=None, seeds=(1, 2, 3, 4, 5), out=None, **kw):
+    """Run a case once per seed and return the :class:`studsim.studies.ensemble.Ensemble`
+    (``stats``: mean, sd, se, n and the per-seed values of every metric)."""
+    from .studies.ensemble import run_ensemble
+    return run_ensemble(case, overrides, seeds, out, **kw)
+
+
+def compare(a, b, metrics=None) -> dict:
+    """The difference of two ensembles' means with its standard error (folders or ``stats``)."""
+    from .studies.ensemble import compare as _compare
+    return _compare(a, b, metrics)
+
+
+__all__ = ["run", "load_run", "table", "ensemble", "compare", "__version__"]

@@ -73,6 +73,15 @@ def cmd_geometry(args) -> int:
 
 def cmd_run(args) -> int:
     from .runner import run
+    if args.seeds:
+        from .studies.ensemble import parse_seeds, run_ensemble
+        if args.resume:
+            raise UserError("--seeds with --resume: an ensemble reads its finished seeds and reruns the others "
+                            "by itself; run it again without --resume")
+        e = run_ensemble(args.case, args.set, parse_seeds(args.seeds), args.out, force=args.force,
+                         progress=not args.quiet)
+        print(f"{args.case}: {e.line()} -> {e.out / 'ensemble.csv'}")
+        return 0
     r = run(args.case, args.set, args.out, force=args.force, resume=args.resume, progress=not args.quiet)
     s, out, path = r.summary, r.out, r.summary["case"]
     if s["kind"] == "angle-of-repose":
@@ -135,6 +144,21 @@ def cmd_plot(args) -> int:
             w.writeheader()
             w.writerows(rows)
         print(out / "shapes.png")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from .studies.ensemble import compare
+    res = compare(args.a, args.b)
+    if not res:
+        raise UserError(f"{args.a}, {args.b}: no metric in common")
+    for k, v in res.items():
+        verdict = "exceeds" if v["exceeds_2se"] else "is within"
+        print(f"{k}: {v['a_mean']:.4g} +- {v['a_se']:.2g} -> {v['b_mean']:.4g} +- {v['b_se']:.2g}; difference "
+              f"{v['difference']:+.4g} +- {v['difference_se']:.2g} ({v['relative_percent']:+.1f} %), {verdict} 2 SE, "
+              f"Welch p = {v['welch_p']:.3g}")
+    if args.out:
+        atomic_write_json(Path(args.out), res)
     return 0
 
 
@@ -302,7 +326,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="replace the outputs of an earlier run")
     r.add_argument("--resume", action="store_true", help="continue a killed run from its last checkpoint")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--seeds", metavar="SEEDS",
+                   help="an ensemble: run each seed (1-5, 1,3,7) into OUT/seed<k>/ and write the mean, sd and "
+                        "standard error of every metric to OUT/ensemble.csv (OUT default: <case>/ensemble)")
     r.set_defaults(func=cmd_run)
+
+    cp = sub.add_parser("compare", help="two ensembles: the difference of their means with its standard error",
+                        epilog="example: studsim compare runs/round runs/wedge")
+    cp.add_argument("a", help="an ensemble folder (studsim run CASE --seeds ... --out A)")
+    cp.add_argument("b", help="the other ensemble folder")
+    cp.add_argument("--out", help="also write the comparison to this JSON file")
+    cp.set_defaults(func=cmd_compare)
 
     c = sub.add_parser("calibrate", help="density calibration at two densities (thesis App. D)",
                        epilog="example: studsim calibrate cases/infill-rotation --seeds 1,2,3,4,5")

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from dem.materials import rayleigh_time_step
-from dem.packing import bed_top, cut_pack, grow_pack, load_packing, settle
+from dem.packing import bed_top, cut_pack, grow_pack, load_packing, settle, volume_below
 from dem.scene import Scene
 from geometry.builders import box_surface
 
@@ -110,6 +110,14 @@ def build_bed(cfg, progress=None, src: str = "config"):
                progress=progress)
     top = bed_top(scene.pos, scene.radius, (-L / 2, -L / 2), (L / 2, L / 2))
     return scene, top, n, frac
+
+
+def settled_fraction(scene, box_inside_m: float, top_m: float, floor_m: float = 0.0) -> float:
+    """Solid fraction of the settled bed below its levelled top: the spheres' volume between
+    the floor and the top (cut by the top plane) over the box's volume there."""
+    live = ~scene.lost
+    vol = volume_below(scene.pos[live], scene.radius[live], top_m, floor_m)
+    return vol / (box_inside_m**2 * (top_m - floor_m)) if top_m > floor_m else 0.0
 
 
 def light_contact(scene: Scene, wall: int, z_top: float, tol_m: float = 1e-6) -> float:

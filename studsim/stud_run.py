@@ -36,7 +36,7 @@ from .io.outputs import atomic_path, atomic_savez, atomic_write_json, atomic_wri
 from .io.rundir import RunFolder, crash_point
 from .io.log import logger, run_log
 from .io.progress import Progress
-from .scene_build import STEEL, base_scene, build_bed, light_contact, time_step_for
+from .scene_build import STEEL, base_scene, build_bed, light_contact, settled_fraction, time_step_for
 from .specs import PUSH_DIRECTIONS
 
 #: layout of a run checkpoint (``checkpoint.npz``): the run's own ``meta`` and records
@@ -71,6 +71,7 @@ class RunState:
     wall_s_before: float = 0.0
     packing_fraction: float = 0.0
     bed_level_m: float = 0.0        # the levelled bed top (dem.packing.bed_top) [m]
+    bed_fraction: float = float("nan")  # solid fraction of the settled bed below its levelled top
 
 
 def plan_phases(scene: Scene, cfg, stud_wall: int) -> list[Phase]:
@@ -124,7 +125,7 @@ def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str, dr
             arrs[f"rec_{name}_T"] = np.concatenate([c[1] for c in chunks])
     meta = np.array([scene.time_s, scene.step_count, state.phase_index, state.phase_done, state.bed_top_m,
                      state.settle_steps, state.wall_s_before, state.packing_fraction, scene.dt or 0.0,
-                     state.bed_level_m])
+                     state.bed_level_m, state.bed_fraction])
     arrs.update(checkpoint_format=np.array(CHECKPOINT_FORMAT), meta=meta, config=np.array(cfg_text),
                 driver_state_sha256=np.array(driver_sha256))
     atomic_savez(path, checksum=np.array(_digest(arrs)), **arrs)
@@ -185,7 +186,7 @@ def load_checkpoint(path: Path, scene: Scene, cfg_text: str, d: dict | None = No
                         "run again with --force") from None
     meta = d["meta"]
     st = RunState(int(meta[2]), int(meta[3]), {}, float(meta[4]), int(meta[5]), float(meta[6]), float(meta[7]),
-                  float(meta[9]))
+                  float(meta[9]), float(meta[10]) if len(meta) > 10 else float("nan"))
     for k in d:
         if k.startswith("rec_") and k.endswith("_F"):
             name = k[4:-2]
@@ -291,7 +292,8 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
             raise UserError(f"{case_path}: key 'protocol.lower_depth_m' = {cfg['protocol']['lower_depth_m']}: the tips would end "
                             f"at or below the floor (protocol.start = {cfg['protocol']['start']!r} puts them at "
                             f"{top * 1e3:.2f} mm)")
-        state = RunState(bed_top_m=top, settle_steps=nset, packing_fraction=frac, bed_level_m=level)
+        state = RunState(bed_top_m=top, settle_steps=nset, packing_fraction=frac, bed_level_m=level,
+                         bed_fraction=settled_fraction(scene, cfg["bed"]["box_inside_m"], level))
     phases = plan_phases(scene, cfg, w)
     from .io.fields import FieldWriter
     fields = FieldWriter(staging / "fields", cfg["record"]["field_interval_s"], cfg["record"]["contact_network"],
@@ -476,7 +478,9 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         **metrics,
         "lowering_final_force_up_N": float(lower["resist_filt"][-1]) if lower is not None else None,
         "spheres": int(scene.n_spheres), "spheres_lost": scene.n_lost,
-        "packing_fraction": state.packing_fraction,
+        # of the fill region as packed (cut: the kept spheres over the whole region), and of the
+        # settled bed below its levelled top (what a bed's solid fraction usually means)
+        "packing_fraction": state.packing_fraction, "bed_packing_fraction": state.bed_fraction,
         "bed_top_m": state.bed_level_m, "tip_start_m": state.bed_top_m, "start": cfg["protocol"]["start"],
         "settle_steps": state.settle_steps,
         "phases": [{"name": p.name, "steps": p.steps, "dt_s": p.dt, "dt_limited_by": p.dt_limit} for p in phases],

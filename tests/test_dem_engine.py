@@ -258,3 +258,13 @@ def test_blown_up_run_is_reported():
     s.dt = 1e-6
     with pytest.raises(FloatingPointError, match="sphere 1"):
         s.run(1)
+
+
+def test_volume_below_a_plane_cuts_spheres_exactly():
+    from dem.packing import volume_below
+    v = 4.0 / 3.0 * np.pi
+    c = np.array([[0.0, 0.0, 1.0]])
+    assert volume_below(c, 1.0, 1.0) == pytest.approx(v / 2)  # a hemisphere
+    assert volume_below(c, 1.0, 3.0) == pytest.approx(v)
+    assert volume_below(c, 1.0, 0.5) == pytest.approx(np.pi * 0.25 * 2.5 / 3)  # a cap of height 0.5
+    assert volume_below(c, 1.0, 0.0) == 0.0

@@ -94,3 +94,37 @@ def test_the_synthetic_lab_samples_run_as_the_docs_say(tmp_path, capsys):
     s = json.loads((tmp_path / "lab_summary.json").read_text())
     assert json.dumps(s)  # written
     assert "Welch" in capsys.readouterr().out
+
+
+def test_an_ensemble_of_seeds_and_a_comparison(tmp_path, capsys):
+    """``studsim run CASE --seeds``: one run per seed, the mean, sd and standard error of every
+    metric from the per-seed values; a finished seed is read, not rerun; two ensembles compare."""
+    import math
+    case = ROOT / "cases" / "quick-rotation"
+    common = ["--quiet", "--set", "protocol.rotation_deg=4"]
+    assert main(["run", str(case), "--seeds", "1-2", "--out", str(tmp_path / "a"), *common]) == 0
+    assert "(mean +- SE of 2 seeds)" in capsys.readouterr().out
+    e = json.loads((tmp_path / "a" / "ensemble.json").read_text())
+    vals = [json.loads((tmp_path / "a" / f"seed{s}" / "summary.json").read_text())["average_torque_Nmm"]
+            for s in (1, 2)]
+    st = e["metrics"]["average_torque_Nmm"]
+    assert st["values"] == vals and st["mean"] == pytest.approx(sum(vals) / 2)
+    assert st["se"] == pytest.approx(abs(vals[0] - vals[1]) / 2)  # sd / sqrt(2) with n - 1 = 1
+    assert "bed_packing_fraction" in e["metrics"] and 0.3 < e["metrics"]["bed_packing_fraction"]["mean"] < 0.7
+    stamp = (tmp_path / "a" / "seed1" / "summary.json").stat().st_mtime_ns
+    r = studsim.ensemble(case, {"protocol.rotation_deg": 4.0}, [1, 2], tmp_path / "a", progress=False)
+    assert (tmp_path / "a" / "seed1" / "summary.json").stat().st_mtime_ns == stamp  # read, not rerun
+    assert r.stats["average_torque_Nmm"]["mean"] == pytest.approx(st["mean"])
+    assert main(["run", str(case), "--seeds", "1-2", "--out", str(tmp_path / "b"), *common,
+                 "--set", 'studs.shape="hex"']) == 0
+    c = studsim.compare(tmp_path / "a", tmp_path / "b")["average_torque_Nmm"]
+    b = json.loads((tmp_path / "b" / "ensemble.json").read_text())["metrics"]["average_torque_Nmm"]
+    assert c["difference"] == pytest.approx(b["mean"] - st["mean"])
+    assert c["difference_se"] == pytest.approx(math.hypot(b["se"], st["se"]))
+    capsys.readouterr()
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    assert "2 SE" in capsys.readouterr().out
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "notes.txt").write_text("x")
+    assert main(["run", str(case), "--seeds", "1-2", "--out", str(tmp_path / "c"), *common]) == 2
+    assert main(["run", str(case), "--seeds", "3", "--out", str(tmp_path / "d"), *common]) == 2

@@ -1,0 +1,208 @@
+"""Seed ensembles: a DEM run is chaotic, so a figure worth reporting is the mean over seeds
+with its standard error, and a difference between two settings is reported with the
+standard error of the difference.
+
+``studsim run CASE --seeds 1-5`` (``studsim.ensemble(case, overrides, seeds, out)``) runs the
+case once per seed into ``OUT/seed<k>/`` (each a run folder; a seed already finished there
+with the same configuration is read, not run again) and writes ``OUT/ensemble.json`` and
+``OUT/ensemble.csv``: for every numeric metric of the summaries its mean, standard deviation
+(n - 1), standard error (sd / sqrt n), n and the per-seed values, and ``OUT/ensemble.png``.
+``studsim compare A B`` (:func:`compare`) states the difference of two ensembles' means
+with its standard error (sqrt(se_a^2 + se_b^2)), whether it exceeds 2 SE, and Welch's t-test.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import UserError
+from ..io.log import logger
+from ..io.outputs import atomic_savefig, atomic_write_json, write_csv_rows
+
+#: summary keys that are bookkeeping, not metrics of the physics
+_NOT_METRICS = {"seed", "threads", "settle_steps", "steps", "simulated_s", "spheres_lost"}
+#: what the printed line of an ensemble leads with
+HEADLINE = ("average_torque_Nmm", "maximum_torque_Nmm", "average_force_N", "maximum_force_N", "start_torque_Nmm",
+            "lowering_final_force_up_N", "angle_of_repose_deg")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"1-5"``, ``"1,3,7"``, ``"1-3,8"`` -> the seeds, in order, without repeats."""
+    seeds = []
+    for part in str(text).split(","):
+        part = part.strip()
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
+        if not m:
+            raise UserError(f"--seeds {text!r}: expected seeds such as 1-5 or 1,3,7")
+        a, b = int(m.group(1)), int(m.group(2) or m.group(1))
+        if b < a:
+            raise UserError(f"--seeds {text!r}: the range {part} runs backwards")
+        seeds.extend(range(a, b + 1))
+    seeds = list(dict.fromkeys(seeds))
+    if len(seeds) < 2:
+        raise UserError(f"--seeds {text!r}: an ensemble needs at least 2 seeds")
+    return seeds
+
+
+def stats(values) -> dict:
+    """mean, sd (n - 1), se, n of the finite values; the values themselves."""
+    v = np.array([x for x in values if x is not None and np.isfinite(x)], dtype=float)
+    n = len(v)
+    sd = float(v.std(ddof=1)) if n > 1 else float("nan")
+    return {"mean": float(v.mean()) if n else float("nan"), "sd": sd,
+            "se": sd / math.sqrt(n) if n > 1 else float("nan"), "n": n, "values": [float(x) for x in values]}
+
+
+def metric_stats(summaries: list[dict]) -> dict:
+    """{metric: :func:`stats`} over every numeric top-level summary key (and ``studs.*``)."""
+    keys = []
+    for s in summaries:
+        for k, v in s.items():
+            if k not in _NOT_METRICS and isinstance(v, (int, float)) and not isinstance(v, bool) and k not in keys:
+                keys.append(k)
+    return {k: stats([s.get(k) if isinstance(s.get(k), (int, float)) else float("nan") for s in summaries])
+            for k in keys}
+
+
+@dataclass
+class Ensemble:
+    """What an ensemble left: ``seeds``, ``results`` (:class:`studsim.runner.Result` per seed),
+    ``stats`` ({metric: mean, sd, se, n, values}), ``out``."""
+
+    seeds: list
+    results: list
+    stats: dict
+    out: Path
+    paths: dict = field(default_factory=dict)
+
+    def line(self) -> str:
+        parts = [f"{k} = {self.stats[k]['mean']:.4g} +- {self.stats[k]['se']:.2g}" for k in HEADLINE
+                 if k in self.stats and np.isfinite(self.stats[k]["mean"])][:2]
+        return f"{', '.join(parts)} (mean +- SE of {len(self.seeds)} seeds)"
+
+
+def _check_folder(out: Path):
+    """The ensemble folder holds only its seeds' runs and its own files (nothing else is touched)."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: is a file, not a folder")
+    if not out.exists():
+        return
+    own = re.compile(r"seed\d+(\.partial|\.old|\.lock)?$|ensemble\.(json|csv|png)(\.tmp(\.\w+)?)?$")
+    foreign = sorted(p.name for p in out.iterdir() if not own.fullmatch(p.name))
+    if foreign:
+        raise UserError(f"{out}: holds files that are not an ensemble's ({', '.join(foreign[:4])}); choose a new "
+                        "or empty folder")
+
+
+def run_ensemble(case, overrides=None, seeds=(1, 2, 3, 4, 5), out=None, force=False, progress=True) -> Ensemble:
+    """Run ``case`` once per seed (see the module); returns the :class:`Ensemble`."""
+    from ..config import to_toml
+    from ..runner import load_run, resolve, run
+    seeds = list(seeds)
+    if len(seeds) < 2:
+        raise UserError("an ensemble needs at least 2 seeds")
+    cfg0, path = resolve(case, overrides)
+    if out is None:
+        if path is None:
+            raise UserError("studsim.ensemble: a config dict needs out=FOLDER")
+        out = path.parent / "ensemble"
+    out = Path(out)
+    _check_folder(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for k, seed in enumerate(seeds):
+        sets = _with_seed(overrides, seed)
+        folder = out / f"seed{seed}"
+        cfg, _ = resolve(case, sets)
+        done = folder / "summary.json"
+        if not force and done.is_file() and (folder / "config.resolved.toml").is_file() and \
+                (folder / "config.resolved.toml").read_text() == to_toml(cfg):
+            logger.info(f"seed {seed} ({k + 1} of {len(seeds)}): finished before, read from {folder}")
+            results.append(load_run(folder))
+            continue
+        logger.info(f"seed {seed} ({k + 1} of {len(seeds)}) -> {folder}")
+        results.append(run(case, sets, folder, force=True, progress=progress))
+    st = metric_stats([r.summary for r in results])
+    ens = Ensemble(seeds, results, st, out)
+    ens.paths = _write(ens, cfg0)
+    return ens
+
+
+def _with_seed(overrides, seed):
+    if isinstance(overrides, dict):
+        return {**overrides, "solver.seed": seed}
+    return [*(overrides or []), f"solver.seed={seed}"]
+
+
+def _write(ens: Ensemble, cfg) -> dict:
+    rows = {"metric": [], "mean": [], "sd": [], "se": [], "n": []}
+    for s in ens.seeds:
+        rows[f"seed{s}"] = []
+    for k, v in ens.stats.items():
+        rows["metric"].append(k)
+        for c in ("mean", "sd", "se", "n"):
+            rows[c].append(v[c])
+        for s, x in zip(ens.seeds, v["values"]):
+            rows[f"seed{s}"].append(x)
+    paths = {"ensemble.csv": ens.out / "ensemble.csv", "ensemble.json": ens.out / "ensemble.json"}
+    write_csv_rows(paths["ensemble.csv"], rows)
+    atomic_write_json(paths["ensemble.json"], {
+        "case": str(ens.results[0].summary.get("case")), "seeds": ens.seeds,
+        "runs": [str(r.out) for r in ens.results], "metrics": ens.stats,
+        "note": "mean, sd (n - 1), se = sd / sqrt(n) over the seeds; a chaotic run is one sample"})
+    key = next((k for k in HEADLINE if k in ens.stats), None)
+    if key:
+        paths["ensemble.png"] = ens.out / "ensemble.png"
+        _figure(ens, key, paths["ensemble.png"])
+    return paths
+
+
+def _figure(ens: Ensemble, key: str, path: Path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    st = ens.stats[key]
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    ax.plot(ens.seeds, st["values"], "o", color="C0", label="seeds")
+    ax.axhline(st["mean"], color="C1", label=f"mean {st['mean']:.4g}")
+    ax.axhspan(st["mean"] - st["se"], st["mean"] + st["se"], color="C1", alpha=0.2, label=f"+- SE {st['se']:.2g}")
+    ax.set_xlabel("seed")
+    ax.set_ylabel(key.replace("_Nmm", " [N.mm]").replace("_N", " [N]").replace("_deg", " [deg]").replace("_", " "))
+    ax.set_xticks(ens.seeds)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    atomic_savefig(fig, path)
+
+
+def load_ensemble(folder) -> dict:
+    """An ensemble folder's ``ensemble.json``."""
+    p = Path(folder) / "ensemble.json"
+    if not p.is_file():
+        raise UserError(f"{folder}: no ensemble.json (run studsim run CASE --seeds ... --out {folder})")
+    return json.loads(p.read_text())
+
+
+def compare(a, b, metrics=None) -> dict:
+    """{metric: difference b - a of the means, its SE, whether |diff| > 2 SE, Welch's p}
+    for the metrics both ensembles have (default: the headline ones)."""
+    from scipy import stats as sps
+    A, B = (load_ensemble(x)["metrics"] if not isinstance(x, dict) else x for x in (a, b))
+    keys = [k for k in (metrics or HEADLINE) if k in A and k in B]
+    out = {}
+    for k in keys:
+        sa, sb = A[k], B[k]
+        d = sb["mean"] - sa["mean"]
+        se = math.hypot(sa["se"], sb["se"])
+        va = [x for x in sa["values"] if x is not None and np.isfinite(x)]
+        vb = [x for x in sb["values"] if x is not None and np.isfinite(x)]
+        p = float(sps.ttest_ind(va, vb, equal_var=False).pvalue) if len(va) > 1 and len(vb) > 1 else float("nan")
+        out[k] = {"a_mean": sa["mean"], "a_se": sa["se"], "b_mean": sb["mean"], "b_se": sb["se"], "difference": d,
+                  "difference_se": se, "exceeds_2se": bool(abs(d) > 2 * se), "welch_p": p,
+                  "relative_percent": 100 * d / sa["mean"] if sa["mean"] else float("nan")}
+    return out
