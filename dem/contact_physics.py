@@ -7,7 +7,11 @@ named below; kernels index it by these names only.  The mixing is
 Ip2_FrictMat_FrictMat_FrictPhys (Yade pkg/dem/FrictPhys.cpp; thesis eq. 2.1):
 
 * kn = 2 E1 R1 E2 R2 / (E1 R1 + E2 R2), ks the same with E_i nu_i (Yade's ``poisson`` is
-  the ks/kn ratio, see :mod:`dem.materials`);  for a contact with a wall, R1 = R2;
+  the ks/kn ratio, see :mod:`dem.materials`);  for a sphere of radius r on a wall (a
+  facet), the wall's radius is ``WALL_RADIUS_FACTOR`` r = 2 r, as Yade's
+  Ig2_Facet_Sphere_ScGeom sets its refR1 (measured in Yade 2023.02a: a 4 mm sphere of
+  E = 3 MPa, ks/kn 0.48, on a facet of E = 3 MPa, ks/kn 0.3: kn = 16000 N/m, ks = 6400 N/m;
+  on steel, 200 GPa: kn = 23999.82 N/m; benchmarks/yade_parity.py);
 * tan(phi) = min(tan phi1, tan phi2) (the contact takes the smaller friction angle);
 
 and, for this project's two extensions, the same rule as friction:
@@ -45,6 +49,10 @@ def material_table(materials) -> np.ndarray:
 def mixed_friction(mprop, m1, m2):
     """tan(phi) of a contact between materials m1 and m2: min(tan phi1, tan phi2)."""
     return min(mprop[m1, TAN_FRICTION], mprop[m2, TAN_FRICTION])
+
+
+#: a wall's (facet's) radius in the stiffness mixing, in units of the sphere's radius (Yade)
+WALL_RADIUS_FACTOR = 2.0
 
 
 @inline

@@ -31,7 +31,8 @@ import numpy as np
 
 from .contact_geometry import closest_point_triangle, feature_vertices
 from .contact_law import frict_law, frict_law_parts, sphere_sphere_stiffness
-from .contact_physics import POISSON, RESTITUTION, ROLLING, YOUNG, contact_properties, dashpot, mixed_friction
+from .contact_physics import (POISSON, RESTITUTION, ROLLING, WALL_RADIUS_FACTOR, YOUNG, contact_properties, dashpot,
+                              mixed_friction)
 from .fibres import fibre_step, fibre_wall_records
 from .jit import inline, kernel, prange
 from .wall_loads import add_wall_load
@@ -538,7 +539,8 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mprop,
         qx, qy, qz = ws_q[s, 0], ws_q[s, 1], ws_q[s, 2]
         inv = 1.0 / d
         nx, ny, nz = (px - qx) * inv, (py - qy) * inv, (pz - qz) * inv
-        kn, ks, tan_phi, e, mur = contact_properties(mprop, ms, r, mw, r)
+        # the wall's side of the contact has twice the sphere's radius (WALL_RADIUS_FACTOR)
+        kn, ks, tan_phi, e, mur = contact_properties(mprop, ms, r, mw, WALL_RADIUS_FACTOR * r)
         w1x, w1y, w1z = wall_w[w, 0], wall_w[w, 1], wall_w[w, 2]
         w2x, w2y, w2z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
         twist = 0.5 * dt * (nx * (w1x + w2x) + ny * (w1y + w2y) + nz * (w1z + w2z))

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import engine, neighbors
-from .contact_physics import material_table
+from .contact_physics import WALL_RADIUS_FACTOR, material_table
 from .materials import FrictMat, contact_stiffness, critical_time_step, rayleigh_time_step
 
 
@@ -351,7 +351,7 @@ class Scene:
                     best = (dt, f"sphere {i} (radius {r:.4g} m, material {mk.name or k}) against a fibre")
             for w in range(len(self.wall_names)):
                 mw = self.materials[self.wall_mat[w]]
-                kn, ks = contact_stiffness(mk.young_Pa, r, mk.poisson, mw.young_Pa, r, mw.poisson)
+                kn, ks = contact_stiffness(mk.young_Pa, r, mk.poisson, mw.young_Pa, WALL_RADIUS_FACTOR * r, mw.poisson)
                 dt = critical_time_step(m[i], inertia[i], r, kn, ks)
                 if dt < best[0]:
                     best = (dt, f"sphere {i} (radius {r:.4g} m, material {mk.name or k}) against wall "

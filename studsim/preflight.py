@@ -17,6 +17,7 @@ import os
 
 import numpy as np
 
+from dem.contact_physics import WALL_RADIUS_FACTOR
 from dem.materials import contact_stiffness, critical_time_step, rayleigh_time_step
 
 from .errors import UserError
@@ -93,7 +94,7 @@ def _critical(cfg, r: float) -> tuple[float, str]:
     with np.errstate(all="ignore"):
         for name, share in others:
             mo = mats[name]
-            r2 = cfg["grass"]["radius_m"] if name == "fibre" else r
+            r2 = cfg["grass"]["radius_m"] if name == "fibre" else WALL_RADIUS_FACTOR * r if name == "steel" else r
             kn, ks = contact_stiffness(mi["young_Pa"], r, mi["poisson"], mo["young_Pa"], r2, mo["poisson"])
             dt = critical_time_step(mass / share, inertia / share, r, kn, ks)
             if not dt >= best[0]:

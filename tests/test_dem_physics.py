@@ -95,7 +95,7 @@ def _incline(theta_deg, friction_deg, blocked, steps=20000):
     s.add_wall(plane_mesh(20, 4, 1.0, 0.1, x0=0.0).transformed(rotation=R), m)
     r = 0.01
     n = R @ [0, 0, 1.0]
-    kn = 1e7 * r
+    kn = 4 / 3 * 1e7 * r  # 2 E r E 2r / (E r + E 2r): the wall's side has twice the radius (Yade)
     mass = 4 / 3 * math.pi * r**3 * 1000
     overlap = mass * G * math.cos(th) / kn  # placed at static equilibrium normally
     s.add_spheres([R @ [0.9123, 0.0123, 0.0] + n * (r - overlap)], r, m, blocked=blocked)

@@ -1,0 +1,46 @@
+"""Yade's contact law, checked on every change without Yade: studsim runs the deterministic
+scenes of ``benchmarks/yade_parity.py`` and compares with the traces Yade 2023.02a recorded
+(``tests/fixtures/yade_parity/``).  Nothing in these scenes is chaotic, so the engines agree
+to round-off; the ``edge`` scene checks the one expected difference."""
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("yade_parity", ROOT / "benchmarks" / "yade_parity.py")
+yp = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(yp)
+
+#: largest difference over the trace's largest magnitude; round-off grows with the number of
+#: rotations integrated (oblique: a spinning sphere), stays at ~1e-12 elsewhere
+TOLERANCE = {"press": 1e-9, "slide": 1e-9, "oblique": 1e-7, "damped-fall": 1e-12}
+
+
+@pytest.mark.parametrize("name", list(TOLERANCE))
+def test_studsim_matches_yade(name):
+    y = np.load(yp.FIXTURES / f"{name}.npz")
+    assert str(y["version"]) == "2023.02a"
+    s = yp.run_studsim(yp.scenes()[name])
+    for key in ("pos", "vel", "angvel", "force"):
+        a, b = np.asarray(y[key], float), s[key]
+        assert a.shape == b.shape, key
+        scale = float(np.abs(a).max()) or 1.0
+        assert np.abs(a - b).max() <= TOLERANCE[name] * scale, (name, key, float(np.abs(a - b).max() / scale))
+    if name != "damped-fall":
+        assert np.abs(s["force"]).max() > 0  # the contact happened
+
+
+def test_a_contact_on_a_shared_edge_is_counted_once_by_studsim_twice_by_yade():
+    """Yade's Ig2_Facet_Sphere_ScGeom makes one contact per facet, so a sphere pressed onto the
+    edge two coplanar facets share feels twice the force of a flat face; studsim's
+    closest-feature rule keeps one contact with the surface (the flat-face force)."""
+    y = np.load(yp.FIXTURES / "edge.npz")
+    s = yp.run_studsim(yp.scenes()["edge"])
+    fy, fs = np.asarray(y["force"])[:, 2], s["force"][:, 2]
+    touching = np.abs(fs) > 1e-9
+    assert touching.sum() > 10
+    assert np.allclose(fy[touching], 2.0 * fs[touching], rtol=1e-9)
+    flat = yp.run_studsim(yp.scenes()["press"])["force"][:, 2]
+    assert np.allclose(fs, flat, rtol=1e-12, atol=1e-15)  # the same as a flat face's
