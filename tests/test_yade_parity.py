@@ -42,5 +42,5 @@ def test_a_contact_on_a_shared_edge_is_counted_once_by_studsim_twice_by_yade():
     touching = np.abs(fs) > 1e-9
     assert touching.sum() > 10
     assert np.allclose(fy[touching], 2.0 * fs[touching], rtol=1e-9)
-    flat = yp.run_studsim(yp.scenes()["press"])["force"][:, 2]
+    flat = yp.run_studsim(yp.scenes()["press"])["force"][: len(fs), 2]  # its pressing half
     assert np.allclose(fs, flat, rtol=1e-12, atol=1e-15)  # the same as a flat face's

@@ -245,8 +245,11 @@ def run_figure(path: Path, timeseries: Path, summary: dict, travel: float):
     mkey = key.replace("average", "maximum")
     ax.axhline(summary[key], color="C1", ls="--", lw=1, label=f"average {summary[key]:.4g} {unit}")
     if summary.get("time_of_maximum_s") is not None:
-        ax.plot([summary["time_of_maximum_s"]], [summary[mkey]], "o", color="C3", ms=5,
-                label=f"maximum {summary[mkey]:.4g} {unit}")
+        # the rotation's maximum is of |torque| (App. F): the marker sits on the signed curve
+        t_max = summary["time_of_maximum_s"]
+        y_max = float(np.interp(t_max, rows["phase_time_s"], resisting(rows, rot)[1]))
+        ax.plot([t_max], [y_max], "o", color="C3", ms=5,
+                label=f"maximum{' |torque|' if rot else ''} {summary[mkey]:.4g} {unit}")
     if rot and thesis_reference_applies(summary):
         for k, ls in (("average", ":"), ("maximum", "-.")):
             ax.axhline(THESIS_LAB_ROTATION_NMM[k], color="0.3", ls=ls, lw=1,
