@@ -16,6 +16,7 @@ says the unit is wrong (a stud is 2-60 mm tall and at most 60 mm across).
 """
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -97,8 +98,21 @@ def _section_area(points, z0, z1) -> float:
 
 def load_stud(path, unit: str = "mm", tip: str = "auto", mesh_size_m: float = 1.0e-3) -> SurfaceMesh:
     """The stud of ``path`` in the stud frame [m] (tip at z = 0, axis on z, body above),
-    closed and oriented outward; :class:`StudFileError` when it cannot be a stud."""
+    closed and oriented outward; :class:`StudFileError` when it cannot be a stud.  A file is
+    read (and a CAD file meshed) once per content: the config check, the bracket and the
+    summary ask for the same stud."""
     path = Path(path)
+    try:
+        st = path.stat()
+    except OSError as e:
+        raise StudFileError(f"{path.name}: cannot read it ({e.strerror})") from None
+    m = _load_stud(str(path.resolve()), st.st_mtime_ns, st.st_size, unit, tip, float(mesh_size_m))
+    return SurfaceMesh(m.points.copy(), m.triangles.copy())  # the cached one stays as read
+
+
+@functools.lru_cache(maxsize=16)
+def _load_stud(path_s: str, mtime_ns: int, size: int, unit: str, tip: str, mesh_size_m: float) -> SurfaceMesh:
+    path = Path(path_s)
     if unit not in UNITS_M:
         raise StudFileError(f"unit {unit!r}: choose one of {', '.join(UNITS_M)}")
     scale = UNITS_M[unit]

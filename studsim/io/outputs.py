@@ -60,12 +60,6 @@ def atomic_savez(path: Path, **arrays):
         np.savez(tmp, **arrays)
 
 
-def atomic_pickle(path: Path, obj):
-    import pickle
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        pickle.dump(obj, fh, protocol=pickle.HIGHEST_PROTOCOL)
-
-
 def atomic_savefig(fig, path: Path, dpi: int = 120):
     """Save a matplotlib figure atomically and close it."""
     import matplotlib.pyplot as plt

@@ -63,8 +63,9 @@ def thesis_reference_applies(summary) -> bool:
 
 def draw_resisting(ax, rows, summary, color="C0", label="", raw=True):
     """The resisting torque or force of a run's main phase against time: filtered, with the
-    raw signal behind it; the axis is clipped to the filtered signal, and raw samples beyond
-    it are marked at the edge with their count and extreme in the legend."""
+    raw signal behind it, clipped to the filtered signal's range (padded), raw samples beyond
+    it marked at the edge with their count and extreme in the legend.  Returns (unit, low,
+    high): the range the caller sets the axis to (over all it draws)."""
     torque = summary["kind"] == "rotation"
     r, f = resisting(rows, torque)
     t = rows["phase_time_s"]
@@ -81,10 +82,7 @@ def draw_resisting(ax, rows, summary, color="C0", label="", raw=True):
                     label=f"{label + ': ' if label else ''}{int(out.sum())} raw samples off the axis "
                           f"(extreme {worst:.4g} {unit})")
     ax.plot(t, f, color=color, lw=1.6, label=f"{label + ': ' if label else ''}filtered (20 Hz)")
-    a, b = ax.get_ylim() if getattr(ax, "studsim_clipped", False) else (lo, hi)
-    ax.set_ylim(min(a, lo), max(b, hi))
-    ax.studsim_clipped = True
-    return unit
+    return unit, lo, hi
 
 
 def read_reference(path: Path):
@@ -113,27 +111,32 @@ def timeseries_figure(run_dirs, references=(), out: Path | None = None):
         raise UserError(f"studsim plot: {why}; plot them apart")
     names = labels(run_dirs, configs)
     fig, ax = plt.subplots(figsize=(8, 5.2))
-    unit, summary = None, None
+    unit, summary, lo, hi = None, None, np.inf, -np.inf
     for k, d in enumerate(run_dirs):
         summary, data = _read_run(d)
-        unit = draw_resisting(ax, _main_rows(summary, data), summary, f"C{k}", names[k], raw=len(run_dirs) == 1)
+        unit, a, b = draw_resisting(ax, _main_rows(summary, data), summary, f"C{k}", names[k],
+                                    raw=len(run_dirs) == 1)
+        lo, hi = min(lo, a), max(hi, b)
     c = configs[-1]
+    travel = None
     if summary and c:
-        summary = {**summary, "_travel": c.get("protocol.rotation_deg") if summary["kind"] == "rotation"
-                   else 1e3 * c.get("protocol.push_travel_m", 0.0)}
+        travel = c.get("protocol.rotation_deg") if summary["kind"] == "rotation" else \
+            1e3 * c.get("protocol.push_travel_m", 0.0)
     for j, r in enumerate(references):
         t, v, name = read_reference(Path(r))
         ax.plot(t, v, color="k", ls=["--", ":", "-."][j % 3], lw=1.4, label=f"{Path(r).stem} ({name})")
-        a, b = ax.get_ylim()
-        ax.set_ylim(min(a, float(np.nanmin(v))), max(b, 1.05 * float(np.nanmax(v))))
-    _finish_axes(ax, summary, unit)
+        lo, hi = min(lo, float(np.nanmin(v))), max(hi, 1.05 * float(np.nanmax(v)))
+    ax.set_ylim(lo, hi)
+    _finish_axes(ax, summary, unit, travel)
     fig.tight_layout()
     if out:
         atomic_savefig(fig, out, dpi=120)
     return out
 
 
-def _finish_axes(ax, summary, unit):
+def _finish_axes(ax, summary, unit, travel=None):
+    """Labels, grid, legend; with ``travel`` (the main phase's angle [deg] or push travel
+    [mm]) a top axis in it."""
     rot = summary["kind"] == "rotation"
     ax.set_xlabel("time [s]")
     ax.set_ylabel(f"resisting {'torque' if rot else 'force'} [{unit}]")
@@ -141,9 +144,8 @@ def _finish_axes(ax, summary, unit):
     main = ph.get("rotate") or ph.get("push")
     if main:  # the angle (rotation) or travel (push) on the top axis: both phases run at a constant rate
         dur = main["steps"] * main["dt_s"]
-        total = summary.get("_travel")
-        if total:
-            ax2 = ax.secondary_xaxis("top", functions=(lambda t: t * total / dur, lambda a: a * dur / total))
+        if travel:
+            ax2 = ax.secondary_xaxis("top", functions=(lambda t: t * travel / dur, lambda a: a * dur / travel))
             ax2.set_xlabel("rotation angle [deg]" if rot else "push travel [mm]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3, frameon=False)
@@ -240,7 +242,7 @@ def run_figure(path: Path, timeseries: Path, summary: dict, travel: float):
     ax = axes[0, 0]
     rows = _main_rows(summary, data)
     rot = summary["kind"] == "rotation"
-    unit = draw_resisting(ax, rows, summary)
+    unit, lo_y, hi_y = draw_resisting(ax, rows, summary)
     key = "average_torque_Nmm" if rot else "average_force_N"
     mkey = key.replace("average", "maximum")
     ax.axhline(summary[key], color="C1", ls="--", lw=1, label=f"average {summary[key]:.4g} {unit}")
@@ -254,13 +256,13 @@ def run_figure(path: Path, timeseries: Path, summary: dict, travel: float):
         for k, ls in (("average", ":"), ("maximum", "-.")):
             ax.axhline(THESIS_LAB_ROTATION_NMM[k], color="0.3", ls=ls, lw=1,
                        label=f"thesis lab {k} (App. D) {THESIS_LAB_ROTATION_NMM[k]} {unit}")
-        lo_y, hi_y = ax.get_ylim()
-        ax.set_ylim(lo_y, max(hi_y, 1.08 * THESIS_LAB_ROTATION_NMM["maximum"]))
+        hi_y = max(hi_y, 1.08 * THESIS_LAB_ROTATION_NMM["maximum"])
+    ax.set_ylim(lo_y, hi_y)
     what = summary["shape"] + " studs, " + ("rotation" if rot else f"push ({summary.get('push_direction')})")
     fig.suptitle(f"{what}: seed {summary.get('seed', '?')}, {summary['spheres']} spheres, "
                  f"{summary['infill_density_kg_m3'] if 'infill_density_kg_m3' in summary else '?'} kg/m3 infill",
                  fontsize=10)
-    _finish_axes(ax, {**summary, "_travel": travel}, unit)
+    _finish_axes(ax, summary, unit, travel)
     if lower:
         lo = data[data["phase"] == 0]
         ax2 = axes[0, 1]

@@ -220,7 +220,8 @@ def _can_resume(out: Path, cfg: dict) -> bool:
     """Whether the run into ``out`` left a checkpoint (``<out>.partial/``) written with this
     very configuration."""
     from ..config import to_toml
-    staging = out.with_name(out.name + ".partial")
+    from ..io.rundir import staging_of
+    staging = staging_of(out)
     try:
         return (staging / "checkpoint.npz").is_file() and \
             (staging / "config.resolved.toml").read_text() == to_toml(cfg)
