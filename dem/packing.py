@@ -17,6 +17,7 @@ import numpy as np
 
 from geometry.mesh import SurfaceMesh
 
+from .grains import GrainSizes
 from .materials import FrictMat
 
 
@@ -30,29 +31,35 @@ def region_box_mesh(lo, hi) -> SurfaceMesh:
     return SurfaceMesh(p, outward[:, ::-1].copy())
 
 
-def random_positions(lo, hi, radius: float, n: int, seed: int, max_tries: int = 200) -> np.ndarray:
-    """``n`` non-overlapping centres of spheres of ``radius`` inside [lo, hi] (RSA).
+def random_positions(lo, hi, radius, n: int, seed: int, max_tries: int = 200) -> np.ndarray:
+    """``n`` non-overlapping centres of spheres of ``radius`` (a number, or one radius per
+    sphere, placed in that order: largest first packs best) inside [lo, hi] (RSA).
     Raises ValueError if the region cannot take them."""
     rng = np.random.default_rng(seed)
-    lo = np.asarray(lo, float) + radius
-    hi = np.asarray(hi, float) - radius
-    if np.any(hi <= lo):
+    radii = np.broadcast_to(np.asarray(radius, float), (n,))
+    rmax = float(radii.max()) if n else 0.0
+    lo = np.asarray(lo, float)
+    hi = np.asarray(hi, float)
+    lo_c, hi_c = lo + rmax, hi - rmax  # where the largest sphere's centre may lie (the grid's extent)
+    if np.any(hi_c <= lo_c):
         raise ValueError("region is thinner than one sphere")
-    cell = 2.0 * radius
-    dims = np.maximum(1, np.ceil((hi - lo) / cell).astype(int))
+    cell = 2.0 * rmax
+    dims = np.maximum(1, np.ceil((hi_c - lo_c) / cell).astype(int))
     grid: dict[tuple, list[int]] = {}
     pts = np.empty((n, 3))
     k = 0
     tries = 0
     while k < n:
-        c = lo + rng.random(3) * (hi - lo)
-        key = tuple(np.minimum(((c - lo) / cell).astype(int), dims - 1))
+        r = radii[k]
+        lo_k, hi_k = lo + r, hi - r
+        c = lo_k + rng.random(3) * (hi_k - lo_k)
+        key = tuple(np.minimum(np.maximum(((c - lo_c) / cell).astype(int), 0), dims - 1))
         ok = True
         for dx in (-1, 0, 1):
             for dy in (-1, 0, 1):
                 for dz in (-1, 0, 1):
                     for j in grid.get((key[0] + dx, key[1] + dy, key[2] + dz), ()):
-                        if np.sum((pts[j] - c) ** 2) < cell * cell:
+                        if np.sum((pts[j] - c) ** 2) < (r + radii[j]) * (r + radii[j]):
                             ok = False
                             break
                     if not ok:
@@ -75,16 +82,28 @@ def random_positions(lo, hi, radius: float, n: int, seed: int, max_tries: int = 
 
 def grow_pack(lo, hi, radius: float, fraction: float, seed: int, material: FrictMat,
               stages: int = 12, steps_per_stage: int = 400, progress=None):
-    """Random dense packing of equal spheres in the box [lo, hi] by radius growth.
+    """Random dense packing of equal spheres in the box [lo, hi] by radius growth
+    (:func:`grow_pack_grains` with one radius).  Returns (centres (n, 3), achieved fraction)."""
+    pts, _, frac = grow_pack_grains(lo, hi, GrainSizes(radius_m=radius), fraction, seed, material, stages,
+                                    steps_per_stage, progress)
+    return pts, frac
 
-    ``fraction``: target solid fraction (the number of spheres is
-    round(fraction V / (4/3 pi r^3))).  Returns (centres (n, 3), achieved fraction).
-    """
+
+def grow_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, material: FrictMat,
+                     stages: int = 12, steps_per_stage: int = 400, progress=None):
+    """Random dense packing of ``grains`` in the box [lo, hi] by radius growth.
+
+    ``fraction``: target solid fraction (the number of spheres is fraction V over the
+    grains' mean volume; their radii drawn from ``seed``, largest first).  RSA at half size,
+    then the radii grow in ``stages`` to full size with frictionless contacts, no gravity
+    and heavy damping inside the region's six walls.  Returns (centres (n, 3), radii (n,),
+    achieved fraction)."""
     from .scene import Scene
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
     vol = float(np.prod(hi - lo))
-    n = int(round(fraction * vol / (4.0 / 3.0 * math.pi * radius**3)))
+    n = grains.count_for(vol, fraction)
+    radius = grains.radius_m if grains.monodisperse else grains.sample_radii(n, seed)
     s0 = 0.5
     pts = random_positions(lo, hi, s0 * radius, n, seed)
     sc = Scene(gravity_m_s2=(0, 0, 0), damping=0.7)
@@ -93,7 +112,7 @@ def grow_pack(lo, hi, radius: float, fraction: float, seed: int, material: Frict
     sc.add_wall(region_box_mesh(lo, hi), m, name="region")
     sc.add_spheres(pts, s0 * radius, m)
     sc.set_time_step(0.2 * sc.rayleigh_time_step())
-    dt_full = 0.2 * _rayleigh_for(radius, material)
+    dt_full = 0.2 * _rayleigh_for(grains.r_min, material)
     for k in range(1, stages + 1):
         s = s0 + (1.0 - s0) * k / stages
         sc.radius[:] = s * radius
@@ -105,21 +124,30 @@ def grow_pack(lo, hi, radius: float, fraction: float, seed: int, material: Frict
         if progress:
             progress(k, stages)
     sc.run(steps_per_stage)
-    achieved = n * 4.0 / 3.0 * math.pi * radius**3 / vol
-    return sc.pos.copy(), achieved
+    radii = np.broadcast_to(np.asarray(radius, float), (n,)).copy()
+    return sc.pos.copy(), radii, _solid_volume(grains, radii) / vol
 
 
 def cut_pack(lo, hi, radius: float, fraction: float, seed: int, material: FrictMat, margin_xy_radii: float = 2.0,
              margin_z_radii: float = 6.0, progress=None):
+    """A packing of equal spheres cut out of a larger one (:func:`cut_pack_grains` with one
+    radius).  Returns (centres (n, 3), solid fraction of the kept spheres over the region)."""
+    pts, _, frac = cut_pack_grains(lo, hi, GrainSizes(radius_m=radius), fraction, seed, material, margin_xy_radii,
+                                   margin_z_radii, progress)
+    return pts, frac
+
+
+def cut_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, material: FrictMat,
+                    margin_xy_radii: float = 2.0, margin_z_radii: float = 6.0, progress=None):
     """A packing cut out of a larger one, as Yade's ``pack.randomDensePack`` does (thesis App. H):
-    a random packing of solid fraction ``fraction`` is grown (:func:`grow_pack`) in the region
+    a random packing of solid fraction ``fraction`` is grown (:func:`grow_pack_grains`) in the region
     [lo, hi] enlarged by ``margin_xy_radii`` radii at the sides and ``margin_z_radii`` radii below
-    and above, and the spheres lying wholly inside [lo, hi] are kept.  The walls of the growth
-    region layer the spheres next to them; the layering dies out within about three diameters,
-    so the default vertical margin keeps a thin bed clear of it (the sides of the kept region
-    are the box walls, which layer the bed anyway).  The kept spheres fill the region at ``fraction`` in its
-    interior, with no layering at its faces (a cut is not a wall) and an emptier shell one
-    radius deep at each face, where the spheres that crossed it were dropped.
+    and above (radii: the largest grain's), and the spheres lying wholly inside [lo, hi] are kept.
+    The walls of the growth region layer the spheres next to them; the layering dies out within
+    about three diameters, so the default vertical margin keeps a thin bed clear of it (the sides of
+    the kept region are the box walls, which layer the bed anyway).  The kept spheres fill the region
+    at ``fraction`` in its interior, with no layering at its faces (a cut is not a wall) and an
+    emptier shell one radius deep at each face, where the spheres that crossed it were dropped.
 
     With the thesis's region (212.3 x 212.3 x 25 mm, r = 4 mm) Yade 2023's
     ``randomDensePack(inAlignedBox(...), spheresInCell=2732, radius=.004)`` keeps 1486 spheres,
@@ -129,15 +157,20 @@ def cut_pack(lo, hi, radius: float, fraction: float, seed: int, material: FrictM
     keeps 1482, 1498 and 1499 spheres for seeds 1-3, and after the thesis's 8000 settling steps
     at 15220 kg/m3 both Yade and this DEM level the bed at 16.9 mm (Yade's own packing: 16.95 mm
     in Yade, 17.06 mm here).
-    Returns (centres (n, 3), solid fraction of the kept spheres over the whole region)."""
+    Returns (centres (n, 3), radii (n,), solid fraction of the kept spheres over the whole region)."""
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
-    m = np.array([margin_xy_radii, margin_xy_radii, margin_z_radii]) * radius
-    pts, _ = grow_pack(lo - m, hi + m, radius, fraction, seed, material, progress=progress)
-    keep = np.all((pts >= lo + radius) & (pts <= hi - radius), axis=1)
-    pts = pts[keep]
-    frac = len(pts) * 4.0 / 3.0 * math.pi * radius**3 / float(np.prod(hi - lo))
-    return pts, frac
+    m = np.array([margin_xy_radii, margin_xy_radii, margin_z_radii]) * grains.r_max
+    pts, radii, _ = grow_pack_grains(lo - m, hi + m, grains, fraction, seed, material, progress=progress)
+    keep = np.all((pts >= lo + radii[:, None]) & (pts <= hi - radii[:, None]), axis=1)
+    pts, radii = pts[keep], radii[keep]
+    return pts, radii, _solid_volume(grains, radii) / float(np.prod(hi - lo))
+
+
+def _solid_volume(grains: GrainSizes, radii) -> float:
+    if grains.monodisperse:  # n x one sphere's volume, as the monodisperse packings always summed it
+        return len(radii) * 4.0 / 3.0 * math.pi * grains.radius_m ** 3
+    return float(np.sum(4.0 / 3.0 * math.pi * np.asarray(radii) ** 3))
 
 
 PACKING_HEADER = "x_m,y_m,z_m,radius_m"

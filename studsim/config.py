@@ -25,6 +25,7 @@ CHOICES = {
     "protocol.push_direction": ("two-stud", "three-stud"),
     "protocol.start": ("bed-top", "light-contact", "height"),
     "bed.packing": ("cut", "grow", "file"),
+    "bed.size_distribution": ("monodisperse", "table-3.1", "sieve"),
     "grass.mode": ("none", "rigid", "flexible"),
     "coupling.scheme": ("none", "rigid", "explicit", "implicit"),
     "coupling.fallback": ("none", "implicit"),
@@ -35,7 +36,7 @@ POSITIVE = {
     "young_Pa", "poisson", "density_kg_m3", "radius_m", "box_inside_m", "box_wall_height_m",
     "fill_height_m", "packing_fraction", "ring_radius_m", "mesh_size_m", "curvature_points",
     "lower_speed_m_s", "rotation_deg", "rotation_rate_deg_s", "push_speed_m_s", "push_travel_m",
-    "fast_factor", "time_step_factor", "settle_ke_per_sphere_J", "wall_travel_fraction",
+    "fast_factor", "time_scale", "time_step_factor", "settle_ke_per_sphere_J", "wall_travel_fraction",
     "skin_fraction", "sample_rate_hz", "filter_cutoff_hz", "filter_order", "checkpoint_interval_s",
     "settle_steps_max", "chunk_steps", "pile_height_m", "outlet_radius_m", "funnel_top_radius_m",
     "funnel_height_m", "spheres", "floor_size_m", "max_steps",
@@ -55,7 +56,8 @@ RANGES = {"lean_deg": (0.0, 45.0), "poisson_continuum": (0.0, 0.4999), "damping"
           "seed": (0, 2**32 - 1),  # numpy's seed range
           # a wall faster than this is no longer a stud in turf (a 35 mm reach at 1e6 deg/s moves at 611 m/s)
           "lower_speed_m_s": (0.0, 1000.0), "push_speed_m_s": (0.0, 1000.0), "rotation_rate_deg_s": (0.0, 1e6),
-          "turn_deg": (0.0, 360.0), "rolling_friction": (0.0, 1.0), "mass_scaling": (1.0, 1e6)}
+          "turn_deg": (0.0, 360.0), "time_scale": (1e-3, 1e4),
+          "coarse_graining": (1e-3, 1e3), "rolling_friction": (0.0, 1.0), "mass_scaling": (1.0, 1e6)}
 
 
 def defaults() -> dict:
@@ -126,9 +128,20 @@ def _coerce(src, key, value, default):
         if not isinstance(value, str):
             raise UserError(f"{src}: key '{key}' = {value!r}: expected a string")
         return value
-    if isinstance(default, list):  # studs.layout: rows of 2 or 3 numbers
-        return _coerce_rows(src, key, value)
+    if isinstance(default, list):  # studs.layout: rows of 2 or 3 numbers; the sieve table: numbers
+        return _coerce_numbers(src, key, value) if key in NUMBER_LISTS else _coerce_rows(src, key, value)
     raise UserError(f"{src}: key '{key}': unsupported value {value!r}")  # pragma: no cover
+
+
+NUMBER_LISTS = {"bed.sieve_openings_mm", "bed.sieve_retained"}
+
+
+def _coerce_numbers(src, key, value):
+    """A list of finite numbers as floats."""
+    if not (isinstance(value, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                            and math.isfinite(x) for x in value)):
+        raise UserError(f"{src}: key '{key}' = {value!r}: expected a list of finite numbers")
+    return [float(x) for x in value]
 
 
 def _coerce_rows(src, key, value):
@@ -334,9 +347,16 @@ def stud_reach_m(cfg) -> float:
 def validate(cfg: dict, src: str):
     """Cross-key checks that need more than one value."""
     b, p, st = cfg["bed"], cfg["protocol"], cfg["studs"]
-    if b["radius_m"] * 2 >= b["fill_height_m"]:
-        raise UserError(f"{src}: key 'bed.radius_m' = {b['radius_m']}: a sphere does not fit in the "
-                        f"fill height {b['fill_height_m']} m")
+    from .specs import grains
+    gs = grains(cfg, src)
+    if gs.r_max * 2 >= b["fill_height_m"]:
+        what = f"'bed.radius_m' = {b['radius_m']}" if gs.monodisperse else \
+            f"'bed.size_distribution' = {b['size_distribution']!r} (largest grain {2e3 * gs.r_max:.3g} mm)"
+        raise UserError(f"{src}: key {what}: a sphere does not fit in the fill height {b['fill_height_m']} m")
+    if not gs.monodisperse and (b["packing"] == "file" or p["kind"] == "angle-of-repose"):
+        raise UserError(f"{src}: key 'bed.size_distribution' = {b['size_distribution']!r}: "
+                        + ("a packing file gives its own radii" if b["packing"] == "file" else
+                           "the funnel test pours spheres of bed.radius_m") + "; use \"monodisperse\"")
     if p["lower_depth_m"] >= b["fill_height_m"]:
         raise UserError(f"{src}: key 'protocol.lower_depth_m' = {p['lower_depth_m']}: the stud would go deeper "
                         f"than the bed (fill height {b['fill_height_m']} m)")

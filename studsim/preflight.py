@@ -21,6 +21,8 @@ from dem.contact_physics import WALL_RADIUS_FACTOR
 from dem.materials import contact_stiffness, critical_time_step, rayleigh_time_step
 
 from .errors import UserError
+from .rates import lowering_speed_m_s, rotation_rate_rad_s
+from .specs import grains
 
 #: memory per sphere [bytes], an upper estimate: the scene's arrays (position, velocity,
 #: spin, force, torque, mass, inertia, flags: ~0.2 kB), the pair list with its contact
@@ -55,14 +57,23 @@ def expected_spheres(cfg, packing_radii=None) -> float:
         return 0.0
     if packing_radii is not None:
         return float(len(packing_radii))
-    r, L, H, f = (np.float64(b[k]) for k in ("radius_m", "box_inside_m", "fill_height_m", "packing_fraction"))
+    gs = grains(cfg)
+    L, H, f = (np.float64(b[k]) for k in ("box_inside_m", "fill_height_m", "packing_fraction"))
+    r = np.float64(gs.r_max)
     with np.errstate(all="ignore"):
         if b["packing"] == "cut":  # the growth region: 2 radii wider at the sides, 6 deeper and higher
             vol = (L + 4 * r) ** 2 * (H + 12 * r)
         else:
             vol = L * L * H
     with np.errstate(all="ignore"):
-        return float(f * vol / (4.0 / 3.0 * math.pi * r**3))
+        return float(f * vol / _grain_volume(gs))
+
+
+def _grain_volume(gs) -> float:
+    """A grain's mean volume [m3] (one sphere's, monodisperse)."""
+    r = np.float64(gs.radius_m)
+    with np.errstate(all="ignore"):
+        return float(4.0 / 3.0 * math.pi * r**3) if gs.monodisperse else gs.mean_volume_m3()
 
 
 def expected_kept_spheres(cfg) -> float:
@@ -71,8 +82,11 @@ def expected_kept_spheres(cfg) -> float:
     b = cfg["bed"]
     if b["packing"] != "cut" or cfg["protocol"]["kind"] == "angle-of-repose":
         return expected_spheres(cfg)
-    r, L, H, f = b["radius_m"], b["box_inside_m"], b["fill_height_m"], b["packing_fraction"]
-    return f * max(L - 2 * r, 0.0) ** 2 * max(H - 2 * r, 0.0) / (4.0 / 3.0 * math.pi * r**3)
+    gs = grains(cfg)
+    r, L, H, f = gs.r_max, b["box_inside_m"], b["fill_height_m"], b["packing_fraction"]
+    if not gs.monodisperse:  # the shell a cut leaves empty is about the mean grain's
+        r = (3.0 * gs.mean_volume_m3() / (4.0 * math.pi)) ** (1.0 / 3.0)
+    return f * max(L - 2 * r, 0.0) ** 2 * max(H - 2 * r, 0.0) / _grain_volume(gs)
 
 
 def infill_time_step(cfg, r_min: float) -> float:
@@ -106,13 +120,15 @@ def check(cfg, src: str, packing_radii=None):
     """Refuse (UserError, one line) a config whose run would be impossible, endless or too big."""
     b, s, p, rec = cfg["bed"], cfg["solver"], cfg["protocol"], cfg["record"]
     _check_threads(s, src)
-    r_min = float(np.min(packing_radii)) if packing_radii is not None else b["radius_m"]
+    r_min = float(np.min(packing_radii)) if packing_radii is not None else grains(cfg, src).r_min
     n_sph = expected_spheres(cfg, packing_radii)
     mem = n_sph * BYTES_PER_SPHERE
     limit = memory_limit_bytes(cfg)
     if not mem <= limit:
         many = f"about {n_sph:.3g} spheres" if math.isfinite(n_sph) else "more spheres than can be counted"
-        raise UserError(f"{src}: the bed would hold {many} (bed.radius_m = {b['radius_m']}, "
+        size = (f"bed.radius_m = {b['radius_m']}" if b["size_distribution"] == "monodisperse" else
+                f"bed.size_distribution = {b['size_distribution']!r}, bed.coarse_graining = {b['coarse_graining']}")
+        raise UserError(f"{src}: the bed would hold {many} ({size}, "
                         f"bed.box_inside_m = {b['box_inside_m']}, bed.fill_height_m = {b['fill_height_m']}), "
                         f"needing {mem / 2**30:.3g} GiB, above solver.max_memory_GiB ({limit / 2**30:.3g} GiB); "
                         "raise that key if the machine has the memory")
@@ -163,14 +179,14 @@ def planned_phases(cfg, dt_rayleigh: float, r_min: float):
             return float(np.float64(duration) / d)
 
     out = []
-    v = p["lower_speed_m_s"] * (p["fast_factor"] if p["fast"] else 1.0)
+    v = lowering_speed_m_s(p)
     if p["lower_depth_m"] > 0:
         dur = p["lower_depth_m"] / v
         key = "protocol.lower_speed_m_s" if dur > 1.0 else "protocol.lower_depth_m"
         out.append(("lowering", key, p["lower_speed_m_s"] if dur > 1.0 else p["lower_depth_m"],
                     steps(dur, v), dur))
     if p["kind"] == "rotation":
-        w = math.radians(p["rotation_rate_deg_s"])
+        w = rotation_rate_rad_s(p)
         from .config import stud_reach_m
         reach = stud_reach_m(cfg)  # the studs' farthest point from the axis, at most
         dur = math.radians(p["rotation_deg"]) / w

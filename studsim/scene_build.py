@@ -14,12 +14,12 @@ import math
 import numpy as np
 
 from dem.materials import rayleigh_time_step
-from dem.packing import bed_top, cut_pack, grow_pack, load_packing, settle, volume_below
+from dem.packing import bed_top, cut_pack_grains, grow_pack_grains, load_packing, settle, volume_below
 from dem.scene import Scene
 from geometry.builders import box_surface
 
 from .errors import UserError
-from .specs import fibre_set, material
+from .specs import fibre_set, grains, material
 
 #: material ids of every case scene, in the order :func:`base_scene` adds them
 INFILL, STEEL, FIBRE = 0, 1, 2
@@ -35,10 +35,10 @@ def time_step_for(scene: Scene, cfg, wall_speed_m_s: float) -> tuple[float, str]
         rmin = float(scene.radius.min())
     else:  # bare fibres: the step the infill would have (same sub-cycling as a grass+infill run)
         m = cfg["materials"]["infill"]
-        rmin = cfg["bed"]["radius_m"]
+        rmin = grains(cfg).r_min
         dt_r = s["time_step_factor"] * rayleigh_time_step(np.array([rmin]), np.array([m["density_kg_m3"]]),
                                                            np.array([m["young_Pa"]]), np.array([m["poisson"]]))
-    reason = f"{s['time_step_factor']} x Rayleigh time step"
+    reason = f"{s['time_step_factor']} x Rayleigh time step (smallest grain, r = {rmin * 1e3:.4g} mm)"
     dt = dt_r
     if wall_speed_m_s > 0:
         dt_w = s["wall_travel_fraction"] * rmin / wall_speed_m_s
@@ -57,7 +57,7 @@ def domain_of(cfg):
     """The box interior grown by two radii (top: the wall height plus two radii): a sphere
     thrown out of it is frozen and counted lost (reported in the summary)."""
     b = cfg["bed"]
-    m = 2.0 * b["radius_m"]
+    m = 2.0 * grains(cfg).r_max
     h = b["box_inside_m"] / 2 + m
     return (np.array([-h, -h, -m]), np.array([h, h, b["box_wall_height_m"] + m]))
 
@@ -96,10 +96,12 @@ def build_bed(cfg, progress=None, src: str = "config"):
         pts, radii = load_packing(b["packing_file"])
         frac = float(np.sum(4.0 / 3.0 * math.pi * radii**3)) / (L * L * b["fill_height_m"])
     else:
-        pack = cut_pack if b["packing"] == "cut" else grow_pack
-        pts, frac = pack((-L / 2, -L / 2, z0), (L / 2, L / 2, z0 + b["fill_height_m"]), b["radius_m"],
-                         b["packing_fraction"], s["seed"], scene.materials[INFILL])
-        radii = b["radius_m"]
+        pack = cut_pack_grains if b["packing"] == "cut" else grow_pack_grains
+        gs = grains(cfg, src)
+        pts, radii, frac = pack((-L / 2, -L / 2, z0), (L / 2, L / 2, z0 + b["fill_height_m"]), gs,
+                                b["packing_fraction"], s["seed"], scene.materials[INFILL])
+        if gs.monodisperse:
+            radii = gs.radius_m
     from .preflight import check_bed_depth
     vol = float(np.sum(4.0 / 3.0 * math.pi * np.broadcast_to(radii, (len(pts),)) ** 3))
     check_bed_depth(cfg, src, vol, z0)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from coupling.settings import CouplingSettings
+from dem.grains import TABLE_3_1_OPENINGS_MM, TABLE_3_1_RETAINED_G, GrainSizes, sieve_curve
 from dem.materials import FrictMat
 from geometry.builders import AssemblySpec, BracketSpec
 
@@ -17,6 +18,21 @@ from .errors import UserError
 #: the push directions of the thesis's two push cases (section 3.3): two studs lead (+x),
 #: or one stud leads and two trail (+y)
 PUSH_DIRECTIONS = {"two-stud": np.array([1.0, 0.0, 0.0]), "three-stud": np.array([0.0, 1.0, 0.0])}
+
+
+def grains(cfg, src: str = "config") -> GrainSizes:
+    """The bed's grain sizes (``bed.size_distribution``, ``bed.coarse_graining``; :mod:`dem.grains`)."""
+    b = cfg["bed"]
+    kind, k = b["size_distribution"], b["coarse_graining"]
+    if kind == "monodisperse":
+        return GrainSizes(radius_m=b["radius_m"] * k, scale=k)
+    if kind == "table-3.1":
+        return sieve_curve(TABLE_3_1_OPENINGS_MM, TABLE_3_1_RETAINED_G, k, "table-3.1")
+    try:
+        return sieve_curve(b["sieve_openings_mm"], b["sieve_retained"], k, "sieve")
+    except ValueError as e:
+        raise UserError(f"{src}: keys 'bed.sieve_openings_mm' = {b['sieve_openings_mm']!r} and 'bed.sieve_retained' = "
+                        f"{b['sieve_retained']!r}: {e}") from None
 
 
 def material(cfg, name: str) -> FrictMat:

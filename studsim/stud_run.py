@@ -37,7 +37,8 @@ from .io.rundir import RunFolder, crash_point
 from .io.log import logger, run_log
 from .io.progress import Progress
 from .scene_build import STEEL, base_scene, build_bed, light_contact, settled_fraction, time_step_for
-from .specs import PUSH_DIRECTIONS
+from .rates import lowering_speed_m_s, motion_summary, rotation_rate_rad_s, time_scale
+from .specs import PUSH_DIRECTIONS, grains
 
 #: layout of a run checkpoint (``checkpoint.npz``): the run's own ``meta`` and records
 #: beside the scene's state (:meth:`dem.scene.Scene.to_state`) under ``scene.``, and a
@@ -57,6 +58,7 @@ class Phase:
     velocity: np.ndarray
     omega: np.ndarray
     dt_limit: str = ""
+    speed_m_s: float = 0.0          # the fastest wall point's speed [m/s] (the inertial number's)
 
 
 @dataclass
@@ -75,25 +77,26 @@ class RunState:
 
 
 def plan_phases(scene: Scene, cfg, stud_wall: int) -> list[Phase]:
-    """The driven phases of the protocol (lowering, then rotation or push), each with its dt."""
+    """The driven phases of the protocol (lowering, then rotation or push), each with its dt
+    (``protocol.time_scale`` applied: :mod:`studsim.rates`)."""
     p = cfg["protocol"]
-    lower_v = p["lower_speed_m_s"] * (p["fast_factor"] if p["fast"] else 1.0)
+    lower_v = lowering_speed_m_s(p)
     phases = []
     if p["lower_depth_m"] > 0:
         dt, why = time_step_for(scene, cfg, lower_v)
         n = int(round(p["lower_depth_m"] / lower_v / dt))
-        phases.append(Phase("lower", n, dt, np.array([0.0, 0.0, -lower_v]), np.zeros(3), why))
+        phases.append(Phase("lower", n, dt, np.array([0.0, 0.0, -lower_v]), np.zeros(3), why, lower_v))
     if p["kind"] == "rotation":
-        w = math.radians(p["rotation_rate_deg_s"])
+        w = rotation_rate_rad_s(p)
         rmax = float(np.max(np.linalg.norm(scene.wall_vertices(stud_wall)[:, :2], axis=1)))
         dt, why = time_step_for(scene, cfg, w * rmax)
         n = int(round(math.radians(p["rotation_deg"]) / w / dt))
-        phases.append(Phase("rotate", n, dt, np.zeros(3), np.array([0.0, 0.0, w]), why))
+        phases.append(Phase("rotate", n, dt, np.zeros(3), np.array([0.0, 0.0, w]), why, w * rmax))
     else:
         d = PUSH_DIRECTIONS[p["push_direction"]]
         dt, why = time_step_for(scene, cfg, p["push_speed_m_s"])
         n = int(round(p["push_travel_m"] / p["push_speed_m_s"] / dt))
-        phases.append(Phase("push", n, dt, d * p["push_speed_m_s"], np.zeros(3), why))
+        phases.append(Phase("push", n, dt, d * p["push_speed_m_s"], np.zeros(3), why, p["push_speed_m_s"]))
     return phases
 
 
@@ -394,7 +397,9 @@ def series(phases, state, cfg):
         n = len(F)
         tp = ph.dt * np.arange(1, n + 1)
         fs = 1.0 / ph.dt
-        filt = lambda y: pp.lowpass(y, fs, rec["filter_cutoff_hz"], rec["filter_order"])  # noqa: E731
+        # a quasi-static signal is a function of the travel: the cut-off moves with the time scale
+        cut = rec["filter_cutoff_hz"] * time_scale(cfg["protocol"], ph.name)
+        filt = lambda y: pp.lowpass(y, fs, cut, rec["filter_order"])  # noqa: E731
         d = {"time_s": t0 + tp, "phase_time_s": tp, "dt": ph.dt, "F": F, "T": T,
              "depth_m": None, "angle_deg": None, "displacement_m": None}
         if ph.name == "lower":
@@ -432,7 +437,8 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         if ph.name not in S:
             continue
         d = S[ph.name]
-        step = max(1, int(round(1.0 / (rec["sample_rate_hz"] * ph.dt))))
+        rate_hz = rec["sample_rate_hz"] * time_scale(cfg["protocol"], ph.name)  # rows per unit of travel kept
+        step = max(1, int(round(1.0 / (rate_hz * ph.dt))))
         idx = np.arange(step - 1, len(d["time_s"]), step)
         nan = np.full(len(idx), np.nan)
         cols["phase"].append(np.full(len(idx), code))
@@ -458,13 +464,16 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
     d = S[main]
     if main == "rotate":
         m = pp.rotation_metrics(d["phase_time_s"], d["resist_filt"])
+        rate_deg_s = math.degrees(rotation_rate_rad_s(cfg["protocol"]))
         metrics = {"average_torque_Nmm": m["average"], "maximum_torque_Nmm": m["maximum"],
-                   "time_of_maximum_s": m["time_of_maximum_s"],
+                   "time_of_maximum_s": m["time_of_maximum_s"], "angle_of_maximum_deg": m["time_of_maximum_s"] * rate_deg_s,
                    # what the lowering leaves on the studs: a large value is a jam that the
                    # rotation works off, and it sets the maximum (docs/study-stud-shapes.md)
                    "start_torque_Nmm": float(d["resist_filt"][0]) if len(d["resist_filt"]) else None}
-        sl = pp.slopes(d["phase_time_s"], d["resist_filt"], rec["slope_split_s"])
+        # Table 4.1's split at 2 s of the thesis's 1 deg/s is a split at 2 degrees at any time scale
+        sl = pp.slopes(d["phase_time_s"], d["resist_filt"], rec["slope_split_s"] / time_scale(cfg["protocol"], "rotate"))
         metrics.update({k.replace("_per_s", "_Nmm_per_s"): v for k, v in sl.items()})
+        metrics.update({k.replace("_per_s", "_Nmm_per_deg"): v / rate_deg_s for k, v in sl.items()})
     else:
         m = pp.push_metrics(d["phase_time_s"], d["resist_filt"])
         metrics = {"average_force_N": m["average"], "maximum_force_N": m["maximum"],
@@ -491,6 +500,15 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         "filter": {"kind": "Butterworth low-pass, zero phase (filtfilt)", "order": rec["filter_order"],
                    "cutoff_hz": rec["filter_cutoff_hz"]},
     }
+    summary["motion"], warnings = motion_summary(
+        phases, cfg["protocol"], state.bed_level_m, state.bed_top_m, state.bed_fraction,
+        grains(cfg).d50_m, cfg["materials"]["infill"]["density_kg_m3"])
+    for w_ in warnings:
+        logger.warning(w_)
+    summary["warnings"] = warnings
+    summary["inertial_number"] = summary["motion"]["phases"][main]["inertial_number"]  # of the measured phase
+    summary["grains"] = {**grains(cfg).describe(), "radius_min_in_bed_m": float(scene.radius.min()) if scene.n_spheres
+                         else None, "radius_max_in_bed_m": float(scene.radius.max()) if scene.n_spheres else None}
     summary["studs"] = studs_summary(cfg)
     if scene.fibres is not None:
         summary["grass"] = grass_summary(scene, cfg)

@@ -12,13 +12,14 @@ import json
 import tomllib
 from pathlib import Path
 
+from .config import defaults
 from .errors import UserError
 
 #: config keys that make two runs a different protocol (their curves or metrics do not pool)
 PROTOCOL_KEYS = ("protocol.kind", "protocol.push_direction", "protocol.lower_depth_m", "protocol.lower_speed_m_s",
                  "protocol.rotation_deg", "protocol.rotation_rate_deg_s", "protocol.push_speed_m_s",
                  "protocol.push_travel_m", "protocol.start", "protocol.start_height_m", "protocol.fast",
-                 "protocol.fast_factor")
+                 "protocol.fast_factor", "protocol.time_scale")
 #: config keys that never label a run (bookkeeping)
 _QUIET = ("solver.threads", "solver.chunk_steps", "record.checkpoint_interval_s", "record.plots",
           "record.field_interval_s", "record.contact_network", "studs.layout_file")
@@ -42,7 +43,8 @@ def read_run(folder) -> tuple[dict, dict]:
         raise UserError(f"{folder}: no summary.json (not a finished run folder)")
     summary = json.loads(s.read_text())
     c = folder / "config.resolved.toml"
-    cfg = _flat(tomllib.loads(c.read_text())) if c.is_file() else {}
+    # a key added after the run was made has its default's meaning there (a new key never changes old runs)
+    cfg = {**_flat(defaults()), **_flat(tomllib.loads(c.read_text()))} if c.is_file() else {}
     return summary, cfg
 
 

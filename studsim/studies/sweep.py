@@ -10,7 +10,7 @@ The sweep file (TOML; paths relative to it)::
     base = "../infill-rotation"     # the case every run starts from
     seeds = [1, 2, 3]               # or: repeats = 10  (seeds 1..10)
     set = ["protocol.fast=true"]    # overrides common to every run (as --set)
-    analysis = "shapes"             # shapes | calibration | particle-size | table (default)
+    analysis = "shapes"             # shapes | calibration | particle-size | independence | table (default)
 
     [grid]                          # the cartesian product of these values (TOML values)
     "studs.shape" = ["round", "square"]
@@ -49,6 +49,9 @@ Analyses:
   (``calibration.png``; as ``studsim calibrate``, each evaluation a task).
 - ``particle-size``: torque and wall time against the sphere radius, with a power-law fit
   of wall time and its extrapolation to the radii not run (``particle_size.png``).
+- ``independence``: each value of one grid key as an ensemble against a reference value,
+  with the differences and their standard errors, and the cheapest value that stays within
+  2 SE (:mod:`studsim.studies.independence`; ``independence.md``, ``independence_<variant>.png``).
 """
 from __future__ import annotations
 
@@ -66,13 +69,15 @@ from ..errors import UserError
 from ..io.outputs import atomic_savefig, atomic_write_json, atomic_write_text
 from ..io.progress import Progress
 
-SWEEP_KEYS = {"description", "base", "seeds", "repeats", "set", "analysis", "grid", "variant", "calibration"}
+SWEEP_KEYS = {"description", "base", "seeds", "repeats", "set", "analysis", "grid", "variant", "calibration",
+              "independence"}
 VARIANT_KEYS = {"name", "base", "set"}
-ANALYSES = ("table", "shapes", "calibration", "particle-size")
+ANALYSES = ("table", "shapes", "calibration", "particle-size", "independence")
 METRICS = ("kind", "shape", "push_direction", "average_torque_Nmm", "maximum_torque_Nmm", "average_force_N",
-           "maximum_force_N", "time_of_maximum_s", "start_torque_Nmm", "initial_slope_Nmm_per_s",
-           "descending_slope_Nmm_per_s",
-           "spheres", "spheres_lost", "packing_fraction", "steps", "simulated_s", "wall_time_s", "threads")
+           "maximum_force_N", "average_until_s", "time_of_maximum_s", "start_torque_Nmm", "initial_slope_Nmm_per_s",
+           "descending_slope_Nmm_per_s", "angle_of_maximum_deg", "initial_slope_Nmm_per_deg",
+           "descending_slope_Nmm_per_deg", "lowering_final_force_up_N", "inertial_number", "bed_packing_fraction",
+           "bed_top_m", "spheres", "spheres_lost", "packing_fraction", "steps", "simulated_s", "wall_time_s", "threads")
 
 
 # ------------------------------------------------------------------ the sweep file
@@ -153,6 +158,10 @@ def load_sweep(path: str | Path) -> dict:
                             f"with two densities, got {dens!r}")
     if analysis == "particle-size" and "bed.radius_m" not in grid:
         raise UserError(f"{path}: analysis = \"particle-size\" needs grid.\"bed.radius_m\"")
+    indep = None
+    if analysis == "independence":
+        from .independence import settings
+        indep = settings(path, data.get("independence", {}), grid)
     keys = list(grid)
     runs = []
     for v in out_variants:
@@ -169,7 +178,7 @@ def load_sweep(path: str | Path) -> dict:
     if len(set(ids)) != len(ids):
         raise UserError(f"{path}: two runs get the same name; give the grid values distinct short forms")
     return {"path": path, "description": data.get("description", ""), "analysis": analysis, "grid_keys": keys,
-            "seeds": seeds, "variants": out_variants, "runs": runs, "calibration": cal}
+            "seeds": seeds, "variants": out_variants, "runs": runs, "calibration": cal, "independence": indep}
 
 
 def _short(v):
@@ -409,6 +418,9 @@ def analyse(sw, rows, out: Path) -> dict:
             res["calibration"] = calibration_analysis(sw, ok, out)
         elif sw["analysis"] == "particle-size":
             res["particle_size"] = particle_size_analysis(ok, out)
+        elif sw["analysis"] == "independence":
+            from .independence import analyse as independence
+            res["independence"] = independence(ok, sw["independence"], out)
         else:
             res["groups"] = group_table(sw, ok)
     except (ValueError, ZeroDivisionError, KeyError) as e:  # too few runs yet for the analysis

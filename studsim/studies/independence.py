@@ -1,0 +1,235 @@
+"""Independence studies: does a cheaper setting (a faster protocol, a smaller box, a coarser
+coupling) give the same answer as the reference one?  A sweep with ``analysis =
+"independence"`` varies one key over a grid, each value an ensemble of seeds, and this
+module compares every value's ensemble with the reference value's.
+
+Per metric and value: the mean, standard error (sd / sqrt n) and seeds; the difference to
+the reference mean with its standard error sqrt(se^2 + se_ref^2) and Welch's t-test; the
+paired difference over the seeds both have (the same seed builds the same bed, so the
+pairs share the bed and differ only in the setting) with its standard error; whether the
+difference is within 2 SE and within ``tolerance_percent`` of the reference mean, and
+whether the ensembles could resolve a change of that size at all (2 SE of the difference
+below the tolerance).  A value *passes* when every metric is within 2 SE of the reference
+(Welch); the accepted value is the last of an unbroken run of passing values going away
+from the reference (``accept = "largest"`` or ``"smallest"``), and is stated a second
+time for the stricter test (within 2 SE and within the tolerance).  A pass says that no
+difference larger than the stated 2 SE was found, not that there is none: the tables give
+the size of the difference the ensembles can see.
+
+The sweep file::
+
+    analysis = "independence"
+    [grid]
+    "protocol.time_scale" = [1.0, 3.0, 10.0, 30.0]
+    [independence]
+    reference = 1.0                 # the grid value the others are compared with
+    accept = "largest"              # largest | smallest: the direction that is cheaper
+    tolerance_percent = 5.0
+    metrics = ["average_torque_Nmm", "maximum_torque_Nmm", "lowering_final_force_up_N"]
+    accept_on = ["average_torque_Nmm", "maximum_torque_Nmm"]   # the metrics that decide (default: all)
+
+Several metrics tested at 2 SE each fail by chance more often than one (about one in five
+for four independent metrics with no real difference); ``accept_on`` names the metrics the
+study is about, the others are reported beside them.
+
+Outputs beside ``sweep.csv``: ``independence.md`` (the tables and the accepted values),
+``independence_<variant>.png`` (each metric against the value, mean +- SE, the reference
+band of +- tolerance), and ``analysis.independence`` in ``sweep.json``.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import UserError
+from ..io.outputs import atomic_savefig, atomic_write_text
+
+KEYS = {"key", "reference", "accept", "tolerance_percent", "metrics", "accept_on"}
+DEFAULT_METRICS = ("average_torque_Nmm", "maximum_torque_Nmm", "start_torque_Nmm", "initial_slope_Nmm_per_deg")
+
+
+def settings(path, section: dict, grid: dict) -> dict:
+    """The ``[independence]`` section checked against the grid (one line naming the key on error)."""
+    for k in section:
+        if k not in KEYS:
+            raise UserError(f"{path}: unknown key 'independence.{k}' (known: {', '.join(sorted(KEYS))})")
+    key = section.get("key", next(iter(grid)) if len(grid) == 1 else None)
+    if key not in grid:
+        raise UserError(f"{path}: 'independence.key' = {key!r}: must name the grid key that is varied "
+                        f"(grid: {', '.join(grid) or 'none'})")
+    ref = section.get("reference")
+    if ref not in grid[key]:
+        raise UserError(f"{path}: 'independence.reference' = {ref!r}: must be one of grid.\"{key}\" = {grid[key]!r}")
+    accept = section.get("accept", "largest")
+    if accept not in ("largest", "smallest"):
+        raise UserError(f"{path}: 'independence.accept' = {accept!r}: expected largest or smallest")
+    tol = section.get("tolerance_percent", 5.0)
+    if not isinstance(tol, (int, float)) or isinstance(tol, bool) or not tol > 0:
+        raise UserError(f"{path}: 'independence.tolerance_percent' = {tol!r}: must be a number > 0")
+    metrics = section.get("metrics", list(DEFAULT_METRICS))
+    if not isinstance(metrics, list) or not metrics or not all(isinstance(m, str) for m in metrics):
+        raise UserError(f"{path}: 'independence.metrics' = {metrics!r}: must be a list of summary keys")
+    accept_on = section.get("accept_on", metrics)
+    if not isinstance(accept_on, list) or not accept_on or any(m not in metrics for m in accept_on):
+        raise UserError(f"{path}: 'independence.accept_on' = {accept_on!r}: must be a list of some of the metrics "
+                        f"({', '.join(metrics)})")
+    return {"key": key, "reference": ref, "accept": accept, "tolerance_percent": float(tol), "metrics": metrics,
+            "accept_on": accept_on}
+
+
+def _stats(values: dict) -> dict:
+    """{seed: value} -> mean, sd, se, n, seeds (finite values only)."""
+    seeds = [s for s, v in values.items() if v is not None and np.isfinite(v)]
+    v = np.array([values[s] for s in seeds], float)
+    n = len(v)
+    sd = float(v.std(ddof=1)) if n > 1 else float("nan")
+    return {"mean": float(v.mean()) if n else float("nan"), "sd": sd, "se": sd / math.sqrt(n) if n > 1 else float("nan"),
+            "n": n, "seeds": seeds, "values": [float(x) for x in v]}
+
+
+def compare(a: dict, ref: dict, tol_percent: float) -> dict:
+    """The difference of ensemble ``a`` ({seed: value}) to ``ref``: Welch and paired."""
+    from scipy import stats as st
+    sa, sr = _stats(a), _stats(ref)
+    d = sa["mean"] - sr["mean"]
+    se = math.sqrt(sa["se"] ** 2 + sr["se"] ** 2)
+    p = float("nan")
+    if sa["n"] > 1 and sr["n"] > 1 and (sa["sd"] > 0 or sr["sd"] > 0):
+        p = float(st.ttest_ind(sa["values"], sr["values"], equal_var=False).pvalue)
+    common = [s for s in sa["seeds"] if s in sr["seeds"]]
+    pd = np.array([a[s] - ref[s] for s in common], float)
+    paired_se = float(pd.std(ddof=1) / math.sqrt(len(pd))) if len(pd) > 1 else float("nan")
+    scale = abs(sr["mean"])
+    tol = tol_percent / 100.0 * scale
+    return {**{k: sa[k] for k in ("mean", "se", "n", "seeds", "values")},
+            "difference": d, "difference_se": se, "difference_percent": 100.0 * d / scale if scale else float("nan"),
+            "welch_p": p, "paired_n": len(pd), "paired_difference": float(pd.mean()) if len(pd) else float("nan"),
+            "paired_difference_se": paired_se,
+            "within_2se": bool(abs(d) <= 2.0 * se) if np.isfinite(se) else False,
+            "within_tolerance": bool(abs(d) <= tol),
+            "resolves_tolerance": bool(2.0 * se <= tol) if np.isfinite(se) else False}
+
+
+def analyse(rows: list[dict], cfg: dict, out: Path) -> dict:
+    """The independence analysis of a sweep's finished rows (module docstring)."""
+    key, ref, tol = cfg["key"], cfg["reference"], cfg["tolerance_percent"]
+    res = {"key": key, "reference": ref, "accept": cfg["accept"], "tolerance_percent": tol,
+           "accept_on": cfg.get("accept_on", cfg["metrics"]), "variants": {}}
+    for variant in dict.fromkeys(r["variant"] for r in rows):
+        vr = [r for r in rows if r["variant"] == variant]
+        values = sorted({r[key] for r in vr if r.get(key) is not None})
+        if ref not in values:
+            continue
+        groups = {v: [r for r in vr if r[key] == v] for v in values}
+
+        def col(rs, m):
+            return {r["seed"]: (float(r[m]) if isinstance(r.get(m), (int, float)) else float("nan")) for r in rs}
+        table = []
+        for v in values:
+            rs = groups[v]
+            ps = [float(r.get("spheres") or 0) * float(r.get("steps") or 0) for r in rs]
+            row = {"value": v, "n": len(rs), "seeds": [r["seed"] for r in rs],
+                   "spheres_mean": float(np.mean([r.get("spheres") or 0 for r in rs])),
+                   "steps_mean": float(np.mean([r.get("steps") or 0 for r in rs])),
+                   "particle_steps_per_ensemble": float(np.sum(ps)),
+                   "wall_time_per_ensemble_s": float(np.sum([r.get("wall_time_s") or 0 for r in rs])),
+                   "metrics": {m: compare(col(rs, m), col(groups[ref], m), tol) for m in cfg["metrics"]}}
+            decide = [row["metrics"][m] for m in cfg.get("accept_on", cfg["metrics"])]
+            row["passes"] = v == ref or all(c["within_2se"] for c in decide)
+            row["passes_tolerance"] = v == ref or all(c["within_2se"] and c["within_tolerance"] for c in decide)
+            table.append(row)
+        ref_row = next(t for t in table if t["value"] == ref)
+        for t in table:  # per run: ensembles of a sweep that is still running differ in size
+            per_run = t["particle_steps_per_ensemble"] / t["n"]
+            ref_per_run = ref_row["particle_steps_per_ensemble"] / ref_row["n"]
+            t["cost_ratio"] = per_run / ref_per_run if ref_per_run else float("nan")
+        order = [t for t in table if (t["value"] > ref if cfg["accept"] == "largest" else t["value"] < ref)]
+        order.sort(key=lambda t: t["value"], reverse=cfg["accept"] == "smallest")
+        accepted = accepted_tol = ref
+        for t in order:
+            if not t["passes"]:
+                break
+            accepted = t["value"]
+        for t in order:
+            if not t["passes_tolerance"]:
+                break
+            accepted_tol = t["value"]
+        res["variants"][variant] = {"table": table, "accepted": accepted, "accepted_within_tolerance": accepted_tol}
+        _plot(out, variant, key, ref, tol, table, cfg["metrics"])
+    atomic_write_text(out / "independence.md", markdown(res, cfg["metrics"]))
+    return res
+
+
+def _fmt(x, nd=3):
+    if x is None or not np.isfinite(x):
+        return "-"
+    return f"{x:.{nd}g}"
+
+
+def markdown(res: dict, metrics) -> str:
+    """The tables of :func:`analyse` as markdown (what ``independence.md`` holds)."""
+    key, tol = res["key"], res["tolerance_percent"]
+    lines = [f"# Independence of `{key}` (reference {res['reference']!r})", "",
+             "mean +- SE over the seeds; the difference to the reference +- its SE (Welch), in percent of the "
+             "reference mean, Welch's p, and the paired difference (same seeds, same beds) +- its SE. "
+             f"pass: every metric the acceptance is decided on ({', '.join(res['accept_on'])}) within 2 SE; "
+             f"tol: and within {tol:g} %; 'resolves' says whether 2 SE of the "
+             f"difference is below {tol:g} % (whether the ensembles could see a {tol:g} % change).", ""]
+    for variant, v in res["variants"].items():
+        lines += [f"## {variant or 'runs'}", ""]
+        lines += ["| value | n | metric | mean +- SE | difference +- SE | % | Welch p | paired +- SE | 2 SE | "
+                  f"{tol:g} % | resolves |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for t in v["table"]:
+            for i, m in enumerate(metrics):
+                c = t["metrics"][m]
+                head = f"| {t['value']:g} | {t['n']} " if i == 0 else "| | "
+                lines.append(head + f"| {m} | {_fmt(c['mean'])} +- {_fmt(c['se'], 2)} | "
+                             f"{_fmt(c['difference'])} +- {_fmt(c['difference_se'], 2)} | "
+                             f"{_fmt(c['difference_percent'], 2)} | {_fmt(c['welch_p'], 2)} | "
+                             f"{_fmt(c['paired_difference'])} +- {_fmt(c['paired_difference_se'], 2)} | "
+                             f"{'yes' if c['within_2se'] else 'NO'} | {'yes' if c['within_tolerance'] else 'no'} | "
+                             f"{'yes' if c['resolves_tolerance'] else 'no'} |")
+        lines += ["", "| value | pass | pass tol | spheres | steps | particle-steps per ensemble | cost per run / reference | "
+                  "wall time per ensemble [s] |", "|---|---|---|---|---|---|---|---|"]
+        for t in v["table"]:
+            lines.append(f"| {t['value']:g} | {'yes' if t['passes'] else 'NO'} | "
+                         f"{'yes' if t['passes_tolerance'] else 'no'} | {t['spheres_mean']:.0f} | "
+                         f"{t['steps_mean']:.0f} | {t['particle_steps_per_ensemble']:.3g} | {t['cost_ratio']:.3f} | "
+                         f"{t['wall_time_per_ensemble_s']:.0f} |")
+        lines += ["", f"Accepted ({res['accept']} value whose ensembles stay within 2 SE, all nearer values too): "
+                  f"**{v['accepted']:g}**; within 2 SE and {tol:g} %: **{v['accepted_within_tolerance']:g}**.", ""]
+    return "\n".join(lines) + "\n"
+
+
+def _plot(out: Path, variant: str, key: str, ref, tol: float, table: list, metrics):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    n = len(metrics)
+    cols = min(n, 3)
+    rows_ = int(math.ceil(n / cols))
+    fig, axes = plt.subplots(rows_, cols, figsize=(4.2 * cols, 3.4 * rows_), squeeze=False)
+    x = np.array([t["value"] for t in table], float)
+    logx = bool(np.all(x > 0) and x.max() / x.min() >= 10)
+    for ax, m in zip(axes.flat, metrics):
+        y = np.array([t["metrics"][m]["mean"] for t in table])
+        e = np.array([t["metrics"][m]["se"] for t in table])
+        r = next(t["metrics"][m]["mean"] for t in table if t["value"] == ref)
+        ax.axhspan(r * (1 - tol / 100), r * (1 + tol / 100), color="0.85", label=f"reference +- {tol:g} %")
+        ax.errorbar(x, y, yerr=np.nan_to_num(e), fmt="o-", capsize=3, label="mean +- SE")
+        for t in table:
+            s = t["metrics"][m]
+            ax.plot([t["value"]] * len(s["values"]), s["values"], ".", color="0.5")
+        if logx:
+            ax.set_xscale("log")
+        ax.set_xlabel(key)
+        ax.set_ylabel(m)
+        ax.set_title(m, fontsize=9)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    axes.flat[0].legend(fontsize=7)
+    fig.suptitle(f"{variant or 'runs'}: against {key} (reference {ref:g}; n = {table[0]['n']} seeds each)", fontsize=10)
+    fig.tight_layout()
+    atomic_savefig(fig, out / f"independence{'_' + variant if variant else ''}.png", dpi=110)

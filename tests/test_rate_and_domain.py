@@ -1,0 +1,134 @@
+"""The protocol's time scale and the independence analysis: the inertial number in the
+summary against a hand computation, what a time scale changes in a run (steps, filter,
+rows per degree, slopes per degree), and the independence tables on ensembles whose
+differences are known."""
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+import studsim
+from studsim.errors import UserError
+from studsim.studies.independence import analyse, compare, settings
+
+from .test_cases import CASES, SMOKE
+
+SMOKE_DEEP = [*SMOKE, "protocol.lower_depth_m=0.011", "record.field_interval_s=0", "solver.threads=1"]
+
+
+@pytest.fixture(scope="module")
+def scaled_runs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rate")
+    one = studsim.run(CASES / "infill-rotation", SMOKE_DEEP, d / "k1", progress=False)
+    two = studsim.run(CASES / "infill-rotation", [*SMOKE_DEEP, "protocol.time_scale=2"], d / "k2", progress=False)
+    return one, two
+
+
+def test_inertial_number_matches_a_hand_computation(scaled_runs):
+    _, r = scaled_runs
+    s = r.summary
+    # by hand from the case's inputs and the bed the run reports: the rotation's fastest
+    # point is the ring radius plus the stud's reach, at 50 deg/s x 2
+    omega = math.radians(50.0) * 2.0
+    v = omega * (0.015 + s["studs"]["reach_mm"] * 1e-3)
+    h = s["bed_top_m"] - (s["tip_start_m"] - 0.011)
+    assert h > 0.008  # deeper than a grain: the depth is the tips' own
+    p = s["bed_packing_fraction"] * 9615.2 * 9.81 * h / 2
+    gamma_dot = v / (10 * 0.008)
+    hand = gamma_dot * 0.008 / math.sqrt(p / 9615.2)
+    # (the DEM wall is the 32-sided equal-area frustum: its farthest vertex lies 1e-4 of the
+    # reach from the design's round edge)
+    assert s["inertial_number"] == pytest.approx(hand, rel=1e-3)
+    ph = s["motion"]["phases"]
+    assert ph["rotate"]["pressure_Pa"] == pytest.approx(p, rel=1e-12)
+    assert ph["lower"]["inertial_number"] == pytest.approx(0.05 * 2 / (10 * math.sqrt(p / 9615.2)), rel=1e-9)
+    assert s["motion"]["time_scale"] == 2.0 and ph["rotate"]["time_scale"] == 2.0
+    # both phases are far above the bound at this smoke speed: both warned
+    assert [w.split(":")[0] for w in s["warnings"]] == ["lower", "rotate"]
+
+
+def test_time_scale_runs_the_same_travel_in_a_kth_of_the_time(scaled_runs):
+    a, b = (r.summary for r in scaled_runs)
+    assert a["bed_top_m"] == b["bed_top_m"]  # the same seed settles the same bed
+    pa, pb = ({p["name"]: p for p in s["phases"]} for s in (a, b))
+    for name in ("lower", "rotate"):
+        ta, tb = pa[name]["steps"] * pa[name]["dt_s"], pb[name]["steps"] * pb[name]["dt_s"]
+        assert tb == pytest.approx(ta / 2, rel=0.01)
+    rows = []
+    for r in scaled_runs:
+        with open(r.out / "timeseries.csv") as fh:
+            rows.append([x for x in csv.DictReader(fh) if x["phase_name"] == "rotate"])
+    # the record rate follows the time scale: the same rows per degree of rotation
+    assert len(rows[0]) > 10 and abs(len(rows[0]) - len(rows[1])) <= 1
+    for s in (a, b):
+        rate = 50.0 * (2.0 if s is b else 1.0)
+        assert s["initial_slope_Nmm_per_deg"] == pytest.approx(s["initial_slope_Nmm_per_s"] / rate, rel=1e-12)
+        assert s["angle_of_maximum_deg"] == pytest.approx(s["time_of_maximum_s"] * rate, rel=1e-12)
+
+
+def test_time_scale_out_of_range_is_refused_before_any_work(tmp_path):
+    with pytest.raises(UserError, match="protocol.time_scale"):
+        studsim.run(CASES / "infill-rotation", [*SMOKE_DEEP, "protocol.time_scale=0"], tmp_path / "x", progress=False)
+    assert not (tmp_path / "x").exists()
+
+
+def _rows(values_by_setting: dict, key="protocol.time_scale"):
+    rows = []
+    for v, vals in values_by_setting.items():
+        for seed, x in enumerate(vals, 1):
+            rows.append({"variant": "", key: v, "seed": seed, "average_torque_Nmm": x,
+                         "spheres": 100, "steps": 1000 / v, "wall_time_s": 10.0 / v})
+    return rows
+
+
+def test_independence_difference_and_its_standard_errors():
+    ref = {1: 10.0, 2: 12.0, 3: 14.0}
+    a = {1: 11.0, 2: 13.0, 3: 16.0}
+    c = compare(a, ref, 5.0)
+    se_ref = np.std([10, 12, 14], ddof=1) / math.sqrt(3)
+    se_a = np.std([11, 13, 16], ddof=1) / math.sqrt(3)
+    assert c["difference"] == pytest.approx(40 / 3 - 12)
+    assert c["difference_se"] == pytest.approx(math.hypot(se_a, se_ref))
+    assert c["paired_difference"] == pytest.approx(4 / 3)
+    assert c["paired_difference_se"] == pytest.approx(np.std([1, 1, 2], ddof=1) / math.sqrt(3))
+    assert c["within_2se"] and not c["within_tolerance"] and not c["resolves_tolerance"]
+
+
+def test_independence_accepts_the_last_value_of_an_unbroken_run_of_passes(tmp_path):
+    rng = np.random.default_rng(3)
+    base = rng.normal(100.0, 1.0, 8)
+    data = {1.0: base, 3.0: base + rng.normal(0, 0.3, 8), 10.0: base + 40.0, 30.0: base + 0.1}
+    cfg = {"key": "protocol.time_scale", "reference": 1.0, "accept": "largest", "tolerance_percent": 5.0,
+           "metrics": ["average_torque_Nmm"]}
+    res = analyse(_rows(data), cfg, tmp_path)
+    v = res["variants"][""]
+    # 30 is back within 2 SE, but 10 is not: a broken run stops the acceptance at 3
+    assert [t["passes"] for t in v["table"]] == [True, True, False, True]
+    assert v["accepted"] == 3.0 and v["accepted_within_tolerance"] == 3.0
+    assert v["table"][1]["cost_ratio"] == pytest.approx(1 / 3)
+    assert (tmp_path / "independence.md").exists() and (tmp_path / "independence.png").exists()
+    assert "**3**" in (tmp_path / "independence.md").read_text()
+
+
+def test_independence_section_is_checked_against_the_grid(tmp_path):
+    grid = {"bed.box_inside_m": [0.2123, 0.12]}
+    assert settings("s.toml", {"reference": 0.2123, "accept": "smallest"}, grid)["key"] == "bed.box_inside_m"
+    with pytest.raises(UserError, match=r"independence.reference' = 0.3"):
+        settings("s.toml", {"reference": 0.3}, grid)
+    with pytest.raises(UserError, match="independence.accept"):
+        settings("s.toml", {"reference": 0.2123, "accept": "cheapest"}, grid)
+    with pytest.raises(UserError, match="independence.colour"):
+        settings("s.toml", {"reference": 0.2123, "colour": 1}, grid)
+
+
+def test_shipped_independence_sweeps_compare_with_the_thesis_setting():
+    from studsim.config import defaults
+    from studsim.studies.sweep import load_sweep
+    d = defaults()
+    for name, key, thesis in (("rate-independence", "protocol.time_scale", d["protocol"]["time_scale"]),
+                              ("domain-independence", "bed.box_inside_m", d["bed"]["box_inside_m"])):
+        sw = load_sweep(CASES / name)
+        assert sw["analysis"] == "independence" and len(sw["seeds"]) >= 5
+        assert sw["independence"]["key"] == key and sw["independence"]["reference"] == thesis
