@@ -74,6 +74,7 @@ class RunState:
     packing_fraction: float = 0.0
     bed_level_m: float = 0.0        # the levelled bed top (dem.packing.bed_top) [m]
     bed_fraction: float = float("nan")  # solid fraction of the settled bed below its levelled top
+    bed_cached: bool = False        # the bed came from the bed cache (studsim/bed_cache.py)
 
 
 def plan_phases(scene: Scene, cfg, stud_wall: int) -> list[Phase]:
@@ -280,11 +281,13 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                     f"(bed.packing = {b['packing']!r}), then settling for at most {cfg['solver']['settle_steps_max']} "
                     "steps; a first run compiles the DEM kernels before that (about 2 minutes, cached after)")
         t_bed = time.perf_counter()
+        from . import bed_cache
         with Progress(cfg["solver"]["settle_steps_max"], progress, desc="settle") as sbar:
-            scene, top, nset, frac = build_bed(cfg, progress=sbar.update_to,
-                                               src=str(case_path) if case_path else "config")
-        logger.info(f"bed settled: {scene.n_spheres} spheres, levelled top {top * 1e3:.2f} mm, {nset} settling steps, "
-                    f"{time.perf_counter() - t_bed:.1f} s")
+            scene, top, nset, frac, cached = bed_cache.load_or_build(
+                cfg, lambda: build_bed(cfg, progress=sbar.update_to, src=str(case_path) if case_path else "config"),
+                base_scene, Path(case_path).parent if case_path else None)
+        logger.info(f"bed {'from the cache' if cached else 'settled'}: {scene.n_spheres} spheres, levelled top "
+                    f"{top * 1e3:.2f} mm, {nset} settling steps, {time.perf_counter() - t_bed:.1f} s")
         level = top
         if cfg["protocol"]["start"] == "height":  # App. J: the studs start at a set height
             top = cfg["protocol"]["start_height_m"]
@@ -296,7 +299,7 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                             f"at or below the floor (protocol.start = {cfg['protocol']['start']!r} puts them at "
                             f"{top * 1e3:.2f} mm)")
         state = RunState(bed_top_m=top, settle_steps=nset, packing_fraction=frac, bed_level_m=level,
-                         bed_fraction=settled_fraction(scene, cfg["bed"]["box_inside_m"], level))
+                         bed_fraction=settled_fraction(scene, cfg["bed"]["box_inside_m"], level), bed_cached=cached)
     phases = plan_phases(scene, cfg, w)
     from .io.fields import FieldWriter
     fields = FieldWriter(staging / "fields", cfg["record"]["field_interval_s"], cfg["record"]["contact_network"],
@@ -491,7 +494,7 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         # settled bed below its levelled top (what a bed's solid fraction usually means)
         "packing_fraction": state.packing_fraction, "bed_packing_fraction": state.bed_fraction,
         "bed_top_m": state.bed_level_m, "tip_start_m": state.bed_top_m, "start": cfg["protocol"]["start"],
-        "settle_steps": state.settle_steps,
+        "settle_steps": state.settle_steps, "bed_from_cache": state.bed_cached,
         "phases": [{"name": p.name, "steps": p.steps, "dt_s": p.dt, "dt_limited_by": p.dt_limit} for p in phases],
         "steps": int(state.settle_steps + sum(p.steps for p in phases)),
         "simulated_s": float(sum(p.steps * p.dt for p in phases)),

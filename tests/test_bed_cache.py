@@ -1,0 +1,60 @@
+"""The settled-bed cache: a run from a cached bed gives the same numbers to the bit as one
+that built its own, the key separates what changes the bed from what does not, and a
+damaged cache file is rebuilt."""
+import json
+
+import pytest
+
+import studsim
+from studsim import bed_cache
+
+from .test_cases import CASES, SMOKE
+
+SETS = [*SMOKE, "record.field_interval_s=0", "solver.threads=1"]
+
+
+@pytest.fixture()
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("STUDSIM_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache" / "beds"
+
+
+def _run(out, extra=()):
+    return studsim.run(CASES / "infill-rotation", [*SETS, *extra], out, progress=False)
+
+
+def test_a_cached_bed_gives_the_same_run_to_the_bit(cache, tmp_path):
+    own = _run(tmp_path / "own", ["solver.bed_cache=false"])
+    assert not cache.exists()
+    first = _run(tmp_path / "first")
+    assert len(list(cache.glob("bed-*.npz"))) == 1 and not first.summary["bed_from_cache"]
+    second = _run(tmp_path / "second")
+    assert second.summary["bed_from_cache"]
+    for r in (first, second):
+        assert (r.out / "timeseries.csv").read_bytes() == (own.out / "timeseries.csv").read_bytes()
+        for k in ("average_torque_Nmm", "maximum_torque_Nmm", "bed_top_m", "bed_packing_fraction", "spheres",
+                  "settle_steps"):
+            assert r.summary[k] == own.summary[k]
+
+
+def test_the_key_follows_the_bed_not_the_protocol(cache, tmp_path):
+    from studsim.runner import resolve
+    cfg, _ = resolve(CASES / "infill-rotation", SETS)
+    k = bed_cache.key(cfg)
+    for change, same in ((["protocol.rotation_deg=2"], True), (["studs.shape=\"hex\""], True),
+                         (["solver.threads=2"], True), (["solver.seed=2"], False),
+                         (["materials.infill.density_kg_m3=1522"], False), (["bed.radius_m=0.003"], False),
+                         (["solver.settle_steps_max=400"], False)):
+        c2, _ = resolve(CASES / "infill-rotation", [*SETS, *change])
+        assert (bed_cache.key(c2) == k) is same, change
+
+
+def test_a_damaged_cache_file_is_rebuilt(cache, tmp_path, caplog):
+    first = _run(tmp_path / "a")
+    (f,) = cache.glob("bed-*.npz")
+    f.write_bytes(f.read_bytes()[:100])
+    again = _run(tmp_path / "b")
+    assert not again.summary["bed_from_cache"] and "unreadable" in caplog.text
+    assert again.summary["average_torque_Nmm"] == first.summary["average_torque_Nmm"]
+    assert json.loads((again.out / "summary.json").read_text())["bed_from_cache"] is False
+    assert _run(tmp_path / "c").summary["bed_from_cache"]  # the rebuilt file serves the next run
