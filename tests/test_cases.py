@@ -271,3 +271,10 @@ def test_light_contact_start_touches_without_overlap(tmp_path):
                  *smoke_args(['protocol.start="light-contact"'])]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["start"] == "light-contact" and s["tip_start_m"] >= s["bed_top_m"]
+
+
+@pytest.mark.parametrize("case", sorted(p.parent.name for p in CASES.glob("*/case.toml")))
+def test_every_shipped_case_passes_its_checks(case):
+    from studsim.preflight import check
+    cfg, path = load_case(CASES / case)
+    check(cfg, str(path))

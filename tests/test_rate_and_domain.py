@@ -132,3 +132,22 @@ def test_shipped_independence_sweeps_compare_with_the_thesis_setting():
         sw = load_sweep(CASES / name)
         assert sw["analysis"] == "independence" and len(sw["seeds"]) >= 5
         assert sw["independence"]["key"] == key and sw["independence"]["reference"] == thesis
+
+
+def test_fast_preset_changes_only_the_verified_keys_and_the_thesis_cases_keep_the_thesis_rate():
+    from studsim.config import load_case
+
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return out
+    thesis, _ = load_case(CASES / "infill-rotation")
+    fast, _ = load_case(CASES / "infill-rotation-fast")
+    a, b = flat(thesis), flat(fast)
+    assert {k for k in a if a[k] != b[k]} == {"protocol.time_scale", "bed.box_inside_m"}
+    assert b["protocol.time_scale"] > 1 and b["bed.box_inside_m"] < a["bed.box_inside_m"]
+    for case in ("infill-rotation", "infill-push-two-stud", "infill-push-three-stud", "coupled-rotation",
+                 "grass-infill-rotation"):
+        cfg, _ = load_case(CASES / case)
+        assert cfg["protocol"]["time_scale"] == 1.0 and not cfg["protocol"]["fast"], case

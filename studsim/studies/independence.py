@@ -173,7 +173,8 @@ def markdown(res: dict, metrics) -> str:
     key, tol = res["key"], res["tolerance_percent"]
     lines = [f"# Independence of `{key}` (reference {res['reference']!r})", "",
              "mean +- SE over the seeds; the difference to the reference +- its SE (Welch), in percent of the "
-             "reference mean, Welch's p, and the paired difference (same seeds, same beds) +- its SE. "
+             "reference mean, Welch's p, and the paired difference over the same seeds +- its SE (the same bed "
+             "where the key does not change the bed, as a time scale; another bed where it does, as a box side). "
              f"pass: every metric the acceptance is decided on ({', '.join(res['accept_on'])}) within 2 SE; "
              f"tol: and within {tol:g} %; 'resolves' says whether 2 SE of the "
              f"difference is below {tol:g} % (whether the ensembles could see a {tol:g} % change).", ""]
