@@ -145,3 +145,24 @@ def light_contact(scene: Scene, wall: int, z_top: float, tol_m: float = 1e-6) ->
             hi = mid
     scene.move_wall(wall, (0.0, 0.0, hi - at))
     return hi
+
+
+#: a sphere pressed into a stud deeper than this fraction of its radius is pinched: at the
+#: wall's stiffness that is a force of ~0.2 r kn, far above its weight; it cannot get out
+PINCH_FRACTION = 0.2
+
+
+def pinch(scene: Scene, wall: int) -> tuple[float, int]:
+    """(the largest overlap of a sphere with ``wall`` over the sphere's radius, how many
+    spheres overlap it by more than :data:`PINCH_FRACTION` of theirs), from the last step's
+    contacts; (0, 0) when none touches."""
+    sph, tri, q, _ = scene.wall_contact_forces()
+    on = scene.twall[tri] == wall
+    if not on.any():
+        return 0.0, 0
+    sph, q = sph[on], q[on]
+    frac = (scene.radius[sph] - np.linalg.norm(scene.pos[sph] - q, axis=1)) / scene.radius[sph]
+    best = np.full(scene.n_spheres, -np.inf)
+    np.maximum.at(best, sph, frac)  # a sphere on two triangles counts once, at its deeper contact
+    best = best[np.isfinite(best)]
+    return float(best.max()), int((best > PINCH_FRACTION).sum())

@@ -36,7 +36,7 @@ from .io.outputs import atomic_path, atomic_savez, atomic_write_json, atomic_wri
 from .io.rundir import RunFolder, crash_point
 from .io.log import logger, run_log
 from .io.progress import Progress
-from .scene_build import STEEL, base_scene, build_bed, light_contact, settled_fraction, time_step_for
+from .scene_build import STEEL, base_scene, build_bed, light_contact, pinch, settled_fraction, time_step_for
 from .rates import lowering_speed_m_s, motion_summary, rotation_rate_rad_s, time_scale
 from .specs import PUSH_DIRECTIONS, grains
 
@@ -75,6 +75,8 @@ class RunState:
     bed_level_m: float = 0.0        # the levelled bed top (dem.packing.bed_top) [m]
     bed_fraction: float = float("nan")  # solid fraction of the settled bed below its levelled top
     bed_cached: bool = False        # the bed came from the bed cache (studsim/bed_cache.py)
+    pinch_max: float = float("nan")  # end of the lowering: the largest sphere-stud overlap / the sphere's radius
+    pinch_count: int = -1           # ... and how many spheres the studs overlap by more than PINCH_FRACTION
 
 
 def plan_phases(scene: Scene, cfg, stud_wall: int) -> list[Phase]:
@@ -129,7 +131,7 @@ def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str, dr
             arrs[f"rec_{name}_T"] = np.concatenate([c[1] for c in chunks])
     meta = np.array([scene.time_s, scene.step_count, state.phase_index, state.phase_done, state.bed_top_m,
                      state.settle_steps, state.wall_s_before, state.packing_fraction, scene.dt or 0.0,
-                     state.bed_level_m, state.bed_fraction])
+                     state.bed_level_m, state.bed_fraction, state.pinch_max, state.pinch_count])
     arrs.update(checkpoint_format=np.array(CHECKPOINT_FORMAT), meta=meta, config=np.array(cfg_text),
                 driver_state_sha256=np.array(driver_sha256))
     atomic_savez(path, checksum=np.array(_digest(arrs)), **arrs)
@@ -190,7 +192,9 @@ def load_checkpoint(path: Path, scene: Scene, cfg_text: str, d: dict | None = No
                         "run again with --force") from None
     meta = d["meta"]
     st = RunState(int(meta[2]), int(meta[3]), {}, float(meta[4]), int(meta[5]), float(meta[6]), float(meta[7]),
-                  float(meta[9]), float(meta[10]) if len(meta) > 10 else float("nan"))
+                  float(meta[9]), float(meta[10]) if len(meta) > 10 else float("nan"),
+                  pinch_max=float(meta[11]) if len(meta) > 12 else float("nan"),
+                  pinch_count=int(meta[12]) if len(meta) > 12 else -1)
     for k in d:
         if k.startswith("rec_") and k.endswith("_F"):
             name = k[4:-2]
@@ -360,6 +364,8 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                     state.wall_s_before = wall_base + now - t_start  # a resumed run's wall time counts it
                     save_checkpoint(ckpt, scene, state, cfg_text, _save_driver_state(staging, driver, scene))
                     last_ckpt = now
+            if ph.name == "lower":  # what the lowering left under the tips
+                state.pinch_max, state.pinch_count = pinch(scene, w)
             state.phase_index = pi + 1
             state.phase_done = 0
     finally:
@@ -495,6 +501,11 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         "packing_fraction": state.packing_fraction, "bed_packing_fraction": state.bed_fraction,
         "bed_top_m": state.bed_level_m, "tip_start_m": state.bed_top_m, "start": cfg["protocol"]["start"],
         "settle_steps": state.settle_steps, "bed_from_cache": state.bed_cached,
+        # end of the lowering: the deepest sphere-stud overlap over the sphere's radius, and how many
+        # spheres are pressed deeper than PINCH_FRACTION of theirs (a grain that cannot get out from
+        # under a tip; docs/validation/rate-and-domain.md)
+        "pinch_max_overlap_fraction": state.pinch_max if state.pinch_count >= 0 else None,
+        "pinched_spheres": state.pinch_count if state.pinch_count >= 0 else None,
         "phases": [{"name": p.name, "steps": p.steps, "dt_s": p.dt, "dt_limited_by": p.dt_limit} for p in phases],
         "steps": int(state.settle_steps + sum(p.steps for p in phases)),
         "simulated_s": float(sum(p.steps * p.dt for p in phases)),

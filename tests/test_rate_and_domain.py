@@ -151,3 +151,23 @@ def test_fast_preset_changes_only_the_verified_keys_and_the_thesis_cases_keep_th
                  "grass-infill-rotation"):
         cfg, _ = load_case(CASES / case)
         assert cfg["protocol"]["time_scale"] == 1.0 and not cfg["protocol"]["fast"], case
+
+
+def test_pinch_measure_reads_the_overlap_under_a_wall():
+    from dem.materials import FrictMat
+    from dem.scene import Scene
+    from geometry.mesh import SurfaceMesh
+    from studsim.scene_build import pinch
+    sc = Scene(gravity_m_s2=(0, 0, 0))
+    m = sc.add_material(FrictMat(3e6, 0.48, 9615.2, 38.0))
+    r = 0.004
+    # two spheres held in place under a flat plate: one pressed 0.3 r into it, one 0.1 r
+    sc.add_spheres(np.array([[0.0, 0.0, 0.0], [0.02, 0.0, -0.0008]]), r, m, blocked=63)
+    plate = SurfaceMesh(np.array([[-0.05, -0.05, 0.0], [0.05, -0.05, 0.0], [0.05, 0.05, 0.0], [-0.05, 0.05, 0.0]]),
+                        np.array([[0, 1, 2], [0, 2, 3]]))
+    w = sc.add_wall(plate, m, name="plate")
+    sc.move_wall(w, (0.0, 0.0, 0.7 * r))
+    sc.set_time_step(1e-6)
+    sc.run(1)
+    worst, n = pinch(sc, w)
+    assert worst == pytest.approx(0.3, rel=1e-9) and n == 1
