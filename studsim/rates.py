@@ -5,11 +5,15 @@ lowering speed and the rotation rate are multiplied by k (on top of ``protocol.f
 lowering factor), so the same travel takes 1/k of the simulated time.  The push keeps its
 2.58 m/s: it is an impact by design (section 3.3), not a quasi-static motion to be sped up.
 
-A quasi-static signal is a function of the travel, not of the time, so everything the
-post-processing does in time is scaled with it: the low-pass cut-off and the rows per
-second of ``timeseries.csv`` are multiplied by k, and the slope split
-(``record.slope_split_s``, Table 4.1's 2 s) is divided by k.  At k = 1 the run is the
-thesis's protocol to the bit.
+A quasi-static signal is a function of the travel, so the rows per second of
+``timeseries.csv`` are multiplied by k (the same rows per degree) and the slope split
+(``record.slope_split_s``, Table 4.1's 2 s) is divided by k (the same 2 degrees).  The
+low-pass cut-off (``record.filter_cutoff_hz``, 20 Hz) stays in time: what it removes, the
+rattle of the contacts and the transients of slips, has the contacts' time scales, not the
+motion's.  Scaled with k it let single-step spikes through (a 200 Hz cut-off passes a tenth
+of a one-step spike) and they set the maxima: 320-700 N.mm at k = 10 where the same runs'
+torque filtered at 20 Hz peaks at 90-100 N.mm, as at k = 1.  At k = 30 the 20 Hz filter
+smooths over 1.5 degrees of rotation.  At k = 1 the run is the thesis's protocol to the bit.
 
 Whether a motion is quasi-static is said by the inertial number (GDR MiDi 2004, Eur. Phys.
 J. E 14:341; da Cruz et al. 2005, Phys. Rev. E 72:021309)::

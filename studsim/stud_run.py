@@ -406,9 +406,10 @@ def series(phases, state, cfg):
         n = len(F)
         tp = ph.dt * np.arange(1, n + 1)
         fs = 1.0 / ph.dt
-        # a quasi-static signal is a function of the travel: the cut-off moves with the time scale
-        cut = rec["filter_cutoff_hz"] * time_scale(cfg["protocol"], ph.name)
-        filt = lambda y: pp.lowpass(y, fs, cut, rec["filter_order"])  # noqa: E731
+        # the cut-off stays in time at any time scale: the noise it removes (contact rattle, the
+        # transients of slips) has the contacts' time scales, not the motion's
+        # (docs/validation/rate-and-domain.md: scaled with the motion it let one-step spikes set the maxima)
+        filt = lambda y: pp.lowpass(y, fs, rec["filter_cutoff_hz"], rec["filter_order"])  # noqa: E731
         d = {"time_s": t0 + tp, "phase_time_s": tp, "dt": ph.dt, "F": F, "T": T,
              "depth_m": None, "angle_deg": None, "displacement_m": None}
         if ph.name == "lower":
