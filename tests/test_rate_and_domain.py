@@ -171,3 +171,25 @@ def test_pinch_measure_reads_the_overlap_under_a_wall():
     sc.run(1)
     worst, n = pinch(sc, w)
     assert worst == pytest.approx(0.3, rel=1e-9) and n == 1
+
+
+def test_independence_subset_compares_like_with_like(tmp_path):
+    rng = np.random.default_rng(5)
+    rows = []
+    for v in (1.0, 3.0):
+        for seed in range(1, 9):
+            jammed = seed % 2 == 0  # half the runs of each setting sit in another population
+            rows.append({"variant": "", "protocol.time_scale": v, "seed": seed, "spheres": 10, "steps": 10,
+                         "wall_time_s": 1.0, "lowering_final_force_up_N": 300.0 if jammed else 185.0,
+                         "average_torque_Nmm": (400.0 if jammed else 50.0) + rng.normal(0, 1.0) + 0.5 * v})
+    cfg = settings("s.toml", {"reference": 1.0, "metrics": ["average_torque_Nmm"],
+                              "subset": {"metric": "lowering_final_force_up_N", "max": 215.0}},
+                   {"protocol.time_scale": [1.0, 3.0]})
+    res = analyse(rows, cfg, tmp_path)
+    full = res["variants"][""]["table"][1]["metrics"]["average_torque_Nmm"]
+    sub = res["subset"]["variants"][""]["table"][1]["metrics"]["average_torque_Nmm"]
+    assert sub["n"] == 4 and full["n"] == 8
+    # the populations' spread hides the 1 N.mm shift in the whole ensembles; the subset resolves it
+    assert full["difference_se"] > 50 and sub["difference_se"] < 1.5
+    assert sub["difference"] == pytest.approx(1.0, abs=3 * sub["difference_se"])
+    assert "The subset" in (tmp_path / "independence.md").read_text() and (tmp_path / "independence_subset.png").exists()

@@ -28,6 +28,11 @@ The sweep file::
     metrics = ["average_torque_Nmm", "maximum_torque_Nmm", "lowering_final_force_up_N"]
     accept_on = ["average_torque_Nmm", "maximum_torque_Nmm"]   # the metrics that decide (default: all)
 
+With ``subset = {metric = "lowering_final_force_up_N", max = 215.0, why = "..."}`` the
+same tables are made a second time on the runs whose metric lies within [min, max] (the
+runs whose lowering left no grain pinched, say): a condition that splits the ensembles
+into populations compares like with like.
+
 Several metrics tested at 2 SE each fail by chance more often than one (about one in five
 for four independent metrics with no real difference); ``accept_on`` names the metrics the
 study is about, the others are reported beside them.
@@ -46,7 +51,7 @@ import numpy as np
 from ..errors import UserError
 from ..io.outputs import atomic_savefig, atomic_write_text
 
-KEYS = {"key", "reference", "accept", "tolerance_percent", "metrics", "accept_on"}
+KEYS = {"key", "reference", "accept", "tolerance_percent", "metrics", "accept_on", "subset"}
 DEFAULT_METRICS = ("average_torque_Nmm", "maximum_torque_Nmm", "start_torque_Nmm", "initial_slope_Nmm_per_deg")
 
 
@@ -75,8 +80,15 @@ def settings(path, section: dict, grid: dict) -> dict:
     if not isinstance(accept_on, list) or not accept_on or any(m not in metrics for m in accept_on):
         raise UserError(f"{path}: 'independence.accept_on' = {accept_on!r}: must be a list of some of the metrics "
                         f"({', '.join(metrics)})")
+    subset = section.get("subset")
+    if subset is not None:
+        if not (isinstance(subset, dict) and set(subset) <= {"metric", "min", "max", "why"} and "metric" in subset
+                and ("min" in subset or "max" in subset)
+                and all(isinstance(subset.get(k, 0.0), (int, float)) for k in ("min", "max"))):
+            raise UserError(f"{path}: 'independence.subset' = {subset!r}: expected {{metric = \"...\", min = x and/or "
+                            "max = y, why = \"...\"}}")
     return {"key": key, "reference": ref, "accept": accept, "tolerance_percent": float(tol), "metrics": metrics,
-            "accept_on": accept_on}
+            "accept_on": accept_on, "subset": subset}
 
 
 def _stats(values: dict) -> dict:
@@ -112,8 +124,29 @@ def compare(a: dict, ref: dict, tol_percent: float) -> dict:
             "resolves_tolerance": bool(2.0 * se <= tol) if np.isfinite(se) else False}
 
 
+def in_subset(row: dict, subset: dict) -> bool:
+    """Whether a run's ``subset["metric"]`` lies within the subset's min and max."""
+    v = row.get(subset["metric"])
+    if not isinstance(v, (int, float)) or not np.isfinite(v):
+        return False
+    return subset.get("min", -math.inf) <= v <= subset.get("max", math.inf)
+
+
 def analyse(rows: list[dict], cfg: dict, out: Path) -> dict:
-    """The independence analysis of a sweep's finished rows (module docstring)."""
+    """The independence analysis of a sweep's finished rows (module docstring); with a
+    ``subset``, the same again on the runs inside it (``res["subset"]``)."""
+    res = _analyse(rows, cfg, out, "")
+    sub = cfg.get("subset")
+    if sub:
+        res["subset"] = {**sub, **_analyse([r for r in rows if in_subset(r, sub)], cfg, out, "_subset")}
+    atomic_write_text(out / "independence.md", markdown(res, cfg["metrics"]) + (
+        f"\n# The subset: {sub['metric']} in [{sub.get('min', '-inf')}, {sub.get('max', 'inf')}]"
+        f"{' (' + sub['why'] + ')' if sub.get('why') else ''}\n\n" + markdown(res["subset"], cfg["metrics"])
+        if sub else ""))
+    return res
+
+
+def _analyse(rows: list[dict], cfg: dict, out: Path, tag: str) -> dict:
     key, ref, tol = cfg["key"], cfg["reference"], cfg["tolerance_percent"]
     res = {"key": key, "reference": ref, "accept": cfg["accept"], "tolerance_percent": tol,
            "accept_on": cfg.get("accept_on", cfg["metrics"]), "variants": {}}
@@ -157,8 +190,7 @@ def analyse(rows: list[dict], cfg: dict, out: Path) -> dict:
                 break
             accepted_tol = t["value"]
         res["variants"][variant] = {"table": table, "accepted": accepted, "accepted_within_tolerance": accepted_tol}
-        _plot(out, variant, key, ref, tol, table, cfg["metrics"])
-    atomic_write_text(out / "independence.md", markdown(res, cfg["metrics"]))
+        _plot(out, variant, key, ref, tol, table, cfg["metrics"], tag)
     return res
 
 
@@ -204,7 +236,7 @@ def markdown(res: dict, metrics) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _plot(out: Path, variant: str, key: str, ref, tol: float, table: list, metrics):
+def _plot(out: Path, variant: str, key: str, ref, tol: float, table: list, metrics, tag: str = ""):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -231,6 +263,9 @@ def _plot(out: Path, variant: str, key: str, ref, tol: float, table: list, metri
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
     axes.flat[0].legend(fontsize=7)
-    fig.suptitle(f"{variant or 'runs'}: against {key} (reference {ref:g}; n = {table[0]['n']} seeds each)", fontsize=10)
+    ns = sorted({t["n"] for t in table})
+    seeds = f"{ns[0]}" if len(ns) == 1 else f"{ns[0]}-{ns[-1]}"
+    fig.suptitle(f"{variant or 'runs'}{' (subset)' if tag else ''}: against {key} (reference {ref:g}; "
+                 f"{seeds} seeds each)", fontsize=10)
     fig.tight_layout()
-    atomic_savefig(fig, out / f"independence{'_' + variant if variant else ''}.png", dpi=110)
+    atomic_savefig(fig, out / f"independence{'_' + variant if variant else ''}{tag}.png", dpi=110)
