@@ -89,7 +89,7 @@ def load_or_build(cfg, build, base_scene, case_dir: Path | None = None):
             scene = base_scene(cfg)
             scene.from_state({k[6:]: v for k, v in d.items() if k.startswith("scene.")})
             top, nset, frac = float(d["bed_top_m"]), int(d["settle_steps"]), float(d["packing_fraction"])
-            logger.info(f"bed from the cache: {path} ({scene.n_spheres} spheres; solver.bed_cache = false "
+            logger.debug(f"bed from the cache: {path} ({scene.n_spheres} spheres; solver.bed_cache = false "
                         "builds it again)")
             return scene, top, nset, frac, True
         except Exception as e:  # a damaged or foreign file: build the bed, replace the file

@@ -279,17 +279,23 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
         state = load_checkpoint(ckpt, scene, cfg_text, d)
         _load_driver_state(staging, driver, scene, str(d.get("driver_state_sha256", "")))
     else:
-        from .preflight import expected_kept_spheres
-        b = cfg["bed"]
-        logger.info(f"building the bed: about {expected_kept_spheres(cfg):.0f} spheres of radius {b['radius_m'] * 1e3:g} mm "
-                    f"(bed.packing = {b['packing']!r}), then settling for at most {cfg['solver']['settle_steps_max']} "
-                    "steps; a first run compiles the DEM kernels before that (about 2 minutes, cached after)")
-        t_bed = time.perf_counter()
         from . import bed_cache
+        from .preflight import expected_kept_spheres
+        from .specs import grains as grains_of
+        b = cfg["bed"]
+        gs = grains_of(cfg)
+        size = (f"of radius {b['radius_m'] * 1e3:g} mm" if gs.monodisperse else
+                f"of radius {gs.r_min * 1e3:.3g}-{gs.r_max * 1e3:.3g} mm ({gs.name} x {gs.scale:g})")
+        t_bed = time.perf_counter()
         with Progress(cfg["solver"]["settle_steps_max"], progress, desc="settle") as sbar:
+            def build():
+                logger.info(f"building the bed: about {expected_kept_spheres(cfg):.0f} spheres {size} "
+                            f"(bed.packing = {b['packing']!r}), then settling for at most "
+                            f"{cfg['solver']['settle_steps_max']} steps; a first run compiles the DEM kernels "
+                            "before that (about 2 minutes, cached after)")
+                return build_bed(cfg, progress=sbar.update_to, src=str(case_path) if case_path else "config")
             scene, top, nset, frac, cached = bed_cache.load_or_build(
-                cfg, lambda: build_bed(cfg, progress=sbar.update_to, src=str(case_path) if case_path else "config"),
-                base_scene, Path(case_path).parent if case_path else None)
+                cfg, build, base_scene, Path(case_path).parent if case_path else None)
         logger.info(f"bed {'from the cache' if cached else 'settled'}: {scene.n_spheres} spheres, levelled top "
                     f"{top * 1e3:.2f} mm, {nset} settling steps, {time.perf_counter() - t_bed:.1f} s")
         level = top

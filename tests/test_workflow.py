@@ -71,7 +71,8 @@ def test_plot_labels_by_difference_and_refuses_mixed_protocols(two_runs, tmp_pat
 
 def test_a_run_leaves_its_messages_in_run_log(two_runs):
     log = (two_runs / "round" / "run.log").read_text()
-    assert "building the bed" in log and "bed settled" in log and "rotate:" in log
+    # the bed is built and settles, or comes from the bed cache an earlier test filled: the log says which
+    assert ("building the bed" in log and "bed settled" in log or "bed from the cache" in log) and "rotate:" in log
 
 
 def test_cli_version_help_and_keys(capsys):
