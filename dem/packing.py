@@ -49,9 +49,11 @@ def random_positions(lo, hi, radius, n: int, seed: int, max_tries: int = 200) ->
     pts = np.empty((n, 3))
     k = 0
     tries = 0
+    r_at = None
     while k < n:
         r = radii[k]
-        lo_k, hi_k = lo + r, hi - r
+        if r != r_at:  # the bounds of this radius's centres (once for equal spheres)
+            lo_k, hi_k, r_at = lo + r, hi - r, r
         c = lo_k + rng.random(3) * (hi_k - lo_k)
         key = tuple(np.minimum(np.maximum(((c - lo_c) / cell).astype(int), 0), dims - 1))
         ok = True

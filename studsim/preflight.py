@@ -126,7 +126,9 @@ def check(cfg, src: str, packing_radii=None):
     limit = memory_limit_bytes(cfg)
     if not mem <= limit:
         many = f"about {n_sph:.3g} spheres" if math.isfinite(n_sph) else "more spheres than can be counted"
-        size = (f"bed.radius_m = {b['radius_m']}" if b["size_distribution"] == "monodisperse" else
+        size = (f"bed.radius_m = {b['radius_m']}" + (f" x bed.coarse_graining = {b['coarse_graining']}"
+                                                     if b["coarse_graining"] != 1 else "")
+                if b["size_distribution"] == "monodisperse" else
                 f"bed.size_distribution = {b['size_distribution']!r}, bed.coarse_graining = {b['coarse_graining']}")
         raise UserError(f"{src}: the bed would hold {many} ({size}, "
                         f"bed.box_inside_m = {b['box_inside_m']}, bed.fill_height_m = {b['fill_height_m']}), "

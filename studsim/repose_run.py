@@ -27,7 +27,7 @@ from .io.log import logger, run_log
 from .io.progress import Progress
 from .io.rundir import RunFolder
 from .scene_build import time_step_for
-from .specs import material
+from .specs import grains, material
 
 LAB_ANGLES_DEG = (38.8, 38.1, 37.2)  # Table 3.2
 
@@ -85,7 +85,7 @@ def _repose_in(staging: Path, cfg: dict, case_path, progress) -> dict:
         set_threads(cfg["solver"]["threads"])
     atomic_write_text(staging / "config.resolved.toml", to_toml(cfg))
     rp, b, s = cfg["repose"], cfg["bed"], cfg["solver"]
-    r = b["radius_m"]
+    r = grains(cfg).radius_m  # monodisperse (config.validate), coarse graining applied
     H = rp["pile_height_m"]
     sc = Scene(damping=s["damping"], skin_fraction=s["skin_fraction"])
     mi = sc.add_material(material(cfg, "infill"))

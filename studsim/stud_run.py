@@ -284,7 +284,7 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
         from .specs import grains as grains_of
         b = cfg["bed"]
         gs = grains_of(cfg)
-        size = (f"of radius {b['radius_m'] * 1e3:g} mm" if gs.monodisperse else
+        size = (f"of radius {gs.radius_m * 1e3:g} mm" if gs.monodisperse else
                 f"of radius {gs.r_min * 1e3:.3g}-{gs.r_max * 1e3:.3g} mm ({gs.name} x {gs.scale:g})")
         t_bed = time.perf_counter()
         with Progress(cfg["solver"]["settle_steps_max"], progress, desc="settle") as sbar:
@@ -521,14 +521,15 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         "filter": {"kind": "Butterworth low-pass, zero phase (filtfilt)", "order": rec["filter_order"],
                    "cutoff_hz": rec["filter_cutoff_hz"]},
     }
+    gs = grains(cfg)
     summary["motion"], warnings = motion_summary(
         phases, cfg["protocol"], state.bed_level_m, state.bed_top_m, state.bed_fraction,
-        grains(cfg).d50_m, cfg["materials"]["infill"]["density_kg_m3"])
+        gs.d50_m, cfg["materials"]["infill"]["density_kg_m3"])
     for w_ in warnings:
         logger.warning(w_)
     summary["warnings"] = warnings
     summary["inertial_number"] = summary["motion"]["phases"][main]["inertial_number"]  # of the measured phase
-    summary["grains"] = {**grains(cfg).describe(), "radius_min_in_bed_m": float(scene.radius.min()) if scene.n_spheres
+    summary["grains"] = {**gs.describe(), "radius_min_in_bed_m": float(scene.radius.min()) if scene.n_spheres
                          else None, "radius_max_in_bed_m": float(scene.radius.max()) if scene.n_spheres else None}
     summary["studs"] = studs_summary(cfg)
     if scene.fibres is not None:
