@@ -19,9 +19,12 @@ One coupling step of ``n_sub`` DEM steps:
   4. the new displacement, relaxed by ``coupling.relaxation``, goes back to the DEM.
 
 Schemes (``coupling.scheme``):
-  - ``explicit``: one pass per step.  Stable only while relaxation * (1 + C k_bed) < 2
-    (k_bed the stiffness of the infill contacts on the wall); a soft foot proxy breaks
-    it.  Divergence is detected (displacement above ``coupling.max_displacement_m``,
+  - ``explicit``: one pass per step.  On grains that do not move it is stable iff
+    relaxation * lambda < 2 n_sub / (n_sub + 1), lambda the spectral radius of C dF/du (the
+    infill contacts' stiffness against the wall's compliance); moving grains add a band of
+    instability where the coupling step nears a contact's half period; a soft foot proxy
+    raises lambda (``coupling.verification``, docs/validation/coupling-convergence.md).
+    Divergence is detected (displacement above ``coupling.max_displacement_m``,
     non-finite, a change that grows while flipping sign for 4 steps, or a correction larger
     than the displacement itself, above 1 micrometre, 3 steps running) and reported
     with the step, never left to produce numbers.  With ``coupling.fallback =
