@@ -122,6 +122,13 @@ def test_shipped_sweeps_parse(name):
     assert len(sw["runs"]) == n
 
 
+@pytest.mark.parametrize("path", sorted(CASES.glob("*/sweep.toml")), ids=lambda p: p.parent.name)
+def test_every_shipped_sweep_parses(path):
+    """Each sweep file under cases/ names keys that exist, with values its base case accepts."""
+    sw = load_sweep(path)
+    assert len(sw["runs"]) > 0
+
+
 def _shape_runs(variant, kind, means, spread=0.05, seeds=3):
     """Synthetic run rows: each shape's seeds at mean x (1 - spread, 1, 1 + spread)."""
     key = "torque_Nmm" if kind == "rotation" else "force_N"
