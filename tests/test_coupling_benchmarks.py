@@ -88,3 +88,17 @@ def test_impact_monolithic_is_the_mass_spring_and_staggered_converges():
         assert 0 < err[s, 2] < err[s, 8] < 0.1
         assert tip[s, 2] < tip[s, 8]
     assert err["implicit", 2] < err["explicit", 2] and err["implicit", 8] < err["explicit", 8]
+
+
+@needs_gmsh
+def test_pressed_sphere_explicit_stability_in_n_sub():
+    """A sphere pushed onto a tip, loop gain 1.4: the explicit scheme is unstable at n_sub = 2,
+    as the frozen-bed limit predicts (it needs n_sub >= 2.8), and stable at 8, where the wall
+    force settles at the body force."""
+    from studsim.studies.coupling_benchmarks import stability_runs
+    quiet = lambda m: None  # noqa: E731
+    r2, = stability_runs(feet_young_Pa=(1.5e4,), n_subs=(2,), min_steps=1200, progress=quiet)  # grows at once
+    r8, = stability_runs(feet_young_Pa=(1.5e4,), n_subs=(8,), min_steps=4800, progress=quiet)
+    assert 1.0 < r2["loop_gain"] < 2.0 and not V.explicit_stable(r2["loop_gain"], 2)
+    assert not r2["stable"]
+    assert r8["stable"] and r8["force_error"] < 1e-3
