@@ -42,8 +42,9 @@ class KinematicDriver:
     def run(self, scene: Scene, wall: int, k: int) -> Records:
         return scene.run(k)
 
-    def phase_started(self):
-        """A phase (a new wall motion) starts."""
+    def phase_started(self, fresh: bool = True):
+        """A phase (a new wall motion) starts; ``fresh``: from its first step (False: a resume
+        within it)."""
 
     def finish(self, summary: dict) -> dict:
         """Called once after the last step: adds its keys to ``summary`` and returns the

@@ -119,6 +119,8 @@ class StaggeredDriver(KinematicDriver):
         self.snapshot_s = 0.0      # wall time of the fallback's snapshots [s]
         self.fallbacks = []        # one dict per fallback of the explicit scheme to the implicit one
         self._implicit_left = 0    # coupling steps left in the current implicit stretch
+        self.loop_gains = []       # one dict per phase: the loop gain at its first coupling step
+        self._gain_due = False
         self._ring = collections.deque(maxlen=self.REWIND_STEPS)  # (scene step, scene snapshot, driver state)
 
     # ----------------------------------------------------------------- set-up
@@ -191,9 +193,34 @@ class StaggeredDriver(KinematicDriver):
                        np.concatenate([p.wall_torque_Nm for p in recs]),
                        np.concatenate([p.contacts for p in recs]))
 
-    def phase_started(self):
-        """A new phase (other wall motion) starts: no rewind reaches back before it."""
+    def phase_started(self, fresh: bool = True):
+        """A new phase (other wall motion) starts: no rewind reaches back before it; on a
+        ``fresh`` start (not a resume within it) the loop gain is measured at its first step."""
         self._ring.clear()
+        self._gain_due = fresh and self.scheme != "rigid"
+
+    LOOP_GAIN_ITERATIONS = 30
+
+    def _measure_loop_gain(self, scene: Scene):
+        """lambda = rho(C dF/du) with the grains as they are (power iteration, 30 DEM force
+        evaluations on snapshots: the run's numbers do not change), recorded with the explicit
+        scheme's frozen-bed limit; beyond it the run is stable only through the grains' motion
+        and a bounded chatter would not be caught by the divergence checks: the log says so."""
+        from .loop_gain import explicit_stable, loop_gain_estimate
+        self._gain_due = False
+        sl = scene.wall_vertex_slice(self.wall)
+        lam = loop_gain_estimate(scene, self.wall, self.C, scene.u[sl].copy(), self.LOOP_GAIN_ITERATIONS)
+        limit = 2.0 * self.n_sub / (self.n_sub + 1.0)
+        ok = explicit_stable(lam, self.n_sub, self.relax)
+        self.loop_gains.append({"time_s": float(scene.time_s), "loop_gain": lam,
+                                "relaxation_x_loop_gain": self.relax * lam, "frozen_bed_limit": limit,
+                                "frozen_bed_stable": bool(ok)})
+        if self.scheme == "explicit" and not ok and lam > 0:
+            self.log(f"coupling: loop gain {lam:.3g} at t = {scene.time_s:.4g} s: relaxation x gain "
+                     f"{self.relax * lam:.3g} is beyond the explicit scheme's frozen-bed limit 2 n_sub / (n_sub + 1) = "
+                     f"{limit:.3g}; it is stable here only through the grains' motion, and a bounded chatter would "
+                     f"not be detected (docs/validation/coupling-convergence.md; coupling.scheme = \"implicit\" or "
+                     f"coupling.relaxation below {limit / lam:.2g} are stable by that criterion)")
 
     def _rewind(self, scene, why: str):
         """Back to the start of the step where the explicit scheme's trouble began (at most
@@ -246,6 +273,8 @@ class StaggeredDriver(KinematicDriver):
         """One coupling step.  The wall's elastic offsets move linearly over the step, from
         where they are (u_now) to the step's target, at the rate the DEM also uses for the
         vertex velocities, so positions and velocities agree (the engine integrates u)."""
+        if self._gain_due:
+            self._measure_loop_gain(scene)
         dtc = m * scene.dt
         sl = scene.wall_vertex_slice(self.wall)
         u_now = scene.u[sl].copy()
@@ -376,7 +405,8 @@ class StaggeredDriver(KinematicDriver):
             self._next_field_t = scene.time_s + self.field_interval_s
 
     _STATE = ("u", "u_prev", "rows", "fields", "_next_field_t", "_grow", "_over", "_last_change", "step_index", "solve_s",
-              "dem_s", "iterations_total", "not_converged", "last_F", "fallbacks", "_implicit_left", "snapshot_s")
+              "dem_s", "iterations_total", "not_converged", "last_F", "fallbacks", "_implicit_left", "snapshot_s",
+              "loop_gains", "_gain_due")
 
     def state(self):
         return {k: getattr(self, k, None) for k in self._STATE}
@@ -443,6 +473,7 @@ class StaggeredDriver(KinematicDriver):
             "residual_max": float(cols["coupling_residual"].max()),
             "steps_not_converged": self.not_converged,
             "fallbacks": self.fallbacks, "implicit_steps": int(cols["implicit"].sum()),
+            "loop_gain": self.loop_gains,
             "max_tip_deflection_mm": float(tipmag.max() * 1e3),
             "average_tip_deflection_mm": float(tipmag.mean() * 1e3),
             "peak_von_mises_MPa": peak,

@@ -45,6 +45,8 @@ from dem.materials import FrictMat
 from dem.scene import Scene
 from geometry.mesh import triangle_areas
 
+from .loop_gain import (explicit_min_n_sub, explicit_rate, explicit_stable, jacobian, loop_gain,  # noqa: F401
+                        wall_force_function)
 from .staggered import CouplingDivergence, StaggeredDriver
 
 
@@ -89,37 +91,8 @@ def fixed_spheres_under_tips(driver: StaggeredDriver, infill: FrictMat, steel: F
     return sc, w
 
 
-def wall_force_function(scene: Scene, wall: int):
-    """F(u): the DEM's vertex forces on ``wall`` [N] (body frame, (n, 3)) with its elastic
-    displacement set to u [m] at the current rigid pose and spheres, from one DEM step on
-    a snapshot that is then restored (the scene is left as it was).  Exact for the normal
-    force (Yade's law is kn times the overlap); the benchmarks are frictionless."""
-    sl = scene.wall_vertex_slice(wall)
-
-    def force(u):
-        snap = scene.snapshot()
-        scene.set_wall_displacement(wall, u, None)
-        scene.set_wall_motion(wall, (0.0, 0.0, 0.0))
-        scene.place_wall_vertices()
-        scene.run(1, accumulate_vertex_forces=True)
-        F = scene.vertex_force_sum[sl].copy()
-        scene.restore(snap)
-        return F
-
-    return force
 
 
-def _jacobian(force, u, F, h_m: float = 1e-10):
-    """dF/du on the dofs of the loaded vertices (finite differences): (dofs, (3n, len(dofs)))."""
-    n = len(u)
-    active = np.nonzero(np.abs(F).sum(axis=1) > 0)[0]
-    dofs = (3 * active[:, None] + np.arange(3)).ravel()
-    dF = np.zeros((3 * n, len(dofs)))
-    for j, q in enumerate(dofs):
-        up = u.copy().ravel()
-        up[q] += h_m
-        dF[:, j] = (force(up.reshape(-1, 3)).ravel() - F.ravel()) / h_m
-    return dofs, dF
 
 
 def monolithic_static(scene: Scene, wall: int, C: np.ndarray, u0: np.ndarray | None = None, tol: float = 1e-13,
@@ -135,39 +108,17 @@ def monolithic_static(scene: Scene, wall: int, C: np.ndarray, u0: np.ndarray | N
         G = u.ravel() - C @ F.ravel()
         if np.linalg.norm(G) <= tol * max(float(np.linalg.norm(u)), 1e-300) or not F.any():
             return u, F, it
-        dofs, dF = _jacobian(force, u, F)
+        dofs, dF = jacobian(force, u, F)
         J = np.eye(3 * n)
         J[:, dofs] -= C @ dF
         u = u - np.linalg.solve(J, G).reshape(-1, 3)
     raise RuntimeError(f"monolithic_static: Newton did not converge in {max_iter} iterations")
 
 
-def loop_gain(scene: Scene, wall: int, C: np.ndarray, u: np.ndarray) -> float:
-    """lambda = spectral radius of C dF/du at u: the frozen bed's stiffness against the wall's
-    compliance (a single contact: kn c, c the compliance at the contact point)."""
-    force = wall_force_function(scene, wall)
-    F = force(u)
-    if not F.any():
-        return 0.0
-    dofs, dF = _jacobian(force, u, F)
-    # C dF/du has non-zero columns on the loaded dofs only: its non-zero spectrum is that of
-    # its block on those dofs
-    return float(np.abs(np.linalg.eigvals((C @ dF)[dofs])).max())
 
 
-def explicit_stable(gain: float, n_sub: int, relaxation: float = 1.0) -> bool:
-    """Whether the explicit scheme is stable on a frozen bed of loop gain ``gain`` (module
-    docstring): omega lambda < 2 m / (m + 1), m = n_sub, and omega < 2."""
-    return relaxation * gain < 2.0 * n_sub / (n_sub + 1.0) and relaxation < 2.0
 
 
-def explicit_rate(gain: float, n_sub: int, relaxation: float = 1.0) -> float:
-    """The explicit scheme's error contraction per coupling step on a frozen bed: the spectral
-    radius of the recurrence in the module docstring (above 1: unstable)."""
-    theta = (n_sub - 1.0) / (2.0 * n_sub)
-    w = relaxation
-    roots = np.roots([1.0, -(1.0 - w - w * gain * theta), w * gain * (1.0 - theta)])
-    return float(np.abs(roots).max())
 
 
 def measured_rate(error, floor: float = 0.0) -> float:
@@ -187,11 +138,6 @@ def measured_rate(error, floor: float = 0.0) -> float:
     return float(np.exp(slope))
 
 
-def explicit_min_n_sub(gain: float, relaxation: float = 1.0) -> float:
-    """The smallest n_sub at which the explicit scheme is stable on a frozen bed (inf where
-    none is: omega lambda >= 2)."""
-    g = relaxation * gain
-    return float("inf") if g >= 2.0 else max(1.0, g / (2.0 - g))
 
 
 @dataclass
@@ -384,7 +330,7 @@ def monolithic_impact(driver: StaggeredDriver, scene: Scene, wall: int, steps: i
                 break
             now = tuple(np.nonzero(np.abs(F).sum(axis=1) > 0)[0])
             if now != active:
-                dofs, dF = _jacobian(force, u, F)
+                dofs, dF = jacobian(force, u, F)
                 J = np.eye(3 * n)
                 J[:, dofs] -= C @ dF
                 lu, active = sla.lu_factor(J), now

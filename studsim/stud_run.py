@@ -340,7 +340,7 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
             scene.set_time_step(ph.dt)  # (also the fibre sub-steps for this dt)
             scene.set_wall_motion(w, ph.velocity, ph.omega)
             recs = state.records.setdefault(ph.name, [])
-            driver.phase_started()
+            driver.phase_started(fresh=state.phase_done == 0)
             while state.phase_done < ph.steps:
                 k = min(chunk_steps, ph.steps - state.phase_done)
                 due = fields.steps_to_next(scene, ph.dt) if driver.free_chunks else None

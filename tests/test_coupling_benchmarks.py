@@ -102,3 +102,25 @@ def test_pressed_sphere_explicit_stability_in_n_sub():
     assert 1.0 < r2["loop_gain"] < 2.0 and not V.explicit_stable(r2["loop_gain"], 2)
     assert not r2["stable"]
     assert r8["stable"] and r8["force_error"] < 1e-3
+
+
+@needs_gmsh
+def test_loop_gain_estimate_and_the_run_record():
+    """The power-iteration estimate of the loop gain (what a coupled run records at each
+    phase's first step) meets the exact spectral radius, and leaves the scene as it was."""
+    from coupling.loop_gain import loop_gain, loop_gain_estimate
+    from studsim.studies.coupling_benchmarks import driver, materials
+    cfg, d = driver(['coupling.scheme="explicit"', "fem.foot.young_Pa=6e4"])
+    sc, w = V.fixed_spheres_under_tips(d, *materials(cfg))
+    sc.move_wall(w, (0.0, 0.0, -5e-5))
+    u = np.zeros((len(d.nodes), 3))
+    before = sc.snapshot()
+    est = loop_gain_estimate(sc, w, d.C, u)
+    exact = loop_gain(sc, w, d.C, u)
+    assert est == pytest.approx(exact, rel=0.01)
+    assert np.array_equal(sc.pos, before["pos"]) and np.array_equal(sc.u, before["u"])
+    d.phase_started()
+    d.run(sc, w, 200)
+    rec = d.loop_gains
+    assert len(rec) == 1 and rec[0]["loop_gain"] == pytest.approx(exact, rel=0.01)
+    assert rec[0]["frozen_bed_stable"] == V.explicit_stable(exact, d.n_sub)

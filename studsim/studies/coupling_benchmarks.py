@@ -197,7 +197,9 @@ def bed_loop_gain(sets=(), progress=print) -> dict:
     rigidly, then lambda = rho(C dF/du) with the grains frozen (:func:`coupling.verification.
     loop_gain`), beside the contact half period pi sqrt(m / kn) of one grain on the steel
     and the time step, so that the case's n_sub can be read against the stability map."""
+    from coupling.loop_gain import loop_gain_estimate
     from dem.materials import contact_stiffness
+
     from .. import bed_cache
     from ..scene_build import STEEL, base_scene, build_bed, light_contact
     from ..stud_run import plan_phases
@@ -217,7 +219,12 @@ def bed_loop_gain(sets=(), progress=print) -> dict:
     scene.run(lower.steps)
     scene.set_wall_motion(w, (0.0, 0.0, 0.0))
     u0 = np.zeros((len(d.nodes), 3))
+    t_exact = time.perf_counter()
     gain = V.loop_gain(scene, w, d.C, u0)
+    t_exact = time.perf_counter() - t_exact
+    t_est = time.perf_counter()
+    estimate = loop_gain_estimate(scene, w, d.C, u0)
+    t_est = time.perf_counter() - t_est
     F = V.wall_force_function(scene, w)(u0)
     inf, steel = materials(cfg)
     r = float(np.median(scene.radius))
@@ -225,7 +232,8 @@ def bed_loop_gain(sets=(), progress=print) -> dict:
     m = inf.density_kg_m3 * 4.0 / 3.0 * math.pi * r**3
     half = math.pi * math.sqrt(m / kn)
     rot = [ph for ph in plan_phases(scene, cfg, w) if ph.name == "rotate"][0]
-    out = {"spheres": scene.n_spheres, "loop_gain": gain, "loaded_vertices": int(np.count_nonzero(np.abs(F).sum(1))),
+    out = {"spheres": scene.n_spheres, "loop_gain": gain, "loop_gain_estimate": estimate, "exact_s": t_exact,
+           "estimate_s": t_est, "loaded_vertices": int(np.count_nonzero(np.abs(F).sum(1))),
            "force_z_N": float(F[:, 2].sum()), "contact_half_period_s": half, "lower_dt_s": lower.dt,
            "rotate_dt_s": rot.dt, "half_period_steps": half / rot.dt, "n_sub": cfg["coupling"]["n_sub"],
            "frozen_bed_min_n_sub": V.explicit_min_n_sub(gain, cfg["coupling"]["relaxation"]),
