@@ -70,9 +70,16 @@ def case_kind(cfg) -> str:
     return "repose" if cfg["protocol"]["kind"] == "angle-of-repose" else "studs"
 
 
-def make_driver(cfg, log=print):
+def _warn(message: str):
+    from .io.log import logger
+    logger.warning(message)
+
+
+def make_driver(cfg, log=_warn):
     """The stud wall's driver for ``coupling.scheme``: the kinematic bracket (``none``) or the
-    FEM assembly in the staggered loop (``rigid``, ``explicit``, ``implicit``)."""
+    FEM assembly in the staggered loop (``rigid``, ``explicit``, ``implicit``).  ``log``: where
+    its one-line messages go (fallbacks, the loop gain; by default the run's log, run.log, and
+    the console)."""
     from geometry.builders import LayoutError, bracket_surface
 
     from .specs import bracket_spec
