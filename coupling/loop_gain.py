@@ -19,15 +19,13 @@ def wall_force_function(scene: Scene, wall: int):
     sl = scene.wall_vertex_slice(wall)
 
     def force(u):
-        snap = scene.snapshot()
-        v, w = scene.wall_v[wall].copy(), scene.wall_w[wall].copy()
+        snap = scene.snapshot()   # holds the wall's motion too: restore puts it back
         scene.set_wall_displacement(wall, u, None)
         scene.set_wall_motion(wall, (0.0, 0.0, 0.0))
         scene.place_wall_vertices()
         scene.run(1, accumulate_vertex_forces=True)
         F = scene.vertex_force_sum[sl].copy()
         scene.restore(snap)
-        scene.set_wall_motion(wall, v, w)
         return F
 
     return force
