@@ -24,8 +24,21 @@ NewtonIntegrator; studsim's dem.engine):
   while studsim's closest-feature rule keeps one contact with the surface; the suite checks
   that the ratio is 2, the expected difference, not that the forces agree.
 
+- ``vertex``: an inverted square pyramid lowered onto a fixed sphere directly under its apex:
+  every one of the four faces' nearest point is the apex, so Yade makes four contacts (four
+  times the force) where studsim makes one; the suite checks the ratio 4;
+- ``column``: three spheres stacked on a floor settle under gravity (Cundall damping 0.2),
+  then a plate is lowered 0.2 mm onto them at 0.02 m/s and held: force against displacement
+  through four contacts in series (two sphere-facet, two sphere-sphere);
+- ``stud-turn``: a square stud (a 10 mm prism of triangles) turned 6 degrees at 2 rad/s
+  about its axis among four spheres resting on a floor against its faces: the torque on the
+  stud about its axis, one sphere's path; the contacts stay on face interiors, 2.8 mm from the
+  faces' diagonals, so both engines make one contact per sphere and face.
+
 Each trace holds, every ``record_every`` steps: the free sphere's position, velocity and
-angular velocity, and the force on the facets (or on the fixed sphere).
+angular velocity, and the force on the facets (or on the fixed sphere); with
+``measure_torque``, the torque on the facets about the origin.  ``floor``: a second, fixed
+facet set (its forces not measured).
 """
 from __future__ import annotations
 
@@ -98,12 +111,70 @@ def scenes() -> dict:
     p = np.array([[-0.01, -0.01, R + 0.0002], [0.0, -0.01, R + 0.0002], [0.0, 0.01, R + 0.0002],
                   [-0.01, 0.01, R + 0.0002], [0.01, -0.01, R + 0.0002], [0.01, 0.01, R + 0.0002]])
     t = np.array([[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2]])  # the edge x = 0 shared by triangles 0 and 2
+    # an inverted pyramid, apex 0.2 mm above the sphere's top, faces at 45 degrees
+    h = 0.004
+    apex = [0.0, 0.0, R + 0.0002]
+    base = [[x, y, R + 0.0002 + h] for x, y in ((-h, -h), (h, -h), (h, h), (-h, h))]
+    out["vertex"] = dict(gravity=[0, 0, 0], damping=0.0, dt=2e-6, record_every=20,
+                         spheres=[dict(pos=[0, 0, 0], radius=R, vel=[0, 0, 0], angvel=[0, 0, 0], fixed=True,
+                                       mat="rubber")],
+                         facets=dict(points=[apex, *base], triangles=[[0, 2, 1], [0, 3, 2], [0, 4, 3], [0, 1, 4]],
+                                     mat="steel"),
+                         motion=[dict(steps=6000, velocity=[0, 0, -0.05])], measure="facet_force")
+    # three spheres stacked on a floor (inside one triangle of each square, off the diagonals),
+    # the plate 0.1 mm above the top one
+    x0, y0 = 0.003, -0.003
+    fp, ft = _square(0.01, 0.0)
+    pp_, pt = _square(0.01, 6 * R + 0.0001)
+    out["column"] = dict(gravity=[0, 0, -9.81], damping=0.2, dt=2e-6, record_every=50,
+                         spheres=[dict(pos=[x0, y0, (2 * k + 1) * R], radius=R, vel=[0, 0, 0], angvel=[0, 0, 0],
+                                       fixed=False, mat="rubber") for k in range(3)],
+                         facets=dict(points=pp_.tolist(), triangles=pt.tolist(), mat="steel"),
+                         floor=dict(points=fp.tolist(), triangles=ft.tolist(), mat="steel"),
+                         motion=[dict(steps=5000, velocity=[0, 0, 0]), dict(steps=15000, velocity=[0, 0, -0.02]),
+                                 dict(steps=5000, velocity=[0, 0, 0])], measure="facet_force")
+    out["stud-turn"] = _stud_turn()
     out["edge"] = dict(gravity=[0, 0, 0], damping=0.0, dt=2e-6, record_every=20,
                        spheres=[dict(pos=[0, 0, 0], radius=R, vel=[0, 0, 0], angvel=[0, 0, 0], fixed=True,
                                      mat="rubber")],
                        facets=dict(points=p.tolist(), triangles=t.tolist(), mat="steel"),
                        motion=[dict(steps=6000, velocity=[0, 0, -0.05])], measure="facet_force")
     return out
+
+
+def _stud_turn() -> dict:
+    """A square stud (half width 5 mm, 0.5-10.5 mm above the floor) among four rubber
+    spheres on a steel floor, each touching one side face at 2.5 mm from its centre line,
+    turned about the z axis."""
+    a, z0, z1 = 0.005, 0.0005, 0.0105
+    pts, tris = [], []
+    for k in range(4):  # side face k: outward normal at angle 90 k degrees
+        c, sn = np.cos(np.pi / 2 * k), np.sin(np.pi / 2 * k)
+
+        def P(u, z):  # u along the face (counter-clockwise), z up
+            return [a * c - u * sn, a * sn + u * c, z]
+        i = len(pts)
+        pts += [P(-a, z0), P(a, z0), P(a, z1), P(-a, z1)]
+        tris += [[i, i + 1, i + 3], [i + 1, i + 2, i + 3]]  # the diagonal from (a, z0) to (-a, z1)
+    i = len(pts)
+    pts += [[-a, -a, z0], [a, -a, z0], [a, a, z0], [-a, a, z0]]
+    tris += [[i, i + 2, i + 1], [i, i + 3, i + 2]]  # the bottom, facing down
+    spheres = []
+    for k in range(4):
+        c, sn = np.cos(np.pi / 2 * k), np.sin(np.pi / 2 * k)
+        # 2.5 mm behind the face's centre line (u = -0.0025: the turning face sweeps into it), at
+        # z = R: in the face's lower triangle, 2.8 mm from its diagonal; touching the face
+        d, u = a + R, -0.0025
+        spheres.append(dict(pos=[d * c - u * sn, d * sn + u * c, R], radius=R, vel=[0, 0, 0], angvel=[0, 0, 0],
+                            fixed=False, mat="rubber"))
+    fp, ft = _square(0.03, 0.0)
+    fp[:, 0] += 0.0011  # the floor's diagonal clear of the spheres
+    return dict(gravity=[0, 0, -9.81], damping=0.2, dt=2e-6, record_every=100, spheres=spheres,
+                facets=dict(points=pts, triangles=tris, mat="steel"),
+                floor=dict(points=fp.tolist(), triangles=ft.tolist(), mat="steel"),
+                motion=[dict(steps=3000, velocity=[0, 0, 0]),
+                        dict(steps=26000, velocity=[0, 0, 0], angular_velocity=[0, 0, 2.0])],
+                measure="facet_force", measure_torque=True)
 
 
 # ----------------------------------------------------------------------------- studsim's side
@@ -125,20 +196,27 @@ def run_studsim(sc: dict) -> dict:
     if sc["facets"]:
         f = sc["facets"]
         w = s.add_wall(SurfaceMesh(np.array(f["points"]), np.array(f["triangles"])), mats[f["mat"]], name="facets")
+    if sc.get("floor"):
+        f = sc["floor"]
+        s.add_wall(SurfaceMesh(np.array(f["points"]), np.array(f["triangles"])), mats[f["mat"]], name="floor")
     s.domain = (np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 1.0]))
     s.set_time_step(sc["dt"])
     free = next(k for k, b in enumerate(sc["spheres"]) if not b["fixed"]) if any(
         not b["fixed"] for b in sc["spheres"]) else 0
     k = sc["record_every"]
     rows = {"pos": [], "vel": [], "angvel": [], "force": []}
+    if sc.get("measure_torque"):
+        rows["torque"] = []
     for ph in sc["motion"]:
         if w is not None:
-            s.set_wall_motion(w, ph["velocity"], (0.0, 0.0, 0.0))
+            s.set_wall_motion(w, ph["velocity"], ph.get("angular_velocity", (0.0, 0.0, 0.0)))
         for _ in range(ph["steps"] // k):
             rec = s.run(k)
             rows["pos"].append(s.pos[free].copy())
             rows["vel"].append(s.vel[free].copy())
             rows["angvel"].append(s.angvel[free].copy())
+            if "torque" in rows:  # about the wall's pivot, the origin
+                rows["torque"].append(rec.wall_torque_Nm[-1, w].copy())
             if sc["measure"] == "facet_force":
                 rows["force"].append(rec.wall_force_N[-1, w].copy())
             elif sc["measure"] == "sphere0_force":
@@ -166,33 +244,63 @@ for b in sc["spheres"]:
     if b["fixed"]:
         O.bodies[i].state.blockedDOFs = "xyzXYZ"
     ids.append(i)
-fac = []
-if sc["facets"]:
-    f = sc["facets"]
+def facets(f):
     P = f["points"]
-    for t in f["triangles"]:
-        fac.append(O.bodies.append(utils.facet([Vector3(*P[k]) for k in t], fixed=True, material=mats[f["mat"]])))
+    return [O.bodies.append(utils.facet([Vector3(*P[k]) for k in t], fixed=True, material=mats[f["mat"]]))
+            for t in f["triangles"]]
+fac = facets(sc["facets"]) if sc["facets"] else []
+if sc.get("floor"):
+    facets(sc["floor"])
 O.dt = sc["dt"]
 te = TranslationEngine(translationAxis=(0, 0, 1), velocity=0.0, ids=fac) if fac else None
+# one kinematic engine: each zeroes its bodies' velocities before it sets its own
+turns = any(ph.get("angular_velocity", [0, 0, 0])[2] for ph in sc["motion"])
+re = RotationEngine(rotationAxis=(0, 0, 1), angularVelocity=0.0, rotateAroundZero=True, zeroPoint=(0, 0, 0),
+                    ids=fac) if fac else None
 O.engines = [ForceResetter(), InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Facet_Aabb()]),
              InteractionLoop([Ig2_Sphere_Sphere_ScGeom(), Ig2_Facet_Sphere_ScGeom()],
                              [Ip2_FrictMat_FrictMat_FrictPhys()], [Law2_ScGeom_FrictPhys_CundallStrack()]),
-             ] + ([te] if te else []) + [NewtonIntegrator(damping=sc["damping"], gravity=sc["gravity"])]
+             ] + ([re if turns else te] if te else []) + [NewtonIntegrator(damping=sc["damping"], gravity=sc["gravity"])]
 # (the facets' velocity is set before the integrator moves them, as studsim moves a wall in the step it is given)
 free = [i for i, b in zip(ids, sc["spheres"]) if not b["fixed"]]
 free = free[0] if free else ids[0]
 k = sc["record_every"]
 rows = {"pos": [], "vel": [], "angvel": [], "force": []}
+if sc.get("measure_torque"):
+    rows["torque"] = []
 for ph in sc["motion"]:
     if te is not None:
         v = ph["velocity"]
         n = sum(x * x for x in v) ** 0.5
         te.velocity = n
         te.translationAxis = (v[0] / n, v[1] / n, v[2] / n) if n else (0, 0, 1)
+        w = ph.get("angular_velocity", [0, 0, 0])
+        assert w[0] == 0 and w[1] == 0  # turns about z only
+        re.angularVelocity = w[2]
     for _ in range(ph["steps"] // k):
         O.run(k, True)
         st = O.bodies[free].state
         rows["pos"].append(list(st.pos)); rows["vel"].append(list(st.vel)); rows["angvel"].append(list(st.angVel))
+        if "torque" in rows:
+            # about the origin, from each contact's point and force; and Yade's own facet torques
+            # (O.forces.t: Law2 takes them with the sphere-sphere lever, radius1 = 2 r along the
+            # normal from the facet's position, not at the contact point) with their forces' moments
+            T, Ty, F = Vector3(0, 0, 0), Vector3(0, 0, 0), Vector3(0, 0, 0)
+            for i in fac:
+                Ty += O.forces.t(i) + O.bodies[i].state.pos.cross(O.forces.f(i))
+                for I in O.bodies[i].intrs():
+                    if not I.isReal:
+                        continue
+                    f = I.phys.normalForce + I.phys.shearForce
+                    f = -f if I.id1 == i else f
+                    F += f
+                    T += I.geom.contactPoint.cross(f)
+            Fo = Vector3(0, 0, 0)
+            for i in fac:
+                Fo += O.forces.f(i)
+            assert (F - Fo).norm() <= 1e-9 * (1 + Fo.norm()), (F, Fo)  # the contacts' forces are the facets'
+            rows["torque"].append(list(T))
+            rows.setdefault("torque_yade_facets", []).append(list(Ty))
         if sc["measure"] == "facet_force":
             F = Vector3(0, 0, 0)
             for i in fac:
@@ -234,7 +342,9 @@ def compare(name: str) -> dict:
     y = np.load(FIXTURES / f"{name}.npz")
     s = run_studsim(scenes()[name])
     out = {"yade_version": str(y["version"])}
-    for key in ("pos", "vel", "angvel", "force"):
+    for key in ("pos", "vel", "angvel", "force", "torque"):
+        if key not in s:
+            continue
         a, b = np.asarray(y[key], float), s[key]
         scale = float(np.abs(a).max()) or 1.0
         out[key] = float(np.abs(a - b).max() / scale)

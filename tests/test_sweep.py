@@ -118,7 +118,7 @@ def test_bad_sweep_file_one_line_error(tmp_path, text, match):
 @pytest.mark.parametrize("name", ["stud-shapes", "calibrate-density", "particle-size"])
 def test_shipped_sweeps_parse(name):
     sw = load_sweep(CASES / name / "sweep.toml")
-    n = {"stud-shapes": 6 * 3 * 10, "calibrate-density": 2 * 3, "particle-size": 4}[name]
+    n = {"stud-shapes": 6 * 3 * 10, "calibrate-density": 2 * 5, "particle-size": 4}[name]
     assert len(sw["runs"]) == n
 
 
@@ -211,3 +211,49 @@ def test_shape_table_median_is_not_moved_by_one_jammed_run(tmp_path):
     assert sq["maximum_median"] == pytest.approx(240.0)
     md = (tmp_path / "shapes_thesis_checks.md").read_text()
     assert "| square | 5 | " in md and "| 120.0 |" in md
+
+
+def test_listed_order_and_the_archive_resume_in_a_fresh_clone(tmp_path):
+    """order = "listed" runs each variant's seeds before the next variant's; the archive
+    keeps each finished run's summary, and a copy of the project without the outputs (a
+    fresh clone elsewhere: other absolute paths) takes those runs as finished."""
+    import shutil
+    a = tmp_path / "a" / "cases"
+    shutil.copytree(CASES / "infill-rotation", a / "infill-rotation")
+    sets = ", ".join(json.dumps(s) for s in [*SMOKE, "record.field_interval_s=0", "solver.threads=1"])
+    (a / "sw").mkdir()
+    (a / "sw" / "sweep.toml").write_text(
+        f'base = "../infill-rotation"\nseeds = [1, 2]\nset = [{sets}]\norder = "listed"\narchive = "results"\n'
+        f'[grid]\n"studs.shape" = ["round", "square"]\n')
+    first = run_sweep(a / "sw", workers=1, progress=False, limit=2, log=lambda *x: None)
+    assert first["ran"] == ["shape=round__seed1", "shape=round__seed2"]
+    for rid in first["ran"]:
+        assert json.loads((a / "sw" / "results" / rid / "summary.json").read_text()) == \
+            json.loads((first["out"] / "runs" / rid / "summary.json").read_text())
+    b = tmp_path / "b" / "cases"  # the clone: the case files and the archive, no output folder
+    shutil.copytree(a / "infill-rotation", b / "infill-rotation")
+    (b / "sw").mkdir()
+    shutil.copy(a / "sw" / "sweep.toml", b / "sw" / "sweep.toml")
+    shutil.copytree(a / "sw" / "results", b / "sw" / "results")
+    again = run_sweep(b / "sw", workers=1, progress=False, limit=0, log=lambda *x: None)
+    assert again["ran"] == [] and not (b / "sw" / "output" / "runs" / "shape=round__seed1").exists()
+    got = {r["run_id"]: r for r in again["rows"]}
+    assert sorted(got) == sorted(first["ran"])
+    for rid in first["ran"]:
+        s = json.loads((a / "sw" / "results" / rid / "summary.json").read_text())
+        assert got[rid]["status"] == "done" and got[rid]["average_torque_Nmm"] == s["average_torque_Nmm"]
+    # another parameter set is another run: the archived summary is not taken for it
+    (b / "sw" / "sweep.toml").write_text((b / "sw" / "sweep.toml").read_text().replace("seeds = [1, 2]",
+                                                                                        "seeds = [3]"))
+    assert run_sweep(b / "sw", workers=1, progress=False, limit=0, log=lambda *x: None)["rows"] == []
+
+
+def test_bad_order_and_archive_keys(tmp_path):
+    base = f'base = "{CASES.as_posix()}/infill-rotation"\n'
+    (tmp_path / "sweep.toml").write_text(base + 'order = "random"\n')
+    with pytest.raises(UserError, match="'order' = 'random'"):
+        load_sweep(tmp_path)
+    (tmp_path / "f").write_text("")
+    (tmp_path / "sweep.toml").write_text(base + 'archive = "f"\n')
+    with pytest.raises(UserError, match="not a folder"):
+        load_sweep(tmp_path)

@@ -14,8 +14,11 @@ yp = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(yp)
 
 #: largest difference over the trace's largest magnitude; round-off grows with the number of
-#: rotations integrated (oblique: a spinning sphere), stays at ~1e-12 elsewhere
-TOLERANCE = {"press": 1e-9, "slide": 1e-9, "oblique": 1e-7, "damped-fall": 1e-12}
+#: rotations integrated (oblique: a spinning sphere), stays at ~1e-12 elsewhere; in stud-turn
+#: the first sweep of the faces agrees to ~1e-9, and a sphere that rolls back and strikes the
+#: stud again (Cundall damping's sign switches falling a step apart) carries it to ~3e-5
+TOLERANCE = {"press": 1e-9, "slide": 1e-9, "oblique": 1e-7, "damped-fall": 1e-12, "column": 1e-8,
+             "stud-turn": 2e-4}
 
 
 @pytest.mark.parametrize("name", list(TOLERANCE))
@@ -23,7 +26,9 @@ def test_studsim_matches_yade(name):
     y = np.load(yp.FIXTURES / f"{name}.npz")
     assert str(y["version"]) == "2023.02a"
     s = yp.run_studsim(yp.scenes()[name])
-    for key in ("pos", "vel", "angvel", "force"):
+    for key in ("pos", "vel", "angvel", "force", "torque"):
+        if key not in s:
+            continue
         a, b = np.asarray(y[key], float), s[key]
         assert a.shape == b.shape, key
         scale = float(np.abs(a).max()) or 1.0
@@ -44,3 +49,29 @@ def test_a_contact_on_a_shared_edge_is_counted_once_by_studsim_twice_by_yade():
     assert np.allclose(fy[touching], 2.0 * fs[touching], rtol=1e-9)
     flat = yp.run_studsim(yp.scenes()["press"])["force"][: len(fs), 2]  # its pressing half
     assert np.allclose(fs, flat, rtol=1e-12, atol=1e-15)  # the same as a flat face's
+
+
+def test_a_sphere_under_a_convex_vertex_gets_one_contact_from_studsim_four_from_yade():
+    """An inverted pyramid pressed onto a sphere under its apex: the nearest point of each of
+    its four faces is the apex, so Yade makes four contacts (four times the force); studsim's
+    closest-feature rule makes one, with the force of a single contact at that overlap."""
+    y = np.load(yp.FIXTURES / "vertex.npz")
+    s = yp.run_studsim(yp.scenes()["vertex"])
+    fy, fs = np.asarray(y["force"])[:, 2], s["force"][:, 2]
+    touching = np.abs(fs) > 1e-9
+    assert touching.sum() > 10
+    assert np.allclose(fy[touching], 4.0 * fs[touching], rtol=1e-9)
+    flat = yp.run_studsim(yp.scenes()["press"])["force"][: len(fs), 2]  # a flat face at the same overlap
+    assert np.allclose(fs[touching], flat[touching], rtol=1e-9)
+
+
+def test_the_torque_on_a_turning_stud_is_taken_at_the_contact_points():
+    """The stud-turn torque compared above is Yade's from its contacts' points and forces.
+    Yade's own facet torques (O.forces.t) put each contact's force at 2 r along the normal
+    from the facet's position (Law2's sphere-sphere lever with Ig2_Facet_Sphere's radius1 =
+    2 r), so summing them with the facets' force moments gives another torque: the fixture
+    shows it ~1.6 times the contact-point torque here.  studsim's torque is the contact-point one."""
+    y = np.load(yp.FIXTURES / "stud-turn.npz")
+    t, ty = np.asarray(y["torque"])[:, 2], np.asarray(y["torque_yade_facets"])[:, 2]
+    k = np.argmax(np.abs(t))
+    assert abs(t[k]) > 1e-4 and abs(ty[k] / t[k] - 1) > 0.3

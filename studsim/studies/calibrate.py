@@ -72,7 +72,48 @@ def calibration_from_runs(runs, densities, target_avg, target_max=None):
         thesis.append(res["thesis_estimate_maximum_kg_m3"])
     res["density_to_use_kg_m3"] = float(np.mean(use))
     res["thesis_density_to_use_kg_m3"] = float(np.mean(thesis))
+    res["bootstrap"] = bootstrap(runs, densities, target_avg, target_max)
     return res, mean
+
+
+def bootstrap(runs, densities, target_avg, target_max=None, n_resamples: int = 2000, seed: int = 0) -> dict:
+    """Confidence intervals of the calibrated densities by a bootstrap over the seeds: each
+    density's runs are drawn with replacement (as many as it has), the seed means and the
+    calibration recomputed, n_resamples times; the 2.5 and 97.5 percentiles (a 95 % interval)
+    and the standard deviation of each density, and how many resamples gave no density (the two
+    means equal) or a negative one (a target beyond what the line reaches above zero).  With
+    fewer than two runs at a density there is nothing to resample: None."""
+    rng = np.random.default_rng(seed)
+    by = [[x for x in runs if x["density_kg_m3"] == rho] for rho in densities]
+    if min(len(b) for b in by) < 2:
+        return None
+    keys = [("density_for_average_kg_m3", "average_torque_Nmm", target_avg)]
+    if target_max is not None:
+        keys.append(("density_for_maximum_kg_m3", "maximum_torque_Nmm", target_max))
+    draws = {k: [] for k, _, _ in keys}
+    draws["density_to_use_kg_m3"] = []
+    undefined = 0
+    (r1, r2) = densities
+    for _ in range(n_resamples):
+        means = [{m: float(np.mean([b[i][m] for i in rng.integers(0, len(b), len(b))]))
+                  for m in ("average_torque_Nmm", "maximum_torque_Nmm")} for b in by]
+        got = []
+        for k, m, target in keys:
+            if means[1][m] == means[0][m]:
+                break
+            got.append(pp.calibrate_density(r1, means[0][m], r2, means[1][m], target))
+        if len(got) < len(keys):
+            undefined += 1
+            continue
+        for (k, _, _), v in zip(keys, got):
+            draws[k].append(v)
+        draws["density_to_use_kg_m3"].append(float(np.mean(got)))
+    out = {"resamples": n_resamples, "undefined": undefined, "method": "percentile bootstrap over the seeds"}
+    for k, v in draws.items():
+        a = np.array(v)
+        out[k] = {"ci95": [float(np.percentile(a, 2.5)), float(np.percentile(a, 97.5))], "sd": float(a.std(ddof=1)),
+                  "negative_fraction": float(np.mean(a < 0))} if len(a) > 1 else None
+    return out
 
 
 def _plot(out, res, mean, densities):

@@ -10,7 +10,11 @@ The sweep file (TOML; paths relative to it)::
     base = "../infill-rotation"     # the case every run starts from
     seeds = [1, 2, 3]               # or: repeats = 10  (seeds 1..10)
     set = ["protocol.fast=true"]    # overrides common to every run (as --set)
-    analysis = "shapes"             # shapes | calibration | particle-size | independence | table (default)
+    analysis = "shapes"             # shapes | calibration | particle-size | independence | grain-size | table
+    order = "seed"                  # seed: every configuration at the first seed, then the next;
+                                    # listed: each variant's seeds in the order listed (cheap ones first)
+    archive = "results"             # optional: a folder (kept in version control) that keeps each finished
+                                    # run's summary, so that a fresh clone resumes without the outputs
 
     [grid]                          # the cartesian product of these values (TOML values)
     "studs.shape" = ["round", "square"]
@@ -31,7 +35,9 @@ variant, parameters, seed, status, error, the summary metrics) and ``OUT/sweep.j
 rows and the analysis), with figures (``sweep.png``; per analysis, see below).
 
 Resumable: a run whose folder holds a ``summary.json`` and a ``sweep_run.json`` with the
-same parameters is not run again, and a run that was killed part-way continues from its
+same parameters is not run again (nor one whose two files are in the sweep's ``archive``
+folder: a long study spread over machines or clones keeps its finished runs there, a few kB
+each, and commits them), and a run that was killed part-way continues from its
 last checkpoint (``<run>.partial/checkpoint.npz``, written every
 ``record.checkpoint_interval_s``) when that was written with the same configuration
 (its row says ``resumed``); a checkpoint that is damaged or does not fit is dropped and the
@@ -49,6 +55,10 @@ Analyses:
   (``calibration.png``; as ``studsim calibrate``, each evaluation a task).
 - ``particle-size``: torque and wall time against the sphere radius, with a power-law fit
   of wall time and its extrapolation to the radii not run (``particle_size.png``).
+- ``grain-size``: one variant per grain set; per set the torques, the start torque and the
+  fraction of runs that start jammed, a pinch measure, the seed spread and the cost, against
+  the grain sets' median diameter (:mod:`studsim.studies.grain_size`; ``grain_size.md``,
+  ``grain_size.png``).
 - ``independence``: each value of one grid key as an ensemble against a reference value,
   with the differences and their standard errors, and the cheapest value that stays within
   2 SE (:mod:`studsim.studies.independence`; ``independence.md``, ``independence_<variant>.png``).
@@ -70,9 +80,11 @@ from ..io.outputs import atomic_savefig, atomic_write_json, atomic_write_text
 from ..io.progress import Progress
 
 SWEEP_KEYS = {"description", "base", "seeds", "repeats", "set", "analysis", "grid", "variant", "calibration",
-              "independence"}
+              "independence", "archive", "order"}
+ORDERS = ("seed", "listed")
+ARCHIVED = ("summary.json", "sweep_run.json")  # what the archive keeps of a finished run
 VARIANT_KEYS = {"name", "base", "set"}
-ANALYSES = ("table", "shapes", "calibration", "particle-size", "independence")
+ANALYSES = ("table", "shapes", "calibration", "particle-size", "independence", "grain-size")
 METRICS = ("kind", "shape", "push_direction", "average_torque_Nmm", "maximum_torque_Nmm", "average_force_N",
            "maximum_force_N", "average_until_s", "time_of_maximum_s", "start_torque_Nmm", "initial_slope_Nmm_per_s",
            "descending_slope_Nmm_per_s", "angle_of_maximum_deg", "initial_slope_Nmm_per_deg",
@@ -148,7 +160,8 @@ def load_sweep(path: str | Path) -> dict:
         bpath = (path.parent / b).resolve()
         if not (bpath / "case.toml").exists() and not bpath.is_file():
             raise UserError(f"{path}: 'base' = {b!r}: no case.toml at {bpath}")
-        out_variants.append({"name": name, "base": str(bpath), "set": _sets(path, f"variant[{i}].set", v.get("set"))})
+        out_variants.append({"name": name, "base": str(bpath), "base_rel": os.path.relpath(bpath, path.parent),
+                             "set": _sets(path, f"variant[{i}].set", v.get("set"))})
     cal = data.get("calibration", {})
     if analysis == "calibration":
         if "target_average_torque_Nmm" not in cal:
@@ -163,6 +176,16 @@ def load_sweep(path: str | Path) -> dict:
     if analysis == "independence":
         from .independence import settings
         indep = settings(path, data.get("independence", {}), grid)
+    order = data.get("order", "seed")
+    if order not in ORDERS:
+        raise UserError(f"{path}: 'order' = {order!r}: expected one of {', '.join(ORDERS)}")
+    archive = data.get("archive")
+    if archive is not None:
+        if not isinstance(archive, str) or not archive.strip():
+            raise UserError(f"{path}: 'archive' = {archive!r}: expected a folder name (relative to the sweep file)")
+        archive = (path.parent / archive).resolve()
+        if archive.exists() and not archive.is_dir():
+            raise UserError(f"{path}: 'archive' = {data['archive']!r}: {archive} is not a folder")
     keys = list(grid)
     runs = []
     for v in out_variants:
@@ -173,13 +196,14 @@ def load_sweep(path: str | Path) -> dict:
                                                                   for k, val in params.items()] + [f"seed{seed}"])
                 sets = [*common, *v["set"], *[f"{k}={toml_value(val)}" for k, val in params.items()],
                         f"solver.seed={seed}"]
-                runs.append({"run_id": rid, "variant": v["name"], "base": v["base"], "params": params,
-                             "seed": seed, "sets": sets})
+                runs.append({"run_id": rid, "variant": v["name"], "base": v["base"], "base_rel": v["base_rel"],
+                             "params": params, "seed": seed, "sets": sets})
     ids = [r["run_id"] for r in runs]
     if len(set(ids)) != len(ids):
         raise UserError(f"{path}: two runs get the same name; give the grid values distinct short forms")
     return {"path": path, "description": data.get("description", ""), "analysis": analysis, "grid_keys": keys,
-            "seeds": seeds, "variants": out_variants, "runs": runs, "calibration": cal, "independence": indep}
+            "seeds": seeds, "variants": out_variants, "runs": runs, "calibration": cal, "independence": indep,
+            "archive": archive, "order": order}
 
 
 def _short(v):
@@ -214,9 +238,7 @@ def run_one(run: dict, out_dir: str, threads: int) -> dict:
         else:
             summary = run_case(run["base"], sets, out, force=True, progress=False).summary
         atomic_write_json(Path(out_dir) / "sweep_run.json", _marker(run))
-        row.update(status="done", error="", **{k: summary.get(k) for k in METRICS})
-        if "angle_of_repose_deg" in summary:
-            row["angle_of_repose_deg"] = summary["angle_of_repose_deg"]
+        row.update(status="done", error="", **summary_metrics(summary))
     except BaseException as e:  # a failing run is recorded, the sweep goes on
         if isinstance(e, KeyboardInterrupt):
             raise
@@ -239,9 +261,23 @@ def _can_resume(out: Path, cfg: dict) -> bool:
         return False
 
 
+def summary_metrics(summary: dict) -> dict:
+    """A run's table columns from its ``summary.json``: the METRICS, the angle of repose of a
+    funnel run, and the grain set's median diameter and smallest radius [mm]."""
+    m = {k: summary.get(k) for k in METRICS}
+    if "angle_of_repose_deg" in summary:
+        m["angle_of_repose_deg"] = summary["angle_of_repose_deg"]
+    g = summary.get("grains") or {}
+    if g.get("d50_m") is not None:
+        m["grain_d50_mm"] = g["d50_m"] * 1e3
+        m["grain_r_min_mm"] = g["radius_min_m"] * 1e3
+        m["grain_distribution"] = g.get("distribution")
+    return m
+
+
 def _marker(run):
-    return {"run_id": run["run_id"], "variant": run["variant"], "base": run["base"], "params": run["params"],
-            "seed": run["seed"], "sets": run["sets"]}
+    return {"run_id": run["run_id"], "variant": run["variant"], "base": run["base"], "base_rel": run["base_rel"],
+            "params": run["params"], "seed": run["seed"], "sets": run["sets"]}
 
 
 def _row_head(run):
@@ -258,16 +294,25 @@ def finished_row(run: dict, out_dir: Path):
         summary = json.loads(s.read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    if marker.get("sets") != run["sets"] or marker.get("base") != run["base"]:
+    # the base case as the sweep file names it: the same run in another clone of the project
+    # (another absolute path) is still the same run
+    if marker.get("sets") != run["sets"] or (marker.get("base") != run["base"]
+                                             and marker.get("base_rel") != run["base_rel"]):
         return None
     row = _row_head(run)
-    row.update(status="done", error="", **{k: summary.get(k) for k in METRICS})
+    row.update(status="done", error="", **summary_metrics(summary))
     if row.get("start_torque_Nmm") is None and summary.get("kind") == "rotation":
         row["start_torque_Nmm"] = start_torque_from_timeseries(out_dir)
-    if "angle_of_repose_deg" in summary:
-        row["angle_of_repose_deg"] = summary["angle_of_repose_deg"]
     row["task_s"] = 0.0
     return row
+
+
+def archive_run(run_dir: Path, dest: Path):
+    """Copy a finished run's summary and sweep marker into the sweep's archive folder (atomic
+    writes: a kill leaves the old copy or the new one)."""
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in ARCHIVED:
+        atomic_write_text(dest / name, (Path(run_dir) / name).read_text())
 
 
 def start_torque_from_timeseries(out_dir: Path):
@@ -301,6 +346,8 @@ def run_sweep(sweep_file, out=None, scheduler=None, workers=None, threads_per_ru
     for r in sw["runs"]:
         d = out / "runs" / r["run_id"]
         row = None if force else finished_row(r, d)
+        if row is None and not force and sw["archive"] is not None:
+            row = finished_row(r, sw["archive"] / r["run_id"])
         if row is not None:
             rows[r["run_id"]] = row
             continue
@@ -314,7 +361,8 @@ def run_sweep(sweep_file, out=None, scheduler=None, workers=None, threads_per_ru
     # seed by seed: every configuration at the first seed, then at the next, so that a sweep
     # stopped part-way (or cut by ``limit``) holds whole seed sets across its grid
     seeds = list(dict.fromkeys(r["seed"] for r in sw["runs"]))
-    todo.sort(key=lambda r: seeds.index(r["seed"]))  # (stable: the listed order within a seed)
+    if sw["order"] == "seed":
+        todo.sort(key=lambda r: seeds.index(r["seed"]))  # (stable: the listed order within a seed)
     if limit is not None:
         todo = todo[:limit]
     n_fail0 = sum(1 for x in rows.values() if x["status"] == "failed")
@@ -344,23 +392,37 @@ def _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress
     bar = Progress(len(todo), progress, unit="run", smoothing=0.0)
     failed = 0
     try:
-        # in the order of ``todo`` (Dask runs the highest priority first)
-        futs = {client.submit(run_one, r, str(out / "runs" / r["run_id"]), tpr, key=f"run-{r['run_id']}",
-                              pure=False, priority=len(todo) - rank): r for rank, r in enumerate(todo)}
-        bar.status(f"done 0, running {min(len(futs), nthreads)}, failed 0")
+        # in the order of ``todo``: no more tasks in flight than the cluster has threads, the
+        # next one submitted as one finishes (Dask's priorities alone let a later task start
+        # first once the first few are placed on workers)
+        queue = list(todo)
+        futs = {}
+
+        def submit():
+            r = queue.pop(0)
+            f = client.submit(run_one, r, str(out / "runs" / r["run_id"]), tpr, key=f"run-{r['run_id']}", pure=False)
+            futs[f] = r
+            return f
+
+        pending = as_completed([submit() for _ in range(min(nthreads, len(queue)))])
+        bar.status(f"done 0, running {len(futs)}, failed 0")
         done = 0
-        for fut in as_completed(futs):
+        for fut in pending:
             r = futs[fut]
+            if queue:
+                pending.add(submit())
             try:
                 row = fut.result()
             except Exception as e:  # the worker died (killed, out of memory)
                 row = {**_row_head(r), "status": "failed", "error": f"{type(e).__name__}: {e}"[:500], "task_s": 0.0}
             rows[r["run_id"]] = row
             ran.append(r["run_id"])
+            if row["status"] == "done" and sw["archive"] is not None:
+                archive_run(out / "runs" / r["run_id"], sw["archive"] / r["run_id"])
             done += 1
             failed += row["status"] == "failed"
             _write(sw, out, rows)
-            bar.status(f"done {done - failed}, running {min(len(futs) - done, nthreads)}, failed {failed}")
+            bar.status(f"done {done - failed}, running {len(futs) - done}, failed {failed}")
             bar.update(1)
     finally:
         bar.close()
@@ -422,6 +484,9 @@ def analyse(sw, rows, out: Path) -> dict:
         elif sw["analysis"] == "independence":
             from .independence import analyse as independence
             res["independence"] = independence(ok, sw["independence"], out)
+        elif sw["analysis"] == "grain-size":
+            from .grain_size import analyse as grain_size
+            res["grain_size"] = grain_size(ok, out)
         else:
             res["groups"] = group_table(sw, ok)
     except (ValueError, ZeroDivisionError, KeyError) as e:  # too few runs yet for the analysis
