@@ -85,8 +85,23 @@ re = RotationEngine(ids=studs, rotationAxis=(0, 0, 1), angularVelocity=a["omega_
                     zeroPoint=(0, 0, 0))
 tr = TorqueRecorder(ids=studs, file=out + "/yade_rotate.dat", iterPeriod=1, rotationAxis=(0, 0, 1),
                     zeroPoint=(0, 0, 0))
-O.engines = O.engines + [re, tr]
+# the torque from each contact's point and force (what studsim records): TorqueRecorder sums
+# O.forces.t, which Law2 takes with a 2 r lever along the normal for a facet contact
+# (tests/test_yade_parity.py), so it is another torque
+contact_torque = []
+def record_contact_torque():
+    T = 0.0
+    for i in studs:
+        for I in O.bodies[i].intrs():
+            if I.isReal:
+                f = I.phys.normalForce + I.phys.shearForce
+                f = -f if I.id1 == i else f
+                c = I.geom.contactPoint
+                T += c[0] * f[1] - c[1] * f[0]
+    contact_torque.append(T)
+O.engines = O.engines + [re, tr, PyRunner(command="record_contact_torque()", iterPeriod=1)]
 O.run(a["rotate_steps"], True)
+np.save(out + "/yade_rotate_contact.npy", np.array(contact_torque))
 np.save(out + "/yade_final.npy", spheres())
 import yade.config
 json.dump({"wall_time_s": time.time() - t0, "steps": O.iter, "version": yade.config.version}, open(out + "/yade_meta.json", "w"))
@@ -194,8 +209,15 @@ def main(argv=None):
     yr = np.loadtxt(out / "yade_rotate.dat")
     yl = np.loadtxt(out / "yade_lower.dat")
     ty = dt * np.arange(1, len(yr) + 1)
-    Ty = pp.lowpass(yr[:, 1] * 1e3, fs)  # TorqueRecorder: + resists the rotation here
-    my = pp.rotation_metrics(ty, Ty)
+    Ty_rec = pp.lowpass(yr[:, 1] * 1e3, fs)  # TorqueRecorder: + resists the rotation here
+    my_rec = pp.rotation_metrics(ty, Ty_rec)
+    cpath = out / "yade_rotate_contact.npy"  # the contact-point torque (runs made before it lack it)
+    if cpath.exists():
+        tc = np.load(cpath)[: len(ty)]
+        Ty = pp.lowpass(tc * 1e3, fs)  # the torque on the studs, as TorqueRecorder's
+        my = pp.rotation_metrics(ty[: len(tc)], Ty)
+    else:
+        Ty, my = Ty_rec, my_rec
     d = np.genfromtxt(out / "studsim" / "timeseries.csv", delimiter=",", names=True)
     rot = d[d["phase"] == 1]
     low = d[d["phase"] == 0]
@@ -209,6 +231,8 @@ def main(argv=None):
            "facets": a.facets, "fast": a.fast, "spheres": len(pos0), "dt_s": dt, "tip_start_m": tip,
            "stud_triangles": len(br.triangles),
            "yade": {"version": ymeta["version"], "average_torque_Nmm": my["average"], "maximum_torque_Nmm": my["maximum"],
+                    "torque_from": "contact points" if cpath.exists() else "TorqueRecorder",
+                    "torque_recorder_average_Nmm": my_rec["average"], "torque_recorder_maximum_Nmm": my_rec["maximum"],
                     "bed_top_after_settling_m": bed_top(ys[:, :3], ys[:, 3], (-half, -half), (half, half)),
                     "spheres_lost": lost(np.load(out / "yade_final.npy"), half), "wall_time_s": ymeta["wall_time_s"]},
            "studsim": {"version": s["version"], "git_commit": s["git_commit"], "average_torque_Nmm": s["average_torque_Nmm"],
@@ -230,7 +254,7 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
-    ax[0].plot(np.degrees(args["omega_rad_s"] * ty), Ty, label=f"Yade {ymeta['version']}")
+    ax[0].plot(np.degrees(args["omega_rad_s"] * ty[: len(Ty)]), Ty, label=f"Yade {ymeta['version']}")
     ax[0].plot(rot["angle_deg"], rot["resisting_filtered"], label="studsim")
     ax[0].set(xlabel="rotation [deg]", ylabel="resisting torque, 20 Hz low-pass [N.mm]", title=tag)
     ax[1].plot(depth_y, pp.lowpass(yl[:, 3], fs), label="Yade")

@@ -12,7 +12,10 @@ Ip2_FrictMat_FrictMat_FrictPhys (Yade pkg/dem/FrictPhys.cpp; thesis eq. 2.1):
   Ig2_Facet_Sphere_ScGeom sets its refR1 (measured in Yade 2023.02a: a 4 mm sphere of
   E = 3 MPa, ks/kn 0.48, on a facet of E = 3 MPa, ks/kn 0.3: kn = 16000 N/m, ks = 6400 N/m;
   on steel, 200 GPa: kn = 23999.82 N/m; benchmarks/yade_parity.py);
-* tan(phi) = min(tan phi1, tan phi2) (the contact takes the smaller friction angle);
+* tan(phi) = min(tan phi1, tan phi2) (the contact takes the smaller friction angle), unless
+  the pair has its own angle (:func:`material_table`'s ``pair_friction_deg``: a measured
+  friction of two surfaces is a property of the pair, not of either material, e.g.
+  polyethylene yarn on a steel stud);
 
 and, for this project's two extensions, the same rule as friction:
 * restitution e = min(e1, e2) (the more dissipative one; 1 = no dashpot);
@@ -27,27 +30,42 @@ import numpy as np
 from .contact_law import sphere_sphere_stiffness
 from .jit import inline
 
-#: columns of the material table
+#: columns of the material table; then one column per material: the pair's tan(phi), or -1
 YOUNG, POISSON, TAN_FRICTION, RESTITUTION, ROLLING = 0, 1, 2, 3, 4
 N_COLUMNS = 5
+PAIR_TAN_FRICTION = N_COLUMNS  # column PAIR_TAN_FRICTION + m2 of row m1
 
 
-def material_table(materials) -> np.ndarray:
-    """The (materials, :data:`N_COLUMNS`) table of :class:`dem.materials.FrictMat` rows:
-    E [Pa], ks/kn ratio, tan(friction angle), restitution, rolling friction."""
-    t = np.zeros((len(materials), N_COLUMNS))
+def material_table(materials, pair_friction_deg=None) -> np.ndarray:
+    """The (materials, :data:`N_COLUMNS` + materials) table of :class:`dem.materials.FrictMat`
+    rows: E [Pa], ks/kn ratio, tan(friction angle), restitution, rolling friction, then the
+    pair friction: ``pair_friction_deg`` {(m1, m2): angle [deg]} sets tan(angle) for both
+    orders of the pair; -1 elsewhere (the min rule)."""
+    n = len(materials)
+    t = np.zeros((n, N_COLUMNS + n))
+    t[:, PAIR_TAN_FRICTION:] = -1.0
     for k, m in enumerate(materials):
         t[k, YOUNG] = m.young_Pa
         t[k, POISSON] = m.poisson
         t[k, TAN_FRICTION] = math.tan(math.radians(m.friction_deg))
         t[k, RESTITUTION] = m.restitution
         t[k, ROLLING] = m.rolling_friction
+    for (a, b), deg in (pair_friction_deg or {}).items():
+        if not (0 <= a < n and 0 <= b < n):
+            raise ValueError(f"pair friction for materials {a}, {b}: only {n} materials")
+        if not 0.0 <= deg < 90.0:
+            raise ValueError(f"pair friction angle {deg} deg: must be in [0, 90)")
+        t[a, PAIR_TAN_FRICTION + b] = t[b, PAIR_TAN_FRICTION + a] = math.tan(math.radians(deg))
     return np.ascontiguousarray(t)
 
 
 @inline
 def mixed_friction(mprop, m1, m2):
-    """tan(phi) of a contact between materials m1 and m2: min(tan phi1, tan phi2)."""
+    """tan(phi) of a contact between materials m1 and m2: the pair's own when it has one,
+    else min(tan phi1, tan phi2)."""
+    p = mprop[m1, PAIR_TAN_FRICTION + m2]
+    if p >= 0.0:
+        return p
     return min(mprop[m1, TAN_FRICTION], mprop[m2, TAN_FRICTION])
 
 

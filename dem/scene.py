@@ -81,6 +81,7 @@ class Scene:
         self.damping = float(damping)
         self.skin_fraction = float(skin_fraction)
         self.materials: list[FrictMat] = []
+        self.pair_friction_deg: dict[tuple[int, int], float] = {}  # (m1, m2) -> angle [deg] (set_pair_friction)
         self.time_s = 0.0
         self.step_count = 0
         self.dt: float | None = None
@@ -117,6 +118,15 @@ class Scene:
     def add_material(self, m: FrictMat) -> int:
         self.materials.append(m)
         return len(self.materials) - 1
+
+    def set_pair_friction(self, m1: int, m2: int, friction_deg: float):
+        """The friction angle [deg] of contacts between materials m1 and m2, in place of the
+        smaller of their own (:func:`dem.contact_physics.mixed_friction`)."""
+        if not (0 <= m1 < len(self.materials) and 0 <= m2 < len(self.materials)):
+            raise ValueError(f"unknown material id {m1} or {m2}")
+        if not 0.0 <= friction_deg < 90.0:
+            raise ValueError(f"pair friction angle {friction_deg} deg: must be in [0, 90)")
+        self.pair_friction_deg[(min(m1, m2), max(m1, m2))] = float(friction_deg)
 
     def add_spheres(self, pos, radius, material: int = 0, vel=None, blocked: int = 0) -> np.ndarray:
         """Add spheres; returns their ids.  ``blocked``: Yade-style DOF mask (see dem.engine.BLOCK_*)."""
@@ -281,7 +291,7 @@ class Scene:
     # ---------------------------------------------------------------- time step
     def material_table(self) -> np.ndarray:
         """The materials as the kernels take them (:func:`dem.contact_physics.material_table`)."""
-        return material_table(self.materials)
+        return material_table(self.materials, self.pair_friction_deg)
 
     def engine_views(self, accumulate_vertex_forces: bool = False) -> EngineViews:
         """The scene's arrays as the compiled kernels take them (:mod:`dem.engine`'s

@@ -173,6 +173,9 @@ def _check_value(src, key, v):
         lo, hi = RANGES[leaf]
         if not lo <= v <= hi:
             raise UserError(f"{src}: key '{key}' = {v!r}: must lie in [{lo:g}, {hi:g}]")
+    if key.startswith("material_pairs.") and leaf.endswith("_friction_deg") and not (v == -1 or 0 <= v <= 89.9):
+        raise UserError(f"{src}: key '{key}' = {v!r}: must lie in [0, 89.9], or be -1 (the smaller of the two "
+                        f"materials' angles)")
 
 
 def _unknown(src, key, known, what="key"):
@@ -430,6 +433,8 @@ def toml_value(v):
 _SECTION_NOTES = {
     "materials": "DEM materials (Yade FrictMat; `poisson` is Yade's ks/kn ratio, not a continuum Poisson ratio): "
                  "`infill`, `steel` (studs, bracket, box) and `fibre` (grass); other section names are errors.",
+    "material_pairs": "a pair's own friction angle, for contacts between the two materials named: a measured "
+                      "friction is a property of the two surfaces, not of either material.",
 }
 
 

@@ -73,6 +73,9 @@ def base_scene(cfg) -> Scene:
     g = cfg["grass"]
     if g["mode"] != "none":
         mf = scene.add_material(material(cfg, "fibre"))
+        pair = cfg["material_pairs"]["fibre_steel_friction_deg"]
+        if pair >= 0:  # -1: the min rule
+            scene.set_pair_friction(mf, ms, pair)
         scene.add_fibres(fibre_set(cfg, mf), max_substeps=int(g["max_substeps"]))
     scene.domain = domain_of(cfg)
     return scene
