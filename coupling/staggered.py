@@ -415,16 +415,14 @@ class StaggeredDriver(KinematicDriver):
         for k, v in state.items():
             setattr(self, k, v)
 
-    def tip_deflection(self) -> np.ndarray:
+    def tip_deflection(self, u: np.ndarray | None = None) -> np.ndarray:
+        """Mean displacement (3 studs, 3) [m] of each stud's tip-face vertices
+        (:meth:`fem.model.ElasticModel.tip_nodes`) in the surface displacement ``u`` (one row per
+        coupled node; default: the driver's current one)."""
         if not hasattr(self, "_tip_local"):
-            self._tip_local = []
-            for k in range(3):
-                rid = [r for r, n in self.vm.region_names.items() if n == f"stud_{k}"][0]
-                nodes = np.unique(self.vm.tets[self.vm.region == rid])
-                z = self.vm.points[nodes, 2]
-                tip = nodes[z < z.min() + 1e-6]
-                self._tip_local.append(np.searchsorted(self.nodes, tip))
-        return np.array([self.u[t].mean(axis=0) for t in self._tip_local])
+            self._tip_local = [np.searchsorted(self.nodes, self.model.tip_nodes(k)) for k in range(3)]
+        u = self.u if u is None else u
+        return np.array([u[t].mean(axis=0) for t in self._tip_local])
 
     def full_fields(self, F, t):
         """Full FEM solve for the fields at an output time: peak von Mises per region."""

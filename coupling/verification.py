@@ -99,26 +99,43 @@ def monolithic_static(scene: Scene, wall: int, C: np.ndarray, u0: np.ndarray | N
                       max_iter: int = 30) -> tuple[np.ndarray, np.ndarray, int]:
     """(u [m], F [N], Newton iterations): the root of u = C F(u) at the scene's current state
     (spheres and rigid pose frozen), the DEM contact stiffness and the FEM condensation solved
-    together.  Stops when |u - C F(u)| <= tol |u|."""
-    force = wall_force_function(scene, wall)
+    together (:func:`solve_monolithic`, a fresh Jacobian every iteration)."""
     n = C.shape[0] // 3
     u = np.zeros((n, 3)) if u0 is None else np.array(u0, dtype=float)
+    return solve_monolithic(wall_force_function(scene, wall), C, u, tol, max_iter)
+
+
+def solve_monolithic(force, C: np.ndarray, u: np.ndarray, tol: float, max_iter: int, keep: dict | None = None):
+    """Newton on G(u) = u - C F(u) = 0, ``force`` the DEM's wall force evaluation u -> F
+    (:func:`coupling.loop_gain.wall_force_function`), its Jacobian by finite differences
+    (:func:`coupling.loop_gain.jacobian`).  Stops when |G| <= tol |u| (or u = 0 with no
+    force: the root when nothing touches); returns (u, F, iterations), raises after
+    ``max_iter``.  ``keep`` (a dict, kept between calls): the factorised Jacobian is reused
+    while the set of loaded vertices stays the same (a modified Newton; without it, a fresh
+    Jacobian every iteration: quadratic convergence)."""
+    n = C.shape[0] // 3
     for it in range(max_iter):
         F = force(u)
+        if not F.any():
+            if not u.any():
+                return u, F, it
+            u = np.zeros_like(u)  # the Newton step from a force-free u (G = u, J = I)
+            continue
         G = u.ravel() - C @ F.ravel()
-        if np.linalg.norm(G) <= tol * max(float(np.linalg.norm(u)), 1e-300) or not F.any():
+        if np.linalg.norm(G) <= tol * max(float(np.linalg.norm(u)), 1e-300):
             return u, F, it
-        dofs, dF = jacobian(force, u, F)
-        J = np.eye(3 * n)
-        J[:, dofs] -= C @ dF
-        u = u - np.linalg.solve(J, G).reshape(-1, 3)
-    raise RuntimeError(f"monolithic_static: Newton did not converge in {max_iter} iterations")
-
-
-
-
-
-
+        active = tuple(np.nonzero(np.abs(F).sum(axis=1) > 0)[0])
+        if keep is not None and keep.get("active") == active:
+            lu = keep["lu"]
+        else:
+            dofs, dF = jacobian(force, u, F)
+            J = np.eye(3 * n)
+            J[:, dofs] -= C @ dF
+            lu = sla.lu_factor(J)
+            if keep is not None:
+                keep.update(active=active, lu=lu)
+        u = u - sla.lu_solve(lu, G).reshape(-1, 3)
+    raise RuntimeError(f"solve_monolithic: Newton did not converge in {max_iter} iterations")
 
 
 def measured_rate(error, floor: float = 0.0) -> float:
@@ -182,7 +199,7 @@ def static_press(driver: StaggeredDriver, scene: Scene, wall: int, depth_m: floa
     scene.restore(snap)
     scale = float(np.abs(um).max())
     fz = float(Fm[:, 2].sum())
-    tips = float(np.mean([um[np.searchsorted(driver.nodes, driver.model.tip_nodes(k)), 2].mean() for k in range(3)]))
+    tips = float(np.mean(driver.tip_deflection(um)[:, 2]))
 
     v = depth_m / (ramp_steps * scene.dt)
     nan = float("nan")
@@ -279,10 +296,6 @@ class ImpactResult:
     diverged: str = ""
 
 
-def _tip_local(driver):
-    return np.searchsorted(driver.nodes, driver.model.tip_nodes(0))
-
-
 def impact(driver: StaggeredDriver, scene: Scene, wall: int, steps: int) -> ImpactResult:
     """Benchmark (b): ``steps`` DEM steps of the staggered loop on :func:`sphere_under_tip`'s
     scene (the wall held, the tip free to deflect).  A divergence of the explicit scheme
@@ -309,38 +322,21 @@ def monolithic_impact(driver: StaggeredDriver, scene: Scene, wall: int, steps: i
     wall there (no elastic rate: the foot proxy is quasi-static and the contact frictionless,
     so the force depends on the position only)."""
     C = driver.C
-    sl = scene.wall_vertex_slice(wall)
     force = wall_force_function(scene, wall)
-    n = C.shape[0] // 3
-    u = np.zeros((n, 3))
-    local = _tip_local(driver)
+    u = np.zeros((C.shape[0] // 3, 3))
     fz = np.zeros(steps)
     tips = np.zeros(steps)
-    lu, active = None, None
+    keep = {}
     t0 = time.perf_counter()
     newton = 0
     for s in range(steps):
-        for _ in range(50):
-            F = force(u)
-            if not F.any():
-                u[:] = 0.0
-                break
-            G = u.ravel() - C @ F.ravel()
-            if np.linalg.norm(G) <= tol * max(float(np.linalg.norm(u)), 1e-300):
-                break
-            now = tuple(np.nonzero(np.abs(F).sum(axis=1) > 0)[0])
-            if now != active:
-                dofs, dF = jacobian(force, u, F)
-                J = np.eye(3 * n)
-                J[:, dofs] -= C @ dF
-                lu, active = sla.lu_factor(J), now
-            u = u - sla.lu_solve(lu, G).reshape(-1, 3)
-            newton += 1
+        u, _, it = solve_monolithic(force, C, u, tol, 50, keep)
+        newton += it
         scene.set_wall_displacement(wall, u, None)
         scene.place_wall_vertices()
         rec = scene.run(1)
         fz[s] = rec.wall_force_N[0, wall, 2]
-        tips[s] = u[local, 2].mean()
+        tips[s] = driver.tip_deflection(u)[0, 2]
     wall_s = time.perf_counter() - t0
     return ImpactResult(float(fz.sum() * scene.dt), float(fz.max()), float(tips.max()), int(np.count_nonzero(fz)),
                         float(np.linalg.norm(scene.vel[0])), steps, newton, wall_s, fz, tips)

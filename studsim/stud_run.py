@@ -260,6 +260,18 @@ def run_stud_case(cfg: dict, out: Path, driver: KinematicDriver, case_path: Path
         return summary
 
 
+def place_studs(scene, cfg: dict, driver, bed_top_m: float):
+    """Add the driver's stud walls to ``scene`` where the protocol starts them: tips at the
+    settled bed's top (``protocol.start = "bed-top"``), at ``protocol.start_height_m``
+    ("height", App. J), or lowered from the bed top until they just touch it
+    ("light-contact", the lab's start).  Returns (wall id, tip height [m])."""
+    top = cfg["protocol"]["start_height_m"] if cfg["protocol"]["start"] == "height" else bed_top_m
+    w = driver.add_walls(scene, STEEL, top)
+    if cfg["protocol"]["start"] == "light-contact":
+        top += light_contact(scene, w, top)
+    return w, top
+
+
 def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_after_steps):
     import numba
 
@@ -299,11 +311,7 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
         logger.info(f"bed {'from the cache' if cached else 'settled'}: {scene.n_spheres} spheres, levelled top "
                     f"{top * 1e3:.2f} mm, {nset} settling steps, {time.perf_counter() - t_bed:.1f} s")
         level = top
-        if cfg["protocol"]["start"] == "height":  # App. J: the studs start at a set height
-            top = cfg["protocol"]["start_height_m"]
-        w = driver.add_walls(scene, STEEL, top)
-        if cfg["protocol"]["start"] == "light-contact":
-            top += light_contact(scene, w, top)
+        w, top = place_studs(scene, cfg, driver, top)
         if cfg["protocol"]["kind"] != "angle-of-repose" and cfg["protocol"]["lower_depth_m"] >= top:
             raise UserError(f"{case_path}: key 'protocol.lower_depth_m' = {cfg['protocol']['lower_depth_m']}: the tips would end "
                             f"at or below the floor (protocol.start = {cfg['protocol']['start']!r} puts them at "

@@ -201,17 +201,13 @@ def bed_loop_gain(sets=(), progress=print) -> dict:
     from dem.materials import contact_stiffness
 
     from .. import bed_cache
-    from ..scene_build import STEEL, base_scene, build_bed, light_contact
-    from ..stud_run import plan_phases
+    from ..scene_build import base_scene, build_bed
+    from ..stud_run import place_studs, plan_phases
     cfg, _ = load_case(CASE, list(sets))
     d = make_driver(cfg)
     t0 = time.perf_counter()
     scene, top, _, _, _ = bed_cache.load_or_build(cfg, lambda: build_bed(cfg), base_scene, CASE)
-    if cfg["protocol"]["start"] == "height":  # where a run starts the tips (studsim.stud_run)
-        top = cfg["protocol"]["start_height_m"]
-    w = d.add_walls(scene, STEEL, top)
-    if cfg["protocol"]["start"] == "light-contact":
-        top += light_contact(scene, w, top)
+    w, top = place_studs(scene, cfg, d, top)  # where a run starts the tips
     lower = [ph for ph in plan_phases(scene, cfg, w) if ph.name == "lower"][0]
     scene.set_time_step(lower.dt)
     scene.set_wall_motion(w, lower.velocity, lower.omega)
