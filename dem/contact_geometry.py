@@ -72,3 +72,97 @@ def feature_vertices(feature, ia, ib, ic):
     if feature == 6:
         return (ic, ic)
     return (-1, -1)
+
+
+@inline
+def closest_segments(p1x, p1y, p1z, q1x, q1y, q1z, p2x, p2y, p2z, q2x, q2y, q2z):
+    """Closest points of segments p1 q1 and p2 q2 (Ericson 2005, sec. 5.1.9): (s, t, squared
+    distance), the points p1 + s (q1 - p1) and p2 + t (q2 - p2), s and t in [0, 1].  Parallel
+    segments give one of the closest pairs."""
+    d1x, d1y, d1z = q1x - p1x, q1y - p1y, q1z - p1z
+    d2x, d2y, d2z = q2x - p2x, q2y - p2y, q2z - p2z
+    rx, ry, rz = p1x - p2x, p1y - p2y, p1z - p2z
+    a = d1x * d1x + d1y * d1y + d1z * d1z
+    e = d2x * d2x + d2y * d2y + d2z * d2z
+    f = d2x * rx + d2y * ry + d2z * rz
+    eps = 1e-300
+    if a <= eps and e <= eps:
+        s = 0.0
+        t = 0.0
+    elif a <= eps:
+        s = 0.0
+        t = min(max(f / e, 0.0), 1.0)
+    else:
+        c = d1x * rx + d1y * ry + d1z * rz
+        if e <= eps:
+            t = 0.0
+            s = min(max(-c / a, 0.0), 1.0)
+        else:
+            b = d1x * d2x + d1y * d2y + d1z * d2z
+            den = a * e - b * b
+            s = min(max((b * f - c * e) / den, 0.0), 1.0) if den > 1e-14 * a * e else 0.0
+            t = (b * s + f) / e
+            if t < 0.0:
+                t = 0.0
+                s = min(max(-c / a, 0.0), 1.0)
+            elif t > 1.0:
+                t = 1.0
+                s = min(max((b - c) / a, 0.0), 1.0)
+    cx, cy, cz = p1x + d1x * s - p2x - d2x * t, p1y + d1y * s - p2y - d2y * t, p1z + d1z * s - p2z - d2z * t
+    return s, t, cx * cx + cy * cy + cz * cz
+
+
+@inline
+def closest_segment_triangle(px, py, pz, qx, qy, qz, ax, ay, az, bx, by, bz, cx, cy, cz):
+    """Closest points of the segment p q and the triangle abc: (s, x, y, z, wa, wb, wc, d2),
+    the point p + s (q - p) of the segment (s in [0, 1]), the triangle's point (x, y, z) with
+    its barycentric weights, and their squared distance (0 where the segment pierces the
+    triangle: the piercing point).  Candidates (the minimum of two convex sets' distance lies
+    on the boundary of one of them unless they intersect): both end points against the
+    triangle (:func:`closest_point_triangle`), the segment against each edge
+    (:func:`closest_segments`), and the piercing point."""
+    # the piercing point (Moller-Trumbore): the segment crosses the triangle's plane inside it
+    e1x, e1y, e1z = bx - ax, by - ay, bz - az
+    e2x, e2y, e2z = cx - ax, cy - ay, cz - az
+    dx, dy, dz = qx - px, qy - py, qz - pz
+    hx, hy, hz = dy * e2z - dz * e2y, dz * e2x - dx * e2z, dx * e2y - dy * e2x
+    det = e1x * hx + e1y * hy + e1z * hz
+    scale = (e1x * e1x + e1y * e1y + e1z * e1z) * (e2x * e2x + e2y * e2y + e2z * e2z) * (dx * dx + dy * dy + dz * dz)
+    if det * det > 1e-24 * scale:
+        inv = 1.0 / det
+        sx, sy, sz = px - ax, py - ay, pz - az
+        u = (sx * hx + sy * hy + sz * hz) * inv
+        kx, ky, kz = sy * e1z - sz * e1y, sz * e1x - sx * e1z, sx * e1y - sy * e1x
+        v = (dx * kx + dy * ky + dz * kz) * inv
+        s = (e2x * kx + e2y * ky + e2z * kz) * inv
+        if u >= 0.0 and v >= 0.0 and u + v <= 1.0 and 0.0 <= s <= 1.0:
+            return s, px + s * dx, py + s * dy, pz + s * dz, 1.0 - u - v, u, v, 0.0
+    # the end points against the triangle
+    best_s = 0.0
+    x, y, z, _, wa, wb, wc = closest_point_triangle(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz)
+    bxx, byy, bzz, bwa, bwb, bwc = x, y, z, wa, wb, wc
+    best = (px - x) ** 2 + (py - y) ** 2 + (pz - z) ** 2
+    x, y, z, _, wa, wb, wc = closest_point_triangle(qx, qy, qz, ax, ay, az, bx, by, bz, cx, cy, cz)
+    d2 = (qx - x) ** 2 + (qy - y) ** 2 + (qz - z) ** 2
+    if d2 < best:
+        best, best_s = d2, 1.0
+        bxx, byy, bzz, bwa, bwb, bwc = x, y, z, wa, wb, wc
+    # the segment against each edge (a b, b c, c a)
+    for k in range(3):
+        if k == 0:
+            ux, uy, uz, vx, vy, vz = ax, ay, az, bx, by, bz
+        elif k == 1:
+            ux, uy, uz, vx, vy, vz = bx, by, bz, cx, cy, cz
+        else:
+            ux, uy, uz, vx, vy, vz = cx, cy, cz, ax, ay, az
+        s, t, d2 = closest_segments(px, py, pz, qx, qy, qz, ux, uy, uz, vx, vy, vz)
+        if d2 < best:
+            best, best_s = d2, s
+            bxx, byy, bzz = ux + t * (vx - ux), uy + t * (vy - uy), uz + t * (vz - uz)
+            if k == 0:
+                bwa, bwb, bwc = 1.0 - t, t, 0.0
+            elif k == 1:
+                bwa, bwb, bwc = 0.0, 1.0 - t, t
+            else:
+                bwa, bwb, bwc = t, 0.0, 1.0 - t
+    return best_s, bxx, byy, bzz, bwa, bwb, bwc, best
