@@ -276,7 +276,7 @@ def summary_metrics(summary: dict) -> dict:
 
 
 def _marker(run):
-    return {"run_id": run["run_id"], "variant": run["variant"], "base": run["base"], "base_rel": run["base_rel"],
+    return {"run_id": run["run_id"], "variant": run["variant"], "base": run["base"], "base_rel": run.get("base_rel"),
             "params": run["params"], "seed": run["seed"], "sets": run["sets"]}
 
 
@@ -297,7 +297,8 @@ def finished_row(run: dict, out_dir: Path):
     # the base case as the sweep file names it: the same run in another clone of the project
     # (another absolute path) is still the same run
     if marker.get("sets") != run["sets"] or (marker.get("base") != run["base"]
-                                             and marker.get("base_rel") != run["base_rel"]):
+                                             and (marker.get("base_rel") is None
+                                                  or marker.get("base_rel") != run.get("base_rel"))):
         return None
     row = _row_head(run)
     row.update(status="done", error="", **summary_metrics(summary))
