@@ -214,7 +214,7 @@ def main(argv=None):
     cpath = out / "yade_rotate_contact.npy"  # the contact-point torque (runs made before it lack it)
     if cpath.exists():
         tc = np.load(cpath)[: len(ty)]
-        Ty = pp.lowpass(tc * 1e3, fs)  # the torque on the studs, as TorqueRecorder's
+        Ty = pp.lowpass(-tc * 1e3, fs)  # the torque on the studs, negated: + resists, as TorqueRecorder writes it
         my = pp.rotation_metrics(ty[: len(tc)], Ty)
     else:
         Ty, my = Ty_rec, my_rec
@@ -255,7 +255,8 @@ def main(argv=None):
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
     ax[0].plot(np.degrees(args["omega_rad_s"] * ty[: len(Ty)]), Ty, label=f"Yade {ymeta['version']}")
-    ax[0].plot(rot["angle_deg"], rot["resisting_filtered"], label="studsim")
+    col = "resisting_torque_filtered_Nmm" if "resisting_torque_filtered_Nmm" in rot.dtype.names else "resisting_filtered"
+    ax[0].plot(rot["angle_deg"], rot[col], label="studsim")
     ax[0].set(xlabel="rotation [deg]", ylabel="resisting torque, 20 Hz low-pass [N.mm]", title=tag)
     ax[1].plot(depth_y, pp.lowpass(yl[:, 3], fs), label="Yade")
     ax[1].plot(low["depth_mm"], low["force_z_filtered_N"], label="studsim")
