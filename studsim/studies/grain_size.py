@@ -197,10 +197,16 @@ def _plot(out: Path, res: dict):
             ax.errorbar(x, y, yerr=[v if v is not None and np.isfinite(v) else 0 for v in e], marker=mk, ls=ls,
                         capsize=3, label=f"{label} ({'spheres' if mono else 'sieve curve, coarse-grained'})")
 
+    from matplotlib.ticker import FixedLocator, NullLocator, ScalarFormatter
+
     def finish(ax, ylabel):
         ax.set_xscale("log")
+        ax.set_xlim(0.7, 11.0)
+        ax.xaxis.set_major_locator(FixedLocator([0.5, 1, 2, 4, 8]))
+        ax.xaxis.set_minor_locator(NullLocator())
+        ax.xaxis.set_major_formatter(ScalarFormatter())
         ax.axvline(res["real_infill_d50_mm"], color="k", ls=":", lw=1)
-        ax.set_xlabel("mass-median grain diameter d50 [mm] (dotted: the real infill)")
+        ax.set_xlabel("grain d50 [mm] (dotted: the real infill)")
         ax.set_ylabel(ylabel)
         ax.legend(fontsize=7)
 
