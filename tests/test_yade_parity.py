@@ -37,32 +37,21 @@ def test_studsim_matches_yade(name):
         assert np.abs(s["force"]).max() > 0  # the contact happened
 
 
-def test_a_contact_on_a_shared_edge_is_counted_once_by_studsim_twice_by_yade():
-    """Yade's Ig2_Facet_Sphere_ScGeom makes one contact per facet, so a sphere pressed onto the
-    edge two coplanar facets share feels twice the force of a flat face; studsim's
-    closest-feature rule keeps one contact with the surface (the flat-face force)."""
-    y = np.load(yp.FIXTURES / "edge.npz")
-    s = yp.run_studsim(yp.scenes()["edge"])
+@pytest.mark.parametrize("name, contacts, rtol_flat", [("edge", 2.0, 1e-12), ("vertex", 4.0, 1e-9)])
+def test_yade_counts_one_contact_per_facet_studsim_one_per_surface(name, contacts, rtol_flat):
+    """Yade's Ig2_Facet_Sphere_ScGeom makes one contact per facet whose nearest point the
+    sphere reaches: a sphere pressed onto the edge two coplanar facets share feels twice the
+    force of a flat face (``edge``), one under the apex of an inverted square pyramid four
+    times (``vertex``: every face's nearest point is the apex); studsim's closest-feature rule
+    keeps one contact with the surface, the force of a flat face at the same overlap."""
+    y = np.load(yp.FIXTURES / f"{name}.npz")
+    s = yp.run_studsim(yp.scenes()[name])
     fy, fs = np.asarray(y["force"])[:, 2], s["force"][:, 2]
     touching = np.abs(fs) > 1e-9
     assert touching.sum() > 10
-    assert np.allclose(fy[touching], 2.0 * fs[touching], rtol=1e-9)
-    flat = yp.run_studsim(yp.scenes()["press"])["force"][: len(fs), 2]  # its pressing half
-    assert np.allclose(fs, flat, rtol=1e-12, atol=1e-15)  # the same as a flat face's
-
-
-def test_a_sphere_under_a_convex_vertex_gets_one_contact_from_studsim_four_from_yade():
-    """An inverted pyramid pressed onto a sphere under its apex: the nearest point of each of
-    its four faces is the apex, so Yade makes four contacts (four times the force); studsim's
-    closest-feature rule makes one, with the force of a single contact at that overlap."""
-    y = np.load(yp.FIXTURES / "vertex.npz")
-    s = yp.run_studsim(yp.scenes()["vertex"])
-    fy, fs = np.asarray(y["force"])[:, 2], s["force"][:, 2]
-    touching = np.abs(fs) > 1e-9
-    assert touching.sum() > 10
-    assert np.allclose(fy[touching], 4.0 * fs[touching], rtol=1e-9)
-    flat = yp.run_studsim(yp.scenes()["press"])["force"][: len(fs), 2]  # a flat face at the same overlap
-    assert np.allclose(fs[touching], flat[touching], rtol=1e-9)
+    assert np.allclose(fy[touching], contacts * fs[touching], rtol=1e-9)
+    flat = yp.run_studsim(yp.scenes()["press"])["force"][: len(fs), 2]  # the press scene's pressing half
+    assert np.allclose(fs, flat, rtol=rtol_flat, atol=1e-15)
 
 
 def test_the_torque_on_a_turning_stud_is_taken_at_the_contact_points():

@@ -70,7 +70,8 @@ def group(rows: list[dict], jam_Nmm: float) -> dict:
     g = {"n": len(rows), "seeds": sorted(int(r["seed"]) for r in rows)}
     d50 = _vals(rows, "grain_d50_mm")
     g["d50_mm"] = float(d50.mean()) if len(d50) else None
-    g["r_min_mm"] = float(_vals(rows, "grain_r_min_mm").min()) if len(_vals(rows, "grain_r_min_mm")) else None
+    rmin = _vals(rows, "grain_r_min_mm")
+    g["r_min_mm"] = float(rmin.min()) if len(rmin) else None
     g["distribution"] = rows[0].get("grain_distribution")
     for key, _ in MEASURES:
         g[key] = _stat(_vals(rows, key))

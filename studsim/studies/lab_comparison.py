@@ -68,12 +68,12 @@ def compare(per_seed: dict, seeds, rate_deg_s: float = 1.0) -> dict:
                  "difference_se": d_se, "within_2se": bool(abs(s["mean"] - lab_slope["mean"]) <= 2 * d_se),
                  "within_lab_range": bool(min(LAB_INITIAL_SLOPE_NMM_S) <= s["mean"] <= max(LAB_INITIAL_SLOPE_NMM_S)),
                  "thesis_dem": THESIS_DEM_INITIAL_SLOPE_NMM_S})
+    from scipy.stats import chi2
     spread = []
     for key in ("average", "maximum"):
         sd = model[key]["sd"]
         n = model[key]["n"]
         # the sd's 95 % interval from the chi-square distribution of (n - 1) s^2 / sigma^2
-        from scipy.stats import chi2
         lo = sd * math.sqrt((n - 1) / chi2.ppf(0.975, n - 1)) if n > 1 else float("nan")
         hi = sd * math.sqrt((n - 1) / chi2.ppf(0.025, n - 1)) if n > 1 else float("nan")
         spread.append({"figure": f"{key} torque sd [N·mm]", "model_sd": sd, "model_sd_ci95": [lo, hi],
