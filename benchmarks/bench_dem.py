@@ -15,6 +15,13 @@
     sphere sets the list rebuild rate of all: the rebuilds are then a third of the time).
     ``--bed FILE`` keeps the settled bed: loaded when FILE exists, else built and saved there.
 
+``--vs-lammps`` runs the (b) bed side by side with LAMMPS (``benchmarks/lammps_peer.py``:
+the same positions, velocities, Yade stiffnesses, friction, Cundall damping, time step and
+skin), alternated studsim / LAMMPS for ``--rounds`` rounds at 1 thread (LAMMPS serial) and
+2 threads (LAMMPS OPENMP and 2 MPI ranks), and prints both and the ratio to LAMMPS's best
+at the same core count.  ``--competitor N`` keeps N CPU-bound processes running beside
+every timed run (a busy machine), the way a sweep's other runs or a CI neighbour load it.
+
 Particle-steps per second = spheres x steps / wall seconds, after compilation, list
 rebuilds included (also reported apart: their count, time each, and the time per step
 without them).  The phase split calls each compiled phase from Python in step order for
@@ -171,6 +178,78 @@ def large_bed(path, n_target=100_000, skin=0.3, settle_steps=3000, settle_vrms_m
     return s
 
 
+class competitors:
+    """``with competitors(n):`` n CPU-bound processes (a Python busy loop each) run until the
+    block ends: the busy machine of a sweep's other runs."""
+
+    def __init__(self, n: int):
+        self.n = int(n)
+        self.procs = []
+
+    def __enter__(self):
+        import subprocess
+        import sys
+        self.procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(self.n)]
+        if self.procs:
+            time.sleep(0.2)  # scheduled before the timing starts
+        return self
+
+    def __exit__(self, *exc):
+        for p in self.procs:
+            p.kill()
+        for p in self.procs:
+            p.wait()
+        return False
+
+
+def vs_lammps(a) -> dict:
+    """The side-by-side runs: for each round, for 1 and 2 threads, studsim then LAMMPS."""
+    import tempfile
+    from pathlib import Path
+
+    import numba
+    import lammps_peer
+    if lammps_peer.find_lmp() is None:
+        raise SystemExit("--vs-lammps: no LAMMPS here (pip install lammps mpich, or apt-get install lammps)")
+    steps = a.steps or 300
+    folder = Path(a.lammps_dir or tempfile.mkdtemp(prefix="studsim_lammps_"))
+    inp = lammps_peer.write_inputs(large_bed(a.bed, a.spheres, a.skin, a.settle_steps, a.settle_vrms), folder, steps)
+    print(f"LAMMPS input: {inp}", flush=True)
+    threads = [a.threads] if a.threads else [1, 2]
+    runs = []
+    for rnd in range(a.rounds):
+        for nt in threads:
+            numba.set_num_threads(nt)
+            sc = large_bed(a.bed, a.spheres, a.skin, a.settle_steps, a.settle_vrms)
+            with competitors(a.competitor):
+                d = measure(sc, steps)
+            runs.append({"round": rnd, "engine": "studsim", "threads": nt,
+                         "particle_steps_per_s": d["particle_steps_per_s"], "ms_per_step": d["ms_per_step"],
+                         "rebuilds": d["rebuilds"], "phase_ms": d["phase_ms"]})
+            print(f"  round {rnd + 1} studsim {nt} thread(s): {d['particle_steps_per_s'] / 1e6:.2f} M", flush=True)
+            for mode in (["serial"] if nt == 1 else ["omp", "mpi"]):
+                with competitors(a.competitor):
+                    r = lammps_peer.run(inp, mode, nt)
+                runs.append({"round": rnd, "engine": f"lammps-{mode}", **r})
+                print(f"  round {rnd + 1} LAMMPS {mode} {nt}: {r['particle_steps_per_s'] / 1e6:.2f} M "
+                      f"({r['list_builds']} list builds)", flush=True)
+    summary = {}
+    for nt in threads:
+        ours = [r["particle_steps_per_s"] for r in runs if r["engine"] == "studsim" and r["threads"] == nt]
+        peers = {}
+        for r in runs:
+            if r["engine"] != "studsim" and r["threads"] == nt:
+                peers.setdefault(r["engine"], []).append(r["particle_steps_per_s"])
+        best = max(peers, key=lambda k: float(np.median(peers[k])))
+        summary[nt] = {"studsim_M": [x / 1e6 for x in ours],
+                       "peers_M": {k: [x / 1e6 for x in v] for k, v in peers.items()},
+                       "best_peer": best, "ratio_of_medians": float(np.median(ours) / np.median(peers[best]))}
+        print(f"{nt} thread(s): studsim min / median {min(ours) / 1e6:.2f} / {np.median(ours) / 1e6:.2f} M; "
+              + "; ".join(f"{k} {min(v) / 1e6:.2f} / {np.median(v) / 1e6:.2f} M" for k, v in peers.items())
+              + f"; studsim / {best} (medians) = {summary[nt]['ratio_of_medians']:.2f}")
+    return {"steps": steps, "competitors": a.competitor, "runs": runs, "summary": summary}
+
+
 def main(argv=None):
     import numba
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -185,22 +264,38 @@ def main(argv=None):
                          "(the cases' criterion, 1e-9 J per 4 mm sphere of 9615.2 kg/m3, is about 0.0009)")
     ap.add_argument("--bed", help="the settled (b) bed: loaded from this .npz file when it exists, else built and saved")
     ap.add_argument("--json", help="also write the figures to this file")
+    ap.add_argument("--vs-lammps", action="store_true", help="the (b) bed side by side with LAMMPS (see above)")
+    ap.add_argument("--rounds", type=int, default=2, help="--vs-lammps: alternated rounds")
+    ap.add_argument("--lammps-dir", help="--vs-lammps: write LAMMPS's inputs here (default: a temporary folder)")
+    ap.add_argument("--competitor", type=int, default=0,
+                    help="CPU-bound processes to run beside every timed run (a busy machine)")
     a = ap.parse_args(argv)
     if a.threads:
         numba.set_num_threads(a.threads)
-    out = {"threads": numba.get_num_threads()}
+    if a.vs_lammps:
+        out = vs_lammps(a)
+        out["threading_layer"] = numba.threading_layer()
+        if a.json:
+            with open(a.json, "w") as f:
+                json.dump(out, f, indent=2)
+        return out
+    out = {"threads": numba.get_num_threads(), "competitors": a.competitor}
     if a.scene in ("thesis", "both"):
-        out["thesis"] = measure(thesis_scene(skin=a.skin), a.steps or 4000)
+        sc = thesis_scene(skin=a.skin)
+        with competitors(a.competitor):
+            out["thesis"] = measure(sc, a.steps or 4000)
     if a.scene in ("large", "both"):
         sc = large_bed(a.bed, a.spheres, a.skin, a.settle_steps, a.settle_vrms)
         v = np.sqrt((sc.vel ** 2).sum(1))
-        out["large"] = measure(sc, a.steps or 300)
+        with competitors(a.competitor):
+            out["large"] = measure(sc, a.steps or 300)
         out["large"].update(settle_steps=sc.settle_steps, vrms_m_s_at_start=float(np.sqrt((v ** 2).mean())),
                             vmax_m_s_at_start=float(v.max()))
     for k in ("thesis", "large"):
         if k in out:
             d = out[k]
-            print(f"[{k}] {d['spheres']} spheres, {d['steps']} steps on {out['threads']} threads: "
+            print(f"[{k}] {d['spheres']} spheres, {d['steps']} steps on {out['threads']} threads "
+                  f"({numba.threading_layer()}; {a.competitor} competing processes): "
                   f"{d['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, {d['ms_per_step']:.3f} ms/step, "
                   f"{d['rebuilds']} rebuilds ({d['ms_per_rebuild']:.1f} ms each; {d['stepping_ms_per_step']:.3f} "
                   f"ms/step without them), {d['sphere_contacts']} sphere and {d['wall_contacts']} wall contacts"

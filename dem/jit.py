@@ -8,6 +8,14 @@ Environment switches:
   ``range``); results are the same to the bit, since no kernel reduces in parallel.
 * ``STUDSIM_FASTMATH=1``: allow fastmath (off by default: it breaks bit-reproducibility
   between serial and parallel builds).
+* ``NUMBA_THREADING_LAYER`` (Numba's own): the threading layer.  Unset, the project takes
+  ``tbb`` when its library loads (a dependency on x86-64), since it is the one measured not to
+  collapse on a busy host: with one competing CPU-bound process on two cores the thesis bed
+  kept 53-69 % of its idle particle-steps/s under tbb, 19-35 % under omp with GNU OpenMP's
+  default spinning (4 % with ``GOMP_SPINCOUNT=100000``), and workqueue ran 2.6x slower idle
+  (docs/performance.md).  Without tbb, Numba falls back to omp, for which ``OMP_WAIT_POLICY``
+  is set to ``PASSIVE`` unless the user set it (a waiting thread sleeps instead of spinning
+  on a core another process needs).
 
 The compiled kernels are cached (``cache=True``) under a folder named by a digest of this
 package's sources: ``$NUMBA_CACHE_DIR/dem-<digest>`` when that variable is set, else
@@ -38,6 +46,19 @@ def _cache_dir() -> str:
 # before any kernel below is decorated: the cache locator reads it then
 numba.config.CACHE_DIR = _cache_dir()
 
+def _pick_threading_layer() -> None:
+    if os.environ.get("NUMBA_THREADING_LAYER"):
+        return
+    try:
+        import numba.np.ufunc.tbbpool  # noqa: F401  (loads libtbb; no threads start here)
+    except Exception:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+        return
+    numba.config.THREADING_LAYER = "tbb"
+
+
+_pick_threading_layer()
+
 PARALLEL = os.environ.get("STUDSIM_PARALLEL", "1") != "0"
 FASTMATH = os.environ.get("STUDSIM_FASTMATH", "0") == "1"
 
@@ -66,3 +87,36 @@ def set_threads(n: int | None):
 
 def get_threads() -> int:
     return numba.get_num_threads()
+
+
+def threading_layer() -> str | None:
+    """The threading layer Numba launched ("tbb", "omp", "workqueue"), or None before the
+    first parallel kernel ran."""
+    try:
+        return numba.threading_layer()
+    except ValueError:
+        return None
+
+
+def end_process(code: int) -> None:
+    """End the process with exit status ``code`` once its work is done and its files are
+    closed, without waiting on the threading layer's shutdown.
+
+    TBB's blocking finalize, which Numba runs when the interpreter unloads its pool, can
+    spin in ``sched_yield`` for minutes on a busy host (numba/numba#10556, oneTBB 2022.3 and
+    later); a sweep or CI then sees a timeout for a run that had finished.  With the tbb
+    layer launched this flushes the logs and standard streams and leaves through
+    ``os._exit`` (Python's atexit handlers do not run: the command-line tool closes its
+    Dask clusters, files and progress bars before it gets here); otherwise it is
+    ``sys.exit(code)``."""
+    import sys
+    if threading_layer() != "tbb":
+        sys.exit(code)
+    import logging
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:
+            pass
+    os._exit(int(code or 0))

@@ -446,5 +446,12 @@ def main(argv=None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The ``studsim`` command: :func:`main`, then :func:`dem.jit.end_process` (no wait on the
+    threading layer's shutdown once the work is done)."""
+    from dem.jit import end_process
+    end_process(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

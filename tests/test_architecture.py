@@ -58,6 +58,8 @@ def test_no_access_to_another_packages_private_names():
                     continue
                 if node.attr in NAMEDTUPLE_API:
                     continue
+                if isinstance(owner, ast.Name) and owner.id == "os" and node.attr == "_exit":
+                    continue  # os._exit is public (documented) API
                 bad.append(f"{path.relative_to(ROOT)}:{node.lineno} .{node.attr}")
         for module, names in _imports(tree):
             top = module.split(".")[0]

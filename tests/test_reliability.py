@@ -389,3 +389,50 @@ def test_a_read_only_folder_is_one_line(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(Path, "mkdir", refuse)
     rc, err = run_cli(capsys, tmp_path / "new" / "r")
     assert rc == 2 and "Read-only file system" in one_line(err)
+
+
+_EXIT_PROBE = r"""
+import sys, time
+import numpy as np
+from dem import engine
+from dem.jit import end_process, set_threads, threading_layer
+set_threads(2)
+x = np.random.default_rng(1).random(200_000)
+for _ in range(300):  # the pool's threads busy, as a run's last steps leave them
+    engine.max_of(x)
+print(threading_layer(), time.time(), flush=True)
+end_process(0)
+"""
+
+
+def test_a_parallel_process_ends_within_seconds_of_its_work_on_a_busy_host():
+    """The threading layer's shutdown must not hold a finished run: with a CPU-bound
+    competitor on the machine, a process that ran the parallel kernels on two threads exits
+    (status 0) within 5 s of its last line, three times over; and the layer is tbb when its
+    library is installed (the one that keeps half its speed on a busy host)."""
+    import time
+    try:
+        import numba.np.ufunc.tbbpool  # noqa: F401
+        expect = "tbb"
+    except Exception:
+        expect = None
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop("NUMBA_THREADING_LAYER", None)
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        for _ in range(3):
+            p = subprocess.Popen([sys.executable, "-c", _EXIT_PROBE], stdout=subprocess.PIPE, text=True, env=env)
+            line = p.stdout.readline().split()
+            t_done = time.time()
+            try:
+                rc = p.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                raise AssertionError("the process did not exit within 60 s of its work")
+            assert rc == 0
+            assert time.time() - t_done < 5.0
+            if expect:
+                assert line[0] == expect
+    finally:
+        busy.kill()
+        busy.wait()
