@@ -897,46 +897,47 @@ def law_flags(mprop):
 
 
 @kernel
-def advance(n_steps, ctl, sph, mprop, walls, pairs, slots, rec, fib):
+def advance(n_steps, ctl, sph, mprop, walls, pairs, slots, rec, fib_slots, fib):
     """Run up to ``n_steps`` steps; returns (steps done, lists stale): fewer steps when the
     lists need a rebuild, and ``stale`` true when they do (checked after every step).
 
     ``ctl`` :class:`Controls`, ``sph`` :class:`Spheres`, ``mprop`` the material table
     (:mod:`dem.contact_physics`), ``walls`` :class:`Walls`, ``pairs`` :class:`Pairs`,
     ``slots`` :class:`WallSlots`, ``rec`` :class:`StepRecords` (rows from this call's first
-    step), ``fib`` :class:`FibreState`.  Each step, after the pair forces, the tufts advance
-    over dt in sub-steps against the spheres (moving at their velocity), and each sphere
-    gets the sub-step average of its fibre forces; the fibre nodes' wall contacts are added
-    to the wall records."""
+    step), ``fib_slots`` the fibre contact slots (``FibreState.slots``; empty arrays without
+    tufts), ``fib`` the :class:`FibreState`, or None for a scene without tufts: Numba then
+    prunes the fibre branches before typing them, so that such scenes never compile the
+    fibre step (a third of the engine's compilation).  Each step, after the pair forces, the
+    tufts advance over dt in sub-steps against the spheres (moving at their velocity), and
+    each sphere gets the sub-step average of its fibre forces; the fibre nodes' wall
+    contacts are added to the wall records."""
     dt, gravity, skin, accumulate_vertex = ctl.dt, ctl.gravity, ctl.skin, ctl.accumulate_vertex
     pos, vel, angvel, radius, mass, mat = sph.pos, sph.vel, sph.angvel, sph.radius, sph.mass, sph.mat
     xv, vv, xv_build, tris, twall, wall_mat = walls.xv, walls.vv, walls.xv_build, walls.tris, walls.twall, walls.mat
     wall_R, wall_t, wall_p, wall_v, wall_w, u, du = walls.R, walls.t, walls.p, walls.v, walls.w, walls.u, walls.du
-    fibs, fib_par, fib_slots, fwall = fib.arrays, fib.par, fib.slots, fib.wall
     disp2 = np.zeros(pos.shape[0])
     done = 0
     stale = False
     rolling, plain = law_flags(mprop)
-    has_fib = fibs[0].shape[0] > 0
-    fmat, frad, fsub, fdamp, fskin = int(fib_par[0]), fib_par[1], int(fib_par[2]), fib_par[3], fib_par[4]
-    fgrav = gravity * fib_par[5]  # the fibres' weight is the physical one when their inertia is scaled
-    fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, sph_start, sph_slot, fx_build \
-        = fib_slots
+    has_fib = False
+    if fib is not None:
+        has_fib = fib.arrays[0].shape[0] > 0
     for step in range(n_steps):
         ncontact = phase_pairs(dt, sph, mprop, plain, pairs, walls)
-        if has_fib:
-            fibre_step(dt, fsub, fgrav, fdamp, fibs, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
-                       fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
-                       xv, vv, tris, twall, wall_mat, wall_w, fwall)
+        if fib is not None:
+            if has_fib:
+                _fibre_substeps(dt, gravity, fib, pos, vel, angvel, radius, mass, mat, mprop,
+                                xv, vv, tris, twall, wall_mat, wall_w)
         dmax2 = phase_spheres(ctl, sph, mprop, walls, pairs, slots, rolling, step == n_steps - 1, disp2, fib_slots,
                               has_fib)
         # the counts are written here, in the serial kernel: written inside the parallel
         # one (Numba 0.68) they came back 0
         rec.contacts[step, 0] = ncontact
         rec.contacts[step, 1] = phase_walls(step, walls, slots, rec, accumulate_vertex)
-        if has_fib:
-            fibre_wall_records(step, tris, wall_p, wall_R, fwall, rec.force, rec.torque, rec.vertex_force,
-                               accumulate_vertex)
+        if fib is not None:
+            if has_fib:
+                fibre_wall_records(step, tris, wall_p, wall_R, fib.wall, rec.force, rec.torque, rec.vertex_force,
+                                   accumulate_vertex)
         update_wall_poses(dt, wall_R, wall_t, wall_p, wall_v, wall_w)
         for k in range(u.shape[0]):  # elastic vertex offsets move at their rate (0 for rigid walls)
             for d in range(3):
@@ -945,10 +946,26 @@ def advance(n_steps, ctl, sph, mprop, walls, pairs, slots, rec, fib):
         if lists_stale(dmax2, disp2, xv, xv_build, vv, dt, skin):
             stale = True
             break
-        if has_fib and fibres_stale(disp2, fibs[0], fx_build, xv, xv_build, vv, dt, fskin):
-            stale = True
-            break
+        if fib is not None:
+            if has_fib and fibres_stale(disp2, fib.arrays[0], fib.slots[12], xv, xv_build, vv, dt, fib.par[4]):
+                stale = True
+                break
     return done, stale
+
+
+@kernel
+def _fibre_substeps(dt, gravity, fib, pos, vel, angvel, radius, mass, mat, mprop, xv, vv, tris, twall, wall_mat,
+                    wall_w):
+    """One step's fibre sub-steps (:func:`dem.fibres.fibre_step`) with ``fib``'s parameters:
+    material, radius, sub-steps, damping, skin, 1 / mass scaling (``FibreState.par``)."""
+    fib_par = fib.par
+    fmat, frad, fsub, fdamp = int(fib_par[0]), fib_par[1], int(fib_par[2]), fib_par[3]
+    fgrav = gravity * fib_par[5]  # the fibres' weight is the physical one when their inertia is scaled
+    fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, sph_start, sph_slot, fx_build \
+        = fib.slots
+    fibre_step(dt, fsub, fgrav, fdamp, fib.arrays, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
+               fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
+               xv, vv, tris, twall, wall_mat, wall_w, fib.wall)
 
 
 @kernel

@@ -557,9 +557,11 @@ class Scene:
             if not self._lists_ok:
                 self._rebuild()
             v = self._views(ctl, mass, inertia, mprop, fib, fib_par)
+            # no tufts: None, so that the kernel compiled for this scene has no fibre step
             k, stale = engine.advance(min(n_steps - done, chunk_steps), v.ctl, v.spheres, v.mprop, v.walls, v.pairs,
                                       v.slots, engine.StepRecords(rec_f[done:], rec_t[done:], rec_c[done:],
-                                                                  self.vertex_force_sum), v.fibres)
+                                                                  self.vertex_force_sum), v.fibres.slots,
+                                      v.fibres if self.fibres is not None else None)
             done += k
             self.step_count += k
             # the kernel stops when the lists are stale (it says so), or at a chunk's end
