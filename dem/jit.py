@@ -46,6 +46,7 @@ def _cache_dir() -> str:
 # before any kernel below is decorated: the cache locator reads it then
 numba.config.CACHE_DIR = _cache_dir()
 
+
 def _pick_threading_layer() -> None:
     if os.environ.get("NUMBA_THREADING_LAYER"):
         return
