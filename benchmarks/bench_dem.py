@@ -285,10 +285,16 @@ def main(argv=None):
         with competitors(a.competitor):
             out["thesis"] = measure(sc, a.steps or 4000)
     if a.scene in ("large", "both"):
+        import resource
+        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
         sc = large_bed(a.bed, a.spheres, a.skin, a.settle_steps, a.settle_vrms)
         v = np.sqrt((sc.vel ** 2).sum(1))
         with competitors(a.competitor):
             out["large"] = measure(sc, a.steps or 300)
+        # the growth of the peak resident memory over building (or loading) and stepping the
+        # bed, per sphere: an upper bound on what a sphere costs (transients included)
+        out["large"]["peak_rss_bytes_per_sphere"] = \
+            (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) * 1024.0 / sc.n_spheres
         out["large"].update(settle_steps=sc.settle_steps, vrms_m_s_at_start=float(np.sqrt((v ** 2).mean())),
                             vmax_m_s_at_start=float(v.max()))
     for k in ("thesis", "large"):
@@ -300,7 +306,9 @@ def main(argv=None):
                   f"{d['rebuilds']} rebuilds ({d['ms_per_rebuild']:.1f} ms each; {d['stepping_ms_per_step']:.3f} "
                   f"ms/step without them), {d['sphere_contacts']} sphere and {d['wall_contacts']} wall contacts"
                   + (f"; settled {d['settle_steps']} steps, rms / max speed {d['vrms_m_s_at_start'] * 1e3:.2f} / "
-                     f"{d['vmax_m_s_at_start'] * 1e3:.1f} mm/s" if "settle_steps" in d else ""))
+                     f"{d['vmax_m_s_at_start'] * 1e3:.1f} mm/s" if "settle_steps" in d else "")
+                  + (f"; peak memory {d['peak_rss_bytes_per_sphere']:.0f} bytes a sphere"
+                     if "peak_rss_bytes_per_sphere" in d else ""))
             for name, ms in d["phase_ms"].items():
                 print(f"      {name:32s} {ms:8.3f} ms")
     if a.json:
