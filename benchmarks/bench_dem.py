@@ -153,7 +153,7 @@ def large_scene(n_target=100_000, r=1e-3, seed=2, skin=0.3, settle_steps=3000, s
     return s
 
 
-def large_bed(path, n_target=100_000, skin=0.3, settle_steps=3000, settle_vrms_m_s=0.0009):
+def large_bed(path, n_target=100_000, skin=0.3, settle_steps=3000, settle_vrms_m_s=0.0009, order="as-built"):
     """:func:`large_scene`, or its state loaded from ``path`` (.npz: positions, radii, velocities,
     time step, settling steps), which it is saved to when the file does not exist yet."""
     import os
@@ -163,15 +163,21 @@ def large_bed(path, n_target=100_000, skin=0.3, settle_steps=3000, settle_vrms_m
             np.savez(path, pos=s.pos, radius=s.radius, vel=s.vel, angvel=s.angvel, dt=s.dt, settle_steps=s.settle_steps)
         return s
     from dem.materials import RUBBER, STEEL
+    from dem.packing import spatial_order
     from dem.scene import Scene
     from geometry.builders import box_surface
     d = np.load(path)
+    # the spheres' numbering: as the bed was built (here a lattice, ordered in space), shuffled
+    # (as a random insertion numbers them), or in Morton order of their cells
+    n = len(d["pos"])
+    o = {"as-built": np.arange(n), "shuffled": np.random.default_rng(0).permutation(n),
+         "morton": spatial_order(d["pos"], 2.0 * float(d["radius"].max()))}[order]
     s = Scene(damping=0.2, skin_fraction=skin)
     mr, ms = s.add_material(RUBBER), s.add_material(STEEL)
     s.add_wall(box_surface(), ms, name="box")
-    s.add_spheres(d["pos"], d["radius"], mr)
-    s.vel[:] = d["vel"]
-    s.angvel[:] = d["angvel"]
+    s.add_spheres(d["pos"][o], d["radius"][o], mr)
+    s.vel[:] = d["vel"][o]
+    s.angvel[:] = d["angvel"][o]
     s.set_time_step(float(d["dt"]))
     s.run(200)  # the contacts' shear history builds up again
     s.settle_steps = int(d["settle_steps"]) + 200
@@ -264,6 +270,9 @@ def main(argv=None):
                          "(the cases' criterion, 1e-9 J per 4 mm sphere of 9615.2 kg/m3, is about 0.0009)")
     ap.add_argument("--bed", help="the settled (b) bed: loaded from this .npz file when it exists, else built and saved")
     ap.add_argument("--json", help="also write the figures to this file")
+    ap.add_argument("--bed-order", choices=["as-built", "shuffled", "morton"], default="as-built",
+                    help="number the loaded (b) bed's spheres as built (a lattice: ordered in space), at random, "
+                         "or in Morton order of their cells (memory locality)")
     ap.add_argument("--vs-lammps", action="store_true", help="the (b) bed side by side with LAMMPS (see above)")
     ap.add_argument("--rounds", type=int, default=2, help="--vs-lammps: alternated rounds")
     ap.add_argument("--lammps-dir", help="--vs-lammps: write LAMMPS's inputs here (default: a temporary folder)")
@@ -287,7 +296,7 @@ def main(argv=None):
     if a.scene in ("large", "both"):
         import resource
         rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
-        sc = large_bed(a.bed, a.spheres, a.skin, a.settle_steps, a.settle_vrms)
+        sc = large_bed(a.bed, a.spheres, a.skin, a.settle_steps, a.settle_vrms, order=a.bed_order)
         v = np.sqrt((sc.vel ** 2).sum(1))
         with competitors(a.competitor):
             out["large"] = measure(sc, a.steps or 300)

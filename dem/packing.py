@@ -82,6 +82,21 @@ def random_positions(lo, hi, radius, n: int, seed: int, max_tries: int = 200) ->
     return pts
 
 
+def spatial_order(pts, cell_m: float) -> np.ndarray:
+    """The permutation that numbers the points ``pts`` (n, 3) [m] in Morton (Z-curve) order
+    of the cubic cells of side ``cell_m`` [m] they lie in: points near in space come near in
+    the arrays (what LAMMPS's ``atom_modify sort`` keeps up).  Ties keep their order."""
+    pts = np.asarray(pts, float)
+    if len(pts) == 0:
+        return np.zeros(0, dtype=np.int64)
+    c = np.floor((pts - pts.min(0)) / cell_m).astype(np.int64)
+    key = np.zeros(len(pts), dtype=np.int64)
+    for bit in range(21):
+        for d in range(3):
+            key |= ((c[:, d] >> bit) & 1) << (3 * bit + d)
+    return np.argsort(key, kind="stable")
+
+
 def grow_pack(lo, hi, radius: float, fraction: float, seed: int, material: FrictMat,
               stages: int = 12, steps_per_stage: int = 400, progress=None):
     """Random dense packing of equal spheres in the box [lo, hi] by radius growth

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dem.materials import RUBBER, STEEL, FrictMat
-from dem.packing import bed_top, cut_pack, grow_pack, load_packing, random_positions, save_packing
+from dem.packing import bed_top, cut_pack, grow_pack, load_packing, random_positions, save_packing, spatial_order
 from dem.scene import Scene
 from tests.dem_scenes import plane_mesh
 
@@ -205,6 +205,21 @@ def test_grow_pack_is_reproducible_and_non_overlapping():
     d = np.linalg.norm(p1[:, None] - p1[None], axis=2) + np.eye(len(p1))
     assert d.min() > 2 * 4e-3 * 0.97  # overlaps below 3 % of a diameter
     assert p1[:, 2].min() > 4e-3 * 0.97 and p1[:, 2].max() < 0.025 - 4e-3 * 0.97
+
+
+def test_spatial_order_puts_near_spheres_near_in_the_arrays():
+    """Spheres near in space come near in the arrays (the gathers' memory locality): a packing
+    numbered at random has consecutive spheres a box's width apart, the same spheres in
+    Morton order a few diameters; the order is a permutation and keeps ties in order."""
+    r = 2e-3
+    lo, hi = (-0.03, -0.03, 0.0), (0.03, 0.03, 0.02)
+    p, _ = grow_pack(lo, hi, r, 0.45, seed=4, material=RUBBER, stages=3, steps_per_stage=100)
+    shuffled = p[np.random.default_rng(0).permutation(len(p))]
+    step_random = np.linalg.norm(np.diff(shuffled, axis=0), axis=1)
+    o = spatial_order(shuffled, 2 * r)
+    assert np.array_equal(np.sort(o), np.arange(len(p)))
+    assert np.median(np.linalg.norm(np.diff(shuffled[o], axis=0), axis=1)) < 3 * 2 * r < np.median(step_random)
+    assert np.array_equal(spatial_order(np.zeros((5, 3)), 1.0), np.arange(5))
 
 
 def test_cut_pack_has_no_wall_layer_at_its_faces():
