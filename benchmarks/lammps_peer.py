@@ -31,7 +31,6 @@ import shutil
 import subprocess
 import sys
 import sysconfig
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -74,7 +73,7 @@ def scene_constants(s) -> dict:
     if not np.all(s.mat == m_s):
         raise ValueError("the side-by-side bed has one sphere material")
     r = float(s.radius[0])
-    if not np.allclose(s.radius, r, rtol=0, atol=0):
+    if not np.all(s.radius == r):
         raise ValueError("the side-by-side bed is monodisperse (gran/hooke takes one kn)")
     m_w = int(s.wall_mat[0])
     kn, ks = sphere_sphere_stiffness(mprop[m_s, YOUNG], r, mprop[m_s, POISSON], mprop[m_s, YOUNG], r,
@@ -178,9 +177,3 @@ def run(inp: Path, mode: str = "serial", threads: int = 1, timeout_s: float = 18
     return {"mode": mode, "threads": threads, "procs": int(procs), "loop_s": t, "steps": steps, "atoms": atoms,
             "particle_steps_per_s": atoms * steps / t, "neighbours": int(neigh[-1]) if neigh else None,
             "list_builds": int(builds[-1]) if builds else None, "section_ms_per_step": sections}
-
-
-def side_by_side(s, steps: int, folder: str | None = None) -> Path:
-    """Write the inputs for scene ``s`` into ``folder`` (a new temporary one by default)."""
-    d = Path(folder) if folder else Path(tempfile.mkdtemp(prefix="studsim_lammps_"))
-    return write_inputs(s, d, steps)
