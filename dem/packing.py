@@ -112,6 +112,7 @@ def grow_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, mat
 
     ``fraction``: target solid fraction (the number of spheres is fraction V over the
     grains' mean volume; their radii drawn from ``seed``, largest first).  RSA at half size,
+    the spheres then numbered in Morton order (:func:`spatial_order`),
     then the radii grow in ``stages`` to full size with frictionless contacts, no gravity
     and heavy damping inside the region's six walls.  Returns (centres (n, 3), radii (n,),
     achieved fraction)."""
@@ -123,6 +124,13 @@ def grow_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, mat
     radius = grains.radius_m if grains.monodisperse else grains.sample_radii(n, seed)
     s0 = 0.5
     pts = random_positions(lo, hi, s0 * radius, n, seed)
+    # numbered along a Morton curve, so that neighbours in space sit near one another in the
+    # arrays: the same bed runs 2-2.6x faster than numbered at random (docs/performance.md);
+    # the grains barely move after growth and settling, so the order lasts the run
+    order = spatial_order(pts, 2.0 * grains.r_max)
+    pts = pts[order]
+    if not grains.monodisperse:
+        radius = np.asarray(radius, float)[order]
     sc = Scene(gravity_m_s2=(0, 0, 0), damping=0.7)
     slick = FrictMat(material.young_Pa, material.poisson, material.density_kg_m3, 0.0, name="packing")
     m = sc.add_material(slick)

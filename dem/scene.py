@@ -71,7 +71,7 @@ class Scene:
 
     ``gravity_m_s2``: gravity vector; ``damping``: Cundall's non-viscous damping
     coefficient (Yade NewtonIntegrator.damping, 0.2 in the thesis); ``skin_fraction``:
-    Verlet skin as a fraction of the smallest radius.
+    Verlet skin as a fraction of the spheres' mean radius.
     """
 
     def __init__(self, gravity_m_s2=(0.0, 0.0, -9.81), damping: float = 0.2, skin_fraction: float = 0.3):
@@ -391,7 +391,11 @@ class Scene:
     def skin(self) -> float:
         if not self.n_spheres:  # bare fibres: the fibre radius sets the scale
             return self.skin_fraction * (self.fibres.spec.radius_m if self.fibres is not None else 1e-3)
-        return self.skin_fraction * float(self.radius.min())
+        # of the mean radius, not the smallest: with a sieve curve's grains (0.5-3.5 mm) a skin
+        # of 0.3 r_min had the lists rebuilt every 15 steps, a third of the run's time; at the
+        # mean (2.7x larger there) they last 3x longer, the pair work grows by ~5 %, and the
+        # time series came out the same to the last printed digit (docs/performance.md)
+        return self.skin_fraction * float(self.radius.mean())
 
     def _freeze_escaped(self):
         """Spheres that left :attr:`domain` are frozen (all DOFs blocked, at rest) and counted in

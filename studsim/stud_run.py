@@ -525,6 +525,11 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         "steps": int(state.settle_steps + sum(p.steps for p in phases)),
         "simulated_s": float(sum(p.steps * p.dt for p in phases)),
         "wall_time_s": wall_s, "threads": threads,
+        # the neighbour lists are rebuilt when a sphere has moved half the Verlet skin (a fraction of
+        # the smallest radius): with a wide size distribution that decides much of a run's cost
+        "engine": {"list_rebuilds": int(scene.n_rebuilds), "steps": int(scene.step_count),
+                   "skin_m": float(scene.skin),
+                   "rebuild_wall_s_this_process": float(scene.rebuild_time_s)},
         "version": __version__, "git_commit": git_commit(),
         "filter": {"kind": "Butterworth low-pass, zero phase (filtfilt)", "order": rec["filter_order"],
                    "cutoff_hz": rec["filter_cutoff_hz"]},

@@ -437,6 +437,12 @@ def _ordered(sw, rows):
     return [rows[r["run_id"]] for r in sw["runs"] if r["run_id"] in rows]
 
 
+def write_tables(sw, out: Path, rows: dict):
+    """``out/sweep.csv``, ``out/sweep.json`` and the sweep's analysis from ``rows`` (run id ->
+    row), in the sweep file's order; returns the analysis."""
+    return _write(sw, out, rows)
+
+
 def _write(sw, out: Path, rows: dict):
     ordered = _ordered(sw, rows)
     cols = ["run_id", "variant", *sw["grid_keys"], "seed", "status", "error", *METRICS, "task_s"]
