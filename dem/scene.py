@@ -392,9 +392,9 @@ class Scene:
         if not self.n_spheres:  # bare fibres: the fibre radius sets the scale
             return self.skin_fraction * (self.fibres.spec.radius_m if self.fibres is not None else 1e-3)
         # of the mean radius, not the smallest: with a sieve curve's grains (0.5-3.5 mm) a skin
-        # of 0.3 r_min had the lists rebuilt every 15 steps, a third of the run's time; at the
-        # mean (2.7x larger there) they last 3x longer, the pair work grows by ~5 %, and the
-        # time series came out the same to the last printed digit (docs/performance.md)
+        # of 0.3 r_min had the lists rebuilt every 15 steps, a quarter of the run's time; a skin
+        # near 0.3 of the mean (0.45 mm there) made them last 3x longer for ~5 % more pair work,
+        # with the same time series to the last printed digit (docs/performance.md)
         return self.skin_fraction * float(self.radius.mean())
 
     def _freeze_escaped(self):
