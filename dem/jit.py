@@ -121,3 +121,74 @@ def end_process(code: int) -> None:
         except Exception:
             pass
     os._exit(int(code or 0))
+
+
+class ThreadGovernor:
+    """Chooses the Numba thread count chunk by chunk from the step rates it measures, so that a
+    run on a busy machine degrades in proportion instead of collapsing.
+
+    A parallel region ends when its slowest thread does: with more runnable processes than
+    cores, every region of every step waits for a descheduled thread's next time slice, and a
+    two-thread run beside three CPU-bound processes on two cores was seen at 41 steps/s
+    against ~1500 idle (one thread then runs at its share of a core).  The kernels give the same
+    bits for any thread count, so switching never changes a result.
+
+    Policy: run ``max_threads``; measure every chunk's rate [steps/s]; probe the other setting
+    (one thread, or back to ``max_threads``) for one chunk on the second chunk, every
+    ``probe_every`` chunks after, and at once when the rate falls below ``slow_down`` of the
+    setting's previous chunk; keep the probe's setting when it ran ``gain`` times faster.  A
+    probe that loses doubles the interval to the next periodic one (up to 8x), since on a
+    busy machine a probe of the slow setting costs several chunks' time.  Chunks shorter than
+    ``min_chunk_s`` [s] are not measured."""
+
+    def __init__(self, max_threads: int, probe_every: int = 50, slow_down: float = 0.6, gain: float = 1.1,
+                 min_chunk_s: float = 0.05):
+        self.max_threads = max(1, int(max_threads))
+        self.n = self.max_threads
+        self.probe_every, self.slow_down, self.gain, self.min_chunk_s = probe_every, slow_down, gain, min_chunk_s
+        self.rate = {}        # threads -> the last measured rate [steps/s]
+        self.rate_at = {}     # threads -> the chunk index of that measurement
+        self.chunks = {}      # threads -> chunks run
+        self.switches = []    # (chunk index, from, to, rate from, rate to)
+        self._i = 0
+        self._every = probe_every
+        self._probing = None
+        self._suspect = False
+
+    def choose(self) -> int:
+        """The thread count for the next chunk (also set in Numba)."""
+        self._i += 1
+        n = self.n
+        if self.max_threads > 1 and self._i > 1:
+            other = 1 if self.n == self.max_threads else self.max_threads
+            stale = other not in self.rate or self._i - self.rate_at[other] >= self._every
+            if stale or self._suspect:
+                n = other
+                self._probing = other
+                self._suspect = False
+        numba.set_num_threads(n)
+        return n
+
+    def record(self, threads: int, steps: int, seconds: float) -> None:
+        """The chunk just run with ``threads`` took ``seconds`` [s] for ``steps``."""
+        self.chunks[threads] = self.chunks.get(threads, 0) + 1
+        probe, self._probing = self._probing, None
+        if seconds < self.min_chunk_s or steps <= 0:
+            return
+        r = steps / seconds
+        prev = self.rate.get(threads)
+        self.rate[threads], self.rate_at[threads] = r, self._i
+        if probe is not None:
+            cur = self.rate.get(self.n)
+            if cur is not None and r > self.gain * cur:
+                self.switches.append((self._i, self.n, threads, cur, r))
+                self.n = threads
+                self._every = self.probe_every
+            else:
+                self._every = min(2 * self._every, 8 * self.probe_every)
+        elif prev is not None and r < self.slow_down * prev:
+            self._suspect = True
+
+    def describe(self) -> dict:
+        return {"max_threads": self.max_threads, "chunks_by_threads": {str(k): v for k, v in sorted(self.chunks.items())},
+                "switches": len(self.switches)}

@@ -35,7 +35,7 @@ from .io.outputs import atomic_savez
 #: the sections whose keys act only after the bed is settled
 AFTER_BED_SECTIONS = ("protocol", "studs", "record", "coupling", "fem", "repose")
 #: solver keys that do not change what the bed is
-AFTER_BED_SOLVER = ("threads", "chunk_steps", "max_total_steps", "max_memory_GiB", "bed_cache")
+AFTER_BED_SOLVER = ("threads", "adaptive_threads", "chunk_steps", "max_total_steps", "max_memory_GiB", "bed_cache")
 #: where the code that builds and settles a bed lives (relative to the repository root)
 BED_CODE = ("dem", "studsim/scene_build.py", "studsim/specs.py", "geometry/builders.py")
 

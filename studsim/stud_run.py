@@ -275,10 +275,12 @@ def place_studs(scene, cfg: dict, driver, bed_top_m: float):
 def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_after_steps):
     import numba
 
-    from dem.jit import set_threads
+    from dem.jit import ThreadGovernor, set_threads
     t_start = time.perf_counter()
     if cfg["solver"]["threads"]:
         set_threads(cfg["solver"]["threads"])
+    threads = numba.get_num_threads()
+    gov = ThreadGovernor(threads) if cfg["solver"]["adaptive_threads"] else None
     cfg_text = to_toml(cfg)
     ckpt = staging / "checkpoint.npz"
     if not resume:
@@ -357,7 +359,16 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                 if stop_after_steps is not None:
                     k = min(k, stop_after_steps - steps_this_call)
                 k = driver.chunk(k)
+                n_thr = gov.choose() if gov is not None else threads
+                t_chunk = time.perf_counter()
                 rec = driver.run(scene, w, k)
+                if gov is not None:
+                    n_sw = len(gov.switches)
+                    gov.record(n_thr, k, time.perf_counter() - t_chunk)
+                    if len(gov.switches) > n_sw:
+                        _, a, b, ra, rb = gov.switches[-1]
+                        logger.info(f"threads: {b} instead of {a} from here ({rb:.0f} against {ra:.0f} steps/s"
+                                    f"{': the machine is busy' if b < a else ''}; solver.adaptive_threads)")
                 back = driver.dropped_steps
                 if back:  # a coupled run redid the last `back` steps of earlier chunks
                     _drop_last(recs, back)
@@ -384,11 +395,12 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
             state.phase_done = 0
     finally:
         bar.close()
+        numba.set_num_threads(threads)  # the governor's choice ends with the run
     if fields.enabled and fields.last_t is not None and fields.last_t < scene.time_s - t_motion0 - 1e-9:
         fields.maybe_write(scene, scene.time_s - t_motion0, driver, force=True)  # the final state
     wall_s = wall_base + time.perf_counter() - t_start
-    summary = write_outputs(staging, cfg, scene, phases, state, wall_s, numba.get_num_threads(), case_path,
-                            driver)
+    summary = write_outputs(staging, cfg, scene, phases, state, wall_s, threads, case_path, driver,
+                            gov.describe() if gov is not None else None)
     for p in (ckpt, staging / "driver_state.pkl"):
         p.unlink(missing_ok=True)
     return summary
@@ -447,7 +459,8 @@ def series(phases, state, cfg):
     return out
 
 
-def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, case_path, driver=None) -> dict:
+def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, case_path, driver=None,
+                  thread_use=None) -> dict:
     rec = cfg["record"]
     S = series(phases, state, cfg)
     # timeseries.csv at the record rate
@@ -529,7 +542,9 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         # the smallest radius): with a wide size distribution that decides much of a run's cost
         "engine": {"list_rebuilds": int(scene.n_rebuilds), "steps": int(scene.step_count),
                    "skin_m": float(scene.skin),
-                   "rebuild_wall_s_this_process": float(scene.rebuild_time_s)},
+                   "rebuild_wall_s_this_process": float(scene.rebuild_time_s),
+                   # chunks run on each thread count (solver.adaptive_threads; this process)
+                   "threads": thread_use},
         "version": __version__, "git_commit": git_commit(),
         "filter": {"kind": "Butterworth low-pass, zero phase (filtfilt)", "order": rec["filter_order"],
                    "cutoff_hz": rec["filter_cutoff_hz"]},

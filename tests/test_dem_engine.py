@@ -283,3 +283,31 @@ def test_volume_below_a_plane_cuts_spheres_exactly():
     assert volume_below(c, 1.0, 3.0) == pytest.approx(v)
     assert volume_below(c, 1.0, 0.5) == pytest.approx(np.pi * 0.25 * 2.5 / 3)  # a cap of height 0.5
     assert volume_below(c, 1.0, 0.0) == 0.0
+
+
+def test_thread_governor_runs_one_thread_while_that_is_faster():
+    """The governor's policy on given chunk timings (no clock): two threads at 1000 steps/s,
+    then the machine gets busy (two threads at 50, one thread at 400): it probes one thread at
+    once and keeps it, probing two threads ever more rarely while they lose; when two threads
+    run at 1000 again, a periodic probe moves it back."""
+    from dem.jit import ThreadGovernor
+    n0 = numba.get_num_threads()
+    try:
+        g = ThreadGovernor(2, probe_every=5)
+        idle = {2: 1000.0, 1: 600.0}
+        busy = {2: 50.0, 1: 400.0}
+        used = []
+        for i in range(70):
+            n = g.choose()
+            used.append(n)
+            rate = (idle if i < 10 or i >= 35 else busy)[n]
+            g.record(n, 2000, 2000 / rate)
+        assert used[:3] == [2, 1, 2]                 # the first probe loses: stay on two
+        assert used[10] == 2 and used[11] == 1       # busy: the slow-down triggers a probe at once
+        assert used[11:35].count(1) >= 21            # one thread kept; two probed 3 times at most
+        assert used[-10:].count(2) >= 9              # idle again: back to two
+        assert g.describe()["switches"] == 2 and numba.get_num_threads() == used[-1]
+        one = ThreadGovernor(1)
+        assert [one.choose() for _ in range(3)] == [1, 1, 1]
+    finally:
+        numba.set_num_threads(n0)
