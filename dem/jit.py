@@ -169,12 +169,13 @@ class ThreadGovernor:
         numba.set_num_threads(n)
         return n
 
-    def record(self, threads: int, steps: int, seconds: float) -> None:
-        """The chunk just run with ``threads`` took ``seconds`` [s] for ``steps``."""
+    def record(self, threads: int, steps: int, seconds: float):
+        """The chunk just run with ``threads`` took ``seconds`` [s] for ``steps``.  Returns the
+        switch it decided, (chunk index, from, to, rate from, rate to), or None."""
         self.chunks[threads] = self.chunks.get(threads, 0) + 1
         probe, self._probing = self._probing, None
         if seconds < self.min_chunk_s or steps <= 0:
-            return
+            return None
         r = steps / seconds
         prev = self.rate.get(threads)
         self.rate[threads], self.rate_at[threads] = r, self._i
@@ -184,10 +185,11 @@ class ThreadGovernor:
                 self.switches.append((self._i, self.n, threads, cur, r))
                 self.n = threads
                 self._every = self.probe_every
-            else:
-                self._every = min(2 * self._every, 8 * self.probe_every)
+                return self.switches[-1]
+            self._every = min(2 * self._every, 8 * self.probe_every)
         elif prev is not None and r < self.slow_down * prev:
             self._suspect = True
+        return None
 
     def describe(self) -> dict:
         return {"max_threads": self.max_threads, "chunks_by_threads": {str(k): v for k, v in sorted(self.chunks.items())},

@@ -362,13 +362,11 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                 n_thr = gov.choose() if gov is not None else threads
                 t_chunk = time.perf_counter()
                 rec = driver.run(scene, w, k)
-                if gov is not None:
-                    n_sw = len(gov.switches)
-                    gov.record(n_thr, k, time.perf_counter() - t_chunk)
-                    if len(gov.switches) > n_sw:
-                        _, a, b, ra, rb = gov.switches[-1]
-                        logger.info(f"threads: {b} instead of {a} from here ({rb:.0f} against {ra:.0f} steps/s"
-                                    f"{': the machine is busy' if b < a else ''}; solver.adaptive_threads)")
+                switch = gov.record(n_thr, k, time.perf_counter() - t_chunk) if gov is not None else None
+                if switch is not None:
+                    _, a, b, ra, rb = switch
+                    logger.info(f"threads: {b} instead of {a} from here ({rb:.0f} against {ra:.0f} steps/s"
+                                f"{': the machine is busy' if b < a else ''}; solver.adaptive_threads)")
                 back = driver.dropped_steps
                 if back:  # a coupled run redid the last `back` steps of earlier chunks
                     _drop_last(recs, back)
@@ -538,8 +536,9 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         "steps": int(state.settle_steps + sum(p.steps for p in phases)),
         "simulated_s": float(sum(p.steps * p.dt for p in phases)),
         "wall_time_s": wall_s, "threads": threads,
-        # the neighbour lists are rebuilt when a sphere has moved half the Verlet skin (a fraction of
-        # the smallest radius): with a wide size distribution that decides much of a run's cost
+        # the neighbour lists are rebuilt when the two largest displacements add up to the Verlet skin
+        # (solver.skin_fraction of the mean radius): with a wide size distribution that decides much
+        # of a run's cost
         "engine": {"list_rebuilds": int(scene.n_rebuilds), "steps": int(scene.step_count),
                    "skin_m": float(scene.skin),
                    "rebuild_wall_s_this_process": float(scene.rebuild_time_s),

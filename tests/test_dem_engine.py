@@ -296,17 +296,20 @@ def test_thread_governor_runs_one_thread_while_that_is_faster():
         g = ThreadGovernor(2, probe_every=5)
         idle = {2: 1000.0, 1: 600.0}
         busy = {2: 50.0, 1: 400.0}
-        used = []
+        used, told = [], []
         for i in range(70):
             n = g.choose()
             used.append(n)
             rate = (idle if i < 10 or i >= 35 else busy)[n]
-            g.record(n, 2000, 2000 / rate)
+            sw = g.record(n, 2000, 2000 / rate)
+            if sw is not None:
+                told.append(sw)
         assert used[:3] == [2, 1, 2]                 # the first probe loses: stay on two
         assert used[10] == 2 and used[11] == 1       # busy: the slow-down triggers a probe at once
         assert used[11:35].count(1) >= 21            # one thread kept; two probed 3 times at most
         assert used[-10:].count(2) >= 9              # idle again: back to two
         assert g.describe()["switches"] == 2 and numba.get_num_threads() == used[-1]
+        assert told == g.switches and [(a, b) for _, a, b, _, _ in told] == [(2, 1), (1, 2)]
         one = ThreadGovernor(1)
         assert [one.choose() for _ in range(3)] == [1, 1, 1]
     finally:

@@ -372,7 +372,7 @@ def run_sweep(sweep_file, out=None, scheduler=None, workers=None, threads_per_ru
     ran = []
     if todo:
         ran = _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress)
-    return {"rows": _ordered(sw, rows), "analysis": _write(sw, out, rows), "ran": ran, "out": out}
+    return {"rows": _ordered(sw, rows), "analysis": write_tables(sw, out, rows), "ran": ran, "out": out}
 
 
 def _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress):
@@ -422,7 +422,7 @@ def _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress
                 archive_run(out / "runs" / r["run_id"], sw["archive"] / r["run_id"])
             done += 1
             failed += row["status"] == "failed"
-            _write(sw, out, rows)
+            write_tables(sw, out, rows)
             bar.status(f"done {done - failed}, running {len(futs) - done}, failed {failed}")
             bar.update(1)
     finally:
@@ -440,10 +440,6 @@ def _ordered(sw, rows):
 def write_tables(sw, out: Path, rows: dict):
     """``out/sweep.csv``, ``out/sweep.json`` and the sweep's analysis from ``rows`` (run id ->
     row), in the sweep file's order; returns the analysis."""
-    return _write(sw, out, rows)
-
-
-def _write(sw, out: Path, rows: dict):
     ordered = _ordered(sw, rows)
     cols = ["run_id", "variant", *sw["grid_keys"], "seed", "status", "error", *METRICS, "task_s"]
     extra = sorted({k for r in ordered for k in r} - set(cols))
