@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import time
 from pathlib import Path
 
 import numba
@@ -190,6 +191,14 @@ class ThreadGovernor:
         elif prev is not None and r < self.slow_down * prev:
             self._suspect = True
         return None
+
+    def run(self, scene, steps: int):
+        """``scene.run(steps)`` on the thread count :meth:`choose` gives, the chunk recorded;
+        returns the switch :meth:`record` decides (or None)."""
+        n = self.choose()
+        t = time.perf_counter()
+        scene.run(steps)
+        return self.record(n, steps, time.perf_counter() - t)
 
     def describe(self) -> dict:
         return {"max_threads": self.max_threads, "chunks_by_threads": {str(k): v for k, v in sorted(self.chunks.items())},

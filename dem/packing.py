@@ -107,15 +107,16 @@ def grow_pack(lo, hi, radius: float, fraction: float, seed: int, material: Frict
 
 
 def grow_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, material: FrictMat,
-                     stages: int = 12, steps_per_stage: int = 400, progress=None):
+                     stages: int = 12, steps_per_stage: int = 400, progress=None, governor=None):
     """Random dense packing of ``grains`` in the box [lo, hi] by radius growth.
 
     ``fraction``: target solid fraction (the number of spheres is fraction V over the
     grains' mean volume; their radii drawn from ``seed``, largest first).  RSA at half size,
     the spheres then numbered in Morton order (:func:`spatial_order`),
     then the radii grow in ``stages`` to full size with frictionless contacts, no gravity
-    and heavy damping inside the region's six walls.  Returns (centres (n, 3), radii (n,),
-    achieved fraction)."""
+    and heavy damping inside the region's six walls.  ``governor``: a
+    :class:`dem.jit.ThreadGovernor` that picks each stage's thread count (the result does not
+    depend on it).  Returns (centres (n, 3), radii (n,), achieved fraction)."""
     from .scene import Scene
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
@@ -143,12 +144,12 @@ def grow_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, mat
         sc.radius[:] = s * radius
         sc.invalidate_lists()
         sc.dt = min(dt_full, 0.2 * sc.rayleigh_time_step())
-        sc.run(steps_per_stage)
+        _run(sc, steps_per_stage, governor)
         sc.vel[:] = 0.0
         sc.angvel[:] = 0.0
         if progress:
             progress(k, stages)
-    sc.run(steps_per_stage)
+    _run(sc, steps_per_stage, governor)
     radii = np.broadcast_to(np.asarray(radius, float), (n,)).copy()
     return sc.pos.copy(), radii, _solid_volume(grains, radii) / vol
 
@@ -163,7 +164,7 @@ def cut_pack(lo, hi, radius: float, fraction: float, seed: int, material: FrictM
 
 
 def cut_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, material: FrictMat,
-                    margin_xy_radii: float = 2.0, margin_z_radii: float = 6.0, progress=None):
+                    margin_xy_radii: float = 2.0, margin_z_radii: float = 6.0, progress=None, governor=None):
     """A packing cut out of a larger one, as Yade's ``pack.randomDensePack`` does (thesis App. H):
     a random packing of solid fraction ``fraction`` is grown (:func:`grow_pack_grains`) in the region
     [lo, hi] enlarged by ``margin_xy_radii`` radii at the sides and ``margin_z_radii`` radii below
@@ -186,7 +187,8 @@ def cut_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, mate
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
     m = np.array([margin_xy_radii, margin_xy_radii, margin_z_radii]) * grains.r_max
-    pts, radii, _ = grow_pack_grains(lo - m, hi + m, grains, fraction, seed, material, progress=progress)
+    pts, radii, _ = grow_pack_grains(lo - m, hi + m, grains, fraction, seed, material, progress=progress,
+                                     governor=governor)
     keep = np.all((pts >= lo + radii[:, None]) & (pts <= hi - radii[:, None]), axis=1)
     pts, radii = pts[keep], radii[keep]
     return pts, radii, _solid_volume(grains, radii) / float(np.prod(hi - lo))
@@ -291,15 +293,24 @@ def _rayleigh_for(radius, mat: FrictMat):
     return rayleigh_time_step(radius, mat.density_kg_m3, mat.young_Pa, mat.poisson)
 
 
+def _run(scene, steps: int, governor=None):
+    """``scene.run(steps)``, on the thread count ``governor`` picks when one is given."""
+    if governor is None:
+        scene.run(steps)
+    else:
+        governor.run(scene, steps)
+
+
 def settle(scene, ke_per_sphere_J: float, max_steps: int, min_steps: int = 0, chunk: int = 500,
-           progress=None) -> int:
+           progress=None, governor=None) -> int:
     """Run ``scene`` until its kinetic energy per sphere is below ``ke_per_sphere_J``
-    (checked every ``chunk`` steps, at least ``min_steps``), at most ``max_steps``.
+    (checked every ``chunk`` steps, at least ``min_steps``), at most ``max_steps``;
+    ``governor`` (a :class:`dem.jit.ThreadGovernor`) picks each chunk's thread count.
     Returns the steps run."""
     done = 0
     while done < max_steps:
         k = min(chunk, max_steps - done)
-        scene.run(k)
+        _run(scene, k, governor)
         done += k
         if progress:
             progress(done)

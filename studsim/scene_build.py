@@ -81,12 +81,14 @@ def base_scene(cfg) -> Scene:
     return scene
 
 
-def build_bed(cfg, progress=None, src: str = "config"):
+def build_bed(cfg, progress=None, src: str = "config", governor=None):
     """Packed and settled bed: (scene, bed top [m], settle steps, packing fraction).
 
     With grass the infill is packed above the tufts (from ``grass.height_m`` +
     ``grass.infill_gap_m``, ``bed.fill_height_m`` thick) and settles into them, as App. J.
-    ``progress(steps)`` is called while it settles; ``src`` names the case in errors."""
+    ``progress(steps)`` is called while it settles; ``src`` names the case in errors;
+    ``governor`` (a :class:`dem.jit.ThreadGovernor`) picks the thread count of each chunk of the
+    growth and the settling (the bed does not depend on it)."""
     b, s, g = cfg["bed"], cfg["solver"], cfg["grass"]
     L = b["box_inside_m"]
     scene = base_scene(cfg)
@@ -102,7 +104,7 @@ def build_bed(cfg, progress=None, src: str = "config"):
         pack = cut_pack_grains if b["packing"] == "cut" else grow_pack_grains
         gs = grains(cfg, src)
         pts, radii, frac = pack((-L / 2, -L / 2, z0), (L / 2, L / 2, z0 + b["fill_height_m"]), gs,
-                                b["packing_fraction"], s["seed"], scene.materials[INFILL])
+                                b["packing_fraction"], s["seed"], scene.materials[INFILL], governor=governor)
         if gs.monodisperse:
             radii = gs.radius_m
     from .preflight import check_bed_depth
@@ -112,7 +114,7 @@ def build_bed(cfg, progress=None, src: str = "config"):
     dt, _ = time_step_for(scene, cfg, 0.0)
     scene.set_time_step(dt)
     n = settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"], s["settle_steps_min"],
-               progress=progress)
+               progress=progress, governor=governor)
     top = bed_top(scene.pos, scene.radius, (-L / 2, -L / 2), (L / 2, L / 2))
     return scene, top, n, frac
 

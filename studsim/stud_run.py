@@ -307,7 +307,13 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                             f"(bed.packing = {b['packing']!r}), then settling for at most "
                             f"{cfg['solver']['settle_steps_max']} steps; a first run compiles the DEM kernels "
                             "before that (about 2 minutes, cached after)")
-                return build_bed(cfg, progress=sbar.update_to, src=str(case_path) if case_path else "config")
+                # a governor of its own: the bed's step rates are not the motion's
+                bed_gov = ThreadGovernor(threads) if gov is not None else None
+                try:
+                    return build_bed(cfg, progress=sbar.update_to, src=str(case_path) if case_path else "config",
+                                     governor=bed_gov)
+                finally:
+                    numba.set_num_threads(threads)
             scene, top, nset, frac, cached = bed_cache.load_or_build(
                 cfg, build, base_scene, Path(case_path).parent if case_path else None)
         logger.info(f"bed {'from the cache' if cached else 'settled'}: {scene.n_spheres} spheres, levelled top "

@@ -314,3 +314,32 @@ def test_thread_governor_runs_one_thread_while_that_is_faster():
         assert [one.choose() for _ in range(3)] == [1, 1, 1]
     finally:
         numba.set_num_threads(n0)
+
+
+def test_a_governed_bed_is_the_same_bed():
+    """The bed's growth and settling run chunk by chunk on the thread count a governor picks;
+    the kernels give the same bits on any count, so the governed bed is the ungoverned one."""
+    from dem.jit import ThreadGovernor
+    from dem.packing import GrainSizes, grow_pack_grains, settle
+    from dem.scene import Scene
+    mat = FrictMat(3e6, 0.48, 1522.0, 38.0)
+    n0 = numba.get_num_threads()
+    try:
+        beds = []
+        for gov in (None, ThreadGovernor(numba.config.NUMBA_NUM_THREADS, probe_every=2, min_chunk_s=0.0)):
+            numba.set_num_threads(n0)
+            pts, radii, _ = grow_pack_grains((0, 0, 0), (0.02, 0.02, 0.012), GrainSizes(radius_m=1.5e-3), 0.5, 3, mat,
+                                             stages=3, steps_per_stage=60, governor=gov)
+            sc = Scene()
+            m = sc.add_material(mat)
+            sc.add_spheres(pts, radii, m)
+            sc.set_time_step(0.2 * sc.rayleigh_time_step())
+            steps = settle(sc, 0.0, 600, chunk=100, governor=gov)
+            beds.append((sc.pos.copy(), steps, gov))
+        (a, na, _), (b, nb, gov) = beds
+        assert na == nb == 600 and np.array_equal(a, b)
+        assert sum(gov.chunks.values()) == 4 + 6           # every growth stage and settling chunk
+        if numba.config.NUMBA_NUM_THREADS > 1:
+            assert set(gov.chunks) == {1, 2}               # both settings ran (the probes)
+    finally:
+        numba.set_num_threads(n0)
