@@ -99,7 +99,7 @@ def record_contact_torque():
                 c = I.geom.contactPoint
                 T += c[0] * f[1] - c[1] * f[0]
     contact_torque.append(T)
-O.engines = O.engines + [re, tr, PyRunner(command="record_contact_torque()", iterPeriod=1)]
+O.engines = O.engines + [re, tr, PyRunner(command="record_contact_torque()", iterPeriod=a.get("contact_torque_every", 1))]
 O.run(a["rotate_steps"], True)
 np.save(out + "/yade_rotate_contact.npy", np.array(contact_torque))
 np.save(out + "/yade_final.npy", spheres())
@@ -137,6 +137,10 @@ def main(argv=None):
     ap.add_argument("--rotation-deg", type=float, default=60.0, help="rotation (a short one checks the set-up)")
     ap.add_argument("--threads", type=int, default=1, help="studsim threads")
     ap.add_argument("--skip-yade", action="store_true", help="reuse the Yade results already in --out")
+    ap.add_argument("--contact-torque-every", type=int, default=1,
+                    help="record Yade's contact-point torque every N steps (a Python loop over the stud's "
+                         "contacts: every step makes Yade's rotation about 4x slower; N = 4 samples at 775 Hz "
+                         "for the 20 Hz filter)")
     a = ap.parse_args(argv)
     from studsim import postprocess as pp
     from studsim.config import load_case
@@ -190,7 +194,8 @@ def main(argv=None):
             "infill_young_Pa": m["young_Pa"], "infill_poisson": m["poisson"], "infill_friction_deg": m["friction_deg"],
             "damping": cfg["solver"]["damping"], "dt_s": dt, "settle_steps": 8000, "tip_start_m": tip,
             "lower_speed_m_s": -phases["lower"].velocity[2], "lower_steps": phases["lower"].steps,
-            "omega_rad_s": float(phases["rotate"].omega[2]), "rotate_steps": phases["rotate"].steps}
+            "omega_rad_s": float(phases["rotate"].omega[2]), "rotate_steps": phases["rotate"].steps,
+            "contact_torque_every": a.contact_torque_every}
     for k in ("lower", "rotate"):
         if abs(phases[k].dt - dt) > 1e-15 * dt:
             sys.exit(f"yade_crosscheck: the {k} phase has its own dt ({phases[k].dt}); not supported here")
@@ -212,10 +217,12 @@ def main(argv=None):
     Ty_rec = pp.lowpass(yr[:, 1] * 1e3, fs)  # TorqueRecorder: + resists the rotation here
     my_rec = pp.rotation_metrics(ty, Ty_rec)
     cpath = out / "yade_rotate_contact.npy"  # the contact-point torque (runs made before it lack it)
+    every = int(json.loads((out / "yade_args.json").read_text()).get("contact_torque_every", 1))
     if cpath.exists():
-        tc = np.load(cpath)[: len(ty)]
-        Ty = pp.lowpass(-tc * 1e3, fs)  # the torque on the studs, negated: + resists, as TorqueRecorder writes it
-        my = pp.rotation_metrics(ty[: len(tc)], Ty)
+        tc = np.load(cpath)[: len(ty) // every]
+        tyc = every * dt * np.arange(1, len(tc) + 1)  # PyRunner fires every `every` steps of the rotation
+        Ty = pp.lowpass(-tc * 1e3, fs / every)  # the torque on the studs, negated: + resists, as TorqueRecorder writes it
+        my = pp.rotation_metrics(tyc, Ty)
     else:
         Ty, my = Ty_rec, my_rec
     d = np.genfromtxt(out / "studsim" / "timeseries.csv", delimiter=",", names=True)
@@ -231,7 +238,8 @@ def main(argv=None):
            "facets": a.facets, "fast": a.fast, "spheres": len(pos0), "dt_s": dt, "tip_start_m": tip,
            "stud_triangles": len(br.triangles),
            "yade": {"version": ymeta["version"], "average_torque_Nmm": my["average"], "maximum_torque_Nmm": my["maximum"],
-                    "torque_from": "contact points" if cpath.exists() else "TorqueRecorder",
+                    "torque_from": ("contact points" + (f", every {every} steps" if every > 1 else "")) if cpath.exists()
+                    else "TorqueRecorder",
                     "torque_recorder_average_Nmm": my_rec["average"], "torque_recorder_maximum_Nmm": my_rec["maximum"],
                     "bed_top_after_settling_m": bed_top(ys[:, :3], ys[:, 3], (-half, -half), (half, half)),
                     "spheres_lost": lost(np.load(out / "yade_final.npy"), half), "wall_time_s": ymeta["wall_time_s"]},
@@ -254,7 +262,8 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
-    ax[0].plot(np.degrees(args["omega_rad_s"] * ty[: len(Ty)]), Ty, label=f"Yade {ymeta['version']}")
+    ax[0].plot(np.degrees(args["omega_rad_s"] * (tyc if cpath.exists() else ty)[: len(Ty)]), Ty,
+               label=f"Yade {ymeta['version']}")
     col = "resisting_torque_filtered_Nmm" if "resisting_torque_filtered_Nmm" in rot.dtype.names else "resisting_filtered"
     ax[0].plot(rot["angle_deg"], rot[col], label="studsim")
     ax[0].set(xlabel="rotation [deg]", ylabel="resisting torque, 20 Hz low-pass [N.mm]", title=tag)

@@ -140,6 +140,8 @@ def main(argv=None):
     ap.add_argument("--facets", type=int, default=32, help="studs.facets (0: gmsh meshes)")
     ap.add_argument("--thesis-lowering", action="store_true", help="lower at the thesis's 0.444 mm/s (not 10x)")
     ap.add_argument("--jobs", type=int, default=2, help="packings run at a time (one Yade and one studsim thread each)")
+    ap.add_argument("--contact-torque-every", type=int, default=4,
+                    help="Yade's contact-point torque every N steps (yade_crosscheck.py; 1: every step, ~4x slower)")
     ap.add_argument("--out", default="out/yade-ensemble", help="the runs' folder")
     ap.add_argument("--results", default=str(ROOT / "benchmarks" / "results"))
     ap.add_argument("--report-only", action="store_true", help="tables and plot from the finished runs only")
@@ -159,7 +161,8 @@ def main(argv=None):
             while queue and len(running) < a.jobs:
                 s = queue.pop(0)
                 cmd = [sys.executable, str(CROSSCHECK), "--out", str(out), "--packing", "cut", "--seed", str(s),
-                       "--density", str(a.density), "--facets", str(a.facets), "--skip-yade"] + (["--fast"] if fast else [])
+                       "--density", str(a.density), "--facets", str(a.facets), "--skip-yade",
+                       "--contact-torque-every", str(a.contact_torque_every)] + (["--fast"] if fast else [])
                 log = open(out / f"seed{s}.log", "w")
                 running[s] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT), log)
                 print(f"  [{time.time() - t0:6.0f} s] seed {s} started", flush=True)
