@@ -328,3 +328,5 @@ def main(argv=None):
 
 if __name__ == "__main__":
     main()
+    from dem.jit import end_process
+    end_process(0)  # no wait on the threading layer's shutdown (dem.jit.end_process)

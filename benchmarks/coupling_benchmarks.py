@@ -4,9 +4,9 @@ scheme's stability (docs/validation/coupling-convergence.md).
 
     python benchmarks/coupling_benchmarks.py [--quick] [--only static,impact,stability] [--out DIR]
 """
-import sys
-
 from studsim.studies.coupling_benchmarks import main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    from dem.jit import end_process
+    end_process(code or 0)  # no wait on the threading layer's shutdown (dem.jit.end_process)

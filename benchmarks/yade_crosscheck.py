@@ -280,3 +280,5 @@ def main(argv=None):
 
 if __name__ == "__main__":
     main()
+    from dem.jit import end_process
+    end_process(0)  # a hung exit would stall yade_ensemble.py, which waits on this process
