@@ -65,7 +65,8 @@ facets(g["box_p"], g["box_t"], 0.0)
 O.dt = a["dt_s"]
 O.engines = [ForceResetter(), InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Facet_Aabb()]),
              InteractionLoop([Ig2_Sphere_Sphere_ScGeom(), Ig2_Facet_Sphere_ScGeom()],
-                             [Ip2_FrictMat_FrictMat_FrictPhys()], [Law2_ScGeom_FrictPhys_CundallStrack()]),
+                             [Ip2_FrictMat_FrictMat_FrictPhys()],
+                             [Law2_ScGeom_FrictPhys_CundallStrack(sphericalBodies=a["facet_torque"] == "lever")]),
              NewtonIntegrator(damping=a["damping"], gravity=(0, 0, -9.81))]
 t0 = time.time()
 O.run(a["settle_steps"], True)
@@ -99,9 +100,12 @@ def record_contact_torque():
                 c = I.geom.contactPoint
                 T += c[0] * f[1] - c[1] * f[0]
     contact_torque.append(T)
-O.engines = O.engines + [re, tr, PyRunner(command="record_contact_torque()", iterPeriod=a.get("contact_torque_every", 1))]
+O.engines = O.engines + [re, tr]
+if a["facet_torque"] == "lever":
+    O.engines = O.engines + [PyRunner(command="record_contact_torque()", iterPeriod=a["contact_torque_every"])]
 O.run(a["rotate_steps"], True)
-np.save(out + "/yade_rotate_contact.npy", np.array(contact_torque))
+if contact_torque:
+    np.save(out + "/yade_rotate_contact.npy", np.array(contact_torque))
 np.save(out + "/yade_final.npy", spheres())
 import yade.config
 json.dump({"wall_time_s": time.time() - t0, "steps": O.iter, "version": yade.config.version}, open(out + "/yade_meta.json", "w"))
@@ -137,10 +141,14 @@ def main(argv=None):
     ap.add_argument("--rotation-deg", type=float, default=60.0, help="rotation (a short one checks the set-up)")
     ap.add_argument("--threads", type=int, default=1, help="studsim threads")
     ap.add_argument("--skip-yade", action="store_true", help="reuse the Yade results already in --out")
+    ap.add_argument("--facet-torque", choices=("contact-point", "lever"), default="contact-point",
+                    help="contact-point: Yade's Law2 with sphericalBodies=False, so that TorqueRecorder sums each "
+                         "contact's point x force (what studsim records; the spheres move as with the default "
+                         "law); lever: App. H's default law (a facet's contact torques on a 2 r lever), with the "
+                         "contact-point torque recorded beside it by a Python loop (--contact-torque-every)")
     ap.add_argument("--contact-torque-every", type=int, default=1,
-                    help="record Yade's contact-point torque every N steps (a Python loop over the stud's "
-                         "contacts: every step makes Yade's rotation about 4x slower; N = 4 samples at 775 Hz "
-                         "for the 20 Hz filter)")
+                    help="--facet-torque lever: record the contact-point torque every N steps (a Python loop over "
+                         "the stud's contacts: every step makes Yade's rotation about 4x slower)")
     a = ap.parse_args(argv)
     from studsim import postprocess as pp
     from studsim.config import load_case
@@ -195,7 +203,7 @@ def main(argv=None):
             "damping": cfg["solver"]["damping"], "dt_s": dt, "settle_steps": 8000, "tip_start_m": tip,
             "lower_speed_m_s": -phases["lower"].velocity[2], "lower_steps": phases["lower"].steps,
             "omega_rad_s": float(phases["rotate"].omega[2]), "rotate_steps": phases["rotate"].steps,
-            "contact_torque_every": a.contact_torque_every}
+            "facet_torque": a.facet_torque, "contact_torque_every": a.contact_torque_every}
     for k in ("lower", "rotate"):
         if abs(phases[k].dt - dt) > 1e-15 * dt:
             sys.exit(f"yade_crosscheck: the {k} phase has its own dt ({phases[k].dt}); not supported here")
@@ -217,7 +225,9 @@ def main(argv=None):
     Ty_rec = pp.lowpass(yr[:, 1] * 1e3, fs)  # TorqueRecorder: + resists the rotation here
     my_rec = pp.rotation_metrics(ty, Ty_rec)
     cpath = out / "yade_rotate_contact.npy"  # the contact-point torque (runs made before it lack it)
-    every = int(json.loads((out / "yade_args.json").read_text()).get("contact_torque_every", 1))
+    yargs = json.loads((out / "yade_args.json").read_text())
+    every = int(yargs.get("contact_torque_every", 1))
+    contact_law = yargs.get("facet_torque") == "contact-point"  # TorqueRecorder is the contact-point torque
     if cpath.exists():
         tc = np.load(cpath)[: len(ty) // every]
         tyc = every * dt * np.arange(1, len(tc) + 1)  # PyRunner fires every `every` steps of the rotation
@@ -238,8 +248,9 @@ def main(argv=None):
            "facets": a.facets, "fast": a.fast, "spheres": len(pos0), "dt_s": dt, "tip_start_m": tip,
            "stud_triangles": len(br.triangles),
            "yade": {"version": ymeta["version"], "average_torque_Nmm": my["average"], "maximum_torque_Nmm": my["maximum"],
-                    "torque_from": ("contact points" + (f", every {every} steps" if every > 1 else "")) if cpath.exists()
-                    else "TorqueRecorder",
+                    "torque_from": "TorqueRecorder with Law2 sphericalBodies=False (the contact-point torque)"
+                    if contact_law else ("contact points" + (f", every {every} steps" if every > 1 else ""))
+                    if cpath.exists() else "TorqueRecorder",
                     "torque_recorder_average_Nmm": my_rec["average"], "torque_recorder_maximum_Nmm": my_rec["maximum"],
                     "bed_top_after_settling_m": bed_top(ys[:, :3], ys[:, 3], (-half, -half), (half, half)),
                     "spheres_lost": lost(np.load(out / "yade_final.npy"), half), "wall_time_s": ymeta["wall_time_s"]},

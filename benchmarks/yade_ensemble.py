@@ -140,8 +140,6 @@ def main(argv=None):
     ap.add_argument("--facets", type=int, default=32, help="studs.facets (0: gmsh meshes)")
     ap.add_argument("--thesis-lowering", action="store_true", help="lower at the thesis's 0.444 mm/s (not 10x)")
     ap.add_argument("--jobs", type=int, default=2, help="packings run at a time (one Yade and one studsim thread each)")
-    ap.add_argument("--contact-torque-every", type=int, default=4,
-                    help="Yade's contact-point torque every N steps (yade_crosscheck.py; 1: every step, ~4x slower)")
     ap.add_argument("--out", default="out/yade-ensemble", help="the runs' folder")
     ap.add_argument("--results", default=str(ROOT / "benchmarks" / "results"))
     ap.add_argument("--report-only", action="store_true", help="tables and plot from the finished runs only")
@@ -161,8 +159,7 @@ def main(argv=None):
             while queue and len(running) < a.jobs:
                 s = queue.pop(0)
                 cmd = [sys.executable, str(CROSSCHECK), "--out", str(out), "--packing", "cut", "--seed", str(s),
-                       "--density", str(a.density), "--facets", str(a.facets), "--skip-yade",
-                       "--contact-torque-every", str(a.contact_torque_every)] + (["--fast"] if fast else [])
+                       "--density", str(a.density), "--facets", str(a.facets), "--skip-yade"] + (["--fast"] if fast else [])
                 log = open(out / f"seed{s}.log", "w")
                 running[s] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT), log)
                 print(f"  [{time.time() - t0:6.0f} s] seed {s} started", flush=True)
@@ -184,7 +181,7 @@ def main(argv=None):
                       f"--seed N{' --fast' if fast else ''}`): {a.density:g} kg/m3, studs.facets = {a.facets}, "
                       f"dt {r0['dt_s']:.5g} s, 8000 settling steps, lowering "
                       f"{'10x the thesis rate' if fast else 'at the thesis rate'}, 60 deg at 1 deg/s; Yade's torque "
-                      f"from its contact points; {', '.join(str(runs[s]['spheres']) for s in sorted(runs))} spheres; "
+                      f"from its contact points ({r0['yade']['torque_from']}); {', '.join(str(runs[s]['spheres']) for s in sorted(runs))} spheres; "
                       f"one thread per engine, {a.jobs} packings at a time on this 2-core host.")}
     paths = write_report(cmp, meta, Path(a.results))
     print(paths[1].read_text())
