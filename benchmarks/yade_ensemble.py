@@ -12,8 +12,9 @@ p, and the paired difference over the shared packings (mean ± SE, paired-t p).
     python benchmarks/yade_ensemble.py --report-only  # the tables and plot from runs already made
 
 Both engines lower ten times faster than the thesis (``--fast``, the issue allows it when both
-use it) and rotate at the thesis's 1 deg/s.  A packing costs about 10 minutes of Yade (one
-thread) and 3 of studsim; ``--jobs 2`` runs two packings at a time.  A killed run is resumed:
+use it) and rotate at the thesis's 1 deg/s.  A packing cost 21-28 minutes of Yade (one thread,
+two packings at a time beside other jobs) and 1.3-3 of studsim; ``--jobs 2`` runs two packings at
+a time.  A killed run is resumed:
 finished packings (``crosscheck.json``) are read, a finished Yade run is not repeated.
 Writes ``yade_ensemble.{json,md,csv,png}`` to ``--results`` (default ``benchmarks/results``).
 """
