@@ -45,6 +45,21 @@ with open(sys.argv[1], "w") as f:
         f.write("%.9e,%.9e,%.9e,%.9e\n" % (c[0], c[1], c[2], r))
 '''
 
+#: Yade-side helper, pasted into the Yade scripts: the z torque about the origin of the contacts
+#: on bodies ``ids``, from each contact's point and force [N m]
+YADE_CONTACT_TORQUE = r'''
+def contact_torque_z(ids):
+    T = 0.0
+    for i in ids:
+        for I in O.bodies[i].intrs():
+            if I.isReal:
+                f = I.phys.normalForce + I.phys.shearForce
+                f = -f if I.id1 == i else f
+                c = I.geom.contactPoint
+                T += c[0] * f[1] - c[1] * f[0]
+    return T
+'''
+
 YADE_RUN = r'''
 import sys, json, time
 import numpy as np
@@ -86,20 +101,12 @@ re = RotationEngine(ids=studs, rotationAxis=(0, 0, 1), angularVelocity=a["omega_
                     zeroPoint=(0, 0, 0))
 tr = TorqueRecorder(ids=studs, file=out + "/yade_rotate.dat", iterPeriod=1, rotationAxis=(0, 0, 1),
                     zeroPoint=(0, 0, 0))
-# the torque from each contact's point and force (what studsim records): TorqueRecorder sums
-# O.forces.t, which Law2 takes with a 2 r lever along the normal for a facet contact
-# (tests/test_yade_parity.py), so it is another torque
+# the torque from each contact's point and force (what studsim records): under App. H's law
+# TorqueRecorder sums O.forces.t, which Law2 takes with a 2 r lever along the normal for a facet
+# contact (tests/test_yade_parity.py), so it is another torque
 contact_torque = []
 def record_contact_torque():
-    T = 0.0
-    for i in studs:
-        for I in O.bodies[i].intrs():
-            if I.isReal:
-                f = I.phys.normalForce + I.phys.shearForce
-                f = -f if I.id1 == i else f
-                c = I.geom.contactPoint
-                T += c[0] * f[1] - c[1] * f[0]
-    contact_torque.append(T)
+    contact_torque.append(contact_torque_z(studs))
 O.engines = O.engines + [re, tr]
 if a["facet_torque"] == "lever":
     O.engines = O.engines + [PyRunner(command="record_contact_torque()", iterPeriod=a["contact_torque_every"])]
@@ -209,7 +216,7 @@ def main(argv=None):
             sys.exit(f"yade_crosscheck: the {k} phase has its own dt ({phases[k].dt}); not supported here")
     (out / "yade_args.json").write_text(json.dumps(args, indent=1))
     if not (a.skip_yade and (out / "yade_meta.json").exists()):
-        (out / "yade_run.py").write_text(YADE_RUN)
+        (out / "yade_run.py").write_text(YADE_CONTACT_TORQUE + YADE_RUN)
         t = time.time()
         run_yade(str(out / "yade_run.py"), [str(out / "yade_args.json")], out / "yade_run.log")
         print(f"Yade: {time.time() - t:.0f} s")

@@ -22,6 +22,9 @@ import sys
 import tempfile
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from yade_crosscheck import YADE_CONTACT_TORQUE  # noqa: E402  (the contact-point torque, Yade side)
+
 YADE = r'''
 import sys, json
 from yade import utils
@@ -42,15 +45,8 @@ rows = []
 for k in range(50):
     O.step()
     rec = (O.forces.t(f) + O.bodies[f].state.pos.cross(O.forces.f(f)))[2]
-    T = 0.0
-    for I in O.bodies[f].intrs():
-        if I.isReal:
-            F = I.phys.normalForce + I.phys.shearForce
-            F = -F if I.id1 == f else F
-            c = I.geom.contactPoint
-            T += c[0] * F[1] - c[1] * F[0]
     b = O.bodies[s].state
-    rows.append([k, rec, T] + list(b.pos) + list(b.angVel))
+    rows.append([k, rec, contact_torque_z([f])] + list(b.pos) + list(b.angVel))
 json.dump(rows, open(sys.argv[2], "w"))
 '''
 
@@ -61,7 +57,7 @@ def main() -> int:
         sys.exit("yade_facet_torque: Yade is not installed (apt-get install yade)")
     with tempfile.TemporaryDirectory() as d:
         script = Path(d) / "facet_torque.py"
-        script.write_text(YADE)
+        script.write_text(YADE_CONTACT_TORQUE + YADE)
         rows = {}
         for sb in ("1", "0"):
             out = Path(d) / f"rows{sb}.json"
