@@ -148,13 +148,15 @@ class StepRecords(NamedTuple):
 class FibreState(NamedTuple):
     """The grass (:mod:`dem.fibres`; empty arrays when there is none): ``arrays``
     (:meth:`dem.fibres.FibreSet.arrays`), ``par`` = (material id, radius [m], sub-steps per
-    step, damping, skin [m], 1 / mass scaling), ``slots`` (the sphere-segment contact slots
-    by tuft and their sphere CSR), ``wall`` (the node-wall contacts)."""
+    step, damping, skin [m], 1 / mass scaling, tuft-tuft contacts on), ``slots`` (the
+    sphere-segment contact slots by tuft and their sphere CSR), ``wall`` (the node- and
+    segment-wall contacts), ``tufts`` (the tuft-tuft contact pairs)."""
 
     arrays: tuple
     par: np.ndarray
     slots: tuple
     wall: tuple
+    tufts: tuple
 
 
 @inline
@@ -947,7 +949,8 @@ def advance(n_steps, ctl, sph, mprop, walls, pairs, slots, rec, fib_slots, fib):
             stale = True
             break
         if fib is not None:
-            if has_fib and fibres_stale(disp2, fib.arrays[0], fib.slots[12], xv, xv_build, vv, dt, fib.par[4]):
+            if has_fib and fibres_stale(disp2, fib.arrays[0], fib.slots[12], xv, xv_build, vv, dt, fib.par[4],
+                                        fib.par[6] > 0.0):
                 stale = True
                 break
     return done, stale
@@ -965,17 +968,19 @@ def _fibre_substeps(dt, gravity, fib, pos, vel, angvel, radius, mass, mat, mprop
         = fib.slots
     fibre_step(dt, fsub, fgrav, fdamp, fib.arrays, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
                fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
-               xv, vv, tris, twall, wall_mat, wall_w, fib.wall)
+               xv, vv, tris, twall, wall_mat, wall_w, fib.wall, fib.tufts)
 
 
 @kernel
-def fibres_stale(disp2, x, x_build, xv, xv_build, vv, dt, skin):
+def fibres_stale(disp2, x, x_build, xv, xv_build, vv, dt, skin, tufts):
     """The sphere-segment and node-wall lists hold while d_node + max(d_sphere, d_wall) <
-    skin (they kept every candidate within r + r_fibre + skin)."""
+    skin (they kept every candidate within r + r_fibre + skin); with tuft-tuft contacts
+    (``tufts``) also while 2 d_node < skin (two segments approach each other)."""
     ds, dw = _moved(disp2, xv, xv_build, vv, dt)
     nmax2 = 0.0
     for k in range(x.shape[0]):
         d2 = (x[k, 0] - x_build[k, 0]) ** 2 + (x[k, 1] - x_build[k, 1]) ** 2 + (x[k, 2] - x_build[k, 2]) ** 2
         if d2 > nmax2:
             nmax2 = d2
-    return math.sqrt(nmax2) + max(ds, dw) >= skin
+    dn = math.sqrt(nmax2)
+    return dn + max(ds, dw) >= skin or (tufts and 2.0 * dn >= skin)

@@ -29,9 +29,13 @@ fixed and a fixed *ghost* node one segment length below it holds the root tangen
   is that node too.  The force on the fibre is split onto the segment's two nodes by the
   linear weights of the closest point (force conserved; the moment too, since the point
   lies on the segment).
-* Fibre-fibre contacts are not modelled: tufts stand 9 mm apart (x) and 19 mm (y) with
-  diameters of 1.2-2.4 mm and meet only when bent over by a stud; they then pass through
-  each other (a known limit, docs/study-grass.md).
+* Fibre-wall contacts: each free node is a sphere of radius rf against the mesh, and between
+  two nodes the capsule meets the mesh's edges and corners (a stud edge pressed into the
+  fibre's side, which node spheres 2.2 mm apart would let through).
+* Tuft-tuft contacts: tufts stand 9 mm apart (x) and 19 mm (y) and meet only when a stud
+  bends them together; then their segments touch as capsules (closest points of the two
+  axes, Ericson 2005 sec. 5.1.9), with the fibre's own friction.  Segments of one tuft do
+  not touch each other (a tuft would have to fold back on itself).
 
 Stability (the thesis's failure, section 5.2 and App. J)
 ---------------------------------------------------------
@@ -54,7 +58,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .contact_geometry import closest_point_triangle
+from .contact_geometry import closest_point_triangle, closest_segment_triangle, closest_segments
 from .contact_law import frict_law
 from .contact_physics import contact_properties, dashpot
 from .jit import inline, kernel, prange
@@ -139,7 +143,8 @@ class FibreSet:
     """
 
     def __init__(self, roots, spec: FibreSpec, material: int, direction=(0.0, 0.0, 1.0), rigid: bool = False,
-                 damping: float = 0.0, mass_scaling: float = 1.0):
+                 damping: float = 0.0, mass_scaling: float = 1.0, wall_contact: str = "segments",
+                 tuft_contact: bool = False):
         roots = np.atleast_2d(np.asarray(roots, dtype=np.float64))
         if roots.shape[1] == 2:
             roots = np.column_stack([roots, np.zeros(len(roots))])
@@ -150,7 +155,13 @@ class FibreSet:
                 raise ValueError(f"fibre {name} must be > 0, got {getattr(spec, name)}")
         if not mass_scaling >= 1.0:
             raise ValueError(f"fibre mass scaling must be >= 1, got {mass_scaling}")
+        if wall_contact not in ("segments", "nodes"):
+            raise ValueError(f"fibre wall_contact must be 'segments' or 'nodes', got {wall_contact!r}")
         self.spec = spec
+        #: "segments": node spheres plus capsule-edge contacts between nodes; "nodes": node spheres only
+        self.wall_contact = wall_contact
+        #: tufts touch one another (capsule-capsule contacts between segments of different tufts)
+        self.tuft_contact = bool(tuft_contact)
         self.mass_scaling = float(mass_scaling)
         self.material = int(material)
         self.rigid = bool(rigid)
@@ -289,7 +300,7 @@ def segment_contact_owned(p, x, seg_a, seg_b, seg_prev, seg_next, s):
 @kernel(parallel=True)
 def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, radius, mass, mat, mprop,
                fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
-               xv, vv, tris, twall, wall_mat, wall_w, fwall):
+               xv, vv, tris, twall, wall_mat, wall_w, fwall, ftuft):
     """Advance every tuft over one DEM step dt in ``n_sub`` leapfrog sub-steps, parallel
     over tufts (each writes only its own nodes and contact slots).
 
@@ -303,135 +314,199 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
     walls' triangles (vertices at xv + vv tau); per node and wall one contact, at the
     closest point of that wall's candidate triangles (``fwall``: node CSR of candidate
     triangles, and per node and wall the shear history, the sub-step average force *on
-    the wall* and the last contact point, triangle and barycentric weights).  ``damping``: Cundall's non-viscous damping on the fibre nodes.
+    the wall* and the last contact point, triangle and barycentric weights).  Segment-wall
+    contacts (``fwall`` entries 9-16, per segment and wall, empty when they are off): where a
+    wall's closest point to a segment lies between its nodes (a stud edge or corner pressing
+    into the fibre's side, which the node spheres miss), see :func:`_segment_walls`.
+    Tuft-tuft contacts (``ftuft``, :func:`build_tuft_pairs`: directed pairs of a tuft's segment
+    and another tuft's, by tuft, and the clusters of tufts the pairs join): capsule against
+    capsule (:func:`_tuft_contact`).  The parallel loop runs over clusters, and the tufts of a
+    cluster take each sub-step together, so a contact between two tufts sees both where they
+    are (a tuft seeing the other at its step-start position would be an explicit coupling at
+    the DEM step, unstable: the contact's period, 1e-5 s for polyethylene, is shorter than
+    the step).  Tufts that touch no other tuft are clusters of one.
+    ``damping``: Cundall's non-viscous damping on the fibre nodes.
     """
     x, v, m, free, node_start, seg_a, seg_b, seg_l0, seg_ks, seg_prev, seg_next, seg_start, bend, bend_kb, \
         bend_start, ext = fib
-    nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt = fwall
+    nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt, sw_fs, sw_n, sw_on, sw_f, sw_q, sw_tri, sw_wt, \
+        sw_s = fwall
     n_walls = fw_on.shape[1]
-    nq = node_start.shape[0] - 1
+    seg_walls = sw_on.shape[0] > 0
+    tp_start, tp_seg, tp_oth, tp_fs, tp_n, tp_on, cl_start, cl_tuft = ftuft
+    ncl = cl_start.shape[0] - 1
     h = dt / n_sub
-    for q in prange(nq):
-        n0, n1 = node_start[q], node_start[q + 1]
-        c0, c1 = fs_tuft_start[q], fs_tuft_start[q + 1]
-        F = np.zeros((n1 - n0, 3))
-        for c in range(c0, c1):
-            for d in range(3):
-                fs_f[c, d] = 0.0
-                fs_t[c, d] = 0.0
-            fs_valid[c] = 0
+    for k in prange(ncl):
+        k0, k1 = cl_start[k], cl_start[k + 1]
+        rows = 0
+        for i in range(k0, k1):
+            rows += node_start[cl_tuft[i] + 1] - node_start[cl_tuft[i]]
+        F = np.zeros((rows, 3))
         p = np.empty(3)
-        for g in range(n0, n1):
-            for w in range(n_walls):
-                fw_f[g, w, 0] = 0.0
-                fw_f[g, w, 1] = 0.0
-                fw_f[g, w, 2] = 0.0
+        for i in range(k0, k1):
+            q = cl_tuft[i]
+            n0, n1 = node_start[q], node_start[q + 1]
+            c0, c1 = fs_tuft_start[q], fs_tuft_start[q + 1]
+            for c in range(c0, c1):
+                for d in range(3):
+                    fs_f[c, d] = 0.0
+                    fs_t[c, d] = 0.0
+                fs_valid[c] = 0
+            for g in range(n0, n1):
+                for w in range(n_walls):
+                    fw_f[g, w, 0] = 0.0
+                    fw_f[g, w, 1] = 0.0
+                    fw_f[g, w, 2] = 0.0
+            if seg_walls:
+                for s in range(seg_start[q], seg_start[q + 1]):
+                    for w in range(n_walls):
+                        sw_f[s, w, 0] = 0.0
+                        sw_f[s, w, 1] = 0.0
+                        sw_f[s, w, 2] = 0.0
         for sub in range(n_sub):
             tau = sub * h
-            for a in range(n1 - n0):
-                F[a, 0] = ext[n0 + a, 0] + m[n0 + a] * gravity[0]
-                F[a, 1] = ext[n0 + a, 1] + m[n0 + a] * gravity[1]
-                F[a, 2] = ext[n0 + a, 2] + m[n0 + a] * gravity[2]
-            for s in range(seg_start[q], seg_start[q + 1]):
-                a, b = seg_a[s], seg_b[s]
-                ex, ey, ez = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
-                L = math.sqrt(ex * ex + ey * ey + ez * ez)
-                f = seg_ks[s] * (L - seg_l0[s]) / L
-                F[a - n0, 0] += f * ex
-                F[a - n0, 1] += f * ey
-                F[a - n0, 2] += f * ez
-                F[b - n0, 0] -= f * ex
-                F[b - n0, 1] -= f * ey
-                F[b - n0, 2] -= f * ez
-            for bb in range(bend_start[q], bend_start[q + 1]):
-                _bend_local(F, x, n0, bend[bb, 0], bend[bb, 1], bend[bb, 2], bend_kb[bb])
-            # sphere contacts at this sub-step
-            for c in range(c0, c1):
-                i = fs_sph[c]
-                s = fs_seg[c]
-                r = radius[i]
-                for d in range(3):
-                    p[d] = pos[i, d] + vel[i, d] * tau
-                ok, t, qx, qy, qz = segment_contact_owned(p, x, seg_a, seg_b, seg_prev, seg_next, s)
-                dx, dy, dz = p[0] - qx, p[1] - qy, p[2] - qz
-                dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-                un = r + rf - dist
-                if not ok or un <= 0.0 or dist <= 1e-12 * r:
-                    if fs_on[c]:
-                        fs_on[c] = 0
-                        for d in range(3):
-                            fs_fs[c, d] = 0.0
-                            fs_mr[c, d] = 0.0
-                    continue
-                inv = 1.0 / dist
-                nx, ny, nz = dx * inv, dy * inv, dz * inv
-                ms = mat[i]
-                kn, ks, tan_phi, e, mur = contact_properties(mprop, ms, r, fmat, rf)
-                w2x, w2y, w2z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
-                twist = 0.5 * h * (nx * w2x + ny * w2y + nz * w2z)
-                a2 = r - 0.5 * un
-                cx, cy, cz = p[0] - a2 * nx, p[1] - a2 * ny, p[2] - a2 * nz
-                a, b = seg_a[s], seg_b[s]
-                vfx = (1.0 - t) * v[a, 0] + t * v[b, 0]
-                vfy = (1.0 - t) * v[a, 1] + t * v[b, 1]
-                vfz = (1.0 - t) * v[a, 2] + t * v[b, 2]
-                rcx, rcy, rcz = cx - p[0], cy - p[1], cz - p[2]
-                vx = vel[i, 0] + (w2y * rcz - w2z * rcy) - vfx
-                vy = vel[i, 1] + (w2z * rcx - w2x * rcz) - vfy
-                vz = vel[i, 2] + (w2x * rcy - w2y * rcx) - vfz
-                cn = 0.0
-                if e < 1.0:
-                    cn = dashpot(e, kn, m[b] * mass[i] / (m[b] + mass[i]))
-                f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz = frict_law(
-                    fs_on[c], fs_fs[c, 0], fs_fs[c, 1], fs_fs[c, 2], fs_mr[c, 0], fs_mr[c, 1], fs_mr[c, 2],
-                    fs_n[c, 0], fs_n[c, 1], fs_n[c, 2], nx, ny, nz, twist, un, kn, ks, tan_phi, cn,
-                    vx * nx + vy * ny + vz * nz, mur, r, vx, vy, vz, -w2x, -w2y, -w2z, h)
-                fs_fs[c, 0], fs_fs[c, 1], fs_fs[c, 2] = fsx, fsy, fsz
-                fs_mr[c, 0], fs_mr[c, 1], fs_mr[c, 2] = mrx, mry, mrz
-                fs_n[c, 0], fs_n[c, 1], fs_n[c, 2] = nx, ny, nz
-                fs_on[c] = 1
-                fs_valid[c] += 1
-                wa, wb = 1.0 - t, t
-                F[a - n0, 0] += wa * f1x
-                F[a - n0, 1] += wa * f1y
-                F[a - n0, 2] += wa * f1z
-                F[b - n0, 0] += wb * f1x
-                F[b - n0, 1] += wb * f1y
-                F[b - n0, 2] += wb * f1z
-                inv_n = 1.0 / n_sub
-                fs_f[c, 0] -= f1x * inv_n
-                fs_f[c, 1] -= f1y * inv_n
-                fs_f[c, 2] -= f1z * inv_n
-                fs_t[c, 0] += (a2 * (ny * f1z - nz * f1y) - mrx) * inv_n
-                fs_t[c, 1] += (a2 * (nz * f1x - nx * f1z) - mry) * inv_n
-                fs_t[c, 2] += (a2 * (nx * f1y - ny * f1x) - mrz) * inv_n
-            # node-wall contacts at this sub-step
-            if n_walls > 0:
-                for g in range(n0, n1):
-                    if free[g] and nw_start[g + 1] > nw_start[g]:
-                        _node_walls(g, g - n0, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twall,
-                                    wall_mat, wall_w, nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri,
-                                    fw_wt)
-            # leapfrog with Cundall damping on the free nodes
-            for a in range(n1 - n0):
-                g = n0 + a
-                if free[g]:
-                    im = 1.0 / m[g]
+            off = 0
+            for i in range(k0, k1):
+                q = cl_tuft[i]
+                n0, n1 = node_start[q], node_start[q + 1]
+                c0, c1 = fs_tuft_start[q], fs_tuft_start[q + 1]
+                base = n0 - off  # F's row of node g is g - base
+                for a in range(n1 - n0):
+                    F[off + a, 0] = ext[n0 + a, 0] + m[n0 + a] * gravity[0]
+                    F[off + a, 1] = ext[n0 + a, 1] + m[n0 + a] * gravity[1]
+                    F[off + a, 2] = ext[n0 + a, 2] + m[n0 + a] * gravity[2]
+                for s in range(seg_start[q], seg_start[q + 1]):
+                    a, b = seg_a[s], seg_b[s]
+                    ex, ey, ez = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
+                    L = math.sqrt(ex * ex + ey * ey + ez * ez)
+                    f = seg_ks[s] * (L - seg_l0[s]) / L
+                    F[a - base, 0] += f * ex
+                    F[a - base, 1] += f * ey
+                    F[a - base, 2] += f * ez
+                    F[b - base, 0] -= f * ex
+                    F[b - base, 1] -= f * ey
+                    F[b - base, 2] -= f * ez
+                for bb in range(bend_start[q], bend_start[q + 1]):
+                    _bend_local(F, x, base, bend[bb, 0], bend[bb, 1], bend[bb, 2], bend_kb[bb])
+                # sphere contacts at this sub-step
+                for c in range(c0, c1):
+                    i = fs_sph[c]
+                    s = fs_seg[c]
+                    r = radius[i]
                     for d in range(3):
-                        acc = F[a, d] * im
-                        if damping > 0.0:
-                            vh = v[g, d] + 0.5 * h * acc
-                            sg = 1.0 if acc * vh > 0.0 else (-1.0 if acc * vh < 0.0 else 0.0)
-                            acc *= 1.0 - damping * sg
-                        v[g, d] += h * acc
-                        x[g, d] += h * v[g, d]
+                        p[d] = pos[i, d] + vel[i, d] * tau
+                    ok, t, qx, qy, qz = segment_contact_owned(p, x, seg_a, seg_b, seg_prev, seg_next, s)
+                    dx, dy, dz = p[0] - qx, p[1] - qy, p[2] - qz
+                    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+                    un = r + rf - dist
+                    if not ok or un <= 0.0 or dist <= 1e-12 * r:
+                        if fs_on[c]:
+                            fs_on[c] = 0
+                            for d in range(3):
+                                fs_fs[c, d] = 0.0
+                                fs_mr[c, d] = 0.0
+                        continue
+                    inv = 1.0 / dist
+                    nx, ny, nz = dx * inv, dy * inv, dz * inv
+                    ms = mat[i]
+                    kn, ks, tan_phi, e, mur = contact_properties(mprop, ms, r, fmat, rf)
+                    w2x, w2y, w2z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
+                    twist = 0.5 * h * (nx * w2x + ny * w2y + nz * w2z)
+                    a2 = r - 0.5 * un
+                    cx, cy, cz = p[0] - a2 * nx, p[1] - a2 * ny, p[2] - a2 * nz
+                    a, b = seg_a[s], seg_b[s]
+                    vfx = (1.0 - t) * v[a, 0] + t * v[b, 0]
+                    vfy = (1.0 - t) * v[a, 1] + t * v[b, 1]
+                    vfz = (1.0 - t) * v[a, 2] + t * v[b, 2]
+                    rcx, rcy, rcz = cx - p[0], cy - p[1], cz - p[2]
+                    vx = vel[i, 0] + (w2y * rcz - w2z * rcy) - vfx
+                    vy = vel[i, 1] + (w2z * rcx - w2x * rcz) - vfy
+                    vz = vel[i, 2] + (w2x * rcy - w2y * rcx) - vfz
+                    cn = 0.0
+                    if e < 1.0:
+                        cn = dashpot(e, kn, m[b] * mass[i] / (m[b] + mass[i]))
+                    f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz = frict_law(
+                        fs_on[c], fs_fs[c, 0], fs_fs[c, 1], fs_fs[c, 2], fs_mr[c, 0], fs_mr[c, 1], fs_mr[c, 2],
+                        fs_n[c, 0], fs_n[c, 1], fs_n[c, 2], nx, ny, nz, twist, un, kn, ks, tan_phi, cn,
+                        vx * nx + vy * ny + vz * nz, mur, r, vx, vy, vz, -w2x, -w2y, -w2z, h)
+                    fs_fs[c, 0], fs_fs[c, 1], fs_fs[c, 2] = fsx, fsy, fsz
+                    fs_mr[c, 0], fs_mr[c, 1], fs_mr[c, 2] = mrx, mry, mrz
+                    fs_n[c, 0], fs_n[c, 1], fs_n[c, 2] = nx, ny, nz
+                    fs_on[c] = 1
+                    fs_valid[c] += 1
+                    wa, wb = 1.0 - t, t
+                    F[a - base, 0] += wa * f1x
+                    F[a - base, 1] += wa * f1y
+                    F[a - base, 2] += wa * f1z
+                    F[b - base, 0] += wb * f1x
+                    F[b - base, 1] += wb * f1y
+                    F[b - base, 2] += wb * f1z
+                    inv_n = 1.0 / n_sub
+                    fs_f[c, 0] -= f1x * inv_n
+                    fs_f[c, 1] -= f1y * inv_n
+                    fs_f[c, 2] -= f1z * inv_n
+                    fs_t[c, 0] += (a2 * (ny * f1z - nz * f1y) - mrx) * inv_n
+                    fs_t[c, 1] += (a2 * (nz * f1x - nx * f1z) - mry) * inv_n
+                    fs_t[c, 2] += (a2 * (nx * f1y - ny * f1x) - mrz) * inv_n
+                # node-wall contacts at this sub-step
+                if n_walls > 0:
+                    s0, ns = seg_start[q], seg_start[q + 1] - seg_start[q]
+                    if seg_walls:
+                        for s in range(s0, s0 + ns):
+                            _segment_walls(s, base, F, tau, h, n_sub, x, v, seg_a, seg_b, seg_prev, fmat, rf, mprop,
+                                           xv, vv, tris, twall, wall_mat, wall_w, nw_start, nw_tri, sw_fs, sw_n, sw_on,
+                                           sw_f, sw_q, sw_tri, sw_wt, sw_s)
+                    for g in range(n0, n1):
+                        if free[g] and nw_start[g + 1] > nw_start[g]:
+                            # the tuft's layout (ghost, root, free nodes): node n0 + j ends segment s0 + j - 2 and
+                            # starts segment s0 + j - 1
+                            j = g - n0
+                            lo_s = s0 + j - 2 if seg_walls and 0 <= j - 2 < ns else -1
+                            up_s = s0 + j - 1 if seg_walls and 0 <= j - 1 < ns else -1
+                            _node_walls(g, g - base, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twall,
+                                        wall_mat, wall_w, nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri,
+                                        fw_wt, lo_s, up_s, sw_on, sw_q)
+                off += n1 - n0
+            # tuft-tuft contacts: every tuft of the cluster at this sub-step (positions before any moves)
+            if k1 - k0 > 1:
+                off = 0
+                for i in range(k0, k1):
+                    q = cl_tuft[i]
+                    n0, n1 = node_start[q], node_start[q + 1]
+                    base = n0 - off
+                    for c in range(tp_start[q], tp_start[q + 1]):
+                        _tuft_contact(c, base, F, h, x, v, seg_a, seg_b, seg_prev, seg_next, fmat, rf, mprop,
+                                      tp_seg, tp_oth, tp_fs, tp_n, tp_on)
+                    off += n1 - n0
+            off = 0
+            for i in range(k0, k1):
+                q = cl_tuft[i]
+                n0, n1 = node_start[q], node_start[q + 1]
+                # leapfrog with Cundall damping on the free nodes
+                for a in range(n1 - n0):
+                    g = n0 + a
+                    if free[g]:
+                        im = 1.0 / m[g]
+                        for d in range(3):
+                            acc = F[off + a, d] * im
+                            if damping > 0.0:
+                                vh = v[g, d] + 0.5 * h * acc
+                                sg = 1.0 if acc * vh > 0.0 else (-1.0 if acc * vh < 0.0 else 0.0)
+                                acc *= 1.0 - damping * sg
+                            v[g, d] += h * acc
+                            x[g, d] += h * v[g, d]
+                off += n1 - n0
 
 
 @inline
 def _node_walls(g, a, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twall, wall_mat, wall_w,
-                nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt):
+                nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt, lo_s, up_s, sw_on, sw_q):
     """Contacts of fibre node g (row a of the tuft's F) with each wall: the closest point
-    of the wall's candidate triangles, a sphere of radius rf there (wall = body 1)."""
+    of the wall's candidate triangles, a sphere of radius rf there (wall = body 1).  Where
+    one of the node's two segments (``lo_s``, ``up_s``; -1: none) touches the same wall at a
+    point between its nodes within rf of this node's wall point, that is the same contact
+    (an edge next to the node, seen from the node's sphere and from the segment): the
+    segment's, deeper, acts alone."""
     px, py, pz = x[g, 0], x[g, 1], x[g, 2]
     for w in range(fw_on.shape[1]):
         best = 1e300
@@ -455,7 +530,12 @@ def _node_walls(g, a, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twa
                 bwa, bwb, bwc = wa, wb, wc
         d = math.sqrt(best) if bt >= 0 else 1e300
         un = rf - d
-        if bt < 0 or un <= 0.0 or d <= 1e-12 * rf:
+        same = False
+        for ss in (lo_s, up_s):
+            if ss >= 0 and sw_on[ss, w] and ((sw_q[ss, w, 0] - bqx) ** 2 + (sw_q[ss, w, 1] - bqy) ** 2
+                                             + (sw_q[ss, w, 2] - bqz) ** 2) < rf * rf:
+                same = True
+        if bt < 0 or un <= 0.0 or d <= 1e-12 * rf or same:
             if fw_on[g, w]:
                 fw_on[g, w] = 0
                 for dd in range(3):
@@ -489,12 +569,227 @@ def _node_walls(g, a, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twa
         fw_wt[g, w, 0], fw_wt[g, w, 1], fw_wt[g, w, 2] = bwa, bwb, bwc
 
 
+@inline
+def _segment_walls(s, n0, F, tau, h, n_sub, x, v, seg_a, seg_b, seg_prev, fmat, rf, mprop, xv, vv, tris, twall,
+                   wall_mat, wall_w, nw_start, nw_tri, sw_fs, sw_n, sw_on, sw_f, sw_q, sw_tri, sw_wt, sw_s):
+    """Contacts of segment s (a capsule of radius rf) with each wall where the wall's closest
+    point to the segment lies strictly between its two nodes: an edge or a corner of the mesh
+    across the fibre, which the node spheres of :func:`_node_walls` miss when it presses
+    between them.  Where the closest point is a node (a face, or an edge at a node) the
+    node's contact has it, so no contact is counted twice.  The candidates are the two
+    nodes' (built with a reach of half a segment more); the force on the fibre is split onto
+    the nodes by the linear weights of the point (force and moment conserved).  An edge next
+    to a node, inside the bend, is closest to both segments there: the segments are taken
+    in order and the lower one's contact (this sub-step, the same wall, its wall point within
+    rf of this one's) acts alone."""
+    a, b = seg_a[s], seg_b[s]
+    ax_, ay_, az_ = x[a, 0], x[a, 1], x[a, 2]
+    bx_, by_, bz_ = x[b, 0], x[b, 1], x[b, 2]
+    for w in range(sw_on.shape[1]):
+        best = 1e300
+        bt = -1
+        bs = 0.0
+        bqx = bqy = bqz = 0.0
+        bwa = bwb = bwc = 0.0
+        for side in range(2):
+            g = a if side == 0 else b
+            for k in range(nw_start[g], nw_start[g + 1]):
+                t = nw_tri[k]
+                if twall[t] != w:
+                    continue
+                ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
+                ss, qx, qy, qz, wa, wb, wc, d2 = closest_segment_triangle(
+                    ax_, ay_, az_, bx_, by_, bz_,
+                    xv[ia, 0] + tau * vv[ia, 0], xv[ia, 1] + tau * vv[ia, 1], xv[ia, 2] + tau * vv[ia, 2],
+                    xv[ib, 0] + tau * vv[ib, 0], xv[ib, 1] + tau * vv[ib, 1], xv[ib, 2] + tau * vv[ib, 2],
+                    xv[ic, 0] + tau * vv[ic, 0], xv[ic, 1] + tau * vv[ic, 1], xv[ic, 2] + tau * vv[ic, 2])
+                if d2 < best:
+                    best = d2
+                    bt = t
+                    bs = ss
+                    bqx, bqy, bqz = qx, qy, qz
+                    bwa, bwb, bwc = wa, wb, wc
+        d = math.sqrt(best) if bt >= 0 else 1e300
+        un = rf - d
+        lower = seg_prev[s]
+        same = lower >= 0 and sw_on[lower, w] == 1 and ((sw_q[lower, w, 0] - bqx) ** 2 + (sw_q[lower, w, 1] - bqy) ** 2
+                                                      + (sw_q[lower, w, 2] - bqz) ** 2) < rf * rf
+        # a piercing segment (d = 0) has no normal: its nodes' contacts push it back
+        if bt < 0 or un <= 0.0 or d <= 1e-12 * rf or bs <= 0.0 or bs >= 1.0 or same:
+            if sw_on[s, w]:
+                sw_on[s, w] = 0
+                for dd in range(3):
+                    sw_fs[s, w, dd] = 0.0
+            continue
+        px = ax_ + bs * (bx_ - ax_)
+        py = ay_ + bs * (by_ - ay_)
+        pz = az_ + bs * (bz_ - az_)
+        inv = 1.0 / d
+        nx, ny, nz = (px - bqx) * inv, (py - bqy) * inv, (pz - bqz) * inv
+        mw = wall_mat[w]
+        kn, ks, tan_phi, _, _ = contact_properties(mprop, fmat, rf, mw, rf)
+        w1x, w1y, w1z = wall_w[w, 0], wall_w[w, 1], wall_w[w, 2]
+        twist = 0.5 * h * (nx * w1x + ny * w1y + nz * w1z)
+        ia, ib, ic = tris[bt, 0], tris[bt, 1], tris[bt, 2]
+        wa_, wb_ = 1.0 - bs, bs
+        vx = wa_ * v[a, 0] + wb_ * v[b, 0] - (bwa * vv[ia, 0] + bwb * vv[ib, 0] + bwc * vv[ic, 0])
+        vy = wa_ * v[a, 1] + wb_ * v[b, 1] - (bwa * vv[ia, 1] + bwb * vv[ib, 1] + bwc * vv[ic, 1])
+        vz = wa_ * v[a, 2] + wb_ * v[b, 2] - (bwa * vv[ia, 2] + bwb * vv[ib, 2] + bwc * vv[ic, 2])
+        f1x, f1y, f1z, fsx, fsy, fsz, _, _, _ = frict_law(
+            sw_on[s, w], sw_fs[s, w, 0], sw_fs[s, w, 1], sw_fs[s, w, 2], 0.0, 0.0, 0.0,
+            sw_n[s, w, 0], sw_n[s, w, 1], sw_n[s, w, 2], nx, ny, nz, twist, un, kn, ks, tan_phi, 0.0, 0.0,
+            0.0, rf, vx, vy, vz, w1x, w1y, w1z, h)
+        sw_fs[s, w, 0], sw_fs[s, w, 1], sw_fs[s, w, 2] = fsx, fsy, fsz
+        sw_n[s, w, 0], sw_n[s, w, 1], sw_n[s, w, 2] = nx, ny, nz
+        sw_on[s, w] = 1
+        F[a - n0, 0] -= wa_ * f1x
+        F[a - n0, 1] -= wa_ * f1y
+        F[a - n0, 2] -= wa_ * f1z
+        F[b - n0, 0] -= wb_ * f1x
+        F[b - n0, 1] -= wb_ * f1y
+        F[b - n0, 2] -= wb_ * f1z
+        sw_f[s, w, 0] += f1x / n_sub
+        sw_f[s, w, 1] += f1y / n_sub
+        sw_f[s, w, 2] += f1z / n_sub
+        sw_q[s, w, 0], sw_q[s, w, 1], sw_q[s, w, 2] = bqx, bqy, bqz
+        sw_tri[s, w] = bt
+        sw_wt[s, w, 0], sw_wt[s, w, 1], sw_wt[s, w, 2] = bwa, bwb, bwc
+        sw_s[s, w] = bs
+
+
+@inline
+def _tuft_contact(c, base, F, h, x, v, seg_a, seg_b, seg_prev, seg_next, fmat, rf, mprop, tp_seg, tp_oth, tp_fs,
+                  tp_n, tp_on):
+    """Contact c of a tuft's segment with another tuft's (both where they stand at this
+    sub-step: the two tufts are in one cluster and step together): two capsules of radius rf,
+    overlap 2 rf - distance of the axes, the Cundall-Strack law with the fibre's own friction;
+    the force on this tuft's segment goes to its nodes by the point's weights (F's row of node
+    g is g - base).  The other tuft's copy of the pair computes the same contact from the same
+    positions, so action and reaction are equal and opposite.  Where the closest point is a
+    node shared by two segments (of either tuft), the contact belongs to one of them: the lower
+    segment's, kept only if the upper one's closest point is that node too (the sphere-segment
+    rule), so a contact is never counted twice."""
+    s, o = tp_seg[c], tp_oth[c]
+    a, b = seg_a[s], seg_b[s]
+    oa, ob = seg_a[o], seg_b[o]
+    p1x, p1y, p1z, q1x, q1y, q1z = x[a, 0], x[a, 1], x[a, 2], x[b, 0], x[b, 1], x[b, 2]
+    p2x, p2y, p2z, q2x, q2y, q2z = x[oa, 0], x[oa, 1], x[oa, 2], x[ob, 0], x[ob, 1], x[ob, 2]
+    ss, tt, d2 = closest_segments(p1x, p1y, p1z, q1x, q1y, q1z, p2x, p2y, p2z, q2x, q2y, q2z)
+    ok = d2 < 4.0 * rf * rf
+    if ok and ss <= 0.0 and seg_prev[s] >= 0:
+        ok = False
+    if ok and ss >= 1.0 and seg_next[s] >= 0:
+        nb = seg_b[seg_next[s]]
+        s2, _, _ = closest_segments(q1x, q1y, q1z, x[nb, 0], x[nb, 1], x[nb, 2], p2x, p2y, p2z, q2x, q2y, q2z)
+        ok = s2 <= 0.0
+    if ok and tt <= 0.0 and seg_prev[o] >= 0:
+        ok = False
+    if ok and tt >= 1.0 and seg_next[o] >= 0:
+        nb = seg_b[seg_next[o]]
+        _, t2, _ = closest_segments(p1x, p1y, p1z, q1x, q1y, q1z, q2x, q2y, q2z, x[nb, 0], x[nb, 1], x[nb, 2])
+        ok = t2 <= 0.0
+    d = math.sqrt(d2)
+    if not ok or d <= 1e-12 * rf:
+        if tp_on[c]:
+            tp_on[c] = 0
+            for dd in range(3):
+                tp_fs[c, dd] = 0.0
+        return
+    un = 2.0 * rf - d
+    # the other tuft's point is body 1, this one's body 2 (normal from 1 to 2)
+    cx1, cy1, cz1 = p2x + tt * (q2x - p2x), p2y + tt * (q2y - p2y), p2z + tt * (q2z - p2z)
+    cx2, cy2, cz2 = p1x + ss * (q1x - p1x), p1y + ss * (q1y - p1y), p1z + ss * (q1z - p1z)
+    inv = 1.0 / d
+    nx, ny, nz = (cx2 - cx1) * inv, (cy2 - cy1) * inv, (cz2 - cz1) * inv
+    kn, ks, tan_phi, _, _ = contact_properties(mprop, fmat, rf, fmat, rf)
+    wa, wb = 1.0 - ss, ss
+    ua, ub = 1.0 - tt, tt
+    vx = wa * v[a, 0] + wb * v[b, 0] - (ua * v[oa, 0] + ub * v[ob, 0])
+    vy = wa * v[a, 1] + wb * v[b, 1] - (ua * v[oa, 1] + ub * v[ob, 1])
+    vz = wa * v[a, 2] + wb * v[b, 2] - (ua * v[oa, 2] + ub * v[ob, 2])
+    f1x, f1y, f1z, fsx, fsy, fsz, _, _, _ = frict_law(
+        tp_on[c], tp_fs[c, 0], tp_fs[c, 1], tp_fs[c, 2], 0.0, 0.0, 0.0, tp_n[c, 0], tp_n[c, 1], tp_n[c, 2],
+        nx, ny, nz, 0.0, un, kn, ks, tan_phi, 0.0, 0.0, 0.0, rf, vx, vy, vz, 0.0, 0.0, 0.0, h)
+    tp_fs[c, 0], tp_fs[c, 1], tp_fs[c, 2] = fsx, fsy, fsz
+    tp_n[c, 0], tp_n[c, 1], tp_n[c, 2] = nx, ny, nz
+    tp_on[c] = 1
+    F[a - base, 0] -= wa * f1x
+    F[a - base, 1] -= wa * f1y
+    F[a - base, 2] -= wa * f1z
+    F[b - base, 0] -= wb * f1x
+    F[b - base, 1] -= wb * f1y
+    F[b - base, 2] -= wb * f1z
+
+
+@kernel
+def _tuft_pair_distances(x, seg_a, seg_b, i, j):
+    out = np.empty(i.shape[0])
+    for k in range(i.shape[0]):
+        a, b, c, d = seg_a[i[k]], seg_b[i[k]], seg_a[j[k]], seg_b[j[k]]
+        _, _, d2 = closest_segments(x[a, 0], x[a, 1], x[a, 2], x[b, 0], x[b, 1], x[b, 2],
+                                    x[c, 0], x[c, 1], x[c, 2], x[d, 0], x[d, 1], x[d, 2])
+        out[k] = math.sqrt(d2)
+    return out
+
+
+def build_tuft_pairs(fibres, skin, old=None):
+    """Tuft-tuft contact candidates: every directed pair (segment of one tuft, segment of
+    another) whose axes are closer than 2 rf + skin, CSR by the first segment's tuft, with
+    the shear history of ``old`` (the previous lists) carried over pair by pair.  Returns
+    ``ftuft`` of :func:`fibre_step`: (start, seg, other, shear, normal, on)."""
+    from scipy.spatial import cKDTree
+    f = fibres
+    rf = f.spec.radius_m
+    nseg = f.n_segments
+    mid = 0.5 * (f.x[f.seg_a] + f.x[f.seg_b])
+    half = 0.5 * float(np.max(np.linalg.norm(f.x[f.seg_b] - f.x[f.seg_a], axis=1))) if nseg else 0.0
+    ij = cKDTree(mid).query_pairs(2.0 * rf + skin + 2.0 * half, output_type="ndarray") if nseg else \
+        np.zeros((0, 2), np.int64)
+    i, j = ij[:, 0].astype(np.int64), ij[:, 1].astype(np.int64)
+    keep = f.seg_tuft[i] != f.seg_tuft[j]
+    i, j = i[keep], j[keep]
+    near = _tuft_pair_distances(f.x, f.seg_a, f.seg_b, i, j) < 2.0 * rf + skin
+    i, j = i[near], j[near]
+    own, oth = np.concatenate([i, j]), np.concatenate([j, i])
+    order = np.lexsort((oth, own))
+    own, oth = own[order], oth[order]
+    start = np.concatenate([[0], np.cumsum(np.bincount(f.seg_tuft[own], minlength=f.n_tufts))]).astype(np.int64)
+    m = len(own)
+    fs, nn, on = np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m, np.uint8)
+    if old is not None and len(old[1]) and m:
+        key_old = old[1] * nseg + old[2]
+        key_new = own * nseg + oth
+        pos = np.minimum(np.searchsorted(key_old, key_new), len(key_old) - 1)
+        hit = key_old[pos] == key_new
+        src = pos[hit]
+        dst = np.nonzero(hit)[0]
+        fs[dst], nn[dst], on[dst] = old[3][src], old[4][src], old[5][src]
+    # clusters: the tufts joined by candidate pairs step together (connected components)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    tq = f.seg_tuft
+    g = coo_matrix((np.ones(m), (tq[own], tq[oth])), shape=(f.n_tufts, f.n_tufts))
+    _, label = connected_components(g, directed=False)
+    cl_tuft = np.argsort(label, kind="stable").astype(np.int64)
+    cl_start = np.concatenate([[0], np.cumsum(np.bincount(label))]).astype(np.int64)
+    return start, own, oth, fs, nn, on, cl_start, cl_tuft
+
+
+def empty_tuft_pairs(n_tufts=0):
+    """``ftuft`` of :func:`fibre_step` with no tuft-tuft contacts: every tuft its own
+    cluster."""
+    z3 = np.zeros((0, 3))
+    return (np.zeros(n_tufts + 1, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), z3, z3.copy(),
+            np.zeros(0, np.uint8), np.arange(n_tufts + 1, dtype=np.int64), np.arange(n_tufts, dtype=np.int64))
+
+
 @kernel
 def fibre_wall_records(step, tris, wall_p, wall_R, fwall, rec_force, rec_torque, vertex_force, accumulate_vertex):
     """Serial: add the fibres' sub-step average forces on each wall to its force and torque
     record (about its pivot, at the contact point) and, on request, to the vertex forces
     (body frame, barycentric weights of the last sub-step's point)."""
-    nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt = fwall
+    nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt, sw_fs, sw_n, sw_on, sw_f, sw_q, sw_tri, sw_wt, \
+        sw_s = fwall
     for g in range(fw_on.shape[0]):
         for w in range(fw_on.shape[1]):
             fx, fy, fz = fw_f[g, w, 0], fw_f[g, w, 1], fw_f[g, w, 2]
@@ -502,6 +797,14 @@ def fibre_wall_records(step, tris, wall_p, wall_R, fwall, rec_force, rec_torque,
                 continue
             add_wall_load(step, w, fw_tri[g, w], fx, fy, fz, fw_q[g, w, 0], fw_q[g, w, 1], fw_q[g, w, 2],
                           fw_wt[g, w, 0], fw_wt[g, w, 1], fw_wt[g, w, 2], tris, wall_p, wall_R, rec_force, rec_torque,
+                          vertex_force, accumulate_vertex)
+    for s in range(sw_on.shape[0]):
+        for w in range(sw_on.shape[1]):
+            fx, fy, fz = sw_f[s, w, 0], sw_f[s, w, 1], sw_f[s, w, 2]
+            if fx == 0.0 and fy == 0.0 and fz == 0.0:
+                continue
+            add_wall_load(step, w, sw_tri[s, w], fx, fy, fz, sw_q[s, w, 0], sw_q[s, w, 1], sw_q[s, w, 2],
+                          sw_wt[s, w, 0], sw_wt[s, w, 1], sw_wt[s, w, 2], tris, wall_p, wall_R, rec_force, rec_torque,
                           vertex_force, accumulate_vertex)
 
 
@@ -646,12 +949,22 @@ def empty_arrays():
             np.zeros(1, np.int64), z3.copy())
 
 
-def empty_wall_slots(n_nodes, n_walls):
-    """Node-wall contact state with no candidates (``fwall`` of :func:`fibre_step`)."""
-    return (np.zeros(n_nodes + 1, np.int64), np.zeros(0, np.int64), np.zeros((n_nodes, n_walls, 3)),
-            np.zeros((n_nodes, n_walls, 3)), np.zeros((n_nodes, n_walls), np.uint8),
-            np.zeros((n_nodes, n_walls, 3)), np.zeros((n_nodes, n_walls, 3)),
-            np.full((n_nodes, n_walls), -1, np.int64), np.zeros((n_nodes, n_walls, 3)))
+#: entries of the ``fwall`` tuple of :func:`fibre_step` (node CSR of candidate triangles, the
+#: per (node, wall) state, then the per (segment, wall) state)
+FWALL_LEN = 17
+
+
+def empty_wall_slots(n_nodes, n_walls, n_segments=0):
+    """Fibre-wall contact state with no candidates (``fwall`` of :func:`fibre_step`): per
+    (node, wall) shear, normal, on, force on the wall, point, triangle, weights; then the same
+    per (segment, wall) and the segment parameter of the point (``n_segments = 0``: no
+    segment-wall contacts)."""
+    def state(n):
+        return (np.zeros((n, n_walls, 3)), np.zeros((n, n_walls, 3)), np.zeros((n, n_walls), np.uint8),
+                np.zeros((n, n_walls, 3)), np.zeros((n, n_walls, 3)), np.full((n, n_walls), -1, np.int64),
+                np.zeros((n, n_walls, 3)))
+    return ((np.zeros(n_nodes + 1, np.int64), np.zeros(0, np.int64)) + state(n_nodes) + state(n_segments)
+            + (np.zeros((n_segments, n_walls)),))
 
 
 def _no_slots(n_tufts):
@@ -673,4 +986,4 @@ def advance_alone(fibres: FibreSet, dt: float, n_steps: int, n_sub: int, gravity
     fw = empty_wall_slots(len(fibres.x), 0)
     for _ in range(n_steps):
         fibre_step(dt, n_sub, g, d, arr, 0, fibres.spec.radius_m, z, z, z, np.zeros(0), np.zeros(0), zi, mprop,
-                   *slots, z, z, np.zeros((0, 3), np.int64), zi, zi, z, fw)
+                   *slots, z, z, np.zeros((0, 3), np.int64), zi, zi, z, fw, empty_tuft_pairs(fibres.n_tufts))

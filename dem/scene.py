@@ -19,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import engine, neighbors
+from .fibres import FWALL_LEN, empty_tuft_pairs, empty_wall_slots
 from .contact_physics import WALL_RADIUS_FACTOR, material_table
 from .materials import FrictMat, contact_stiffness, critical_time_step, rayleigh_time_step
 
@@ -319,7 +320,8 @@ class Scene:
                          self.twall, self.wall_mat, self.wall_R, self.wall_t, self.wall_p, self.wall_v, self.wall_w),
             engine.Pairs(*(self._pairs[f] for f in engine.Pairs._fields)),
             engine.WallSlots(*(self._slots[f] for f in engine.WallSlots._fields)),
-            engine.FibreState(fib, fib_par, tuple(self._fslots[f] for f in _FIBRE_SLOT_FIELDS), self._fwall))
+            engine.FibreState(fib, fib_par, tuple(self._fslots[f] for f in _FIBRE_SLOT_FIELDS), self._fwall,
+                              self._ftuft))
 
     def _ensure_force_arrays(self):
         if getattr(self, "vertex_force_sum", None) is None or len(self.vertex_force_sum) != len(self.xv):
@@ -484,6 +486,7 @@ class Scene:
                                 t=z3.copy(), tuft_start=np.zeros(1, np.int64), sph_start=np.zeros(n + 1, np.int64),
                                 sph_slot=np.zeros(0, np.int64), x_build=z3.copy())
             self._fwall = fb.empty_wall_slots(0, len(self.wall_names))
+            self._ftuft = fb.empty_tuft_pairs()
             return
         rf = f.spec.radius_m
         reach = (float(self.radius.max()) if n else 0.0) + rf + skin
@@ -514,18 +517,27 @@ class Scene:
         nn_ = len(f.x)
         nwall = len(self.wall_names)
         old_fw = getattr(self, "_fwall", None)
+        seg_walls = f.wall_contact == "segments" and not f.rigid
         if len(self.tris) and not f.rigid:
-            rfa = np.full(nn_, rf)
+            # with segment contacts the nodes' candidates reach half a segment further, so that
+            # they hold every triangle within rf + skin of a point between two nodes
+            half = 0.55 * float(np.max(np.linalg.norm(f.x[f.seg_b] - f.x[f.seg_a], axis=1))) if seg_walls else 0.0
+            rfa = np.full(nn_, rf + half)
             glo, gcell, gdims = neighbors.grid_for(f.x, rfa, skin)
             nstart, ntri = neighbors.build_wall_slots(f.x, rfa, skin, self.xv, self.tris, glo, gcell, gdims,
-                                                      rf + skin)
+                                                      rf + half + skin)
         else:
             nstart, ntri = np.zeros(nn_ + 1, np.int64), np.zeros(0, np.int64)
-        fw = fb.empty_wall_slots(nn_, nwall)
-        if old_fw is not None and old_fw[2].shape == fw[2].shape:  # per (node, wall) history carries over
-            for k in range(2, 9):
+        fw = fb.empty_wall_slots(nn_, nwall, f.n_segments if seg_walls else 0)
+        if old_fw is not None and all(a.shape == b.shape for a, b in zip(old_fw[2:], fw[2:])):
+            for k in range(2, fb.FWALL_LEN):  # per (node, wall) and (segment, wall) history carries over
                 fw[k][...] = old_fw[k]
         self._fwall = (nstart, ntri) + fw[2:]
+        # tuft-tuft pairs
+        if f.tuft_contact and not f.rigid:
+            self._ftuft = fb.build_tuft_pairs(f, skin, getattr(self, "_ftuft", None))
+        else:
+            self._ftuft = fb.empty_tuft_pairs(f.n_tufts)
 
     # ---------------------------------------------------------------- running
     def run(self, n_steps: int, accumulate_vertex_forces: bool = False, progress=None,
@@ -583,9 +595,9 @@ class Scene:
         f = self.fibres
         if f is None:
             from .fibres import empty_arrays
-            return empty_arrays(), np.array([0.0, 0.0, 1.0, 0.0, 0.0, 1.0])
+            return empty_arrays(), np.array([0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0])
         return f.arrays(), np.array([float(f.material), f.spec.radius_m, float(self.fibre_substeps), f.damping,
-                                     self.skin, 1.0 / f.mass_scaling])
+                                     self.skin, 1.0 / f.mass_scaling, float(f.tuft_contact and not f.rigid)])
 
     # ---------------------------------------------------------------- snapshots
     _SNAP = ("pos", "vel", "angvel", "wall_R", "wall_t", "wall_p", "wall_v", "wall_w", "u", "du", "lost",
@@ -606,6 +618,7 @@ class Scene:
             snap["_fib"] = (self.fibres.x.copy(), self.fibres.v.copy())
             snap["_fslots"] = {k: v.copy() for k, v in self._fslots.items()}
             snap["_fwall"] = tuple(a.copy() for a in self._fwall)
+            snap["_ftuft"] = tuple(a.copy() for a in self._ftuft)
         return snap
 
     def restore(self, snap: dict):
@@ -621,6 +634,7 @@ class Scene:
             self.fibres.v[:] = snap["_fib"][1]
             self._fslots = {k: v.copy() for k, v in snap["_fslots"].items()}
             self._fwall = tuple(a.copy() for a in snap["_fwall"])
+            self._ftuft = tuple(a.copy() for a in snap["_ftuft"])
 
     # ---------------------------------------------------------------- state
     def to_state(self) -> dict:
@@ -646,6 +660,8 @@ class Scene:
                 st[f"fslots_{k}"] = self._fslots[k]
             for k, a in enumerate(self._fwall):
                 st[f"fwall_{k}"] = a
+            for k, a in enumerate(self._ftuft):
+                st[f"ftuft_{k}"] = a
         return st
 
     def from_state(self, state) -> "Scene":
@@ -679,7 +695,13 @@ class Scene:
             self.fibres.v[:] = state["fibre_v"]
             self.fibre_substeps = int(state["fibre_substeps"])
             self._fslots = {k: np.array(state[f"fslots_{k}"]) for k in _STATE_FSLOTS}
-            self._fwall = tuple(np.array(state[f"fwall_{k}"]) for k in range(9))
+            fw = [np.array(state[f"fwall_{k}"]) for k in range(FWALL_LEN) if f"fwall_{k}" in keys]
+            if len(fw) < FWALL_LEN:  # a state saved before segment-wall contacts: those start afresh
+                fw = fw[:9] + list(empty_wall_slots(len(self.fibres.x), len(self.wall_names))[9:])
+            self._fwall = tuple(fw)
+            # the tuft-tuft pairs' history (none in a state saved before those contacts)
+            self._ftuft = (tuple(np.array(state[f"ftuft_{k}"]) for k in range(8)) if "ftuft_7" in keys
+                           else empty_tuft_pairs(self.fibres.n_tufts))
         self.time_s, self.step_count = float(state["time_s"]), int(state["step_count"])
         self.dt = float(state["dt"]) or None
         self._lists_ok = False
@@ -718,11 +740,11 @@ class Scene:
         return c
 
     def fibre_contact_counts(self) -> tuple[int, int]:
-        """(sphere-fibre segment, fibre node-wall) contacts at the last step."""
+        """(sphere-fibre segment, fibre-wall: node and segment) contacts at the last step."""
         Q, fw = getattr(self, "_fslots", None), getattr(self, "_fwall", None)
         if self.fibres is None or Q is None:
             return 0, 0
-        return int((Q["valid"] > 0).sum()), int((fw[4] > 0).sum())
+        return int((Q["valid"] > 0).sum()), int((fw[4] > 0).sum()) + int((fw[11] > 0).sum())
 
     # ---------------------------------------------------------------- queries
     def kinetic_energy(self) -> float:
@@ -748,6 +770,8 @@ class Scene:
         if self.fibres is not None and fw is not None and fw[7].size:  # fibre nodes on walls (step average)
             on = fw[7] >= 0
             np.add.at(out, fw[7][on], fw[5][on])
+            on = fw[14] >= 0  # fibre segments on walls
+            np.add.at(out, fw[14][on], fw[12][on])
         return out
 
     def vertex_forces(self) -> np.ndarray:

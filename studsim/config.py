@@ -27,6 +27,7 @@ CHOICES = {
     "bed.packing": ("cut", "grow", "file"),
     "bed.size_distribution": ("monodisperse", "table-3.1", "sieve"),
     "grass.mode": ("none", "rigid", "flexible"),
+    "grass.wall_contact": ("segments", "nodes"),
     "coupling.scheme": ("none", "rigid", "explicit", "implicit"),
     "coupling.fallback": ("none", "implicit"),
     "fem.order": (1, 2),

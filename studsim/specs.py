@@ -91,4 +91,5 @@ def fibre_set(cfg, material_id: int):
     # flexible tufts lean (they must be able to buckle); frozen ones stand plumb as App. J's
     dirs = lean_directions(len(roots), g["lean_deg"] if g["mode"] == "flexible" else 0.0, s["seed"])
     return FibreSet(roots, spec, material_id, direction=dirs, rigid=g["mode"] == "rigid", damping=g["damping"],
-                    mass_scaling=g["mass_scaling"])
+                    mass_scaling=g["mass_scaling"], wall_contact=g["wall_contact"],
+                    tuft_contact=g["tuft_contact"])

@@ -145,7 +145,7 @@ def _scene_state_v1(d) -> dict:
     for k, old in _V1_SCENE.items():
         st[k] = d[old]
     for k in d:
-        if k.startswith(("pairs_", "slots_", "fslots_", "fwall_", "fibre_")):
+        if k.startswith(("pairs_", "slots_", "fslots_", "fwall_", "ftuft_", "fibre_")):
             st[k] = d[k]
     if "pairs_c" not in st:  # the pair rows: shear force, normal, the rest rewritten by the next step
         c = np.zeros((len(st["pairs_j"]), 8))

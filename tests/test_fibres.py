@@ -215,9 +215,16 @@ def test_wall_pushed_into_a_tuft_feels_its_bending_resistance():
     travel = v * 2000 * sc.dt - (0.002 - spec.radius_m)
     EI = spec.young_Pa * spec.second_moment_m4
     # the contact slides up the bent tuft to its tip region; bounds: a load at the tip (softest)
-    # and at the plate's edge (stiffest)
+    # and at the plate's edge (stiffest), with room for the chatter of a stiff contact pushed at
+    # 50 mm/s (100x the studs' speeds)
     k_tip, k_edge = 3 * EI / spec.height_m ** 3, 3 * EI / a ** 3
-    assert k_tip * travel * 0.8 < -fx[-1] < k_edge * travel * 1.2
+    assert k_tip * travel * 0.8 < -np.mean(fx[-100:]) < k_edge * travel * 1.6
+    # held still, the tuft comes to rest on the plate's edge: a cantilever loaded where it
+    # touches, F = 3 E I delta / z^3 at the contact's height z (node 8, 15.39 mm)
+    sc.set_wall_motion(w, velocity_m_s=(0.0, 0.0, 0.0))
+    fx = sc.run(4000).wall_force_N[:, w, 0]
+    z, delta = f.x[8, 2], f.x[8, 0]
+    assert -fx[-1] == pytest.approx(3 * EI * delta / z ** 3, rel=0.03)
 
 
 @pytest.mark.parametrize("lean_deg, plumb", [(0.0, True), (3.0, False)])
