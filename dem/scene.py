@@ -519,8 +519,9 @@ class Scene:
         old_fw = getattr(self, "_fwall", None)
         seg_walls = f.wall_contact == "segments" and not f.rigid
         if len(self.tris) and not f.rigid:
-            # with segment contacts the nodes' candidates reach half a segment further, so that
-            # they hold every triangle within rf + skin of a point between two nodes
+            # with segment contacts the nodes' candidates reach half a segment further (0.55 of the
+            # longest segment: room for its stretch), so that they hold every triangle within
+            # rf + skin of a point between two nodes
             half = 0.55 * float(np.max(np.linalg.norm(f.x[f.seg_b] - f.x[f.seg_a], axis=1))) if seg_walls else 0.0
             rfa = np.full(nn_, rf + half)
             glo, gcell, gdims = neighbors.grid_for(f.x, rfa, skin)
