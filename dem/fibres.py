@@ -790,23 +790,24 @@ def fibre_wall_records(step, tris, wall_p, wall_R, fwall, rec_force, rec_torque,
     (body frame, barycentric weights of the last sub-step's point)."""
     nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt, sw_fs, sw_n, sw_on, sw_f, sw_q, sw_tri, sw_wt, \
         sw_s = fwall
-    for g in range(fw_on.shape[0]):
-        for w in range(fw_on.shape[1]):
-            fx, fy, fz = fw_f[g, w, 0], fw_f[g, w, 1], fw_f[g, w, 2]
-            if fx == 0.0 and fy == 0.0 and fz == 0.0:
-                continue
-            add_wall_load(step, w, fw_tri[g, w], fx, fy, fz, fw_q[g, w, 0], fw_q[g, w, 1], fw_q[g, w, 2],
-                          fw_wt[g, w, 0], fw_wt[g, w, 1], fw_wt[g, w, 2], tris, wall_p, wall_R, rec_force, rec_torque,
-                          vertex_force, accumulate_vertex)
-    for s in range(sw_on.shape[0]):
-        for w in range(sw_on.shape[1]):
-            fx, fy, fz = sw_f[s, w, 0], sw_f[s, w, 1], sw_f[s, w, 2]
-            if fx == 0.0 and fy == 0.0 and fz == 0.0:
-                continue
-            add_wall_load(step, w, sw_tri[s, w], fx, fy, fz, sw_q[s, w, 0], sw_q[s, w, 1], sw_q[s, w, 2],
-                          sw_wt[s, w, 0], sw_wt[s, w, 1], sw_wt[s, w, 2], tris, wall_p, wall_R, rec_force, rec_torque,
-                          vertex_force, accumulate_vertex)
+    _add_fibre_wall_loads(step, fw_f, fw_tri, fw_q, fw_wt, tris, wall_p, wall_R, rec_force, rec_torque, vertex_force,
+                          accumulate_vertex)  # the nodes'
+    _add_fibre_wall_loads(step, sw_f, sw_tri, sw_q, sw_wt, tris, wall_p, wall_R, rec_force, rec_torque, vertex_force,
+                          accumulate_vertex)  # the segments'
 
+
+@inline
+def _add_fibre_wall_loads(step, f, tri, q, wt, tris, wall_p, wall_R, rec_force, rec_torque, vertex_force,
+                          accumulate_vertex):
+    """Add each (contact, wall) row's force on the wall ``f`` at its point ``q`` (triangle
+    ``tri``, weights ``wt``) to the wall records; rows of zero force are no contact."""
+    for g in range(f.shape[0]):
+        for w in range(f.shape[1]):
+            fx, fy, fz = f[g, w, 0], f[g, w, 1], f[g, w, 2]
+            if fx == 0.0 and fy == 0.0 and fz == 0.0:
+                continue
+            add_wall_load(step, w, tri[g, w], fx, fy, fz, q[g, w, 0], q[g, w, 1], q[g, w, 2], wt[g, w, 0], wt[g, w, 1],
+                          wt[g, w, 2], tris, wall_p, wall_R, rec_force, rec_torque, vertex_force, accumulate_vertex)
 
 @inline
 def _bend_local(F, x, n0, i, j, k, kb):
