@@ -357,10 +357,9 @@ def validate(cfg: dict, src: str):
         what = f"'bed.radius_m' = {b['radius_m']}" if gs.monodisperse else \
             f"'bed.size_distribution' = {b['size_distribution']!r} (largest grain {2e3 * gs.r_max:.3g} mm)"
         raise UserError(f"{src}: key {what}: a sphere does not fit in the fill height {b['fill_height_m']} m")
-    if not gs.monodisperse and (b["packing"] == "file" or p["kind"] == "angle-of-repose"):
+    if not gs.monodisperse and b["packing"] == "file":
         raise UserError(f"{src}: key 'bed.size_distribution' = {b['size_distribution']!r}: "
-                        + ("a packing file gives its own radii" if b["packing"] == "file" else
-                           "the funnel test pours spheres of bed.radius_m") + "; use \"monodisperse\"")
+                        "a packing file gives its own radii; use \"monodisperse\"")
     if p["lower_depth_m"] >= b["fill_height_m"]:
         raise UserError(f"{src}: key 'protocol.lower_depth_m' = {p['lower_depth_m']}: the stud would go deeper "
                         f"than the bed (fill height {b['fill_height_m']} m)")

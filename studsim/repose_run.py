@@ -62,11 +62,47 @@ def measure_angle(pos, radius, members, outlet_z=np.inf):
     pile touches the funnel), its diameter the mean of the tangent-line widths along x and y."""
     members = members[pos[members, 2] < outlet_z]
     p, r = pos[members], radius[members]
+    if len(p) == 0:  # nothing on the floor yet
+        return float("nan"), 0.0, 0.0
     height = float(min((p[:, 2] + r).max(), outlet_z))
     dx = float((p[:, 0] + r).max() - (p[:, 0] - r).min())
     dy = float((p[:, 1] + r).max() - (p[:, 1] - r).min())
     d = 0.5 * (dx + dy)
     return math.degrees(math.atan2(2.0 * height, d)), height, d
+
+
+def flank_angle(pos, radius, members, outlet_z=np.inf, sectors: int = 8, band=(0.2, 0.8)):
+    """(angle [deg], points): the slope of the pile's flank, fitted, independent of the funnel's
+    outlet.  The surface is the highest sphere top in rings of one largest diameter around the pile's
+    axis (its members' centroid) within each of ``sectors`` azimuth sectors, the median over the
+    sectors taken per ring; a straight line is fitted by least squares to the rings whose surface
+    lies between the fractions ``band`` of the pile height (the rounded top and the toe left out).
+    ``points``: (ring radius [m], surface height [m]) of the fitted rings.  NaN where fewer than
+    three rings fall in the band."""
+    members = members[pos[members, 2] < outlet_z]
+    p, r = pos[members], radius[members]
+    if len(p) < 3:
+        return float("nan"), np.zeros((0, 2))
+    c = p[:, :2].mean(axis=0)
+    rho = np.linalg.norm(p[:, :2] - c, axis=1)
+    phi = np.arctan2(p[:, 1] - c[1], p[:, 0] - c[0])
+    w = 2.0 * float(r.max())
+    ring = (rho / w).astype(int)
+    sec = np.minimum(((phi + math.pi) / (2 * math.pi) * sectors).astype(int), sectors - 1)
+    top = np.full((ring.max() + 1, sectors), np.nan)
+    np.fmax.at(top, (ring, sec), p[:, 2] + r)
+    with np.errstate(all="ignore"):
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            z = np.nanmedian(top, axis=1)
+    x = (np.arange(len(z)) + 0.5) * w
+    h = float(np.nanmax(z))
+    sel = np.isfinite(z) & (z >= band[0] * h) & (z <= band[1] * h)
+    if sel.sum() < 3:
+        return float("nan"), np.zeros((0, 2))
+    slope = np.polyfit(x[sel], z[sel], 1)[0]
+    return math.degrees(math.atan(-slope)), np.column_stack([x[sel], z[sel]])
 
 
 def run_repose(cfg: dict, out: Path, case_path=None, force=False, progress=True) -> dict:
@@ -85,7 +121,10 @@ def _repose_in(staging: Path, cfg: dict, case_path, progress) -> dict:
         set_threads(cfg["solver"]["threads"])
     atomic_write_text(staging / "config.resolved.toml", to_toml(cfg))
     rp, b, s = cfg["repose"], cfg["bed"], cfg["solver"]
-    r = grains(cfg).radius_m  # monodisperse (config.validate), coarse graining applied
+    g = grains(cfg)  # coarse graining applied
+    n = rp["spheres"]
+    # largest first: random sequential placement packs them best
+    radii = g.radius_m if g.monodisperse else g.sample_radii(n, s["seed"])
     H = rp["pile_height_m"]
     sc = Scene(damping=s["damping"], skin_fraction=s["skin_fraction"])
     mi = sc.add_material(material(cfg, "infill"))
@@ -93,15 +132,15 @@ def _repose_in(staging: Path, cfg: dict, case_path, progress) -> dict:
     sc.add_wall(floor_surface(rp["floor_size_m"]), ms, name="floor")
     sc.add_wall(funnel_surface(rp["outlet_radius_m"], rp["funnel_top_radius_m"], rp["funnel_height_m"], H), ms,
                 name="funnel")
-    # spheres start in a column above the funnel's outlet, inside the funnel's top radius
-    a = rp["funnel_top_radius_m"] / math.sqrt(2.0) - r
-    col_h = 4.0 / 3.0 * math.pi * r**3 * rp["spheres"] / (0.15 * (2 * a) ** 2)
-    z0 = H + rp["funnel_height_m"] * 0.5
-    pts = random_positions((-a, -a, z0), (a, a, z0 + col_h), r, rp["spheres"], s["seed"])
-    # keep those inside the funnel cone at their height
-    sc.add_spheres(pts, r, mi)
+    # spheres start at rest in a loose column above the funnel, inside the square inscribed in
+    # its top circle, so that every one falls into the funnel (none starts across its wall)
+    a = rp["funnel_top_radius_m"] / math.sqrt(2.0) - g.r_max
+    col_h = max(n * g.mean_volume_m3() / (0.15 * (2 * a) ** 2), 4.0 * g.r_max)
+    z0 = H + rp["funnel_height_m"] + g.r_max
+    pts = random_positions((-a, -a, z0), (a, a, z0 + col_h), radii, n, s["seed"])
+    sc.add_spheres(pts, radii, mi)
     half = rp["floor_size_m"] / 2
-    sc.domain = (np.array([-half, -half, -2 * r]), np.array([half, half, z0 + col_h + 0.1]))
+    sc.domain = (np.array([-half, -half, -2 * g.r_max]), np.array([half, half, z0 + col_h + 0.1]))
     dt, why = time_step_for(sc, cfg, 0.0)
     sc.set_time_step(dt)
     with Progress(rp["max_steps"], progress, desc="pour") as bar:
@@ -110,11 +149,16 @@ def _repose_in(staging: Path, cfg: dict, case_path, progress) -> dict:
     pi, pj = sc.pair_forces()[:2]
     members = pile_cluster(sc.pos, sc.radius, pi, pj, np.ones(len(pi), dtype=bool))
     angle, height, diam = measure_angle(sc.pos, sc.radius, members, H)
+    flank, _ = flank_angle(sc.pos, sc.radius, members, H)
+    r_out = rp["outlet_radius_m"]
+    corrected = math.degrees(math.atan2(height, max(0.5 * diam - r_out, 1e-12)))
     summary = {"case": str(case_path) if case_path else None, "kind": "angle-of-repose",
                "angle_of_repose_deg": angle, "pile_height_m": height, "base_diameter_m": diam,
+               "flank_angle_deg": flank, "angle_outlet_corrected_deg": corrected, "outlet_radius_m": r_out,
+               "grains": g.describe(),
                "lab_angles_deg": list(LAB_ANGLES_DEG), "pile_spheres": int(len(members)),
                "spheres_left_in_funnel": int(np.sum(sc.pos[:, 2] > H)),
-               "pile_reached_outlet": bool(height >= H - 0.5 * r),
+               "pile_reached_outlet": bool(height >= H - 0.5 * g.r_max),
                "spheres": int(sc.n_spheres), "spheres_lost": sc.n_lost, "steps": steps, "dt_s": dt,
                "dt_limited_by": why, "rolling_friction": cfg["materials"]["infill"]["rolling_friction"],
                "friction_deg": cfg["materials"]["infill"]["friction_deg"],

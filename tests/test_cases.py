@@ -228,6 +228,41 @@ def test_repose_angle_of_a_known_cone():
     assert set(members.tolist()) == {0, 1, 2}
 
 
+@pytest.mark.parametrize("slope_deg", [30.0, 38.0, 45.0])
+def test_flank_angle_of_a_known_cone(slope_deg):
+    from studsim.repose_run import flank_angle, measure_angle
+    # spheres filling a cone truncated by an 8 mm outlet 38 mm up: the flank fit finds the
+    # slope, which the tangent-line method (the lab's) underestimates by the outlet's width
+    rng = np.random.default_rng(3)
+    r, H, th = 1e-3, 0.038, np.radians(slope_deg)
+    R0 = 0.008 + H / np.tan(th)
+    p = rng.uniform([-R0, -R0, r], [R0, R0, H], (120000, 3))
+    surface = np.minimum(H, (R0 - np.hypot(p[:, 0], p[:, 1])) * np.tan(th))
+    p = p[p[:, 2] + r <= surface]
+    rad = np.full(len(p), r)
+    flank, pts = flank_angle(p, rad, np.arange(len(p)))
+    assert flank == pytest.approx(slope_deg, abs=1.0) and len(pts) >= 3
+    lab, h, d = measure_angle(p, rad, np.arange(len(p)))
+    assert lab < slope_deg - 1.0
+    assert np.degrees(np.arctan2(h, d / 2 - 0.008)) == pytest.approx(slope_deg, abs=2.5)
+
+
+def test_funnel_pour_starts_inside_the_funnel(tmp_path):
+    # every sphere starts above the funnel and inside its top circle; a sieve-curve bed pours
+    out = tmp_path / "aor"
+    assert main(["run", str(CASES / "angle-of-repose"), "--out", str(out), "--quiet", "--set", "repose.spheres=60",
+                 "--set", "repose.max_steps=20", "--set", "record.plots=false",
+                 "--set", 'bed.size_distribution="table-3.1"', "--set", "bed.coarse_graining=4"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["grains"]["distribution"] == "table-3.1" and s["spheres_lost"] == 0
+    sp = np.genfromtxt(out / "spheres.csv", delimiter=",", names=True)
+    cfg = load_case(CASES / "angle-of-repose")[0]["repose"]
+    top_z = cfg["pile_height_m"] + cfg["funnel_height_m"]
+    assert np.all(sp["z_m"] - sp["radius_m"] > top_z - 0.002)  # 20 steps: a fall of under 1 mm
+    assert np.all(np.hypot(sp["x_m"], sp["y_m"]) + sp["radius_m"] < cfg["funnel_top_radius_m"])
+    assert len(np.unique(sp["radius_m"])) > 10
+
+
 def test_calibrate_smoke(tmp_path):
     args = ["calibrate", str(CASES / "infill-rotation"), "--densities", "1522,15220", "--target", "5",
             "--target-max", "20", "--out", str(tmp_path / "cal"), "--quiet"]
