@@ -198,17 +198,36 @@ def _floats(name):
 
 
 def cmd_calibrate(args) -> int:
-    from .studies.calibrate import calibrate
-    if args.target is None and args.lab is None:
-        raise UserError("calibrate: give --target N.mm or --lab FOLDER")
+    from .studies.calibrate import calibrate, calibrate_rolling
+    if args.target is None and args.lab is None and args.repose is None:
+        raise UserError("calibrate: give --target N.mm or --lab FOLDER (density), --repose CASE (rolling "
+                        "resistance), or both")
+    sets = list(args.set)
+    rolling = None
+    if args.repose is not None:
+        out = Path(args.out) if args.out else None
+        rolling = calibrate_rolling(args.repose, args.rolling, args.target_angle, args.repose_seeds, args.repose_set,
+                                    out, args.angle_metric, args.force, progress=not args.quiet)
+        if rolling["rolling_friction"] is None:
+            got = ", ".join(f"{t['rolling_friction']:g}: {t['mean_deg']:.2f}" for t in rolling["table"]
+                            if t["mean_deg"] is not None)
+            print(f"calibrate: no two neighbouring values of --rolling bracket {rolling['target_angle_deg']:.2f} deg "
+                  f"({rolling['metric']} angle; mean per value: {got}); widen --rolling", file=sys.stderr)
+            return 1
+        se = rolling["rolling_friction_se"]
+        print(f"rolling friction to use: {rolling['rolling_friction']:.4f}" + (f" ± {se:.4f}" if se else "")
+              + f" ({rolling['metric']} angle {rolling['target_angle_deg']:.2f} deg)")
+        if args.target is None and args.lab is None:
+            return 0
+        sets.append(f"materials.infill.rolling_friction={rolling['rolling_friction']:.6g}")
     target, target_max = args.target, args.target_max
     if args.lab:
         from .postprocess import process_lab_folder
         lab = process_lab_folder(Path(args.lab))
         target = lab["average_torque_Nmm"] if target is None else target
         target_max = lab["maximum_torque_Nmm"] if target_max is None else target_max
-    r = calibrate(args.case, args.densities, target, target_max, [int(s) for s in args.seeds], args.set,
-                  args.out, args.force, progress=not args.quiet)
+    r = calibrate(args.case, args.densities, target, target_max, [int(s) for s in args.seeds], sets,
+                  args.out, args.force, progress=not args.quiet, rolling=rolling)
     print(f"density to use: {r['density_to_use_kg_m3']:.1f} kg/m3 (linear interpolation; the thesis's "
           f"proportional estimate: {r['thesis_density_to_use_kg_m3']:.1f} kg/m3)")
     return 0
@@ -350,6 +369,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seeds to run at each density, comma-separated")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     c.add_argument("--out", help="output folder (default: <case>/calibration)")
+    c.add_argument("--repose", metavar="CASE", help="first calibrate the rolling resistance on this funnel case "
+                   "(protocol.kind = \"angle-of-repose\"), then the density with it")
+    c.add_argument("--rolling", type=_floats("--rolling"), default=[0.1, 0.2, 0.3, 0.4],
+                   help="rolling-friction coefficients to run the funnel case at, comma-separated")
+    c.add_argument("--target-angle", type=float, default=None,
+                   help="angle of repose to meet [deg] (default: Table 3.2's mean, 38.03)")
+    c.add_argument("--angle-metric", choices=["flank", "lab"], default="flank",
+                   help="flank: the pile's fitted slope (default); lab: the tangent-line angle atan(2H/D)")
+    c.add_argument("--repose-seeds", type=lambda s: [int(x) for x in s.split(",")], default=[1, 2, 3],
+                   help="seeds of the funnel runs, comma-separated")
+    c.add_argument("--repose-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a key of the funnel case (the --set keys are the torque case's)")
     c.add_argument("--force", action="store_true", help="rerun runs that already have a summary")
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_calibrate)

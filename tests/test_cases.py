@@ -263,6 +263,30 @@ def test_funnel_pour_starts_inside_the_funnel(tmp_path):
     assert len(np.unique(sp["radius_m"])) > 10
 
 
+def test_rolling_calibration_interpolates_between_the_bracketing_values():
+    from studsim.studies.calibrate import LAB_ANGLE_DEG, rolling_from_runs
+    angles = {0.1: [30.0, 31.0], 0.2: [36.0, 38.0], 0.3: [40.0, 41.0]}
+    runs = [{"rolling_friction": mu, "seed": k + 1, "flank_angle_deg": a, "angle_of_repose_deg": a - 3.0}
+            for mu, v in angles.items() for k, a in enumerate(v)]
+    r = rolling_from_runs(runs)
+    assert LAB_ANGLE_DEG == pytest.approx(38.0333, abs=1e-3)
+    f = (LAB_ANGLE_DEG - 37.0) / (40.5 - 37.0)
+    assert r["bracket"] == [0.2, 0.3] and r["rolling_friction"] == pytest.approx(0.2 + 0.1 * f)
+    se_lo, se_hi = np.std([36, 38], ddof=1) / np.sqrt(2), np.std([40, 41], ddof=1) / np.sqrt(2)
+    assert r["rolling_friction_se"] == pytest.approx(np.hypot((1 - f) * se_lo, f * se_hi) / 35.0)
+    # the lab's tangent-line angle runs 3 deg lower here: no value reaches the lab's, so none
+    assert rolling_from_runs(runs, metric="lab")["rolling_friction"] is None
+    assert rolling_from_runs(runs, metric="lab", target_deg=35.0)["bracket"] == [0.2, 0.3]
+    assert rolling_from_runs(runs, target_deg=45.0)["rolling_friction"] is None
+
+
+def test_calibrate_rolling_refuses_a_stud_case(tmp_path, capsys):
+    args = ["calibrate", str(CASES / "infill-rotation"), "--repose", str(CASES / "infill-rotation"),
+            "--rolling", "0.1,0.2", "--out", str(tmp_path), "--quiet"]
+    assert main(args) == 2
+    assert "protocol.kind" in capsys.readouterr().err
+
+
 def test_calibrate_smoke(tmp_path):
     args = ["calibrate", str(CASES / "infill-rotation"), "--densities", "1522,15220", "--target", "5",
             "--target-max", "20", "--out", str(tmp_path / "cal"), "--quiet"]

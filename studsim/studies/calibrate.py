@@ -1,4 +1,10 @@
-"""The thesis's density calibration (Appendix D): runs at two densities, linear interpolation
+"""The two-step calibration: rolling resistance from the angle of repose, then the thesis's
+density calibration (Appendix D) with that rolling resistance.
+
+Step 1 (:func:`calibrate_rolling`): the funnel test (``protocol.kind = "angle-of-repose"``) at
+several rolling-friction coefficients, a few seeds each; the coefficient whose mean angle meets
+the lab's (Table 3.2: 38.03 deg, the mean of three piles) by linear interpolation between the two
+values that bracket it.  Step 2 (:func:`calibrate`): runs at two densities, linear interpolation
 to a target average (and maximum) torque, and the density to use.
 
 The thesis ran one simulation per density and took, for the average and for the maximum,
@@ -22,7 +28,10 @@ from ..runner import run
 
 
 def calibrate(case, densities, target_avg, target_max=None, seeds=(1,), sets=(), out=None, force=False,
-              progress=True) -> dict:
+              progress=True, rolling=None) -> dict:
+    """Step 2: the density calibration of the rotation case ``case`` at two ``densities`` [kg/m3]
+    (``seeds`` each; ``sets`` applied to every run, the rolling resistance of step 1 among them
+    when it ran: ``rolling`` is its result, kept in ``calibration.json``)."""
     if len(densities) != 2 or densities[0] == densities[1]:
         raise UserError(f"--densities: need two different densities, got {densities}")
     base_cfg, path = load_case(case, sets)
@@ -42,10 +51,118 @@ def calibrate(case, densities, target_avg, target_max=None, seeds=(1,), sets=(),
                          "maximum_torque_Nmm": s["maximum_torque_Nmm"]})
     res, mean = calibration_from_runs(runs, densities, target_avg, target_max)
     res = {"case": str(path), **res}
+    if rolling is not None:
+        res["rolling"] = {k: rolling[k] for k in ("case", "metric", "target_angle_deg", "rolling_friction",
+                                                  "rolling_friction_se", "bracket", "table")}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "calibration.json", res)
     _plot(out, res, mean, densities)
     return res
+
+
+#: Table 3.2: the mean of the three piles' angles (38.8, 38.1, 37.2 deg)
+LAB_ANGLE_DEG = (38.8 + 38.1 + 37.2) / 3.0
+
+#: the funnel test's angle a rolling calibration may meet: the flank's fitted slope (the
+#: material's angle, whatever the funnel's outlet), or the lab's tangent-line angle atan(2H/D)
+ANGLE_METRICS = {"flank": "flank_angle_deg", "lab": "angle_of_repose_deg"}
+
+
+def calibrate_rolling(repose_case, rolling, target_deg=None, seeds=(1,), sets=(), out=None,
+                      metric="flank", force=False, progress=True) -> dict:
+    """Step 1: run the funnel case ``repose_case`` at each rolling-friction coefficient of
+    ``rolling`` (dimensionless, ``materials.infill.rolling_friction``) for each seed, into
+    ``out/rolling<mu>_seed<s>`` (a run with a summary is reused unless ``force``), and
+    interpolate the coefficient at which the mean angle (``metric``: a key of
+    :data:`ANGLE_METRICS`) is ``target_deg``.  Writes ``out/rolling.json`` and
+    ``out/rolling.png``; returns the result of :func:`rolling_from_runs`."""
+    target_deg = LAB_ANGLE_DEG if target_deg is None else target_deg
+    if metric not in ANGLE_METRICS:
+        raise UserError(f"--angle-metric: {metric!r} is not one of {', '.join(ANGLE_METRICS)}")
+    if len(set(rolling)) < 2:
+        raise UserError(f"--rolling: need at least two different rolling-friction values, got {list(rolling)}")
+    cfg, path = load_case(repose_case, sets)
+    if cfg["protocol"]["kind"] != "angle-of-repose":
+        raise UserError(f"{path}: key 'protocol.kind' = {cfg['protocol']['kind']!r}: the rolling calibration runs "
+                        "the funnel test (\"angle-of-repose\")")
+    out = Path(out) if out else path.parent / "calibration"
+    runs = []
+    for mu in rolling:
+        for seed in seeds:
+            run_out = out / f"rolling{mu:g}_seed{seed}"
+            if (run_out / "summary.json").exists() and not force:
+                s = json.loads((run_out / "summary.json").read_text())
+            else:
+                s = run(repose_case, [*sets, f"materials.infill.rolling_friction={mu}", f"solver.seed={seed}"],
+                        run_out, force=True, progress=progress).summary
+            runs.append({"rolling_friction": float(mu), "seed": int(seed),
+                         **{k: s.get(k) for k in ("angle_of_repose_deg", "flank_angle_deg",
+                                                  "angle_outlet_corrected_deg", "pile_reached_outlet",
+                                                  "pile_spheres", "steps", "wall_time_s")}})
+    res = {"case": str(path), **rolling_from_runs(runs, target_deg, metric)}
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "rolling.json", res)
+    _plot_rolling(out, res)
+    return res
+
+
+def rolling_from_runs(runs, target_deg=LAB_ANGLE_DEG, metric="flank") -> dict:
+    """The rolling calibration from funnel runs ``[{rolling_friction, seed, <angle keys>}]``:
+    per coefficient the mean angle, its standard error over the seeds and the seeds; the
+    coefficient at ``target_deg`` by linear interpolation between the two neighbouring
+    coefficients whose means bracket it (None where none do: the range must be widened), with
+    its standard error from the two means' (first-order propagation through the line)."""
+    key = ANGLE_METRICS[metric]
+    table = []
+    for mu in sorted({r["rolling_friction"] for r in runs}):
+        a = np.array([r[key] for r in runs if r["rolling_friction"] == mu and r[key] is not None], float)
+        a = a[np.isfinite(a)]
+        se = float(a.std(ddof=1) / np.sqrt(len(a))) if len(a) > 1 else None
+        table.append({"rolling_friction": mu, "mean_deg": float(a.mean()) if len(a) else None, "se_deg": se,
+                      "n": int(len(a)), "seeds": sorted(r["seed"] for r in runs if r["rolling_friction"] == mu),
+                      "reached_outlet": all(bool(r.get("pile_reached_outlet", True)) for r in runs
+                                            if r["rolling_friction"] == mu)})
+    res = {"metric": metric, "angle_key": key, "target_angle_deg": float(target_deg), "runs": runs, "table": table,
+           "rolling_friction": None, "rolling_friction_se": None, "bracket": None}
+    rows = [t for t in table if t["mean_deg"] is not None]
+    for lo, hi in zip(rows, rows[1:]):
+        a0, a1 = lo["mean_deg"], hi["mean_deg"]
+        if a0 == a1 or not min(a0, a1) <= target_deg <= max(a0, a1):
+            continue
+        m0, m1 = lo["rolling_friction"], hi["rolling_friction"]
+        f = (target_deg - a0) / (a1 - a0)
+        mu = m0 + f * (m1 - m0)
+        slope = (a1 - a0) / (m1 - m0)
+        se = None
+        if lo["se_deg"] is not None and hi["se_deg"] is not None:
+            se = float(np.hypot((1 - f) * lo["se_deg"], f * hi["se_deg"]) / abs(slope))
+        res.update(rolling_friction=float(mu), rolling_friction_se=se, bracket=[m0, m1],
+                   slope_deg_per_unit=float(slope))
+        break
+    return res
+
+
+def _plot_rolling(out, res):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4))
+    t = [r for r in res["table"] if r["mean_deg"] is not None]
+    x = [r["rolling_friction"] for r in t]
+    ax.errorbar(x, [r["mean_deg"] for r in t], yerr=[r["se_deg"] or 0.0 for r in t], fmt="o-", capsize=3,
+                label=f"{res['metric']} angle, mean ± SE")
+    for r in res["runs"]:
+        if r[res["angle_key"]] is not None:
+            ax.plot(r["rolling_friction"], r[res["angle_key"]], ".", color="C0", alpha=0.5)
+    ax.axhspan(37.2, 38.8, color="0.85", label="lab, Table 3.2")
+    ax.axhline(res["target_angle_deg"], color="k", ls=":")
+    if res["rolling_friction"] is not None:
+        ax.axvline(res["rolling_friction"], color="k", ls="--", label=f"use {res['rolling_friction']:.3f}")
+    ax.set_xlabel("rolling friction mu_r [-]")
+    ax.set_ylabel("angle of repose [deg]")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    atomic_savefig(fig, out / "rolling.png", dpi=120)
 
 
 def calibration_from_runs(runs, densities, target_avg, target_max=None):
