@@ -151,12 +151,34 @@ class Scene:
         return ids
 
     def remove_spheres(self, mask):
-        """Remove the spheres where ``mask`` is True (contact history is dropped)."""
+        """Remove the spheres where ``mask`` is True.  The contacts among the spheres kept and
+        with the walls keep their history (shear force, rolling moment), renumbered, so that a
+        resting packing stays at rest: only the removed spheres' contacts end."""
         keep = ~np.asarray(mask, dtype=bool)
+        n_old = len(self.radius)
+        new_id = np.cumsum(keep) - 1
+        n_new = int(keep.sum())
+        old = getattr(self, "_pairs", None)
+        if old is not None and old["start"].shape[0] == n_old + 1:
+            # pairs both of whose spheres stay, in their order: rows (by i) and j within a row stay
+            # sorted, since the renumbering keeps the order of the ids
+            pk = keep[old["i"]] & keep[old["j"]]
+            i2 = new_id[old["i"][pk]]
+            self._pairs = dict(i=i2, j=new_id[old["j"][pk]], start=_csr_start(i2, n_new), c=old["c"][pk],
+                               mr=old["mr"][pk], on=old["on"][pk])
+        else:
+            self._pairs = None
+        oldw = getattr(self, "_slots", None)
+        if oldw is not None and oldw["start"].shape[0] == n_old + 1:
+            owner = np.repeat(np.arange(n_old), np.diff(oldw["start"]))
+            sk = keep[owner]
+            self._slots = dict(start=_csr_start(new_id[owner[sk]], n_new), tri=oldw["tri"][sk], fs=oldw["fs"][sk],
+                               mr=oldw["mr"][sk], n=oldw["n"][sk], on=oldw["on"][sk])
+        else:
+            self._slots = None
         for a in ("pos", "vel", "angvel", "radius", "mat", "blocked", "lost"):
             setattr(self, a, np.ascontiguousarray(getattr(self, a)[keep]))
         self._lists_ok = False
-        self._pairs = None
 
     @property
     def n_spheres(self) -> int:
@@ -808,3 +830,8 @@ class Scene:
     def n_contacts(self):
         """(sphere-sphere, sphere-wall) contacts at the last step."""
         return int(self._pairs["on"].sum()), int(self._slots["valid"].sum())
+
+
+def _csr_start(row, n):
+    """CSR row starts (n + 1,) of the sorted row indices ``row``."""
+    return np.concatenate([[0], np.cumsum(np.bincount(row, minlength=n))]).astype(np.int64)

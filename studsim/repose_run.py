@@ -1,7 +1,10 @@
 """The angle-of-repose funnel test (thesis section 3.3, Table 3.2), in the DEM.
 
 Infill is poured through a conical funnel whose outlet stands ``repose.pile_height_m``
-(38 mm) above a floor; the pile grows until it reaches the outlet and the flow stops.
+(38 mm) above a floor, until the pile touches the outlet, as the lab poured "until the infill
+just touch[ed] the bottom of the funnel": then what is left in the funnel is taken away (left
+there, it would go on feeding the pile, which then widens under a flat top at the outlet's
+height) and the pile settles.
 The angle is measured as the thesis measured it: the pile height and the base diameter
 from tangent lines to the base along two perpendicular directions, averaged
 (angle = atan(2 H / D)); spheres that rolled away from the pile (not connected to it
@@ -15,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dem.packing import random_positions, settle
+from dem.packing import random_positions
 from dem.scene import Scene
 from geometry.builders import floor_surface, funnel_surface
 
@@ -105,6 +108,60 @@ def flank_angle(pos, radius, members, outlet_z=np.inf, sectors: int = 8, band=(0
     return math.degrees(math.atan(-slope)), np.column_stack([x[sel], z[sel]])
 
 
+def touches_outlet(pos, vel, radius, outlet_z, outlet_radius, g=9.81) -> bool:
+    """The pile has reached the funnel: a sphere at rest (speed below a tenth of sqrt(g d), the
+    speed a grain gains falling a two-hundredth of its diameter; the stream leaves the outlet at
+    about sqrt(g D_outlet)) lies wholly outside the outlet's cylinder, within two diameters of its
+    rim, with its top at most one diameter below the outlet.  Only the pile can hold a grain there
+    at rest: the stream falls inside the cylinder, and an arch that blocks the outlet for a while
+    rests on the funnel, above the outlet or inside it."""
+    below = pos[:, 2] < outlet_z
+    if not below.any():
+        return False
+    r = radius[below]
+    p = pos[below]
+    rho = np.hypot(p[:, 0], p[:, 1])
+    speed = np.linalg.norm(vel[below], axis=1)
+    beside = (rho - r >= outlet_radius) & (rho - r < outlet_radius + 4.0 * r)
+    high = p[:, 2] + r >= outlet_z - 2.0 * r
+    return bool(np.any(beside & high & (speed < 0.1 * np.sqrt(2.0 * g * r))))
+
+
+def pour_until_touch(sc, outlet_z, outlet_radius, max_steps, progress=None, chunk=500):
+    """Run the pour until the pile touches the funnel (:func:`touches_outlet`, checked every
+    ``chunk`` steps) or ``max_steps``; returns (steps, time of the touch [s] or None)."""
+    done = 0
+    g = float(np.linalg.norm(sc.gravity))
+    while done < max_steps:
+        k = min(chunk, max_steps - done)
+        sc.run(k)
+        done += k
+        if progress:
+            progress(done)
+        if touches_outlet(sc.pos, sc.vel, sc.radius, outlet_z, outlet_radius, g):
+            return done, sc.time_s
+    return done, None
+
+
+def settle_pile(sc, max_steps, progress=None, chunk=1000, min_steps=2000) -> int:
+    """Run until every sphere is at rest, its speed below a fiftieth of sqrt(2 g r_min) (checked
+    every ``chunk`` steps, at least ``min_steps``), at most ``max_steps``; returns the steps run.
+    On speeds, not the kinetic energy: a grain on the floor may spin about its contact normal for
+    ever (the contact law has no twisting resistance) and keep the energy up while nothing moves."""
+    v_rest = 0.02 * math.sqrt(2.0 * float(np.linalg.norm(sc.gravity)) * float(sc.radius.min()))
+    done = 0
+    while done < max_steps:
+        k = min(chunk, max_steps - done)
+        sc.run(k)
+        done += k
+        if progress:
+            progress(done)
+        free = ~sc.lost
+        if done >= min_steps and (not free.any() or np.linalg.norm(sc.vel[free], axis=1).max() < v_rest):
+            break
+    return done
+
+
 def run_repose(cfg: dict, out: Path, case_path=None, force=False, progress=True) -> dict:
     with RunFolder(out, force, False, case_path, log=logger.info) as rf:
         with run_log(rf.staging):
@@ -129,7 +186,9 @@ def _repose_in(staging: Path, cfg: dict, case_path, progress) -> dict:
     sc = Scene(damping=s["damping"], skin_fraction=s["skin_fraction"])
     mi = sc.add_material(material(cfg, "infill"))
     ms = sc.add_material(material(cfg, "steel"))
-    sc.add_wall(floor_surface(rp["floor_size_m"]), ms, name="floor")
+    # the lab's pile stood on paper: the floor takes the infill's friction and rolling resistance
+    # (on steel, with none, a grain that reaches the floor rolls away for ever)
+    sc.add_wall(floor_surface(rp["floor_size_m"]), mi, name="floor")
     sc.add_wall(funnel_surface(rp["outlet_radius_m"], rp["funnel_top_radius_m"], rp["funnel_height_m"], H), ms,
                 name="funnel")
     # spheres start at rest in a loose column above the funnel, inside the square inscribed in
@@ -144,8 +203,13 @@ def _repose_in(staging: Path, cfg: dict, case_path, progress) -> dict:
     dt, why = time_step_for(sc, cfg, 0.0)
     sc.set_time_step(dt)
     with Progress(rp["max_steps"], progress, desc="pour") as bar:
-        steps = settle(sc, s["settle_ke_per_sphere_J"], rp["max_steps"], min_steps=min(20000, rp["max_steps"]),
-                       chunk=1000, progress=bar.update_to if progress else None)
+        steps, touch = pour_until_touch(sc, H, rp["outlet_radius_m"], rp["max_steps"], bar.update_to if progress else None)
+        removed = 0
+        if touch is not None:
+            # the lab stopped pouring when the pile touched the funnel: what is still in it goes
+            removed = int(np.sum(sc.pos[:, 2] > H))
+            sc.remove_spheres(sc.pos[:, 2] > H)
+        steps += settle_pile(sc, rp["max_steps"] - steps, (lambda k: bar.update_to(steps + k)) if progress else None)
     pi, pj = sc.pair_forces()[:2]
     members = pile_cluster(sc.pos, sc.radius, pi, pj, np.ones(len(pi), dtype=bool))
     angle, height, diam = measure_angle(sc.pos, sc.radius, members, H)
@@ -159,6 +223,7 @@ def _repose_in(staging: Path, cfg: dict, case_path, progress) -> dict:
                "lab_angles_deg": list(LAB_ANGLES_DEG), "pile_spheres": int(len(members)),
                "spheres_left_in_funnel": int(np.sum(sc.pos[:, 2] > H)),
                "pile_reached_outlet": bool(height >= H - 0.5 * g.r_max),
+               "touched_outlet_at_s": touch, "spheres_removed_from_funnel": removed,
                "spheres": int(sc.n_spheres), "spheres_lost": sc.n_lost, "steps": steps, "dt_s": dt,
                "dt_limited_by": why, "rolling_friction": cfg["materials"]["infill"]["rolling_friction"],
                "friction_deg": cfg["materials"]["infill"]["friction_deg"],

@@ -343,3 +343,38 @@ def test_a_governed_bed_is_the_same_bed():
             assert set(gov.chunks) == {1, 2}               # both settings ran (the probes)
     finally:
         numba.set_num_threads(n0)
+
+
+def test_removing_spheres_keeps_the_others_contact_history():
+    # two heaps on a floor, settled with rolling friction (shear and rolling history): removing one
+    # heap leaves the other moving as if nothing had happened, its history carried, renumbered
+    def heap(x0, seed):
+        return random_positions((x0 - 0.012, -0.012, 0.002), (x0 + 0.012, 0.012, 0.03), 0.002, 40, seed)
+
+    def scene():
+        sc = Scene(damping=0.2)
+        m = sc.add_material(FrictMat(3e6, 0.48, 2000.0, 38.0, rolling_friction=0.2))
+        sc.add_wall(plane_mesh(2, 2, 0.2, 0.2), m, name="floor")
+        pa, pb = heap(-0.05, 1), heap(0.05, 2)
+        both = np.empty((80, 3))
+        both[0::2], both[1::2] = pa, pb  # interleaved: the renumbering matters
+        sc.add_spheres(both, 0.002, m)
+        sc.set_time_step(0.2 * sc.rayleigh_time_step())
+        sc.run(4000)
+        return sc
+
+    a, b = scene(), scene()
+    assert np.array_equal(a.pos, b.pos)
+    gone = np.arange(80) % 2 == 1
+    b.remove_spheres(gone)
+    assert b.n_spheres == 40 and np.abs(b._pairs["c"][:, :3]).max() > 0  # shear history there
+    a.run(300)
+    b.run(300)
+    np.testing.assert_allclose(b.pos, a.pos[~gone], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(b.angvel, a.angvel[~gone], rtol=0, atol=1e-9)
+    # without the history the heap moves: the test can tell
+    c = scene()
+    c.remove_spheres(gone)
+    c._pairs, c._slots = None, None
+    c.run(300)
+    assert np.abs(c.pos - a.pos[~gone]).max() > 1e-9
