@@ -85,8 +85,10 @@ def cmd_run(args) -> int:
     r = run(args.case, args.set, args.out, force=args.force, resume=args.resume, progress=not args.quiet)
     s, out, path = r.summary, r.out, r.summary["case"]
     if s["kind"] == "angle-of-repose":
-        print(f"{path}: angle of repose {s['angle_of_repose_deg']:.2f} deg (pile {s['pile_height_m'] * 1e3:.1f} mm "
-              f"high, base {s['base_diameter_m'] * 1e3:.1f} mm; lab 37.2-38.8 deg) -> {out}")
+        print(f"{path}: angle of repose {s['angle_of_repose_deg']:.2f} deg by the lab's tangent lines (pile "
+              f"{s['pile_height_m'] * 1e3:.1f} mm high, base {s['base_diameter_m'] * 1e3:.1f} mm), flank "
+              f"{s['flank_angle_deg']:.2f} deg; lab 37.2-38.8 deg -> {out}"
+              + ("" if s["pile_reached_outlet"] else " (the pile did not reach the outlet: pour more spheres)"))
         return 0
     key = "average_torque_Nmm" if s["kind"] == "rotation" else "average_force_N"
     mkey = key.replace("average", "maximum")

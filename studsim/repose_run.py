@@ -213,7 +213,7 @@ def _repose_in(staging: Path, cfg: dict, case_path, progress) -> dict:
     pi, pj = sc.pair_forces()[:2]
     members = pile_cluster(sc.pos, sc.radius, pi, pj, np.ones(len(pi), dtype=bool))
     angle, height, diam = measure_angle(sc.pos, sc.radius, members, H)
-    flank, _ = flank_angle(sc.pos, sc.radius, members, H)
+    flank, flank_pts = flank_angle(sc.pos, sc.radius, members, H)
     r_out = rp["outlet_radius_m"]
     corrected = math.degrees(math.atan2(height, max(0.5 * diam - r_out, 1e-12)))
     summary = {"case": str(case_path) if case_path else None, "kind": "angle-of-repose",
@@ -232,11 +232,11 @@ def _repose_in(staging: Path, cfg: dict, case_path, progress) -> dict:
                                         "radius_m": sc.radius, "in_pile": np.isin(np.arange(sc.n_spheres), members)})
     atomic_write_json(staging / "summary.json", summary)
     if cfg["record"]["plots"]:
-        _plot(staging, sc, members, summary)
+        _plot(staging, sc, members, summary, flank_pts)
     return summary
 
 
-def _plot(folder, sc, members, summary):
+def _plot(folder, sc, members, summary, flank_pts=None):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -248,12 +248,20 @@ def _plot(folder, sc, members, summary):
         ax.add_patch(plt.Circle((p[k, 0] * 1e3, p[k, 2] * 1e3), sc.radius[k] * 1e3,
                                 color="C0" if inpile[k] else "0.7", alpha=0.8))
     h, d, ang = summary["pile_height_m"], summary["base_diameter_m"], summary["angle_of_repose_deg"]
-    ax.plot([-d / 2 * 1e3, 0, d / 2 * 1e3], [0, h * 1e3, 0], "k--", lw=1)
+    ax.plot([-d / 2 * 1e3, 0, d / 2 * 1e3], [0, h * 1e3, 0], "k--", lw=1, label="tangent lines (lab)")
+    if flank_pts is not None and len(flank_pts) >= 3:
+        c = np.polyfit(flank_pts[:, 0], flank_pts[:, 1], 1)
+        x = np.array([flank_pts[0, 0], flank_pts[-1, 0]])
+        ax.plot(x * 1e3, np.polyval(c, x) * 1e3, "r-", lw=1.5,
+                label=f"flank fit {summary['flank_angle_deg']:.1f} deg (radius from the pile's axis)")
+        ax.plot(flank_pts[:, 0] * 1e3, flank_pts[:, 1] * 1e3, "r.", ms=3)
+    ax.legend(fontsize=7, loc="upper right")
     ax.set_aspect("equal")
     ax.set_xlim(-0.12e3, 0.12e3)
     ax.set_ylim(0, 0.12e3)
     ax.set_xlabel("x [mm]")
     ax.set_ylabel("z [mm]")
-    ax.set_title(f"angle of repose {ang:.1f} deg (lab {min(LAB_ANGLES_DEG)}-{max(LAB_ANGLES_DEG)} deg)")
+    ax.set_title(f"angle of repose {ang:.1f} deg, flank {summary['flank_angle_deg']:.1f} deg "
+                 f"(lab {min(LAB_ANGLES_DEG)}-{max(LAB_ANGLES_DEG)} deg)")
     fig.tight_layout()
     atomic_savefig(fig, folder / "pile.png", dpi=120)

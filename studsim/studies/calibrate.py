@@ -100,6 +100,9 @@ def calibrate_rolling(repose_case, rolling, target_deg=None, seeds=(1,), sets=()
                                                   "angle_outlet_corrected_deg", "pile_reached_outlet",
                                                   "pile_spheres", "steps", "wall_time_s")}})
     res = {"case": str(path), **rolling_from_runs(runs, target_deg, metric)}
+    # the other measure beside it, to read how far the lab's tangent lines sit from the flank
+    res["by_metric"] = {m: {k: v for k, v in rolling_from_runs(runs, target_deg, m).items() if k != "runs"}
+                        for m in ANGLE_METRICS}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "rolling.json", res)
     _plot_rolling(out, res)
