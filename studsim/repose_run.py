@@ -127,20 +127,28 @@ def touches_outlet(pos, vel, radius, outlet_z, outlet_radius, g=9.81) -> bool:
     return bool(np.any(beside & high & (speed < 0.1 * np.sqrt(2.0 * g * r))))
 
 
-def pour_until_touch(sc, outlet_z, outlet_radius, max_steps, progress=None, chunk=500):
-    """Run the pour until the pile touches the funnel (:func:`touches_outlet`, checked every
-    ``chunk`` steps) or ``max_steps``; returns (steps, time of the touch [s] or None)."""
+def run_until(sc, max_steps, stop, progress=None, chunk=500, min_steps=0):
+    """Run ``sc`` in chunks of ``chunk`` steps until ``stop(sc)`` holds (asked after each chunk,
+    once ``min_steps`` are done) or ``max_steps``; returns (steps run, whether it stopped)."""
     done = 0
-    g = float(np.linalg.norm(sc.gravity))
     while done < max_steps:
         k = min(chunk, max_steps - done)
         sc.run(k)
         done += k
         if progress:
             progress(done)
-        if touches_outlet(sc.pos, sc.vel, sc.radius, outlet_z, outlet_radius, g):
-            return done, sc.time_s
-    return done, None
+        if done >= min_steps and stop(sc):
+            return done, True
+    return done, False
+
+
+def pour_until_touch(sc, outlet_z, outlet_radius, max_steps, progress=None, chunk=500):
+    """Run the pour until the pile touches the funnel (:func:`touches_outlet`, checked every
+    ``chunk`` steps) or ``max_steps``; returns (steps, time of the touch [s] or None)."""
+    g = float(np.linalg.norm(sc.gravity))
+    done, touched = run_until(sc, max_steps, lambda s: touches_outlet(s.pos, s.vel, s.radius, outlet_z,
+                                                                      outlet_radius, g), progress, chunk)
+    return done, (sc.time_s if touched else None)
 
 
 def settle_pile(sc, max_steps, progress=None, chunk=1000, min_steps=2000) -> int:
@@ -149,17 +157,11 @@ def settle_pile(sc, max_steps, progress=None, chunk=1000, min_steps=2000) -> int
     On speeds, not the kinetic energy: a grain on the floor may spin about its contact normal for
     ever (the contact law has no twisting resistance) and keep the energy up while nothing moves."""
     v_rest = 0.02 * math.sqrt(2.0 * float(np.linalg.norm(sc.gravity)) * float(sc.radius.min()))
-    done = 0
-    while done < max_steps:
-        k = min(chunk, max_steps - done)
-        sc.run(k)
-        done += k
-        if progress:
-            progress(done)
-        free = ~sc.lost
-        if done >= min_steps and (not free.any() or np.linalg.norm(sc.vel[free], axis=1).max() < v_rest):
-            break
-    return done
+
+    def at_rest(s):
+        free = ~s.lost
+        return not free.any() or np.linalg.norm(s.vel[free], axis=1).max() < v_rest
+    return run_until(sc, max_steps, at_rest, progress, chunk, min_steps)[0]
 
 
 def run_repose(cfg: dict, out: Path, case_path=None, force=False, progress=True) -> dict:

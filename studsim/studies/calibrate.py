@@ -150,13 +150,16 @@ def _plot_rolling(out, res):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 4))
-    t = [r for r in res["table"] if r["mean_deg"] is not None]
-    x = [r["rolling_friction"] for r in t]
-    ax.errorbar(x, [r["mean_deg"] for r in t], yerr=[r["se_deg"] or 0.0 for r in t], fmt="o-", capsize=3,
-                label=f"{res['metric']} angle, mean ± SE")
-    for r in res["runs"]:
-        if r[res["angle_key"]] is not None:
-            ax.plot(r["rolling_friction"], r[res["angle_key"]], ".", color="C0", alpha=0.5)
+    shown = res.get("by_metric") or {res["metric"]: res}
+    for c, (metric, r_m) in enumerate(shown.items()):
+        t = [r for r in r_m["table"] if r["mean_deg"] is not None]
+        ax.errorbar([r["rolling_friction"] for r in t], [r["mean_deg"] for r in t],
+                    yerr=[r["se_deg"] or 0.0 for r in t], fmt="o-" if metric == res["metric"] else "s--",
+                    color=f"C{c}", capsize=3, label=f"{metric} angle, mean ± SE" +
+                    (" (calibrated on)" if metric == res["metric"] else ""))
+        for r in res["runs"]:
+            if r[r_m["angle_key"]] is not None:
+                ax.plot(r["rolling_friction"], r[r_m["angle_key"]], ".", color=f"C{c}", alpha=0.5)
     ax.axhspan(37.2, 38.8, color="0.85", label="lab, Table 3.2")
     ax.axhline(res["target_angle_deg"], color="k", ls=":")
     if res["rolling_friction"] is not None:
