@@ -373,7 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", help="output folder (default: <case>/calibration)")
     c.add_argument("--repose", metavar="CASE", help="first calibrate the rolling resistance on this funnel case "
                    "(protocol.kind = \"angle-of-repose\"), then the density with it")
-    c.add_argument("--rolling", type=_floats("--rolling"), default=[0.1, 0.2, 0.3, 0.4],
+    c.add_argument("--rolling", type=_floats("--rolling"), default=[0.1, 0.15, 0.2],
                    help="rolling-friction coefficients to run the funnel case at, comma-separated")
     c.add_argument("--target-angle", type=float, default=None,
                    help="angle of repose to meet [deg] (default: Table 3.2's mean, 38.03)")

@@ -8,12 +8,15 @@ height) and the pile settles.
 The angle is measured as the thesis measured it: the pile height and the base diameter
 from tangent lines to the base along two perpendicular directions, averaged
 (angle = atan(2 H / D)); spheres that rolled away from the pile (not connected to it
-through contacts) are ignored, as a person drawing tangent lines would.
+through contacts) are ignored, as a person drawing tangent lines would.  Beside it, the
+flank's fitted slope (:func:`flank_angle`), which does not depend on the outlet's width
+(docs/validation/angle-of-repose.md).
 """
 from __future__ import annotations
 
 import math
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -94,11 +97,9 @@ def flank_angle(pos, radius, members, outlet_z=np.inf, sectors: int = 8, band=(0
     sec = np.minimum(((phi + math.pi) / (2 * math.pi) * sectors).astype(int), sectors - 1)
     top = np.full((ring.max() + 1, sectors), np.nan)
     np.fmax.at(top, (ring, sec), p[:, 2] + r)
-    with np.errstate(all="ignore"):
-        import warnings
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            z = np.nanmedian(top, axis=1)
+    with warnings.catch_warnings():  # a ring with no sphere in any sector: its median is NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        z = np.nanmedian(top, axis=1)
     x = (np.arange(len(z)) + 0.5) * w
     h = float(np.nanmax(z))
     sel = np.isfinite(z) & (z >= band[0] * h) & (z <= band[1] * h)

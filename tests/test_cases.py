@@ -285,6 +285,11 @@ def test_calibrate_rolling_refuses_a_stud_case(tmp_path, capsys):
             "--rolling", "0.1,0.2", "--out", str(tmp_path), "--quiet"]
     assert main(args) == 2
     assert "protocol.kind" in capsys.readouterr().err
+    # a coefficient out of range is named before any run
+    bad = ["calibrate", str(CASES / "infill-rotation"), "--repose", str(CASES / "angle-of-repose"),
+           "--rolling", "0.1,1.5", "--out", str(tmp_path), "--quiet"]
+    assert main(bad) == 2
+    assert "rolling_friction" in capsys.readouterr().err and not any(tmp_path.iterdir())
 
 
 def test_calibrate_smoke(tmp_path):

@@ -351,30 +351,32 @@ def test_removing_spheres_keeps_the_others_contact_history():
     def heap(x0, seed):
         return random_positions((x0 - 0.012, -0.012, 0.002), (x0 + 0.012, 0.012, 0.03), 0.002, 40, seed)
 
-    def scene():
+    def scene(pos=None, steps=4000):
         sc = Scene(damping=0.2)
         m = sc.add_material(FrictMat(3e6, 0.48, 2000.0, 38.0, rolling_friction=0.2))
         sc.add_wall(plane_mesh(2, 2, 0.2, 0.2), m, name="floor")
-        pa, pb = heap(-0.05, 1), heap(0.05, 2)
-        both = np.empty((80, 3))
-        both[0::2], both[1::2] = pa, pb  # interleaved: the renumbering matters
-        sc.add_spheres(both, 0.002, m)
+        if pos is None:
+            pa, pb = heap(-0.05, 1), heap(0.05, 2)
+            pos = np.empty((80, 3))
+            pos[0::2], pos[1::2] = pa, pb  # interleaved: the renumbering matters
+        sc.add_spheres(pos, 0.002, m)
         sc.set_time_step(0.2 * sc.rayleigh_time_step())
-        sc.run(4000)
+        sc.run(steps)
         return sc
 
     a, b = scene(), scene()
     assert np.array_equal(a.pos, b.pos)
     gone = np.arange(80) % 2 == 1
     b.remove_spheres(gone)
-    assert b.n_spheres == 40 and np.abs(b._pairs["c"][:, :3]).max() > 0  # shear history there
     a.run(300)
     b.run(300)
+    assert b.n_spheres == 40
     np.testing.assert_allclose(b.pos, a.pos[~gone], rtol=0, atol=1e-12)
     np.testing.assert_allclose(b.angvel, a.angvel[~gone], rtol=0, atol=1e-9)
-    # without the history the heap moves: the test can tell
+    # the same heap at rest but without its contacts' history (a new scene) moves: the test can tell
     c = scene()
     c.remove_spheres(gone)
-    c._pairs, c._slots = None, None
-    c.run(300)
-    assert np.abs(c.pos - a.pos[~gone]).max() > 1e-9
+    fresh = scene(c.pos.copy(), 0)
+    fresh.vel[:], fresh.angvel[:] = c.vel, c.angvel
+    fresh.run(300)
+    assert np.abs(fresh.pos - a.pos[~gone]).max() > 1e-9

@@ -82,6 +82,8 @@ def calibrate_rolling(repose_case, rolling, target_deg=None, seeds=(1,), sets=()
     if len(set(rolling)) < 2:
         raise UserError(f"--rolling: need at least two different rolling-friction values, got {list(rolling)}")
     cfg, path = load_case(repose_case, sets)
+    for mu in rolling:  # every value checked before any run
+        load_case(repose_case, [*sets, f"materials.infill.rolling_friction={mu}"])
     if cfg["protocol"]["kind"] != "angle-of-repose":
         raise UserError(f"{path}: key 'protocol.kind' = {cfg['protocol']['kind']!r}: the rolling calibration runs "
                         "the funnel test (\"angle-of-repose\")")
