@@ -301,12 +301,12 @@ def _run(scene, steps: int, governor=None):
         governor.run(scene, steps)
 
 
-def settle(scene, ke_per_sphere_J: float, max_steps: int, min_steps: int = 0, chunk: int = 500,
-           progress=None, governor=None) -> int:
-    """Run ``scene`` until its kinetic energy per sphere is below ``ke_per_sphere_J``
-    (checked every ``chunk`` steps, at least ``min_steps``), at most ``max_steps``;
-    ``governor`` (a :class:`dem.jit.ThreadGovernor`) picks each chunk's thread count.
-    Returns the steps run."""
+def run_until(scene, max_steps: int, stop, progress=None, chunk: int = 500, min_steps: int = 0,
+              governor=None):
+    """Run ``scene`` in chunks of ``chunk`` steps until ``stop(scene)`` holds (asked after each
+    chunk, once ``min_steps`` are done) or ``max_steps``; ``progress(steps_done)`` after each
+    chunk; ``governor`` (a :class:`dem.jit.ThreadGovernor`) picks each chunk's thread count.
+    Returns (steps run, whether ``stop`` held)."""
     done = 0
     while done < max_steps:
         k = min(chunk, max_steps - done)
@@ -314,9 +314,18 @@ def settle(scene, ke_per_sphere_J: float, max_steps: int, min_steps: int = 0, ch
         done += k
         if progress:
             progress(done)
-        if done >= min_steps and scene.kinetic_energy() / scene.n_spheres < ke_per_sphere_J:
-            break
-    return done
+        if done >= min_steps and stop(scene):
+            return done, True
+    return done, False
+
+
+def settle(scene, ke_per_sphere_J: float, max_steps: int, min_steps: int = 0, chunk: int = 500,
+           progress=None, governor=None) -> int:
+    """Run ``scene`` until its kinetic energy per sphere is below ``ke_per_sphere_J``
+    (checked every ``chunk`` steps, at least ``min_steps``), at most ``max_steps``
+    (:func:`run_until`).  Returns the steps run."""
+    return run_until(scene, max_steps, lambda s: s.kinetic_energy() / s.n_spheres < ke_per_sphere_J, progress,
+                     chunk, min_steps, governor)[0]
 
 
 def volume_below(pos, radius, z_m: float, floor_m: float = 0.0) -> float:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dem.packing import random_positions
+from dem.packing import random_positions, run_until
 from dem.scene import Scene
 from geometry.builders import floor_surface, funnel_surface
 
@@ -126,21 +126,6 @@ def touches_outlet(pos, vel, radius, outlet_z, outlet_radius, g=9.81) -> bool:
     beside = (rho - r >= outlet_radius) & (rho - r < outlet_radius + 4.0 * r)
     high = p[:, 2] + r >= outlet_z - 2.0 * r
     return bool(np.any(beside & high & (speed < 0.1 * np.sqrt(2.0 * g * r))))
-
-
-def run_until(sc, max_steps, stop, progress=None, chunk=500, min_steps=0):
-    """Run ``sc`` in chunks of ``chunk`` steps until ``stop(sc)`` holds (asked after each chunk,
-    once ``min_steps`` are done) or ``max_steps``; returns (steps run, whether it stopped)."""
-    done = 0
-    while done < max_steps:
-        k = min(chunk, max_steps - done)
-        sc.run(k)
-        done += k
-        if progress:
-            progress(done)
-        if done >= min_steps and stop(sc):
-            return done, True
-    return done, False
 
 
 def pour_until_touch(sc, outlet_z, outlet_radius, max_steps, progress=None, chunk=500):
