@@ -499,6 +499,40 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
 
 
 @inline
+def _release_wall_contact(on, fs, i, w):
+    """Contact (i, w) of a fibre node or segment with wall w is open: its shear history goes."""
+    if on[i, w]:
+        on[i, w] = 0
+        for dd in range(3):
+            fs[i, w, dd] = 0.0
+
+
+@inline
+def _fibre_wall_law(on, fs, nrm, i, w, px, py, pz, qx, qy, qz, d, un, vx, vy, vz, fmat, rf, mprop, wall_mat,
+                    wall_w, h):
+    """The Cundall-Strack law of contact (i, w) between a fibre point p (a node, or a point of a
+    segment) and its closest wall point q at distance d [m], overlap un = rf - d [m], relative
+    velocity v of the fibre point against the wall's [m/s]: the fibre-wall Ip2 stiffness and
+    friction (:func:`contact_properties`, fibre radius rf on both sides), no dashpot or rolling.
+    Updates the contact's history (on, shear force fs, normal nrm) and returns the force on the
+    wall (body 1) [N]; the fibre takes its opposite.  Shared by node and segment contacts, so
+    the two laws cannot drift apart."""
+    inv = 1.0 / d
+    nx, ny, nz = (px - qx) * inv, (py - qy) * inv, (pz - qz) * inv
+    kn, ks, tan_phi, _, _ = contact_properties(mprop, fmat, rf, wall_mat[w], rf)
+    w1x, w1y, w1z = wall_w[w, 0], wall_w[w, 1], wall_w[w, 2]
+    twist = 0.5 * h * (nx * w1x + ny * w1y + nz * w1z)
+    f1x, f1y, f1z, fsx, fsy, fsz, _, _, _ = frict_law(
+        on[i, w], fs[i, w, 0], fs[i, w, 1], fs[i, w, 2], 0.0, 0.0, 0.0,
+        nrm[i, w, 0], nrm[i, w, 1], nrm[i, w, 2], nx, ny, nz, twist, un, kn, ks, tan_phi, 0.0, 0.0,
+        0.0, rf, vx, vy, vz, w1x, w1y, w1z, h)
+    fs[i, w, 0], fs[i, w, 1], fs[i, w, 2] = fsx, fsy, fsz
+    nrm[i, w, 0], nrm[i, w, 1], nrm[i, w, 2] = nx, ny, nz
+    on[i, w] = 1
+    return f1x, f1y, f1z
+
+
+@inline
 def _node_walls(g, a, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twall, wall_mat, wall_w,
                 nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt, lo_s, up_s, sw_on, sw_q):
     """Contacts of fibre node g (row a of the tuft's F) with each wall: the closest point
@@ -536,28 +570,14 @@ def _node_walls(g, a, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twa
                                              + (sw_q[ss, w, 2] - bqz) ** 2) < rf * rf:
                 same = True
         if bt < 0 or un <= 0.0 or d <= 1e-12 * rf or same:
-            if fw_on[g, w]:
-                fw_on[g, w] = 0
-                for dd in range(3):
-                    fw_fs[g, w, dd] = 0.0
+            _release_wall_contact(fw_on, fw_fs, g, w)
             continue
-        inv = 1.0 / d
-        nx, ny, nz = (px - bqx) * inv, (py - bqy) * inv, (pz - bqz) * inv
-        mw = wall_mat[w]
-        kn, ks, tan_phi, _, _ = contact_properties(mprop, fmat, rf, mw, rf)
-        w1x, w1y, w1z = wall_w[w, 0], wall_w[w, 1], wall_w[w, 2]
-        twist = 0.5 * h * (nx * w1x + ny * w1y + nz * w1z)
         ia, ib, ic = tris[bt, 0], tris[bt, 1], tris[bt, 2]
         vx = v[g, 0] - (bwa * vv[ia, 0] + bwb * vv[ib, 0] + bwc * vv[ic, 0])
         vy = v[g, 1] - (bwa * vv[ia, 1] + bwb * vv[ib, 1] + bwc * vv[ic, 1])
         vz = v[g, 2] - (bwa * vv[ia, 2] + bwb * vv[ib, 2] + bwc * vv[ic, 2])
-        f1x, f1y, f1z, fsx, fsy, fsz, _, _, _ = frict_law(
-            fw_on[g, w], fw_fs[g, w, 0], fw_fs[g, w, 1], fw_fs[g, w, 2], 0.0, 0.0, 0.0,
-            fw_n[g, w, 0], fw_n[g, w, 1], fw_n[g, w, 2], nx, ny, nz, twist, un, kn, ks, tan_phi, 0.0, 0.0,
-            0.0, rf, vx, vy, vz, w1x, w1y, w1z, h)
-        fw_fs[g, w, 0], fw_fs[g, w, 1], fw_fs[g, w, 2] = fsx, fsy, fsz
-        fw_n[g, w, 0], fw_n[g, w, 1], fw_n[g, w, 2] = nx, ny, nz
-        fw_on[g, w] = 1
+        f1x, f1y, f1z = _fibre_wall_law(fw_on, fw_fs, fw_n, g, w, px, py, pz, bqx, bqy, bqz, d, un, vx, vy, vz,
+                                        fmat, rf, mprop, wall_mat, wall_w, h)
         F[a, 0] -= f1x
         F[a, 1] -= f1y
         F[a, 2] -= f1z
@@ -616,32 +636,18 @@ def _segment_walls(s, n0, F, tau, h, n_sub, x, v, seg_a, seg_b, seg_prev, fmat, 
                                                       + (sw_q[lower, w, 2] - bqz) ** 2) < rf * rf
         # a piercing segment (d = 0) has no normal: its nodes' contacts push it back
         if bt < 0 or un <= 0.0 or d <= 1e-12 * rf or bs <= 0.0 or bs >= 1.0 or same:
-            if sw_on[s, w]:
-                sw_on[s, w] = 0
-                for dd in range(3):
-                    sw_fs[s, w, dd] = 0.0
+            _release_wall_contact(sw_on, sw_fs, s, w)
             continue
         px = ax_ + bs * (bx_ - ax_)
         py = ay_ + bs * (by_ - ay_)
         pz = az_ + bs * (bz_ - az_)
-        inv = 1.0 / d
-        nx, ny, nz = (px - bqx) * inv, (py - bqy) * inv, (pz - bqz) * inv
-        mw = wall_mat[w]
-        kn, ks, tan_phi, _, _ = contact_properties(mprop, fmat, rf, mw, rf)
-        w1x, w1y, w1z = wall_w[w, 0], wall_w[w, 1], wall_w[w, 2]
-        twist = 0.5 * h * (nx * w1x + ny * w1y + nz * w1z)
         ia, ib, ic = tris[bt, 0], tris[bt, 1], tris[bt, 2]
         wa_, wb_ = 1.0 - bs, bs
         vx = wa_ * v[a, 0] + wb_ * v[b, 0] - (bwa * vv[ia, 0] + bwb * vv[ib, 0] + bwc * vv[ic, 0])
         vy = wa_ * v[a, 1] + wb_ * v[b, 1] - (bwa * vv[ia, 1] + bwb * vv[ib, 1] + bwc * vv[ic, 1])
         vz = wa_ * v[a, 2] + wb_ * v[b, 2] - (bwa * vv[ia, 2] + bwb * vv[ib, 2] + bwc * vv[ic, 2])
-        f1x, f1y, f1z, fsx, fsy, fsz, _, _, _ = frict_law(
-            sw_on[s, w], sw_fs[s, w, 0], sw_fs[s, w, 1], sw_fs[s, w, 2], 0.0, 0.0, 0.0,
-            sw_n[s, w, 0], sw_n[s, w, 1], sw_n[s, w, 2], nx, ny, nz, twist, un, kn, ks, tan_phi, 0.0, 0.0,
-            0.0, rf, vx, vy, vz, w1x, w1y, w1z, h)
-        sw_fs[s, w, 0], sw_fs[s, w, 1], sw_fs[s, w, 2] = fsx, fsy, fsz
-        sw_n[s, w, 0], sw_n[s, w, 1], sw_n[s, w, 2] = nx, ny, nz
-        sw_on[s, w] = 1
+        f1x, f1y, f1z = _fibre_wall_law(sw_on, sw_fs, sw_n, s, w, px, py, pz, bqx, bqy, bqz, d, un, vx, vy, vz,
+                                        fmat, rf, mprop, wall_mat, wall_w, h)
         F[a - n0, 0] -= wa_ * f1x
         F[a - n0, 1] -= wa_ * f1y
         F[a - n0, 2] -= wa_ * f1z
