@@ -166,3 +166,28 @@ def closest_segment_triangle(px, py, pz, qx, qy, qz, ax, ay, az, bx, by, bz, cx,
             else:
                 bwa, bwb, bwc = t, 0.0, 1.0 - t
     return best_s, bxx, byy, bzz, bwa, bwb, bwc, best
+
+
+@inline
+def segment_beyond_triangle(px, py, pz, qx, qy, qz, ax, ay, az, bx, by, bz, cx, cy, cz, r):
+    """True where the segment p q (a point where p = q) is certainly farther than r from the
+    triangle abc: the boxes of the two, the segment's grown by r, do not meet, or both end
+    points lie on one side of the triangle's plane farther than r from it.  A cheap test
+    that lets the exact closest points (:func:`closest_point_triangle`,
+    :func:`closest_segment_triangle`) skip the candidates a contact of range r cannot reach.
+    False means "maybe within r".  The test is conservative by a relative 1e-9 on r (and
+    never rejects a degenerate triangle), so rounding cannot reject a triangle within r."""
+    rr = r * (1.0 + 1e-9)
+    if min(ax, bx, cx) > max(px, qx) + rr or max(ax, bx, cx) < min(px, qx) - rr:
+        return True
+    if min(ay, by, cy) > max(py, qy) + rr or max(ay, by, cy) < min(py, qy) - rr:
+        return True
+    if min(az, bz, cz) > max(pz, qz) + rr or max(az, bz, cz) < min(pz, qz) - rr:
+        return True
+    e1x, e1y, e1z = bx - ax, by - ay, bz - az
+    e2x, e2y, e2z = cx - ax, cy - ay, cz - az
+    nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+    da = (px - ax) * nx + (py - ay) * ny + (pz - az) * nz
+    db = (qx - ax) * nx + (qy - ay) * ny + (qz - az) * nz
+    lim = rr * rr * (nx * nx + ny * ny + nz * nz)
+    return da * db > 0.0 and da * da > lim and db * db > lim

@@ -58,7 +58,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .contact_geometry import closest_point_triangle, closest_segment_triangle, closest_segments
+from .contact_geometry import closest_point_triangle, closest_segment_triangle, closest_segments, \
+    segment_beyond_triangle
 from .contact_law import frict_law
 from .contact_physics import contact_properties, dashpot
 from .jit import inline, kernel, prange
@@ -552,10 +553,15 @@ def _node_walls(g, a, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twa
             if twall[t] != w:
                 continue
             ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
-            qx, qy, qz, f, wa, wb, wc = closest_point_triangle(
-                px, py, pz, xv[ia, 0] + tau * vv[ia, 0], xv[ia, 1] + tau * vv[ia, 1], xv[ia, 2] + tau * vv[ia, 2],
-                xv[ib, 0] + tau * vv[ib, 0], xv[ib, 1] + tau * vv[ib, 1], xv[ib, 2] + tau * vv[ib, 2],
-                xv[ic, 0] + tau * vv[ic, 0], xv[ic, 1] + tau * vv[ic, 1], xv[ic, 2] + tau * vv[ic, 2])
+            tax, tay, taz = xv[ia, 0] + tau * vv[ia, 0], xv[ia, 1] + tau * vv[ia, 1], xv[ia, 2] + tau * vv[ia, 2]
+            tbx, tby, tbz = xv[ib, 0] + tau * vv[ib, 0], xv[ib, 1] + tau * vv[ib, 1], xv[ib, 2] + tau * vv[ib, 2]
+            tcx, tcy, tcz = xv[ic, 0] + tau * vv[ic, 0], xv[ic, 1] + tau * vv[ic, 1], xv[ic, 2] + tau * vv[ic, 2]
+            # a triangle beyond the contact's range cannot be the contact's (the closest one then
+            # is beyond it too, and no contact results): skip the exact test
+            if segment_beyond_triangle(px, py, pz, px, py, pz, tax, tay, taz, tbx, tby, tbz, tcx, tcy, tcz, rf):
+                continue
+            qx, qy, qz, f, wa, wb, wc = closest_point_triangle(px, py, pz, tax, tay, taz, tbx, tby, tbz,
+                                                               tcx, tcy, tcz)
             d2 = (px - qx) ** 2 + (py - qy) ** 2 + (pz - qz) ** 2
             if d2 < best:
                 best = d2
@@ -618,11 +624,15 @@ def _segment_walls(s, n0, F, tau, h, n_sub, x, v, seg_a, seg_b, seg_prev, fmat, 
                 if twall[t] != w:
                     continue
                 ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
+                tax, tay, taz = xv[ia, 0] + tau * vv[ia, 0], xv[ia, 1] + tau * vv[ia, 1], xv[ia, 2] + tau * vv[ia, 2]
+                tbx, tby, tbz = xv[ib, 0] + tau * vv[ib, 0], xv[ib, 1] + tau * vv[ib, 1], xv[ib, 2] + tau * vv[ib, 2]
+                tcx, tcy, tcz = xv[ic, 0] + tau * vv[ic, 0], xv[ic, 1] + tau * vv[ic, 1], xv[ic, 2] + tau * vv[ic, 2]
+                # as for the nodes: a triangle beyond the capsule's radius cannot hold its contact
+                if segment_beyond_triangle(ax_, ay_, az_, bx_, by_, bz_, tax, tay, taz, tbx, tby, tbz,
+                                           tcx, tcy, tcz, rf):
+                    continue
                 ss, qx, qy, qz, wa, wb, wc, d2 = closest_segment_triangle(
-                    ax_, ay_, az_, bx_, by_, bz_,
-                    xv[ia, 0] + tau * vv[ia, 0], xv[ia, 1] + tau * vv[ia, 1], xv[ia, 2] + tau * vv[ia, 2],
-                    xv[ib, 0] + tau * vv[ib, 0], xv[ib, 1] + tau * vv[ib, 1], xv[ib, 2] + tau * vv[ib, 2],
-                    xv[ic, 0] + tau * vv[ic, 0], xv[ic, 1] + tau * vv[ic, 1], xv[ic, 2] + tau * vv[ic, 2])
+                    ax_, ay_, az_, bx_, by_, bz_, tax, tay, taz, tbx, tby, tbz, tcx, tcy, tcz)
                 if d2 < best:
                     best = d2
                     bt = t

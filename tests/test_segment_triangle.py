@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from dem.contact_geometry import closest_point_triangle, closest_segment_triangle, closest_segments
+from dem.contact_geometry import closest_point_triangle, closest_segment_triangle, closest_segments, \
+    segment_beyond_triangle
 
 
 def _brute(p, q, a, b, c, n=1001):
@@ -64,3 +65,31 @@ def test_parallel_segment_above_a_face_and_segments():
     assert (s, t, d2) == pytest.approx((0.5, 0.5, 1.0))
     s, t, d2 = closest_segments(0, 0, 0, 1, 0, 0, 2, 0, 1, 3, 0, 1)  # parallel, apart along x
     assert d2 == pytest.approx(2.0) and s == 1.0 and t == 0.0
+
+
+def test_the_range_test_never_rejects_a_triangle_within_range():
+    """``segment_beyond_triangle`` lets the fibre-wall contacts skip candidates: over random
+    segments, points (p = q) and triangles, every rejected triangle is farther than r (the
+    exact distance), and the test rejects most of the far ones, which is what it is for."""
+    rng = np.random.default_rng(11)
+    far = rejected = 0
+    for i in range(4000):
+        a, b, c = rng.normal(size=(3, 3))
+        p = rng.normal(size=3) * 2.0
+        q = p if i % 2 else p + rng.normal(size=3) * 0.5
+        r = float(rng.uniform(0.05, 1.0))
+        d2 = closest_segment_triangle(*p, *q, *a, *b, *c)[-1]
+        beyond = segment_beyond_triangle(*p, *q, *a, *b, *c, r)
+        if beyond:
+            assert d2 > r * r
+        if d2 > 4 * r * r:
+            far += 1
+            rejected += beyond
+    assert far > 1000 and rejected > 0.5 * far
+    # at the edge of the range: a point r above the face's centroid is kept, one just beyond it is not
+    a, b, c = np.array([0.0, 0, 0]), np.array([1.0, 0, 0]), np.array([0.0, 1, 0])
+    m = (a + b + c) / 3
+    assert not segment_beyond_triangle(*(m + [0, 0, 0.3]), *(m + [0, 0, 0.3]), *a, *b, *c, 0.3)
+    assert segment_beyond_triangle(*(m + [0, 0, 0.3 + 1e-6]), *(m + [0, 0, 0.31]), *a, *b, *c, 0.3)
+    # a degenerate triangle (a point) is never rejected by its plane
+    assert not segment_beyond_triangle(0.0, 0.0, 0.1, 0.0, 0.0, 0.2, *a, *a, *a, 0.3)
