@@ -88,7 +88,7 @@ def cmd_run(args) -> int:
         print(f"{path}: angle of repose {s['angle_of_repose_deg']:.2f} deg by the lab's tangent lines (pile "
               f"{s['pile_height_m'] * 1e3:.1f} mm high, base {s['base_diameter_m'] * 1e3:.1f} mm), flank "
               f"{s['flank_angle_deg']:.2f} deg; lab 37.2-38.8 deg -> {out}"
-              + ("" if s["pile_reached_outlet"] else " (the pile did not reach the outlet: pour more spheres)"))
+              + repose_remark(s))
         return 0
     key = "average_torque_Nmm" if s["kind"] == "rotation" else "average_force_N"
     mkey = key.replace("average", "maximum")
@@ -486,5 +486,18 @@ def entry() -> None:
     end_process(main())
 
 
+def repose_remark(s: dict) -> str:
+    """Why a funnel run's pile stands below the outlet, where it does: the pour never reached
+    it (more spheres are needed), or the pile slumped once the funnel was emptied (the lab's
+    tangent-line angle then reads low; the flank's slope does not depend on the height)."""
+    if s["pile_reached_outlet"]:
+        return ""
+    if s.get("touched_outlet_at_s") is None:
+        return " (the pour never reached the outlet: pour more spheres)"
+    return (" (the pile touched the outlet, then slumped below it once the funnel was emptied: the tangent-line "
+            "angle reads low, the flank does not)")
+
+
 if __name__ == "__main__":
     entry()
+

@@ -205,6 +205,16 @@ def test_angle_of_repose_smoke(tmp_path):
     assert 0 < s["angle_of_repose_deg"] < 90 and s["lab_angles_deg"] == [38.8, 38.1, 37.2]
 
 
+def test_a_funnel_run_says_why_its_pile_stands_below_the_outlet():
+    """A pour that never reached the outlet needs more spheres; a pile that reached it and
+    slumped once the funnel was emptied does not, and the remark must not ask for them."""
+    from studsim.cli import repose_remark
+    assert repose_remark({"pile_reached_outlet": True, "touched_outlet_at_s": 7.0}) == ""
+    assert "pour more spheres" in repose_remark({"pile_reached_outlet": False, "touched_outlet_at_s": None})
+    slumped = repose_remark({"pile_reached_outlet": False, "touched_outlet_at_s": 7.4})
+    assert "slumped" in slumped and "pour more" not in slumped
+
+
 def test_repose_angle_of_a_known_cone():
     from studsim.repose_run import measure_angle, pile_cluster
     # spheres on a cone of 38 mm height and 95 mm base: the tangent-line method gives atan(2H/D)
