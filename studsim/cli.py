@@ -500,4 +500,3 @@ def repose_remark(s: dict) -> str:
 
 if __name__ == "__main__":
     entry()
-
