@@ -112,6 +112,26 @@ def test_independence_accepts_the_last_value_of_an_unbroken_run_of_passes(tmp_pa
     assert "**3**" in (tmp_path / "independence.md").read_text()
 
 
+def test_a_grass_only_ensemble_is_costed_by_its_fibre_node_substeps(tmp_path):
+    from studsim.studies.sweep import summary_metrics
+    # a grass-only run has no spheres: its work is the fibres' (free nodes x sub-steps x steps)
+    summary = {"spheres": 0, "steps": 1000, "grass": {"tufts": 6, "segments_per_tuft": 10, "substeps_per_step": 8}}
+    assert summary_metrics(summary)["fibre_node_substeps"] == 6 * 10 * 8 * 1000
+    assert "fibre_node_substeps" not in summary_metrics({"spheres": 100, "steps": 1000})
+    rows = []
+    for scaling, substeps in ((1.0, 80), (10.0, 25), (100.0, 8)):
+        for seed in (1, 2, 3):
+            rows.append({"variant": "", "grass.mass_scaling": scaling, "seed": seed, "average_torque_Nmm": 60.0 + seed,
+                         "spheres": 0, "steps": 1000, "wall_time_s": 5.0 * seed,
+                         "fibre_node_substeps": 60 * substeps * 1000})
+    cfg = {"key": "grass.mass_scaling", "reference": 1.0, "accept": "largest", "tolerance_percent": 5.0,
+           "metrics": ["average_torque_Nmm"]}
+    v = analyse(rows, cfg, tmp_path)["variants"][""]
+    assert [t["cost_ratio"] for t in v["table"]] == pytest.approx([1.0, 25 / 80, 8 / 80])
+    assert {t["cost_basis"] for t in v["table"]} == {"fibre node-substeps"}
+    assert "cost per run / reference (fibre node-substeps)" in (tmp_path / "independence.md").read_text()
+
+
 def test_independence_section_is_checked_against_the_grid(tmp_path):
     grid = {"bed.box_inside_m": [0.2123, 0.12]}
     assert settings("s.toml", {"reference": 0.2123, "accept": "smallest"}, grid)["key"] == "bed.box_inside_m"

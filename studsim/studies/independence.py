@@ -167,6 +167,7 @@ def _analyse(rows: list[dict], cfg: dict, out: Path, tag: str) -> dict:
                    "spheres_mean": float(np.mean([r.get("spheres") or 0 for r in rs])),
                    "steps_mean": float(np.mean([r.get("steps") or 0 for r in rs])),
                    "particle_steps_per_ensemble": float(np.sum(ps)),
+                   "fibre_node_substeps_per_ensemble": float(np.sum([r.get("fibre_node_substeps") or 0 for r in rs])),
                    "wall_time_per_ensemble_s": float(np.sum([r.get("wall_time_s") or 0 for r in rs])),
                    "metrics": {m: compare(col(rs, m), col(groups[ref], m), tol) for m in cfg["metrics"]}}
             decide = [row["metrics"][m] for m in cfg.get("accept_on", cfg["metrics"])]
@@ -174,10 +175,17 @@ def _analyse(rows: list[dict], cfg: dict, out: Path, tag: str) -> dict:
             row["passes_tolerance"] = v == ref or all(c["within_2se"] and c["within_tolerance"] for c in decide)
             table.append(row)
         ref_row = next(t for t in table if t["value"] == ref)
+        # the cost's measure: the spheres' work where the reference has spheres, else the
+        # grass's (a grass-only case), else the wall time (noisy: the host's load enters it)
+        basis = next((b for b in ("particle_steps_per_ensemble", "fibre_node_substeps_per_ensemble",
+                                  "wall_time_per_ensemble_s") if ref_row[b] > 0), None)
         for t in table:  # per run: ensembles of a sweep that is still running differ in size
-            per_run = t["particle_steps_per_ensemble"] / t["n"]
-            ref_per_run = ref_row["particle_steps_per_ensemble"] / ref_row["n"]
-            t["cost_ratio"] = per_run / ref_per_run if ref_per_run else float("nan")
+            per_run = t[basis] / t["n"] if basis else float("nan")
+            ref_per_run = ref_row[basis] / ref_row["n"] if basis else float("nan")
+            t["cost_ratio"] = per_run / ref_per_run if basis else float("nan")
+            t["cost_basis"] = {"particle_steps_per_ensemble": "particle-steps",
+                               "fibre_node_substeps_per_ensemble": "fibre node-substeps",
+                               "wall_time_per_ensemble_s": "wall time"}.get(basis, "-")
         order = [t for t in table if (t["value"] > ref if cfg["accept"] == "largest" else t["value"] < ref)]
         order.sort(key=lambda t: t["value"], reverse=cfg["accept"] == "smallest")
         accepted = accepted_tol = ref
@@ -224,13 +232,18 @@ def markdown(res: dict, metrics) -> str:
                              f"{_fmt(c['paired_difference'])} +- {_fmt(c['paired_difference_se'], 2)} | "
                              f"{'yes' if c['within_2se'] else 'NO'} | {'yes' if c['within_tolerance'] else 'no'} | "
                              f"{'yes' if c['resolves_tolerance'] else 'no'} |")
-        lines += ["", "| value | pass | pass tol | spheres | steps | particle-steps per ensemble | cost per run / reference | "
-                  "wall time per ensemble [s] |", "|---|---|---|---|---|---|---|---|"]
+        fibres = any(t.get("fibre_node_substeps_per_ensemble", 0) > 0 for t in v["table"])
+        basis = v["table"][0].get("cost_basis", "particle-steps") if v["table"] else "-"
+        lines += ["", "| value | pass | pass tol | spheres | steps | particle-steps per ensemble | "
+                  + ("fibre node-substeps per ensemble | " if fibres else "")
+                  + f"cost per run / reference ({basis}) | wall time per ensemble [s] |",
+                  "|---|---|---|---|---|---|" + ("---|" if fibres else "") + "---|---|"]
         for t in v["table"]:
             lines.append(f"| {t['value']:g} | {'yes' if t['passes'] else 'NO'} | "
                          f"{'yes' if t['passes_tolerance'] else 'no'} | {t['spheres_mean']:.0f} | "
-                         f"{t['steps_mean']:.0f} | {t['particle_steps_per_ensemble']:.3g} | {t['cost_ratio']:.3f} | "
-                         f"{t['wall_time_per_ensemble_s']:.0f} |")
+                         f"{t['steps_mean']:.0f} | {t['particle_steps_per_ensemble']:.3g} | "
+                         + (f"{t.get('fibre_node_substeps_per_ensemble', 0):.3g} | " if fibres else "")
+                         + f"{t['cost_ratio']:.3f} | {t['wall_time_per_ensemble_s']:.0f} |")
         lines += ["", f"Accepted ({res['accept']} value whose ensembles stay within 2 SE, all nearer values too): "
                   f"**{v['accepted']:g}**; within 2 SE and {tol:g} %: **{v['accepted_within_tolerance']:g}**.", ""]
     return "\n".join(lines) + "\n"

@@ -263,8 +263,15 @@ def _can_resume(out: Path, cfg: dict) -> bool:
 
 def summary_metrics(summary: dict) -> dict:
     """A run's table columns from its ``summary.json``: the METRICS, the angle of repose of a
-    funnel run, and the grain set's median diameter and smallest radius [mm]."""
+    funnel run, the grain set's median diameter and smallest radius [mm], and the fibre
+    node-substeps of a run with flexible grass (the free nodes, tufts x segments, x the fibre
+    sub-steps a step x the steps: the grass's share of the work, which particle-steps do not
+    count)."""
     m = {k: summary.get(k) for k in METRICS}
+    gr = summary.get("grass") or {}
+    if gr.get("tufts") and gr.get("segments_per_tuft") and gr.get("substeps_per_step") and summary.get("steps"):
+        m["fibre_node_substeps"] = (float(gr["tufts"]) * float(gr["segments_per_tuft"])
+                                    * float(gr["substeps_per_step"]) * float(summary["steps"]))
     if "angle_of_repose_deg" in summary:
         m["angle_of_repose_deg"] = summary["angle_of_repose_deg"]
     g = summary.get("grains") or {}
