@@ -921,7 +921,9 @@ def advance(n_steps, ctl, sph, mprop, walls, pairs, slots, rec, fib_slots, fib):
     done = 0
     stale = False
     rolling, plain = law_flags(mprop)
-    has_fib = False
+    # False, but not the literal: typed bool either way, so that phase_spheres is compiled
+    # once for scenes with and without tufts (a grass case builds its bed without them)
+    has_fib = n_steps < 0
     if fib is not None:
         has_fib = fib.arrays[0].shape[0] > 0
     for step in range(n_steps):

@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import engine, neighbors
+from . import engine, neighbors, precompile
 from .fibres import FWALL_LEN, empty_tuft_pairs, empty_wall_slots
 from .contact_physics import WALL_RADIUS_FACTOR, material_table
 from .materials import FrictMat, contact_stiffness, critical_time_step, rayleigh_time_step
@@ -596,6 +596,11 @@ class Scene:
             if not self._lists_ok:
                 self._rebuild()
             v = self._views(ctl, mass, inertia, mprop, fib, fib_par)
+            if precompile.helper_running():
+                # a first run: a helper process compiles some of the phase kernels; compile the
+                # others here meanwhile, then wait for it, so that advance finds them cached
+                precompile.compile_while_helping(self._phase_signatures(v, rec_f, rec_t, rec_c),
+                                                 self.fibres is not None)
             # no tufts: None, so that the kernel compiled for this scene has no fibre step
             k, stale = engine.advance(min(n_steps - done, chunk_steps), v.ctl, v.spheres, v.mprop, v.walls, v.pairs,
                                       v.slots, engine.StepRecords(rec_f[done:], rec_t[done:], rec_c[done:],
@@ -613,6 +618,87 @@ class Scene:
         self.time_s = t0 + n_steps * self.dt
         time = t0 + self.dt * np.arange(1, n_steps + 1)
         return Records(time, rec_f[:, :nw], rec_t[:, :nw], rec_c)
+
+    def _phase_signatures(self, v, rec_f, rec_t, rec_c) -> dict:
+        """The Numba argument types with which :func:`dem.engine.advance`, called with the views
+        ``v`` and these records, calls its phase kernels: {kernel name: tuple of types}."""
+        from numba import typeof
+        b, i = typeof(True), typeof(0)
+        rec = engine.StepRecords(rec_f, rec_t, rec_c, self.vertex_force_sum)
+        disp2 = np.zeros(len(self.pos))
+        return {"phase_pairs": (typeof(v.ctl.dt), typeof(v.spheres), typeof(v.mprop), b, typeof(v.pairs),
+                                typeof(v.walls)),
+                "phase_spheres": (typeof(v.ctl), typeof(v.spheres), typeof(v.mprop), typeof(v.walls),
+                                  typeof(v.pairs), typeof(v.slots), b, b, typeof(disp2), typeof(v.fibres.slots), b),
+                "phase_walls": (i, typeof(v.walls), typeof(v.slots), typeof(rec), b),
+                "lists_stale": (typeof(0.0), typeof(disp2), typeof(v.walls.xv), typeof(v.walls.xv_build),
+                                typeof(v.walls.vv), typeof(v.ctl.dt), typeof(v.ctl.skin)),
+                "update_wall_poses": (typeof(v.ctl.dt), typeof(v.walls.R), typeof(v.walls.t), typeof(v.walls.p),
+                                      typeof(v.walls.v), typeof(v.walls.w)),
+                "_fibre_substeps": (typeof(v.ctl.dt), typeof(v.ctl.gravity), typeof(v.fibres),
+                                    *(typeof(getattr(v.spheres, f)) for f in ("pos", "vel", "angvel", "radius",
+                                                                              "mass", "mat")),
+                                    typeof(v.mprop), *(typeof(getattr(v.walls, f)) for f in ("xv", "vv", "tris",
+                                                                                             "twall", "mat", "w")))}
+
+    def phase_signatures(self) -> dict:
+        """{kernel name: Numba argument types} of the phase kernels that :meth:`run` calls
+        (through :func:`dem.engine.advance`) on this scene.  Lists not built yet are stood in
+        for by empty ones of the same kinds, built without a kernel (so that the compile-ahead
+        helper compiles no list builder: the run does that meanwhile); the scene is left as
+        it was."""
+        if self._walls_dirty:
+            self._build_walls()
+            self._lists_ok = False
+        saved = {k: getattr(self, k, None) for k in ("_pairs", "_slots", "_fslots", "_fwall", "_ftuft", "pos_build",
+                                                       "xv_build")}
+        if not self._lists_ok:
+            self._stand_in_lists()
+        self._ensure_force_arrays()
+        self.vertex_force_sum = np.zeros_like(self.xv)
+        nw = max(len(self.wall_names), 1)
+        ctl = engine.Controls(float(self.dt), self.gravity, float(self.damping), float(self.skin), False)
+        try:
+            v = self._views(ctl, self.mass, self.inertia, self.material_table(), *self._fibre_args())
+            return self._phase_signatures(v, np.zeros((1, nw, 3)), np.zeros((1, nw, 3)),
+                                          np.zeros((1, 2), np.int64))
+        finally:
+            for k, x in saved.items():
+                setattr(self, k, x)
+
+    def _stand_in_lists(self):
+        """Empty contact lists of the kinds :meth:`_rebuild` makes (for the argument types only)."""
+        from . import fibres as fb
+        n = self.n_spheres
+        z = np.zeros(0, np.int64)
+        self._pairs = dict(i=z, j=z.copy(), start=np.zeros(n + 1, np.int64), c=np.zeros((0, 8)),
+                           mr=np.zeros((0, 3)), on=np.zeros(0, np.uint8), tr_start=np.zeros(n + 1, np.int64),
+                           tr_pair=z.copy())
+        self._slots = dict(start=np.zeros(n + 1, np.int64), tri=z.copy(), fs=np.zeros((0, 3)), mr=np.zeros((0, 3)),
+                           n=np.zeros((0, 3)), on=np.zeros(0, np.uint8), q=np.zeros((0, 6)), d=np.zeros(0),
+                           feat=z.copy(), k=np.zeros((0, 2), np.int64), valid=np.zeros(0, np.uint8),
+                           f=np.zeros((0, 3)))
+        z3 = np.zeros((0, 3))
+        self._fslots = dict(seg=z.copy(), sph=z.copy(), fs=z3, mr=z3.copy(), n=z3.copy(), on=np.zeros(0, np.uint8),
+                            valid=z.copy(), f=z3.copy(), t=z3.copy(), tuft_start=np.zeros(1, np.int64),
+                            sph_start=np.zeros(n + 1, np.int64), sph_slot=z.copy(), x_build=z3.copy())
+        self.pos_build, self.xv_build = self.pos.copy(), self.xv.copy()
+        f = self.fibres
+        nwall = len(self.wall_names)
+        if f is None:
+            self._fwall, self._ftuft = fb.empty_wall_slots(0, nwall), fb.empty_tuft_pairs()
+        else:
+            seg_walls = f.wall_contact == "segments" and not f.rigid
+            self._fwall = fb.empty_wall_slots(len(f.x), nwall, f.n_segments if seg_walls else 0)
+            self._ftuft = fb.empty_tuft_pairs(f.n_tufts)
+
+    def compile_phase_kernels(self, names) -> None:
+        """Compile the named phase kernels of :mod:`dem.engine` for this scene's argument types
+        without running a step (from the Numba cache when it has them): what the compile-ahead
+        helper (:mod:`dem.precompile`) does for a first run."""
+        sigs = self.phase_signatures()
+        for name in names:
+            getattr(engine, name).compile(sigs[name])
 
     def _fibre_args(self):
         f = self.fibres

@@ -275,8 +275,10 @@ def place_studs(scene, cfg: dict, driver, bed_top_m: float):
 def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_after_steps):
     import numba
 
+    from dem import precompile
     from dem.jit import ThreadGovernor, set_threads
     t_start = time.perf_counter()
+    cold = precompile.start(fibres=cfg["grass"]["mode"] != "none") or precompile.cache_is_cold()
     if cfg["solver"]["threads"]:
         set_threads(cfg["solver"]["threads"])
     threads = numba.get_num_threads()
@@ -305,8 +307,9 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
             def build():
                 logger.info(f"building the bed: about {expected_kept_spheres(cfg):.0f} spheres {size} "
                             f"(bed.packing = {b['packing']!r}), then settling for at most "
-                            f"{cfg['solver']['settle_steps_max']} steps; a first run compiles the DEM kernels "
-                            "before that (about 2 minutes, cached after)")
+                            f"{cfg['solver']['settle_steps_max']} steps"
+                            + ("; this first run compiles the DEM kernels before that (1-2 minutes; cached "
+                               "after)" if cold else ""))
                 # a governor of its own: the bed's step rates are not the motion's
                 bed_gov = ThreadGovernor(threads) if gov is not None else None
                 try:

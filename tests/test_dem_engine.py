@@ -380,3 +380,41 @@ def test_removing_spheres_keeps_the_others_contact_history():
     fresh.vel[:], fresh.angvel[:] = c.vel, c.angvel
     fresh.run(300)
     assert np.abs(fresh.pos - a.pos[~gone]).max() > 1e-9
+
+
+@pytest.mark.parametrize("fibres", [False, True])
+def test_the_compile_ahead_helper_compiles_the_signatures_a_run_calls(fibres):
+    """The helper (dem.precompile) compiles its kernels for a tiny scene's argument types; a
+    first run gains only if those are the types advance calls the kernels with on any scene
+    of that kind, so the tiny scene, run a step, must have compiled exactly those."""
+    from dem import engine, precompile
+    sc = precompile.tiny_scene(fibres)
+    sigs = sc.phase_signatures()
+    sc.run(2)
+    ahead, own = precompile.SPLIT[fibres]
+    assert set(ahead) | set(own) <= set(sigs)
+    for name in (*ahead, *own):
+        assert sigs[name] in getattr(engine, name).signatures, name
+    # a real scene of the other size compiles no other signature
+    if not fibres:
+        big = Scene()
+        grain = big.add_material(RUBBER)
+        steel = big.add_material(STEEL)
+        big.add_spheres(random_positions((-0.02, -0.02, 0.005), (0.02, 0.02, 0.04), 0.004, 40, seed=1),
+                        np.full(40, 0.004), grain)
+        big.add_wall(plane_mesh(), steel, name="floor")
+        big.set_time_step(1e-5)
+        assert big.phase_signatures()["phase_spheres"] == sigs["phase_spheres"]
+
+
+def test_the_compile_ahead_helper_starts_only_on_a_cold_cache(monkeypatch):
+    from dem import precompile
+    monkeypatch.setenv("STUDSIM_COMPILE_AHEAD", "0")
+    assert not precompile.start() and not precompile.helper_running()
+    monkeypatch.setenv("STUDSIM_COMPILE_AHEAD", "1")
+    monkeypatch.setattr(precompile, "cache_is_cold", lambda: False)
+    assert not precompile.start() and not precompile.helper_running()
+    # a warm cache: a scene that has run finds its kernels there
+    monkeypatch.undo()
+    precompile.tiny_scene().run(1)
+    assert precompile.cache_is_cold() is False

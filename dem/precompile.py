@@ -1,0 +1,136 @@
+"""Compile ahead: a first run's DEM kernels compiled by two processes at once.
+
+Numba compiles in one thread, and a first run from an empty cache spends most of its first
+minutes there (``benchmarks/bench_compile.py``): the two parallel phase kernels of a step,
+``phase_spheres`` and ``phase_pairs``, take about two thirds of it, the list builders and
+the rest a third.  When the cache lacks the step's kernels and the process may use more
+than one CPU, :func:`start` launches a helper process (``python -m dem.precompile``) that
+builds a tiny scene of the same argument types and compiles its share of :data:`SPLIT`
+into the shared cache, while the run goes on compiling the list builders and, at its first
+step, its own share; it then waits for the helper, and ``engine.advance`` finds the helper's kernels
+in the cache (Numba checks the cache each time it compiles a signature).  Nothing about the
+results changes: the cached machine code is what the run would have compiled itself.
+
+If the helper fails or is slow, the run compiles what is missing itself (a helper still
+compiling after :data:`WAIT_S` is left to finish on its own).  ``STUDSIM_COMPILE_AHEAD=0``
+turns the helper off.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+import time
+
+logger = logging.getLogger("studsim")
+
+#: {scene with tufts: (compiled by the helper, compiled by the run meanwhile before it waits)}:
+#: the split that keeps the two processes about equally busy (the run also compiles the list
+#: builders first, and what is left of advance after)
+SPLIT = {False: (("phase_spheres", "phase_walls", "lists_stale", "update_wall_poses"), ("phase_pairs",)),
+         True: (("phase_spheres", "_fibre_substeps"), ("phase_pairs", "phase_walls", "lists_stale",
+                                                       "update_wall_poses"))}
+#: how long a run waits for the helper [s] before compiling the rest itself
+WAIT_S = 600.0
+
+_helper: subprocess.Popen | None = None
+_started_s = 0.0
+_fibres = False
+
+
+def _usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def cache_is_cold() -> bool:
+    """True when Numba's cache holds no machine code of ``engine.phase_spheres`` for this
+    version of the sources (a first run)."""
+    from . import engine
+    try:
+        return not engine.phase_spheres._cache._cache_file._load_index()
+    except Exception:  # an internal of Numba's moved: assume warm (no helper; never wrong)
+        return False
+
+
+def start(fibres: bool = False) -> bool:
+    """Launch the helper for a scene with tufts (``fibres``) or without when the cache is
+    cold, more than one CPU is usable and ``STUDSIM_COMPILE_AHEAD`` is not ``0``; returns
+    whether one runs."""
+    global _helper, _started_s, _fibres
+    if _helper is not None or os.environ.get("STUDSIM_COMPILE_AHEAD", "1") == "0":
+        return _helper is not None
+    if os.environ.get("NUMBA_DISABLE_JIT") == "1" or _usable_cpus() < 2 or not cache_is_cold():
+        return False
+    try:
+        _helper = subprocess.Popen([sys.executable, "-m", "dem.precompile", *(["--fibres"] if fibres else [])],
+                                   stdin=subprocess.DEVNULL,
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ))
+    except OSError:
+        _helper = None
+        return False
+    _started_s, _fibres = time.perf_counter(), bool(fibres)
+    logger.info("a first run: compiling the DEM kernels in two processes (a helper compiles "
+                f"{', '.join(SPLIT[_fibres][0])}; cached after)")
+    return True
+
+
+def helper_running() -> bool:
+    """Whether a helper launched by :func:`start` has not been waited for yet."""
+    return _helper is not None
+
+
+def compile_while_helping(signatures: dict, fibres: bool) -> None:
+    """Compile the run's share of :data:`SPLIT` for ``signatures`` ({kernel: argument
+    types}) of a scene with tufts (``fibres``) or without, then wait for the helper (at most
+    :data:`WAIT_S`); the helper's kernels then load from the cache.  A scene of the other
+    kind than the helper's compiles whatever the helper did not."""
+    global _helper
+    from . import engine
+    h, _helper = _helper, None
+    if h is None:
+        return
+    ahead, own = SPLIT[_fibres]
+    for name in own + (tuple(n for n in SPLIT[fibres][0] if n not in ahead) if fibres != _fibres else ()):
+        getattr(engine, name).compile(signatures[name])
+    try:
+        rc = h.wait(timeout=max(0.0, WAIT_S - (time.perf_counter() - _started_s)))
+    except subprocess.TimeoutExpired:
+        logger.info("the compile-ahead helper is still compiling: this run compiles its kernels itself")
+        return
+    if rc != 0:
+        logger.info(f"the compile-ahead helper ended with status {rc}: this run compiles its kernels itself")
+
+
+def tiny_scene(fibres: bool = False):
+    """Two spheres over a floor of two triangles, and with ``fibres`` a tuft: the argument
+    types of every scene of that kind (array kinds and dtypes do not depend on the sizes)."""
+    import numpy as np
+    from geometry.mesh import SurfaceMesh
+    from .fibres import FibreSet, FibreSpec
+    from .materials import FrictMat
+    from .scene import Scene
+    sc = Scene(gravity_m_s2=(0.0, 0.0, -9.81), damping=0.2)
+    grain = sc.add_material(FrictMat(young_Pa=3e6, poisson=0.48, density_kg_m3=1000.0, friction_deg=38.0))
+    steel = sc.add_material(FrictMat(young_Pa=200e9, poisson=0.3, density_kg_m3=8050.0, friction_deg=28.6))
+    sc.add_spheres(np.array([[0.0, 0.0, 0.004], [0.0075, 0.0, 0.004]]), np.full(2, 0.004), grain)
+    pts = np.array([[-0.05, -0.05, 0.0], [0.05, -0.05, 0.0], [0.05, 0.05, 0.0], [-0.05, 0.05, 0.0]])
+    sc.add_wall(SurfaceMesh(pts, np.array([[0, 1, 2], [0, 2, 3]]), np.zeros(2, np.int64)), steel, name="floor")
+    if fibres:
+        pe = sc.add_material(FrictMat(young_Pa=1e9, poisson=0.3, density_kg_m3=920.0, friction_deg=33.0))
+        sc.add_fibres(FibreSet([[0.02, 0.02, 0.0]], FibreSpec(segments=4), pe, damping=0.2, mass_scaling=100.0))
+    sc.set_time_step(1e-5)
+    return sc
+
+
+def main(argv=None) -> int:
+    fibres = "--fibres" in (sys.argv[1:] if argv is None else argv)
+    tiny_scene(fibres).compile_phase_kernels(SPLIT[fibres][0])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
