@@ -49,10 +49,15 @@ def _usable_cpus() -> int:
 def cache_is_cold() -> bool:
     """True when Numba's cache holds no machine code of ``engine.phase_spheres`` for this
     version of the sources (a first run)."""
+    from pathlib import Path
+
     from . import engine
     try:
-        return not engine.phase_spheres._cache._cache_file._load_index()
-    except Exception:  # an internal of Numba's moved: assume warm (no helper; never wrong)
+        # Numba names a kernel's cache index <module>.<name>-<line>.py<version>.nbi; the
+        # folder is this version's (dem/jit.py names it by a digest of the sources)
+        folder = engine.phase_spheres.stats.cache_path
+        return not any(Path(folder).glob("*.phase_spheres-*.nbi"))
+    except Exception:  # Numba's layout changed: assume warm (no helper; never wrong)
         return False
 
 
