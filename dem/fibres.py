@@ -603,7 +603,8 @@ def _segment_walls(s, n0, F, tau, h, n_sub, x, v, seg_a, seg_b, seg_prev, fmat, 
     across the fibre, which the node spheres of :func:`_node_walls` miss when it presses
     between them.  Where the closest point is a node (a face, or an edge at a node) the
     node's contact has it, so no contact is counted twice.  The candidates are the two
-    nodes' (built with a reach of half a segment more); the force on the fibre is split onto
+    nodes' (built with a reach of half a segment more; a triangle in both lists is tested
+    once); the force on the fibre is split onto
     the nodes by the linear weights of the point (force and moment conserved).  An edge next
     to a node, inside the bend, is closest to both segments there: the segments are taken
     in order and the lower one's contact (this sub-step, the same wall, its wall point within
@@ -619,10 +620,16 @@ def _segment_walls(s, n0, F, tau, h, n_sub, x, v, seg_a, seg_b, seg_prev, fmat, 
         bwa = bwb = bwc = 0.0
         for side in range(2):
             g = a if side == 0 else b
+            pa = nw_start[a]  # node b's triangles that node a's list holds were tested already
             for k in range(nw_start[g], nw_start[g + 1]):
                 t = nw_tri[k]
                 if twall[t] != w:
                     continue
+                if side == 1:  # both lists are in increasing triangle order: one merge walk
+                    while pa < nw_start[a + 1] and nw_tri[pa] < t:
+                        pa += 1
+                    if pa < nw_start[a + 1] and nw_tri[pa] == t:
+                        continue
                 ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
                 tax, tay, taz = xv[ia, 0] + tau * vv[ia, 0], xv[ia, 1] + tau * vv[ia, 1], xv[ia, 2] + tau * vv[ia, 2]
                 tbx, tby, tbz = xv[ib, 0] + tau * vv[ib, 0], xv[ib, 1] + tau * vv[ib, 1], xv[ib, 2] + tau * vv[ib, 2]
