@@ -6,8 +6,9 @@ plate.  The run is taken ``--warm-steps`` steps into the lowering (by default 15
 about 5 mm into the tufts, so that the segment and node contacts with the studs are busy) and
 left there as a checkpoint (``--state``: kept and reused, so that two checkouts time the same
 state); each round then resumes a copy of that checkpoint for ``--steps`` steps and times it.
-Prints steps/s and fibre node-substeps/s (nodes x sub-steps per step x steps / wall time) per
-round, and the min / median.
+Prints steps/s and fibre node-substeps/s (nodes x sub-steps per step x steps / wall time; every
+node stepped, the two fixed ones of each tuft included, so 12 a tuft of 10 segments, where a sweep's
+``fibre_node_substeps`` counts the free ones, 10) per round, and the min / median.
 
 To compare two versions of the code, time each on the same state, alternated, e.g.
 ``PYTHONPATH=../other python benchmarks/bench_grass.py --state /tmp/grass.npz`` and the same
