@@ -150,13 +150,17 @@ class FibreState(NamedTuple):
     (:meth:`dem.fibres.FibreSet.arrays`), ``par`` = (material id, radius [m], sub-steps per
     step, damping, skin [m], 1 / mass scaling, tuft-tuft contacts on), ``slots`` (the
     sphere-segment contact slots by tuft and their sphere CSR), ``wall`` (the node- and
-    segment-wall contacts), ``tufts`` (the tuft-tuft contact pairs)."""
+    segment-wall contacts), ``tufts`` (the tuft-tuft contact pairs), ``escapes`` (int64[3],
+    added to by each step: node sub-steps taken beyond the node's wall-candidate list, which
+    then scanned every triangle; steps with any; node sub-steps beyond the sphere-segment
+    lists' reach, counted only)."""
 
     arrays: tuple
     par: np.ndarray
     slots: tuple
     wall: tuple
     tufts: tuple
+    escapes: np.ndarray
 
 
 @inline
@@ -930,8 +934,16 @@ def advance(n_steps, ctl, sph, mprop, walls, pairs, slots, rec, fib_slots, fib):
         ncontact = phase_pairs(dt, sph, mprop, plain, pairs, walls)
         if fib is not None:
             if has_fib:
-                _fibre_substeps(dt, gravity, fib, pos, vel, angvel, radius, mass, mat, mprop,
-                                xv, vv, tris, twall, wall_mat, wall_w)
+                # the lists stay valid for a node while it has moved less than these since they
+                # were built (the walls' and the spheres' travel to this step's end taken off the
+                # skin); a node that snaps further within the step scans every triangle
+                budget_w = skin - _wall_moved(xv, xv_build, vv, dt)
+                budget_s = skin - _sphere_reach(pos, sph.pos_build, vel, dt)
+                ew, es = _fibre_substeps(dt, gravity, fib, pos, vel, angvel, radius, mass, mat, mprop,
+                                         xv, vv, tris, twall, wall_mat, wall_w, budget_w, budget_s)
+                fib.escapes[0] += ew
+                fib.escapes[1] += 1 if ew > 0 else 0
+                fib.escapes[2] += es
         dmax2 = phase_spheres(ctl, sph, mprop, walls, pairs, slots, rolling, step == n_steps - 1, disp2, fib_slots,
                               has_fib)
         # the counts are written here, in the serial kernel: written inside the parallel
@@ -958,19 +970,36 @@ def advance(n_steps, ctl, sph, mprop, walls, pairs, slots, rec, fib_slots, fib):
     return done, stale
 
 
+@inline
+def _sphere_reach(pos, pos_build, vel, dt):
+    """Largest sphere displacement since the lists' build plus that sphere's travel over the
+    coming step [m] (what the fibre sub-steps, which see the spheres at pos + vel tau, need)."""
+    best = 0.0
+    for i in range(pos.shape[0]):
+        d = math.sqrt((pos[i, 0] - pos_build[i, 0]) ** 2 + (pos[i, 1] - pos_build[i, 1]) ** 2
+                      + (pos[i, 2] - pos_build[i, 2]) ** 2)
+        d += math.sqrt(vel[i, 0] ** 2 + vel[i, 1] ** 2 + vel[i, 2] ** 2) * dt
+        if d > best:
+            best = d
+    return best
+
+
 @kernel
 def _fibre_substeps(dt, gravity, fib, pos, vel, angvel, radius, mass, mat, mprop, xv, vv, tris, twall, wall_mat,
-                    wall_w):
+                    wall_w, budget_w, budget_s):
     """One step's fibre sub-steps (:func:`dem.fibres.fibre_step`) with ``fib``'s parameters:
-    material, radius, sub-steps, damping, skin, 1 / mass scaling (``FibreState.par``)."""
+    material, radius, sub-steps, damping, skin, 1 / mass scaling (``FibreState.par``), and the
+    lists' validity budgets [m] (a node farther than ``budget_w`` from where the lists were
+    built scans every wall triangle; one beyond ``budget_s`` is counted); returns the two
+    counts of node sub-steps."""
     fib_par = fib.par
     fmat, frad, fsub, fdamp = int(fib_par[0]), fib_par[1], int(fib_par[2]), fib_par[3]
     fgrav = gravity * fib_par[5]  # the fibres' weight is the physical one when their inertia is scaled
     fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, sph_start, sph_slot, fx_build \
         = fib.slots
-    fibre_step(dt, fsub, fgrav, fdamp, fib.arrays, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
-               fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
-               xv, vv, tris, twall, wall_mat, wall_w, fib.wall, fib.tufts)
+    return fibre_step(dt, fsub, fgrav, fdamp, fib.arrays, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
+                      fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
+                      xv, vv, tris, twall, wall_mat, wall_w, fib.wall, fib.tufts, fx_build, budget_w, budget_s)
 
 
 @kernel

@@ -301,9 +301,11 @@ def segment_contact_owned(p, x, seg_a, seg_b, seg_prev, seg_next, s):
 @kernel(parallel=True)
 def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, radius, mass, mat, mprop,
                fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
-               xv, vv, tris, twall, wall_mat, wall_w, fwall, ftuft):
+               xv, vv, tris, twall, wall_mat, wall_w, fwall, ftuft, x_build, budget_w, budget_s):
     """Advance every tuft over one DEM step dt in ``n_sub`` leapfrog sub-steps, parallel
-    over tufts (each writes only its own nodes and contact slots).
+    over tufts (each writes only its own nodes and contact slots).  Returns two counts of
+    node sub-steps: those taken beyond the node's wall-candidate list, and beyond the
+    sphere-segment lists' reach (below).
 
     Contact slots are ordered by tuft (``fs_tuft_start``); at each sub-step a slot's sphere
     is at pos + vel tau (tau the time into the step).  ``fs_f``/``fs_t`` receive the
@@ -327,6 +329,17 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
     the DEM step, unstable: the contact's period, 1e-5 s for polyethylene, is shorter than
     the step).  Tufts that touch no other tuft are clusters of one.
     ``damping``: Cundall's non-viscous damping on the fibre nodes.
+
+    List validity within the step: the candidate lists hold every triangle (sphere) a node
+    can reach while the node has moved less than ``budget_w`` (``budget_s``) [m] from
+    ``x_build``, its position at the lists' build; the engine checks that only after the step,
+    and a tuft that snaps free of a stud edge moves its nodes by more than the skin within one
+    step (up to 1.8 mm against a 0.18 mm skin in a bare-fibre run,
+    ``benchmarks/fibre_inertia_probe.py``).  A node beyond ``budget_w`` at a sub-step
+    therefore tests every wall triangle (the same closest point as its list where the list
+    still holds, so nothing changes where no node escapes); the sphere-segment slots carry
+    their contact histories and cannot be rebuilt here, so a node beyond ``budget_s`` is
+    counted (the second count), and the lists are rebuilt after the step.
     """
     x, v, m, free, node_start, seg_a, seg_b, seg_l0, seg_ks, seg_prev, seg_next, seg_start, bend, bend_kb, \
         bend_start, ext = fib
@@ -337,12 +350,18 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
     tp_start, tp_seg, tp_oth, tp_fs, tp_n, tp_on, cl_start, cl_tuft = ftuft
     ncl = cl_start.shape[0] - 1
     h = dt / n_sub
+    bw2 = budget_w * budget_w if budget_w > 0.0 else -1.0
+    bs2 = budget_s * budget_s if budget_s > 0.0 else -1.0
+    with_spheres = pos.shape[0] > 0
+    esc_w = np.zeros(max(ncl, 1), np.int64)
+    esc_s = np.zeros(max(ncl, 1), np.int64)
     for k in prange(ncl):
         k0, k1 = cl_start[k], cl_start[k + 1]
         rows = 0
         for i in range(k0, k1):
             rows += node_start[cl_tuft[i] + 1] - node_start[cl_tuft[i]]
         F = np.zeros((rows, 3))
+        E = np.zeros(rows, np.bool_)  # the node is beyond its wall-candidate list this sub-step
         p = np.empty(3)
         for i in range(k0, k1):
             q = cl_tuft[i]
@@ -449,16 +468,28 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
                     fs_t[c, 0] += (a2 * (ny * f1z - nz * f1y) - mrx) * inv_n
                     fs_t[c, 1] += (a2 * (nz * f1x - nx * f1z) - mry) * inv_n
                     fs_t[c, 2] += (a2 * (nx * f1y - ny * f1x) - mrz) * inv_n
+                # where each node stands against its lists' reach
+                for g in range(n0, n1):
+                    d2 = (x[g, 0] - x_build[g, 0]) ** 2 + (x[g, 1] - x_build[g, 1]) ** 2 \
+                        + (x[g, 2] - x_build[g, 2]) ** 2
+                    beyond = free[g] and d2 >= bw2
+                    E[g - base] = beyond
+                    if beyond and n_walls > 0:
+                        esc_w[k] += 1
+                    if with_spheres and free[g] and d2 >= bs2:
+                        esc_s[k] += 1
                 # node-wall contacts at this sub-step
                 if n_walls > 0:
                     s0, ns = seg_start[q], seg_start[q + 1] - seg_start[q]
                     if seg_walls:
                         for s in range(s0, s0 + ns):
+                            esc_seg = E[seg_a[s] - base] | E[seg_b[s] - base]
                             _segment_walls(s, base, F, tau, h, n_sub, x, v, seg_a, seg_b, seg_prev, fmat, rf, mprop,
                                            xv, vv, tris, twall, wall_mat, wall_w, nw_start, nw_tri, sw_fs, sw_n, sw_on,
-                                           sw_f, sw_q, sw_tri, sw_wt, sw_s)
+                                           sw_f, sw_q, (sw_tri, sw_wt, sw_s), esc_seg)
                     for g in range(n0, n1):
-                        if free[g] and nw_start[g + 1] > nw_start[g]:
+                        esc_node = E[g - base]
+                        if free[g] and (esc_node or nw_start[g + 1] > nw_start[g]):
                             # the tuft's layout (ghost, root, free nodes): node n0 + j ends segment s0 + j - 2 and
                             # starts segment s0 + j - 1
                             j = g - n0
@@ -466,7 +497,7 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
                             up_s = s0 + j - 1 if seg_walls and 0 <= j - 1 < ns else -1
                             _node_walls(g, g - base, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twall,
                                         wall_mat, wall_w, nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri,
-                                        fw_wt, lo_s, up_s, sw_on, sw_q)
+                                        fw_wt, lo_s, up_s, (sw_on, sw_q), esc_node)
                 off += n1 - n0
             # tuft-tuft contacts: every tuft of the cluster at this sub-step (positions before any moves)
             if k1 - k0 > 1:
@@ -497,6 +528,7 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
                             v[g, d] += h * acc
                             x[g, d] += h * v[g, d]
                 off += n1 - n0
+    return esc_w.sum(), esc_s.sum()
 
 
 @inline
@@ -535,21 +567,24 @@ def _fibre_wall_law(on, fs, nrm, i, w, px, py, pz, qx, qy, qz, d, un, vx, vy, vz
 
 @inline
 def _node_walls(g, a, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twall, wall_mat, wall_w,
-                nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt, lo_s, up_s, sw_on, sw_q):
+                nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt, lo_s, up_s, sw_seen, esc):
     """Contacts of fibre node g (row a of the tuft's F) with each wall: the closest point
-    of the wall's candidate triangles, a sphere of radius rf there (wall = body 1).  Where
+    of the wall's candidate triangles (every triangle when ``esc``: the node has left its
+    list's reach), a sphere of radius rf there (wall = body 1).  Where
     one of the node's two segments (``lo_s``, ``up_s``; -1: none) touches the same wall at a
     point between its nodes within rf of this node's wall point, that is the same contact
     (an edge next to the node, seen from the node's sphere and from the segment): the
-    segment's, deeper, acts alone."""
+    segment's, deeper, acts alone.  ``sw_seen``: the segment contacts' (on, wall point)."""
+    sw_on, sw_q = sw_seen
     px, py, pz = x[g, 0], x[g, 1], x[g, 2]
     for w in range(fw_on.shape[1]):
         best = 1e300
         bt = -1
         bqx = bqy = bqz = 0.0
         bwa = bwb = bwc = 0.0
-        for k in range(nw_start[g], nw_start[g + 1]):
-            t = nw_tri[k]
+        k_lo, k_hi = (0, tris.shape[0]) if esc else (nw_start[g], nw_start[g + 1])
+        for k in range(k_lo, k_hi):
+            t = k if esc else nw_tri[k]
             if twall[t] != w:
                 continue
             ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
@@ -563,7 +598,9 @@ def _node_walls(g, a, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twa
             qx, qy, qz, f, wa, wb, wc = closest_point_triangle(px, py, pz, tax, tay, taz, tbx, tby, tbz,
                                                                tcx, tcy, tcz)
             d2 = (px - qx) ** 2 + (py - qy) ** 2 + (pz - qz) ** 2
-            if d2 < best:
+            # at a tie (an edge shared by two triangles) the lower triangle: the same contact
+            # whichever order the triangles were tested in (a list or every triangle)
+            if d2 < best or (d2 == best and t < bt):
                 best = d2
                 bt = t
                 bqx, bqy, bqz = qx, qy, qz
@@ -597,18 +634,21 @@ def _node_walls(g, a, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twa
 
 @inline
 def _segment_walls(s, n0, F, tau, h, n_sub, x, v, seg_a, seg_b, seg_prev, fmat, rf, mprop, xv, vv, tris, twall,
-                   wall_mat, wall_w, nw_start, nw_tri, sw_fs, sw_n, sw_on, sw_f, sw_q, sw_tri, sw_wt, sw_s):
+                   wall_mat, wall_w, nw_start, nw_tri, sw_fs, sw_n, sw_on, sw_f, sw_q, sw_at, esc):
     """Contacts of segment s (a capsule of radius rf) with each wall where the wall's closest
     point to the segment lies strictly between its two nodes: an edge or a corner of the mesh
     across the fibre, which the node spheres of :func:`_node_walls` miss when it presses
     between them.  Where the closest point is a node (a face, or an edge at a node) the
     node's contact has it, so no contact is counted twice.  The candidates are the two
     nodes' (built with a reach of half a segment more; a triangle in both lists is tested
-    once); the force on the fibre is split onto
+    once; every triangle once when ``esc``: a node has left its list's reach); the force on the
+    fibre is split onto
     the nodes by the linear weights of the point (force and moment conserved).  An edge next
     to a node, inside the bend, is closest to both segments there: the segments are taken
     in order and the lower one's contact (this sub-step, the same wall, its wall point within
-    rf of this one's) acts alone."""
+    rf of this one's) acts alone.  ``sw_at``: where each contact is (triangle, its weights, the
+    segment's parameter)."""
+    sw_tri, sw_wt, sw_s = sw_at
     a, b = seg_a[s], seg_b[s]
     ax_, ay_, az_ = x[a, 0], x[a, 1], x[a, 2]
     bx_, by_, bz_ = x[b, 0], x[b, 1], x[b, 2]
@@ -618,11 +658,12 @@ def _segment_walls(s, n0, F, tau, h, n_sub, x, v, seg_a, seg_b, seg_prev, fmat, 
         bs = 0.0
         bqx = bqy = bqz = 0.0
         bwa = bwb = bwc = 0.0
-        for side in range(2):
+        for side in range(1 if esc else 2):
             g = a if side == 0 else b
             pa = nw_start[a]  # node b's triangles that node a's list holds were tested already
-            for k in range(nw_start[g], nw_start[g + 1]):
-                t = nw_tri[k]
+            k_lo, k_hi = (0, tris.shape[0]) if esc else (nw_start[g], nw_start[g + 1])
+            for k in range(k_lo, k_hi):
+                t = k if esc else nw_tri[k]
                 if twall[t] != w:
                     continue
                 if side == 1:  # both lists are in increasing triangle order: one merge walk
@@ -640,7 +681,7 @@ def _segment_walls(s, n0, F, tau, h, n_sub, x, v, seg_a, seg_b, seg_prev, fmat, 
                     continue
                 ss, qx, qy, qz, wa, wb, wc, d2 = closest_segment_triangle(
                     ax_, ay_, az_, bx_, by_, bz_, tax, tay, taz, tbx, tby, tbz, tcx, tcy, tcz)
-                if d2 < best:
+                if d2 < best or (d2 == best and t < bt):  # a tie: the lower triangle, as for nodes
                     best = d2
                     bt = t
                     bs = ss
@@ -1010,4 +1051,5 @@ def advance_alone(fibres: FibreSet, dt: float, n_steps: int, n_sub: int, gravity
     fw = empty_wall_slots(len(fibres.x), 0)
     for _ in range(n_steps):
         fibre_step(dt, n_sub, g, d, arr, 0, fibres.spec.radius_m, z, z, z, np.zeros(0), np.zeros(0), zi, mprop,
-                   *slots, z, z, np.zeros((0, 3), np.int64), zi, zi, z, fw, empty_tuft_pairs(fibres.n_tufts))
+                   *slots, z, z, np.zeros((0, 3), np.int64), zi, zi, z, fw, empty_tuft_pairs(fibres.n_tufts),
+                   fibres.x, math.inf, math.inf)

@@ -87,6 +87,10 @@ class Scene:
         self.step_count = 0
         self.dt: float | None = None
         self.n_rebuilds = 0
+        #: fibre nodes beyond their lists' reach within a step (:class:`dem.engine.FibreState`
+        #: ``escapes``): node sub-steps that scanned every wall triangle, steps with any, node
+        #: sub-steps beyond the sphere-segment lists' reach
+        self.fibre_escapes = np.zeros(3, np.int64)
         #: wall time spent building neighbour lists [s] (benchmarks report it apart)
         self.rebuild_time_s = 0.0
         # spheres
@@ -343,7 +347,7 @@ class Scene:
             engine.Pairs(*(self._pairs[f] for f in engine.Pairs._fields)),
             engine.WallSlots(*(self._slots[f] for f in engine.WallSlots._fields)),
             engine.FibreState(fib, fib_par, tuple(self._fslots[f] for f in _FIBRE_SLOT_FIELDS), self._fwall,
-                              self._ftuft))
+                              self._ftuft, self.fibre_escapes))
 
     def _ensure_force_arrays(self):
         if getattr(self, "vertex_force_sum", None) is None or len(self.vertex_force_sum) != len(self.xv):
@@ -639,7 +643,8 @@ class Scene:
                                     *(typeof(getattr(v.spheres, f)) for f in ("pos", "vel", "angvel", "radius",
                                                                               "mass", "mat")),
                                     typeof(v.mprop), *(typeof(getattr(v.walls, f)) for f in ("xv", "vv", "tris",
-                                                                                             "twall", "mat", "w")))}
+                                                                                             "twall", "mat", "w")),
+                                    typeof(v.ctl.skin), typeof(v.ctl.skin))}
 
     def phase_signatures(self) -> dict:
         """{kernel name: Numba argument types} of the phase kernels that :meth:`run` calls
@@ -710,7 +715,7 @@ class Scene:
 
     # ---------------------------------------------------------------- snapshots
     _SNAP = ("pos", "vel", "angvel", "wall_R", "wall_t", "wall_p", "wall_v", "wall_w", "u", "du", "lost",
-             "sphere_force", "sphere_torque", "pos_build", "xv_build", "xv", "vv")
+             "sphere_force", "sphere_torque", "pos_build", "xv_build", "xv", "vv", "fibre_escapes")
 
     def snapshot(self) -> dict:
         """In-memory copy of the dynamic state (spheres, walls, contact histories, lists),

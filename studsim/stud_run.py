@@ -617,4 +617,10 @@ def grass_summary(scene, cfg) -> dict:
             "mass_scaling": f.mass_scaling, "substeps_per_step": int(scene.fibre_substeps),
             "critical_substep_s": (f.critical_substep(scene.fibre_contact_stiffness()) if not f.rigid else None),
             "max_tip_deflection_mm": float(defl.max() * 1e3), "mean_tip_deflection_mm": float(defl.mean() * 1e3),
-            "sphere_fibre_contacts": nsf, "fibre_wall_contacts": nfw}
+            "sphere_fibre_contacts": nsf, "fibre_wall_contacts": nfw,
+            # nodes that moved beyond their contact lists' reach within a step (a tuft snapping
+            # free): those node sub-steps scanned every wall triangle; beyond the sphere-segment
+            # lists they are only counted (this process)
+            "list_escapes": {"node_substeps_scanning_all_triangles": int(scene.fibre_escapes[0]),
+                             "steps_with_such": int(scene.fibre_escapes[1]),
+                             "node_substeps_beyond_sphere_lists": int(scene.fibre_escapes[2])}}

@@ -172,3 +172,79 @@ def test_crossing_tufts_released_part_without_gaining_energy():
         sc.run(300)
         seen.append(sum(f.energy().values()) / e0)
     assert 0.5 < min(seen) and max(seen) < 1.3
+
+
+def _stud_among_tufts(skin_fraction):
+    """The thesis's round stud (faceted) lowered fast onto a patch of 15 leaning tufts (the grass
+    cases' tufts, friction and damping), its tip on a tuft: tufts caught by the tip snap free of
+    its edge, and their nodes move farther within one step than a small skin."""
+    from dem.fibres import lean_directions, tuft_layout
+    from dem.materials import STEEL, FrictMat
+    from dem.scene import Scene
+    from geometry.builders import faceted_stud_surface
+    from geometry.mesh import SurfaceMesh
+    sc = Scene(gravity_m_s2=(0.0, 0.0, -9.81), damping=0.2, skin_fraction=skin_fraction)
+    steel = sc.add_material(STEEL)
+    pe = sc.add_material(FrictMat(young_Pa=E_PE, poisson=NU, density_kg_m3=920.0, friction_deg=33.0, name="fibre"))
+    sc.set_pair_friction(steel, pe, 14.04)
+    roots = tuft_layout(0.04, 9e-3, 19.05e-3)
+    f = FibreSet(roots, FibreSpec(segments=10), pe, direction=lean_directions(len(roots), 3.0, 1), damping=0.2,
+                 mass_scaling=100.0)
+    sc.add_fibres(f)
+    stud = faceted_stud_surface("round")
+    w = sc.add_wall(SurfaceMesh(stud.points + np.array([-0.018, 0.0, 0.023]), stud.triangles), steel, name="stud")
+    sc.set_time_step(2.5636e-4)
+    sc.set_wall_motion(w, velocity_m_s=(0.0, 0.0, -0.02))
+    return sc, f, w
+
+
+def test_fibre_wall_contacts_do_not_depend_on_the_verlet_skin():
+    """The contact lists are checked after each step, but a tuft snapping free of a stud edge
+    moves its nodes by more than a small skin within the step: such a node tests every wall
+    triangle for the rest of the step.  So a skin of 0.3 fibre radii (0.18 mm; the nodes escape
+    their lists in thousands of sub-steps) and one of 10 radii (6 mm) give the same trajectory to
+    the bit (without the fallback the small skin misses contacts: the final force differs in its
+    third digit)."""
+    runs = []
+    for skin_fraction in (0.3, 10.0):
+        sc, f, w = _stud_among_tufts(skin_fraction)
+        rec = sc.run(3900)  # the tip from 23 mm to 3 mm
+        runs.append((f.x.copy(), rec.wall_force_N[:, w].copy(), sc.fibre_escapes.copy(), sc.n_rebuilds))
+    (x_small, f_small, esc_small, reb_small), (x_big, f_big, esc_big, reb_big) = runs
+    assert esc_small[0] > 10 * esc_big[0] and reb_small > 3 * reb_big  # the small skin's nodes do escape
+    assert np.array_equal(x_small, x_big)
+    assert np.array_equal(f_small, f_big)
+    assert np.abs(f_small[:, 2]).max() > 1.0  # the stud meets tufts: the runs are not empty ones
+
+
+def test_a_node_that_outruns_its_list_within_a_step_still_meets_the_wall():
+    """A tuft flung at 15 m/s at a steel sheet 2.5 mm away crosses it within one 0.26 ms step
+    (3.8 mm), while its nodes' lists, built at the step's start with a skin of 0.3 fibre radii,
+    hold no triangle beyond 2 mm: the nodes leave their lists' reach during the step, test every
+    triangle, and meet the sheet, exactly as with a skin of 20 radii whose lists hold it."""
+    pts = [[0.0025, -0.01, -0.005], [0.0025, 0.01, -0.005], [0.0025, 0.01, 0.03], [0.0025, -0.01, 0.03]]
+    tris = [[0, 1, 2], [0, 2, 3]]
+    runs = []
+    for skin_fraction in (0.3, 20.0):
+        from dem.materials import FrictMat
+        from dem.scene import Scene
+        from geometry.mesh import SurfaceMesh
+        sc = Scene(gravity_m_s2=(0.0, 0.0, 0.0), damping=0.0, skin_fraction=skin_fraction)
+        steel = sc.add_material(FrictMat(young_Pa=E_STEEL, poisson=NU, density_kg_m3=8050.0, friction_deg=0.0,
+                                         name="steel"))
+        pe = sc.add_material(FrictMat(young_Pa=E_PE, poisson=NU, density_kg_m3=920.0, friction_deg=0.0,
+                                      name="fibre"))
+        f = FibreSet([[0.0, 0.0, 0.0]], FibreSpec(segments=10), pe, damping=0.0)
+        sc.add_fibres(f)
+        w = sc.add_wall(SurfaceMesh(np.asarray(pts, float), np.asarray(tris), np.zeros(2, np.int64)), steel,
+                        name="sheet")
+        sc.set_time_step(2.5636e-4)
+        free = f.free.astype(bool)
+        f.v[free, 0] = 15.0
+        rec = sc.run(1)
+        runs.append((f.x.copy(), rec.wall_force_N[0, w].copy(), sc.fibre_escapes.copy()))
+    (x_small, f_small, esc_small), (x_big, f_big, esc_big) = runs
+    assert esc_small[0] > 0 and esc_big[0] == 0
+    assert f_small[0] > 0.0  # pushed along +x, onto the sheet
+    assert np.array_equal(x_small, x_big) and np.array_equal(f_small, f_big)
+    assert x_small[free, 0].max() < 0.0025  # no node went through
