@@ -2,8 +2,7 @@
 
 One round stud (the thesis's, faceted) among a patch of flexible tufts of the grass cases
 (polyethylene, 22 mm, 10 segments, 3 deg lean, Cundall damping 0.2, fibre-steel friction
-mu = 0.25): lowered to 2.94 mm above the backing, then slid sideways (or around a 20 mm
-ring, as a stud of the bracket turns).  The same tufts at fibre mass scalings 1, 10 and 100;
+mu = 0.25): lowered to 2.94 mm above the backing, then slid sideways.  The same tufts at fibre mass scalings 1, 10 and 100;
 the stud's force along and across the travel and its lift, averaged over the slide.  With no
 infill and no thermal noise the run is deterministic, so a difference between scalings is a
 property of the model, not a sample: which knob (damping, friction, wall contact, the speed)
@@ -18,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -29,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def build(scaling: float, damping: float, friction_deg: float, wall_contact: str, patch_m: float,
-          seed: int, tip_z0_m: float, ring: bool, plate_radius_m: float = 0.012, skin_fraction: float = 0.3):
+          seed: int, tip_z0_m: float, plate_radius_m: float = 0.012, skin_fraction: float = 0.3):
     from dem.fibres import FibreSet, FibreSpec, lean_directions, tuft_layout
     from dem.materials import STEEL, FrictMat
     from dem.scene import Scene
@@ -54,8 +52,7 @@ def build(scaling: float, damping: float, friction_deg: float, wall_contact: str
         both = merge([stud, plate])
     else:
         both = stud
-    # sliding: start clear of the patch's first column; on the ring: 20 mm from the centre
-    x0 = 0.020 if ring else -0.5 * patch_m + 2e-3
+    x0 = -0.5 * patch_m + 2e-3  # over the patch's first column of tufts
     mesh = SurfaceMesh(both.points + np.array([x0, 0.0, tip_z0_m]), both.triangles)
     w = sc.add_wall(mesh, steel, name="stud", pivot=(0.0, 0.0, tip_z0_m))
     sc.set_time_step(2.5636e-4)
@@ -64,7 +61,7 @@ def build(scaling: float, damping: float, friction_deg: float, wall_contact: str
 
 def run_one(scaling, a) -> dict:
     sc, f, w, n_tri = build(scaling, a.damping, a.friction_deg, a.wall_contact, a.patch_mm * 1e-3, a.seed,
-                     a.tip_z0_mm * 1e-3, a.ring, a.plate_mm * 1e-3, a.skin_fraction)
+                     a.tip_z0_mm * 1e-3, a.plate_mm * 1e-3, a.skin_fraction)
     t0 = time.perf_counter()
     depth = (a.tip_z0_mm - 2.94) * 1e-3
     v_low = a.lower_mm_s * 1e-3
@@ -77,19 +74,12 @@ def run_one(scaling, a) -> dict:
     v = a.speed_mm_s * 1e-3
     travel = a.travel_mm * 1e-3
     n_slide = int(round(travel / v / sc.dt))
-    if a.ring:
-        sc.set_wall_motion(w, angular_velocity_rad_s=(0.0, 0.0, v / 0.020))
-    else:
-        sc.set_wall_motion(w, velocity_m_s=(v, 0.0, 0.0))
+    sc.set_wall_motion(w, velocity_m_s=(v, 0.0, 0.0))
     sl = sc.run(n_slide)
     wall_s = time.perf_counter() - t0
     F = sl.wall_force_N[:, w, :]
     s_mm = np.arange(1, n_slide + 1) * v * sc.dt * 1e3
-    if a.ring:
-        # along the travel: the tangential force at the stud (the torque's share)
-        drag = -sl.wall_torque_Nm[:, w, 2] / 0.020
-    else:
-        drag = -F[:, 0]
+    drag = -F[:, 0]
     half = n_slide // 4
     return {"scaling": scaling, "substeps": int(sc.fibre_substeps), "tufts": int(len(f.node_start) - 1), "triangles": n_tri,
             "lowering_final_up_N": float(low.wall_force_N[-1, w, 2]),
@@ -113,7 +103,6 @@ def main(argv=None):
     p.add_argument("--friction-deg", type=float, default=14.04, help="fibre-steel pair friction; -1: the smaller of the two")
     p.add_argument("--wall-contact", default="segments")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--ring", action="store_true", help="turn the stud about the patch's centre on a 20 mm ring")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     rows = []
