@@ -577,16 +577,19 @@ def _node_walls(g, a, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twa
     segment's, deeper, acts alone.  ``sw_seen``: the segment contacts' (on, wall point)."""
     sw_on, sw_q = sw_seen
     px, py, pz = x[g, 0], x[g, 1], x[g, 2]
+    # the candidates ascend in triangle index and the triangles come wall by wall, so each
+    # wall's candidates are one run of the list: one pass over it serves every wall
+    k, k_hi = (0, tris.shape[0]) if esc else (nw_start[g], nw_start[g + 1])
     for w in range(fw_on.shape[1]):
         best = 1e300
         bt = -1
         bqx = bqy = bqz = 0.0
         bwa = bwb = bwc = 0.0
-        k_lo, k_hi = (0, tris.shape[0]) if esc else (nw_start[g], nw_start[g + 1])
-        for k in range(k_lo, k_hi):
+        while k < k_hi:
             t = k if esc else nw_tri[k]
             if twall[t] != w:
-                continue
+                break
+            k += 1
             ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
             tax, tay, taz = xv[ia, 0] + tau * vv[ia, 0], xv[ia, 1] + tau * vv[ia, 1], xv[ia, 2] + tau * vv[ia, 2]
             tbx, tby, tbz = xv[ib, 0] + tau * vv[ib, 0], xv[ib, 1] + tau * vv[ib, 1], xv[ib, 2] + tau * vv[ib, 2]
@@ -652,6 +655,11 @@ def _segment_walls(s, n0, F, tau, h, n_sub, x, v, seg_a, seg_b, seg_prev, fmat, 
     a, b = seg_a[s], seg_b[s]
     ax_, ay_, az_ = x[a, 0], x[a, 1], x[a, 2]
     bx_, by_, bz_ = x[b, 0], x[b, 1], x[b, 2]
+    # each wall's candidates are one run of each list (as for the nodes): a running position
+    # in each list, and in node a's for the merge walk, serves every wall in one pass
+    k0, k0_hi = (0, tris.shape[0]) if esc else (nw_start[a], nw_start[a + 1])
+    k1, k1_hi = nw_start[b], nw_start[b + 1]
+    pa = nw_start[a]  # node b's triangles that node a's list holds were tested already
     for w in range(sw_on.shape[1]):
         best = 1e300
         bt = -1
@@ -659,14 +667,18 @@ def _segment_walls(s, n0, F, tau, h, n_sub, x, v, seg_a, seg_b, seg_prev, fmat, 
         bqx = bqy = bqz = 0.0
         bwa = bwb = bwc = 0.0
         for side in range(1 if esc else 2):
-            g = a if side == 0 else b
-            pa = nw_start[a]  # node b's triangles that node a's list holds were tested already
-            k_lo, k_hi = (0, tris.shape[0]) if esc else (nw_start[g], nw_start[g + 1])
-            for k in range(k_lo, k_hi):
-                t = k if esc else nw_tri[k]
+            while (k0 < k0_hi) if side == 0 else (k1 < k1_hi):
+                if side == 0:
+                    t = k0 if esc else nw_tri[k0]
+                else:
+                    t = nw_tri[k1]
                 if twall[t] != w:
-                    continue
-                if side == 1:  # both lists are in increasing triangle order: one merge walk
+                    break
+                if side == 0:
+                    k0 += 1
+                else:
+                    k1 += 1
+                    # both lists are in increasing triangle order: one merge walk
                     while pa < nw_start[a + 1] and nw_tri[pa] < t:
                         pa += 1
                     if pa < nw_start[a + 1] and nw_tri[pa] == t:

@@ -506,11 +506,7 @@ class Scene:
         f = self.fibres
         n = self.n_spheres
         if f is None:
-            z3 = np.zeros((0, 3))
-            self._fslots = dict(seg=np.zeros(0, np.int64), sph=np.zeros(0, np.int64), fs=z3, mr=z3.copy(),
-                                n=z3.copy(), on=np.zeros(0, np.uint8), valid=np.zeros(0, np.int64), f=z3.copy(),
-                                t=z3.copy(), tuft_start=np.zeros(1, np.int64), sph_start=np.zeros(n + 1, np.int64),
-                                sph_slot=np.zeros(0, np.int64), x_build=z3.copy())
+            self._fslots = _empty_fibre_slots(n)
             self._fwall = fb.empty_wall_slots(0, len(self.wall_names))
             self._ftuft = fb.empty_tuft_pairs()
             return
@@ -683,10 +679,7 @@ class Scene:
                            n=np.zeros((0, 3)), on=np.zeros(0, np.uint8), q=np.zeros((0, 6)), d=np.zeros(0),
                            feat=z.copy(), k=np.zeros((0, 2), np.int64), valid=np.zeros(0, np.uint8),
                            f=np.zeros((0, 3)))
-        z3 = np.zeros((0, 3))
-        self._fslots = dict(seg=z.copy(), sph=z.copy(), fs=z3, mr=z3.copy(), n=z3.copy(), on=np.zeros(0, np.uint8),
-                            valid=z.copy(), f=z3.copy(), t=z3.copy(), tuft_start=np.zeros(1, np.int64),
-                            sph_start=np.zeros(n + 1, np.int64), sph_slot=z.copy(), x_build=z3.copy())
+        self._fslots = _empty_fibre_slots(n)
         self.pos_build, self.xv_build = self.pos.copy(), self.xv.copy()
         f = self.fibres
         nwall = len(self.wall_names)
@@ -921,6 +914,15 @@ class Scene:
     def n_contacts(self):
         """(sphere-sphere, sphere-wall) contacts at the last step."""
         return int(self._pairs["on"].sum()), int(self._slots["valid"].sum())
+
+
+def _empty_fibre_slots(n_spheres):
+    """Sphere-fibre contact slots holding no contact, for a scene of ``n_spheres`` spheres: the
+    lists of a scene without fibres, and the stand-ins whose types the compile-ahead helper needs."""
+    z, z3 = np.zeros(0, np.int64), np.zeros((0, 3))
+    return dict(seg=z, sph=z.copy(), fs=z3, mr=z3.copy(), n=z3.copy(), on=np.zeros(0, np.uint8), valid=z.copy(),
+                f=z3.copy(), t=z3.copy(), tuft_start=np.zeros(1, np.int64), sph_start=np.zeros(n_spheres + 1, np.int64),
+                sph_slot=z.copy(), x_build=z3.copy())
 
 
 def _csr_start(row, n):

@@ -393,6 +393,12 @@ def test_the_compile_ahead_helper_compiles_the_signatures_a_run_calls(fibres):
     sc.run(2)
     ahead, own = precompile.SPLIT[fibres]
     assert set(ahead) | set(own) <= set(sigs)
+    unseen = [name for name in (*ahead, *own) if sigs[name] not in getattr(engine, name).signatures]
+    if unseen and sum(engine.advance.stats.cache_hits.values()):
+        # advance came whole from the Numba cache, so the kernels it calls were not typed in this
+        # process and the types it passes them cannot be seen here (a cold cache, as CI's, shows them)
+        pytest.skip(f"dem.engine.advance was loaded from the Numba cache ({', '.join(unseen)} not typed here): "
+                    "the check needs a cold cache")
     for name in (*ahead, *own):
         assert sigs[name] in getattr(engine, name).signatures, name
     # a real scene of the other size compiles no other signature
