@@ -48,7 +48,7 @@ def _scene_arrays(s):
                              np.zeros_like(v.walls.xv))
     ncontact = [0]
     rolling, plain = engine.law_flags(v.mprop)
-    no_fib = engine.FibreState(v.fibres.arrays, v.fibres.par, v.fibres.slots, v.fibres.wall, v.fibres.tufts)
+    no_fib = v.fibres  # the scene has no tufts: its empty fibre slots
 
     def pairs():
         ncontact[0] = engine.phase_pairs(v.ctl.dt, v.spheres, v.mprop, plain, v.pairs, v.walls)

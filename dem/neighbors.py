@@ -1,7 +1,7 @@
 """Neighbour search in O(N): a uniform cell grid, Verlet lists with a skin.
 
 * Sphere pairs: a half list (i < j) in CSR order by i, of every pair closer than
-  r_i + r_j + skin.
+  r_i + r_j + skin, found by a half-shell scan (each pair of neighbouring cells looked at once).
 * Sphere-wall candidates: triangles are binned into the same grid by their bounding
   box grown by (r_max + skin), so a sphere looks only in its own cell; a candidate
   is kept when its exact distance to the sphere centre is below r + skin.
@@ -14,7 +14,8 @@ history is carried over by matching (i, j) / (i, triangle) within each sphere's 
 segment (:func:`carry_history`), so no per-step hashing is needed.
 
 Every parallel loop writes only its own rows; counts are turned into offsets by a
-serial prefix sum, so the lists are the same for any thread count.
+serial prefix sum, and the pairs of the half-shell scan are filed under their lower id by a
+serial pass, so the lists are the same for any thread count.
 """
 from __future__ import annotations
 
@@ -103,41 +104,45 @@ def _prefix(counts):
 
 
 @kernel
-def _scan_pairs(i, pos, sx, radius, skin, cid, cstart, citems, dims, nr, out_j, k0, cap, spare):
-    """Neighbours j > i of sphere i in the (2 nr + 1)^3 cells around it, read from the cell-ordered
-    copy ``sx`` (x, y, z, r of the sphere at each cell slot: contiguous per cell); writes
-    the first ``cap`` of them from out_j[k0]; returns their count.
+def _forward_pairs(a, ix, iy, iz, skin, cstart, citems, sx, dims, nr, out, k0, cap):
+    """Neighbours of the sphere at cell slot ``a`` (cell (ix, iy, iz)) in the forward half of its
+    neighbourhood: the later slots of its own cell, the cells after it in its row, the rows after
+    its own in its plane, and every row of the (up to ``nr``) planes above.  So each pair of the
+    full (2 nr + 1)^3 neighbourhood is met once, from its earlier cell slot.  Reads the
+    cell-ordered copy ``sx`` (x, y, z, r at each slot); writes the partner's id for the first
+    ``cap`` from ``out[k0]`` (the rest at ``out[k0 + cap]``); returns their count.
 
     Branch-free inner loop (the accept test is a coin toss, so a branch on it would be
-    mispredicted half the time): every candidate is written at the next free place, or at
-    ``out_j[spare]`` once ``cap`` are found, and the count advances by the test."""
-    c = cid[i]
-    ix = c % dims[0]
-    iy = (c // dims[0]) % dims[1]
-    iz = c // (dims[0] * dims[1])
-    px, py, pz = pos[i, 0], pos[i, 1], pos[i, 2]
-    ri = radius[i] + skin
+    mispredicted half the time): every candidate is written at the next free place, and the
+    count advances by the test."""
+    i = citems[a]
+    px, py, pz, r_i = sx[a, 0], sx[a, 1], sx[a, 2], sx[a, 3]
+    x0 = max(ix - nr, 0)
+    x1 = min(ix + nr, dims[0] - 1)
     k = 0
-    for dz in range(-nr, nr + 1):
+    for dz in range(0, nr + 1):
         z = iz + dz
-        if z < 0 or z >= dims[2]:
-            continue
-        for dy in range(-nr, nr + 1):
+        if z >= dims[2]:
+            break
+        for dy in range(-nr if dz > 0 else 0, nr + 1):
             y = iy + dy
             if y < 0 or y >= dims[1]:
                 continue
             row = (z * dims[1] + y) * dims[0]
-            x0 = max(ix - nr, 0)
-            x1 = min(ix + nr, dims[0] - 1)
-            # the cells x0..x1 of one row are contiguous in the cell order
-            for a in range(cstart[row + x0], cstart[row + x1 + 1]):
-                j = citems[a]
-                ddx = sx[a, 0] - px
-                ddy = sx[a, 1] - py
-                ddz = sx[a, 2] - pz
-                rr = ri + sx[a, 3]
-                hit = (j > i) & (ddx * ddx + ddy * ddy + ddz * ddz < rr * rr)
-                out_j[k0 + k if k < cap else spare] = j
+            # the cells x0..x1 of one row are contiguous in the cell order; in the own row,
+            # only what follows this slot
+            b0 = a + 1 if dz == 0 and dy == 0 else cstart[row + x0]
+            for b in range(b0, cstart[row + x1 + 1]):
+                j = citems[b]
+                ddx = sx[b, 0] - px
+                ddy = sx[b, 1] - py
+                ddz = sx[b, 2] - pz
+                r_j = sx[b, 3]
+                # the reach as the lower id sees it, (r_lo + skin) + r_hi: the same bits from
+                # either side, so the list does not depend on which sphere found the pair
+                rr = (r_i + skin) + r_j if i < j else (r_j + skin) + r_i
+                hit = ddx * ddx + ddy * ddy + ddz * ddz < rr * rr
+                out[k0 + k if k < cap else k0 + cap] = j
                 k += 1 if hit else 0
     return k
 
@@ -147,9 +152,11 @@ def build_pairs(pos, radius, skin, lo, cell, dims):
     """Half Verlet list: (pair_i, pair_j, start) with i < j and |x_i - x_j| < r_i + r_j + skin,
     CSR by i (start (n+1,)), each sphere's neighbours in increasing j.
 
-    One scan per sphere into a fixed-width buffer (rows that overflow it are scanned
-    again into a buffer of their size), over a copy of the positions in cell order so that
-    a row of three cells is one contiguous run of memory."""
+    A half-shell scan: each sphere looks only at the forward half of its neighbourhood
+    (:func:`_forward_pairs`), cell by cell over a copy of the positions in cell order, into a
+    fixed-width row per cell slot (slots that overflow it are scanned again into rows of their
+    size).  Each pair found is then filed under its lower id by a serial counting pass (so the
+    lists are the same for any thread count), and each row is put in increasing j."""
     n = pos.shape[0]
     rmax = 0.0
     for i in range(n):
@@ -165,27 +172,46 @@ def build_pairs(pos, radius, skin, lo, cell, dims):
         sx[a, 1] = pos[i, 1]
         sx[a, 2] = pos[i, 2]
         sx[a, 3] = radius[i]
-    cap = 16
-    buf = np.empty(n * (cap + 1), dtype=np.int64)  # each row: cap places + its spare
-    counts = np.zeros(n, dtype=np.int64)
-    for a in prange(n):  # in cell order: consecutive scans read the same cells
+    cap = 12
+    buf = np.empty(n * (cap + 1), dtype=np.int64)  # each slot: cap places + its spare
+    found = np.zeros(n, dtype=np.int64)
+    for zy in prange(dims[1] * dims[2]):  # row by row of cells: no divisions to find a cell's place
+        iz = zy // dims[1]
+        iy = zy - iz * dims[1]
+        for ix in range(dims[0]):
+            c = zy * dims[0] + ix
+            for a in range(cstart[c], cstart[c + 1]):
+                found[a] = _forward_pairs(a, ix, iy, iz, skin, cstart, citems, sx, dims, nr, buf, a * (cap + 1), cap)
+    big_start = np.zeros(n + 1, dtype=np.int64)
+    for a in range(n):
+        big_start[a + 1] = big_start[a] + (found[a] if found[a] > cap else 0)
+    big = np.empty(big_start[n] + 1, dtype=np.int64)
+    for a in prange(n):
+        if found[a] > cap:
+            c = cid[citems[a]]
+            iz = c // (dims[0] * dims[1])
+            iy = (c // dims[0]) % dims[1]
+            _forward_pairs(a, c % dims[0], iy, iz, skin, cstart, citems, sx, dims, nr, big, big_start[a], found[a])
+    deg = np.zeros(n, dtype=np.int64)
+    for a in range(n):
         i = citems[a]
-        r0 = i * (cap + 1)
-        counts[i] = _scan_pairs(i, pos, sx, radius, skin, cid, cstart, citems, dims, nr, buf, r0, cap, r0 + cap)
-    start = _prefix(counts)
-    pair_i = np.empty(start[n], dtype=np.int64)
+        for x in range(found[a]):
+            j = buf[a * (cap + 1) + x] if found[a] <= cap else big[big_start[a] + x]
+            deg[min(i, j)] += 1
+    start = _prefix(deg)
+    fill = start[:-1].copy()
     pair_j = np.empty(start[n], dtype=np.int64)
+    for a in range(n):
+        i = citems[a]
+        for x in range(found[a]):
+            j = buf[a * (cap + 1) + x] if found[a] <= cap else big[big_start[a] + x]
+            r = min(i, j)
+            pair_j[fill[r]] = max(i, j)
+            fill[r] += 1
+    pair_i = np.empty(start[n], dtype=np.int64)
     for i in prange(n):
         a, b = start[i], start[i + 1]
-        if b - a <= cap:
-            for x in range(b - a):
-                pair_j[a + x] = buf[i * (cap + 1) + x]
-        else:
-            big = np.empty(b - a + 1, dtype=np.int64)
-            _scan_pairs(i, pos, sx, radius, skin, cid, cstart, citems, dims, nr, big, 0, b - a, b - a)
-            for x in range(b - a):
-                pair_j[a + x] = big[x]
-        # canonical order (increasing j), in place: the segments are short
+        # canonical order (increasing j), in place: the rows are short
         for x in range(a + 1, b):
             v = pair_j[x]
             y = x - 1

@@ -180,6 +180,35 @@ def test_pair_list_matches_brute_force():
     assert np.all(np.diff(pi) >= 0) and start[-1] == len(pi)
 
 
+def test_pair_list_of_a_dense_polydisperse_bed_matches_brute_force_for_any_thread_count():
+    """Large spheres among small ones have more neighbours than the scan's fixed-width rows hold
+    (those rows are scanned again), and the half-shell scan meets each pair from one side only:
+    the list must still be every pair, each row in increasing j, the same for 1 and 2 threads."""
+    import numba
+    from dem import neighbors
+    rng = np.random.default_rng(3)
+    pos = rng.uniform(0, 0.03, (2000, 3))
+    rad = np.where(rng.random(2000) < 0.02, 4e-3, rng.uniform(0.5e-3, 1.5e-3, 2000))
+    skin = 0.3e-3
+    lo, cell, dims = neighbors.grid_for(pos, rad, skin)
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+    i, j = np.nonzero(np.triu(d < (rad[:, None] + skin) + rad[None], 1))
+    lists = []
+    for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+        numba.set_num_threads(threads)
+        try:
+            lists.append(neighbors.build_pairs(pos, rad, skin, lo, cell, dims))
+        finally:
+            numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    pi, pj, start = lists[0]
+    assert np.diff(start).max() > 12  # some rows overflow the scan's fixed width
+    np.testing.assert_array_equal(pi, i)  # np.nonzero lists (i, j) in row-major order: rows ascending in j
+    np.testing.assert_array_equal(pj, j)
+    assert start[-1] == len(pi) and np.array_equal(start, np.searchsorted(pi, np.arange(len(pos) + 1)))
+    for a, b in zip(lists[0], lists[1]):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_kinematic_wall_rotation_is_exact():
     s = Scene()
     m = s.add_material(RUBBER)
