@@ -191,6 +191,10 @@ def _stud_among_tufts(skin_fraction):
     f = FibreSet(roots, FibreSpec(segments=10), pe, direction=lean_directions(len(roots), 3.0, 1), damping=0.2,
                  mass_scaling=100.0)
     sc.add_fibres(f)
+    # a steel sheet just above the roots, below every free node, listed before the stud: the
+    # nodes' candidate lists then hold two walls' triangles (one of them never touched)
+    sheet = np.array([[-0.03, -0.03, 0.5e-3], [0.03, -0.03, 0.5e-3], [0.03, 0.03, 0.5e-3], [-0.03, 0.03, 0.5e-3]])
+    sc.add_wall(SurfaceMesh(sheet, np.array([[0, 1, 2], [0, 2, 3]]), np.zeros(2, np.int64)), steel, name="sheet")
     stud = faceted_stud_surface("round")
     w = sc.add_wall(SurfaceMesh(stud.points + np.array([-0.018, 0.0, 0.023]), stud.triangles), steel, name="stud")
     sc.set_time_step(2.5636e-4)
