@@ -317,13 +317,18 @@ def _scan_tris(i, pos, radius, skin, xv, tris, cid, tcount, titems, out, k0, cap
 
 
 @kernel(parallel=True)
-def match_history(n, new_start, new_key, old_start, old_key, old_on):
-    """For each slot of a new list, the slot of the old list that held the same contact in
-    contact (-1 for none): both lists are CSR by sphere with increasing keys (the partner
-    sphere j for pairs, the triangle for sphere-wall slots) in each row, so a row is matched
-    by one merge walk."""
+def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old_n, old_on, rolling=True):
+    """Contact history of a new list from the old one (sphere-wall slots): both lists are CSR
+    by sphere with increasing keys (the triangle) in each row, so a row is matched by one merge
+    walk, and a new slot whose key the old row held in contact takes that slot's history.
+    Without ``rolling`` the rolling moments (all zero) are not copied: the new ``mr`` stays
+    zero.  Every new slot is written once (copied or zeroed), as it is matched.  Returns
+    (fs, mr, n, on)."""
     m = new_key.shape[0]
-    src = np.full(m, -1, dtype=np.int64)
+    fs = np.empty((m, 3))
+    mr = np.empty((m, 3))
+    nn = np.empty((m, 3))
+    on = np.empty(m, dtype=np.uint8)
     for i in prange(n):
         o = old_start[i]
         ob = old_start[i + 1]
@@ -331,53 +336,39 @@ def match_history(n, new_start, new_key, old_start, old_key, old_on):
             key = new_key[k]
             while o < ob and old_key[o] < key:
                 o += 1
-            if o == ob:
-                break
-            if old_key[o] == key and old_on[o]:
-                src[k] = o
-    return src
-
-
-@kernel(parallel=True)
-def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old_n, old_on, rolling=True):
-    """Contact history of a new list from the old one (sphere-wall slots), matched by
-    :func:`match_history`.  Without ``rolling`` the rolling moments (all zero) are not
-    copied: the new ``mr`` stays zero.  Every new slot is written once (copied or zeroed).
-    Returns (fs, mr, n, on)."""
-    src = match_history(n, new_start, new_key, old_start, old_key, old_on)
-    m = new_key.shape[0]
-    fs = np.empty((m, 3))
-    mr = np.empty((m, 3))
-    nn = np.empty((m, 3))
-    on = np.empty(m, dtype=np.uint8)
-    for k in prange(m):
-        o = src[k]
-        for d in range(3):
-            fs[k, d] = old_fs[o, d] if o >= 0 else 0.0
-            nn[k, d] = old_n[o, d] if o >= 0 else 0.0
-            mr[k, d] = old_mr[o, d] if o >= 0 and rolling else 0.0
-        on[k] = 1 if o >= 0 else 0
+            src = o if o < ob and old_key[o] == key and old_on[o] else -1
+            for d in range(3):
+                fs[k, d] = old_fs[src, d] if src >= 0 else 0.0
+                nn[k, d] = old_n[src, d] if src >= 0 else 0.0
+                mr[k, d] = old_mr[src, d] if src >= 0 and rolling else 0.0
+            on[k] = 1 if src >= 0 else 0
     return fs, mr, nn, on
 
 
 @kernel(parallel=True)
 def carry_pair_history(n, new_start, new_key, old_start, old_key, old_pc, old_mr, old_on, rolling=True):
-    """:func:`carry_history` for the sphere pairs, whose history lives in the row
-    pc = (shear force (3), normal (3), normal force, overlap) of the engine's pair kernel:
-    the shear force and normal carry over (the other two are rewritten by the next step
-    before they are read).  Every new row is written once (copied or zeroed).  Returns (pc, mr, on)."""
-    src = match_history(n, new_start, new_key, old_start, old_key, old_on)
+    """:func:`carry_history` for the sphere pairs (the key: the partner sphere j), whose history
+    lives in the row pc = (shear force (3), normal (3), normal force, overlap) of the engine's
+    pair kernel: the shear force and normal carry over (the other two are rewritten by the next
+    step before they are read).  Every new row is written once (copied or zeroed), as it is
+    matched.  Returns (pc, mr, on)."""
     m = new_key.shape[0]
     pc = np.empty((m, 8))
     mr = np.empty((m, 3))
     on = np.empty(m, dtype=np.uint8)
-    for k in prange(m):
-        o = src[k]
-        for d in range(6):
-            pc[k, d] = old_pc[o, d] if o >= 0 else 0.0
-        pc[k, 6] = 0.0
-        pc[k, 7] = 0.0
-        for d in range(3):
-            mr[k, d] = old_mr[o, d] if o >= 0 and rolling else 0.0
-        on[k] = 1 if o >= 0 else 0
+    for i in prange(n):
+        o = old_start[i]
+        ob = old_start[i + 1]
+        for k in range(new_start[i], new_start[i + 1]):
+            key = new_key[k]
+            while o < ob and old_key[o] < key:
+                o += 1
+            src = o if o < ob and old_key[o] == key and old_on[o] else -1
+            for d in range(6):
+                pc[k, d] = old_pc[src, d] if src >= 0 else 0.0
+            pc[k, 6] = 0.0
+            pc[k, 7] = 0.0
+            for d in range(3):
+                mr[k, d] = old_mr[src, d] if src >= 0 and rolling else 0.0
+            on[k] = 1 if src >= 0 else 0
     return pc, mr, on
