@@ -183,9 +183,9 @@ def build_pairs(pos, radius, skin, lo, cell, dims):
             for a in range(cstart[c], cstart[c + 1]):
                 found[a] = _forward_pairs(a, ix, iy, iz, skin, cstart, citems, sx, dims, nr, buf, a * (cap + 1), cap)
     big_start = np.zeros(n + 1, dtype=np.int64)
-    for a in range(n):
-        big_start[a + 1] = big_start[a] + (found[a] if found[a] > cap else 0)
-    big = np.empty(big_start[n] + 1, dtype=np.int64)
+    for a in range(n):  # each overflowing slot's row: its pairs and its own spare place
+        big_start[a + 1] = big_start[a] + (found[a] + 1 if found[a] > cap else 0)
+    big = np.empty(big_start[n], dtype=np.int64)
     for a in prange(n):
         if found[a] > cap:
             c = cid[citems[a]]

@@ -194,7 +194,7 @@ def test_pair_list_of_a_dense_polydisperse_bed_matches_brute_force_for_any_threa
     d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
     i, j = np.nonzero(np.triu(d < (rad[:, None] + skin) + rad[None], 1))
     lists = []
-    for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+    for threads in (1, *[min(2, numba.config.NUMBA_NUM_THREADS)] * 40):  # a race shows in one call of ten
         numba.set_num_threads(threads)
         try:
             lists.append(neighbors.build_pairs(pos, rad, skin, lo, cell, dims))
@@ -205,8 +205,9 @@ def test_pair_list_of_a_dense_polydisperse_bed_matches_brute_force_for_any_threa
     np.testing.assert_array_equal(pi, i)  # np.nonzero lists (i, j) in row-major order: rows ascending in j
     np.testing.assert_array_equal(pj, j)
     assert start[-1] == len(pi) and np.array_equal(start, np.searchsorted(pi, np.arange(len(pos) + 1)))
-    for a, b in zip(lists[0], lists[1]):
-        np.testing.assert_array_equal(a, b)
+    for other in lists[1:]:
+        for a, b in zip(lists[0], other):
+            np.testing.assert_array_equal(a, b)
 
 
 def test_kinematic_wall_rotation_is_exact():
