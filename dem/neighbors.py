@@ -24,7 +24,7 @@ import math
 import numpy as np
 
 from .contact_geometry import closest_point_triangle
-from .jit import kernel, prange
+from .jit import inline, kernel, prange
 
 
 def grid_for(pos, radius, skin, max_cells_per_dim=256):
@@ -316,6 +316,15 @@ def _scan_tris(i, pos, radius, skin, xv, tris, cid, tcount, titems, out, k0, cap
     return k - k0
 
 
+@inline
+def _merge_step(o, ob, old_key, old_on, key):
+    """One step of the merge walk along an old row (slots o..ob, increasing keys) for the next
+    new key: (the walk's new position, the old slot holding ``key`` in contact or -1)."""
+    while o < ob and old_key[o] < key:
+        o += 1
+    return o, (o if o < ob and old_key[o] == key and old_on[o] else -1)
+
+
 @kernel(parallel=True)
 def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old_n, old_on, rolling=True):
     """Contact history of a new list from the old one (sphere-wall slots): both lists are CSR
@@ -331,12 +340,8 @@ def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old
     on = np.empty(m, dtype=np.uint8)
     for i in prange(n):
         o = old_start[i]
-        ob = old_start[i + 1]
         for k in range(new_start[i], new_start[i + 1]):
-            key = new_key[k]
-            while o < ob and old_key[o] < key:
-                o += 1
-            src = o if o < ob and old_key[o] == key and old_on[o] else -1
+            o, src = _merge_step(o, old_start[i + 1], old_key, old_on, new_key[k])
             for d in range(3):
                 fs[k, d] = old_fs[src, d] if src >= 0 else 0.0
                 nn[k, d] = old_n[src, d] if src >= 0 else 0.0
@@ -358,12 +363,8 @@ def carry_pair_history(n, new_start, new_key, old_start, old_key, old_pc, old_mr
     on = np.empty(m, dtype=np.uint8)
     for i in prange(n):
         o = old_start[i]
-        ob = old_start[i + 1]
         for k in range(new_start[i], new_start[i + 1]):
-            key = new_key[k]
-            while o < ob and old_key[o] < key:
-                o += 1
-            src = o if o < ob and old_key[o] == key and old_on[o] else -1
+            o, src = _merge_step(o, old_start[i + 1], old_key, old_on, new_key[k])
             for d in range(6):
                 pc[k, d] = old_pc[src, d] if src >= 0 else 0.0
             pc[k, 6] = 0.0
