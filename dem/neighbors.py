@@ -109,12 +109,17 @@ def _forward_pairs(a, ix, iy, iz, skin, cstart, citems, sx, dims, nr, out, k0, c
     neighbourhood: the later slots of its own cell, the cells after it in its row, the rows after
     its own in its plane, and every row of the (up to ``nr``) planes above.  So each pair of the
     full (2 nr + 1)^3 neighbourhood is met once, from its earlier cell slot.  Reads the
-    cell-ordered copy ``sx`` (x, y, z, r at each slot); writes the partner's id for the first
-    ``cap`` from ``out[k0]`` (the rest at ``out[k0 + cap]``); returns their count.
+    cell-ordered copy ``sx`` (x, y, z, r at each slot); writes the partner's cell slot (its id
+    is ``citems`` of it) for the first ``cap`` from ``out[k0]`` (the rest at ``out[k0 + cap]``);
+    returns their count.
 
-    Branch-free inner loop (the accept test is a coin toss, so a branch on it would be
-    mispredicted half the time): every candidate is written at the next free place, and the
-    count advances by the test."""
+    A pair is kept when closer than its reach as the lower id sees it, (r_lo + skin) + r_hi: the
+    same bits from either side, so the list does not depend on which sphere found the pair.  The
+    loop tests the reach in an order of its own, (min r + skin) + max r, which needs neither id
+    and differs from it by an ulp at most; a distance within 1e-12 of the reach (relative) is
+    decided by the ids' order.  Branch-free otherwise (the accept test is a coin toss, so a
+    branch on it would be mispredicted half the time): every candidate is written at the next
+    free place, and the count advances by the test."""
     i = citems[a]
     px, py, pz, r_i = sx[a, 0], sx[a, 1], sx[a, 2], sx[a, 3]
     x0 = max(ix - nr, 0)
@@ -133,16 +138,18 @@ def _forward_pairs(a, ix, iy, iz, skin, cstart, citems, sx, dims, nr, out, k0, c
             # only what follows this slot
             b0 = a + 1 if dz == 0 and dy == 0 else cstart[row + x0]
             for b in range(b0, cstart[row + x1 + 1]):
-                j = citems[b]
                 ddx = sx[b, 0] - px
                 ddy = sx[b, 1] - py
                 ddz = sx[b, 2] - pz
                 r_j = sx[b, 3]
-                # the reach as the lower id sees it, (r_lo + skin) + r_hi: the same bits from
-                # either side, so the list does not depend on which sphere found the pair
-                rr = (r_i + skin) + r_j if i < j else (r_j + skin) + r_i
-                hit = ddx * ddx + ddy * ddy + ddz * ddz < rr * rr
-                out[k0 + k if k < cap else k0 + cap] = j
+                rr = (min(r_i, r_j) + skin) + max(r_i, r_j)
+                d2 = ddx * ddx + ddy * ddy + ddz * ddz
+                hit = d2 < rr * rr
+                if abs(d2 - rr * rr) < 1e-12 * (rr * rr):
+                    j = citems[b]
+                    rr = (r_i + skin) + r_j if i < j else (r_j + skin) + r_i
+                    hit = d2 < rr * rr
+                out[k0 + k if k < cap else k0 + cap] = b
                 k += 1 if hit else 0
     return k
 
@@ -196,7 +203,7 @@ def build_pairs(pos, radius, skin, lo, cell, dims):
     for a in range(n):
         i = citems[a]
         for x in range(found[a]):
-            j = buf[a * (cap + 1) + x] if found[a] <= cap else big[big_start[a] + x]
+            j = citems[buf[a * (cap + 1) + x] if found[a] <= cap else big[big_start[a] + x]]
             deg[min(i, j)] += 1
     start = _prefix(deg)
     fill = start[:-1].copy()
@@ -204,7 +211,7 @@ def build_pairs(pos, radius, skin, lo, cell, dims):
     for a in range(n):
         i = citems[a]
         for x in range(found[a]):
-            j = buf[a * (cap + 1) + x] if found[a] <= cap else big[big_start[a] + x]
+            j = citems[buf[a * (cap + 1) + x] if found[a] <= cap else big[big_start[a] + x]]
             r = min(i, j)
             pair_j[fill[r]] = max(i, j)
             fill[r] += 1
@@ -276,12 +283,28 @@ def build_wall_slots(pos, radius, skin, xv, tris, lo, cell, dims, reach):
                     c = (z * dims[1] + y) * dims[0] + x
                     titems[fill[c]] = t
                     fill[c] += 1
+    plane = np.zeros((nt, 4))  # unit normal and offset (zero for a degenerate triangle: never rejected)
+    for t in range(nt):
+        ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
+        ux, uy, uz = xv[ib, 0] - xv[ia, 0], xv[ib, 1] - xv[ia, 1], xv[ib, 2] - xv[ia, 2]
+        vx, vy, vz = xv[ic, 0] - xv[ia, 0], xv[ic, 1] - xv[ia, 1], xv[ic, 2] - xv[ia, 2]
+        nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        nl = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if nl > 1e-30 * (ux * ux + uy * uy + uz * uz + vx * vx + vy * vy + vz * vz):
+            plane[t, 0], plane[t, 1], plane[t, 2] = nx / nl, ny / nl, nz / nl
+            plane[t, 3] = plane[t, 0] * xv[ia, 0] + plane[t, 1] * xv[ia, 1] + plane[t, 2] * xv[ia, 2]
     cid = _cell_of(pos, lo, cell, dims)
     counts = np.zeros(n, dtype=np.int64)
     cap = 8  # one scan into a fixed-width buffer; a row that overflows it is scanned again
     buf = np.empty(n * cap, dtype=np.int64)
+    # a byte per cell saying whether it holds a triangle: most spheres lie in cells without one,
+    # and this small array stays in cache where the cell offsets (8 bytes a cell) would not
+    has_tri = np.zeros(ncell, dtype=np.uint8)
+    for c in range(ncell):
+        has_tri[c] = 1 if tcount[c + 1] > tcount[c] else 0
     for i in prange(n):
-        counts[i] = _scan_tris(i, pos, radius, skin, xv, tris, cid, tcount, titems, buf, i * cap, cap)
+        counts[i] = _scan_tris(i, pos, radius, skin, xv, tris, plane, cid, tcount, titems, buf, i * cap,
+                               cap) if has_tri[cid[i]] else 0
     start = _prefix(counts)
     slot_tri = np.empty(start[n], dtype=np.int64)
     for i in prange(n):
@@ -290,20 +313,25 @@ def build_wall_slots(pos, radius, skin, xv, tris, lo, cell, dims, reach):
             for x in range(c):
                 slot_tri[start[i] + x] = buf[i * cap + x]
         else:
-            _scan_tris(i, pos, radius, skin, xv, tris, cid, tcount, titems, slot_tri, start[i], c)
+            _scan_tris(i, pos, radius, skin, xv, tris, plane, cid, tcount, titems, slot_tri, start[i], c)
     return start, slot_tri
 
 
 @kernel
-def _scan_tris(i, pos, radius, skin, xv, tris, cid, tcount, titems, out, k0, cap):
+def _scan_tris(i, pos, radius, skin, xv, tris, plane, cid, tcount, titems, out, k0, cap):
     """Triangles of sphere i's cell closer than r + skin: the first ``cap`` written from
-    out[k0]; returns their count."""
+    out[k0]; returns their count.  A triangle whose plane (``plane``: unit normal, offset) lies
+    farther than r + skin is passed over before the exact closest point: a triangle is never
+    closer than its plane, and the margin of 1e-9 (relative) keeps every triangle the exact
+    test would keep, so the lists are those of the exact test alone."""
     c = cid[i]
     k = k0
     rr = radius[i] + skin
     px, py, pz = pos[i, 0], pos[i, 1], pos[i, 2]
     for a in range(tcount[c], tcount[c + 1]):
         t = titems[a]
+        if abs(plane[t, 0] * px + plane[t, 1] * py + plane[t, 2] * pz - plane[t, 3]) > rr * (1.0 + 1e-9):
+            continue
         ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
         qx, qy, qz, f, wa, wb, wc = closest_point_triangle(
             px, py, pz, xv[ia, 0], xv[ia, 1], xv[ia, 2], xv[ib, 0], xv[ib, 1], xv[ib, 2],
@@ -326,18 +354,14 @@ def _merge_step(o, ob, old_key, old_on, key):
 
 
 @kernel(parallel=True)
-def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old_n, old_on, rolling=True):
+def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old_n, old_on, fs, mr, nn, on,
+                  rolling=True):
     """Contact history of a new list from the old one (sphere-wall slots): both lists are CSR
     by sphere with increasing keys (the triangle) in each row, so a row is matched by one merge
     walk, and a new slot whose key the old row held in contact takes that slot's history.
-    Without ``rolling`` the rolling moments (all zero) are not copied: the new ``mr`` stays
-    zero.  Every new slot is written once (copied or zeroed), as it is matched.  Returns
-    (fs, mr, n, on)."""
-    m = new_key.shape[0]
-    fs = np.empty((m, 3))
-    mr = np.empty((m, 3))
-    nn = np.empty((m, 3))
-    on = np.empty(m, dtype=np.uint8)
+    Written into the first len(new_key) rows of (fs, mr, nn, on), which must not share memory
+    with the old arrays: every such row is written once (copied or zeroed), as it is matched.
+    Without ``rolling`` the rolling moments (all zero) are not copied: the new ``mr`` is zeroed."""
     for i in prange(n):
         o = old_start[i]
         for k in range(new_start[i], new_start[i + 1]):
@@ -347,20 +371,15 @@ def carry_history(n, new_start, new_key, old_start, old_key, old_fs, old_mr, old
                 nn[k, d] = old_n[src, d] if src >= 0 else 0.0
                 mr[k, d] = old_mr[src, d] if src >= 0 and rolling else 0.0
             on[k] = 1 if src >= 0 else 0
-    return fs, mr, nn, on
 
 
 @kernel(parallel=True)
-def carry_pair_history(n, new_start, new_key, old_start, old_key, old_pc, old_mr, old_on, rolling=True):
+def carry_pair_history(n, new_start, new_key, old_start, old_key, old_pc, old_mr, old_on, pc, mr, on, rolling=True):
     """:func:`carry_history` for the sphere pairs (the key: the partner sphere j), whose history
     lives in the row pc = (shear force (3), normal (3), normal force, overlap) of the engine's
     pair kernel: the shear force and normal carry over (the other two are rewritten by the next
-    step before they are read).  Every new row is written once (copied or zeroed), as it is
-    matched.  Returns (pc, mr, on)."""
-    m = new_key.shape[0]
-    pc = np.empty((m, 8))
-    mr = np.empty((m, 3))
-    on = np.empty(m, dtype=np.uint8)
+    step before they are read).  Written into the first len(new_key) rows of (pc, mr, on), which
+    must not share memory with the old arrays; every such row is written once."""
     for i in prange(n):
         o = old_start[i]
         for k in range(new_start[i], new_start[i + 1]):
@@ -372,4 +391,3 @@ def carry_pair_history(n, new_start, new_key, old_start, old_key, old_pc, old_mr
             for d in range(3):
                 mr[k, d] = old_mr[src, d] if src >= 0 and rolling else 0.0
             on[k] = 1 if src >= 0 else 0
-    return pc, mr, on

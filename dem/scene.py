@@ -67,6 +67,42 @@ _FIBRE_SLOT_FIELDS = ("seg", "sph", "fs", "mr", "n", "on", "valid", "f", "t", "t
                       "x_build")
 
 
+#: the contact-history arrays a list rebuild carries over: (trailing shape, dtype) of each
+_PAIR_HISTORY = (((8,), np.float64), ((3,), np.float64), ((), np.uint8))  # c, mr, on
+_SLOT_HISTORY = (((3,), np.float64), ((3,), np.float64), ((3,), np.float64), ((), np.uint8))  # fs, mr, n, on
+
+
+class _SpareHistory:
+    """A second set of contact-history arrays per list kind, used in turn with the set the
+    current lists hold: a rebuild carries the history from the current set into the spare one,
+    and the current set becomes the spare.  So a rebuild of lists that keep about their size
+    allocates nothing: fresh arrays are paged in by the OS on first touch (a minor fault per
+    4 kB page), which was two thirds of the pair history carry on a falling 100k-sphere bed
+    (``benchmarks/bench_rebuild.py``).  The spare rows hold stale values: the carry writes
+    every row it hands out."""
+
+    def __init__(self):
+        self._sets = {}
+
+    def take(self, kind: str, rows: int, layout) -> tuple:
+        """Views of the first ``rows`` rows of the spare set of ``kind`` (``layout``: the
+        arrays' trailing shapes and dtypes), grown by a quarter when short."""
+        bufs = self._sets.pop(kind, None)
+        if bufs is None or bufs[0].shape[0] < rows or any(
+                b.shape[1:] != shp or b.dtype != dt for b, (shp, dt) in zip(bufs, layout)):
+            cap = rows + rows // 4 + 64
+            bufs = tuple(np.empty((cap,) + shp, dtype=dt) for shp, dt in layout)
+        return tuple(b[:rows] for b in bufs)
+
+    def give(self, kind: str, arrays):
+        """The arrays the lists no longer use: the next :meth:`take` of ``kind`` writes into
+        them (or into the whole buffer they are a leading view of)."""
+        bufs = tuple(a.base if a.base is not None and a.base.ndim == a.ndim and a.base.flags.c_contiguous
+                     and a.base.dtype == a.dtype else a for a in arrays)
+        if all(b.flags.c_contiguous and b.shape[0] == bufs[0].shape[0] for b in bufs):
+            self._sets[kind] = bufs
+
+
 class Scene:
     """Spheres and walls.  SI units throughout.
 
@@ -111,6 +147,7 @@ class Scene:
         self.wall_w = np.zeros((0, 3))
         self._walls_dirty = True
         self._lists_ok = False
+        self._spare = _SpareHistory()
         #: optional (lo, hi) box [m]: a sphere found outside it is frozen and counted lost
         self.domain = None
         #: grass (dem.fibres.FibreSet) or None; fibre sub-steps per DEM step (set with dt)
@@ -468,8 +505,10 @@ class Scene:
         old = getattr(self, "_pairs", None)
         rolling = any(m.rolling_friction > 0 for m in self.materials)
         if old is not None and old["start"].shape[0] == n + 1:
-            pc, mr, on = neighbors.carry_pair_history(n, pstart, pj, old["start"], old["j"], old["c"], old["mr"],
-                                                      old["on"], rolling)
+            pc, mr, on = self._spare.take("pairs", len(pj), _PAIR_HISTORY)
+            neighbors.carry_pair_history(n, pstart, pj, old["start"], old["j"], old["c"], old["mr"], old["on"],
+                                         pc, mr, on, rolling)
+            self._spare.give("pairs", (old["c"], old["mr"], old["on"]))
         else:
             m = len(pi)
             pc, mr, on = np.zeros((m, 8)), np.zeros((m, 3)), np.zeros(m, np.uint8)
@@ -485,8 +524,10 @@ class Scene:
             ws_start, ws_tri = np.zeros(n + 1, dtype=np.int64), np.zeros(0, dtype=np.int64)
         oldw = getattr(self, "_slots", None)
         if oldw is not None and oldw["start"].shape[0] == n + 1:
-            wfs, wmr, wn, won = neighbors.carry_history(n, ws_start, ws_tri, oldw["start"], oldw["tri"],
-                                                      oldw["fs"], oldw["mr"], oldw["n"], oldw["on"], rolling)
+            wfs, wmr, wn, won = self._spare.take("slots", len(ws_tri), _SLOT_HISTORY)
+            neighbors.carry_history(n, ws_start, ws_tri, oldw["start"], oldw["tri"], oldw["fs"], oldw["mr"],
+                                    oldw["n"], oldw["on"], wfs, wmr, wn, won, rolling)
+            self._spare.give("slots", (oldw["fs"], oldw["mr"], oldw["n"], oldw["on"]))
         else:
             s = len(ws_tri)
             wfs, wmr, wn, won = np.zeros((s, 3)), np.zeros((s, 3)), np.zeros((s, 3)), np.zeros(s, np.uint8)
@@ -833,7 +874,8 @@ class Scene:
         ``pairs`` (i, j, start, c (shear force, normal, normal force, overlap), mr, on, ...),
         ``wall_slots`` (start, tri, q, d, valid, f, ...), ``fibre_slots`` (seg, sph, valid,
         f, ...) and ``fibre_wall`` (the node-wall tuple of :func:`dem.fibres.fibre_step`).
-        The arrays are the scene's own: do not write to them."""
+        The arrays are the scene's own: do not write to them, and copy what must outlive the
+        next list rebuild (the contact histories' memory is reused in turn)."""
         return {"pairs": self._pairs, "wall_slots": self._slots, "fibre_slots": getattr(self, "_fslots", None),
                 "fibre_wall": getattr(self, "_fwall", None)}
 
