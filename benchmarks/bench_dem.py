@@ -14,6 +14,8 @@
     bed after the first 3,000 steps, while some spheres still fall at 0.3 m/s (the fastest
     sphere sets the list rebuild rate of all: the rebuilds are then a third of the time).
     ``--bed FILE`` keeps the settled bed: loaded when FILE exists, else built and saved there.
+    ``--tile K`` runs K x K copies of it side by side in a box K times as wide (``--spheres
+    111112 --tile 3``: a settled bed of a million spheres).
 
 ``--vs-lammps`` runs the (b) bed side by side with LAMMPS (``benchmarks/lammps_peer.py``:
 the same positions, velocities, Yade stiffnesses, friction, Cundall damping, time step and
@@ -153,20 +155,36 @@ def large_scene(n_target=100_000, r=1e-3, seed=2, skin=0.3, settle_steps=3000, s
     return s
 
 
-def large_bed(path, n_target=100_000, skin=0.3, settle_steps=3000, settle_vrms_m_s=0.0009, order="as-built"):
+def large_bed(path, n_target=100_000, skin=0.3, settle_steps=3000, settle_vrms_m_s=0.0009, order="as-built",
+              tile=1):
     """:func:`large_scene`, or its state loaded from ``path`` (.npz: positions, radii, velocities,
-    time step, settling steps), which it is saved to when the file does not exist yet."""
+    time step, settling steps), which it is saved to when the file does not exist yet.
+
+    ``tile`` K > 1: K x K copies of the bed side by side in a box K times as wide: a bed of K^2
+    times the spheres at the copy's depth (so its pressure) in seconds, where settling one would
+    take hours.  No sphere overlaps across a seam (each copy's spheres stood at least r off the
+    side wall that was there); the grains that leaned on that wall now lean on the next copy's,
+    and the bed is at rest but for that small slump."""
     import os
     if path is None or not os.path.exists(path):
         s = large_scene(n_target, skin=skin, settle_steps=settle_steps, settle_vrms_m_s=settle_vrms_m_s or None)
+        d = dict(pos=s.pos, radius=s.radius, vel=s.vel, angvel=s.angvel, dt=s.dt, settle_steps=s.settle_steps)
         if path is not None:
-            np.savez(path, pos=s.pos, radius=s.radius, vel=s.vel, angvel=s.angvel, dt=s.dt, settle_steps=s.settle_steps)
-        return s
+            np.savez(path, **d)
+        if tile == 1:
+            return s
+    else:
+        d = dict(np.load(path))
     from dem.materials import RUBBER, STEEL
     from dem.packing import spatial_order
     from dem.scene import Scene
-    from geometry.builders import box_surface
-    d = np.load(path)
+    from geometry.builders import BOX_INSIDE_M, box_surface
+    if tile > 1:
+        shifts = [((kx - (tile - 1) / 2) * BOX_INSIDE_M, (ky - (tile - 1) / 2) * BOX_INSIDE_M, 0.0)
+                  for kx in range(tile) for ky in range(tile)]
+        d["pos"] = np.concatenate([d["pos"] + np.array(o) for o in shifts])
+        for k in ("radius", "vel", "angvel"):
+            d[k] = np.concatenate([d[k]] * len(shifts))
     # the spheres' numbering: as the bed was built (here a lattice, ordered in space), shuffled
     # (as a random insertion numbers them), or in Morton order of their cells
     n = len(d["pos"])
@@ -174,7 +192,7 @@ def large_bed(path, n_target=100_000, skin=0.3, settle_steps=3000, settle_vrms_m
          "morton": spatial_order(d["pos"], 2.0 * float(d["radius"].max()))}[order]
     s = Scene(damping=0.2, skin_fraction=skin)
     mr, ms = s.add_material(RUBBER), s.add_material(STEEL)
-    s.add_wall(box_surface(), ms, name="box")
+    s.add_wall(box_surface(tile * BOX_INSIDE_M), ms, name="box")
     s.add_spheres(d["pos"][o], d["radius"][o], mr)
     s.vel[:] = d["vel"][o]
     s.angvel[:] = d["angvel"][o]
@@ -219,14 +237,16 @@ def vs_lammps(a) -> dict:
         raise SystemExit("--vs-lammps: no LAMMPS here (pip install lammps mpich, or apt-get install lammps)")
     steps = a.steps or 300
     folder = Path(a.lammps_dir or tempfile.mkdtemp(prefix="studsim_lammps_"))
-    inp = lammps_peer.write_inputs(large_bed(a.bed, a.spheres, a.skin, a.settle_steps, a.settle_vrms), folder, steps)
+    from geometry.builders import BOX_INSIDE_M
+    inp = lammps_peer.write_inputs(large_bed(a.bed, a.spheres, a.skin, a.settle_steps, a.settle_vrms, tile=a.tile),
+                                   folder, steps, box_half_m=a.tile * BOX_INSIDE_M / 2)
     print(f"LAMMPS input: {inp}", flush=True)
     threads = [a.threads] if a.threads else [1, 2]
     runs = []
     for rnd in range(a.rounds):
         for nt in threads:
             numba.set_num_threads(nt)
-            sc = large_bed(a.bed, a.spheres, a.skin, a.settle_steps, a.settle_vrms)
+            sc = large_bed(a.bed, a.spheres, a.skin, a.settle_steps, a.settle_vrms, tile=a.tile)
             with competitors(a.competitor):
                 d = measure(sc, steps)
             runs.append({"round": rnd, "engine": "studsim", "threads": nt,
@@ -253,7 +273,14 @@ def vs_lammps(a) -> dict:
         print(f"{nt} thread(s): studsim min / median {min(ours) / 1e6:.2f} / {np.median(ours) / 1e6:.2f} M; "
               + "; ".join(f"{k} {min(v) / 1e6:.2f} / {np.median(v) / 1e6:.2f} M" for k, v in peers.items())
               + f"; studsim / {best} (medians) = {summary[nt]['ratio_of_medians']:.2f}")
-    return {"steps": steps, "competitors": a.competitor, "runs": runs, "summary": summary}
+    import resource
+    # the process's peak: the bed loaded (twice at once while a scene is replaced) and LAMMPS's input written
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(f"studsim's process peaked at {peak_mb:.0f} MB ({peak_mb * 2**20 / sc.n_spheres:.0f} bytes a sphere); "
+          + "; ".join(f"LAMMPS {r['engine'][7:]} {r['threads']}: {r['memory_MB_per_rank']} MB a rank"
+                      for r in runs if r["engine"] != "studsim" and r["round"] == 0), flush=True)
+    return {"steps": steps, "competitors": a.competitor, "runs": runs, "summary": summary,
+            "studsim_peak_rss_MB": peak_mb, "spheres": sc.n_spheres}
 
 
 def main(argv=None):
@@ -273,6 +300,9 @@ def main(argv=None):
     ap.add_argument("--bed-order", choices=["as-built", "shuffled", "morton"], default="as-built",
                     help="number the loaded (b) bed's spheres as built (a lattice: ordered in space), at random, "
                          "or in Morton order of their cells (memory locality)")
+    ap.add_argument("--tile", type=int, default=1,
+                    help="the (b) bed as K x K copies side by side in a box K times as wide (--tile 3 of a "
+                         "111,112-sphere bed: a settled bed of a million)")
     ap.add_argument("--vs-lammps", action="store_true", help="the (b) bed side by side with LAMMPS (see above)")
     ap.add_argument("--rounds", type=int, default=2, help="--vs-lammps: alternated rounds")
     ap.add_argument("--lammps-dir", help="--vs-lammps: write LAMMPS's inputs here (default: a temporary folder)")
@@ -296,7 +326,7 @@ def main(argv=None):
     if a.scene in ("large", "both"):
         import resource
         rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
-        sc = large_bed(a.bed, a.spheres, a.skin, a.settle_steps, a.settle_vrms, order=a.bed_order)
+        sc = large_bed(a.bed, a.spheres, a.skin, a.settle_steps, a.settle_vrms, order=a.bed_order, tile=a.tile)
         v = np.sqrt((sc.vel ** 2).sum(1))
         with competitors(a.competitor):
             out["large"] = measure(sc, a.steps or 300)

@@ -138,6 +138,7 @@ run {steps}
 _LOOP = re.compile(r"Loop time of ([0-9.eE+-]+) on (\d+) procs for (\d+) steps with (\d+) atoms")
 _NEIGH = re.compile(r"Total # of neighbors = (\d+)")
 _BUILDS = re.compile(r"Neighbor list builds = (\d+)")
+_MEMORY = re.compile(r"Per MPI rank memory allocation \(min/avg/max\) = ([0-9.eE+-]+) \| ([0-9.eE+-]+) \| ([0-9.eE+-]+) Mbytes")
 _SECTION = re.compile(r"^(Pair|Neigh|Comm|Output|Modify|Other)\s*\|\s*([0-9.eE+-]*)\s*\|\s*([0-9.eE+-]+)", re.M)
 
 
@@ -145,7 +146,7 @@ def run(inp: Path, mode: str = "serial", threads: int = 1, timeout_s: float = 18
     """Run the input with LAMMPS: ``mode`` "serial" (one process, one thread), "omp"
     (OPENMP package, ``-sf omp -pk omp N``) or "mpi" (N MPICH ranks).  Returns the timed
     run's (the last ``run``'s) loop seconds, steps, atoms, particle-steps/s, neighbour pairs,
-    list builds and LAMMPS's own split of a step (Pair, Neigh, Comm, Modify = the fixes:
+    list builds, the memory LAMMPS says each rank allocated (MB, its own estimate) and LAMMPS's own split of a step (Pair, Neigh, Comm, Modify = the fixes:
     walls, damping, integration; ms a step, the ranks' average), from LAMMPS's own timer."""
     found = find_lmp()
     if found is None:
@@ -174,6 +175,8 @@ def run(inp: Path, mode: str = "serial", threads: int = 1, timeout_s: float = 18
     sections = {name: float(avg) * 1e3 / steps for name, _, avg in _SECTION.findall(timed)}
     neigh = _NEIGH.findall(p.stdout)
     builds = _BUILDS.findall(p.stdout)
+    memory = _MEMORY.findall(p.stdout)
     return {"mode": mode, "threads": threads, "procs": int(procs), "loop_s": t, "steps": steps, "atoms": atoms,
             "particle_steps_per_s": atoms * steps / t, "neighbours": int(neigh[-1]) if neigh else None,
-            "list_builds": int(builds[-1]) if builds else None, "section_ms_per_step": sections}
+            "list_builds": int(builds[-1]) if builds else None, "section_ms_per_step": sections,
+            "memory_MB_per_rank": float(memory[-1][1]) if memory else None}
