@@ -210,6 +210,47 @@ def test_pair_list_of_a_dense_polydisperse_bed_matches_brute_force_for_any_threa
             np.testing.assert_array_equal(a, b)
 
 
+def test_wall_candidates_match_the_exact_distance_test():
+    """The wall candidate lists pass over a triangle whose plane is out of reach before the exact
+    closest-point test, and skip the spheres of cells without triangles: the lists must be those
+    of the exact test alone, for a tilted, curved mesh with a degenerate (zero-area) triangle and
+    spheres placed on both sides of it, some just within and just beyond reach."""
+    from dem import neighbors
+    from dem.contact_geometry import closest_point_triangle
+    rng = np.random.default_rng(5)
+    g = np.linspace(-0.02, 0.02, 7)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    xv = np.column_stack([X.ravel(), Y.ravel(), 0.3 * X.ravel() + 40.0 * X.ravel() * Y.ravel()])
+    tris = []
+    for a in range(6):
+        for b in range(6):
+            k = a * 7 + b
+            tris += [(k, k + 7, k + 8), (k, k + 8, k + 1)]
+    tris.append((0, 1, 2))  # collinear: no plane
+    tris = np.array(tris, dtype=np.int64)
+    n = 3000
+    pos = np.column_stack([rng.uniform(-0.03, 0.03, n), rng.uniform(-0.03, 0.03, n), rng.uniform(-0.012, 0.012, n)])
+    rad = rng.uniform(0.5e-3, 1.5e-3, n)
+    skin = 0.3e-3
+    lo, cell, dims = neighbors.grid_for(pos, rad, skin)
+    start, tri = neighbors.build_wall_slots(pos, rad, skin, xv, tris, lo, cell, dims, float(rad.max()) + skin)
+    expect, near = [], 0
+    for i in range(n):
+        row = []
+        for t, (a, b, c) in enumerate(tris):
+            q = np.array(closest_point_triangle(*pos[i], *xv[a], *xv[b], *xv[c])[:3])
+            d2 = float(((pos[i] - q) ** 2).sum())
+            rr = rad[i] + skin
+            row += [t] if d2 < rr * rr else []
+            near += abs(math.sqrt(d2) - rr) < 0.05 * rr
+        expect.append(row)
+    assert near > 50  # the reach's edge is met on both sides
+    assert sum(map(len, expect)) > 200
+    assert start[-1] == len(tri)
+    for i in range(n):
+        assert tri[start[i]:start[i + 1]].tolist() == expect[i], i
+
+
 def test_kinematic_wall_rotation_is_exact():
     s = Scene()
     m = s.add_material(RUBBER)
