@@ -40,7 +40,7 @@ def main(argv=None):
     out = {}
     for nt in sorted({1, numba.config.NUMBA_NUM_THREADS}):
         numba.set_num_threads(nt)
-        best = min(_time(triad, x, y, z) for _ in range(a.repeats))
+        best = min(_time(triad, x, y, z, 3.0) for _ in range(a.repeats))
         out[nt] = 3 * 8 * n / best / 1e9
         print(f"triad on {nt} thread(s): {out[nt]:.1f} GB/s (best of {a.repeats}, 3 x {a.mb:.0f} MB)", flush=True)
     # what a DEM step reads and writes per sphere and per listed pair (dem.engine's arrays):
@@ -58,7 +58,7 @@ def main(argv=None):
 
 def _time(f, *args):
     t0 = time.perf_counter()
-    f(*args, 3.0)
+    f(*args)
     return time.perf_counter() - t0
 
 

@@ -277,7 +277,7 @@ def vs_lammps(a) -> dict:
     # the process's peak: the bed loaded (twice at once while a scene is replaced) and LAMMPS's input written
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(f"studsim's process peaked at {peak_mb:.0f} MB ({peak_mb * 2**20 / sc.n_spheres:.0f} bytes a sphere); "
-          + "; ".join(f"LAMMPS {r['engine'][7:]} {r['threads']}: {r['memory_MB_per_rank']} MB a rank"
+          + "; ".join(f"LAMMPS {r['mode']} {r['threads']}: {r['memory_MB_per_rank']} MB a rank"
                       for r in runs if r["engine"] != "studsim" and r["round"] == 0), flush=True)
     return {"steps": steps, "competitors": a.competitor, "runs": runs, "summary": summary,
             "studsim_peak_rss_MB": peak_mb, "spheres": sc.n_spheres}

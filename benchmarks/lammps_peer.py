@@ -138,7 +138,8 @@ run {steps}
 _LOOP = re.compile(r"Loop time of ([0-9.eE+-]+) on (\d+) procs for (\d+) steps with (\d+) atoms")
 _NEIGH = re.compile(r"Total # of neighbors = (\d+)")
 _BUILDS = re.compile(r"Neighbor list builds = (\d+)")
-_MEMORY = re.compile(r"Per MPI rank memory allocation \(min/avg/max\) = ([0-9.eE+-]+) \| ([0-9.eE+-]+) \| ([0-9.eE+-]+) Mbytes")
+_MEMORY = re.compile(r"Per MPI rank memory allocation \(min/avg/max\) = "
+                     r"([0-9.eE+-]+) \| ([0-9.eE+-]+) \| ([0-9.eE+-]+) Mbytes")
 _SECTION = re.compile(r"^(Pair|Neigh|Comm|Output|Modify|Other)\s*\|\s*([0-9.eE+-]*)\s*\|\s*([0-9.eE+-]+)", re.M)
 
 
@@ -146,8 +147,9 @@ def run(inp: Path, mode: str = "serial", threads: int = 1, timeout_s: float = 18
     """Run the input with LAMMPS: ``mode`` "serial" (one process, one thread), "omp"
     (OPENMP package, ``-sf omp -pk omp N``) or "mpi" (N MPICH ranks).  Returns the timed
     run's (the last ``run``'s) loop seconds, steps, atoms, particle-steps/s, neighbour pairs,
-    list builds, the memory LAMMPS says each rank allocated (MB, its own estimate) and LAMMPS's own split of a step (Pair, Neigh, Comm, Modify = the fixes:
-    walls, damping, integration; ms a step, the ranks' average), from LAMMPS's own timer."""
+    list builds, the memory LAMMPS says each rank allocated (MB, its own estimate) and LAMMPS's
+    own split of a step (Pair, Neigh, Comm, Modify = the fixes: walls, damping, integration; ms
+    a step, the ranks' average), from LAMMPS's own timer."""
     found = find_lmp()
     if found is None:
         raise RuntimeError("no LAMMPS: pip install lammps mpich (or apt-get install lammps)")
