@@ -49,6 +49,14 @@ def test_conservation_every_coupling_step(tmp_path):
     assert (tmp_path / "c" / "coupling.csv").exists() and (tmp_path / "c" / "fem_fields.csv").exists()
     c = s["coupling"]
     assert c["max_tip_deflection_mm"] > 0 and set(c["peak_von_mises_MPa"]) >= {"stud_0", "sole", "foot"}
+    # a sweep's row carries the foot's load as coupling.csv has it
+    from studsim.studies.sweep import summary_metrics
+    row = summary_metrics(s)
+    t = np.genfromtxt(tmp_path / "c" / "coupling.csv", delimiter=",", names=True)
+    foot = np.column_stack([t[f"foot_force_{a}_N"] for a in "xyz"])
+    assert row["max_foot_force_N"] == pytest.approx(np.linalg.norm(foot, axis=1).max(), rel=1e-9)
+    assert row["max_foot_moment_z_Nmm"] == pytest.approx(np.abs(t["foot_moment_z_Nmm"]).max(), rel=1e-9)
+    assert row["max_foot_force_N"] > 0 and row["coupling_implicit_steps"] == int(t["implicit"].sum())
 
 
 @needs_gmsh

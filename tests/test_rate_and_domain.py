@@ -143,6 +143,22 @@ def test_independence_section_is_checked_against_the_grid(tmp_path):
         settings("s.toml", {"reference": 0.2123, "colour": 1}, grid)
 
 
+def test_independence_of_a_named_setting_compares_without_accepting(tmp_path):
+    # coupling.scheme = "rigid" against "explicit": the same tables, a plot with one position per
+    # name, and no accepted value (names have no cheaper direction)
+    rows = [{"variant": "", "coupling.scheme": sch, "seed": seed, "average_torque_Nmm": 60.0 + seed + 3.0 * (sch == "rigid"),
+             "spheres": 10, "steps": 100, "wall_time_s": 1.0} for sch in ("rigid", "explicit") for seed in (1, 2, 3)]
+    cfg = {"key": "coupling.scheme", "reference": "rigid", "accept": "largest", "tolerance_percent": 5.0,
+           "metrics": ["average_torque_Nmm"]}
+    res = analyse(rows, cfg, tmp_path)
+    t = {r["value"]: r for r in res["variants"][""]["table"]}
+    assert t["explicit"]["metrics"]["average_torque_Nmm"]["paired_difference"] == pytest.approx(-3.0)
+    assert t["explicit"]["metrics"]["average_torque_Nmm"]["paired_difference_se"] == pytest.approx(0.0)
+    assert not t["explicit"]["passes"]  # 3 N.mm apart with a spread of 1: beyond 2 SE
+    md = (tmp_path / "independence.md").read_text()
+    assert "| explicit | 3 |" in md and "nothing is accepted" in md and "Accepted (" not in md
+    assert (tmp_path / "independence.png").exists()
+
 def test_shipped_independence_sweeps_compare_with_the_thesis_setting():
     from studsim.config import defaults
     from studsim.studies.sweep import load_sweep

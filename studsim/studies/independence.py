@@ -225,7 +225,7 @@ def markdown(res: dict, metrics) -> str:
         for t in v["table"]:
             for i, m in enumerate(metrics):
                 c = t["metrics"][m]
-                head = f"| {t['value']:g} | {t['n']} " if i == 0 else "| | "
+                head = f"| {_short(t['value'])} | {t['n']} " if i == 0 else "| | "
                 lines.append(head + f"| {m} | {_fmt(c['mean'])} +- {_fmt(c['se'], 2)} | "
                              f"{_fmt(c['difference'])} +- {_fmt(c['difference_se'], 2)} | "
                              f"{_fmt(c['difference_percent'], 2)} | {_fmt(c['welch_p'], 2)} | "
@@ -239,13 +239,17 @@ def markdown(res: dict, metrics) -> str:
                   + f"cost per run / reference ({basis}) | wall time per ensemble [s] |",
                   "|---|---|---|---|---|---|" + ("---|" if fibres else "") + "---|---|"]
         for t in v["table"]:
-            lines.append(f"| {t['value']:g} | {'yes' if t['passes'] else 'NO'} | "
+            lines.append(f"| {_short(t['value'])} | {'yes' if t['passes'] else 'NO'} | "
                          f"{'yes' if t['passes_tolerance'] else 'no'} | {t['spheres_mean']:.0f} | "
                          f"{t['steps_mean']:.0f} | {t['particle_steps_per_ensemble']:.3g} | "
                          + (f"{t.get('fibre_node_substeps_per_ensemble', 0):.3g} | " if fibres else "")
                          + f"{t['cost_ratio']:.3f} | {t['wall_time_per_ensemble_s']:.0f} |")
+        if isinstance(res["reference"], str):  # named settings have no cheaper direction to accept along
+            lines += ["", f"`{key}` names settings, not a scale: the tables above are the comparison; nothing is "
+                      "accepted.", ""]
+            continue
         lines += ["", f"Accepted ({res['accept']} value whose ensembles stay within 2 SE, all nearer values too): "
-                  f"**{v['accepted']:g}**; within 2 SE and {tol:g} %: **{v['accepted_within_tolerance']:g}**.", ""]
+                  f"**{_short(v['accepted'])}**; within 2 SE and {tol:g} %: **{_short(v['accepted_within_tolerance'])}**.", ""]
     return "\n".join(lines) + "\n"
 
 
@@ -257,8 +261,12 @@ def _plot(out: Path, variant: str, key: str, ref, tol: float, table: list, metri
     cols = min(n, 3)
     rows_ = int(math.ceil(n / cols))
     fig, axes = plt.subplots(rows_, cols, figsize=(4.2 * cols, 3.4 * rows_), squeeze=False)
-    x = np.array([t["value"] for t in table], float)
-    logx = bool(np.all(x > 0) and x.max() / x.min() >= 10)
+    values = [t["value"] for t in table]
+    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+    # a named setting (coupling.scheme = "rigid", "explicit") is drawn at one position per name
+    x = np.array(values, float) if numeric else np.arange(len(values), dtype=float)
+    at = dict(zip(map(str, values), x))
+    logx = bool(numeric and np.all(x > 0) and x.max() / x.min() >= 10)
     for ax, m in zip(axes.flat, metrics):
         y = np.array([t["metrics"][m]["mean"] for t in table])
         e = np.array([t["metrics"][m]["se"] for t in table])
@@ -267,9 +275,11 @@ def _plot(out: Path, variant: str, key: str, ref, tol: float, table: list, metri
         ax.errorbar(x, y, yerr=np.nan_to_num(e), fmt="o-", capsize=3, label="mean +- SE")
         for t in table:
             s = t["metrics"][m]
-            ax.plot([t["value"]] * len(s["values"]), s["values"], ".", color="0.5")
+            ax.plot([at[str(t["value"])]] * len(s["values"]), s["values"], ".", color="0.5")
         if logx:
             ax.set_xscale("log")
+        if not numeric:
+            ax.set_xticks(x, [str(v) for v in values])
         ax.set_xlabel(key)
         ax.set_ylabel(m)
         ax.set_title(m, fontsize=9)
@@ -278,7 +288,12 @@ def _plot(out: Path, variant: str, key: str, ref, tol: float, table: list, metri
     axes.flat[0].legend(fontsize=7)
     ns = sorted({t["n"] for t in table})
     seeds = f"{ns[0]}" if len(ns) == 1 else f"{ns[0]}-{ns[-1]}"
-    fig.suptitle(f"{variant or 'runs'}{' (subset)' if tag else ''}: against {key} (reference {ref:g}; "
+    fig.suptitle(f"{variant or 'runs'}{' (subset)' if tag else ''}: against {key} (reference {_short(ref)}; "
                  f"{seeds} seeds each)", fontsize=10)
     fig.tight_layout()
     atomic_savefig(fig, out / f"independence{'_' + variant if variant else ''}{tag}.png", dpi=110)
+
+
+def _short(v) -> str:
+    """A grid value as a title shows it (numbers in their shortest form)."""
+    return f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)

@@ -92,6 +92,14 @@ METRICS = ("kind", "shape", "push_direction", "average_torque_Nmm", "maximum_tor
            "bed_top_m", "pinched_spheres", "pinch_max_overlap_fraction", "spheres", "spheres_lost",
            "packing_fraction", "steps", "simulated_s", "wall_time_s", "threads")
 
+# a coupled run's figures (``summary["coupling"]``, :meth:`coupling.staggered.StaggeredDriver.finish`) as
+# the table's columns: the largest and the mean tip deflection [mm] (the stud's give), the largest force
+# [N] and moment about the axis [N mm] on the foot proxy's top (the load into the leg), how often the
+# explicit scheme fell back and how many coupling steps ran implicitly
+COUPLED_METRICS = {"max_tip_deflection_mm": "max_tip_deflection_mm",
+                   "average_tip_deflection_mm": "average_tip_deflection_mm",
+                   "max_foot_force_N": "max_foot_force_N", "max_foot_moment_z_Nmm": "max_foot_moment_z_Nmm",
+                   "fallbacks": "coupling_fallbacks", "implicit_steps": "coupling_implicit_steps"}
 
 # ------------------------------------------------------------------ the sweep file
 def _sets(src, key, v):
@@ -266,12 +274,16 @@ def summary_metrics(summary: dict) -> dict:
     funnel run, the grain set's median diameter and smallest radius [mm], and the fibre
     node-substeps of a run with flexible grass (the free nodes, tufts x segments, x the fibre
     sub-steps a step x the steps: the grass's share of the work, which particle-steps do not
-    count)."""
+    count), and a coupled run's :data:`COUPLED_METRICS`."""
     m = {k: summary.get(k) for k in METRICS}
     gr = summary.get("grass") or {}
     if gr.get("tufts") and gr.get("segments_per_tuft") and gr.get("substeps_per_step") and summary.get("steps"):
         m["fibre_node_substeps"] = (float(gr["tufts"]) * float(gr["segments_per_tuft"])
                                     * float(gr["substeps_per_step"]) * float(summary["steps"]))
+    cp = summary.get("coupling") or {}
+    for src, col in COUPLED_METRICS.items():  # a coupled run's own figures: the stud's give, the foot's load
+        if cp.get(src) is not None:
+            m[col] = cp[src]
     if "angle_of_repose_deg" in summary:
         m["angle_of_repose_deg"] = summary["angle_of_repose_deg"]
     g = summary.get("grains") or {}
