@@ -14,6 +14,7 @@ import argparse
 import json
 import resource
 import time
+from pathlib import Path
 
 
 class _ChunkTimer:
@@ -68,18 +69,15 @@ def main(argv=None):
     ap.add_argument("--json", help="also write the figures to this file")
     a = ap.parse_args(argv)
     r = build(a.case, a.set, a.threads)
-    g, s = r["growth"], r["settling"]
     print(f"{a.case} {' '.join(a.set)} on {a.threads} thread(s): {r['spheres_grown']} spheres grown, "
           f"{r['spheres_kept']} kept, levelled top {r['bed_top_mm']:.2f} mm", flush=True)
-    print(f"  growth:   {g['steps']:6d} steps {g['wall_s']:7.1f} s  {g['rebuilds']:4d} rebuilds  "
-          f"{g['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s")
-    print(f"  settling: {s['steps']:6d} steps {s['wall_s']:7.1f} s  {s['rebuilds']:4d} rebuilds  "
-          f"{s['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s")
+    for name, part in (("growth", r["growth"]), ("settling", r["settling"])):
+        print(f"  {name + ':':10s}{part['steps']:6d} steps {part['wall_s']:7.1f} s  {part['rebuilds']:4d} rebuilds  "
+              f"{part['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s")
     print(f"  total {r['total_s']:.1f} s ({r['total_s'] / 60:.1f} min); peak memory "
           f"{r['peak_rss_bytes_per_kept_sphere']:.0f} bytes a kept sphere (the whole process)")
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump(r, f, indent=1)
+        Path(a.json).write_text(json.dumps(r, indent=1) + "\n")
 
 
 if __name__ == "__main__":
