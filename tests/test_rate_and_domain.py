@@ -143,6 +143,36 @@ def test_independence_section_is_checked_against_the_grid(tmp_path):
         settings("s.toml", {"reference": 0.2123, "colour": 1}, grid)
 
 
+def test_observed_order_uses_only_differences_above_two_standard_errors(tmp_path):
+    rng = np.random.default_rng(7)
+    n_subs = [25, 50, 100, 200, 400]
+    noise = {n: rng.normal(0.0, 0.5, 6) for n in n_subs}
+    rows = []
+    for n in n_subs:
+        for seed in range(1, 7):
+            e = noise[n][seed - 1]
+            # first order in the coupling step; a metric that does not move; one moved only at the coarsest
+            rows.append({"variant": "", "coupling.n_sub": n, "seed": seed, "spheres": 100, "steps": 1000,
+                         "average_torque_Nmm": 50.0 + 0.1 * n + e, "maximum_torque_Nmm": 80.0 + 10 * e,
+                         "start_torque_Nmm": 20.0 + e + (30.0 if n == 400 else 0.0)})
+    metrics = ["average_torque_Nmm", "maximum_torque_Nmm", "start_torque_Nmm"]
+    cfg = settings("s.toml", {"reference": 25, "fit_order": True, "metrics": metrics},
+                   {"coupling.n_sub": n_subs})
+    v = analyse(rows, cfg, tmp_path)["variants"][""]
+    orders = v["orders"]
+    mean = {n: np.mean([r["average_torque_Nmm"] for r in rows if r["coupling.n_sub"] == n]) for n in n_subs}
+    hand = np.polyfit(np.log(n_subs[1:]), np.log([abs(mean[n] - mean[25]) for n in n_subs[1:]]), 1)[0]
+    assert orders["average_torque_Nmm"]["order"] == pytest.approx(hand, rel=1e-12)
+    assert len(orders["average_torque_Nmm"]["points"]) == 4
+    # inside the noise: no order, rather than the slope of noise
+    assert not np.isfinite(orders["maximum_torque_Nmm"]["order"])
+    assert not np.isfinite(orders["start_torque_Nmm"]["order"]) and len(orders["start_torque_Nmm"]["points"]) == 1
+    md = (tmp_path / "independence.md").read_text()
+    assert "Observed order" in md and "start_torque_Nmm n/a (1 of 4 above 2 SE)" in md
+    with pytest.raises(UserError, match="fit_order"):
+        settings("s.toml", {"reference": "rigid", "fit_order": True}, {"coupling.scheme": ["rigid", "explicit"]})
+
+
 def test_independence_of_a_named_setting_compares_without_accepting(tmp_path):
     # coupling.scheme = "rigid" against "explicit": the same tables, a plot with one position per
     # name, and no accepted value (names have no cheaper direction)

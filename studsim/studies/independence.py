@@ -27,6 +27,13 @@ The sweep file::
     tolerance_percent = 5.0
     metrics = ["average_torque_Nmm", "maximum_torque_Nmm", "lowering_final_force_up_N"]
     accept_on = ["average_torque_Nmm", "maximum_torque_Nmm"]   # the metrics that decide (default: all)
+    fit_order = false               # true: the observed order of each metric's difference
+
+With ``fit_order = true`` (a convergence study: the reference is the finest setting, e.g.
+``coupling.n_sub`` = 25 of 25 ... 400), each metric's observed order is the least-squares
+slope of log|difference| against log(value) over the values whose difference exceeds 2 SE
+(Welch) and needs two such values: a difference inside the seed noise says nothing about
+the order.  The same rule as ``studsim convergence --seeds``.
 
 With ``subset = {metric = "lowering_final_force_up_N", max = 215.0, why = "..."}`` the
 same tables are made a second time on the runs whose metric lies within [min, max] (the
@@ -51,7 +58,7 @@ import numpy as np
 from ..errors import UserError
 from ..io.outputs import atomic_savefig, atomic_write_text
 
-KEYS = {"key", "reference", "accept", "tolerance_percent", "metrics", "accept_on", "subset"}
+KEYS = {"key", "reference", "accept", "tolerance_percent", "metrics", "accept_on", "subset", "fit_order"}
 DEFAULT_METRICS = ("average_torque_Nmm", "maximum_torque_Nmm", "start_torque_Nmm", "initial_slope_Nmm_per_deg")
 
 
@@ -87,8 +94,28 @@ def settings(path, section: dict, grid: dict) -> dict:
                 and all(isinstance(subset.get(k, 0.0), (int, float)) for k in ("min", "max"))):
             raise UserError(f"{path}: 'independence.subset' = {subset!r}: expected {{metric = \"...\", min = x and/or "
                             "max = y, why = \"...\"}}")
+    fit_order = section.get("fit_order", False)
+    if not isinstance(fit_order, bool):
+        raise UserError(f"{path}: 'independence.fit_order' = {fit_order!r}: expected true or false")
+    if fit_order and not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in grid[key]):
+        raise UserError(f"{path}: 'independence.fit_order' = true: grid.\"{key}\" = {grid[key]!r} must be numbers > 0")
     return {"key": key, "reference": ref, "accept": accept, "tolerance_percent": float(tol), "metrics": metrics,
-            "accept_on": accept_on, "subset": subset}
+            "accept_on": accept_on, "subset": subset, "fit_order": fit_order}
+
+
+def observed_orders(table: list, ref, metrics) -> dict:
+    """Per metric: the slope of log|difference| against log(value) over the values whose
+    difference to the reference exceeds 2 SE (Welch), ``order`` NaN with fewer than two;
+    ``points`` the (value, |difference|) pairs used, ``values`` how many could have been."""
+    out = {}
+    for m in metrics:
+        pts = [(float(t["value"]), abs(t["metrics"][m]["difference"])) for t in table if t["value"] != ref
+               and np.isfinite(t["metrics"][m]["difference_se"])
+               and abs(t["metrics"][m]["difference"]) > 2.0 * t["metrics"][m]["difference_se"]]
+        order = (float(np.polyfit(np.log([x for x, _ in pts]), np.log([d for _, d in pts]), 1)[0])
+                 if len({x for x, _ in pts}) >= 2 else float("nan"))
+        out[m] = {"order": order, "points": pts, "values": sum(1 for t in table if t["value"] != ref)}
+    return out
 
 
 def _stats(values: dict) -> dict:
@@ -198,6 +225,8 @@ def _analyse(rows: list[dict], cfg: dict, out: Path, tag: str) -> dict:
                 break
             accepted_tol = t["value"]
         res["variants"][variant] = {"table": table, "accepted": accepted, "accepted_within_tolerance": accepted_tol}
+        if cfg.get("fit_order"):
+            res["variants"][variant]["orders"] = observed_orders(table, ref, cfg["metrics"])
         _plot(out, variant, key, ref, tol, table, cfg["metrics"], tag)
     return res
 
@@ -248,6 +277,12 @@ def markdown(res: dict, metrics) -> str:
             lines += ["", f"`{key}` names settings, not a scale: the tables above are the comparison; nothing is "
                       "accepted.", ""]
             continue
+        if v.get("orders"):
+            lines += ["", f"Observed order (slope of log|difference| against log {key}, from differences above 2 SE "
+                      "only; n/a with fewer than two): " + "; ".join(
+                          f"{m} {o['order']:.2f} ({len(o['points'])} of {o['values']})" if np.isfinite(o["order"])
+                          else f"{m} n/a ({len(o['points'])} of {o['values']} above 2 SE)"
+                          for m, o in v["orders"].items()) + "."]
         lines += ["", f"Accepted ({res['accept']} value whose ensembles stay within 2 SE, all nearer values too): "
                   f"**{_short(v['accepted'])}**; within 2 SE and {tol:g} %: **{_short(v['accepted_within_tolerance'])}**.", ""]
     return "\n".join(lines) + "\n"
