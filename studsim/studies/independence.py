@@ -280,7 +280,9 @@ def markdown(res: dict, metrics) -> str:
         if v.get("orders"):
             lines += ["", f"Observed order (slope of log|difference| against log {key}, from differences above 2 SE "
                       "only; n/a with fewer than two): " + "; ".join(
-                          f"{m} {o['order']:.2f} ({len(o['points'])} of {o['values']})" if np.isfinite(o["order"])
+                          f"{m} {o['order']:.2f} ({len(o['points'])} of {o['values']}"
+                          + ("; not a convergence: the differences do not grow with the step)" if o["order"] <= 0 else ")")
+                          if np.isfinite(o["order"])
                           else f"{m} n/a ({len(o['points'])} of {o['values']} above 2 SE)"
                           for m, o in v["orders"].items()) + "."]
         lines += ["", f"Accepted ({res['accept']} value whose ensembles stay within 2 SE, all nearer values too): "
