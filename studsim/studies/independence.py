@@ -314,7 +314,10 @@ def _plot(out: Path, variant: str, key: str, ref, tol: float, table: list, metri
             s = t["metrics"][m]
             ax.plot([at[str(t["value"])]] * len(s["values"]), s["values"], ".", color="0.5")
         if logx:
+            # the grid's own values as the ticks: log-axis minor labels (3e1, 4e1, 6e1) overlap
             ax.set_xscale("log")
+            ax.minorticks_off()
+            ax.set_xticks(x, [_short(v) for v in values])
         if not numeric:
             ax.set_xticks(x, [str(v) for v in values])
         ax.set_xlabel(key)
