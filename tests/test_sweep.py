@@ -172,6 +172,25 @@ def test_thesis_checks_of_the_shape_study(tmp_path):
     assert not c2["bladed about 60 % more force than round (push-two-stud)"]["confirmed"]
 
 
+def test_shapes_are_also_compared_seed_by_seed(tmp_path):
+    """Where every shape runs on the same seeds (the same beds), the difference to round is
+    also paired: a bed effect shared by all shapes at a seed cancels from the paired standard
+    error but not from Welch's."""
+    from studsim.studies.sweep import shapes_analysis
+    bed = {1: -30.0, 2: 0.0, 3: 30.0, 4: -10.0, 5: 10.0}   # what each seed's bed adds to every shape
+    noise = {1: 0.5, 2: -0.5, 3: 0.0, 4: 0.3, 5: -0.3}
+    rows = [{"variant": "rotation", "kind": "rotation", "shape": shape, "seed": k,
+             "average_torque_Nmm": m + bed[k] + (noise[k] if shape == "square" else 0.0),
+             "maximum_torque_Nmm": 2 * m + bed[k]}
+            for shape, m in {"round": 100.0, "square": 110.0}.items() for k in bed]
+    res = shapes_analysis(rows, tmp_path)
+    c = res["rotation"]["vs_round"]["square"]["average"]
+    assert c["paired_n"] == 5
+    assert abs(c["paired_difference"] - 10.0) < 1e-9 and abs(c["difference"] - 10.0) < 1e-9
+    assert c["paired_difference_se"] < 0.3 < 5.0 < c["difference_se"]
+    assert "paired ± SE" in (tmp_path / "shapes_thesis_checks.md").read_text()
+
+
 def test_unjammed_rotations_are_checked_apart(tmp_path):
     """Rotations that start with more than 200 N·mm on the studs (a lowering jam) are left
     out of the ``rotation-unjammed`` variant, on which the torque checks are made again: a

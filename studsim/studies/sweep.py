@@ -569,7 +569,7 @@ def shapes_analysis(rows, out: Path):
             v = [t[f"{m}_mean"] for t in table]
             spread[f"{m}_percent"] = 100 * (max(v) - min(v)) / min(v) if min(v) > 0 else None
         res[variant or "all"] = {"metric": mk, "table": table, "ranking_low_to_high": ranking,
-                                 "spread_across_shapes": spread}
+                                 "spread_across_shapes": spread, "vs_round": _vs_round(rs, mk)}
         shapes_plot(table, mk, out / f"shapes_{variant or 'all'}.png", title=variant)
     checks = thesis_checks(res)
     lines = []
@@ -591,8 +591,37 @@ def shapes_analysis(rows, out: Path):
                              f"({t['average_vs_round_percent']:+.0f} %) | {t['average_median']:.1f} | "
                              f"{t['maximum_mean']:.1f} ± {t['maximum_std']:.1f} ({t['maximum_vs_round_percent']:+.0f} %) | "
                              f"{t['maximum_median']:.1f} |")
+            if v.get("vs_round"):
+                lines += ["", f"{variant}: difference to round [{unit}], Welch ± SE and, over the seeds both ran "
+                          "(the same seed builds the same bed), paired ± SE", "",
+                          "| shape | average: Welch | paired (n) | maximum: Welch | paired (n) |", "|---|---|---|---|---|"]
+                for shape, c in v["vs_round"].items():
+                    cells = [f"{c[m]['difference']:+.1f} ± {c[m]['difference_se']:.1f} | "
+                             f"{c[m]['paired_difference']:+.1f} ± {c[m]['paired_difference_se']:.1f} ({c[m]['paired_n']})"
+                             for m in ("average", "maximum")]
+                    lines.append(f"| {shape} | " + " | ".join(cells) + " |")
         atomic_write_text(out / "shapes_thesis_checks.md", "\n".join(lines).lstrip("\n") + "\n")
     return res
+
+
+def _vs_round(rows, metric_key):
+    """Each shape's difference to round for the average and the maximum: Welch's and,
+    over the seeds both ran, the paired one (``independence.compare``); empty without
+    round runs or without seeds in the rows."""
+    from .independence import compare
+    by = {}
+    for r in rows:
+        if r.get("seed") is None:
+            return {}
+        for m in ("average", "maximum"):
+            v = r.get(f"{m}_{metric_key}")
+            if v is not None and np.isfinite(float(v)):
+                by.setdefault(r["shape"], {}).setdefault(m, {})[r["seed"]] = float(v)
+    ref = by.get("round")
+    if not ref:
+        return {}
+    return {shape: {m: compare(d.get(m, {}), ref.get(m, {}), 5.0) for m in ("average", "maximum")}
+            for shape, d in by.items() if shape != "round"}
 
 
 def _row(table, shape):
