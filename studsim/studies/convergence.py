@@ -21,6 +21,7 @@ import numpy as np
 from ..config import load_case, parse_set
 from ..errors import UserError
 from ..io.outputs import atomic_savefig, atomic_write_text
+from .independence import order_fit
 
 METRICS = ("average_torque_Nmm", "maximum_torque_Nmm", "average_force_N", "peak_von_mises_MPa",
            "max_tip_deflection_mm", "max_foot_force_N", "max_foot_moment_z_Nmm", "wall_time_s")
@@ -121,16 +122,10 @@ def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=Fals
                 se = 0.0 if r is rows[finest] else math.sqrt(r[f"{m}_std"] ** 2 / r["seeds"] + se_ref2)
                 r[f"{m}_change_se_percent"] = 100.0 * se / abs(ref) if ref else float("nan")
         if numeric:
-            ok = []
-            for i, r in enumerate(rows):
-                d = abs(r[m] - ref)
-                if i == finest or d <= 0 or r[key] <= 0:
-                    continue
-                if seeds and not d > 2.0 * r[f"{m}_change_se_percent"] * abs(ref) / 100.0:
-                    continue  # within the seed noise: no information on the order
-                ok.append((r[key], d))
-            if len(ok) >= 2:
-                orders[m] = float(np.polyfit(np.log([x for x, _ in ok]), np.log([d for _, d in ok]), 1)[0])
+            order, _ = order_fit((r[key], r[m] - ref, r[f"{m}_change_se_percent"] * abs(ref) / 100.0 if seeds else None)
+                                 for i, r in enumerate(rows) if i != finest)
+            if np.isfinite(order):
+                orders[m] = order
     import csv
     import io
     names = list(dict.fromkeys(k for r in rows for k in r))

@@ -103,17 +103,34 @@ def settings(path, section: dict, grid: dict) -> dict:
             "accept_on": accept_on, "subset": subset, "fit_order": fit_order}
 
 
+def order_fit(triples) -> tuple[float, list]:
+    """The observed order of convergence: the slope of log|difference| against log(value)
+    over ``triples`` of (value, difference, its standard error or None), fitted only to
+    differences above two standard errors (a difference within the seed noise says nothing
+    about the order; None: a deterministic difference, kept when non-zero) at positive
+    values.  Returns (order, the (value, |difference|) points used); the order is NaN with
+    fewer than two distinct values."""
+    pts = []
+    for x, d, se in triples:
+        d = abs(float(d))
+        if not (np.isfinite(d) and d > 0 and float(x) > 0):
+            continue
+        if se is not None and not (np.isfinite(se) and d > 2.0 * se):
+            continue
+        pts.append((float(x), d))
+    order = (float(np.polyfit(np.log([x for x, _ in pts]), np.log([d for _, d in pts]), 1)[0])
+             if len({x for x, _ in pts}) >= 2 else float("nan"))
+    return order, pts
+
+
 def observed_orders(table: list, ref, metrics) -> dict:
-    """Per metric: the slope of log|difference| against log(value) over the values whose
-    difference to the reference exceeds 2 SE (Welch), ``order`` NaN with fewer than two;
-    ``points`` the (value, |difference|) pairs used, ``values`` how many could have been."""
+    """Per metric, ``order_fit`` over the values' Welch differences to the reference:
+    ``order`` (NaN with fewer than two values beyond 2 SE), ``points`` the (value,
+    |difference|) pairs used, ``values`` how many could have been."""
     out = {}
     for m in metrics:
-        pts = [(float(t["value"]), abs(t["metrics"][m]["difference"])) for t in table if t["value"] != ref
-               and np.isfinite(t["metrics"][m]["difference_se"])
-               and abs(t["metrics"][m]["difference"]) > 2.0 * t["metrics"][m]["difference_se"]]
-        order = (float(np.polyfit(np.log([x for x, _ in pts]), np.log([d for _, d in pts]), 1)[0])
-                 if len({x for x, _ in pts}) >= 2 else float("nan"))
+        order, pts = order_fit((t["value"], t["metrics"][m]["difference"], t["metrics"][m]["difference_se"])
+                               for t in table if t["value"] != ref)
         out[m] = {"order": order, "points": pts, "values": sum(1 for t in table if t["value"] != ref)}
     return out
 
