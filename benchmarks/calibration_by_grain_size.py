@@ -1,0 +1,91 @@
+"""How the calibrated infill density changes with grain size: one figure and one table from the
+density calibrations archived at the grain-size study's settings (``protocol.time_scale = 3``,
+100 mm box), without running any.
+
+``python benchmarks/calibration_by_grain_size.py [OUT]`` (default ``benchmarks/results``): reads
+the calibration tables ``calibrate_density_r4_fast.json``, ``calibrate_density_r2.json`` and
+``calibrate_density_r1.json`` from ``OUT`` (each written by its sweep's analysis and copied there:
+``studsim sweep cases/calibrate-density-r<k>...``; the sizes whose table is missing are left out)
+and writes ``calibration_by_grain_size.{md,png}``: per grain diameter [mm] the density [kg/m³]
+that matches the lab's average torque, the one that matches its maximum, and the one to use, each
+with its 95 % interval from the bootstrap over the seeds.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+SIZES = (("r = 4 mm", 8.0, "calibrate_density_r4_fast.json"),
+         ("r = 2 mm", 4.0, "calibrate_density_r2.json"),
+         ("r = 1 mm", 2.0, "calibrate_density_r1.json"))
+KEYS = (("density_for_average_kg_m3", "for the average torque"),
+        ("density_for_maximum_kg_m3", "for the maximum torque"),
+        ("density_to_use_kg_m3", "to use"))
+
+
+def load(out: Path) -> list[dict]:
+    rows = []
+    for label, d_mm, name in SIZES:
+        f = out / name
+        if not f.exists():
+            continue
+        cal = json.loads(f.read_text())
+        row = {"grain set": label, "d_mm": d_mm, "densities_kg_m3": cal["densities_kg_m3"],
+               "seeds": cal.get("seeds"), "file": name}
+        for key, _ in KEYS:
+            row[key] = cal[key]
+            row[key + "_ci95"] = cal.get("bootstrap", {}).get(key, {}).get("ci95")
+        rows.append(row)
+    return rows
+
+
+def write(rows: list[dict], out: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+    lines = ["Calibrated infill density by grain size (k = 3, 100 mm box; 95 % bootstrap intervals over the seeds)",
+             "", "| grain set | d [mm] | densities run [kg/m³] | " + " | ".join(t for _, t in KEYS) + " | table |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        cells = []
+        for key, _ in KEYS:
+            ci = r[key + "_ci95"]
+            cells.append(f"{r[key]:,.0f}" + (f" ({ci[0]:,.0f}-{ci[1]:,.0f})" if ci else ""))
+        lines.append(f"| {r['grain set']} | {r['d_mm']:.0f} | {' / '.join(f'{x:g}' for x in r['densities_kg_m3'])} | "
+                     + " | ".join(cells) + f" | `{r['file']}` |")
+    (out / "calibration_by_grain_size.md").write_text("\n".join(lines) + "\n")
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for j, (key, title) in enumerate(KEYS):
+        x = [r["d_mm"] * (1 + 0.04 * (j - 1)) for r in rows]
+        y = [r[key] for r in rows]
+        lo = [r[key] - r[key + "_ci95"][0] if r[key + "_ci95"] else 0.0 for r in rows]
+        hi = [r[key + "_ci95"][1] - r[key] if r[key + "_ci95"] else 0.0 for r in rows]
+        ax.errorbar(x, y, yerr=[lo, hi], fmt="o-", capsize=3, label=title)
+    ax.set_xscale("log")
+    ax.set_xticks([r["d_mm"] for r in rows], [f"{r['d_mm']:g}" for r in rows])
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    ax.set_xlabel("grain diameter [mm]")
+    ax.set_ylabel("calibrated density [kg/m³]")
+    ax.set_title("Density calibration against grain size (95 % intervals)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "calibration_by_grain_size.png", dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    out = Path(argv[0]) if argv else Path("benchmarks/results")
+    rows = load(out)
+    if not rows:
+        print(f"{out}: no calibration tables ({', '.join(n for *_, n in SIZES)})", file=sys.stderr)
+        return 2
+    write(rows, out)
+    print(f"{len(rows)} grain sizes; wrote calibration_by_grain_size.md and .png in {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
