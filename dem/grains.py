@@ -17,7 +17,7 @@ Table 3.1 of the thesis (500 g of cryogenic SBR shaken 5 min on US sieves #10-#1
     sieve opening [mm]  2.00  1.68  1.41  1.19  1.00  0.85  0.425  0.25
     retained [g]        0     0.5   24.5  111   98.5  108   156.5  0.5
 
-:data:`TABLE_3_1` is that table (0.25-2.0 mm; the mass-median diameter is 0.95 mm).
+:data:`TABLE_3_1` is that table (0.25-2.0 mm; the mass-median diameter, linear within its sieve class, is 0.98 mm).
 """
 from __future__ import annotations
 
