@@ -4,7 +4,7 @@ density calibrations archived at the grain-size study's settings (``protocol.tim
 
 ``python benchmarks/calibration_by_grain_size.py [OUT]`` (default ``benchmarks/results``): reads
 the calibration tables ``calibrate_density_r4_fast.json``, ``calibrate_density_r2.json`` and
-``calibrate_density_r1.json`` from ``OUT`` (each written by its sweep's analysis and copied there:
+``calibrate_density_r2_near.json`` and ``calibrate_density_r1.json`` from ``OUT`` (each written by its sweep's analysis and copied there:
 ``studsim sweep cases/calibrate-density-r<k>...``; the sizes whose table is missing are left out)
 and writes ``calibration_by_grain_size.{md,png}``: per grain diameter [mm] the density [kg/m³]
 that matches the lab's average torque, the one that matches its maximum, and the one to use, each
@@ -16,8 +16,11 @@ import json
 import sys
 from pathlib import Path
 
+#: (grain set, diameter [mm], table): with the thesis's two densities (1522 and 15220 kg/m³)
+#: and with two near the answer (9615.2 and 15220)
 SIZES = (("r = 4 mm", 8.0, "calibrate_density_r4_fast.json"),
          ("r = 2 mm", 4.0, "calibrate_density_r2.json"),
+         ("r = 2 mm", 4.0, "calibrate_density_r2_near.json"),
          ("r = 1 mm", 2.0, "calibrate_density_r1.json"))
 KEYS = (("density_for_average_kg_m3", "for the average torque"),
         ("density_for_maximum_kg_m3", "for the maximum torque"),
@@ -57,19 +60,25 @@ def write(rows: list[dict], out: Path) -> None:
                      + " | ".join(cells) + f" | `{r['file']}` |")
     (out / "calibration_by_grain_size.md").write_text("\n".join(lines) + "\n")
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    schemes = {}
+    for r in rows:
+        schemes.setdefault(tuple(r["densities_kg_m3"]), []).append(r)
     for j, (key, title) in enumerate(KEYS):
-        x = [r["d_mm"] * (1 + 0.04 * (j - 1)) for r in rows]
-        y = [r[key] for r in rows]
-        lo = [r[key] - r[key + "_ci95"][0] if r[key + "_ci95"] else 0.0 for r in rows]
-        hi = [r[key + "_ci95"][1] - r[key] if r[key + "_ci95"] else 0.0 for r in rows]
-        ax.errorbar(x, y, yerr=[lo, hi], fmt="o-", capsize=3, label=title)
+        for si, (dens, rs) in enumerate(schemes.items()):
+            x = [r["d_mm"] * (1 + 0.03 * (j - 1) + 0.012 * si) for r in rs]
+            y = [r[key] for r in rs]
+            lo = [r[key] - r[key + "_ci95"][0] if r[key + "_ci95"] else 0.0 for r in rs]
+            hi = [r[key + "_ci95"][1] - r[key] if r[key + "_ci95"] else 0.0 for r in rs]
+            ax.errorbar(x, y, yerr=[lo, hi], fmt="o-" if si == 0 else "s--", mfc=None if si == 0 else "none",
+                        capsize=3, color=f"C{j}", label=f"{title} ({' / '.join(f'{d:g}' for d in dens)} kg/m³)")
     ax.set_xscale("log")
-    ax.set_xticks([r["d_mm"] for r in rows], [f"{r['d_mm']:g}" for r in rows])
+    ds = sorted({r["d_mm"] for r in rows})
+    ax.set_xticks(ds, [f"{d:g}" for d in ds])
     ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.set_xlabel("grain diameter [mm]")
     ax.set_ylabel("calibrated density [kg/m³]")
     ax.set_title("Density calibration against grain size (95 % intervals)")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "calibration_by_grain_size.png", dpi=120)
     plt.close(fig)
