@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from studsim.cli import main
+from studsim.config import load_case
 from studsim.errors import UserError
 from studsim.studies.sweep import load_sweep, run_sweep
 
@@ -230,6 +231,33 @@ def test_shape_table_median_is_not_moved_by_one_jammed_run(tmp_path):
     assert sq["maximum_median"] == pytest.approx(240.0)
     md = (tmp_path / "shapes_thesis_checks.md").read_text()
     assert "| square | 5 | " in md and "| 120.0 |" in md
+
+
+def test_a_sweep_reuses_the_same_runs_of_another(tmp_path):
+    """``reuse``: a run of another sweep's archive with the same seed and resolved configuration
+    (here: a value the base case already has, set explicitly) is taken as finished and copied
+    into this sweep's archive; one with another value is not."""
+    import shutil
+    a = tmp_path / "cases"
+    shutil.copytree(CASES / "infill-rotation", a / "infill-rotation")
+    rho = load_case(a / "infill-rotation")[0]["materials"]["infill"]["density_kg_m3"]
+    sets = ", ".join(json.dumps(s) for s in [*SMOKE, "record.field_interval_s=0", "solver.threads=1"])
+    for name, extra in (("src", ""), ("dst", f'reuse = ["../src"]\n[grid]\n"materials.infill.density_kg_m3" = [{rho}, {2 * rho}]\n')):
+        (a / name).mkdir()
+        (a / name / "sweep.toml").write_text(f'base = "../infill-rotation"\nseeds = [1]\nset = [{sets}]\n'
+                                             f'analysis = "table"\narchive = "results"\n{extra}')
+    src = load_sweep(a / "src")["runs"][0]
+    d = a / "src" / "results" / src["run_id"]
+    d.mkdir(parents=True)
+    (d / "summary.json").write_text(json.dumps({"kind": "rotation", "average_torque_Nmm": 12.5}))
+    (d / "sweep_run.json").write_text(json.dumps({k: src[k] for k in ("run_id", "variant", "base", "base_rel",
+                                                                          "params", "seed", "sets")}))
+    res = run_sweep(a / "dst", progress=False, limit=0, log=lambda *x: None)
+    same, other = load_sweep(a / "dst")["runs"]
+    assert {r["run_id"]: r["status"] for r in res["rows"]} == {same["run_id"]: "done"}
+    assert json.loads((a / "dst" / "results" / same["run_id"] / "summary.json").read_text())["average_torque_Nmm"] == 12.5
+    assert "archived_from" in json.loads((a / "dst" / "results" / same["run_id"] / "sweep_run.json").read_text())
+    assert not (a / "dst" / "results" / other["run_id"]).exists()
 
 
 def test_listed_order_and_the_archive_resume_in_a_fresh_clone(tmp_path):

@@ -15,6 +15,8 @@ The sweep file (TOML; paths relative to it)::
                                     # listed: each variant's seeds in the order listed (cheap ones first)
     archive = "results"             # optional: a folder (kept in version control) that keeps each finished
                                     # run's summary, so that a fresh clone resumes without the outputs
+    reuse = ["../grain-size"]       # optional (needs archive): sweeps whose archived runs stand for this
+                                    # one's where the seed and the resolved configuration are the same
 
     [grid]                          # the cartesian product of these values (TOML values)
     "studs.shape" = ["round", "square"]
@@ -80,7 +82,7 @@ from ..io.outputs import atomic_savefig, atomic_write_json, atomic_write_text
 from ..io.progress import Progress
 
 SWEEP_KEYS = {"description", "base", "seeds", "repeats", "set", "analysis", "grid", "variant", "calibration",
-              "independence", "archive", "order"}
+              "independence", "archive", "order", "reuse"}
 ORDERS = ("seed", "listed")
 ARCHIVED = ("summary.json", "sweep_run.json")  # what the archive keeps of a finished run
 VARIANT_KEYS = {"name", "base", "set"}
@@ -194,6 +196,18 @@ def load_sweep(path: str | Path) -> dict:
         archive = (path.parent / archive).resolve()
         if archive.exists() and not archive.is_dir():
             raise UserError(f"{path}: 'archive' = {data['archive']!r}: {archive} is not a folder")
+    reuse = data.get("reuse", [])
+    if not (isinstance(reuse, list) and all(isinstance(x, str) and x.strip() for x in reuse)):
+        raise UserError(f"{path}: 'reuse' = {reuse!r}: expected a list of sweep folders (relative to the sweep file)")
+    if reuse and archive is None:
+        raise UserError(f"{path}: 'reuse' = {reuse!r} needs 'archive' (the reused runs are copied into it)")
+    reuse_files = []
+    for x in reuse:
+        f = (path.parent / x).resolve()
+        f = f / "sweep.toml" if f.is_dir() else f
+        if not f.is_file():
+            raise UserError(f"{path}: 'reuse' = {x!r}: no sweep file at {f}")
+        reuse_files.append(f)
     keys = list(grid)
     runs = []
     for v in out_variants:
@@ -211,7 +225,7 @@ def load_sweep(path: str | Path) -> dict:
         raise UserError(f"{path}: two runs get the same name; give the grid values distinct short forms")
     return {"path": path, "description": data.get("description", ""), "analysis": analysis, "grid_keys": keys,
             "seeds": seeds, "variants": out_variants, "runs": runs, "calibration": cal, "independence": indep,
-            "archive": archive, "order": order}
+            "archive": archive, "order": order, "reuse": reuse_files}
 
 
 def _short(v):
@@ -327,6 +341,35 @@ def finished_row(run: dict, out_dir: Path):
     return row
 
 
+def _reuse(run: dict, sw: dict, log=print):
+    """The row of ``run`` taken from the archive of a sweep in ``reuse``: a finished run there
+    with the same seed and the same resolved configuration (the same run, under another name or
+    with a value the base case already has), copied into this sweep's archive with its source in
+    the marker's ``archived_from``; None when there is none."""
+    cfg = None
+    for f in sw["reuse"]:
+        other = load_sweep(f)
+        for src in other["runs"]:
+            if src["seed"] != run["seed"] or other["archive"] is None:
+                continue
+            d = other["archive"] / src["run_id"]
+            if finished_row(src, d) is None:
+                continue
+            if cfg is None:
+                cfg = load_case(run["base"], run["sets"])[0]
+            if load_case(src["base"], src["sets"])[0] != cfg:
+                continue
+            dest = sw["archive"] / run["run_id"]
+            dest.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(dest / "summary.json", (d / "summary.json").read_text())
+            rel = os.path.relpath(d, sw["path"].parent)
+            atomic_write_text(dest / "sweep_run.json", json.dumps(
+                {**_marker(run), "archived_from": f"{rel} (the same resolved configuration)"}, indent=2) + "\n")
+            log(f"{run['run_id']}: reused from {rel}")
+            return finished_row(run, dest)
+    return None
+
+
 def archive_run(run_dir: Path, dest: Path):
     """Copy a finished run's summary and sweep marker into the sweep's archive folder (atomic
     writes: a kill leaves the old copy or the new one)."""
@@ -368,6 +411,8 @@ def run_sweep(sweep_file, out=None, scheduler=None, workers=None, threads_per_ru
         row = None if force else finished_row(r, d)
         if row is None and not force and sw["archive"] is not None:
             row = finished_row(r, sw["archive"] / r["run_id"])
+        if row is None and not force and sw["reuse"]:
+            row = _reuse(r, sw, log)
         if row is not None:
             rows[r["run_id"]] = row
             continue
