@@ -35,10 +35,12 @@ def load(out: Path) -> list[dict]:
             continue
         cal = json.loads(f.read_text())
         row = {"grain set": label, "d_mm": d_mm, "densities_kg_m3": cal["densities_kg_m3"],
-               "seeds": cal.get("seeds"), "file": name}
+               "seeds": cal.get("seeds"), "file": name,
+               "runs_per_density": [sum(1 for x in cal["runs"] if x["density_kg_m3"] == rho)
+                                    for rho in cal["densities_kg_m3"]]}
         for key, _ in KEYS:
             row[key] = cal[key]
-            row[key + "_ci95"] = cal.get("bootstrap", {}).get(key, {}).get("ci95")
+            row[key + "_ci95"] = ((cal.get("bootstrap") or {}).get(key) or {}).get("ci95")
         rows.append(row)
     return rows
 
@@ -49,15 +51,17 @@ def write(rows: list[dict], out: Path) -> None:
     import matplotlib.pyplot as plt
     import matplotlib.ticker
     lines = ["Calibrated infill density by grain size (k = 3, 100 mm box; 95 % bootstrap intervals over the seeds)",
-             "", "| grain set | d [mm] | densities run [kg/m³] | " + " | ".join(t for _, t in KEYS) + " | table |",
-             "|---|---|---|---|---|---|---|"]
+             "", "| grain set | d [mm] | densities run [kg/m³] | runs at each | " + " | ".join(t for _, t in KEYS)
+             + " | table |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         cells = []
         for key, _ in KEYS:
             ci = r[key + "_ci95"]
             cells.append(f"{r[key]:,.0f}" + (f" ({ci[0]:,.0f}-{ci[1]:,.0f})" if ci else ""))
         lines.append(f"| {r['grain set']} | {r['d_mm']:.0f} | {' / '.join(f'{x:g}' for x in r['densities_kg_m3'])} | "
+                     + " / ".join(str(n) for n in r["runs_per_density"]) + " | "
                      + " | ".join(cells) + f" | `{r['file']}` |")
+    lines += ["", "No interval where a density has fewer than two runs (nothing for the bootstrap to resample)."]
     (out / "calibration_by_grain_size.md").write_text("\n".join(lines) + "\n")
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     schemes = {}

@@ -129,3 +129,46 @@ def test_density_calibration_linear():
     # the thesis's App. D estimate with its own numbers and a lab target
     est = pp.thesis_density_estimate(15220, 201.255, 1522, 16.251, 127.0)
     assert est == pytest.approx(0.5 * (127 * 15220 / 201.255 + 127 * 1522 / 16.251))
+
+
+def _runs(noise_Nmm, n_low=5, n_high=5):
+    """Runs whose torques are 0.01 rho N.mm (average) and 0.03 rho (maximum) with a symmetric
+    spread of +-noise at each density (1522 and 15220 kg/m3), seeds 1..n."""
+    out = []
+    for rho, n in ((1522.0, n_low), (15220.0, n_high)):
+        for i in range(n):
+            e = noise_Nmm * (-1) ** i * (1 + i % 3) / 2
+            out.append({"density_kg_m3": rho, "seed": i + 1, "average_torque_Nmm": 0.01 * rho + e,
+                        "maximum_torque_Nmm": 0.03 * rho + 3 * e})
+    return out
+
+
+def test_calibration_interval_covers_the_density_and_scales_with_the_seed_spread():
+    from studsim.studies.calibrate import calibration_from_runs
+    widths = []
+    for noise in (1.0, 2.0):
+        res, _ = calibration_from_runs(_runs(noise), [1522.0, 15220.0], 113.6, 340.8)
+        b = res["bootstrap"]
+        lo, hi = b["density_for_average_kg_m3"]["ci95"]
+        assert lo < 11360.0 < hi                       # the exact line's answer
+        assert lo <= res["density_for_average_kg_m3"] <= hi
+        assert b["fixed_densities_kg_m3"] == []
+        widths.append(hi - lo)
+    # at small spread the interval is close to linear in it
+    assert 1.7 < widths[1] / widths[0] < 2.3
+
+
+def test_calibration_holds_a_single_run_fixed_and_says_so():
+    from studsim.studies.calibrate import calibration_from_runs
+    res, _ = calibration_from_runs(_runs(2.0, n_high=1), [1522.0, 15220.0], 113.6, 340.8)
+    b = res["bootstrap"]
+    assert b["fixed_densities_kg_m3"] == [15220.0] and "held fixed" in b["method"]
+    lo, hi = b["density_to_use_kg_m3"]["ci95"]
+    assert lo < res["density_to_use_kg_m3"] < hi
+    # without spread at the resampled density there is nothing left to vary
+    res, _ = calibration_from_runs(_runs(0.0, n_high=1), [1522.0, 15220.0], 113.6, 340.8)
+    lo, hi = res["bootstrap"]["density_for_average_kg_m3"]["ci95"]
+    assert hi - lo == pytest.approx(0.0, abs=1e-6)
+    # one run at each density: no interval
+    res, _ = calibration_from_runs(_runs(2.0, n_low=1, n_high=1), [1522.0, 15220.0], 113.6, 340.8)
+    assert res["bootstrap"] is None

@@ -206,12 +206,15 @@ def bootstrap(runs, densities, target_avg, target_max=None, n_resamples: int = 2
     density's runs are drawn with replacement (as many as it has), the seed means and the
     calibration recomputed, n_resamples times; the 2.5 and 97.5 percentiles (a 95 % interval)
     and the standard deviation of each density, and how many resamples gave no density (the two
-    means equal) or a negative one (a target beyond what the line reaches above zero).  With
-    fewer than two runs at a density there is nothing to resample: None."""
+    means equal) or a negative one (a target beyond what the line reaches above zero).  A density
+    with a single run has nothing to resample: that run is held fixed (``fixed_densities_kg_m3``),
+    so the interval carries only the other density's seed spread and is a lower bound on the
+    uncertainty.  With no density of two or more runs: None."""
     rng = np.random.default_rng(seed)
     by = [[x for x in runs if x["density_kg_m3"] == rho] for rho in densities]
-    if min(len(b) for b in by) < 2:
+    if min(len(b) for b in by) < 1 or max(len(b) for b in by) < 2:
         return None
+    fixed = [float(rho) for rho, b in zip(densities, by) if len(b) == 1]
     keys = [("density_for_average_kg_m3", "average_torque_Nmm", target_avg)]
     if target_max is not None:
         keys.append(("density_for_maximum_kg_m3", "maximum_torque_Nmm", target_max))
@@ -233,7 +236,9 @@ def bootstrap(runs, densities, target_avg, target_max=None, n_resamples: int = 2
         for (k, _, _), v in zip(keys, got):
             draws[k].append(v)
         draws["density_to_use_kg_m3"].append(float(np.mean(got)))
-    out = {"resamples": n_resamples, "undefined": undefined, "method": "percentile bootstrap over the seeds"}
+    out = {"resamples": n_resamples, "undefined": undefined, "method": "percentile bootstrap over the seeds"
+           + (f"; the single run at {', '.join(f'{r:g}' for r in fixed)} kg/m3 held fixed (a lower bound)"
+              if fixed else ""), "fixed_densities_kg_m3": fixed}
     for k, v in draws.items():
         a = np.array(v)
         out[k] = {"ci95": [float(np.percentile(a, 2.5)), float(np.percentile(a, 97.5))], "sd": float(a.std(ddof=1)),
