@@ -61,7 +61,7 @@ def write(rows: list[dict], out: Path) -> None:
         lines.append(f"| {r['grain set']} | {r['d_mm']:.0f} | {' / '.join(f'{x:g}' for x in r['densities_kg_m3'])} | "
                      + " / ".join(str(n) for n in r["runs_per_density"]) + " | "
                      + " | ".join(cells) + f" | `{r['file']}` |")
-    lines += ["", "No interval where a density has fewer than two runs (nothing for the bootstrap to resample)."]
+    lines += ["", "Where a density has one run, the bootstrap holds it fixed: the interval carries the other density's spread only (a lower bound); with one run at each, no interval."]
     (out / "calibration_by_grain_size.md").write_text("\n".join(lines) + "\n")
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     schemes = {}
