@@ -1,0 +1,114 @@
+"""The engine's mirror symmetry: a mirrored scene evolves into the mirror image of the
+scene, to the bit.
+
+Newton's laws, the contact law (Yade's Cundall-Strack with its shear-history rotation and
+rolling resistance) and Cundall's damping are covariant under a reflection: positions,
+velocities and forces map as vectors, spins and torques as pseudo-vectors
+(:mod:`dem.symmetry`).  IEEE arithmetic is sign-symmetric and the engine's contact lists
+are ordered by sphere and triangle ids, not by coordinates, so a mirrored scene whose
+triangles keep their vertex order runs through the same arithmetic, sign for sign: any
+term that treats +x and -x differently (a non-covariant formula, an order that depends on
+coordinates) shows as a first differing bit.  With reversed windings (the geometric
+mirror, outward normals kept) the closest points are computed in another vertex order:
+the same to round-off, then apart as a chaotic run parts from a perturbed copy.
+"""
+import numba
+import numpy as np
+import pytest
+
+from dem.materials import FrictMat
+from dem.packing import random_positions, region_box_mesh
+from dem.scene import Scene
+from dem.symmetry import mirror_pseudovectors, mirror_vectors, reflected
+from geometry.builders import BracketSpec, bracket_surface
+
+
+def _bed(rolling: bool):
+    """~190 spheres of 3-4 mm poured into a 70 mm box for 400 steps (in motion, touching
+    one another and the floor), three faceted round studs on the 20 mm ring just above."""
+    s = Scene(damping=0.2)
+    m = s.add_material(FrictMat(2e6, 0.45, 1500, 30, restitution=0.5 if rolling else 1.0,
+                                rolling_friction=0.1 if rolling else 0.0))
+    steel = s.add_material(FrictMat(2e11, 0.3, 7850, 22))
+    s.add_wall(region_box_mesh((-0.035, -0.035, 0.0), (0.035, 0.035, 0.08)), steel, name="box")
+    rng = np.random.default_rng(3)
+    pts = random_positions((-0.034, -0.034, 0.001), (0.034, 0.034, 0.04), 4e-3, 190, 3)
+    s.add_spheres(pts, rng.uniform(3e-3, 4e-3, len(pts)), m)
+    s.set_time_step(0.3 * s.rayleigh_time_step())
+    s.run(400)
+    top = float((s.pos[:, 2] + s.radius).max())
+    studs = bracket_surface(BracketSpec(facets=12)).transformed(shift=(0.0, 0.0, top - 0.006))
+    w = s.add_wall(studs, steel, name="studs")
+    return s, w
+
+
+def _drive(scene, w, motions):
+    """Run the (velocity, angular velocity, steps) legs; the stud wall's force [N] and
+    torque [N m] per step."""
+    F, T = [], []
+    for v, om, n in motions:
+        scene.set_wall_motion(w, v, om)
+        rec = scene.run(n)
+        F.append(rec.wall_force_N[:, w].copy())
+        T.append(rec.wall_torque_Nm[:, w].copy())
+    return np.vstack(F), np.vstack(T)
+
+
+def _mirror_motions(motions, axis):
+    return [(mirror_vectors(v, axis), mirror_pseudovectors(om, axis), n) for v, om, n in motions]
+
+
+LOWER = (np.array([0.0, 0.0, -0.2]), np.zeros(3), 300)
+CASES = {
+    # lowered, then turned about the ring's axis: x -> -x maps the ring onto itself
+    "rotation": (0, [LOWER, (np.zeros(3), np.array([0.0, 0.0, 8.0]), 300)]),
+    # lowered, then pushed along +y: mirrored across the push direction (x -> -x)
+    "push-along-mirror-plane": (0, [LOWER, (np.array([0.0, 0.4, 0.0]), np.zeros(3), 300)]),
+    # lowered, then pushed along +x: mirrored across its normal plane (the push reverses)
+    "push-reversed": (0, [LOWER, (np.array([0.4, 0.0, 0.0]), np.zeros(3), 300)]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_mirrored_scene_runs_into_the_mirror_image_to_the_bit(name):
+    axis, motions = CASES[name]
+    n0 = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        base, w = _bed(rolling=name == "rotation")
+        a = reflected(base, None)
+        b = reflected(base, axis, reverse_windings=False)
+        Fa, Ta = _drive(a, w, motions)
+        Fb, Tb = _drive(b, w, _mirror_motions(motions, axis))
+    finally:
+        numba.set_num_threads(n0)
+    assert np.abs(Ta[:, 2]).max() > 1e-4 and np.abs(Fa).max() > 0.1  # the studs work the bed
+    assert np.array_equal(Fb, mirror_vectors(Fa, axis))
+    assert np.array_equal(Tb, mirror_pseudovectors(Ta, axis))
+    assert np.array_equal(b.pos, mirror_vectors(a.pos, axis))
+    assert np.array_equal(b.angvel, mirror_pseudovectors(a.angvel, axis))
+
+
+def test_mirror_with_outward_normals_agrees_to_round_off_then_parts_like_chaos():
+    """The geometric mirror (windings reversed) differs only in the closest points'
+    vertex order: the first steps agree to round-off and the two part gradually (chaos
+    amplifying round-off, no jump: about 1e-12 m after 100 steps here, 1e-4 m after 300):
+    the windings carry no physics."""
+    n0 = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        base, w = _bed(rolling=False)
+        a = reflected(base, None)
+        b = reflected(base, 0)
+        a.set_wall_motion(w, LOWER[0], LOWER[1])
+        b.set_wall_motion(w, LOWER[0], LOWER[1])
+        gaps = []
+        for _ in range(4):
+            a.run(25)
+            b.run(25)
+            gaps.append(np.abs(b.pos - mirror_vectors(a.pos, 0)).max())
+    finally:
+        numba.set_num_threads(n0)
+    gaps = np.array(gaps)
+    assert gaps[0] < 1e-15  # metres: a few ulps of a 4 mm coordinate
+    assert gaps[-1] < 1e-10 and np.all(np.diff(np.log10(np.maximum(gaps, 1e-20))) < 3)
