@@ -193,3 +193,96 @@ def boundary_triangles(tets: np.ndarray) -> np.ndarray:
     key = np.sort(f, axis=1)
     _, idx, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
     return f[idx[counts == 1]]
+
+
+def _segment_distance2(p, a, b):
+    """Squared distance of points p (n, 1, 3) to segments a b (1, m, 3): (n, m)."""
+    ab = b - a
+    t = np.einsum("nmk,nmk->nm", p - a, np.broadcast_to(ab, np.broadcast_shapes(p.shape, ab.shape)))
+    ll = np.einsum("nmk,nmk->nm", ab, ab)
+    t = np.clip(t / np.where(ll > 0, ll, 1.0), 0.0, 1.0)
+    d = p - (a + t[..., None] * ab)
+    return np.einsum("nmk,nmk->nm", d, d)
+
+
+def point_mesh_distance(points, mesh_points, triangles, chunk: int = 256) -> np.ndarray:
+    """Distance [m] of each point to the nearest triangle of a mesh (exact: the triangle's
+    plane where the foot of the perpendicular falls inside it, else its nearest edge)."""
+    q = np.asarray(points, dtype=float).reshape(-1, 3)
+    P = np.asarray(mesh_points, dtype=float)
+    T = np.asarray(triangles, dtype=np.int64)
+    out = np.full(len(q), np.inf)
+    if len(T) == 0:
+        return out
+    a, b, c = P[T[:, 0]][None], P[T[:, 1]][None], P[T[:, 2]][None]
+    n = np.cross(b - a, c - a)
+    nn = np.einsum("nmk,nmk->nm", n, n)
+    for s in range(0, len(q), chunk):
+        p = q[s:s + chunk, None, :]
+        d2 = np.minimum(np.minimum(_segment_distance2(p, a, b), _segment_distance2(p, b, c)),
+                        _segment_distance2(p, c, a))
+        # the foot of the perpendicular, where it lies inside (same side of every edge)
+        h = np.einsum("nmk,nmk->nm", p - a, np.broadcast_to(n, (len(p),) + n.shape[1:]))
+        inside = np.ones(h.shape, dtype=bool)
+        for u, v in ((a, b), (b, c), (c, a)):
+            inside &= np.einsum("nmk,nmk->nm", np.cross(v - u, p - u), np.broadcast_to(n, (len(p),) + n.shape[1:])) >= 0
+        ok = inside & (nn > 0)
+        plane2 = np.where(ok, h * h / np.where(nn > 0, nn, 1.0), np.inf)
+        out[s:s + chunk] = np.sqrt(np.minimum(d2, plane2).min(axis=1))
+    return out
+
+
+def winding_numbers(points, mesh_points, triangles, chunk: int = 256) -> np.ndarray:
+    """Generalised winding number of a triangle surface about each point (the solid angles
+    of its triangles over 4 pi; Van Oosterom and Strackee 1983, IEEE Trans. Biomed. Eng.
+    30:125): 1 inside a closed outward surface, 0 outside, -1 inside an inward one."""
+    q = np.asarray(points, dtype=float).reshape(-1, 3)
+    P = np.asarray(mesh_points, dtype=float)
+    T = np.asarray(triangles, dtype=np.int64)
+    out = np.zeros(len(q))
+    if len(T) == 0:
+        return out
+    for s in range(0, len(q), chunk):
+        p = q[s:s + chunk, None, :]
+        a, b, c = P[T[:, 0]][None] - p, P[T[:, 1]][None] - p, P[T[:, 2]][None] - p
+        la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
+        num = np.einsum("nmk,nmk->nm", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("nmk,nmk->nm", a, b) * lc + np.einsum("nmk,nmk->nm", b, c) * la
+               + np.einsum("nmk,nmk->nm", c, a) * lb)
+        out[s:s + chunk] = 2.0 * np.arctan2(num, den).sum(axis=1) / (4.0 * np.pi)
+    return out
+
+
+def connected_components(triangles) -> tuple[int, np.ndarray]:
+    """(count, label per triangle) of a triangle surface's edge-connected components."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components as cc
+    t = np.asarray(triangles, dtype=np.int64)
+    m = len(t)
+    if m == 0:
+        return 0, np.zeros(0, dtype=np.int64)
+    e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    owner = np.tile(np.arange(m), 3)
+    _, inv = np.unique(e, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    # triangle - edge incidence; two triangles are joined where they share an edge
+    g = coo_matrix((np.ones(3 * m), (owner, m + inv)), shape=(m + inv.max() + 1,) * 2)
+    n, lab = cc(g, directed=False)
+    lab = lab[:m]
+    _, lab = np.unique(lab, return_inverse=True)
+    return int(lab.max()) + 1, lab.astype(np.int64)
+
+
+def canonical_triangles(triangles) -> np.ndarray:
+    """The same oriented triangles in a canonical order: each triangle turned cyclically (its
+    winding kept) to start at its lowest vertex id, the triangles sorted.  Two files that
+    describe one surface with welded points in one numbering (an STL exported with inward
+    normals and reoriented, facets in another order) then give one array, so the contact
+    arithmetic, and with it a chaotic run, does not depend on how the file was written."""
+    t = np.asarray(triangles, dtype=np.int64)
+    if len(t) == 0:
+        return t.copy()
+    k = np.argmin(t, axis=1)
+    idx = (k[:, None] + np.arange(3)[None, :]) % 3
+    t = np.take_along_axis(t, idx, axis=1)
+    return t[np.lexsort((t[:, 2], t[:, 1], t[:, 0]))]

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .mesh import SurfaceMesh, enclosed_volume, is_closed_manifold, orient_outward, triangle_areas, triangle_normals
+from .mesh import (SurfaceMesh, canonical_triangles, connected_components, enclosed_volume, is_closed_manifold,
+                   orient_outward, triangle_areas, triangle_normals)
 
 #: what a stud's height and width may be [m]: outside this, the unit is likely wrong
 HEIGHT_RANGE_M = (2e-3, 60e-3)
@@ -132,7 +133,13 @@ def _load_stud(path_s: str, mtime_ns: int, size: int, unit: str, tip: str, mesh_
         raise StudFileError(f"{path.name}: not a closed surface ({int(np.sum(counts == 1))} open edges, "
                             f"{int(np.sum(counts > 2))} shared by more than two triangles); export the stud as "
                             "one watertight solid")
-    tris = orient_outward(pts, tris)
+    n_bodies, _ = connected_components(tris)
+    if n_bodies > 1:
+        raise StudFileError(f"{path.name}: holds {n_bodies} separate bodies; a stud file holds one stud (export "
+                            "one stud per file and place copies of it with studs.layout)")
+    # outward normals, then one canonical triangle order: how the file orders its facets and
+    # vertices (inward normals, another export order) cannot change the contact arithmetic
+    tris = canonical_triangles(orient_outward(pts, tris))
     vol = enclosed_volume(pts, tris)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     if not vol > 1e-6 * float(np.prod(np.maximum(hi - lo, 1e-12))):

@@ -152,6 +152,31 @@ def light_contact(scene: Scene, wall: int, z_top: float, tol_m: float = 1e-6) ->
     return hi
 
 
+def spheres_in_wall(scene: Scene, wall: int, tol_m: float = 0.0) -> np.ndarray:
+    """Mask of the spheres that overlap ``wall`` (centre nearer its surface than the radius
+    less ``tol_m``) or whose centre lies inside it (the wall's closed surfaces, by winding
+    number), at the wall's present pose."""
+    from geometry.mesh import point_mesh_distance, winding_numbers
+    xv = scene.wall_vertices(wall)
+    sl = scene.wall_vertex_slice(wall)
+    tris = scene.tris[scene.twall == wall] - sl.start
+    mask = np.zeros(scene.n_spheres, dtype=bool)
+    if scene.n_spheres == 0 or len(tris) == 0:
+        return mask
+    live = ~np.asarray(scene.lost, dtype=bool)
+    r = scene.radius
+    lo, hi = xv.min(axis=0), xv.max(axis=0)
+    near = live & np.all(scene.pos + r[:, None] > lo, axis=1) & np.all(scene.pos - r[:, None] < hi, axis=1)
+    idx = np.nonzero(near)[0]
+    if len(idx) == 0:
+        return mask
+    p = scene.pos[idx]
+    d = point_mesh_distance(p, xv, tris)
+    inside = np.abs(winding_numbers(p, xv, tris)) > 0.5
+    mask[idx] = (d < r[idx] - tol_m) | inside
+    return mask
+
+
 #: a sphere pressed into a stud deeper than this fraction of its radius is pinched: at the
 #: wall's stiffness that is a force of ~0.2 r kn, far above its weight; it cannot get out
 PINCH_FRACTION = 0.2

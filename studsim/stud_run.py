@@ -36,7 +36,8 @@ from .io.outputs import atomic_path, atomic_savez, atomic_write_json, atomic_wri
 from .io.rundir import RunFolder, crash_point
 from .io.log import logger, run_log
 from .io.progress import Progress
-from .scene_build import STEEL, base_scene, build_bed, light_contact, pinch, settled_fraction, time_step_for
+from .scene_build import (STEEL, base_scene, build_bed, light_contact, pinch, settled_fraction, spheres_in_wall,
+                          time_step_for)
 from .rates import lowering_speed_m_s, motion_summary, rotation_rate_rad_s, time_scale
 from .specs import PUSH_DIRECTIONS, grains
 
@@ -77,6 +78,7 @@ class RunState:
     bed_cached: bool = False        # the bed came from the bed cache (studsim/bed_cache.py)
     pinch_max: float = float("nan")  # end of the lowering: the largest sphere-stud overlap / the sphere's radius
     pinch_count: int = -1           # ... and how many spheres the studs overlap by more than PINCH_FRACTION
+    start_removed: int = 0          # spheres inside or overlapping the studs where they were placed, removed
 
 
 def plan_phases(scene: Scene, cfg, stud_wall: int) -> list[Phase]:
@@ -131,7 +133,8 @@ def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str, dr
             arrs[f"rec_{name}_T"] = np.concatenate([c[1] for c in chunks])
     meta = np.array([scene.time_s, scene.step_count, state.phase_index, state.phase_done, state.bed_top_m,
                      state.settle_steps, state.wall_s_before, state.packing_fraction, scene.dt or 0.0,
-                     state.bed_level_m, state.bed_fraction, state.pinch_max, state.pinch_count])
+                     state.bed_level_m, state.bed_fraction, state.pinch_max, state.pinch_count,
+                     state.start_removed])
     arrs.update(checkpoint_format=np.array(CHECKPOINT_FORMAT), meta=meta, config=np.array(cfg_text),
                 driver_state_sha256=np.array(driver_sha256))
     atomic_savez(path, checksum=np.array(_digest(arrs)), **arrs)
@@ -194,7 +197,8 @@ def load_checkpoint(path: Path, scene: Scene, cfg_text: str, d: dict | None = No
     st = RunState(int(meta[2]), int(meta[3]), {}, float(meta[4]), int(meta[5]), float(meta[6]), float(meta[7]),
                   float(meta[9]), float(meta[10]) if len(meta) > 10 else float("nan"),
                   pinch_max=float(meta[11]) if len(meta) > 12 else float("nan"),
-                  pinch_count=int(meta[12]) if len(meta) > 12 else -1)
+                  pinch_count=int(meta[12]) if len(meta) > 12 else -1,
+                  start_removed=int(meta[13]) if len(meta) > 13 else 0)
     for k in d:
         if k.startswith("rec_") and k.endswith("_F"):
             name = k[4:-2]
@@ -260,15 +264,35 @@ def run_stud_case(cfg: dict, out: Path, driver: KinematicDriver, case_path: Path
         return summary
 
 
-def place_studs(scene, cfg: dict, driver, bed_top_m: float):
+def place_studs(scene, cfg: dict, driver, bed_top_m: float, removed: list | None = None):
     """Add the driver's stud walls to ``scene`` where the protocol starts them: tips at the
     settled bed's top (``protocol.start = "bed-top"``), at ``protocol.start_height_m``
     ("height", App. J), or lowered from the bed top until they just touch it
-    ("light-contact", the lab's start).  Returns (wall id, tip height [m])."""
+    ("light-contact", the lab's start).  Returns (wall id, tip height [m]).
+
+    A run never starts with a sphere inside a wall: the spheres that overlap the studs where
+    they are placed, or whose centres lie inside them (grains that stand above the levelled
+    top, a start height below the bed's top, a layout or a stud file reaching where the
+    bed is), are removed before the first step; their count is appended to ``removed``
+    (and reported as ``spheres_removed_at_start``)."""
     top = cfg["protocol"]["start_height_m"] if cfg["protocol"]["start"] == "height" else bed_top_m
     w = driver.add_walls(scene, STEEL, top)
     if cfg["protocol"]["start"] == "light-contact":
         top += light_contact(scene, w, top)
+    bad = spheres_in_wall(scene, w)
+    n = int(bad.sum())
+    if n:
+        inside_mm3 = float(np.sum(4.0 / 3.0 * np.pi * scene.radius[bad] ** 3)) * 1e9
+        scene.remove_spheres(bad)
+        logger.warning(f"{n} sphere(s) ({inside_mm3:.4g} mm3) overlapped the studs where they start (tips at "
+                       f"{top * 1e3:.2f} mm over a levelled bed top of {bed_top_m * 1e3:.2f} mm): removed before "
+                       "the first step (summary: spheres_removed_at_start)")
+    if top < bed_top_m:
+        logger.warning(f"the tips start {(bed_top_m - top) * 1e3:.3g} mm below the levelled bed top "
+                       f"({top * 1e3:.2f} against {bed_top_m * 1e3:.2f} mm; protocol.start = "
+                       f"{cfg['protocol']['start']!r}): the lowering starts inside the bed")
+    if removed is not None:
+        removed.append(n)
     return w, top
 
 
@@ -322,13 +346,15 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
         logger.info(f"bed {'from the cache' if cached else 'settled'}: {scene.n_spheres} spheres, levelled top "
                     f"{top * 1e3:.2f} mm, {nset} settling steps, {time.perf_counter() - t_bed:.1f} s")
         level = top
-        w, top = place_studs(scene, cfg, driver, top)
+        removed = []
+        w, top = place_studs(scene, cfg, driver, top, removed)
         if cfg["protocol"]["kind"] != "angle-of-repose" and cfg["protocol"]["lower_depth_m"] >= top:
             raise UserError(f"{case_path}: key 'protocol.lower_depth_m' = {cfg['protocol']['lower_depth_m']}: the tips would end "
                             f"at or below the floor (protocol.start = {cfg['protocol']['start']!r} puts them at "
                             f"{top * 1e3:.2f} mm)")
         state = RunState(bed_top_m=top, settle_steps=nset, packing_fraction=frac, bed_level_m=level,
-                         bed_fraction=settled_fraction(scene, cfg["bed"]["box_inside_m"], level), bed_cached=cached)
+                         bed_fraction=settled_fraction(scene, cfg["bed"]["box_inside_m"], level), bed_cached=cached,
+                         start_removed=removed[0])
     phases = plan_phases(scene, cfg, w)
     from .io.fields import FieldWriter
     fields = FieldWriter(staging / "fields", cfg["record"]["field_interval_s"], cfg["record"]["contact_network"],
@@ -535,6 +561,9 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         # settled bed below its levelled top (what a bed's solid fraction usually means)
         "packing_fraction": state.packing_fraction, "bed_packing_fraction": state.bed_fraction,
         "bed_top_m": state.bed_level_m, "tip_start_m": state.bed_top_m, "start": cfg["protocol"]["start"],
+        # spheres that overlapped the studs or lay inside them where they were placed, removed
+        # before the first step (a run never starts with a sphere inside a wall)
+        "spheres_removed_at_start": state.start_removed,
         "settle_steps": state.settle_steps, "bed_from_cache": state.bed_cached,
         # end of the lowering: the deepest sphere-stud overlap over the sphere's radius, and how many
         # spheres are pressed deeper than PINCH_FRACTION of theirs (a grain that cannot get out from

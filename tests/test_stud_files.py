@@ -151,3 +151,87 @@ def test_layout_errors_are_one_line(tmp_path, capsys):
     assert rc == 2 and "expected [x_m, y_m]" in err
     rc, err = run('studs.layout=[[0.02, 0]]', 'coupling.scheme="explicit"')
     assert rc == 2 and "reference bracket" in err
+
+
+def _rewrite(src, dst, flip=False, shuffle=False, extra_shift=None):
+    """The STL ``src`` written again: facets with reversed windings (inward normals),
+    in another order, or with a second copy of the body beside the first."""
+    m = meshio.read(src)
+    cells = m.cells_dict["triangle"].copy()
+    pts = m.points.copy()
+    if flip:
+        cells = cells[:, ::-1]
+    if shuffle:
+        cells = cells[np.random.default_rng(0).permutation(len(cells))]
+    if extra_shift is not None:
+        pts = np.vstack([pts, pts + np.asarray(extra_shift)])
+        cells = np.vstack([cells, cells + len(m.points)])
+    meshio.write(dst, meshio.Mesh(pts, [("triangle", cells)]), binary=True)
+    return dst
+
+
+def test_a_stud_file_gives_the_same_mesh_whatever_its_normals_or_facet_order(tmp_path):
+    """Inward normals are reoriented and the facets put in one canonical order: the wall the
+    DEM gets, and so a run's every bit, cannot depend on how the file was exported."""
+    f = write_tapered_stud(tmp_path / "stud.stl")
+    ref = load_stud(f, "mm", "auto")
+    for kw in ({"flip": True}, {"shuffle": True}, {"flip": True, "shuffle": True}):
+        m = load_stud(_rewrite(f, tmp_path / f"v{len(kw)}{'f' if kw.get('flip') else ''}.stl", **kw), "mm", "auto")
+        assert np.array_equal(m.points, ref.points) and np.array_equal(m.triangles, ref.triangles), kw
+    from geometry.mesh import enclosed_volume
+    assert enclosed_volume(ref.points, ref.triangles) > 0  # outward
+
+
+def test_a_stud_file_with_two_bodies_is_refused(tmp_path):
+    f = write_tapered_stud(tmp_path / "stud.stl")
+    two = _rewrite(f, tmp_path / "two.stl", extra_shift=(30.0, 0.0, 0.0))  # a second stud 30 mm beside it
+    with pytest.raises(StudFileError) as e:
+        load_stud(two, "mm", "auto")
+    assert "holds 2 separate bodies" in str(e.value) and "\n" not in str(e.value)
+
+
+def _inside_frustum_polygon(p_mm, axis_xy_mm, tip_z_mm):
+    """Centres certainly inside the tapered 48-gon stud (its inscribed cone), by geometry alone."""
+    z = p_mm[:, 2] - tip_z_mm
+    r_out = R_TIP_MM + (R_BASE_MM - R_TIP_MM) * z / H_MM
+    r_in = r_out * math.cos(math.pi / N_SIDES)
+    rho = np.hypot(p_mm[:, 0] - axis_xy_mm[0], p_mm[:, 1] - axis_xy_mm[1])
+    return (z > 0) & (z < H_MM) & (rho < r_in)
+
+
+@pytest.mark.parametrize("stud", ["stl", "cross"])
+def test_no_run_starts_with_a_sphere_inside_a_stud(tmp_path, stud):
+    """A four-stud layout over a bed of 4 mm grains, tips started at the levelled top: the
+    grains that stand above it where the studs come down are removed before the first step
+    and counted; afterwards no centre lies inside a stud (checked against the stud's geometry
+    for the STL frustum) and no sphere overlaps one (the first step's contacts)."""
+    from coupling.driver import KinematicDriver
+    from geometry.builders import bracket_surface
+    from studsim.config import load_case
+    from studsim.scene_build import build_bed, pinch, spheres_in_wall
+    from studsim.specs import bracket_spec
+    from studsim.stud_run import place_studs
+    layout = [[0.02, 0.015, 0], [0.02, -0.015, 0], [-0.02, 0.015, 0], [-0.02, -0.015, 0]]
+    sets = [f"studs.layout={layout}", "solver.threads=1", "solver.settle_steps_max=1500"]
+    if stud == "stl":
+        write_tapered_stud(tmp_path / "s.stl")
+        sets.append(f'studs.mesh_file="{tmp_path / "s.stl"}"')
+    else:
+        sets.append('studs.shape="cross"')
+    cfg, _ = load_case(ROOT / "cases" / "quick-rotation", sets)
+    probe, top, _, _ = build_bed(cfg)
+    driver = KinematicDriver(bracket_surface(bracket_spec(cfg)))
+    before = spheres_in_wall(probe, driver.add_walls(probe, 1, top))
+    assert before.sum() > 0  # the set-up the check is for: grains above the level under the tips
+    scene, _, _, _ = build_bed(cfg)  # the same bed again (a bed is its config's, to the bit)
+    n0 = scene.n_spheres
+    removed = []
+    w, tip = place_studs(scene, cfg, driver, top, removed)
+    assert tip == pytest.approx(top) and removed == [int(before.sum())] and scene.n_spheres == n0 - removed[0]
+    assert not spheres_in_wall(scene, w).any()
+    if stud == "stl":
+        for x, y, _ in layout:
+            assert not _inside_frustum_polygon(scene.pos * 1e3, (x * 1e3, y * 1e3), tip * 1e3).any()
+    scene.set_wall_motion(w, (0.0, 0.0, -0.01), (0.0, 0.0, 0.0))
+    scene.run(1)
+    assert pinch(scene, w)[0] < 1e-3  # at most the overlap of one step's travel
