@@ -220,6 +220,10 @@ class Scene:
         for a in ("pos", "vel", "angvel", "radius", "mat", "blocked", "lost"):
             setattr(self, a, np.ascontiguousarray(getattr(self, a)[keep]))
         self._lists_ok = False
+        if self._pairs is not None and self._slots is not None:
+            # complete lists at once (the contact queries read them before the next step), the
+            # histories kept above carried over
+            self._rebuild()
 
     @property
     def n_spheres(self) -> int:
@@ -344,6 +348,10 @@ class Scene:
             self.xv[m] = X[m] @ self.wall_R[w].T + self.wall_t[w]
             r = self.xv[m] - self.wall_p[w]
             self.vv[m] = self.wall_v[w] + np.cross(self.wall_w[w], r) + self.du[m] @ self.wall_R[w].T
+
+    def wall_triangles(self, wall: int) -> np.ndarray:
+        """Triangles of a wall (indices into its own vertices, :meth:`wall_vertices`)."""
+        return self._wall_meshes[wall][1].copy()
 
     def wall_vertices(self, wall: int) -> np.ndarray:
         """Current vertex positions of a wall [m]."""

@@ -158,8 +158,7 @@ def spheres_in_wall(scene: Scene, wall: int, tol_m: float = 0.0) -> np.ndarray:
     number), at the wall's present pose."""
     from geometry.mesh import point_mesh_distance, winding_numbers
     xv = scene.wall_vertices(wall)
-    sl = scene.wall_vertex_slice(wall)
-    tris = scene.tris[scene.twall == wall] - sl.start
+    tris = scene.wall_triangles(wall)
     mask = np.zeros(scene.n_spheres, dtype=bool)
     if scene.n_spheres == 0 or len(tris) == 0:
         return mask

@@ -284,7 +284,7 @@ def place_studs(scene, cfg: dict, driver, bed_top_m: float, removed: list | None
     if n:
         inside_mm3 = float(np.sum(4.0 / 3.0 * np.pi * scene.radius[bad] ** 3)) * 1e9
         scene.remove_spheres(bad)
-        logger.warning(f"{n} sphere(s) ({inside_mm3:.4g} mm3) overlapped the studs where they start (tips at "
+        logger.info(f"{n} sphere(s) ({inside_mm3:.4g} mm3) overlapped the studs where they start (tips at "
                        f"{top * 1e3:.2f} mm over a levelled bed top of {bed_top_m * 1e3:.2f} mm): removed before "
                        "the first step (summary: spheres_removed_at_start)")
     if top < bed_top_m:
@@ -556,6 +556,11 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         "push_direction": cfg["protocol"]["push_direction"] if main == "push" else None,
         **metrics,
         "lowering_final_force_up_N": float(lower["resist_filt"][-1]) if lower is not None else None,
+        # what the lowering leaves on the studs: T_z filtered over the lowering alone, its last sample.
+        # The mirror symmetry of a symmetric set-up makes its ensemble mean zero; the rotation's
+        # start_torque_Nmm (the rotation series filtered, its first sample) also sees the first
+        # few filter periods of the rotation's own rise through the zero-phase filter
+        "lowering_final_torque_z_Nmm": float(lower["T_z_filt"][-1] * 1e3) if lower is not None else None,
         "spheres": int(scene.n_spheres), "spheres_lost": scene.n_lost,
         # of the fill region as packed (cut: the kept spheres over the whole region), and of the
         # settled bed below its levelled top (what a bed's solid fraction usually means)

@@ -104,7 +104,8 @@ def test_run_from_a_packing_file(tmp_path):
     assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet", *smoke_args(
         ["bed.packing=\"file\"", f"bed.packing_file=\"{tmp_path / 'bed.csv'}\""])]) == 0
     s = json.loads((out / "summary.json").read_text())
-    assert s["spheres"] == len(p)
+    # every sphere of the file, less those the studs overlapped where they started (bed-top start)
+    assert s["spheres"] + s["spheres_removed_at_start"] == len(p) and s["spheres_removed_at_start"] < 0.05 * len(p)
 
 
 def test_bad_case_file(tmp_path, capsys):

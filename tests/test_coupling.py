@@ -167,9 +167,13 @@ def test_implicit_agrees_with_explicit_where_both_converge(tmp_path):
     # is the loop gain's order, well below the explicit scheme's stability limit of 1
     assert abs(tip_e[0] - tip_i[0]) < 0.15 * tip_i[0]
     assert abs(foot_e[0] - foot_i[0]) < 0.15 * foot_i[0]
-    # over the run: the mean elastic response
-    assert abs(tip_e.mean() - tip_i.mean()) < 0.15 * tip_i.mean()
-    assert abs(foot_e.mean() - foot_i.mean()) < 0.15 * foot_i.mean()
+    # the first coupling steps, before round-off has grown into another packing: step by step
+    for k in range(1, 5):
+        assert abs(tip_e[k] - tip_i[k]) < 0.15 * tip_i[k], k
+    # over the run: the mean elastic response, of one sample each (a grain that leaves a tip in
+    # one run and not in the other, as at the last two steps of seed 1, moves it by a fifth)
+    assert abs(tip_e.mean() - tip_i.mean()) < 0.3 * tip_i.mean()
+    assert abs(foot_e.mean() - foot_i.mean()) < 0.3 * foot_i.mean()
 
 
 @needs_gmsh
@@ -272,3 +276,36 @@ def test_coupled_run_resumes_to_the_same_time_series(tmp_path):
         b = series_array(tmp_path / "cut" / name)
         assert a.shape == b.shape and np.array_equal(np.nan_to_num(a[:, 2:]), np.nan_to_num(b[:, 2:])), name
     assert res["coupling"]["coupling_steps"] == ref["coupling"]["coupling_steps"]
+
+
+QUICK = ["solver.threads=1", "solver.seed=2", "fem.mesh_size_m=0.01", "fem.curvature_points=10",
+         "protocol.rotation_deg=2", "record.plots=false"]
+
+
+def _quick(tmp_path, scheme):
+    cfg, _ = load_case(ROOT / "cases" / "quick-rotation", QUICK + [f'coupling.scheme="{scheme}"'])
+    d = make_driver(cfg)
+    s = run_summary(cfg, tmp_path / scheme, force=True, progress=False, driver=d)
+    return s, d
+
+
+@needs_gmsh
+def test_the_two_coupling_schemes_agree_on_the_quick_case(tmp_path):
+    """The quick case coupled, seed 2 (a coarse FEM mesh, 2 degrees of rotation): the bed that
+    once started with grains inside a stud, where the implicit scheme found the stud bent
+    2.1 mm around them (the fixed point of a wall pushed out by a sphere behind its face:
+    1029 N mm against 12 for the explicit scheme).  With the clean start both schemes meet
+    the same loads: the first loaded coupling step agrees to the explicit scheme's lag (the
+    loop gain's order, as in the smoke test above), the run's largest and mean tip
+    deflections to 15 %."""
+    se, de = _quick(tmp_path, "explicit")
+    si, di = _quick(tmp_path, "implicit")
+    tip_e = np.array([np.linalg.norm(r["tip_m"], axis=1).max() for r in de.rows])
+    tip_i = np.array([np.linalg.norm(r["tip_m"], axis=1).max() for r in di.rows])
+    assert se["spheres_removed_at_start"] == si["spheres_removed_at_start"] > 0
+    assert len(tip_e) == len(tip_i) >= 10
+    k = int(np.argmax(tip_i > 0))
+    assert tip_i[k] > 0 and abs(tip_e[k] - tip_i[k]) < 0.15 * tip_i[k]
+    assert abs(tip_e.max() - tip_i.max()) < 0.15 * tip_i.max()
+    assert abs(tip_e.mean() - tip_i.mean()) < 0.15 * tip_i.mean()
+    assert tip_i.max() < 1e-3  # well under a millimetre (the defect gave 2.3 mm)

@@ -19,7 +19,7 @@ import pytest
 from dem.materials import FrictMat
 from dem.packing import random_positions, region_box_mesh
 from dem.scene import Scene
-from dem.symmetry import mirror_pseudovectors, mirror_vectors, reflected
+from dem.symmetry import QUARTER_TURN_Z, SignedPermutation, mirror_pseudovectors, mirror_vectors, reflected, transformed
 from geometry.builders import BracketSpec, bracket_surface
 
 
@@ -112,3 +112,24 @@ def test_mirror_with_outward_normals_agrees_to_round_off_then_parts_like_chaos()
     gaps = np.array(gaps)
     assert gaps[0] < 1e-15  # metres: a few ulps of a 4 mm coordinate
     assert gaps[-1] < 1e-10 and np.all(np.diff(np.log10(np.maximum(gaps, 1e-20))) < 3)
+
+
+def test_a_quarter_turn_of_the_scene_runs_into_the_turned_image_to_the_bit():
+    """A mirror maps each component to itself (with its sign), so a sign error in one
+    component of a cross product stays mirror-covariant; a quarter turn about z exchanges x
+    and y and catches it.  The box maps onto itself, the stud ring onto a turned ring."""
+    q = SignedPermutation(*QUARTER_TURN_Z)
+    _, motions = CASES["rotation"]
+    n0 = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        base, w = _bed(rolling=True)
+        a = transformed(base, None)
+        b = transformed(base, q)
+        Fa, Ta = _drive(a, w, motions)
+        Fb, Tb = _drive(b, w, [(q.vectors(v), q.pseudovectors(om), n) for v, om, n in motions])
+    finally:
+        numba.set_num_threads(n0)
+    assert np.abs(Ta[:, 2]).max() > 1e-4
+    assert np.array_equal(Fb, q.vectors(Fa)) and np.array_equal(Tb, q.pseudovectors(Ta))
+    assert np.array_equal(b.pos, q.vectors(a.pos)) and np.array_equal(b.angvel, q.pseudovectors(a.angvel))
