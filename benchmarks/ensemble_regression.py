@@ -13,10 +13,11 @@ metric by metric, with the one recorded in ``benchmarks/results/ensemble_regress
 
 The configuration: the quick case (``cases/quick-rotation``: tips started at the levelled
 top) lowered 8 mm and turned 20 degrees, on grains of r = 2 mm in an 80 mm box, 12 seeds,
-about 10 s a run of one core.  Metrics: the average, maximum and start torque [N mm], the
-torque the lowering leaves (``lowering_final_torque_z_Nmm``, whose mean the mirror symmetry
-makes zero) and its final force [N], the settled bed's solid fraction, the grains removed
-at the start, the deepest overlap under the tips.
+about 10 s a run of one core.  Metrics: the average and maximum torque [N mm], the start
+torque (what the lowering leaves, whose mean the mirror symmetry makes zero), the
+rotation's first filtered sample (which also sees the rotation's rise), the lowering's
+final force [N], the settled bed's solid fraction, the grains removed at the start, the
+deepest overlap under the tips.
 
     python benchmarks/ensemble_regression.py            # compare with the record (about 2 minutes, 2 workers)
     python benchmarks/ensemble_regression.py --record   # make this engine's ensemble the record
@@ -43,7 +44,7 @@ CASE = ROOT / "cases" / "quick-rotation"
 OVERRIDES = ["bed.radius_m=0.002", "bed.box_inside_m=0.08", "bed.fill_height_m=0.02", "protocol.lower_depth_m=0.008",
              "protocol.rotation_deg=20", "solver.threads=1", "record.plots=false", "record.field_interval_s=0"]
 SEEDS = list(range(1, 13))
-METRICS = ["average_torque_Nmm", "maximum_torque_Nmm", "start_torque_Nmm", "lowering_final_torque_z_Nmm",
+METRICS = ["average_torque_Nmm", "maximum_torque_Nmm", "start_torque_Nmm", "rotation_first_sample_torque_Nmm",
            "lowering_final_force_up_N",
            "bed_packing_fraction", "spheres_removed_at_start", "pinch_max_overlap_fraction"]
 RECORD = ROOT / "benchmarks" / "results" / "ensemble_regression.json"

@@ -537,9 +537,18 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         rate_deg_s = math.degrees(rotation_rate_rad_s(cfg["protocol"]))
         metrics = {"average_torque_Nmm": m["average"], "maximum_torque_Nmm": m["maximum"],
                    "time_of_maximum_s": m["time_of_maximum_s"], "angle_of_maximum_deg": m["time_of_maximum_s"] * rate_deg_s,
-                   # what the lowering leaves on the studs: a large value is a jam that the
-                   # rotation works off, and it sets the maximum (docs/study-stud-shapes.md)
-                   "start_torque_Nmm": float(d["resist_filt"][0]) if len(d["resist_filt"]) else None}
+                   # the rotation's filtered resisting torque at its first sample: the zero-phase
+                   # filter sees the first filter periods of the rotation's own rise too
+                   "rotation_first_sample_torque_Nmm": float(d["resist_filt"][0]) if len(d["resist_filt"]) else None}
+        # what the lowering leaves on the studs, in the rotation's resisting sense: the lowering's
+        # z torque filtered over the lowering alone, at its last sample.  A large value is a jam
+        # that the rotation works off, and it sets the maximum (docs/study-stud-shapes.md); over
+        # the seeds of a mirror-symmetric set-up it averages to zero
+        # (docs/validation/mirror-symmetry.md)
+        lw = S.get("lower")
+        metrics["start_torque_Nmm"] = (float(-np.sign(phases[-1].omega[2]) * lw["T_z_filt"][-1] * 1e3)
+                                       if lw is not None and len(lw["T_z_filt"]) else
+                                       metrics["rotation_first_sample_torque_Nmm"])
         # Table 4.1's split at 2 s of the thesis's 1 deg/s is a split at 2 degrees at any time scale
         sl = pp.slopes(d["phase_time_s"], d["resist_filt"], rec["slope_split_s"] / time_scale(cfg["protocol"], "rotate"))
         metrics.update({k.replace("_per_s", "_Nmm_per_s"): v for k, v in sl.items()})

@@ -44,8 +44,12 @@ def test_shipped_rigid_case_smoke(case, tmp_path):
         rot = ts[ts["phase"] == ts["phase"].max()]
         assert set(rot["phase_name"]) == {"rotate"} and np.all(np.isnan(rot["resisting_force_N"]))
         y = rot["resisting_torque_filtered_Nmm"]  # recorded every record interval: the first row is one interval in at most
-        assert abs(s["start_torque_Nmm"] - y[0]) <= abs(y[1] - y[0]) + 1e-6
-        assert abs(s["start_torque_Nmm"]) <= s["maximum_torque_Nmm"]
+        assert abs(s["rotation_first_sample_torque_Nmm"] - y[0]) <= abs(y[1] - y[0]) + 1e-6
+        # the start torque is what the lowering left: its filtered z torque at the end, resisting sense
+        low = ts[ts["phase"] == 0]
+        tz = low["torque_z_filtered_Nmm"]
+        assert abs(s["start_torque_Nmm"] + s["lowering_final_torque_z_Nmm"]) < 1e-9
+        assert abs(s["lowering_final_torque_z_Nmm"] - tz[-1]) <= abs(tz[-1] - tz[-2]) + 1e-6
         from studsim.studies.sweep import start_torque_from_timeseries  # for runs from before the key
         assert start_torque_from_timeseries(out) == y[0]
     else:
