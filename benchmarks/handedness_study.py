@@ -3,7 +3,7 @@
 For each seed the 2 mm grain-size configuration (round studs on the 20 mm ring, r = 2 mm,
 ``protocol.time_scale = 3``, 100 mm box) is built as a run builds it (settled bed, studs at
 their start height) and lowered three ways, each from the settled bed without its contact
-history:
+history (``--history pairs``: with the sphere pairs' history, mapped):
 
 * ``A``: as built;
 * ``B``: the bed mirrored (x -> -x, spheres only), the studs and box as they are;
@@ -24,6 +24,8 @@ Usage (about 2-3 minutes a seed of one core; two workers):
     python benchmarks/handedness_study.py --seeds 1-10 --workers 2
     python benchmarks/handedness_study.py --seeds 1-10 --workers 2 --keep-overlaps \
         --out benchmarks/results/handedness_2mm_overlaps.json
+    python benchmarks/handedness_study.py --seeds 1-20 --workers 2 --history pairs \
+        --out benchmarks/results/handedness_2mm_history.json
 write benchmarks/results/handedness_2mm*.json (per seed and the means with their SE); the
 first with the clean start every run now has, the second with the grains that overlap the
 studs where they start left in place, as runs had them before.
@@ -60,11 +62,11 @@ def _lower(scene, wall, phase, sign_x=1.0):
 
 
 def one_seed(args):
-    seed, case, extra, check_c, keep_overlaps = args
+    seed, case, extra, check_c, keep_overlaps, history = args
     import numba
     numba.set_num_threads(1)
     from coupling.driver import KinematicDriver
-    from dem.symmetry import reflected
+    from dem.symmetry import reflected, transformed
     from geometry.builders import bracket_surface
     from studsim.config import load_case
     from studsim.scene_build import build_bed
@@ -85,11 +87,11 @@ def one_seed(args):
     out = {"seed": seed, "spheres": int(scene.n_spheres), "bed_top_mm": top * 1e3, "tip_start_mm": tip * 1e3,
            "lower_steps": lower.steps,
            "spheres_removed_at_start": max(removed[0], 0), "spheres_left_in_studs": max(-removed[0], 0)}
-    a = _lower(reflected(scene, None), w, lower)
-    b = _lower(reflected(scene, 0, walls=False), w, lower)
+    a = _lower(transformed(scene, None, history=history), w, lower)
+    b = _lower(reflected(scene, 0, walls=False, history=history), w, lower)
     out.update(T_A_Nmm=a[0], T_B_Nmm=b[0], Fz_A_N=a[1], Fz_B_N=b[1])
     if check_c:
-        c = _lower(reflected(scene, 0, reverse_windings=False), w, lower, sign_x=-1.0)
+        c = _lower(reflected(scene, 0, reverse_windings=False, history=history), w, lower, sign_x=-1.0)
         out["C_is_mirror_of_A_to_the_bit"] = bool(np.array_equal(c[2], -a[2]))
     out["wall_s"] = time.perf_counter() - t0
     print(json.dumps(out), flush=True)
@@ -122,16 +124,21 @@ def main(argv=None):
     ap.add_argument("--keep-overlaps", action="store_true",
                     help="leave the grains that overlap the studs where they start (the start before the clean "
                          "start; protocol.start = \"height\" only)")
+    ap.add_argument("--history", choices=("none", "pairs"), default="none",
+                    help="the settled bed's contact history carried into both lowerings: none, or the sphere "
+                         "pairs' (mapped onto the mirrored bed; the wall contacts' history belongs to triangles "
+                         "that the mirrored bed does not touch, so both lowerings start without it)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "handedness_2mm.json"))
     a = ap.parse_args(argv)
     seeds = parse_seeds(a.seeds)
     print(f"{len(seeds)} seeds, {a.workers} workers: each builds its bed and lowers it twice", flush=True)
-    jobs = [(s, a.case, tuple(a.set), a.check_c and k == 0, a.keep_overlaps) for k, s in enumerate(seeds)]
+    jobs = [(s, a.case, tuple(a.set), a.check_c and k == 0, a.keep_overlaps, a.history) for k, s in enumerate(seeds)]
     with ProcessPoolExecutor(a.workers) as ex:
         rows = list(ex.map(one_seed, jobs))
     TA = [r["T_A_Nmm"] for r in rows]
     TB = [r["T_B_Nmm"] for r in rows]
-    res = {"configuration": SETS + a.set, "case": Path(a.case).name, "keep_overlaps": a.keep_overlaps, "rows": rows,
+    res = {"configuration": SETS + a.set, "case": Path(a.case).name, "keep_overlaps": a.keep_overlaps, "history": a.history,
+           "rows": rows,
            "T_A_Nmm": mean_se(TA), "T_B_Nmm": mean_se(TB),
            "setup_part_Nmm": mean_se([(x + y) / 2 for x, y in zip(TA, TB)]),
            "bed_part_Nmm": mean_se([(x - y) / 2 for x, y in zip(TA, TB)]),

@@ -353,6 +353,15 @@ class Scene:
         """Triangles of a wall (indices into its own vertices, :meth:`wall_vertices`)."""
         return self._wall_meshes[wall][1].copy()
 
+    def wall_reference_points(self, wall: int) -> np.ndarray:
+        """A wall's vertices in its body frame [m] (vertex = R (X_ref + u) + t, :meth:`wall_pose`)."""
+        return self._wall_meshes[wall][0].copy()
+
+    def wall_elastic_offsets(self, wall: int) -> tuple[np.ndarray, np.ndarray]:
+        """A wall's elastic vertex displacements [m] and their rates [m/s], body frame."""
+        sl = self.wall_vertex_slice(wall)
+        return self.u[sl].copy(), self.du[sl].copy()
+
     def wall_vertices(self, wall: int) -> np.ndarray:
         """Current vertex positions of a wall [m]."""
         if self._walls_dirty:

@@ -94,17 +94,25 @@ class _Mesh:
         self.points, self.triangles = points, triangles
 
 
-def transformed(scene: Scene, q=None, reverse_windings: bool = True, walls: bool = True) -> Scene:
+def transformed(scene: Scene, q=None, reverse_windings: bool = True, walls: bool = True,
+                history: str = "none") -> Scene:
     """A new scene holding the image of ``scene``'s present state under ``q`` (a
     :class:`SignedPermutation`, a mirror axis 0/1/2, or None for the identity): spheres
     (positions, velocities, spins, radii, materials, DOF masks), walls at their present
     vertex positions (their poses and elastic offsets folded into the mesh) with their
     pivots and prescribed motions, gravity, damping, materials, the time step and the
-    domain.  Contact histories are not carried: the image starts without them, as the
-    identity's copy does.  ``walls=False`` maps the spheres only and keeps the walls as they
-    are (for a set-up that should be symmetric itself: its result on a mapped bed is then the
-    image of its result on the bed).  Scenes with grass are refused (the fibres' state is
-    not mapped here)."""
+    domain.  ``history``: the contact histories carried into the image, mapped (shear forces
+    and contact normals as vectors, rolling moments as pseudo-vectors): ``"none"`` (the image
+    starts without them, as the identity's copy does), ``"pairs"`` (the sphere pairs' only:
+    a settled bed's internal shear history) or ``"all"`` (the sphere-wall contacts' too; needs
+    ``walls=True``, since a wall contact's history belongs to a triangle).  ``walls=False`` maps
+    the spheres only and keeps the walls as they are (for a set-up that should be symmetric
+    itself: its result on a mapped bed is then the image of its result on the bed).  Scenes
+    with grass are refused (the fibres' state is not mapped here)."""
+    if history not in ("none", "pairs", "all"):
+        raise ValueError(f"history must be none, pairs or all, got {history!r}")
+    if history == "all" and not walls:
+        raise ValueError("history='all' needs walls=True: a wall contact's history belongs to its triangle")
     if scene.fibres is not None:
         raise ValueError("transformed(): scenes with fibres are not supported")
     q = _as_map(q)
@@ -113,11 +121,22 @@ def transformed(scene: Scene, q=None, reverse_windings: bool = True, walls: bool
     for m in scene.materials:
         out.add_material(m)
     out.pair_friction_deg = dict(scene.pair_friction_deg)
+    offsets = []
     for w, name in enumerate(scene.wall_names):
+        # the body-frame mesh, pose and elastic offsets mapped (R -> Q R Q^T, t -> Q t), so that
+        # the image places its vertices through the same operations as the original
         wq = q if walls else ident
-        p, t = mirror_mesh(scene.wall_vertices(w), scene.wall_triangles(w), wq, reverse_windings)
-        k = out.add_wall(_Mesh(p, t), int(scene.wall_mat[w]), name=name, pivot=wq.vectors(scene.wall_p[w]))
+        p, t = mirror_mesh(scene.wall_reference_points(w), scene.wall_triangles(w), wq, reverse_windings)
+        R, tr, piv = scene.wall_pose(w)
+        k = out.add_wall(_Mesh(p, t), int(scene.wall_mat[w]), name=name)
+        out.wall_R[k] = wq.vectors(wq.vectors(R).T).T  # Q R Q^T: rows, then columns, mapped
+        out.wall_t[k] = wq.vectors(tr)
+        out.wall_p[k] = wq.vectors(piv)
         out.set_wall_motion(k, wq.vectors(scene.wall_v[w]), wq.pseudovectors(scene.wall_w[w]))
+        u, du = scene.wall_elastic_offsets(w)
+        offsets.append((k, wq.vectors(u), wq.vectors(du)))
+    for k, u, du in offsets:
+        out.set_wall_displacement(k, u, du)
     if scene.n_spheres:
         out.pos = q.vectors(scene.pos)
         out.vel = q.vectors(scene.vel)
@@ -132,10 +151,41 @@ def transformed(scene: Scene, q=None, reverse_windings: bool = True, walls: bool
     out.time_s = scene.time_s
     if scene.dt is not None:
         out.set_time_step(scene.dt)
+    if history != "none" and scene.n_spheres:
+        out.from_state(_mapped_state(scene.to_state(), out, q, history))
     return out
 
 
-def reflected(scene: Scene, axis: int | None = 0, reverse_windings: bool = True, walls: bool = True) -> Scene:
-    """The mirror image of ``scene`` across the plane normal to ``axis`` (None: a copy without
-    contact history); see :func:`transformed`."""
-    return transformed(scene, SignedPermutation.mirror(axis), reverse_windings, walls)
+def _mapped_state(st: dict, out: Scene, q: SignedPermutation, history: str) -> dict:
+    """A :meth:`Scene.to_state` dict mapped by ``q`` onto the scene ``out`` (its walls as
+    built, at rest in their frames)."""
+    m = dict(st)
+    for k in ("pos", "vel"):
+        m[k] = q.vectors(st[k])
+    m["angvel"] = q.pseudovectors(st["angvel"])
+    for k in ("wall_R", "wall_t", "wall_p", "wall_v", "wall_w", "u", "du"):
+        m[k] = getattr(out, k).copy()
+    c = np.array(st["pairs_c"], dtype=np.float64, copy=True)
+    c[:, 0:3] = q.vectors(c[:, 0:3])
+    c[:, 3:6] = q.vectors(c[:, 3:6])
+    m["pairs_c"] = c
+    m["pairs_mr"] = q.pseudovectors(st["pairs_mr"])
+    if history == "all":
+        m["slots_fs"] = q.vectors(st["slots_fs"])
+        m["slots_n"] = q.vectors(st["slots_n"])
+        m["slots_mr"] = q.pseudovectors(st["slots_mr"])
+    else:  # no wall contact history: every sphere's slot row empty
+        n = len(st["pos"])
+        m["slots_start"] = np.zeros(n + 1, dtype=np.int64)
+        m["slots_tri"] = np.zeros(0, dtype=np.int64)
+        for k in ("fs", "mr", "n"):
+            m[f"slots_{k}"] = np.zeros((0, 3))
+        m["slots_on"] = np.zeros(0, dtype=np.uint8)
+    return m
+
+
+def reflected(scene: Scene, axis: int | None = 0, reverse_windings: bool = True, walls: bool = True,
+              history: str = "none") -> Scene:
+    """The mirror image of ``scene`` across the plane normal to ``axis`` (None: a copy); see
+    :func:`transformed`."""
+    return transformed(scene, SignedPermutation.mirror(axis), reverse_windings, walls, history)

@@ -133,3 +133,24 @@ def test_a_quarter_turn_of_the_scene_runs_into_the_turned_image_to_the_bit():
     assert np.abs(Ta[:, 2]).max() > 1e-4
     assert np.array_equal(Fb, q.vectors(Fa)) and np.array_equal(Tb, q.pseudovectors(Ta))
     assert np.array_equal(b.pos, q.vectors(a.pos)) and np.array_equal(b.angvel, q.pseudovectors(a.angvel))
+
+
+def test_the_image_carries_the_contact_history_mapped():
+    """A bed that has run (shear forces and rolling moments built up in its contacts) mapped
+    with its histories: the identity's copy goes on exactly as the scene itself, the mirror
+    image as its mirror image, to the bit."""
+    n0 = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        base, w = _bed(rolling=True)
+        base.set_wall_motion(w, LOWER[0], LOWER[1])
+        base.run(150)  # the studs in the bed: wall contacts with history too
+        a = transformed(base, None, history="all")
+        b = reflected(base, 0, reverse_windings=False, history="all")
+        assert np.abs(a.contact_lists()["pairs"]["c"][:, 0:3]).max() > 0  # a history to carry
+        ra, rb, r0 = a.run(200), b.run(200), base.run(200)
+    finally:
+        numba.set_num_threads(n0)
+    assert np.array_equal(a.pos, base.pos) and np.array_equal(ra.wall_torque_Nm, r0.wall_torque_Nm)
+    assert np.array_equal(b.pos, mirror_vectors(a.pos, 0))
+    assert np.array_equal(rb.wall_torque_Nm, mirror_pseudovectors(ra.wall_torque_Nm, 0))
