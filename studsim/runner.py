@@ -123,7 +123,8 @@ def run(case, overrides=None, out=None, force: bool = False, resume: bool = Fals
         if path is None:
             raise UserError("studsim.run: a config dict needs out=FOLDER")
         out = path.parent / "output"
-    out = Path(out)
+    from .io.rundir import check_out
+    out = check_out(out)
     if case_kind(cfg) == "repose":
         if resume:
             raise UserError(f"{path}: --resume is for the stud cases; rerun the angle-of-repose case")

@@ -18,6 +18,11 @@ from dem.packing import save_packing
 from studsim.cli import main
 from studsim.io.rundir import MARKER, RunLock, aside_of, recover, staging_of
 
+
+def asides(out: Path) -> list:
+    """The hidden folders a publish moves an earlier run to (aside_of)."""
+    return sorted(out.parent.glob(f".{out.name}.studsim-aside-*"))
+
 ROOT = Path(__file__).resolve().parents[1]
 CASE = ROOT / "cases" / "infill-rotation"
 SMOKE = ["bed.box_inside_m=0.1", "protocol.start=\"bed-top\"", "studs.ring_radius_m=0.015", "bed.fill_height_m=0.02",
@@ -86,7 +91,7 @@ def test_force_replaces_a_run_folder_and_an_older_versions_run_folder(tmp_path, 
     assert rc == 2 and "earlier run" in one_line(err)
     (out / MARKER).unlink()  # a run folder written before the marker existed
     assert run_cli(capsys, out, flags=("--force",))[0] == 0
-    assert (out / MARKER).is_file() and not aside_of(out).exists() and not staging_of(out).exists()
+    assert (out / MARKER).is_file() and not asides(out) and not staging_of(out).exists()
 
 
 # ----------------------------------------------------------------------- 2. two runs, one folder
@@ -129,6 +134,90 @@ def test_an_empty_out_folder_is_used_and_nothing_is_left_beside_it(tmp_path, cap
 
 
 # ----------------------------------------------------------------------- 3. misspelled sections
+def _tree(folder: Path) -> dict:
+    """Every file under ``folder`` with its bytes (what a test checks was left alone)."""
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_users_backup_beside_the_output_is_never_touched(tmp_path, capsys):
+    """A copy of a run beside it (``cp -r r r.old``, with the user's notes), and a run moved
+    away (``mv r r.old``): neither a refused run, nor ``--force``, nor a run into the empty
+    place deletes, moves or changes them."""
+    import shutil
+    out = tmp_path / "r"
+    assert run_cli(capsys, out)[0] == 0
+    backup = tmp_path / "r.old"
+    shutil.copytree(out, backup)
+    (backup / "notes.txt").write_text("n\n")
+    before = _tree(backup)
+    rc, err = run_cli(capsys, out)
+    assert rc == 2 and "earlier run" in one_line(err) and _tree(backup) == before
+    assert run_cli(capsys, out, "solver.seed=2", flags=("--force",))[0] == 0
+    assert _tree(backup) == before and "seed = 2" in (out / "config.resolved.toml").read_text()
+    shutil.rmtree(backup)
+    out.rename(backup)  # mv r r.old
+    before = _tree(backup)
+    assert run_cli(capsys, out, "solver.seed=3")[0] == 0
+    assert _tree(backup) == before and "seed = 3" in (out / "config.resolved.toml").read_text()
+    assert run_cli(capsys, out, "solver.seed=4", flags=("--force",))[0] == 0
+    assert _tree(backup) == before and not asides(out)
+
+
+def test_a_users_lock_file_or_link_is_never_written(tmp_path, capsys):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("mine\n")
+    (tmp_path / "r2.lock").symlink_to(victim)
+    rc, err = run_cli(capsys, tmp_path / "r2")
+    assert rc == 2 and "symbolic link" in one_line(err)
+    assert victim.read_text() == "mine\n" and (tmp_path / "r2.lock").is_symlink()
+    (tmp_path / "r3.lock").write_text("my lab notes\n")
+    rc, err = run_cli(capsys, tmp_path / "r3")
+    assert rc == 2 and "not a studsim lock" in one_line(err)
+    assert (tmp_path / "r3.lock").read_text() == "my lab notes\n" and not (tmp_path / "r3").exists()
+
+
+def test_folders_that_only_look_like_runs_are_kept(tmp_path, capsys):
+    """A user's ``r5.partial`` with a config and a CSV; a folder with a summary and a config and
+    the user's own files; a real run folder with the user's notes added: refused (naming what
+    is there), kept byte for byte, with and without --force."""
+    part = tmp_path / "r5.partial"
+    part.mkdir()
+    (part / "config.resolved.toml").write_text("x = 1\n")
+    (part / "measurements.csv").write_text("a,b\n1,2\n")
+    before = _tree(part)
+    for flags in ((), ("--force",)):
+        rc, err = run_cli(capsys, tmp_path / "r5", flags=flags)
+        assert rc == 2 and "did not write" in one_line(err) and _tree(part) == before
+    look = tmp_path / "r6"
+    (look / "fields").mkdir(parents=True)
+    for name in ("summary.json", "config.resolved.toml", "my_analysis.csv", "fields/chapter3.docx"):
+        (look / name).write_text("{}")
+    before = _tree(look)
+    rc, err = run_cli(capsys, look, flags=("--force",))
+    assert rc == 2 and "did not write" in one_line(err) and _tree(look) == before
+    run = tmp_path / "r7"
+    assert run_cli(capsys, run)[0] == 0
+    (run / "notes.txt").write_text("n\n")
+    (run / "figs").mkdir()
+    (run / "figs" / "a.png").write_bytes(b"png")
+    before = _tree(run)
+    rc, err = run_cli(capsys, run, flags=("--force",))
+    assert rc == 2 and "figs/a.png" in one_line(err) and "notes.txt" in err and _tree(run) == before
+
+
+def test_out_the_root_or_the_folder_one_is_in_is_refused(tmp_path, capsys, monkeypatch):
+    """``--out /`` and ``--out .`` (or ``..``) in an empty folder: one line, exit 2, and the
+    shell's folder is the same folder afterwards (a publish would have replaced it)."""
+    here = tmp_path / "empty"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    ino = here.stat().st_ino
+    for out in ("/", ".", ".."):
+        rc, err = run_cli(capsys, out)
+        assert rc == 2 and one_line(err) and ("--out" in err), (out, err)
+    assert here.stat().st_ino == ino and list(here.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["empty"]
+
+
 def test_misspelled_material_section_is_refused(tmp_path, capsys):
     rc, err = run_cli(capsys, tmp_path / "o", "materials.infil.density_kg_m3=15220")
     assert rc == 2 and "unknown key 'materials.infil.density_kg_m3'" in one_line(err)
@@ -192,33 +281,33 @@ def test_sweep_restarts_a_run_with_a_damaged_checkpoint(tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------- 5. the publish window
-def _fake_run(folder: Path, label: str, state: str):
+def _fake_run(folder: Path, label: str, state: str, run_id: str):
     folder.mkdir()
     (folder / "summary.json").write_text(json.dumps({"label": label}))
-    (folder / MARKER).write_text(json.dumps({"tool": "studsim", "state": state}))
+    (folder / MARKER).write_text(json.dumps({"tool": "studsim", "state": state, "run_id": run_id}))
 
 
 @pytest.mark.parametrize("point", ["publish:marked", "publish:aside", "publish:in"])
 def test_publish_killed_at_each_step_is_completed_by_the_next_call(tmp_path, point):
     out = tmp_path / "r"
-    _fake_run(out, "earlier", "finished")
-    _fake_run(staging_of(out), "new", "running")
+    _fake_run(out, "earlier", "finished", "a" * 32)
+    _fake_run(staging_of(out), "new", "running", "b" * 32)
     code = ("import sys; from pathlib import Path; from studsim.io.rundir import publish; "
             "publish(Path(sys.argv[1]), Path(sys.argv[2]))")
     p = subprocess.run([sys.executable, "-c", code, str(staging_of(out)), str(out)], cwd=ROOT,
                        env={**os.environ, "STUDSIM_CRASH_AT": point})
     assert p.returncode == -signal.SIGKILL  # killed at that point
     labels = {f.name: json.loads((f / "summary.json").read_text())["label"]
-              for f in (out, staging_of(out), aside_of(out)) if (f / "summary.json").is_file()}
+              for f in (out, staging_of(out), *asides(out)) if (f / "summary.json").is_file()}
     assert "new" in labels.values() and ("earlier" in labels.values() or point == "publish:in")
     recover(out)
     assert json.loads((out / "summary.json").read_text())["label"] == "new"
-    assert not staging_of(out).exists() and not aside_of(out).exists()
+    assert not staging_of(out).exists() and not asides(out)
 
 
 def test_publish_rolls_back_when_only_the_aside_copy_is_left(tmp_path):
     out = tmp_path / "r"
-    _fake_run(aside_of(out), "earlier", "finished")
+    _fake_run(aside_of(out, "c" * 32), "earlier", "finished", "c" * 32)
     assert "restored" in recover(out)
     assert json.loads((out / "summary.json").read_text())["label"] == "earlier"
 
@@ -231,11 +320,11 @@ def test_a_real_run_killed_in_its_publish(tmp_path, capsys):
     cmd = [sys.executable, "-m", "studsim", "run", str(CASE), "--out", str(out), "--quiet", "--force",
            *sets("solver.seed=2")]
     p = subprocess.run(cmd, cwd=ROOT, env={**os.environ, "STUDSIM_CRASH_AT": "publish:aside"})
-    assert p.returncode == -signal.SIGKILL and not out.exists() and aside_of(out).is_dir()
+    assert p.returncode == -signal.SIGKILL and not out.exists() and len(asides(out)) == 1
     rc, err = run_cli(capsys, out, "solver.seed=2", flags=("--resume",))
     assert rc == 0, err
     assert "seed = 2" in (out / "config.resolved.toml").read_text()
-    assert not aside_of(out).exists() and not staging_of(out).exists()
+    assert not asides(out) and not staging_of(out).exists()
     rc, err = run_cli(capsys, out, "solver.seed=2")
     assert rc == 2 and "earlier run" in err
 

@@ -304,3 +304,28 @@ def test_bad_order_and_archive_keys(tmp_path):
     (tmp_path / "sweep.toml").write_text(base + 'archive = "f"\n')
     with pytest.raises(UserError, match="not a folder"):
         load_sweep(tmp_path)
+
+
+def test_a_sweep_owns_its_folder_and_holds_it_alone(tmp_path, capsys):
+    """Into a user's folder that holds a sweep.csv: refused before anything is written, the file
+    kept; a second sweep while one holds the folder: refused, naming the first (the folder's
+    lock, as a run's); an empty folder becomes the sweep's (its marker)."""
+    from studsim.io.rundir import RunLock
+    from studsim.studies.sweep import SWEEP_MARKER
+    f = _write_sweep(tmp_path / "s", shapes=("round",), seeds=(1,))
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "sweep.csv").write_text("my,table\n1,2\n")
+    assert main(["sweep", str(f), "--out", str(mine), "--workers", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "did not write" in err and "sweep.csv" in err
+    assert (mine / "sweep.csv").read_text() == "my,table\n1,2\n" and sorted(p.name for p in mine.iterdir()) == ["sweep.csv"]
+    out = tmp_path / "out"
+    held = RunLock(out).acquire()  # a sweep in progress
+    try:
+        with pytest.raises(UserError, match="another run is writing there"):
+            run_sweep(f, out=out, workers=1, progress=False, log=lambda *a: None, limit=0)
+    finally:
+        held.release()
+    r = run_sweep(f, out=out, workers=1, progress=False, log=lambda *a: None, limit=0)
+    assert r["ran"] == [] and (out / SWEEP_MARKER).is_file() and not (tmp_path / "out.lock").exists()

@@ -3,22 +3,28 @@ survives a kill at any instant.
 
 The guarantees (tested in ``tests/test_reliability.py``):
 
-- **A run writes only into folders that are its own.**  ``<out>`` must be absent, empty,
-  or an earlier run's folder (it holds the marker file :data:`MARKER`, or is a run folder
-  of an older version: ``summary.json`` and ``config.resolved.toml`` beside only the
-  kinds of files a run writes).  Anything else is refused before any work, naming what is
-  there; ``--force`` replaces only a run folder.  The same holds for the staging folder
-  ``<out>.partial`` and the aside folder ``<out>.old``.
+- **A run writes, renames and deletes only what it can prove it wrote.**  ``<out>`` must be
+  absent, empty, or an earlier run's folder: it holds the marker file :data:`MARKER` with
+  that run's identity (``run_id``) and the list of the files the run wrote (``files``), and
+  nothing else (beside the ``render/`` pictures ``studsim render`` adds); a run folder of an
+  older version, without the list, may hold only the file names a run writes.  Anything else,
+  a user's notes inside a run folder among them, is refused before any work, naming what is
+  there; ``--force`` replaces only a run folder so proved.  The staging folder
+  ``<out>.partial`` is used only when its marker says it is a run's.  The earlier run is moved
+  aside under a name made of its own identity (``.<out>.studsim-aside-<run_id>``), never under
+  a name a user might give a folder (``<out>.old`` is the user's).
 - **One writer per folder.**  ``<out>.lock`` is held with an exclusive ``flock`` for the
   run's life (released by the kernel when the process dies, so a killed run leaves no
   stale lock behind it); a second run into the same ``<out>`` is refused with the PID and
-  host of the first.
+  host of the first.  A ``<out>.lock`` that is a symbolic link, or a file that is not a
+  studsim lock, is refused, never followed, truncated or removed.
 - **The publish is recoverable.**  A finished run's staging folder is marked finished
-  (the marker's ``state``), the earlier ``<out>`` is renamed to ``<out>.old``, the
-  staging folder renamed to ``<out>``, ``<out>.old`` removed.  Each step is one rename;
-  whichever instant a kill hits, the next run or ``--resume`` into ``<out>`` finds the
-  folders in one of four states and completes the publish (:func:`recover`): a finished
-  run is never stranded and an earlier one never lost before its successor is in place.
+  (the marker's ``state``, its ``files``, and in ``replaces`` the identity of the earlier
+  run at ``<out>``), the earlier ``<out>`` is renamed aside, the staging folder renamed to
+  ``<out>``, the aside folder removed.  Each step is one rename; whichever instant a kill
+  hits, the next run or ``--resume`` into ``<out>`` finds the folders in one of four states
+  and completes the publish (:func:`recover`): a finished run is never stranded and an
+  earlier one never lost before its successor is in place.
 
 The environment variable ``STUDSIM_CRASH_AT=<point>`` ends the process at a named point
 (:func:`crash_point`) the way a kill would; the tests use it to kill a publish at every step.
@@ -33,6 +39,7 @@ import shutil
 import signal
 import socket
 import time
+import uuid
 from pathlib import Path
 
 from .. import __version__
@@ -40,9 +47,14 @@ from ..errors import UserError
 
 #: the file that makes a folder a studsim run's own
 MARKER = ".studsim-run.json"
-#: what an older version's run folder may hold besides summary.json and config.resolved.toml
-_RUN_FILE_SUFFIXES = (".csv", ".png", ".json", ".npz", ".toml", ".pkl", ".gif", ".pvd", ".vtu", ".tmp", ".log")
-_RUN_DIRS = ("fields", "frames")
+#: the files a run writes at the top of its folder (an older version's run folder, which has
+#: no list of its files, may hold only these, and its fields/ and render/ folders)
+RUN_FILE_NAMES = frozenset({
+    "summary.json", "config.resolved.toml", "timeseries.csv", "run.log", "rotate.png", "push.png",
+    "coupling.csv", "coupling.png", "fem_fields.csv", "fem_displacement.npz", "spheres.csv", "pile.png",
+    "checkpoint.npz", "driver_state.pkl"})
+#: the folders a run (fields/) or ``studsim render`` (render/) writes, and what they may hold
+RUN_DIRS = {"fields": (".pvd", ".vtu", ".vtp", ".vtm", ".tmp"), "render": (".png", ".gif", ".tmp")}
 
 
 def crash_point(name: str):
@@ -54,10 +66,6 @@ def crash_point(name: str):
 
 def staging_of(out: Path) -> Path:
     return out.with_name(out.name + ".partial")
-
-
-def aside_of(out: Path) -> Path:
-    return out.with_name(out.name + ".old")
 
 
 def lock_of(out: Path) -> Path:
@@ -72,13 +80,62 @@ def read_marker(folder: Path) -> dict | None:
         return None
 
 
-def write_marker(folder: Path, state: str, case=None):
+def write_marker(folder: Path, state: str, case=None, **extra):
+    """Write the marker of ``folder`` (a run's staging folder or output): the tool, version,
+    ``state``, case, a ``run_id`` made once per run, and ``extra`` keys (``files``,
+    ``replaces``); the keys of an earlier marker of the same run are kept."""
     from .outputs import atomic_write_json
     old = read_marker(folder) or {}
-    m = {"tool": "studsim", "version": __version__, "state": state, "case": case if case is not None else old.get("case"),
+    m = {**old, "tool": "studsim", "version": __version__, "state": state,
+         "case": case if case is not None else old.get("case"),
          "created": old.get("created", time.strftime("%Y-%m-%dT%H:%M:%S%z")), "host": socket.gethostname(),
-         "pid": os.getpid()}
+         "pid": os.getpid(), "run_id": old.get("run_id") or uuid.uuid4().hex, **extra}
     atomic_write_json(folder / MARKER, m)
+
+
+def run_files(folder: Path) -> list[str]:
+    """Every file under ``folder`` but its marker, as sorted relative POSIX paths."""
+    out = []
+    for root, _, names in os.walk(folder):
+        rel = Path(root).relative_to(folder)
+        for n in names:
+            p = (rel / n).as_posix()
+            if p != MARKER:
+                out.append(p)
+    return sorted(out)
+
+
+def aside_of(out: Path, run_id: str) -> Path:
+    """Where the publish moves the earlier run ``run_id`` at ``out`` while the new one goes in:
+    a hidden name made of its identity, which no user folder has."""
+    return out.with_name(f".{out.name}.studsim-aside-{run_id}")
+
+
+def _unproved(folder: Path, m: dict | None) -> list[str]:
+    """The entries of a run-looking ``folder`` that it cannot prove a run wrote (empty: all
+    proved): with the marker's file list, whatever is not on it (render/ pictures allowed);
+    without one (an older version's finished run, a staging folder), whatever is not among the
+    names a run writes."""
+    listed = set(m.get("files") or ()) if m and m.get("state") == "finished" and "files" in m else None
+    bad = []
+    for p in run_files(folder):
+        top, _, rest = p.partition("/")
+        if listed is not None and p in listed:
+            continue
+        if rest:
+            ok = top in RUN_DIRS and p.endswith(RUN_DIRS[top]) and "/" not in rest
+            if listed is not None:
+                ok = ok and top == "render"
+        else:
+            ok = listed is None and (p in RUN_FILE_NAMES or p.endswith(".tmp"))
+        if not ok:
+            bad.append(p)
+    for e in folder.iterdir():  # empty folders, links
+        if e.is_symlink():
+            bad.append(e.name)
+        elif e.is_dir() and e.name not in RUN_DIRS and not any(x.startswith(e.name + "/") for x in bad):
+            bad.append(e.name + "/")
+    return sorted(set(bad))
 
 
 def is_finished_staging(folder: Path) -> bool:
@@ -86,33 +143,11 @@ def is_finished_staging(folder: Path) -> bool:
     return bool(m and m.get("tool") == "studsim" and m.get("state") == "finished" and (folder / "summary.json").is_file())
 
 
-def _legacy_run(folder: Path) -> bool:
-    """A run folder of a version before the marker: summary.json and config.resolved.toml
-    and nothing a run does not write."""
-    if not ((folder / "summary.json").is_file() and (folder / "config.resolved.toml").is_file()):
-        return False
-    for p in folder.iterdir():
-        if p.is_dir():
-            if p.name not in _RUN_DIRS:
-                return False
-        elif not p.name.endswith(_RUN_FILE_SUFFIXES):
-            return False
-    return True
-
-
-def _legacy_staging(folder: Path) -> bool:
-    """An older version's staging folder: a config.resolved.toml (and perhaps a checkpoint)
-    and only what a run writes."""
-    if not (folder / "config.resolved.toml").is_file():
-        return False
-    return all((p.is_dir() and p.name in _RUN_DIRS) or (p.is_file() and p.name.endswith(_RUN_FILE_SUFFIXES))
-               for p in folder.iterdir())
-
-
-def classify(folder: Path) -> str:
-    """``absent``, ``empty``, ``run`` (a studsim run's folder, finished or not), ``file`` (not
-    a folder), ``link`` (a symbolic link), or ``foreign`` (a folder with things studsim did
-    not write)."""
+def classify(folder: Path, staging: bool = False) -> str:
+    """``absent``, ``empty``, ``run`` (a studsim run's folder, finished or not, holding only what
+    the run wrote), ``file`` (not a folder), ``link`` (a symbolic link), or ``foreign`` (a folder
+    with things studsim did not write, or a folder it cannot prove a run's).  ``staging``: the
+    folder is a staging folder, which is a run's only with a marker."""
     if not os.path.lexists(folder):
         return "absent"
     if folder.is_symlink():
@@ -127,9 +162,10 @@ def classify(folder: Path) -> str:
         return "empty"
     m = read_marker(folder)
     if m and m.get("tool") == "studsim":
-        return "run"
-    if _legacy_run(folder) or _legacy_staging(folder):
-        return "run"
+        return "foreign" if _unproved(folder, m) else "run"
+    if not staging and (folder / "summary.json").is_file() and (folder / "config.resolved.toml").is_file() \
+            and not _unproved(folder, None):
+        return "run"  # a run folder of a version before the marker
     return "foreign"
 
 
@@ -142,13 +178,19 @@ def _describe(folder: Path, n: int = 4) -> str:
     return ", ".join(names[:n]) + more
 
 
-def _refuse_foreign(folder: Path, what: str):
-    kind = classify(folder)
+def _refuse_foreign(folder: Path, what: str, staging: bool = False):
+    kind = classify(folder, staging)
     if kind == "file":
         raise UserError(f"{folder}: is a file, not a folder; choose another {what}")
     if kind == "link":
         raise UserError(f"{folder}: is a symbolic link; give the folder it points to ({os.path.realpath(folder)})")
     if kind == "foreign":
+        m = read_marker(folder)
+        if m and m.get("tool") == "studsim":
+            bad = _unproved(folder, m)
+            listing = ", ".join(bad[:4]) + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
+            raise UserError(f"{folder}: a run's folder that also holds files studsim did not write ({listing}); "
+                            f"move them out of it, or choose another {what}")
         raise UserError(f"{folder}: holds files that studsim did not write ({_describe(folder)}); "
                         f"choose a new or empty folder as {what}")
     return kind
@@ -164,17 +206,44 @@ def _check_parents(out: Path):
 
 class RunLock:
     """``<out>.lock``, held with an exclusive ``flock`` for the run's life; the file names the
-    holder's PID and host (for the message a second run gets)."""
+    holder's PID and host (for the message a second run gets).  A lock path that is a
+    symbolic link, or a file that is not a studsim lock, is the user's: refused, never
+    followed, truncated or removed."""
 
     def __init__(self, out: Path):
         self.path = lock_of(out)
         self.fd = None
+        self.ino = None
+
+    def _check_not_users(self):
+        if self.path.is_symlink():
+            raise UserError(f"{self.path}: is a symbolic link, not a studsim lock; remove it or choose another --out")
+        if not os.path.lexists(self.path):
+            return
+        if not self.path.is_file():
+            raise UserError(f"{self.path}: exists and is not a studsim lock file; remove it or choose another --out")
+        try:
+            text = self.path.read_text()
+        except (OSError, UnicodeDecodeError):
+            text = None
+        if text is not None and text.strip() == "":
+            return  # created by a run that was killed before it wrote its name
+        try:
+            d = json.loads(text) if text is not None else None
+        except ValueError:
+            d = None
+        if not (isinstance(d, dict) and {"pid", "host", "since"} <= set(d)):
+            raise UserError(f"{self.path}: exists and is not a studsim lock file; remove it or choose another --out")
 
     def acquire(self):
         while True:
+            self._check_not_users()
             try:
-                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
             except OSError as e:
+                if e.errno == errno.ELOOP:
+                    raise UserError(f"{self.path}: is a symbolic link, not a studsim lock; remove it or choose "
+                                    "another --out") from None
                 raise UserError(f"{self.path}: cannot create the run's lock file ({e.strerror})") from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -193,10 +262,16 @@ class RunLock:
             if not same:
                 os.close(fd)
                 continue
+            try:  # what was checked above is still what is there (no swap between the check and the open)
+                self._check_not_users()
+            except UserError:
+                os.close(fd)
+                raise
             os.ftruncate(fd, 0)
-            os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+            os.write(fd, json.dumps({"tool": "studsim", "pid": os.getpid(), "host": socket.gethostname(),
                                      "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")}).encode())
             self.fd = fd
+            self.ino = os.fstat(fd).st_ino
             return self
 
     def _holder(self) -> str:
@@ -209,58 +284,114 @@ class RunLock:
     def release(self):
         if self.fd is not None:
             try:
-                self.path.unlink(missing_ok=True)
+                st = os.lstat(self.path)
+                if st.st_ino == self.ino and not self.path.is_symlink():  # still our file
+                    self.path.unlink()
+            except FileNotFoundError:
+                pass
             finally:
                 os.close(self.fd)
                 self.fd = None
+
+
+def _run_id(folder: Path) -> str | None:
+    m = read_marker(folder)
+    return m.get("run_id") if m and m.get("tool") == "studsim" else None
 
 
 def recover(out: Path) -> str | None:
     """Complete a publish that a kill interrupted (call with the lock held).  Returns what
     was done, or None when there was nothing to do.
 
-    States (S = ``<out>.partial`` marked finished, O = ``<out>``, D = ``<out>.old``):
-    S and O: killed before the earlier run was moved aside -> publish; S, no O: killed
-    between the two renames -> move S in; no S, D and O: killed before D was removed ->
-    remove D; no S, D, no O: D is the only copy -> move it back."""
-    staging, old = staging_of(out), aside_of(out)
-    s_done = staging.is_dir() and is_finished_staging(staging)
-    if s_done:
+    States (S = ``<out>.partial`` marked finished, whose marker names in ``replaces`` the run
+    it replaces, O = ``<out>``, D = that run moved aside, :func:`aside_of`): S and O: killed
+    before the earlier run was moved aside -> publish; S, no O: killed between the two
+    renames -> move S in (and remove D); no S, O and D: killed before D was removed -> remove
+    D; no S, D, no O: D is the only copy -> move it back.  D is found by its identity only:
+    a user's ``<out>.old`` or any other folder is never touched."""
+    staging = staging_of(out)
+    if staging.is_dir() and is_finished_staging(staging):
         publish(staging, out)
         return f"{out}: finished the publish of a run that was stopped while publishing"
-    if os.path.lexists(old):
-        kind = _refuse_foreign(old, "--out")
-        if os.path.lexists(out) or kind == "empty":
-            _remove(old, kind)
-            return None
-        os.replace(old, out)
-        return f"{out}: restored the earlier run from {old.name}"
-    return None
+    prefix = f".{out.name}.studsim-aside-"
+    try:
+        asides = sorted(p for p in out.parent.iterdir() if p.name.startswith(prefix))
+    except OSError:
+        asides = []
+    done = None
+    for d in asides:
+        rid = d.name[len(prefix):]
+        if not d.is_dir() or d.is_symlink() or _run_id(d) != rid or classify(d) != "run":
+            continue  # not provably the run it is named after: left alone
+        o = read_marker(out) if os.path.lexists(out) else None
+        if o is not None and o.get("replaces") == rid:
+            _remove_run(d)
+        elif not os.path.lexists(out):
+            os.replace(d, out)
+            done = f"{out}: restored the earlier run from {d.name}"
+    return done
 
 
-def _remove(folder: Path, kind: str):
-    """Remove a folder that is a run's own (``run``) or empty; anything else stays."""
-    if kind == "run":
-        shutil.rmtree(folder)
-    elif kind == "empty":
-        os.rmdir(folder)
+def _remove_run(folder: Path):
+    """Remove a run's folder, its marker last: a kill part-way leaves a folder that still
+    proves itself a run's, which the next :func:`recover` removes."""
+    for e in folder.iterdir():
+        if e.name == MARKER:
+            continue
+        if e.is_dir() and not e.is_symlink():
+            shutil.rmtree(e)
+        else:
+            e.unlink()
+    (folder / MARKER).unlink(missing_ok=True)
+    folder.rmdir()
 
 
 def publish(staging: Path, out: Path):
     """Swap the finished staging folder in for ``out`` in recoverable steps (see the module)."""
-    old = aside_of(out)
     if not is_finished_staging(staging):
-        write_marker(staging, "finished")
+        earlier = None
+        if os.path.lexists(out) and classify(out) == "run":
+            # an older version's run folder has no identity: it gets one for its move aside
+            earlier = _run_id(out) or "legacy-" + uuid.uuid4().hex
+        write_marker(staging, "finished", files=run_files(staging), replaces=earlier)
     crash_point("publish:marked")
-    if os.path.lexists(old):
-        _remove(old, _refuse_foreign(old, "--out"))
+    rid = read_marker(staging).get("replaces")
     if os.path.lexists(out):
-        os.replace(out, old)
+        kind = _refuse_foreign(out, "--out")
+        legacy = rid is not None and rid.startswith("legacy-") and _run_id(out) is None
+        if kind == "run" and rid is not None and (_run_id(out) == rid or legacy):
+            os.replace(out, aside_of(out, rid))
+        elif kind == "empty":
+            os.rmdir(out)
+        else:
+            raise UserError(f"{out}: is not the run this one replaces (another run was published there "
+                            "meanwhile?); nothing was moved")
     crash_point("publish:aside")
     os.replace(staging, out)
     crash_point("publish:in")
-    if os.path.lexists(old):
-        _remove(old, classify(old))
+    if rid is not None:
+        d = aside_of(out, rid)
+        if os.path.lexists(d) and (classify(d) == "run" or rid.startswith("legacy-")):
+            _remove_run(d) if (d / MARKER).is_file() else shutil.rmtree(d)
+
+
+def check_out(out) -> Path:
+    """``out`` as an absolute path, or a one-line refusal: the file system's root, a name
+    that is no folder's (``.``, ``..``), or the folder the user is in or one above it (the
+    publish would replace the shell's own folder)."""
+    p = Path(os.path.abspath(out))
+    if p.name in ("", ".", ".."):
+        raise UserError(f"--out {out}: not a usable output folder (the root or no name); choose a folder below it")
+    try:
+        here = Path(os.getcwd()).resolve()
+    except OSError:
+        here = None
+    if here is not None:
+        rp = p.resolve()
+        if rp == here or rp in here.parents:
+            raise UserError(f"--out {out}: is the folder you are in{'' if rp == here else ' or one above it'}; "
+                            "a run replaces its output folder whole: choose a new folder for it")
+    return p
 
 
 class RunFolder:
@@ -279,8 +410,7 @@ class RunFolder:
 
     def __enter__(self):
         out = self.out
-        if out.name in ("", ".", ".."):
-            raise UserError(f"{out}: not a usable output folder")
+        check_out(out)
         _check_parents(out)
         kind = _refuse_foreign(out, "--out")
         try:
@@ -298,7 +428,7 @@ class RunFolder:
     def _prepare(self, kind):
         out, staging = self.out, self.staging
         if os.path.lexists(staging):
-            _refuse_foreign(staging, "--out")
+            _refuse_foreign(staging, "--out", staging=True)
         done = recover(out)
         if done:
             self.log(done)

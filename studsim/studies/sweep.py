@@ -402,8 +402,56 @@ def run_sweep(sweep_file, out=None, scheduler=None, workers=None, threads_per_ru
     ``limit``: run at most this many new runs, then stop as if interrupted (for tests and
     for slicing a long sweep)."""
     sw = load_sweep(sweep_file)
-    out = Path(out) if out else sw["path"].parent / "output"
-    (out / "runs").mkdir(parents=True, exist_ok=True)
+    out = Path(os.path.abspath(out)) if out else sw["path"].parent / "output"
+    from ..io.rundir import RunLock
+    claim_sweep_folder(out, sw["path"])
+    lock = RunLock(out).acquire()  # one sweep at a time per folder (a second is refused, naming the first)
+    try:
+        return _run_sweep(sw, out, scheduler, workers, threads_per_run, force, progress, limit, log)
+    finally:
+        lock.release()
+
+
+#: the file that makes a folder a sweep's own
+SWEEP_MARKER = ".studsim-sweep.json"
+_SWEEP_FILE_SUFFIXES = (".csv", ".json", ".md", ".png", ".tmp")
+
+
+def claim_sweep_folder(out: Path, sweep_path: Path):
+    """Make ``out`` the sweep's folder, or refuse it: it must be absent, empty, a sweep's folder
+    (its marker :data:`SWEEP_MARKER`), or an older version's sweep folder (a ``runs/`` folder
+    beside only the tables and figures a sweep writes).  A folder of the user's, even one that
+    holds a ``sweep.csv``, is refused before anything is written, naming what is there."""
+    from ..io.outputs import atomic_write_json
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise UserError(f"{out}: is not a folder; choose another --out")
+    entries = sorted(out.iterdir()) if out.is_dir() else []
+    mark = out / SWEEP_MARKER
+    if entries:
+        try:
+            m = json.loads(mark.read_text()) if mark.is_file() else None
+        except (OSError, ValueError):
+            m = None
+        ours = isinstance(m, dict) and m.get("tool") == "studsim" and m.get("kind") == "sweep"
+        legacy = (out / "runs").is_dir() and all(
+            (e.is_dir() and not e.is_symlink() and e.name == "runs")
+            or (e.is_file() and e.name.endswith(_SWEEP_FILE_SUFFIXES)) for e in entries)
+        if not (ours or legacy):
+            names = [e.name + ("/" if e.is_dir() else "") for e in entries]
+            listing = ", ".join(names[:4]) + (f" and {len(names) - 4} more" if len(names) > 4 else "")
+            raise UserError(f"{out}: holds files that studsim did not write ({listing}); choose a new or empty "
+                            "folder as the sweep's --out")
+        if ours:
+            return
+    try:
+        (out / "runs").mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"{out}: cannot create the folder ({e.strerror})") from None
+    atomic_write_json(mark, {"tool": "studsim", "kind": "sweep", "sweep": str(sweep_path),
+                             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+
+
+def _run_sweep(sw, out, scheduler, workers, threads_per_run, force, progress, limit, log) -> dict:
     rows = {}
     todo = []
     for r in sw["runs"]:
