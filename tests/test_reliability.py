@@ -79,7 +79,7 @@ def test_out_equal_to_the_case_folder_or_a_file_is_refused(tmp_path, capsys):
     rc, err = run_cli(capsys, f / "below")
     assert rc == 2 and "is a file, not a folder" in one_line(err)
     rc, err = run_cli(capsys, ".")
-    assert rc == 2 and "holds files that studsim did not write" in one_line(err)
+    assert rc == 2 and "is the folder you are in" in one_line(err)
 
 
 def test_force_replaces_a_run_folder_and_an_older_versions_run_folder(tmp_path, capsys):

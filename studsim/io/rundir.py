@@ -53,6 +53,8 @@ RUN_FILE_NAMES = frozenset({
     "summary.json", "config.resolved.toml", "timeseries.csv", "run.log", "rotate.png", "push.png",
     "coupling.csv", "coupling.png", "fem_fields.csv", "fem_displacement.npz", "spheres.csv", "pile.png",
     "checkpoint.npz", "driver_state.pkl"})
+#: what studsim writes into a finished run's folder after it is published (a sweep's record of the run)
+ADDED_AFTER = frozenset({"sweep_run.json"})
 #: the folders a run (fields/) or ``studsim render`` (render/) writes, and what they may hold
 RUN_DIRS = {"fields": (".pvd", ".vtu", ".vtp", ".vtm", ".tmp"), "render": (".png", ".gif", ".tmp")}
 
@@ -127,7 +129,7 @@ def _unproved(folder: Path, m: dict | None) -> list[str]:
             if listed is not None:
                 ok = ok and top == "render"
         else:
-            ok = listed is None and (p in RUN_FILE_NAMES or p.endswith(".tmp"))
+            ok = p in ADDED_AFTER or (listed is None and (p in RUN_FILE_NAMES or p.endswith(".tmp")))
         if not ok:
             bad.append(p)
     for e in folder.iterdir():  # empty folders, links
