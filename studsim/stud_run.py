@@ -93,7 +93,11 @@ def plan_phases(scene: Scene, cfg, stud_wall: int) -> list[Phase]:
         phases.append(Phase("lower", n, dt, np.array([0.0, 0.0, -lower_v]), np.zeros(3), why, lower_v))
     if p["kind"] == "rotation":
         w = rotation_rate_rad_s(p)
-        rmax = float(np.max(np.linalg.norm(scene.wall_vertices(stud_wall)[:, :2], axis=1)))
+        # from the wall's body-frame mesh about its pivot: the same figure before the rotation and
+        # on a resume from inside it (the turned vertices' radii differ at round-off)
+        u, _ = scene.wall_elastic_offsets(stud_wall)
+        body = scene.wall_reference_points(stud_wall) + u
+        rmax = float(np.max(np.hypot(body[:, 0], body[:, 1])))
         dt, why = time_step_for(scene, cfg, w * rmax)
         n = int(round(math.radians(p["rotation_deg"]) / w / dt))
         phases.append(Phase("rotate", n, dt, np.zeros(3), np.array([0.0, 0.0, w]), why, w * rmax))
@@ -408,6 +412,10 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                     fields.rewind(driver.rewound_to_s - t_motion0, driver.rewound_to_s)
                 recs.append((rec.wall_force_N[:, w].copy(), rec.wall_torque_Nm[:, w].copy()))
                 state.phase_done += k
+                if ph.name == "lower" and state.phase_done >= ph.steps:
+                    # what the lowering left under the tips, from its last step's contacts: taken
+                    # before any checkpoint of this state, so that a resume from it has it too
+                    state.pinch_max, state.pinch_count = pinch(scene, w)
                 steps_this_call += k
                 bar.update(k)
                 fields.maybe_write(scene, scene.time_s - t_motion0, driver)
@@ -422,8 +430,6 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                     state.wall_s_before = wall_base + now - t_start  # a resumed run's wall time counts it
                     save_checkpoint(ckpt, scene, state, cfg_text, _save_driver_state(staging, driver, scene))
                     last_ckpt = now
-            if ph.name == "lower":  # what the lowering left under the tips
-                state.pinch_max, state.pinch_count = pinch(scene, w)
             state.phase_index = pi + 1
             state.phase_done = 0
     finally:

@@ -1,4 +1,5 @@
 """Case directories: every shipped case in a smoke configuration, config errors, resume, outputs."""
+import os
 import json
 import signal
 import subprocess
@@ -357,3 +358,49 @@ def test_every_shipped_case_passes_its_checks(case):
     from studsim.preflight import check
     cfg, path = load_case(CASES / case)
     check(cfg, str(path))
+
+
+def _flat(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+#: what a resumed run reports differently by nature: the wall time, threads, the machine, the bed cache
+_RUN_ENVIRONMENT = ("wall_time_s", "wall_s", "engine.", "threads", "host", "version", "git_commit", "started", "case",
+                    "bed_from_cache")
+
+
+@pytest.mark.parametrize("where", ["end-of-lowering", "rotation"])
+def test_a_resumed_run_reports_the_same_summary(tmp_path, where):
+    """Killed right after the checkpoint that closes the lowering (the pinch measure is taken
+    there: a SIGKILL at the checkpoint), or stopped at a checkpoint inside the rotation (the
+    wall has turned: its reach is taken from its own frame), then resumed: every figure of
+    summary.json as the uninterrupted run's, to the bit."""
+    from studsim.runner import run as run_case
+    extra = ["solver.chunk_steps=468", "record.checkpoint_interval_s=1e-6", "solver.threads=1",
+             "protocol.rotation_deg=8"]  # the smoke lowering is 468 steps: its first checkpoint closes it
+    ref, out = tmp_path / "ref", tmp_path / "r"
+    assert main(["run", str(CASES / "infill-rotation"), "--out", str(ref), "--quiet", *smoke_args(extra)]) == 0
+    if where == "end-of-lowering":
+        cmd = [sys.executable, "-m", "studsim", "run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet",
+               *smoke_args(extra)]
+        p = subprocess.run(cmd, cwd=ROOT, env={**os.environ, "STUDSIM_CRASH_AT": "checkpoint:written"},
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        assert p.returncode == -signal.SIGKILL
+    else:
+        cfg, _ = load_case(CASES / "infill-rotation", smoke_args(extra)[1::2])
+        assert run_case(cfg, out=out, progress=False, stop_after_steps=600) is None
+    meta = np.load(tmp_path / "r.partial" / "checkpoint.npz")["meta"]
+    assert (int(meta[2]), int(meta[3])) == ((0, 468) if where == "end-of-lowering" else (1, 132))
+    assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet", "--resume",
+                 *smoke_args(extra)]) == 0
+    a = _flat(json.loads((ref / "summary.json").read_text()))
+    b = _flat(json.loads((out / "summary.json").read_text()))
+    keep = [k for k in a if not any(k.startswith(e) or k.endswith(e) for e in _RUN_ENVIRONMENT)]
+    assert a["pinch_max_overlap_fraction"] is not None and a["pinch_max_overlap_fraction"] > 0
+    assert {k: b.get(k) for k in keep} == {k: a[k] for k in keep}
