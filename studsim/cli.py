@@ -73,7 +73,7 @@ def cmd_geometry(args) -> int:
 
 def cmd_run(args) -> int:
     from .runner import run
-    if args.seeds:
+    if args.seeds is not None:
         from .studies.ensemble import parse_seeds, run_ensemble
         if args.resume:
             raise UserError("--seeds with --resume: an ensemble reads its finished seeds and reruns the others "

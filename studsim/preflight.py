@@ -116,6 +116,10 @@ def _critical(cfg, r: float) -> tuple[float, str]:
     return best
 
 
+#: the most field frames a run may write (each frame is a file per kind: particles, walls, ...)
+MAX_FIELD_FRAMES = 5000
+
+
 def check(cfg, src: str, packing_radii=None):
     """Refuse (UserError, one line) a config whose run would be impossible, endless or too big."""
     b, s, p, rec = cfg["bed"], cfg["solver"], cfg["protocol"], cfg["record"]
@@ -147,8 +151,14 @@ def check(cfg, src: str, packing_radii=None):
     if p["kind"] == "angle-of-repose":
         total, parts = cfg["repose"]["max_steps"], {"pour": ("repose.max_steps", cfg["repose"]["max_steps"])}
     else:
+        if s["settle_steps_min"] > s["settle_steps_max"]:
+            raise UserError(f"{src}: key 'solver.settle_steps_min' = {s['settle_steps_min']}: above "
+                            f"solver.settle_steps_max = {s['settle_steps_max']}; the settling would stop at the "
+                            "maximum before its minimum")
         parts = {"settling": ("solver.settle_steps_max", s["settle_steps_max"])}
+        motion_s = 0.0
         for ph in planned_phases(cfg, dt, r_min):
+            motion_s += ph[4]
             name, key, value, steps, duration = ph
             parts[name] = (key, steps)
             if steps < MIN_ROWS:
@@ -160,6 +170,11 @@ def check(cfg, src: str, packing_radii=None):
                                 f"{duration:.4g} s and would get {rows:.3g} rows in timeseries.csv; at least "
                                 f"{MIN_ROWS / duration:.4g} Hz gives {MIN_ROWS}")
         total = sum(v for _, v in parts.values())
+        fi = rec["field_interval_s"]
+        if fi > 0 and motion_s / fi > MAX_FIELD_FRAMES:
+            raise UserError(f"{src}: key 'record.field_interval_s' = {fi}: the motion lasts {motion_s:.4g} s and would "
+                            f"write {motion_s / fi:.3g} field frames (each a file per kind), above {MAX_FIELD_FRAMES}; "
+                            f"at least {motion_s / MAX_FIELD_FRAMES:.3g} s keeps under it (0: no fields)")
     if not total <= s["max_total_steps"]:
         name, (key, steps) = max(parts.items(), key=lambda kv: kv[1][1])
         raise UserError(f"{src}: the run would take about {float(total):.3g} steps (the {name}: {float(steps):.3g}, "

@@ -218,6 +218,19 @@ def test_out_the_root_or_the_folder_one_is_in_is_refused(tmp_path, capsys, monke
     assert here.stat().st_ino == ino and list(here.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["empty"]
 
 
+@pytest.mark.parametrize("args, message", [
+    (("--seeds", ""), "expected seeds such as"),
+    (("--seeds", "1-100000000"), "more than 10000 seeds"),
+    (("--seeds", "1,4294967297"), "above 4294967295"),
+    (("--set", "solver.settle_steps_min=5000", "--set", "solver.settle_steps_max=300"), "above solver.settle_steps_max"),
+    (("--set", "record.field_interval_s=1e-9"), "field frames"),
+])
+def test_runaway_inputs_are_refused_before_any_work(tmp_path, capsys, args, message):
+    rc, err = cli(capsys, "run", CASE, "--out", tmp_path / "o", "--quiet", *sets(), *args)
+    assert rc == 2 and message in one_line(err), err
+    assert not (tmp_path / "o").exists() and not staging_of(tmp_path / "o").exists()
+
+
 def test_misspelled_material_section_is_refused(tmp_path, capsys):
     rc, err = run_cli(capsys, tmp_path / "o", "materials.infil.density_kg_m3=15220")
     assert rc == 2 and "unknown key 'materials.infil.density_kg_m3'" in one_line(err)

@@ -31,6 +31,11 @@ HEADLINE = ("average_torque_Nmm", "maximum_torque_Nmm", "average_force_N", "maxi
             "lowering_final_force_up_N", "angle_of_repose_deg")
 
 
+#: the most seeds an ensemble takes, and the largest seed (the generators take 32-bit seeds)
+MAX_SEEDS = 10000
+MAX_SEED = 2**32 - 1
+
+
 def parse_seeds(text: str) -> list[int]:
     """``"1-5"``, ``"1,3,7"``, ``"1-3,8"`` -> the seeds, in order, without repeats."""
     seeds = []
@@ -42,6 +47,11 @@ def parse_seeds(text: str) -> list[int]:
         a, b = int(m.group(1)), int(m.group(2) or m.group(1))
         if b < a:
             raise UserError(f"--seeds {text!r}: the range {part} runs backwards")
+        if b > MAX_SEED:
+            raise UserError(f"--seeds {text!r}: seed {b} is above {MAX_SEED} (a seed is a 32-bit number)")
+        if len(seeds) + (b - a + 1) > MAX_SEEDS:
+            raise UserError(f"--seeds {text!r}: more than {MAX_SEEDS} seeds; an ensemble of that many runs is a "
+                            "sweep (studsim sweep), which resumes and can be sliced")
         seeds.extend(range(a, b + 1))
     seeds = list(dict.fromkeys(seeds))
     if len(seeds) < 2:
