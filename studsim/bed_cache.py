@@ -17,7 +17,8 @@ the engine never reuses a bed it would not build.
 Folder: ``$STUDSIM_CACHE/beds`` (default ``~/.cache/studsim/beds``), one
 ``bed-<key>.npz`` per bed (about 0.7 kB a sphere).  Safe to delete at any time
 (``rm -r ~/.cache/studsim/beds``); ``solver.bed_cache = false`` or
-``STUDSIM_BED_CACHE=0`` turns it off.  A damaged file is rebuilt, with a warning.
+``STUDSIM_BED_CACHE=0`` turns it off.  Each file carries a SHA-256 checksum of its arrays:
+a damaged or changed file (a sphere moved by hand) is rebuilt, with a warning.
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from .io.log import logger
-from .io.outputs import atomic_savez
+from .io.outputs import arrays_digest, atomic_savez
 
 #: the sections whose keys act only after the bed is settled
 AFTER_BED_SECTIONS = ("protocol", "studs", "record", "coupling", "fem", "repose")
@@ -86,6 +87,9 @@ def load_or_build(cfg, build, base_scene, case_dir: Path | None = None):
         try:
             with np.load(path, allow_pickle=False) as z:
                 d = {k: z[k] for k in z.files}
+            want = str(d.pop("checksum", ""))
+            if arrays_digest(d) != want:
+                raise ValueError("its checksum does not match its content" if want else "it has no checksum")
             scene = base_scene(cfg)
             scene.from_state({k[6:]: v for k, v in d.items() if k.startswith("scene.")})
             top, nset, frac = float(d["bed_top_m"]), int(d["settle_steps"]), float(d["packing_fraction"])
@@ -93,12 +97,14 @@ def load_or_build(cfg, build, base_scene, case_dir: Path | None = None):
                         "builds it again)")
             return scene, top, nset, frac, True
         except Exception as e:  # a damaged or foreign file: build the bed, replace the file
-            logger.warning(f"bed cache {path} unreadable ({type(e).__name__}); building the bed again")
+            logger.warning(f"bed cache {path} unreadable or changed ({type(e).__name__}: {e}); building the bed "
+                           "again")
     scene, top, nset, frac = build()
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_savez(path, bed_top_m=np.array(top), settle_steps=np.array(nset), packing_fraction=np.array(frac),
-                     **{f"scene.{k}": v for k, v in scene.to_state().items()})
+        arrs = {"bed_top_m": np.array(top), "settle_steps": np.array(nset), "packing_fraction": np.array(frac),
+                **{f"scene.{k}": np.asarray(v) for k, v in scene.to_state().items()}}
+        atomic_savez(path, checksum=np.array(arrays_digest(arrs)), **arrs)
     except OSError as e:  # a full or read-only disk: the run goes on without caching
         logger.warning(f"bed cache {path} not written ({e.strerror or e})")
     return scene, top, nset, frac, False

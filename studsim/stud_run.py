@@ -32,7 +32,8 @@ from . import __version__
 from . import postprocess as pp
 from .config import to_toml
 from .errors import CheckpointDamaged, UserError
-from .io.outputs import atomic_path, atomic_savez, atomic_write_json, atomic_write_text, git_commit, write_csv
+from .io.outputs import (arrays_digest, atomic_path, atomic_savez, atomic_write_json, atomic_write_text, git_commit,
+                         write_csv)
 from .io.rundir import RunFolder, crash_point
 from .io.log import logger, run_log
 from .io.progress import Progress
@@ -118,12 +119,7 @@ _V1_SCENE = {"pos": "scene_pos", "vel": "scene_vel", "angvel": "scene_angvel", "
 
 def _digest(arrays: dict) -> str:
     """SHA-256 over the arrays' names, dtypes, shapes and bytes, in name order."""
-    h = hashlib.sha256()
-    for k in sorted(arrays):
-        a = np.ascontiguousarray(arrays[k])
-        h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(a.tobytes() if a.dtype.kind != "U" else str(a).encode())
-    return h.hexdigest()
+    return arrays_digest(arrays)
 
 
 def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str, driver_sha256: str = ""):

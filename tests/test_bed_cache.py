@@ -58,3 +58,18 @@ def test_a_damaged_cache_file_is_rebuilt(cache, tmp_path, caplog):
     assert again.summary["average_torque_Nmm"] == first.summary["average_torque_Nmm"]
     assert json.loads((again.out / "summary.json").read_text())["bed_from_cache"] is False
     assert _run(tmp_path / "c").summary["bed_from_cache"]  # the rebuilt file serves the next run
+
+
+def test_a_changed_cache_file_is_caught_and_rebuilt(cache, tmp_path, caplog):
+    """A cached bed with one sphere moved 2 mm (a valid file, the zip's CRCs rewritten): its
+    checksum does not match, the bed is built again and the run is the one it would have been."""
+    import numpy as np
+    first = _run(tmp_path / "a")
+    (f,) = cache.glob("bed-*.npz")
+    d = dict(np.load(f))
+    d["scene.pos"] = d["scene.pos"].copy()
+    d["scene.pos"][0, 0] += 0.002
+    np.savez(f, **d)
+    again = _run(tmp_path / "b")
+    assert not again.summary["bed_from_cache"] and "checksum does not match" in caplog.text
+    assert again.summary["average_torque_Nmm"] == first.summary["average_torque_Nmm"]

@@ -289,6 +289,12 @@ def test_listed_order_and_the_archive_resume_in_a_fresh_clone(tmp_path):
     for rid in first["ran"]:
         s = json.loads((a / "sw" / "results" / rid / "summary.json").read_text())
         assert got[rid]["status"] == "done" and got[rid]["average_torque_Nmm"] == s["average_torque_Nmm"]
+    # an archived summary edited by hand is not the run's result: its SHA-256 in the marker
+    # does not match, so it is run again, not reported
+    edited = b / "sw" / "results" / "shape=round__seed2" / "summary.json"
+    edited.write_text(edited.read_text().replace('"average_torque_Nmm": ', '"average_torque_Nmm": 1'))
+    assert run_sweep(b / "sw", workers=1, progress=False, limit=0, log=lambda *x: None)["rows"][1:] == []
+    edited.write_text((a / "sw" / "results" / "shape=round__seed2" / "summary.json").read_text())
     # another parameter set is another run: the archived summary is not taken for it
     (b / "sw" / "sweep.toml").write_text((b / "sw" / "sweep.toml").read_text().replace("seeds = [1, 2]",
                                                                                         "seeds = [3]"))

@@ -105,3 +105,16 @@ def git_commit() -> str | None:
         return r.stdout.strip() or None
     except Exception:
         return None
+
+
+def arrays_digest(arrays: dict) -> str:
+    """SHA-256 over the arrays' names, dtypes, shapes and bytes, in name order (the checksum
+    of a checkpoint or a cached bed)."""
+    import hashlib
+    import numpy as np
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes() if a.dtype.kind != "U" else str(a).encode())
+    return h.hexdigest()

@@ -259,7 +259,8 @@ def run_one(run: dict, out_dir: str, threads: int) -> dict:
                 summary = run_case(run["base"], sets, out, force=True, progress=False).summary
         else:
             summary = run_case(run["base"], sets, out, force=True, progress=False).summary
-        atomic_write_json(Path(out_dir) / "sweep_run.json", _marker(run))
+        atomic_write_json(Path(out_dir) / "sweep_run.json",
+                          {**_marker(run), "summary_sha256": summary_sha256(Path(out_dir) / "summary.json")})
         row.update(status="done", error="", **summary_metrics(summary))
     except BaseException as e:  # a failing run is recorded, the sweep goes on
         if isinstance(e, KeyboardInterrupt):
@@ -313,6 +314,13 @@ def _marker(run):
             "params": run["params"], "seed": run["seed"], "sets": run["sets"]}
 
 
+def summary_sha256(path: Path) -> str:
+    """SHA-256 of a run's summary.json as written: the sweep marker's check that the summary
+    an archive or a run folder holds is the one the run wrote."""
+    import hashlib
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def _row_head(run):
     return {"run_id": run["run_id"], "variant": run["variant"], **run["params"], "seed": run["seed"]}
 
@@ -326,6 +334,12 @@ def finished_row(run: dict, out_dir: Path):
         marker = json.loads(m.read_text())
         summary = json.loads(s.read_text())
     except (OSError, json.JSONDecodeError):
+        return None
+    want = marker.get("summary_sha256")
+    if want is not None and summary_sha256(s) != want:
+        # edited or damaged since the run wrote it: not a finished run's result; it runs again
+        from ..io.log import logger
+        logger.warning(f"{s}: not the summary its run wrote (its SHA-256 does not match {m.name}); running it again")
         return None
     # the base case as the sweep file names it: the same run in another clone of the project
     # (another absolute path) is still the same run
@@ -363,8 +377,11 @@ def _reuse(run: dict, sw: dict, log=print):
             dest.mkdir(parents=True, exist_ok=True)
             atomic_write_text(dest / "summary.json", (d / "summary.json").read_text())
             rel = os.path.relpath(d, sw["path"].parent)
+            src_marker = json.loads((d / "sweep_run.json").read_text()) if (d / "sweep_run.json").is_file() else {}
             atomic_write_text(dest / "sweep_run.json", json.dumps(
-                {**_marker(run), "archived_from": f"{rel} (the same resolved configuration)"}, indent=2) + "\n")
+                {**_marker(run), "archived_from": f"{rel} (the same resolved configuration)",
+                 **({"summary_sha256": src_marker["summary_sha256"]} if "summary_sha256" in src_marker else {})},
+                indent=2) + "\n")
             log(f"{run['run_id']}: reused from {rel}")
             return finished_row(run, dest)
     return None
