@@ -40,11 +40,23 @@ FOOT_THICKNESS_M = 20e-3
 
 @contextlib.contextmanager
 def gmsh_session(verbose: bool = False):
-    """Initialise gmsh quietly (no signal handlers, so it works off the main thread too)."""
+    """Initialise gmsh quietly (no signal handlers, so it works off the main thread too).
+
+    gmsh's initialise resets the process's SIGINT and SIGTERM actions to the default at the C
+    level (Python's record of its handlers is left as it was), so a Ctrl-C or a SIGTERM after
+    the first mesh would kill the process without its handlers; the handlers are put back."""
+    import signal
+    import threading
+
     import gmsh
     if gmsh.isInitialized():
         gmsh.finalize()
+    main = threading.current_thread() is threading.main_thread()
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
     gmsh.initialize(interruptible=False)
+    for sig, handler in saved.items():
+        if handler is not None:
+            signal.signal(sig, handler)
     try:
         gmsh.option.setNumber("General.Terminal", 1 if verbose else 0)
         gmsh.option.setNumber("General.Verbosity", 2)

@@ -452,8 +452,20 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     configure(logging.DEBUG if args.verbose else logging.WARNING if getattr(args, "quiet", False) else logging.INFO)
+    import signal
+
+    def _terminated(signum, frame):
+        raise Terminated()
+    try:
+        previous = signal.signal(signal.SIGTERM, _terminated)
+    except ValueError:  # not the main thread (an embedding program): its own handling stays
+        previous = None
     try:
         return args.func(args)
+    except Terminated:
+        print("studsim: stopped by SIGTERM; a run keeps its last checkpoint in <out>.partial: continue it with "
+              "--resume (a sweep: run it again)", file=sys.stderr)
+        return 143
     except UserError as e:
         print(f"studsim: error: {e}", file=sys.stderr)
         return e.exit_code
@@ -477,6 +489,14 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("studsim: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised where the process is: the run's folders are left as a kill leaves them
+    (the last checkpoint kept, the lock released), with one line instead of silence."""
 
 
 def entry() -> None:
