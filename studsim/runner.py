@@ -11,7 +11,6 @@ one place:
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,7 +50,8 @@ def load_run(folder) -> Result:
     if not s.is_file():
         raise UserError(f"{folder}: no summary.json (not a finished run folder)")
     paths = {p.name: p for p in sorted(folder.iterdir()) if p.is_file()}
-    return Result(json.loads(s.read_text()), folder, paths)
+    from .io.outputs import read_summary
+    return Result(read_summary(s), folder, paths)
 
 
 def resolve(case, overrides=None) -> tuple[dict, Path | None]:

@@ -41,7 +41,8 @@ def read_run(folder) -> tuple[dict, dict]:
     s = folder / "summary.json"
     if not s.is_file():
         raise UserError(f"{folder}: no summary.json (not a finished run folder)")
-    summary = json.loads(s.read_text())
+    from .io.outputs import read_summary
+    summary = read_summary(s)
     c = folder / "config.resolved.toml"
     # a key added after the run was made has its default's meaning there (a new key never changes old runs)
     cfg = {**_flat(defaults()), **_flat(tomllib.loads(c.read_text()))} if c.is_file() else {}

@@ -560,3 +560,12 @@ def test_sigterm_is_one_line_and_the_run_resumes(tmp_path, capsys):
     rc, err = run_cli(capsys, out, *extra, flags=("--resume",))
     assert rc == 0, err
     assert (out / "summary.json").is_file() and not staging_of(out).exists()
+
+
+@pytest.mark.parametrize("command", ["table", "plot"])
+def test_a_damaged_summary_is_one_line_naming_the_file(tmp_path, capsys, command):
+    out = tmp_path / "r"
+    assert run_cli(capsys, out)[0] == 0
+    (out / "summary.json").write_text('{"average')
+    rc, err = cli(capsys, command, out)
+    assert rc == 2 and str(out / "summary.json") in one_line(err) and "does not read" in err

@@ -118,3 +118,19 @@ def arrays_digest(arrays: dict) -> str:
         h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
         h.update(a.tobytes() if a.dtype.kind != "U" else str(a).encode())
     return h.hexdigest()
+
+
+def read_summary(path) -> dict:
+    """A run's summary.json as a dict; one line naming the file when it does not read (a
+    truncated or edited file) instead of the JSON parser's bare message."""
+    import json
+    from ..errors import UserError
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise UserError(f"{path}: does not read as a run's summary ({type(e).__name__}: {e}); rerun that run "
+                        "(--force) or remove its folder") from None
+    if not isinstance(d, dict):
+        raise UserError(f"{path}: does not read as a run's summary (a JSON {type(d).__name__}, not an object)")
+    return d

@@ -12,7 +12,6 @@ and, when the runs hold more than one shape, ``shapes.png`` and ``shapes.csv``.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +26,8 @@ def _read_run(d: Path):
     s = Path(d) / "summary.json"
     if not s.exists():
         raise UserError(f"{d}: no summary.json (not a finished run folder)")
-    summary = json.loads(s.read_text())
+    from .outputs import read_summary
+    summary = read_summary(s)
     data = np.genfromtxt(Path(d) / "timeseries.csv", delimiter=",", names=True)
     return summary, data
 
