@@ -25,11 +25,12 @@ _QUIET = ("solver.threads", "solver.chunk_steps", "record.checkpoint_interval_s"
           "record.field_interval_s", "record.contact_network", "studs.layout_file")
 
 
-def _flat(d, prefix=""):
+def flatten(d, prefix=""):
+    """A nested dict as one level, keys joined with dots ({"a": {"b": 1}} -> {"a.b": 1})."""
     out = {}
     for k, v in d.items():
         if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
+            out.update(flatten(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out
@@ -45,7 +46,7 @@ def read_run(folder) -> tuple[dict, dict]:
     summary = read_summary(s)
     c = folder / "config.resolved.toml"
     # a key added after the run was made has its default's meaning there (a new key never changes old runs)
-    cfg = {**_flat(defaults()), **_flat(tomllib.loads(c.read_text()))} if c.is_file() else {}
+    cfg = {**flatten(defaults()), **flatten(tomllib.loads(c.read_text()))} if c.is_file() else {}
     return summary, cfg
 
 
@@ -104,7 +105,7 @@ def run_table(folders) -> tuple[dict[str, list], list[str]]:
     for f, (s, c) in zip(folders, read):
         row = {"run": str(f)}
         row.update({k: c.get(k) for k in keys})
-        for k, v in _flat(s).items():
+        for k, v in flatten(s).items():
             if not isinstance(v, list) and k not in row:
                 row[k] = v
         rows.append(row)

@@ -360,16 +360,6 @@ def test_every_shipped_case_passes_its_checks(case):
     check(cfg, str(path))
 
 
-def _flat(d, prefix=""):
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 #: what a resumed run reports differently by nature: the wall time, threads, the machine, the bed cache
 _RUN_ENVIRONMENT = ("wall_time_s", "wall_s", "engine.", "threads", "host", "version", "git_commit", "started", "case",
                     "bed_from_cache")
@@ -399,8 +389,9 @@ def test_a_resumed_run_reports_the_same_summary(tmp_path, where):
     assert (int(meta[2]), int(meta[3])) == ((0, 468) if where == "end-of-lowering" else (1, 132))
     assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet", "--resume",
                  *smoke_args(extra)]) == 0
-    a = _flat(json.loads((ref / "summary.json").read_text()))
-    b = _flat(json.loads((out / "summary.json").read_text()))
+    from studsim.tables import flatten
+    a = flatten(json.loads((ref / "summary.json").read_text()))
+    b = flatten(json.loads((out / "summary.json").read_text()))
     keep = [k for k in a if not any(k.startswith(e) or k.endswith(e) for e in _RUN_ENVIRONMENT)]
     assert a["pinch_max_overlap_fraction"] is not None and a["pinch_max_overlap_fraction"] > 0
     assert {k: b.get(k) for k in keep} == {k: a[k] for k in keep}
