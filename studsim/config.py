@@ -110,21 +110,19 @@ def _coerce(src, key, value, default):
         if isinstance(value, float) and value.is_integer():
             return int(value)
         if isinstance(value, str):
-            try:
-                return int(value)
-            except ValueError:
-                pass
+            raise UserError(f"{src}: key '{key}' = {value!r}: expected an integer, got a string (write numbers "
+                            "without quotes)")
         raise UserError(f"{src}: key '{key}' = {value!r}: expected an integer")
     if isinstance(default, float):
         if isinstance(value, bool):
             raise UserError(f"{src}: key '{key}' = {value!r}: expected a number")
         if isinstance(value, (int, float)):
             v = float(value)
+        elif isinstance(value, str):
+            raise UserError(f"{src}: key '{key}' = {value!r}: expected a number, got a string (write numbers "
+                            "without quotes)")
         else:
-            try:
-                v = float(value)
-            except (TypeError, ValueError):
-                raise UserError(f"{src}: key '{key}' = {value!r}: expected a number") from None
+            raise UserError(f"{src}: key '{key}' = {value!r}: expected a number")
         if not math.isfinite(v):
             raise UserError(f"{src}: key '{key}' = {value!r}: expected a finite number")
         return v

@@ -165,7 +165,9 @@ def open_checkpoint(path: Path) -> dict:
             d = {k: z[k] for k in z.files}
         d["meta"], d["config"]  # noqa: B018 -- every checkpoint has them
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as e:
-        raise CheckpointDamaged(path, f"{type(e).__name__}: {e}") from None
+        why = ("it holds Python objects, which no checkpoint does" if "allow_pickle" in str(e)
+               else f"{type(e).__name__}: {e}")
+        raise CheckpointDamaged(path, why) from None
     fmt = int(d["checkpoint_format"]) if "checkpoint_format" in d else 1
     if fmt >= 3:
         want = str(d.pop("checksum", ""))

@@ -225,6 +225,8 @@ def test_out_the_root_or_the_folder_one_is_in_is_refused(tmp_path, capsys, monke
     (("--set", "solver.settle_steps_min=5000", "--set", "solver.settle_steps_max=300"), "above solver.settle_steps_max"),
     (("--set", "record.field_interval_s=1e-9"), "field frames"),
     (("--set", "bed.box_wall_height_m=100"), "must lie in [0, 2]"),
+    (("--set", 'bed.radius_m="0.1"'), "got a string (write numbers without quotes)"),
+    (("--set", 'solver.seed="3"'), "expected an integer, got a string"),
 ])
 def test_runaway_inputs_are_refused_before_any_work(tmp_path, capsys, args, message):
     rc, err = cli(capsys, "run", CASE, "--out", tmp_path / "o", "--quiet", *sets(), *args)

@@ -235,3 +235,23 @@ def test_no_run_starts_with_a_sphere_inside_a_stud(tmp_path, stud):
     scene.set_wall_motion(w, (0.0, 0.0, -0.01), (0.0, 0.0, 0.0))
     scene.run(1)
     assert pinch(scene, w)[0] < 1e-3  # at most the overlap of one step's travel
+
+
+def test_a_start_below_the_bed_top_is_said(tmp_path, caplog):
+    """protocol.start = "height" below the levelled bed top: the run says so (and the grains in
+    the studs' place are removed, as at any start)."""
+    import logging
+    from coupling.driver import KinematicDriver
+    from geometry.builders import bracket_surface
+    from studsim.config import load_case
+    from studsim.scene_build import build_bed, spheres_in_wall
+    from studsim.specs import bracket_spec
+    from studsim.stud_run import place_studs
+    cfg, _ = load_case(ROOT / "cases" / "quick-rotation", ["solver.threads=1", "solver.settle_steps_max=1500"])
+    scene, top, _, _ = build_bed(cfg)
+    cfg["protocol"]["start"], cfg["protocol"]["start_height_m"] = "height", top - 0.002
+    removed = []
+    with caplog.at_level(logging.INFO, logger="studsim"):
+        w, tip = place_studs(scene, cfg, KinematicDriver(bracket_surface(bracket_spec(cfg))), top, removed)
+    assert tip == pytest.approx(top - 0.002) and "below the levelled bed top" in caplog.text
+    assert removed[0] > 0 and not spheres_in_wall(scene, w).any()
