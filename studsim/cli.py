@@ -71,8 +71,25 @@ def cmd_geometry(args) -> int:
     return 0
 
 
+def _say_if_empty_case(case, sets):
+    """A case file that sets no key runs the package defaults (the thesis's rotation, some
+    minutes): said before the run, not discovered after it."""
+    from .config import read_toml
+    p = Path(case)
+    p = p / "case.toml" if p.is_dir() else p
+    if p.name == "case.toml" and p.is_file() and not sets:
+        try:
+            empty = not read_toml(p, "case file")
+        except UserError:
+            return  # the run itself says what is wrong with it
+        if empty:
+            print(f"studsim: {p} sets no key: this runs the package defaults (studsim/defaults.toml: the "
+                  "thesis's round-stud rotation in its 212 mm box)", file=sys.stderr)
+
+
 def cmd_run(args) -> int:
     from .runner import run
+    _say_if_empty_case(args.case, args.set)
     if args.seeds is not None:
         from .studies.ensemble import parse_seeds, run_ensemble
         if args.resume:

@@ -572,3 +572,10 @@ def test_a_damaged_summary_is_one_line_naming_the_file(tmp_path, capsys, command
     (out / "summary.json").write_text('{"average')
     rc, err = cli(capsys, command, out)
     assert rc == 2 and str(out / "summary.json") in one_line(err) and "does not read" in err
+
+
+def test_an_empty_case_file_is_said_before_the_run(tmp_path, capsys):
+    (tmp_path / "case.toml").write_text("")
+    rc = main(["run", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet", "--seeds", "x"])  # refused at once
+    err = capsys.readouterr().err
+    assert rc == 2 and "sets no key: this runs the package defaults" in err
