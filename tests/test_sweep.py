@@ -277,6 +277,12 @@ def test_listed_order_and_the_archive_resume_in_a_fresh_clone(tmp_path):
     for rid in first["ran"]:
         assert json.loads((a / "sw" / "results" / rid / "summary.json").read_text()) == \
             json.loads((first["out"] / "runs" / rid / "summary.json").read_text())
+    # a truncated archive copy, with the run's own folder whole: the next start archives it again
+    arch = a / "sw" / "results" / "shape=round__seed1" / "summary.json"
+    whole = arch.read_text()
+    arch.write_text(whole[:40])
+    run_sweep(a / "sw", workers=1, progress=False, limit=0, log=lambda *x: None)
+    assert arch.read_text() == whole
     b = tmp_path / "b" / "cases"  # the clone: the case files and the archive, no output folder
     shutil.copytree(a / "infill-rotation", b / "infill-rotation")
     (b / "sw").mkdir()

@@ -474,6 +474,10 @@ def _run_sweep(sw, out, scheduler, workers, threads_per_run, force, progress, li
     for r in sw["runs"]:
         d = out / "runs" / r["run_id"]
         row = None if force else finished_row(r, d)
+        if row is not None and sw["archive"] is not None and finished_row(r, sw["archive"] / r["run_id"]) is None:
+            # the archive's copy is missing, truncated or edited while the run's own folder holds it whole
+            archive_run(d, sw["archive"] / r["run_id"])
+            log(f"{r['run_id']}: archived again from {d} (the archive's copy was missing or damaged)")
         if row is None and not force and sw["archive"] is not None:
             row = finished_row(r, sw["archive"] / r["run_id"])
         if row is None and not force and sw["reuse"]:
