@@ -8,9 +8,16 @@ kn ~ 2 E r), the friction
 (tan 38 deg sphere-sphere, tan 0.5 rad sphere-steel), no viscous damping, Cundall's
 non-viscous damping 0.2 on forces and torques (``fix damping/cundall``), the time step, the
 gravity and the Verlet skin in metres.  LAMMPS runs ``pair_style gran/hooke/history`` (the style with an OPENMP variant) and
-``fix wall/gran granular hooke ... tangential linear_history`` planes for the box's floor and
-four sides (the legacy ``wall/gran hooke/history`` of LAMMPS 2025.7 turned every coordinate
-into NaN within 20 steps with zero damping coefficients), ``fix nve/sphere`` integration.
+one ``fix wall/gran/region granular hooke ... tangential linear_history`` on the box as a block
+region open at the top (``side in``, ``open 6``: one pass over the atoms for the floor and
+the four sides, where three plane fixes made three; the legacy ``wall/gran hooke/history``
+of LAMMPS 2025.7 turned every coordinate into NaN within 20 steps with zero damping
+coefficients), ``fix nve/sphere`` integration.  ``atom_modify ... sort 0 0.0``: the atoms
+stay in the data file's order, studsim's spatial (Morton) order, where LAMMPS's default sort
+at the start of every run would reorder them into thin bins (Pair 19-21 -> 14-15 ms a step
+on the 100k bed).  As a LAMMPS user tunes it; ``newton on``, ``-sf omp -pk omp 1``, other sort
+bins and ``pair_style granular`` were measured no faster, and ``-sf opt`` has no granular
+styles in the wheel.
 
 What differs, and is named in docs/performance.md with its cost: studsim's walls are
 triangle meshes (every sphere near the box tests its candidate facets) where LAMMPS's are
@@ -36,13 +43,26 @@ from pathlib import Path
 import numpy as np
 
 
+def lmp_library_path() -> list[str]:
+    """The folders the PyPI ``lmp`` needs on LD_LIBRARY_PATH: the ``mpich`` wheel puts
+    libmpi.so.12 in the environment's own ``lib/`` (``sys.prefix``: a virtual environment's,
+    not the base interpreter's), so that folder comes first, then the interpreter's LIBDIR;
+    each once, and only those that exist."""
+    out = []
+    for d in (os.path.join(sys.prefix, "lib"), sysconfig.get_config_var("LIBDIR"),
+              os.path.join(sys.base_prefix, "lib")):
+        if d and os.path.isdir(d) and d not in out:
+            out.append(d)
+    return out
+
+
 def find_lmp() -> tuple[str, dict] | None:
     """(path of an ``lmp`` executable, environment to run it in) or None.  The PyPI wheel's
-    executable needs MPICH's libmpi.so.12 from the ``mpich`` wheel, which lives in the
-    interpreter's library folder: that folder is put on LD_LIBRARY_PATH."""
+    executable needs MPICH's libmpi.so.12 from the ``mpich`` wheel: :func:`lmp_library_path`
+    is put on LD_LIBRARY_PATH."""
     env = dict(os.environ)
-    libdir = sysconfig.get_config_var("LIBDIR") or os.path.join(sys.prefix, "lib")
-    env["LD_LIBRARY_PATH"] = libdir + (":" + env["LD_LIBRARY_PATH"] if env.get("LD_LIBRARY_PATH") else "")
+    libs = ":".join(lmp_library_path())
+    env["LD_LIBRARY_PATH"] = libs + (":" + env["LD_LIBRARY_PATH"] if env.get("LD_LIBRARY_PATH") else "")
     try:
         import lammps  # noqa: F401  (the PyPI wheel)
         exe = Path(lammps.__file__).with_name("lmp")
@@ -112,7 +132,7 @@ def write_inputs(s, folder: Path, steps: int, warm_steps: int = 200, box_half_m:
     inp.write_text(f"""# studsim's settled bed, for the side-by-side benchmark (benchmarks/lammps_peer.py)
 units si
 atom_style sphere
-atom_modify map array
+atom_modify map array sort 0 0.0
 boundary f f f
 newton off
 comm_modify vel yes
@@ -122,9 +142,8 @@ pair_coeff * *
 neighbor {skin:.17g} bin
 neigh_modify delay 0 every 1 check yes
 fix grav all gravity {g:.17g} vector 0 0 -1
-fix floor all wall/gran granular hooke {c['kn_wall_N_m']:.17g} 0.0 tangential linear_history {c['ks_wall_N_m']:.17g} 0.0 {c['mu_wall']:.17g} zplane 0.0 NULL
-fix sidex all wall/gran granular hooke {c['kn_wall_N_m']:.17g} 0.0 tangential linear_history {c['ks_wall_N_m']:.17g} 0.0 {c['mu_wall']:.17g} xplane {-L2:.17g} {L2:.17g}
-fix sidey all wall/gran granular hooke {c['kn_wall_N_m']:.17g} 0.0 tangential linear_history {c['ks_wall_N_m']:.17g} 0.0 {c['mu_wall']:.17g} yplane {-L2:.17g} {L2:.17g}
+region box block {-L2:.17g} {L2:.17g} {-L2:.17g} {L2:.17g} 0.0 {ztop:.17g} side in open 6
+fix walls all wall/gran/region granular hooke {c['kn_wall_N_m']:.17g} 0.0 tangential linear_history {c['ks_wall_N_m']:.17g} 0.0 {c['mu_wall']:.17g} region box
 fix damp all damping/cundall {float(s.damping):.17g} {float(s.damping):.17g}
 fix int all nve/sphere
 timestep {float(s.dt):.17g}

@@ -51,6 +51,33 @@ def test_the_input_carries_the_scene_and_yade_stiffnesses(tmp_path):
     assert row[2] == pytest.approx(2 * s.radius[0]) and np.allclose(row[4:7], s.pos[0], rtol=0, atol=1e-15)
 
 
+def test_the_input_is_lammps_at_its_best(tmp_path):
+    """The atoms keep the data file's (studsim's spatial) order: no sort; the box is one region
+    wall open at the top, not a plane fix per pair of sides (one pass over the atoms, not three)."""
+    text = lp.write_inputs(_bed(), tmp_path, steps=10).read_text()
+    lines = [ln.strip() for ln in text.splitlines()]
+    assert "atom_modify map array sort 0 0.0" in lines
+    walls = [ln for ln in lines if "wall/gran" in ln]
+    assert len(walls) == 1 and walls[0].startswith("fix walls all wall/gran/region granular hooke")
+    assert walls[0].endswith("region box") and "tangential linear_history" in walls[0]
+    (region,) = [ln for ln in lines if ln.startswith("region box block")]
+    assert region.endswith("side in open 6")
+    assert not any(p in text for p in ("xplane", "yplane", "zplane"))
+
+
+def test_the_library_path_in_a_virtual_environment(tmp_path, monkeypatch):
+    """In a venv the mpich wheel's libmpi.so.12 is in the environment's lib/, not the base
+    interpreter's: that folder goes first on LD_LIBRARY_PATH."""
+    import sys
+    venv = tmp_path / "venv"
+    (venv / "lib").mkdir(parents=True)
+    (venv / "lib" / "libmpi.so.12").write_bytes(b"")
+    monkeypatch.setattr(sys, "prefix", str(venv))
+    path = lp.lmp_library_path()
+    assert path[0] == str(venv / "lib") and len(path) == len(set(path))
+    assert all(Path(p).is_dir() for p in path)
+
+
 def test_a_polydisperse_bed_is_refused():
     s = _bed()
     s.radius[0] *= 1.5
