@@ -11,10 +11,11 @@ outputs (:mod:`studsim.io`).  The physics lives in the libraries beside it:
     >>> r = studsim.run("cases/infill-rotation", overrides={"solver.seed": 2}, out="runs/seed2")
     >>> r.summary["average_torque_Nmm"], r.table()["torque_z_Nmm"]
 """
-from importlib.metadata import PackageNotFoundError, version
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
 
 try:
-    __version__ = version("studsim")
+    __version__ = _version("studsim")
 except PackageNotFoundError:  # running from a source tree without install
     __version__ = "0.0.0+src"
 
@@ -23,6 +24,15 @@ def run(case, overrides=None, out=None, **kw):
     """Run a case; see :func:`studsim.runner.run`."""
     from .runner import run as _run
     return _run(case, overrides, out, **kw)
+
+
+def _take_doc(wrapper, module: str, name: str):
+    """``help(studsim.run)`` shows the full docstring of the function it calls."""
+    import importlib
+    try:
+        wrapper.__doc__ = getattr(importlib.import_module(module, __name__), name).__doc__
+    except Exception:  # pragma: no cover - the short docstring stays
+        pass
 
 
 def load_run(folder):
@@ -51,5 +61,7 @@ def compare(a, b, metrics=None) -> dict:
     from .studies.ensemble import compare as _compare
     return _compare(a, b, metrics)
 
+
+_take_doc(run, ".runner", "run")
 
 __all__ = ["run", "load_run", "table", "ensemble", "compare", "__version__"]

@@ -109,9 +109,18 @@ def cmd_run(args) -> int:
         return 0
     key = "average_torque_Nmm" if s["kind"] == "rotation" else "average_force_N"
     mkey = key.replace("average", "maximum")
-    print(f"{path}: {key} = {s[key]:.4g}, {mkey} = {s[mkey]:.4g} "
-          f"({s['spheres']} spheres, {s['steps']} steps, {s['wall_time_s']:.1f} s) -> {out}")
+    print(f"{path}: {key} = {s[key]:.4g}, {mkey} = {s[mkey]:.4g} ({design_words(s)}; seed {s['seed']}; "
+          f"{s['spheres']} spheres, {s['steps']} steps, {s['wall_time_s']:.1f} s) -> {out}")
     return 0
+
+
+def design_words(s: dict) -> str:
+    """The stud design of a run's summary in a few words: '3 round studs on the 20 mm ring',
+    '4 file:my-stud studs in a layout'."""
+    st = s.get("studs") or {}
+    n = st.get("count", "?")
+    where = (f"on the {st['ring_radius_m'] * 1e3:g} mm ring" if st.get("ring_radius_m") else "in a layout")
+    return f"{n} {s.get('shape', '?')} stud{'s' if n != 1 else ''} {where}"
 
 
 def cmd_convergence(args) -> int:

@@ -31,6 +31,13 @@ class Result:
     paths: dict = field(default_factory=dict)
     _table: dict | None = field(default=None, repr=False)
 
+    def __repr__(self) -> str:
+        s = self.summary
+        head = ", ".join(f"{k}={s[k]:.4g}" for k in ("average_torque_Nmm", "maximum_torque_Nmm", "average_force_N",
+                                                      "maximum_force_N", "angle_of_repose_deg")
+                         if isinstance(s.get(k), (int, float)))
+        return f"Result({self.out}: {s.get('kind', '?')}, seed {s.get('seed', '?')}{', ' + head if head else ''})"
+
     def table(self) -> dict:
         """timeseries.csv as {column name: array}, units in the names (``pandas.DataFrame(r.table())``)."""
         if self._table is None:
