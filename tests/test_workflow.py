@@ -122,6 +122,10 @@ def test_an_ensemble_of_seeds_and_a_comparison(tmp_path, capsys):
     b = json.loads((tmp_path / "b" / "ensemble.json").read_text())["metrics"]["average_torque_Nmm"]
     assert c["difference"] == pytest.approx(b["mean"] - st["mean"])
     assert c["difference_se"] == pytest.approx(math.hypot(b["se"], st["se"]))
+    # the objects studsim.ensemble returns compare as their folders do
+    rb = studsim.ensemble(case, {"protocol.rotation_deg": 4.0, "studs.shape": "hex"}, [1, 2], tmp_path / "b",
+                          progress=False)
+    assert studsim.compare(r, rb)["average_torque_Nmm"]["difference"] == pytest.approx(c["difference"])
     capsys.readouterr()
     assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b")]) == 0
     assert "2 SE" in capsys.readouterr().out

@@ -200,9 +200,14 @@ def load_ensemble(folder) -> dict:
 
 def compare(a, b, metrics=None) -> dict:
     """{metric: difference b - a of the means, its SE, whether |diff| > 2 SE, Welch's p}
-    for the metrics both ensembles have (default: the headline ones)."""
+    for the metrics both ensembles have (default: the headline ones).  ``a``, ``b``: ensemble
+    folders, :class:`Ensemble` objects (``studsim.ensemble``) or their ``stats`` dicts."""
     from scipy import stats as sps
-    A, B = (load_ensemble(x)["metrics"] if not isinstance(x, dict) else x for x in (a, b))
+    def metrics_of(x):
+        if isinstance(x, Ensemble):  # what studsim.ensemble returns
+            return x.stats
+        return x if isinstance(x, dict) else load_ensemble(x)["metrics"]
+    A, B = (metrics_of(x) for x in (a, b))
     keys = [k for k in (metrics or HEADLINE) if k in A and k in B]
     out = {}
     for k in keys:
