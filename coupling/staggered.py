@@ -106,6 +106,9 @@ class StaggeredDriver(KinematicDriver):
         self.rows = []          # one dict per coupling step
         self.fields = []        # (time, tip deflection, peak von Mises) at the field interval
         self._next_field_t = 0.0
+        #: scene time [s] when the driven motion began (the first DEM step this driver ran): the
+        #: clock of coupling.csv and fem_fields.csv, as timeseries.csv's time starts there
+        self.motion_t0 = None
         self.u = None
         self.u_prev = None
         self._grow = 0
@@ -166,6 +169,8 @@ class StaggeredDriver(KinematicDriver):
         scene time from which its field frames are stale)."""
         call_start = scene.step_count
         end = call_start + k
+        if self.motion_t0 is None:
+            self.motion_t0 = float(scene.time_s)
         parts = []      # (scene step at the part's start, records)
         self.dropped_steps = 0
         self.rewound_to_s = None
@@ -404,7 +409,7 @@ class StaggeredDriver(KinematicDriver):
             self.fields.append(self.full_fields(F, scene.time_s))
             self._next_field_t = scene.time_s + self.field_interval_s
 
-    _STATE = ("u", "u_prev", "rows", "fields", "_next_field_t", "_grow", "_over", "_last_change", "step_index", "solve_s",
+    _STATE = ("u", "u_prev", "rows", "fields", "_next_field_t", "motion_t0", "_grow", "_over", "_last_change", "step_index", "solve_s",
               "dem_s", "iterations_total", "not_converged", "last_F", "fallbacks", "_implicit_left", "snapshot_s",
               "loop_gains", "_gain_due")
 
@@ -442,7 +447,8 @@ class StaggeredDriver(KinematicDriver):
         if self.scheme == "rigid" or not self.rows:
             return {}
         rows = self.rows
-        cols = {"time_s": np.array([r["time_s"] for r in rows]),
+        t0 = self.motion_t0 or 0.0  # the motion's clock, as timeseries.csv's
+        cols = {"time_s": np.array([r["time_s"] for r in rows]) - t0,
                 "iterations": np.array([r["iterations"] for r in rows]),
                 "coupling_residual": np.array([r["coupling_residual"] for r in rows]),
                 "implicit": np.array([int(r.get("implicit", self.scheme == "implicit")) for r in rows]),
@@ -458,7 +464,7 @@ class StaggeredDriver(KinematicDriver):
         for c, ax in enumerate("xyz"):
             cols[f"foot_moment_{ax}_Nmm"] = fm[:, c] * 1e3
         regions = sorted(self.fields[0]["peak_von_mises_Pa"]) if self.fields else []
-        fc = {"time_s": np.array([f["time_s"] for f in self.fields])}
+        fc = {"time_s": np.array([f["time_s"] for f in self.fields]) - t0}
         for r in regions:
             fc[f"peak_von_mises_{r}_MPa"] = np.array([f["peak_von_mises_Pa"][r] for f in self.fields]) * 1e-6
         files = {"coupling.csv": cols, "fem_fields.csv": fc}
@@ -471,7 +477,7 @@ class StaggeredDriver(KinematicDriver):
             "residual_max": float(cols["coupling_residual"].max()),
             "steps_not_converged": self.not_converged,
             "fallbacks": self.fallbacks, "implicit_steps": int(cols["implicit"].sum()),
-            "loop_gain": self.loop_gains,
+            "loop_gain": [{**g, "time_s": g["time_s"] - t0} for g in self.loop_gains],
             "max_tip_deflection_mm": float(tipmag.max() * 1e3),
             "average_tip_deflection_mm": float(tipmag.mean() * 1e3),
             "peak_von_mises_MPa": peak,

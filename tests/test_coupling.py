@@ -309,3 +309,21 @@ def test_the_two_coupling_schemes_agree_on_the_quick_case(tmp_path):
     assert abs(tip_e.max() - tip_i.max()) < 0.15 * tip_i.max()
     assert abs(tip_e.mean() - tip_i.mean()) < 0.15 * tip_i.mean()
     assert tip_i.max() < 1e-3  # well under a millimetre (the defect gave 2.3 mm)
+
+
+
+@needs_gmsh
+def test_coupled_outputs_run_on_the_motions_clock(tmp_path):
+    """coupling.csv and fem_fields.csv count time from the start of the driven motion, as
+    timeseries.csv does (not from the start of settling)."""
+    s, d = _run(tmp_path, "clock", ['coupling.scheme="explicit"'])
+    out = tmp_path / "clock"
+    cp = np.genfromtxt(out / "coupling.csv", delimiter=",", names=True)
+    ts = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    dt = s["phases"][0]["dt_s"]
+    n_sub = s["coupling"]["n_sub"]
+    assert 0 < cp["time_s"][0] <= n_sub * dt * (1 + 1e-9)
+    assert abs(cp["time_s"][-1] - ts["time_s"][-1]) <= n_sub * dt
+    ff = np.genfromtxt(out / "fem_fields.csv", delimiter=",", names=True)
+    assert np.all(np.atleast_1d(ff["time_s"]) <= ts["time_s"][-1] + 1e-9) and np.atleast_1d(ff["time_s"])[0] > 0
+    assert all(g["time_s"] >= 0 for g in s["coupling"]["loop_gain"])
