@@ -249,26 +249,42 @@ def load_case(case_dir: str | Path, sets=None) -> tuple[dict, Path]:
     data = read_toml(path, "case file")
     data.pop("description", None)
     cfg = merge(defaults(), data, str(path))
-    cfg = merge(cfg, parse_set(sets), "--set")
+    overrides = parse_set(sets)
+    cfg = merge(cfg, overrides, "--set")
     validate(cfg, str(path))
-    _resolve_packing_file(cfg, path)
-    resolve_stud_files(cfg, path)
+    from_set = {k for k, _ in overrides}
+    _resolve_packing_file(cfg, path, from_set)
+    resolve_stud_files(cfg, path, from_set)
     return cfg, path
 
 
-def _resolve_packing_file(cfg: dict, path: Path):
-    """``bed.packing = "file"``: the file, relative to the case folder, must exist and read."""
+def _find_file(value: str, key: str, case_base: Path, from_set, src: str) -> Path:
+    """The file a path-valued key names: an absolute path as it is; a relative one against
+    the case folder, or, when the key came from ``--set`` (or an override), against the
+    folder the user is in first, then the case folder.  One line naming what was tried."""
+    f = Path(value)
+    if f.is_absolute():
+        tried = [f]
+    elif key in from_set:
+        tried = [Path.cwd() / f, case_base / f]
+    else:
+        tried = [case_base / f]
+    for t in tried:
+        if t.is_file():
+            return t
+    how = " (from --set: relative to the folder you are in, then to the case folder)" if key in from_set else ""
+    raise UserError(f"{src}: key '{key}' = {value!r}{how}: no such file (tried {', '.join(str(t) for t in tried)})")
+
+
+def _resolve_packing_file(cfg: dict, path: Path, from_set=()):
+    """``bed.packing = "file"``: the file (:func:`_find_file`) must exist and read."""
     b = cfg["bed"]
     if b["packing"] != "file":
         return
-    p = Path(b["packing_file"])
     where = f"{path}: key 'bed.packing_file' = {b['packing_file']!r}"
     if not b["packing_file"]:
         raise UserError(f"{path}: key 'bed.packing' = 'file' needs bed.packing_file")
-    if not p.is_absolute():
-        p = path.parent / p
-    if not p.is_file():
-        raise UserError(f"{where}: no such file")
+    p = _find_file(b["packing_file"], "bed.packing_file", path.parent, from_set, str(path))
     from dem.packing import load_packing, packing_defects
     try:
         pos, r = load_packing(p)
@@ -282,16 +298,16 @@ def _resolve_packing_file(cfg: dict, path: Path):
     b["packing_file"] = str(p.resolve())
 
 
-def resolve_stud_files(cfg: dict, path: Path | None):
-    """``studs.mesh_file`` and ``studs.layout_file``, relative to the case folder: the stud
-    file must give a stud (:func:`geometry.stud_files.load_stud`), the layout file's rows
-    become ``studs.layout``; both are then absolute paths."""
+def resolve_stud_files(cfg: dict, path: Path | None, from_set=()):
+    """``studs.mesh_file`` and ``studs.layout_file`` (:func:`_find_file`: relative to the case
+    folder, or from ``--set`` to the folder the user is in first): the stud file must give a
+    stud (:func:`geometry.stud_files.load_stud`), the layout file's rows become
+    ``studs.layout``; both are then absolute paths."""
     st = cfg["studs"]
     base = path.parent if path is not None else Path.cwd()
     src = str(path) if path is not None else "config"
     if st["layout_file"]:
-        f = Path(st["layout_file"])
-        f = f if f.is_absolute() else base / f
+        f = _find_file(st["layout_file"], "studs.layout_file", base, from_set, src)
         rows = _coerce_rows(f"{src}: key 'studs.layout_file' = {st['layout_file']!r}", "studs.layout",
                             read_layout(f, src))
         if st["layout"] and st["layout"] != rows:  # (a config resolved before holds the file's rows)
@@ -301,11 +317,8 @@ def resolve_stud_files(cfg: dict, path: Path | None):
         st["layout_file"] = str(f.resolve())
         validate(cfg, src)
     if st["mesh_file"]:
-        f = Path(st["mesh_file"])
-        f = f if f.is_absolute() else base / f
         where = f"{src}: key 'studs.mesh_file' = {st['mesh_file']!r}"
-        if not f.is_file():
-            raise UserError(f"{where}: no such file")
+        f = _find_file(st["mesh_file"], "studs.mesh_file", base, from_set, src)
         from geometry.stud_files import StudFileError, load_stud
         try:
             load_stud(f, st["mesh_unit"], st["mesh_tip"], st["mesh_size_m"])

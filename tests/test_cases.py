@@ -92,7 +92,7 @@ def test_packing_file_errors_name_the_file_and_key(tmp_path, capsys):
     args = ["run", str(CASES / "infill-rotation"), "--out", str(tmp_path / "o"), "--set", "bed.packing=\"file\""]
     assert main(args + ["--set", "bed.packing_file=\"nowhere.csv\""]) == 2
     err = capsys.readouterr().err.strip()
-    assert "'bed.packing_file' = 'nowhere.csv': no such file" in err and len(err.splitlines()) == 1
+    assert "'bed.packing_file' = 'nowhere.csv' (from --set" in err and len(err.splitlines()) == 1
     (tmp_path / "p.csv").write_text("x_m,y_m,z_m,radius_m\n0.2,0,0.01,0.004\n")
     assert main(args + ["--set", f"bed.packing_file=\"{tmp_path / 'p.csv'}\""]) == 2
     err = capsys.readouterr().err.strip()

@@ -579,3 +579,16 @@ def test_an_empty_case_file_is_said_before_the_run(tmp_path, capsys):
     rc = main(["run", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet", "--seeds", "x"])  # refused at once
     err = capsys.readouterr().err
     assert rc == 2 and "sets no key: this runs the package defaults" in err
+
+
+def test_a_kill_inside_a_checkpoint_write_still_resumes(tmp_path, capsys):
+    """A SIGKILL while the checkpoint is being written leaves the atomic writer's temporary copy
+    (``checkpoint.npz.tmp.npz``) in the staging folder: still the run's own, so --resume goes on."""
+    out = tmp_path / "r"
+    from studsim.runner import run as run_case
+    from studsim.config import load_case
+    cfg, _ = load_case(CASE, SMOKE)
+    assert run_case(cfg, out=out, progress=False, stop_after_steps=300) is None
+    (staging_of(out) / "checkpoint.npz.tmp.npz").write_bytes(b"half a checkpoint")
+    rc, err = run_cli(capsys, out, flags=("--resume",))
+    assert rc == 0, err

@@ -255,3 +255,19 @@ def test_a_start_below_the_bed_top_is_said(tmp_path, caplog):
         w, tip = place_studs(scene, cfg, KinematicDriver(bracket_surface(bracket_spec(cfg))), top, removed)
     assert tip == pytest.approx(top - 0.002) and "below the levelled bed top" in caplog.text
     assert removed[0] > 0 and not spheres_in_wall(scene, w).any()
+
+
+def test_a_stud_file_from_set_is_found_from_the_folder_one_is_in(tmp_path, monkeypatch):
+    """``--set studs.mesh_file=...`` relative to the folder the user is in (then the case
+    folder, as a case file's path is); a missing one names both places tried and --set."""
+    from studsim.config import load_case
+    from studsim.errors import UserError
+    work = tmp_path / "work"
+    write_tapered_stud((work / "mystud").mkdir(parents=True) or work / "mystud" / "cross.stl")
+    monkeypatch.chdir(work)
+    cfg, _ = load_case(CASE, ['studs.mesh_file="mystud/cross.stl"'])
+    assert cfg["studs"]["mesh_file"] == str((work / "mystud" / "cross.stl").resolve())
+    with pytest.raises(UserError) as e:
+        load_case(CASE, ['studs.mesh_file="nope.stl"'])
+    msg = str(e.value)
+    assert "from --set" in msg and str(work / "nope.stl") in msg and str(CASE / "nope.stl") in msg

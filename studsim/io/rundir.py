@@ -129,7 +129,9 @@ def _unproved(folder: Path, m: dict | None) -> list[str]:
             if listed is not None:
                 ok = ok and top == "render"
         else:
-            ok = p in ADDED_AFTER or (listed is None and (p in RUN_FILE_NAMES or p.endswith(".tmp")))
+            # an atomic writer's temporary copy left by a kill: <name>.tmp<suffix> of a run's file
+            base = p.split(".tmp")[0] if ".tmp" in p else None
+            ok = p in ADDED_AFTER or (listed is None and (p in RUN_FILE_NAMES or base in RUN_FILE_NAMES))
         if not ok:
             bad.append(p)
     for e in folder.iterdir():  # empty folders, links
