@@ -90,6 +90,11 @@ def _say_if_empty_case(case, sets):
 def cmd_run(args) -> int:
     from .runner import run
     _say_if_empty_case(args.case, args.set)
+    if args.dry_run:
+        from .costs import describe
+        from .runner import plan
+        print(f"{args.case}: {describe(plan(args.case, args.set))}")
+        return 0
     if args.seeds is not None:
         from .studies.ensemble import parse_seeds, run_ensemble
         if args.resume:
@@ -373,6 +378,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="replace the outputs of an earlier run")
     r.add_argument("--resume", action="store_true", help="continue a killed run from its last checkpoint")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--dry-run", action="store_true",
+                   help="check the case and print what the run would cost (particle-steps and, from this machine's "
+                        "earlier runs, wall time), then stop")
     r.add_argument("--seeds", metavar="SEEDS",
                    help="an ensemble: run each seed (1-5, 1,3,7) into OUT/seed<k>/ and write the mean, sd and "
                         "standard error of every metric to OUT/ensemble.csv (OUT default: <case>/ensemble)")

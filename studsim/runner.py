@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import load_case, merge, parse_set, resolve_stud_files, validate
+from .costs import describe, predict, record
 from .errors import UserError
 
 
@@ -108,6 +109,29 @@ def make_driver(cfg, log=_warn):
                            fem_backend=f["backend"], mesh_s=mesh_s, log=log)
 
 
+def _plan(cfg, path) -> dict:
+    """The preflight's refusals (:func:`studsim.preflight.check`), then what the run will cost
+    (:func:`studsim.costs.predict`)."""
+    from .preflight import check
+    radii = None
+    if cfg["bed"]["packing"] == "file" and cfg["protocol"]["kind"] != "angle-of-repose":
+        from dem.packing import load_packing
+        radii = load_packing(cfg["bed"]["packing_file"])[1]
+    fig = check(cfg, str(path) if path else "overrides", radii)
+    import os
+    from .preflight import expected_kept_spheres
+    threads = int(cfg["solver"]["threads"]) or (os.cpu_count() or 1)
+    spheres = len(radii) if radii is not None else expected_kept_spheres(cfg)
+    return predict(spheres, fig["steps"], threads)
+
+
+def plan(case, overrides=None) -> dict:
+    """What ``run(case, overrides)`` would cost, without running it (``studsim run --dry-run``):
+    {particle_steps, particle_steps_per_s, wall_s, basis}; bad input is refused as by run."""
+    cfg, path = resolve(case, overrides)
+    return _plan(cfg, path)
+
+
 def run(case, overrides=None, out=None, force: bool = False, resume: bool = False, progress: bool = True,
         driver=None, stop_after_steps: int | None = None) -> Result | None:
     """Run a case and return its :class:`Result`.
@@ -120,12 +144,7 @@ def run(case, overrides=None, out=None, force: bool = False, resume: bool = Fals
     it afterwards) and ``stop_after_steps`` (stop and leave a checkpoint, as a kill would;
     returns None) are for tests."""
     cfg, path = resolve(case, overrides)
-    from .preflight import check
-    radii = None
-    if cfg["bed"]["packing"] == "file" and cfg["protocol"]["kind"] != "angle-of-repose":
-        from dem.packing import load_packing
-        radii = load_packing(cfg["bed"]["packing_file"])[1]
-    check(cfg, str(path) if path else "overrides", radii)
+    predicted = _plan(cfg, path)
     if out is None:
         if path is None:
             raise UserError("studsim.run: a config dict needs out=FOLDER")
@@ -141,8 +160,13 @@ def run(case, overrides=None, out=None, force: bool = False, resume: bool = Fals
         from .stud_run import run_stud_case
         if driver is None:
             driver = make_driver(cfg)
+        from .io.log import logger
+        logger.info(f"this run: {describe(predicted)}")
         summary = run_stud_case(cfg, out, driver, path, force=force, resume=resume, progress=progress,
-                                stop_after_steps=stop_after_steps)
+                                stop_after_steps=stop_after_steps, predicted=predicted)
         if summary is None:
             return None
+        if not resume:  # a resumed run's wall time covers only part of it
+            record(summary["spheres"] + summary.get("spheres_removed_at_start", 0), summary["threads"],
+                   summary["cost"]["particle_steps"], summary["wall_time_s"])
     return load_run(out) if (out / "summary.json").is_file() else Result(summary, out)

@@ -245,7 +245,8 @@ def _load_driver_state(staging: Path, driver, scene: Scene, want_sha256: str):
 
 # ----------------------------------------------------------------------------- the run
 def run_stud_case(cfg: dict, out: Path, driver: KinematicDriver, case_path: Path | None = None, force=False,
-                  resume=False, progress=True, stop_after_steps: int | None = None) -> dict | None:
+                  resume=False, progress=True, stop_after_steps: int | None = None,
+                  predicted: dict | None = None) -> dict | None:
     """Run a stud case into ``out`` with the stud wall of ``driver``; returns the summary
     (None when stopped early by ``stop_after_steps``, a test hook that leaves a checkpoint
     as a kill would).  Callers go through :func:`studsim.run`, which picks the driver."""
@@ -259,7 +260,7 @@ def run_stud_case(cfg: dict, out: Path, driver: KinematicDriver, case_path: Path
         with run_log(rf.staging):
             logger.info(f"{'resuming' if resume else 'running'} {case_path or 'a config'} into {rf.out} "
                         f"(staging {rf.staging.name})")
-            summary = _run_in(rf.staging, cfg, driver, case_path, resume, progress, stop_after_steps)
+            summary = _run_in(rf.staging, cfg, driver, case_path, resume, progress, stop_after_steps, predicted)
         if summary is not None:
             rf.publish()
             logger.info(f"published {rf.out}")
@@ -298,7 +299,7 @@ def place_studs(scene, cfg: dict, driver, bed_top_m: float, removed: list | None
     return w, top
 
 
-def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_after_steps):
+def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_after_steps, predicted=None):
     import numba
 
     from dem import precompile
@@ -437,7 +438,7 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
         fields.maybe_write(scene, scene.time_s - t_motion0, driver, force=True)  # the final state
     wall_s = wall_base + time.perf_counter() - t_start
     summary = write_outputs(staging, cfg, scene, phases, state, wall_s, threads, case_path, driver,
-                            gov.describe() if gov is not None else None)
+                            gov.describe() if gov is not None else None, predicted)
     for p in (ckpt, staging / "driver_state.pkl"):
         p.unlink(missing_ok=True)
     return summary
@@ -497,7 +498,7 @@ def series(phases, state, cfg):
 
 
 def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, case_path, driver=None,
-                  thread_use=None) -> dict:
+                  thread_use=None, predicted: dict | None = None) -> dict:
     rec = cfg["record"]
     S = series(phases, state, cfg)
     # timeseries.csv at the record rate
@@ -592,6 +593,12 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         "steps": int(state.settle_steps + sum(p.steps for p in phases)),
         "simulated_s": float(sum(p.steps * p.dt for p in phases)),
         "wall_time_s": wall_s, "threads": threads,
+        # what the preflight predicted before the run (studsim/costs.py) beside what it measured
+        "cost": {"predicted_particle_steps": (predicted or {}).get("particle_steps"),
+                 "predicted_wall_s": (predicted or {}).get("wall_s"),
+                 "prediction_basis": (predicted or {}).get("basis"),
+                 "particle_steps": float(scene.n_spheres) * float(state.settle_steps + sum(p.steps for p in phases)),
+                 "wall_s": wall_s},
         # the neighbour lists are rebuilt when the two largest displacements add up to the Verlet skin
         # (solver.skin_fraction of the mean radius): with a wide size distribution that decides much
         # of a run's cost
