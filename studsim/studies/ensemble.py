@@ -172,20 +172,57 @@ def _write(ens: Ensemble, cfg) -> dict:
     return paths
 
 
+def mean_pm_se(mean: float, se: float) -> str:
+    """'69 ± 20', '210 ± 110', '0.4923 ± 0.0004': the mean to the SE's two significant digits."""
+    if not (np.isfinite(se) and se > 0):
+        return f"{mean:.4g}"
+    digits = max(0, 1 - int(np.floor(np.log10(se))))
+    return f"{mean:.{digits}f} ± {se:.{digits}f}"
+
+
+def _label(key: str) -> str:
+    """A metric's name with its unit as an axis says it: 'average torque [N mm]'."""
+    for suffix, unit in (("_Nmm", " [N mm]"), ("_N", " [N]"), ("_deg", " [deg]"), ("_mm", " [mm]")):
+        if key.endswith(suffix):
+            return key[: -len(suffix)].replace("_", " ") + unit
+    return key.replace("_", " ")
+
+
 def _figure(ens: Ensemble, key: str, path: Path):
+    """The headline metric and its maximum, seed by seed, each with the mean and its SE band;
+    the title names the design, the case and the seeds; zero is on the axis."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    st = ens.stats[key]
-    fig, ax = plt.subplots(figsize=(6, 3.6))
-    ax.plot(ens.seeds, st["values"], "o", color="C0", label="seeds")
-    ax.axhline(st["mean"], color="C1", label=f"mean {st['mean']:.4g}")
-    ax.axhspan(st["mean"] - st["se"], st["mean"] + st["se"], color="C1", alpha=0.2, label=f"+- SE {st['se']:.2g}")
-    ax.set_xlabel("seed")
-    ax.set_ylabel(key.replace("_Nmm", " [N.mm]").replace("_N", " [N]").replace("_deg", " [deg]").replace("_", " "))
-    ax.set_xticks(ens.seeds)
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    from ..cli import design_words
+    keys = [key] + [k for k in (key.replace("average", "maximum"),) if k != key and k in ens.stats]
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.8), squeeze=False)
+    for ax, k in zip(axes[0], keys):
+        st = ens.stats[k]
+        x = np.arange(len(ens.seeds))
+        ax.axhspan(st["mean"] - st["se"], st["mean"] + st["se"], color="C1", alpha=0.2, zorder=1,
+                   label=f"mean ± SE: {mean_pm_se(st['mean'], st['se'])}")
+        ax.axhline(st["mean"], color="C1", zorder=2)
+        ax.plot(x, st["values"], "o", color="C0", zorder=3, label=f"{len(ens.seeds)} seeds")
+        start = ens.stats.get("start_torque_Nmm")
+        if start is not None:  # the seeds whose lowering left a jam (it sets their maximum)
+            from .sweep import JAM_THRESHOLD_NMM
+            for xi, (v, t0) in enumerate(zip(st["values"], start["values"])):
+                if t0 is not None and np.isfinite(t0) and abs(t0) > JAM_THRESHOLD_NMM and np.isfinite(v):
+                    ax.annotate(f"jammed start\n({t0:+.0f} N mm)", (xi, v), xytext=(6, -4),
+                                textcoords="offset points", fontsize=7, va="top")
+        ax.axhline(0.0, color="0.3", lw=0.8, zorder=0)
+        lo, hi = min(0.0, min(st["values"])), max(0.0, max(st["values"]))
+        pad = 0.08 * (hi - lo or 1.0)
+        ax.set_ylim(lo - pad, hi + 4.0 * pad)
+        ax.set_xticks(x, [str(s) for s in ens.seeds])
+        ax.set_xlabel("seed")
+        ax.set_ylabel(_label(k))
+        ax.legend(fontsize=8, loc="upper center", ncol=2, framealpha=0.9)
+        ax.grid(alpha=0.3)
+    s0 = ens.results[0].summary
+    case = Path(str(s0.get("case") or "")).parent.name or "config"
+    fig.suptitle(f"{design_words(s0)}, {case} (seed ensemble, mean ± SE)", fontsize=10)
     fig.tight_layout()
     atomic_savefig(fig, path)
 
