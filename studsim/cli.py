@@ -89,6 +89,7 @@ def _say_if_empty_case(case, sets):
 
 def cmd_run(args) -> int:
     from .runner import run
+    from .tables import design_words
     _say_if_empty_case(args.case, args.set)
     if args.dry_run:
         from .costs import describe
@@ -118,14 +119,6 @@ def cmd_run(args) -> int:
           f"{s['spheres']} spheres, {s['steps']} steps, {s['wall_time_s']:.1f} s) -> {out}")
     return 0
 
-
-def design_words(s: dict) -> str:
-    """The stud design of a run's summary in a few words: '3 round studs on the 20 mm ring',
-    '4 file:my-stud studs in a layout'."""
-    st = s.get("studs") or {}
-    n = st.get("count", "?")
-    where = (f"on the {st['ring_radius_m'] * 1e3:g} mm ring" if st.get("ring_radius_m") else "in a layout")
-    return f"{n} {s.get('shape', '?')} stud{'s' if n != 1 else ''} {where}"
 
 
 def cmd_convergence(args) -> int:

@@ -136,3 +136,12 @@ def format_table(t: dict, cols: list[str]) -> str:
     for i in range(len(t["run"])):
         lines.append("  ".join(body[j][i].ljust(widths[j]) for j in range(len(cols))))
     return "\n".join(lines)
+
+
+def design_words(s: dict) -> str:
+    """The stud design of a run's summary in a few words: '3 round studs on the 20 mm ring',
+    '4 file:my-stud studs in a layout'."""
+    st = s.get("studs") or {}
+    n = st.get("count", "?")
+    where = (f"on the {st['ring_radius_m'] * 1e3:g} mm ring" if st.get("ring_radius_m") else "in a layout")
+    return f"{n} {s.get('shape', '?')} stud{'s' if n != 1 else ''} {where}"

@@ -194,7 +194,7 @@ def _figure(ens: Ensemble, key: str, path: Path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from ..cli import design_words
+    from ..tables import design_words
     keys = [key] + [k for k in (key.replace("average", "maximum"),) if k != key and k in ens.stats]
     fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.8), squeeze=False)
     for ax, k in zip(axes[0], keys):
