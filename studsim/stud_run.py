@@ -347,7 +347,8 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
             scene, top, nset, frac, cached = bed_cache.load_or_build(
                 cfg, build, base_scene, Path(case_path).parent if case_path else None)
         logger.info(f"bed {'from the cache' if cached else 'settled'}: {scene.n_spheres} spheres, levelled top "
-                    f"{top * 1e3:.2f} mm, {nset} settling steps, {time.perf_counter() - t_bed:.1f} s")
+                    f"{top * 1e3:.2f} mm, {nset} settling steps, {time.perf_counter() - t_bed:.1f} s"
+                    + (" (most of it compiling the DEM kernels: a first run's cost, cached after)" if cold else ""))
         level = top
         removed = []
         w, top = place_studs(scene, cfg, driver, top, removed)
