@@ -158,13 +158,15 @@ def cmd_render(args) -> int:
 def cmd_plot(args) -> int:
     import csv
     from .io.plots import shape_table, shapes_figure, timeseries_figure
+    from .tables import expand_ensembles
+    runs = expand_ensembles(args.runs)  # an ensemble folder stands for its seeds' runs
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    timeseries_figure(args.runs, args.reference, out / "timeseries.png")
+    timeseries_figure(runs, args.reference, out / "timeseries.png")
     print(out / "timeseries.png")
-    rows, _ = shape_table(args.runs)
+    rows, _ = shape_table(runs)
     if len(rows) > 1:
-        shapes_figure(args.runs, out / "shapes.png")
+        shapes_figure(runs, out / "shapes.png")
         with open(out / "shapes.csv", "w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=list(rows[0]))
             w.writeheader()

@@ -93,9 +93,29 @@ def table(folders) -> dict[str, list]:
     return run_table(folders)[0]
 
 
+def expand_ensembles(folders) -> list[Path]:
+    """The run folders: an ensemble folder (``ensemble.json``, no ``summary.json``: ``studsim run
+    CASE --seeds ... --out E``) stands for its seeds' runs, in its order."""
+    out = []
+    for f in folders:
+        f = Path(f)
+        e = f / "ensemble.json"
+        if not (f / "summary.json").is_file() and e.is_file():
+            try:
+                runs = json.loads(e.read_text())["runs"]
+            except (OSError, ValueError, KeyError, TypeError):
+                raise UserError(f"{e}: does not read as an ensemble's record; run the ensemble again") from None
+            # the runs as the ensemble recorded them, or beside it (a copied or moved ensemble folder)
+            out += [Path(r) if Path(r).is_dir() else f / Path(r).name for r in runs]
+        else:
+            out.append(f)
+    return out
+
+
 def run_table(folders) -> tuple[dict[str, list], list[str]]:
-    """(:func:`table`'s columns, the differing config keys among them)."""
-    folders = [Path(f) for f in folders]
+    """(:func:`table`'s columns, the differing config keys among them); an ensemble folder
+    stands for its seeds' runs."""
+    folders = expand_ensembles(folders)
     if not folders:
         raise UserError("studsim table: give at least one run folder")
     read = [read_run(f) for f in folders]

@@ -133,3 +133,16 @@ def test_an_ensemble_of_seeds_and_a_comparison(tmp_path, capsys):
     (tmp_path / "c" / "notes.txt").write_text("x")
     assert main(["run", str(case), "--seeds", "1-2", "--out", str(tmp_path / "c"), *common]) == 2
     assert main(["run", str(case), "--seeds", "3", "--out", str(tmp_path / "d"), *common]) == 2
+
+
+def test_table_and_plot_take_an_ensemble_folder(tmp_path, capsys):
+    """An ensemble folder stands for its seeds' runs in studsim table and studsim plot."""
+    case = ROOT / "cases" / "quick-rotation"
+    e = tmp_path / "e"
+    assert main(["run", str(case), "--seeds", "1-2", "--out", str(e), "--quiet", "--set", "protocol.rotation_deg=4"]) == 0
+    capsys.readouterr()
+    assert main(["table", str(e), "--out", str(tmp_path / "t.csv")]) == 0
+    rows = (tmp_path / "t.csv").read_text().splitlines()
+    assert len(rows) == 3 and rows[0].startswith("run,solver.seed")
+    assert main(["plot", str(e), "--out", str(tmp_path / "p")]) == 0
+    assert (tmp_path / "p" / "timeseries.png").stat().st_size > 1000

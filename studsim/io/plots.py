@@ -104,7 +104,8 @@ def timeseries_figure(run_dirs, references=(), out: Path | None = None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..tables import labels, protocol_difference, read_run
+    from ..tables import expand_ensembles, labels, protocol_difference, read_run
+    run_dirs = expand_ensembles(run_dirs)
     configs = [read_run(d)[1] for d in run_dirs]
     why = protocol_difference(configs, [Path(d).name for d in run_dirs])
     if why:
