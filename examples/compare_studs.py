@@ -35,14 +35,16 @@ def ensemble(case, overrides, seeds, out: Path):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "),
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog="\n\n".join(__doc__.split("\n\n")[1:]))
     ap.add_argument("--stl", help="your stud design (STL, millimetres) instead of the wedge")
-    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--seeds", type=int, default=None, help="seeds per design (default 5; with --quick 2)")
     ap.add_argument("--quick", action="store_true", help="2 seeds of the few-second demonstration case")
     ap.add_argument("--out", default="runs/compare")
     a = ap.parse_args(argv)
     case = ROOT / "cases" / ("quick-rotation" if a.quick else "infill-rotation")
-    seeds = range(1, (2 if a.quick else a.seeds) + 1)
+    seeds = range(1, (a.seeds if a.seeds is not None else 2 if a.quick else 5) + 1)
     designs = {"round": {"studs.shape": "round"},
                (Path(a.stl).stem if a.stl else "wedge"): ({"studs.mesh_file": str(Path(a.stl).resolve())}
                                                           if a.stl else {"studs.shape": "wedge"})}
@@ -75,7 +77,7 @@ def main(argv=None):
     with open(out / "compare_studs.csv", "w") as fh:
         fh.write("design,mean_average_torque_Nmm,standard_error_Nmm,seeds\n")
         for name, m, se, n in rows:
-            fh.write(f"{name},{m!r},{se!r},{n}\n")
+            fh.write(f"{name},{float(m)!r},{float(se)!r},{int(n)}\n")
     print(out / "compare_studs.png")
     return rows
 
