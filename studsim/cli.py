@@ -50,10 +50,12 @@ def cmd_geometry(args) -> int:
         bracket = builders.bracket_surface(bracket_spec(cfg))
     except builders.LayoutError as e:
         raise UserError(f"studsim geometry: key 'studs.layout': {e}") from None
-    written = write_surface(bracket, out / f"bracket_{cfg['studs']['shape']}")
+    # a stud file names the outputs by its own name, not the built-in shape it replaces
+    design = (f"file-{Path(cfg['studs']['mesh_file']).stem}" if cfg["studs"]["mesh_file"] else cfg["studs"]["shape"])
+    written = write_surface(bracket, out / f"bracket_{design}")
     box = builders.box_surface(cfg["bed"]["box_inside_m"], cfg["bed"]["box_wall_height_m"])
     written += write_surface(box, out / "box")
-    info = {"shape": cfg["studs"]["shape"], "ring_radius_mm": cfg["studs"]["ring_radius_m"] * 1e3,
+    info = {"shape": design, "ring_radius_mm": cfg["studs"]["ring_radius_m"] * 1e3,
             "bracket_triangles": int(len(bracket.triangles)),
             "stud_volumes_mm3": [enclosed_volume(*_part(bracket, k)) * 1e9 for k in range(len(bracket.part_names))
                                  if bracket.part_names[k].startswith("stud_")]}
@@ -65,7 +67,7 @@ def cmd_geometry(args) -> int:
                                  formats=("stl", "vtu"))
         info.update(assembly_nodes=int(len(asm.points)), assembly_tets=int(len(asm.tets)),
                     assembly_volume_mm3=asm.region_volume_m3() * 1e9)
-    atomic_write_json(out / f"geometry_{cfg['studs']['shape']}.json", info)
+    atomic_write_json(out / f"geometry_{design}.json", info)
     for p in written:
         print(p)
     return 0

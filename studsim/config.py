@@ -317,6 +317,10 @@ def resolve_stud_files(cfg: dict, path: Path | None, from_set=()):
         st["layout_file"] = str(f.resolve())
         validate(cfg, src)
     if st["mesh_file"]:
+        if st["shape"] != defaults()["studs"]["shape"]:
+            from .io.log import logger
+            logger.warning(f"{src}: key 'studs.shape' = {st['shape']!r} is not used: studs.mesh_file = "
+                           f"{st['mesh_file']!r} gives the stud")
         where = f"{src}: key 'studs.mesh_file' = {st['mesh_file']!r}"
         f = _find_file(st["mesh_file"], "studs.mesh_file", base, from_set, src)
         from geometry.stud_files import StudFileError, load_stud
