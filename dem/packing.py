@@ -302,7 +302,7 @@ def _run(scene, steps: int, governor=None):
 
 
 def run_until(scene, max_steps: int, stop, progress=None, chunk: int = 500, min_steps: int = 0,
-              governor=None):
+              governor=None, on_chunk=None):
     """Run ``scene`` in chunks of ``chunk`` steps until ``stop(scene)`` holds (asked after each
     chunk, once ``min_steps`` are done) or ``max_steps``; ``progress(steps_done)`` after each
     chunk; ``governor`` (a :class:`dem.jit.ThreadGovernor`) picks each chunk's thread count.
@@ -316,16 +316,19 @@ def run_until(scene, max_steps: int, stop, progress=None, chunk: int = 500, min_
             progress(done)
         if done >= min_steps and stop(scene):
             return done, True
+        if on_chunk is not None and done < max_steps:  # (a caller's checkpoint of the state going on)
+            on_chunk(scene, done)
     return done, False
 
 
 def settle(scene, ke_per_sphere_J: float, max_steps: int, min_steps: int = 0, chunk: int = 500,
-           progress=None, governor=None) -> int:
+           progress=None, governor=None, on_chunk=None) -> int:
     """Run ``scene`` until its kinetic energy per sphere is below ``ke_per_sphere_J``
     (checked every ``chunk`` steps, at least ``min_steps``), at most ``max_steps``
-    (:func:`run_until`).  Returns the steps run."""
+    (:func:`run_until`; ``on_chunk(scene, steps done)`` after each chunk it goes on from).
+    Returns the steps run."""
     return run_until(scene, max_steps, lambda s: s.kinetic_energy() / s.n_spheres < ke_per_sphere_J, progress,
-                     chunk, min_steps, governor)[0]
+                     chunk, min_steps, governor, on_chunk)[0]
 
 
 def volume_below(pos, radius, z_m: float, floor_m: float = 0.0) -> float:

@@ -81,8 +81,34 @@ def base_scene(cfg) -> Scene:
     return scene
 
 
-def build_bed(cfg, progress=None, src: str = "config", governor=None):
+def resume_bed(cfg, state: dict, done: int, frac: float, progress=None, governor=None, on_chunk=None):
+    """Continue a bed's settling from a settle checkpoint (``state``: the scene's
+    :meth:`~dem.scene.Scene.to_state` after ``done`` settling steps): the same
+    (scene, bed top, settle steps, packing fraction) as :func:`build_bed` gives, to the bit
+    (the settling goes on in the same chunks)."""
+    b, s = cfg["bed"], cfg["solver"]
+    L = b["box_inside_m"]
+    scene = base_scene(cfg).from_state(state)
+    scene.set_time_step(scene.dt)
+    chunk_cb = None if on_chunk is None else _offset(lambda sc, k: on_chunk(sc, k, frac), done)
+    n = done + settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"] - done,
+                      max(0, s["settle_steps_min"] - done),
+                      progress=_offset(progress, done), governor=governor, on_chunk=chunk_cb)
+    top = bed_top(scene.pos, scene.radius, (-L / 2, -L / 2), (L / 2, L / 2))
+    return scene, top, n, frac
+
+
+def _offset(f, done):
+    """A per-chunk callback told the steps since the start of the settling, not of this call."""
+    if f is None:
+        return None
+    return lambda *a: f(*a[:-1], a[-1] + done)
+
+
+def build_bed(cfg, progress=None, src: str = "config", governor=None, on_chunk=None):
     """Packed and settled bed: (scene, bed top [m], settle steps, packing fraction).
+    ``on_chunk(scene, steps done, packing fraction)`` after each settling chunk (a run's settle
+    checkpoint, :func:`resume_bed`).
 
     With grass the infill is packed above the tufts (from ``grass.height_m`` +
     ``grass.infill_gap_m``, ``bed.fill_height_m`` thick) and settles into them, as App. J.
@@ -113,8 +139,10 @@ def build_bed(cfg, progress=None, src: str = "config", governor=None):
     scene.add_spheres(pts, radii, INFILL)
     dt, _ = time_step_for(scene, cfg, 0.0)
     scene.set_time_step(dt)
+    if on_chunk is not None:
+        on_chunk = (lambda f, fr: (lambda sc, done: f(sc, done, fr)))(on_chunk, frac)
     n = settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"], s["settle_steps_min"],
-               progress=progress, governor=governor)
+               progress=progress, governor=governor, on_chunk=on_chunk)
     top = bed_top(scene.pos, scene.radius, (-L / 2, -L / 2), (L / 2, L / 2))
     return scene, top, n, frac
 

@@ -37,8 +37,8 @@ from .io.outputs import (arrays_digest, atomic_path, atomic_savez, atomic_write_
 from .io.rundir import RunFolder, crash_point
 from .io.log import logger, run_log
 from .io.progress import Progress
-from .scene_build import (STEEL, base_scene, build_bed, light_contact, pinch, settled_fraction, spheres_in_wall,
-                          time_step_for)
+from .scene_build import (STEEL, base_scene, build_bed, light_contact, pinch, resume_bed, settled_fraction,
+                          spheres_in_wall, time_step_for)
 from .rates import lowering_speed_m_s, motion_summary, rotation_rate_rad_s, time_scale
 from .specs import PUSH_DIRECTIONS, grains
 
@@ -208,6 +208,49 @@ def load_checkpoint(path: Path, scene: Scene, cfg_text: str, d: dict | None = No
     return st
 
 
+#: a run killed while its bed settles continues from here (the scene's state after whole
+#: settling chunks, the steps done, the packing's solid fraction, the config, a checksum)
+SETTLE_CHECKPOINT = "settle_checkpoint.npz"
+
+
+class _SettleSaver:
+    """The settling's checkpoint, every ``interval_s`` of wall time (at a chunk's end)."""
+
+    def __init__(self, path: Path, cfg_text: str, interval_s: float):
+        self.path, self.cfg_text, self.interval_s = path, cfg_text, interval_s
+        self.last = time.perf_counter()
+
+    def __call__(self, scene: Scene, done: int, frac: float):
+        now = time.perf_counter()
+        if now - self.last < self.interval_s:
+            return
+        arrs = {f"scene.{k}": np.asarray(v) for k, v in scene.to_state().items()}
+        arrs.update(settle_done=np.array(int(done)), packing_fraction=np.array(float(frac)),
+                    config=np.array(self.cfg_text))
+        atomic_savez(self.path, checksum=np.array(_digest(arrs)), **arrs)
+        self.last = time.perf_counter()
+        crash_point("settle:checkpoint")
+
+
+def open_settle_checkpoint(path: Path, cfg_text: str) -> dict:
+    """{state, done, frac} of a settle checkpoint; one line when there is none, it is damaged
+    or it was written with another configuration."""
+    if not path.is_file():
+        raise UserError(f"{path.parent}: no checkpoint to resume from")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+        want = str(d.pop("checksum"))
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        raise CheckpointDamaged(path, f"{type(e).__name__}: {e}") from None
+    if _digest(d) != want:
+        raise CheckpointDamaged(path, "its checksum does not match")
+    if str(d["config"]) != cfg_text:
+        raise UserError(f"{path}: the checkpoint was written with another configuration; run without --resume")
+    return {"state": {k[6:]: v for k, v in d.items() if k.startswith("scene.")},
+            "done": int(d["settle_done"]), "frac": float(d["packing_fraction"])}
+
+
 def _save_driver_state(staging: Path, driver, scene: Scene) -> str:
     """The driver's state (coupled runs), written before the scene's checkpoint, which keeps
     its checksum: a kill between the two writes, or a damaged file, is detected on resume.
@@ -312,7 +355,12 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
     gov = ThreadGovernor(threads) if cfg["solver"]["adaptive_threads"] else None
     cfg_text = to_toml(cfg)
     ckpt = staging / "checkpoint.npz"
-    if not resume:
+    settle_ckpt = staging / SETTLE_CHECKPOINT
+    settled_from = None
+    if resume and not ckpt.is_file():  # killed while the bed settled: go on from there
+        settled_from = open_settle_checkpoint(settle_ckpt, cfg_text)
+        resume = False
+    elif not resume:
         atomic_write_text(staging / "config.resolved.toml", cfg_text)
     if resume:
         # rebuild the static parts (walls) deterministically, then load the dynamic state
@@ -339,9 +387,14 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                                "after)" if cold else ""))
                 # a governor of its own: the bed's step rates are not the motion's
                 bed_gov = ThreadGovernor(threads) if gov is not None else None
+                saver = _SettleSaver(settle_ckpt, cfg_text, cfg["record"]["checkpoint_interval_s"])
                 try:
+                    if settled_from is not None:
+                        logger.info(f"resuming the settling at step {settled_from['done']}")
+                        return resume_bed(cfg, settled_from["state"], settled_from["done"], settled_from["frac"],
+                                          progress=sbar.update_to, governor=bed_gov, on_chunk=saver)
                     return build_bed(cfg, progress=sbar.update_to, src=str(case_path) if case_path else "config",
-                                     governor=bed_gov)
+                                     governor=bed_gov, on_chunk=saver)
                 finally:
                     numba.set_num_threads(threads)
             scene, top, nset, frac, cached = bed_cache.load_or_build(
@@ -440,7 +493,7 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
     wall_s = wall_base + time.perf_counter() - t_start
     summary = write_outputs(staging, cfg, scene, phases, state, wall_s, threads, case_path, driver,
                             gov.describe() if gov is not None else None, predicted)
-    for p in (ckpt, staging / "driver_state.pkl"):
+    for p in (ckpt, staging / "driver_state.pkl", settle_ckpt):
         p.unlink(missing_ok=True)
     return summary
 

@@ -592,3 +592,28 @@ def test_a_kill_inside_a_checkpoint_write_still_resumes(tmp_path, capsys):
     (staging_of(out) / "checkpoint.npz.tmp.npz").write_bytes(b"half a checkpoint")
     rc, err = run_cli(capsys, out, flags=("--resume",))
     assert rc == 0, err
+
+
+def test_a_run_killed_while_its_bed_settles_resumes_to_the_same_run(tmp_path, monkeypatch):
+    """A SIGKILL right after the settling's checkpoint (the bed half settled), then --resume:
+    the settling goes on from there, and the run's time series and figures are the
+    uninterrupted run's, to the bit."""
+    monkeypatch.setenv("STUDSIM_BED_CACHE", "0")  # the bed must be settled, not taken from the cache
+    extra = ["solver.settle_steps_min=1000", "solver.settle_steps_max=1500", "record.checkpoint_interval_s=1e-6",
+             "solver.threads=1"]
+    ref, out = tmp_path / "ref", tmp_path / "r"
+    assert main(["run", str(CASE), "--out", str(ref), "--quiet", *sets(*extra)]) == 0
+    cmd = [sys.executable, "-m", "studsim", "run", str(CASE), "--out", str(out), "--quiet", *sets(*extra)]
+    p = subprocess.run(cmd, cwd=ROOT, env={**os.environ, "STUDSIM_CRASH_AT": "settle:checkpoint",
+                                            "STUDSIM_BED_CACHE": "0"},
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    assert p.returncode == -signal.SIGKILL
+    d = np.load(staging_of(out) / "settle_checkpoint.npz")
+    assert int(d["settle_done"]) == 500 and not (staging_of(out) / "checkpoint.npz").exists()
+    assert main(["run", str(CASE), "--out", str(out), "--quiet", "--resume", *sets(*extra)]) == 0
+    assert (out / "timeseries.csv").read_bytes() == (ref / "timeseries.csv").read_bytes()
+    a, b = (json.loads((f / "summary.json").read_text()) for f in (ref, out))
+    for k in ("average_torque_Nmm", "maximum_torque_Nmm", "start_torque_Nmm", "settle_steps", "spheres",
+              "bed_top_m", "bed_packing_fraction", "packing_fraction", "pinch_max_overlap_fraction"):
+        assert a[k] == b[k], k
+    assert not staging_of(out).exists()
