@@ -482,8 +482,10 @@ def test_a_full_disk_is_one_line_and_leaves_no_temporary_files(tmp_path):
     assert p.returncode == 3, p.stderr
     err = p.stderr.strip().splitlines()
     assert len(err) == 1 and "File too large" in err[0], p.stderr
+    assert str(staging_of(out)) in err[0]  # the message names the file it could not write
     left = [q for q in tmp_path.rglob("*") if ".tmp" in q.name]
-    assert not left and not out.exists()
+    # nothing left: no temporary file, no output, and no staging folder (it held no checkpoint)
+    assert not left and not out.exists() and not staging_of(out).exists()
 
 
 def test_a_read_only_folder_is_one_line(tmp_path, capsys, monkeypatch):

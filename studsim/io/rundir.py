@@ -457,6 +457,16 @@ class RunFolder:
     def publish(self):
         publish(self.staging, self.out)
 
-    def __exit__(self, *exc):
-        self.lock.release()
+    def __exit__(self, exc_type, exc, tb):
+        try:
+            if exc_type is not None and self.staging.is_dir() and not any(
+                    (self.staging / n).is_file() for n in ("checkpoint.npz", "settle_checkpoint.npz")) \
+                    and classify(self.staging, staging=True) == "run":
+                # a run that failed before its first checkpoint leaves nothing to resume: its
+                # staging folder (provably its own) goes, so the failure leaves no folder behind
+                _remove_run(self.staging)
+        except OSError:
+            pass
+        finally:
+            self.lock.release()
         return False
