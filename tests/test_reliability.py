@@ -478,7 +478,9 @@ def test_a_full_disk_is_one_line_and_leaves_no_temporary_files(tmp_path):
 
     cmd = [sys.executable, "-m", "studsim", "run", str(CASE), "--out", str(out), "--quiet",
            *sets("record.sample_rate_hz=20000")]
-    p = subprocess.run(cmd, cwd=ROOT, preexec_fn=limit, capture_output=True, text=True)
+    # (no bed cache: its own write would fail too, with a warning line of its own)
+    p = subprocess.run(cmd, cwd=ROOT, preexec_fn=limit, capture_output=True, text=True,
+                       env={**os.environ, "STUDSIM_BED_CACHE": "0"})
     assert p.returncode == 3, p.stderr
     err = p.stderr.strip().splitlines()
     assert len(err) == 1 and "File too large" in err[0], p.stderr
