@@ -90,10 +90,9 @@ def resume_bed(cfg, state: dict, done: int, frac: float, progress=None, governor
     L = b["box_inside_m"]
     scene = base_scene(cfg).from_state(state)
     scene.set_time_step(scene.dt)
-    chunk_cb = None if on_chunk is None else _offset(lambda sc, k: on_chunk(sc, k, frac), done)
     n = done + settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"] - done,
-                      max(0, s["settle_steps_min"] - done),
-                      progress=_offset(progress, done), governor=governor, on_chunk=chunk_cb)
+                      max(0, s["settle_steps_min"] - done), progress=_offset(progress, done), governor=governor,
+                      on_chunk=_offset(_with_fraction(on_chunk, frac), done))
     top = bed_top(scene.pos, scene.radius, (-L / 2, -L / 2), (L / 2, L / 2))
     return scene, top, n, frac
 
@@ -103,6 +102,11 @@ def _offset(f, done):
     if f is None:
         return None
     return lambda *a: f(*a[:-1], a[-1] + done)
+
+
+def _with_fraction(on_chunk, frac):
+    """``on_chunk(scene, steps, packing fraction)`` as the settling calls it: (scene, steps)."""
+    return None if on_chunk is None else (lambda sc, k: on_chunk(sc, k, frac))
 
 
 def build_bed(cfg, progress=None, src: str = "config", governor=None, on_chunk=None):
@@ -139,10 +143,8 @@ def build_bed(cfg, progress=None, src: str = "config", governor=None, on_chunk=N
     scene.add_spheres(pts, radii, INFILL)
     dt, _ = time_step_for(scene, cfg, 0.0)
     scene.set_time_step(dt)
-    if on_chunk is not None:
-        on_chunk = (lambda f, fr: (lambda sc, done: f(sc, done, fr)))(on_chunk, frac)
     n = settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"], s["settle_steps_min"],
-               progress=progress, governor=governor, on_chunk=on_chunk)
+               progress=progress, governor=governor, on_chunk=_with_fraction(on_chunk, frac))
     top = bed_top(scene.pos, scene.radius, (-L / 2, -L / 2), (L / 2, L / 2))
     return scene, top, n, frac
 

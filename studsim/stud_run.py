@@ -117,11 +117,6 @@ _V1_SCENE = {"pos": "scene_pos", "vel": "scene_vel", "angvel": "scene_angvel", "
              "wall_w": "scene_wall_w", "u": "scene_u", "du": "scene_du"}
 
 
-def _digest(arrays: dict) -> str:
-    """SHA-256 over the arrays' names, dtypes, shapes and bytes, in name order."""
-    return arrays_digest(arrays)
-
-
 def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str, driver_sha256: str = ""):
     """The scene's state, the run's records and position, and the config, in one file
     (written to a temporary name and renamed), with a checksum over all of it and the
@@ -137,7 +132,7 @@ def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str, dr
                      state.start_removed])
     arrs.update(checkpoint_format=np.array(CHECKPOINT_FORMAT), meta=meta, config=np.array(cfg_text),
                 driver_state_sha256=np.array(driver_sha256))
-    atomic_savez(path, checksum=np.array(_digest(arrs)), **arrs)
+    atomic_savez(path, checksum=np.array(arrays_digest(arrs)), **arrs)
     crash_point("checkpoint:written")
 
 
@@ -157,23 +152,31 @@ def _scene_state_v1(d) -> dict:
     return st
 
 
-def open_checkpoint(path: Path) -> dict:
-    """Every array of the checkpoint file, read and checked against its checksum (format 3);
-    a file that does not read whole is :class:`CheckpointDamaged`."""
+def _read_checked(path: Path, required=(), checksum_from_format: bool = True) -> dict:
+    """Every array of a checkpoint file, checked against its ``checksum`` (a checkpoint of
+    format 3, or any settle checkpoint); a file that does not read whole, lacks one of
+    ``required`` or does not match is :class:`CheckpointDamaged`."""
     try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
-        d["meta"], d["config"]  # noqa: B018 -- every checkpoint has them
+        for k in required:
+            d[k]  # noqa: B018 -- the keys every such file has
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as e:
         why = ("it holds Python objects, which no checkpoint does" if "allow_pickle" in str(e)
                else f"{type(e).__name__}: {e}")
         raise CheckpointDamaged(path, why) from None
     fmt = int(d["checkpoint_format"]) if "checkpoint_format" in d else 1
-    if fmt >= 3:
+    if not checksum_from_format or fmt >= 3:
         want = str(d.pop("checksum", ""))
-        if _digest(d) != want:
+        if arrays_digest(d) != want:
             raise CheckpointDamaged(path, "its checksum does not match")
     return d
+
+
+def open_checkpoint(path: Path) -> dict:
+    """Every array of the checkpoint file, read and checked against its checksum (format 3);
+    a file that does not read whole is :class:`CheckpointDamaged`."""
+    return _read_checked(path, ("meta", "config"))
 
 
 def load_checkpoint(path: Path, scene: Scene, cfg_text: str, d: dict | None = None) -> RunState:
@@ -227,7 +230,7 @@ class _SettleSaver:
         arrs = {f"scene.{k}": np.asarray(v) for k, v in scene.to_state().items()}
         arrs.update(settle_done=np.array(int(done)), packing_fraction=np.array(float(frac)),
                     config=np.array(self.cfg_text))
-        atomic_savez(self.path, checksum=np.array(_digest(arrs)), **arrs)
+        atomic_savez(self.path, checksum=np.array(arrays_digest(arrs)), **arrs)
         self.last = time.perf_counter()
         crash_point("settle:checkpoint")
 
@@ -237,14 +240,7 @@ def open_settle_checkpoint(path: Path, cfg_text: str) -> dict:
     or it was written with another configuration."""
     if not path.is_file():
         raise UserError(f"{path.parent}: no checkpoint to resume from")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-        want = str(d.pop("checksum"))
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as e:
-        raise CheckpointDamaged(path, f"{type(e).__name__}: {e}") from None
-    if _digest(d) != want:
-        raise CheckpointDamaged(path, "its checksum does not match")
+    d = _read_checked(path, ("config", "settle_done", "packing_fraction", "checksum"), checksum_from_format=False)
     if str(d["config"]) != cfg_text:
         raise UserError(f"{path}: the checkpoint was written with another configuration; run without --resume")
     return {"state": {k[6:]: v for k, v in d.items() if k.startswith("scene.")},
@@ -331,8 +327,8 @@ def place_studs(scene, cfg: dict, driver, bed_top_m: float, removed: list | None
         inside_mm3 = float(np.sum(4.0 / 3.0 * np.pi * scene.radius[bad] ** 3)) * 1e9
         scene.remove_spheres(bad)
         logger.info(f"{n} sphere(s) ({inside_mm3:.4g} mm3) overlapped the studs where they start (tips at "
-                       f"{top * 1e3:.2f} mm over a levelled bed top of {bed_top_m * 1e3:.2f} mm): removed before "
-                       "the first step (summary: spheres_removed_at_start)")
+                    f"{top * 1e3:.2f} mm over a levelled bed top of {bed_top_m * 1e3:.2f} mm): removed before "
+                    "the first step (summary: spheres_removed_at_start)")
     if top < bed_top_m:
         logger.warning(f"the tips start {(bed_top_m - top) * 1e3:.3g} mm below the levelled bed top "
                        f"({top * 1e3:.2f} against {bed_top_m * 1e3:.2f} mm; protocol.start = "
@@ -624,10 +620,9 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         "push_direction": cfg["protocol"]["push_direction"] if main == "push" else None,
         **metrics,
         "lowering_final_force_up_N": float(lower["resist_filt"][-1]) if lower is not None else None,
-        # what the lowering leaves on the studs: T_z filtered over the lowering alone, its last sample.
-        # The mirror symmetry of a symmetric set-up makes its ensemble mean zero; the rotation's
-        # start_torque_Nmm (the rotation series filtered, its first sample) also sees the first
-        # few filter periods of the rotation's own rise through the zero-phase filter
+        # what the lowering leaves on the studs: T_z filtered over the lowering alone, its last sample
+        # (start_torque_Nmm is it in the rotation's resisting sense); the mirror symmetry of a
+        # symmetric set-up makes its ensemble mean zero
         "lowering_final_torque_z_Nmm": float(lower["T_z_filt"][-1] * 1e3) if lower is not None else None,
         "spheres": int(scene.n_spheres), "spheres_lost": scene.n_lost,
         # of the fill region as packed (cut: the kept spheres over the whole region), and of the

@@ -439,7 +439,6 @@ def claim_sweep_folder(out: Path, sweep_path: Path):
     (its marker :data:`SWEEP_MARKER`), or an older version's sweep folder (a ``runs/`` folder
     beside only the tables and figures a sweep writes).  A folder of the user's, even one that
     holds a ``sweep.csv``, is refused before anything is written, naming what is there."""
-    from ..io.outputs import atomic_write_json
     if out.is_symlink() or (out.exists() and not out.is_dir()):
         raise UserError(f"{out}: is not a folder; choose another --out")
     entries = sorted(out.iterdir()) if out.is_dir() else []
