@@ -8,6 +8,8 @@
 * :func:`settle` - gravity settling until the kinetic energy per sphere falls below
   a threshold (or a step cap), as the thesis's 8000 settling steps.
 * :func:`bed_top` - the bed surface height as a levelling probe sees it.
+* :func:`strike_off` - the grains a straightedge drawn across the box removes to level a
+  settled bed to a chosen top.
 """
 from __future__ import annotations
 
@@ -362,3 +364,35 @@ def bed_top(pos, radius, lo_xy, hi_xy, cell: float | None = None, margin: float 
     np.maximum.at(best, key, top[inside][ok])
     best = best[np.isfinite(best)]
     return float(best.mean())
+
+
+def strike_off(pos, radius, lo_xy, hi_xy, top_m: float, tol_m: float = 1e-7) -> np.ndarray:
+    """Mask of the grains a straightedge removes to level a settled bed to ``top_m`` [m].
+
+    A screed drawn across the box at height H drags along the grains whose centres stand
+    above it and rides over the others, so the grains kept are those with centre z <= H.
+    H is found by bisection so that the kept bed's :func:`bed_top` (what a levelling probe
+    reads) is ``top_m`` to within the step one grain makes: the probe reads the same top at
+    every grain size and fill.  Raises ValueError when the bed's own top is below ``top_m``
+    (nothing to strike off: the fill is too shallow)."""
+    pos = np.asarray(pos, float)
+    r = np.broadcast_to(np.asarray(radius, float), (len(pos),))
+    have = bed_top(pos, r, lo_xy, hi_xy)
+    if have < top_m:
+        raise ValueError(f"the settled bed's top {have * 1e3:.3f} mm is below the level {top_m * 1e3:.3f} mm")
+    z = pos[:, 2]
+
+    def top_below(h):
+        keep = z <= h
+        return bed_top(pos[keep], r[keep], lo_xy, hi_xy) if keep.any() else -np.inf
+
+    lo, hi = top_m - 2.0 * float(r.max()), float(z.max())
+    if top_below(lo) > top_m:  # even a cut a grain below the level leaves a higher top (cannot happen
+        lo = float(z.min())    # for a bed of spheres, kept as a guard)
+    while hi - lo > tol_m:
+        mid = 0.5 * (lo + hi)
+        if top_below(mid) > top_m:
+            hi = mid
+        else:
+            lo = mid
+    return z > lo

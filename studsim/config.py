@@ -45,7 +45,7 @@ POSITIVE = {
     "foot_thickness_m", "height_m", "spacing_x_m", "spacing_y_m", "segments", "poisson_continuum", "max_substeps", "mass_scaling",
 }
 NON_NEGATIVE = {"facets", "tip_mesh_size_m", "field_interval_s", "lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",
-                "settle_steps_min", "slope_split_s", "seed", "max_memory_GiB", "infill_gap_m", "turn_deg"}
+                "settle_steps_min", "slope_split_s", "level_top_m", "seed", "max_memory_GiB", "infill_gap_m", "turn_deg"}
 RANGES = {"lean_deg": (0.0, 45.0), "poisson_continuum": (0.0, 0.4999), "damping": (0.0, 1.0), "packing_fraction": (0.0, 0.74),
           "restitution": (1e-6, 1.0),  # 0 would be an infinite dashpot (log 0 in its coefficient)
           "friction_deg": (0.0, 89.9), "time_step_factor": (0.0, 1.0),
@@ -378,6 +378,10 @@ def validate(cfg: dict, src: str):
     if not gs.monodisperse and b["packing"] == "file":
         raise UserError(f"{src}: key 'bed.size_distribution' = {b['size_distribution']!r}: "
                         "a packing file gives its own radii; use \"monodisperse\"")
+    if b["level_top_m"] > 0 and b["level_top_m"] + 2 * gs.r_max > b["fill_height_m"]:
+        raise UserError(f"{src}: key 'bed.level_top_m' = {b['level_top_m']}: a bed levelled to it needs a fill at "
+                        f"least one grain ({2e3 * gs.r_max:.3g} mm) above it to strike off (bed.fill_height_m = "
+                        f"{b['fill_height_m']})")
     if p["lower_depth_m"] >= b["fill_height_m"]:
         raise UserError(f"{src}: key 'protocol.lower_depth_m' = {p['lower_depth_m']}: the stud would go deeper "
                         f"than the bed (fill height {b['fill_height_m']} m)")

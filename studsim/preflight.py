@@ -230,9 +230,15 @@ def check_bed_depth(cfg, src: str, sphere_volume_m3: float, floor_m: float):
     lowered deeper than the top of the loosest bed the spheres can settle into is refused
     before the bed settles (the settled top is checked again after)."""
     p, b = cfg["protocol"], cfg["bed"]
+    top = floor_m + sphere_volume_m3 / (b["box_inside_m"] ** 2 * LOOSEST_SETTLED_FRACTION)
+    if b["level_top_m"] > 0 and b["level_top_m"] >= top:
+        raise UserError(f"{src}: key 'bed.level_top_m' = {b['level_top_m']}: the fill's spheres settle to a top of at "
+                        f"most {top * 1e3:.3g} mm, nothing to strike off there; raise bed.fill_height_m "
+                        f"(= {b['fill_height_m']})")
     if p["start"] == "height" or p["kind"] == "angle-of-repose":
         return
-    top = floor_m + sphere_volume_m3 / (b["box_inside_m"] ** 2 * LOOSEST_SETTLED_FRACTION)
+    if b["level_top_m"] > 0:
+        top = b["level_top_m"]
     if p["lower_depth_m"] >= top:
         raise UserError(f"{src}: key 'protocol.lower_depth_m' = {p['lower_depth_m']}: the bed's spheres settle to a "
                         f"top of at most {top * 1e3:.3g} mm (protocol.start = {p['start']!r}), so the tips would "

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from dem.materials import rayleigh_time_step
-from dem.packing import bed_top, cut_pack_grains, grow_pack_grains, load_packing, settle, volume_below
+from dem.packing import bed_top, cut_pack_grains, grow_pack_grains, load_packing, settle, strike_off, volume_below
 from dem.scene import Scene
 from geometry.builders import box_surface
 
@@ -93,8 +93,7 @@ def resume_bed(cfg, state: dict, done: int, frac: float, progress=None, governor
     n = done + settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"] - done,
                       max(0, s["settle_steps_min"] - done), progress=_offset(progress, done), governor=governor,
                       on_chunk=_offset(_with_fraction(on_chunk, frac), done))
-    top = bed_top(scene.pos, scene.radius, (-L / 2, -L / 2), (L / 2, L / 2))
-    return scene, top, n, frac
+    return (scene, *level_bed(scene, cfg, n, governor), frac)
 
 
 def _offset(f, done):
@@ -145,8 +144,30 @@ def build_bed(cfg, progress=None, src: str = "config", governor=None, on_chunk=N
     scene.set_time_step(dt)
     n = settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"], s["settle_steps_min"],
                progress=progress, governor=governor, on_chunk=_with_fraction(on_chunk, frac))
-    top = bed_top(scene.pos, scene.radius, (-L / 2, -L / 2), (L / 2, L / 2))
-    return scene, top, n, frac
+    return (scene, *level_bed(scene, cfg, n, governor, src), frac)
+
+
+def level_bed(scene, cfg, steps: int, governor=None, src: str = "config"):
+    """(bed top [m], settle steps) of a settled bed.  With ``bed.level_top_m`` > 0 the grains
+    above it are struck off first (:func:`dem.packing.strike_off`: a straightedge drawn
+    across the box at the height that leaves a levelled top of ``bed.level_top_m``) and the
+    bed settles again (the grains below relax under the lost overburden; at most
+    ``solver.settle_steps_max`` more steps, counted in the steps returned)."""
+    b, s = cfg["bed"], cfg["solver"]
+    L = b["box_inside_m"]
+    lo, hi = (-L / 2, -L / 2), (L / 2, L / 2)
+    if b["level_top_m"] > 0:
+        live = ~np.asarray(scene.lost, dtype=bool)
+        try:
+            cut = strike_off(scene.pos[live], scene.radius[live], lo, hi, b["level_top_m"])
+        except ValueError as e:
+            raise UserError(f"{src}: key 'bed.level_top_m' = {b['level_top_m']}: {e}; raise bed.fill_height_m "
+                            f"(= {b['fill_height_m']})") from None
+        mask = np.zeros(scene.n_spheres, dtype=bool)
+        mask[np.nonzero(live)[0][cut]] = True
+        scene.remove_spheres(mask)
+        steps += settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"], 0, governor=governor)
+    return bed_top(scene.pos, scene.radius, lo, hi), steps
 
 
 def settled_fraction(scene, box_inside_m: float, top_m: float, floor_m: float = 0.0) -> float:
