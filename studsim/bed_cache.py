@@ -82,7 +82,8 @@ def load_or_build(cfg, build, base_scene, case_dir: Path | None = None):
     returns that and whether it came from the cache."""
     if not enabled(cfg):
         return (*build(), False)
-    path = folder() / f"bed-{key(cfg, case_dir)}.npz"
+    k = key(cfg, case_dir)
+    path = folder() / f"bed-{k}.npz"
     if path.is_file():
         try:
             with np.load(path, allow_pickle=False) as z:
@@ -90,6 +91,11 @@ def load_or_build(cfg, build, base_scene, case_dir: Path | None = None):
             want = str(d.pop("checksum", ""))
             if arrays_digest(d) != want:
                 raise ValueError("its checksum does not match its content" if want else "it has no checksum")
+            # the key inside the checksum binds the content to its name: another bed's file copied
+            # under this name (valid, whole, the wrong bed) is caught too
+            if str(d.get("key", "")) != k:
+                raise ValueError("it holds another bed (its key is not its name's)" if "key" in d else
+                                 "it does not name its key")
             scene = base_scene(cfg)
             scene.from_state({k[6:]: v for k, v in d.items() if k.startswith("scene.")})
             top, nset, frac = float(d["bed_top_m"]), int(d["settle_steps"]), float(d["packing_fraction"])
@@ -102,7 +108,7 @@ def load_or_build(cfg, build, base_scene, case_dir: Path | None = None):
     scene, top, nset, frac = build()
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        arrs = {"bed_top_m": np.array(top), "settle_steps": np.array(nset), "packing_fraction": np.array(frac),
+        arrs = {"key": np.array(k), "bed_top_m": np.array(top), "settle_steps": np.array(nset), "packing_fraction": np.array(frac),
                 **{f"scene.{k}": np.asarray(v) for k, v in scene.to_state().items()}}
         atomic_savez(path, checksum=np.array(arrays_digest(arrs)), **arrs)
     except OSError as e:  # a full or read-only disk: the run goes on without caching

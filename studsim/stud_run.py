@@ -80,6 +80,7 @@ class RunState:
     pinch_max: float = float("nan")  # end of the lowering: the largest sphere-stud overlap / the sphere's radius
     pinch_count: int = -1           # ... and how many spheres the studs overlap by more than PINCH_FRACTION
     start_removed: int = 0          # spheres inside or overlapping the studs where they were placed, removed
+    fields_pos0: np.ndarray | None = None  # the field exports' reference positions (float64, the motion's start)
 
 
 def plan_phases(scene: Scene, cfg, stud_wall: int) -> list[Phase]:
@@ -129,7 +130,9 @@ def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str, dr
     meta = np.array([scene.time_s, scene.step_count, state.phase_index, state.phase_done, state.bed_top_m,
                      state.settle_steps, state.wall_s_before, state.packing_fraction, scene.dt or 0.0,
                      state.bed_level_m, state.bed_fraction, state.pinch_max, state.pinch_count,
-                     state.start_removed])
+                     state.start_removed, float(state.bed_cached)])
+    if state.fields_pos0 is not None:  # else a resume would read them back from the first frame's float32
+        arrs["fields_pos0"] = np.asarray(state.fields_pos0, dtype=float)
     arrs.update(checkpoint_format=np.array(CHECKPOINT_FORMAT), meta=meta, config=np.array(cfg_text),
                 driver_state_sha256=np.array(driver_sha256))
     atomic_savez(path, checksum=np.array(arrays_digest(arrs)), **arrs)
@@ -203,7 +206,9 @@ def load_checkpoint(path: Path, scene: Scene, cfg_text: str, d: dict | None = No
                   float(meta[9]), float(meta[10]) if len(meta) > 10 else float("nan"),
                   pinch_max=float(meta[11]) if len(meta) > 12 else float("nan"),
                   pinch_count=int(meta[12]) if len(meta) > 12 else -1,
-                  start_removed=int(meta[13]) if len(meta) > 13 else 0)
+                  start_removed=int(meta[13]) if len(meta) > 13 else 0,
+                  bed_cached=bool(meta[14]) if len(meta) > 14 else False,
+                  fields_pos0=d["fields_pos0"].copy() if "fields_pos0" in d else None)
     for k in d:
         if k.startswith("rec_") and k.endswith("_F"):
             name = k[4:-2]
@@ -294,6 +299,11 @@ def run_stud_case(cfg: dict, out: Path, driver: KinematicDriver, case_path: Path
                         "cannot resume from a checkpoint; run it again with --force")
     with RunFolder(out, force, resume, case_path, log=logger.info) as rf:
         if rf.finished:
+            done = rf.out / "config.resolved.toml"
+            if not done.is_file() or done.read_text(encoding="utf-8", errors="replace") != to_toml(cfg):
+                # the finished run is not the one asked for: its figures are not this config's answer
+                raise UserError(f"{rf.out}: holds a finished run of another configuration (its config.resolved.toml "
+                                "differs from this one's); use --force to run this one in its place")
             logger.info(f"{rf.out}: the run had finished; nothing to resume")
             return json.loads((rf.out / "summary.json").read_text())
         with run_log(rf.staging):
@@ -421,6 +431,9 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
             fields.maybe_write(scene, 0.0, driver)
         else:
             fields.next_t = t_motion0 + last + fields.interval_s
+            if state.fields_pos0 is not None:
+                fields.pos0 = state.fields_pos0
+        state.fields_pos0 = fields.pos0
     wall_base = state.wall_s_before  # wall time of the earlier calls of a resumed run [s]
     total = sum(p.steps for p in phases)
     for ph in phases:

@@ -73,3 +73,18 @@ def test_a_changed_cache_file_is_caught_and_rebuilt(cache, tmp_path, caplog):
     again = _run(tmp_path / "b")
     assert not again.summary["bed_from_cache"] and "checksum does not match" in caplog.text
     assert again.summary["average_torque_Nmm"] == first.summary["average_torque_Nmm"]
+
+
+def test_another_beds_file_under_this_key_is_caught(cache, tmp_path, caplog):
+    """Seed 2's cached bed copied over seed 1's (a whole, valid file with a matching checksum,
+    the wrong bed): the key inside it is not its name's, so seed 1's bed is built again and the
+    run is seed 1's."""
+    import shutil
+    first = _run(tmp_path / "a")
+    (f1,) = cache.glob("bed-*.npz")
+    _run(tmp_path / "b", ["solver.seed=2"])
+    (f2,) = [p for p in cache.glob("bed-*.npz") if p != f1]
+    shutil.copy(f2, f1)
+    again = _run(tmp_path / "c")
+    assert not again.summary["bed_from_cache"] and "holds another bed" in caplog.text
+    assert again.summary["average_torque_Nmm"] == first.summary["average_torque_Nmm"]

@@ -374,6 +374,8 @@ def test_a_resumed_run_reports_the_same_summary(tmp_path, where):
     from studsim.runner import run as run_case
     extra = ["solver.chunk_steps=468", "record.checkpoint_interval_s=1e-6", "solver.threads=1",
              "protocol.rotation_deg=8"]  # the smoke lowering is 468 steps: its first checkpoint closes it
+    if where == "rotation":  # and the field exports (their displacements from the motion's start positions)
+        extra.append("record.field_interval_s=0.03")
     ref, out = tmp_path / "ref", tmp_path / "r"
     assert main(["run", str(CASES / "infill-rotation"), "--out", str(ref), "--quiet", *smoke_args(extra)]) == 0
     if where == "end-of-lowering":
@@ -395,3 +397,8 @@ def test_a_resumed_run_reports_the_same_summary(tmp_path, where):
     keep = [k for k in a if not any(k.startswith(e) or k.endswith(e) for e in _RUN_ENVIRONMENT)]
     assert a["pinch_max_overlap_fraction"] is not None and a["pinch_max_overlap_fraction"] > 0
     assert {k: b.get(k) for k in keep} == {k: a[k] for k in keep}
+    if where != "rotation":
+        return
+    frames = sorted(p.relative_to(ref) for p in (ref / "fields").rglob("*") if p.is_file())
+    assert len(frames) > 10 and frames == sorted(p.relative_to(out) for p in (out / "fields").rglob("*") if p.is_file())
+    assert [f for f in frames if (ref / f).read_bytes() != (out / f).read_bytes()] == []

@@ -163,6 +163,33 @@ def test_a_users_backup_beside_the_output_is_never_touched(tmp_path, capsys):
     assert _tree(backup) == before and not asides(out)
 
 
+def test_a_folder_with_the_asides_name_is_kept_and_said(tmp_path, capsys):
+    """A folder named as the publish would name the earlier run's move aside (a user's copy of
+    the run under that hidden name, or any folder there): ``--force`` refuses with one line
+    naming it, before any work, and neither it nor the run is changed."""
+    import shutil
+    out = tmp_path / "r"
+    assert run_cli(capsys, out)[0] == 0
+    rid = json.loads((out / ".studsim-run.json").read_text())["run_id"]
+    twin = tmp_path / f".r.studsim-aside-{rid}"
+    shutil.copytree(out, twin)
+    before, run_before = _tree(twin), _tree(out)
+    rc, err = run_cli(capsys, out, "solver.seed=2", flags=("--force",))
+    assert rc == 2 and str(twin) in one_line(err) and "move or remove it" in err
+    assert _tree(twin) == before and _tree(out) == run_before and not (tmp_path / "r.partial").exists()
+
+
+def test_resume_into_a_finished_run_of_another_config_is_refused(tmp_path, capsys):
+    """``--resume`` into a finished run reports that run; asked with another configuration it
+    refuses in one line (the finished figures are not the answer to the config asked)."""
+    out = tmp_path / "r"
+    assert run_cli(capsys, out)[0] == 0
+    before = _tree(out)
+    assert run_cli(capsys, out, flags=("--resume",))[0] == 0
+    rc, err = run_cli(capsys, out, "solver.seed=2", flags=("--resume",))
+    assert rc == 2 and "another configuration" in one_line(err) and _tree(out) == before
+
+
 def test_a_users_lock_file_or_link_is_never_written(tmp_path, capsys):
     victim = tmp_path / "victim.txt"
     victim.write_text("mine\n")
@@ -422,6 +449,7 @@ PROBES = [
     ("solver.seed", "solver.seed=-1", ">= 0"),
     ("studs.facets", "studs.facets=1", "at least 3 sides"),
     ("studs.facets", "studs.facets=2", "at least 3 sides"),
+    ("studs.facets", "studs.facets=100000", "must lie in"),  # was an out-of-memory crash after the settling
     ("materials.infill.restitution", "materials.infill.restitution=0", "must lie in"),
     ("materials.infill.young_Pa", "materials.infill.young_Pa=1e300", "must lie in"),
     ("materials.infill.poisson", "materials.infill.poisson=1e300", "must lie in"),

@@ -62,8 +62,16 @@ RUN_DIRS = {"fields": (".pvd", ".vtu", ".vtp", ".vtm", ".tmp"), "render": (".png
 def crash_point(name: str):
     """Kill the process here (SIGKILL: no clean-up, as ``kill -9``) when ``STUDSIM_CRASH_AT``
     names this point: the tests' kill at an exact instant."""
-    if os.environ.get("STUDSIM_CRASH_AT") == name:
+    at = os.environ.get("STUDSIM_CRASH_AT", "")
+    if at == name:
         os.kill(os.getpid(), signal.SIGKILL)
+    if at.startswith(name + ":"):  # "<point>:<n>": the n-th time the point is reached
+        _CRASH_COUNT[name] = _CRASH_COUNT.get(name, 0) + 1
+        if str(_CRASH_COUNT[name]) == at[len(name) + 1:]:
+            os.kill(os.getpid(), signal.SIGKILL)
+
+
+_CRASH_COUNT: dict[str, int] = {}
 
 
 def staging_of(out: Path) -> Path:
@@ -446,6 +454,12 @@ class RunFolder:
             raise UserError(f"{staging}: no checkpoint to resume from")
         if kind == "run" and (out / "summary.json").is_file() and not self.force:
             raise UserError(f"{out}: holds the outputs of an earlier run; use --force to replace them")
+        rid = _run_id(out) if kind == "run" else None
+        if rid is not None and os.path.lexists(aside_of(out, rid)):
+            # the publish would move the earlier run there: a folder of that name that recover()
+            # left alone is not provably an interrupted publish's, so it is neither replaced nor used
+            raise UserError(f"{aside_of(out, rid)}: a folder has the name the earlier run at {out} is moved aside to "
+                            "while the new one is published; move or remove it, then run again")
         if os.path.lexists(staging):
             shutil.rmtree(staging)
         try:
