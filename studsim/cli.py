@@ -52,6 +52,13 @@ def cmd_geometry(args) -> int:
         raise UserError(f"studsim geometry: key 'studs.layout': {e}") from None
     # a stud file names the outputs by its own name, not the built-in shape it replaces
     design = (f"file-{Path(cfg['studs']['mesh_file']).stem}" if cfg["studs"]["mesh_file"] else cfg["studs"]["shape"])
+    from .io import owned
+    assembly = not args.no_assembly and not (cfg["studs"]["mesh_file"] or cfg["studs"]["layout"])
+    stems = [(f"bracket_{design}", ("msh", "vtu", "stl")), ("box", ("msh", "vtu", "stl"))]
+    if assembly:
+        stems += [(f"assembly_{cfg['studs']['shape']}", ("msh", "vtu")),
+                  (f"assembly_{cfg['studs']['shape']}_contact", ("stl", "vtu"))]
+    owned.claim([out / f"{s}.{x}" for s, xs in stems for x in xs] + [out / f"geometry_{design}.json"])
     written = write_surface(bracket, out / f"bracket_{design}")
     box = builders.box_surface(cfg["bed"]["box_inside_m"], cfg["bed"]["box_wall_height_m"])
     written += write_surface(box, out / "box")
@@ -60,7 +67,7 @@ def cmd_geometry(args) -> int:
             "stud_volumes_mm3": [enclosed_volume(*_part(bracket, k)) * 1e9 for k in range(len(bracket.part_names))
                                  if bracket.part_names[k].startswith("stud_")]}
     # the FEM assembly is the reference bracket's built-in studs (docs/running.md)
-    if not args.no_assembly and not (cfg["studs"]["mesh_file"] or cfg["studs"]["layout"]):
+    if assembly:
         asm = builders.assembly_volume(assembly_spec(cfg))
         written += write_volume(asm, out / f"assembly_{cfg['studs']['shape']}")
         written += write_surface(asm.surface_mesh("contact"), out / f"assembly_{cfg['studs']['shape']}_contact",
@@ -68,6 +75,7 @@ def cmd_geometry(args) -> int:
         info.update(assembly_nodes=int(len(asm.points)), assembly_tets=int(len(asm.tets)),
                     assembly_volume_mm3=asm.region_volume_m3() * 1e9)
     atomic_write_json(out / f"geometry_{design}.json", info)
+    owned.record([*written, out / f"geometry_{design}.json"])
     for p in written:
         print(p)
     return 0
@@ -161,24 +169,32 @@ def cmd_plot(args) -> int:
     import csv
     from .io.plots import shape_table, shapes_figure, timeseries_figure
     from .tables import expand_ensembles
+    from .io import owned
+    from .io.outputs import atomic_path
     runs = expand_ensembles(args.runs)  # an ensemble folder stands for its seeds' runs
     out = Path(args.out)
+    rows, _ = shape_table(runs)
+    files = [out / "timeseries.png"] + ([out / "shapes.png", out / "shapes.csv"] if len(rows) > 1 else [])
+    owned.claim(files)
     out.mkdir(parents=True, exist_ok=True)
     timeseries_figure(runs, args.reference, out / "timeseries.png")
     print(out / "timeseries.png")
-    rows, _ = shape_table(runs)
     if len(rows) > 1:
         shapes_figure(runs, out / "shapes.png")
-        with open(out / "shapes.csv", "w", newline="") as fh:
+        with atomic_path(out / "shapes.csv") as tmp, open(tmp, "w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
         print(out / "shapes.png")
+    owned.record(files)
     return 0
 
 
 def cmd_compare(args) -> int:
+    from .io import owned
     from .studies.ensemble import compare
+    if args.out:
+        owned.claim([Path(args.out)])
     res = compare(args.a, args.b)
     if not res:
         raise UserError(f"{args.a}, {args.b}: no metric in common")
@@ -188,17 +204,24 @@ def cmd_compare(args) -> int:
               f"{v['difference']:+.4g} +- {v['difference_se']:.2g} ({v['relative_percent']:+.1f} %), {verdict} 2 SE, "
               f"Welch p = {v['welch_p']:.3g}")
     if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         atomic_write_json(Path(args.out), res)
+        owned.record([Path(args.out)])
     return 0
 
 
 def cmd_table(args) -> int:
+    from .io import owned
     from .io.outputs import write_csv_rows
     from .tables import format_table, main_columns, run_table
+    if args.out:
+        owned.claim([Path(args.out)])
     t, keys = run_table(args.runs)
     print(format_table(t, main_columns(t, keys)))
     if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         write_csv_rows(Path(args.out), t)
+        owned.record([Path(args.out)])
         print(args.out)
     return 0
 
@@ -278,6 +301,8 @@ def cmd_lab(args) -> int:
         print(f"{args.compare}: average {b['average_torque_Nmm']:.2f} N.mm, maximum {b['maximum_torque_Nmm']:.2f} N.mm; "
               f"Welch t-test p = {t['average']['p']:.3g} (averages), {t['maximum']['p']:.3g} (maxima)")
     out = Path(args.out) if args.out else Path(args.folder)
+    from .io import owned
+    owned.claim([out / "lab_summary.json", out / "lab_torque.png"])
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "lab_summary.json", res)
     import matplotlib
@@ -292,6 +317,7 @@ def cmd_lab(args) -> int:
     ax.legend()
     fig.tight_layout()
     atomic_savefig(fig, out / "lab_torque.png", dpi=120)
+    owned.record([out / "lab_summary.json", out / "lab_torque.png"])
     return 0
 
 

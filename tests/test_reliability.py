@@ -649,3 +649,34 @@ def test_a_run_killed_while_its_bed_settles_resumes_to_the_same_run(tmp_path, mo
               "bed_top_m", "bed_packing_fraction", "packing_fraction", "pinch_max_overlap_fraction"):
         assert a[k] == b[k], k
     assert not staging_of(out).exists()
+
+
+def test_standalone_outputs_never_replace_a_users_file(tmp_path, capsys):
+    """``plot``, ``compare``, ``table`` and ``geometry`` write into the folder or file named:
+    a file there of the same name that studsim did not write (or that changed since it did), a
+    folder where a file goes, or a file where a folder goes, is refused before any work in one
+    line and kept; writing the tool's own outputs again replaces them."""
+    run = tmp_path / "r"
+    assert run_cli(capsys, run)[0] == 0
+    figs = tmp_path / "figs"
+    figs.mkdir()
+    (figs / "timeseries.png").write_text("my figure")
+    rc, err = cli(capsys, "plot", run, "--out", figs)
+    assert rc == 2 and "timeseries.png" in one_line(err) and (figs / "timeseries.png").read_text() == "my figure"
+    (tmp_path / "fig.png").write_text("mine")
+    assert cli(capsys, "plot", run, "--out", tmp_path / "fig.png")[0] == 2
+    own = tmp_path / "own"
+    assert cli(capsys, "plot", run, "--out", own)[0] == 0 and cli(capsys, "plot", run, "--out", own)[0] == 0
+    with open(own / "timeseries.png", "ab") as fh:  # the user edits the tool's figure: now the user's
+        fh.write(b"\0")
+    rc, err = cli(capsys, "plot", run, "--out", own)
+    assert rc == 2 and "changed since" in one_line(err)
+    (tmp_path / "t.csv").write_text("mine")
+    assert cli(capsys, "table", run, "--out", tmp_path / "t.csv")[0] == 2 and (tmp_path / "t.csv").read_text() == "mine"
+    assert cli(capsys, "table", run, "--out", figs)[0] == 2
+    assert cli(capsys, "compare", run, run, "--out", tmp_path / "t.csv")[0] == 2
+    g = tmp_path / "g"
+    g.mkdir()
+    (g / "box.stl").write_text("my box")
+    rc, err = cli(capsys, "geometry", "--shape", "round", "--no-assembly", "--out", g)
+    assert rc == 2 and "box" in one_line(err) and sorted(p.name for p in g.iterdir()) == ["box.stl"]

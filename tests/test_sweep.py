@@ -341,3 +341,22 @@ def test_a_sweep_owns_its_folder_and_holds_it_alone(tmp_path, capsys):
         held.release()
     r = run_sweep(f, out=out, workers=1, progress=False, log=lambda *a: None, limit=0)
     assert r["ran"] == [] and (out / SWEEP_MARKER).is_file() and not (tmp_path / "out.lock").exists()
+
+
+def test_a_users_folder_in_the_archive_is_left_alone(tmp_path, caplog):
+    """A folder in the sweep's archive named like a run but not an archive copy (a summary.json
+    of the user's, no sweep marker): the finished run is not archived over it (a warning says
+    so) and it is not taken as the run's result; a damaged archive copy of the sweep's own is
+    still replaced."""
+    f = _write_sweep(tmp_path / "s", shapes=("round",), seeds=(1, 2))
+    f.write_text(f.read_text().replace('analysis = "shapes"', 'analysis = "shapes"\narchive = "results"'))
+    arch = tmp_path / "s" / "results"
+    (arch / "shape=round__seed1").mkdir(parents=True)
+    (arch / "shape=round__seed1" / "summary.json").write_text('{"mine": 1}')
+    r = run_sweep(f, workers=1, progress=False, log=lambda *a: None)
+    assert (arch / "shape=round__seed1" / "summary.json").read_text() == '{"mine": 1}'
+    assert sorted(p.name for p in (arch / "shape=round__seed1").iterdir()) == ["summary.json"]
+    assert "not an archive copy" in caplog.text and len(r["ran"]) == 2
+    (arch / "shape=round__seed2" / "sweep_run.json").write_text('{"run_id": "shape=rou')  # truncated: its own
+    run_sweep(f, workers=1, progress=False, log=lambda *a: None)
+    assert json.loads((arch / "shape=round__seed2" / "sweep_run.json").read_text())["run_id"] == "shape=round__seed2"

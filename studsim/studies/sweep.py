@@ -387,12 +387,39 @@ def _reuse(run: dict, sw: dict, log=print):
     return None
 
 
-def archive_run(run_dir: Path, dest: Path):
+def _archive_copy_is_ours(dest: Path) -> bool:
+    """Whether the archive folder ``dest`` may be written: absent or empty, or an archive copy
+    (nothing but :data:`ARCHIVED` files, its ``sweep_run.json`` naming the run that folder is
+    named after; a damaged or edited copy of it is still the sweep's to replace)."""
+    if not os.path.lexists(dest):
+        return True
+    if dest.is_symlink() or not dest.is_dir():
+        return False
+    names = {p.name for p in dest.iterdir()}
+    if not names:
+        return True
+    if not names <= set(ARCHIVED) | {f"{n}.tmp" for n in ARCHIVED} or "sweep_run.json" not in names:
+        return False
+    try:
+        return json.loads((dest / "sweep_run.json").read_text()).get("run_id") == dest.name
+    except (OSError, ValueError, AttributeError):
+        return True  # a truncated marker beside only the archive's own files: a damaged copy of its own
+
+
+def archive_run(run_dir: Path, dest: Path) -> bool:
     """Copy a finished run's summary and sweep marker into the sweep's archive folder (atomic
-    writes: a kill leaves the old copy or the new one)."""
+    writes: a kill leaves the old copy or the new one).  A folder there that is not provably an
+    archive copy (a user's folder of that name, a summary.json without its sweep marker) is
+    left as it is, with a warning: returns False."""
+    if not _archive_copy_is_ours(dest):
+        from ..io.log import logger
+        logger.warning(f"{dest}: not an archive copy studsim wrote (files of its own, or no sweep_run.json naming "
+                       f"{dest.name}); left as it is, and the run is not archived there")
+        return False
     dest.mkdir(parents=True, exist_ok=True)
     for name in ARCHIVED:
         atomic_write_text(dest / name, (Path(run_dir) / name).read_text())
+    return True
 
 
 def start_torque_from_timeseries(out_dir: Path):
@@ -475,8 +502,8 @@ def _run_sweep(sw, out, scheduler, workers, threads_per_run, force, progress, li
         row = None if force else finished_row(r, d)
         if row is not None and sw["archive"] is not None and finished_row(r, sw["archive"] / r["run_id"]) is None:
             # the archive's copy is missing, truncated or edited while the run's own folder holds it whole
-            archive_run(d, sw["archive"] / r["run_id"])
-            log(f"{r['run_id']}: archived again from {d} (the archive's copy was missing or damaged)")
+            if archive_run(d, sw["archive"] / r["run_id"]):
+                log(f"{r['run_id']}: archived again from {d} (the archive's copy was missing or damaged)")
         if row is None and not force and sw["archive"] is not None:
             row = finished_row(r, sw["archive"] / r["run_id"])
         if row is None and not force and sw["reuse"]:
