@@ -94,13 +94,27 @@ def test_killed_run_continues_from_its_checkpoint(full_sweep, tmp_path):
         assert row[c] == ref[c], c
 
 
+def test_a_bad_grid_value_is_refused_before_any_run(tmp_path, capsys):
+    f = _write_sweep(tmp_path / "s", shapes=("round", "oval"), seeds=(1, 2))
+    assert main(["sweep", str(f), "--workers", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "shape=oval__seed1" in err and "'oval'" in err and "studs.shape" in err
+    assert "1 more run(s)" in err and not (tmp_path / "s" / "output").exists()
+
+
 def test_failing_run_is_recorded_and_the_others_complete(tmp_path, capsys):
-    f = _write_sweep(tmp_path / "s", shapes=("round", "oval"), seeds=(1,))
+    """A run that fails while it runs (here: its bed settles below the level it is to be
+    struck off at, found only after the settling) is a failed row; the others complete."""
+    f = _write_sweep(tmp_path / "s", shapes=("round",), seeds=(1,))
+    # a loose packing: the preflight's loosest settled top (0.40) is above 21 mm, the settled top is not
+    text = f.read_text().replace('"solver.threads=1"', '"solver.threads=1", "bed.packing_fraction=0.3", '
+                                 '"bed.fill_height_m=0.03"')
+    f.write_text(text + '"bed.level_top_m" = [0.0, 0.021]\n')  # a second key of the [grid] table
     assert main(["sweep", str(f), "--workers", "1", "--quiet"]) == 4  # some runs failed
-    rows = {x["studs.shape"]: x for x in _table(tmp_path / "s" / "output" / "sweep.csv")}
-    assert rows["round"]["status"] == "done" and rows["round"]["error"] == ""
-    assert rows["oval"]["status"] == "failed" and "'oval'" in rows["oval"]["error"] and "studs.shape" in rows["oval"]["error"]
-    assert "failed: shape=oval__seed1" in capsys.readouterr().out
+    rows = {x["bed.level_top_m"]: x for x in _table(tmp_path / "s" / "output" / "sweep.csv")}
+    assert rows["0.0"]["status"] == "done" and rows["0.0"]["error"] == ""
+    assert rows["0.021"]["status"] == "failed" and "bed.level_top_m" in rows["0.021"]["error"]
+    assert "failed: shape=round__level_top_m=0.021__seed1" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("text, match", [

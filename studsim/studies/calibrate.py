@@ -23,6 +23,7 @@ import numpy as np
 from .. import postprocess as pp
 from ..config import load_case
 from ..errors import UserError
+from ..io import owned
 from ..io.outputs import atomic_savefig, atomic_write_json
 from ..runner import run
 
@@ -38,6 +39,7 @@ def calibrate(case, densities, target_avg, target_max=None, seeds=(1,), sets=(),
     if base_cfg["protocol"]["kind"] != "rotation":
         raise UserError(f"{path}: calibration uses the rotation protocol (protocol.kind = \"rotation\")")
     out = Path(out) if out else path.parent / "calibration"
+    owned.claim([out / "calibration.json", out / "calibration.png"])
     runs = []
     for rho in densities:
         for seed in seeds:
@@ -57,6 +59,7 @@ def calibrate(case, densities, target_avg, target_max=None, seeds=(1,), sets=(),
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "calibration.json", res)
     _plot(out, res, mean, densities)
+    owned.record([out / "calibration.json", out / "calibration.png"])
     return res
 
 
@@ -88,6 +91,7 @@ def calibrate_rolling(repose_case, rolling, target_deg=None, seeds=(1,), sets=()
         raise UserError(f"{path}: key 'protocol.kind' = {cfg['protocol']['kind']!r}: the rolling calibration runs "
                         "the funnel test (\"angle-of-repose\")")
     out = Path(out) if out else path.parent / "calibration"
+    owned.claim([out / "rolling.json", out / "rolling.png"])
     runs = []
     for mu in rolling:
         for seed in seeds:
@@ -108,6 +112,7 @@ def calibrate_rolling(repose_case, rolling, target_deg=None, seeds=(1,), sets=()
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "rolling.json", res)
     _plot_rolling(out, res)
+    owned.record([out / "rolling.json", out / "rolling.png"])
     return res
 
 

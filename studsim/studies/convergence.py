@@ -20,6 +20,7 @@ import numpy as np
 
 from ..config import load_case, parse_set
 from ..errors import UserError
+from ..io import owned
 from ..io.outputs import atomic_savefig, atomic_write_text
 from .independence import order_fit
 
@@ -76,6 +77,8 @@ def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=Fals
     key, values = parse_vary(vary)
     cfg0, path = load_case(case, list(sets))
     out = Path(out) if out else path.parent / "convergence"
+    mine = [out / "convergence.csv", out / "convergence.md", out / "convergence.png"]
+    owned.claim(mine)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for v in values:
@@ -177,4 +180,5 @@ def run_study(case: str, vary: str, sets=(), out: Path | None = None, force=Fals
         ax.legend(fontsize=7)
         fig.tight_layout()
         atomic_savefig(fig, out / "convergence.png", dpi=110)
+    owned.record(mine)
     return rows, orders

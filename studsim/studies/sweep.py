@@ -84,6 +84,7 @@ from ..io.progress import Progress
 SWEEP_KEYS = {"description", "base", "seeds", "repeats", "set", "analysis", "grid", "variant", "calibration",
               "independence", "archive", "order", "reuse"}
 ORDERS = ("seed", "listed")
+MAX_SWEEP_RUNS = 10000  # as an ensemble's seeds (studies/ensemble.py)
 ARCHIVED = ("summary.json", "sweep_run.json")  # what the archive keeps of a finished run
 VARIANT_KEYS = {"name", "base", "set"}
 ANALYSES = ("table", "shapes", "calibration", "particle-size", "independence", "grain-size")
@@ -209,6 +210,10 @@ def load_sweep(path: str | Path) -> dict:
             raise UserError(f"{path}: 'reuse' = {x!r}: no sweep file at {f}")
         reuse_files.append(f)
     keys = list(grid)
+    n_runs = len(out_variants) * math.prod(len(grid[k]) for k in keys) * len(seeds)
+    if n_runs > MAX_SWEEP_RUNS:
+        raise UserError(f"{path}: {n_runs} runs ({len(out_variants)} variant(s) x {math.prod(len(grid[k]) for k in keys)} "
+                        f"grid point(s) x {len(seeds)} seed(s)); more than {MAX_SWEEP_RUNS} runs is a typo, not a study")
     runs = []
     for v in out_variants:
         for combo in itertools.product(*[grid[k] for k in keys]):
@@ -221,6 +226,11 @@ def load_sweep(path: str | Path) -> dict:
                 runs.append({"run_id": rid, "variant": v["name"], "base": v["base"], "base_rel": v["base_rel"],
                              "params": params, "seed": seed, "sets": sets})
     ids = [r["run_id"] for r in runs]
+    for rid in ids:
+        # each run is a folder under runs/ and the archive: one plain name, never a path out of them
+        if "/" in rid or "\\" in rid or "\0" in rid or rid.startswith("."):
+            raise UserError(f"{path}: run name {rid!r} (from a variant name or grid value) is not a plain folder name: "
+                            "no '/', '\\' or leading '.'")
     if len(set(ids)) != len(ids):
         raise UserError(f"{path}: two runs get the same name; give the grid values distinct short forms")
     return {"path": path, "description": data.get("description", ""), "analysis": analysis, "grid_keys": keys,
@@ -448,6 +458,7 @@ def run_sweep(sweep_file, out=None, scheduler=None, workers=None, threads_per_ru
     sw = load_sweep(sweep_file)
     out = Path(os.path.abspath(out)) if out else sw["path"].parent / "output"
     from ..io.rundir import RunLock
+    check_configs(sw)
     claim_sweep_folder(out, sw["path"])
     lock = RunLock(out).acquire()  # one sweep at a time per folder (a second is refused, naming the first)
     try:
@@ -494,6 +505,24 @@ def claim_sweep_folder(out: Path, sweep_path: Path):
                              "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
 
 
+def check_configs(sw):
+    """Every run's configuration, checked before the sweep takes its folder: a bad override (a
+    grid value, a variant's ``set``) is bad input, refused in one line naming the run, the key
+    and the value, before any run starts.  (A run that fails while it runs is recorded in
+    ``sweep.csv`` and the others go on.)"""
+    first, n_bad = None, 0
+    for r in sw["runs"]:
+        try:
+            load_case(r["base"], r["sets"])
+        except UserError as e:
+            n_bad += 1
+            first = first or (r, e)
+    if first is not None:
+        r, e = first
+        raise UserError(f"{sw['path']}: run {r['run_id']}: {e}"
+                        + (f" ({n_bad - 1} more run(s) refused likewise)" if n_bad > 1 else "") + "; no run was started")
+
+
 def _run_sweep(sw, out, scheduler, workers, threads_per_run, force, progress, limit, log) -> dict:
     rows = {}
     todo = []
@@ -510,12 +539,6 @@ def _run_sweep(sw, out, scheduler, workers, threads_per_run, force, progress, li
             row = _reuse(r, sw, log)
         if row is not None:
             rows[r["run_id"]] = row
-            continue
-        try:  # a bad override fails here, before any task: recorded, the others go on
-            load_case(r["base"], r["sets"])
-        except UserError as e:
-            rows[r["run_id"]] = {**_row_head(r), "status": "failed",
-                                 "error": f"UserError: {sw['path']}: run {r['run_id']}: {e}"[:500], "task_s": 0.0}
             continue
         todo.append(r)
     # seed by seed: every configuration at the first seed, then at the next, so that a sweep
