@@ -50,7 +50,7 @@ def run_rows(sweep_out: Path) -> list[dict]:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("sweep_out", type=Path)
-    from studsim.studies.sweep import JAM_THRESHOLD_NMM
+    from studsim.studies.shapes import JAM_THRESHOLD_NMM
     ap.add_argument("--threshold-Nmm", type=float, default=JAM_THRESHOLD_NMM,
                     help="a run whose |torque| at the start of the rotation is above this counts as jammed")
     a = ap.parse_args(argv)

@@ -12,12 +12,12 @@ of radius ``ring_radius`` about the z axis, at 90, 210 and 330 degrees from +x
 """
 from __future__ import annotations
 
-import contextlib
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from .gmsh_tools import gmsh_session, node_table, surface_triangles  # noqa: F401 (gmsh_session: API)
 from .mesh import SurfaceMesh, VolumeMesh, compact, merge, orient_outward, tet_volumes
 from .studs import HEIGHT_M, stud_dims
 
@@ -36,36 +36,6 @@ BOX_WALL_HEIGHT_M = 50e-3
 #: Deformable assembly defaults [m]: sole plate 70 x 70 x 4 mm, foot proxy 20 mm thick.
 SOLE_SIZE_M = (70e-3, 70e-3, 4e-3)
 FOOT_THICKNESS_M = 20e-3
-
-
-@contextlib.contextmanager
-def gmsh_session(verbose: bool = False):
-    """Initialise gmsh quietly (no signal handlers, so it works off the main thread too).
-
-    gmsh's initialise resets the process's SIGINT and SIGTERM actions to the default at the C
-    level (Python's record of its handlers is left as it was), so a Ctrl-C or a SIGTERM after
-    the first mesh would kill the process without its handlers; the handlers are put back."""
-    import signal
-    import threading
-
-    import gmsh
-    if gmsh.isInitialized():
-        gmsh.finalize()
-    main = threading.current_thread() is threading.main_thread()
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
-    gmsh.initialize(interruptible=False)
-    for sig, handler in saved.items():
-        if handler is not None:
-            signal.signal(sig, handler)
-    try:
-        gmsh.option.setNumber("General.Terminal", 1 if verbose else 0)
-        gmsh.option.setNumber("General.Verbosity", 2)
-        gmsh.option.setNumber("General.NumThreads", 1)
-        gmsh.option.setNumber("Mesh.RandomSeed", 1)
-        gmsh.model.add("studsim")
-        yield gmsh
-    finally:
-        gmsh.finalize()
 
 
 def stud_positions(ring_radius_m: float = DEFAULT_RING_RADIUS_M,
@@ -182,25 +152,6 @@ def _mesh_options(gmsh, mesh_size_m: float, curvature_points: int = 40):
     gmsh.option.setNumber("Mesh.Algorithm", 6)
 
 
-def _node_table(gmsh):
-    tags, coords, _ = gmsh.model.mesh.getNodes()
-    pts = coords.reshape(-1, 3)
-    lut = np.full(int(tags.max()) + 1, -1, dtype=np.int64)
-    lut[tags.astype(np.int64)] = np.arange(len(tags))
-    return pts, lut
-
-
-def _surface_triangles(gmsh, surf_tags, lut) -> np.ndarray:
-    out = []
-    for s in surf_tags:
-        types, _, nodes = gmsh.model.mesh.getElements(2, s)
-        for t, nd in zip(types, nodes):
-            if t != 2:
-                raise RuntimeError(f"unexpected element type {t} on surface {s} (want linear triangles)")
-            out.append(lut[nd.astype(np.int64)].reshape(-1, 3))
-    return np.vstack(out) if out else np.zeros((0, 3), dtype=np.int64)
-
-
 def _volume_boundary(gmsh, vol_tag) -> list[int]:
     return [abs(t) for (_, t) in gmsh.model.getBoundary([(3, vol_tag)], oriented=False)]
 
@@ -215,8 +166,8 @@ def stud_surface(shape: str, mesh_size_m: float = 1.5e-3, turn_deg: float = 0.0,
         gmsh.model.addPhysicalGroup(3, [v], name=f"stud_{shape}")
         _mesh_options(gmsh, mesh_size_m, curvature_points)
         gmsh.model.mesh.generate(2)
-        pts, lut = _node_table(gmsh)
-        tris = _surface_triangles(gmsh, _volume_boundary(gmsh, v), lut)
+        pts, lut = node_table(gmsh)
+        tris = surface_triangles(gmsh, _volume_boundary(gmsh, v), lut)
     m = compact(pts, tris)
     m.triangles = orient_outward(m.points, m.triangles)
     return m
@@ -338,8 +289,8 @@ def plate_surface(radius_m=PLATE_RADIUS_M, thickness_m=PLATE_THICKNESS_M, z_bott
         occ.synchronize()
         _mesh_options(gmsh, mesh_size_m, curvature_points=36)
         gmsh.model.mesh.generate(2)
-        pts, lut = _node_table(gmsh)
-        tris = _surface_triangles(gmsh, _volume_boundary(gmsh, v), lut)
+        pts, lut = node_table(gmsh)
+        tris = surface_triangles(gmsh, _volume_boundary(gmsh, v), lut)
     m = compact(pts, tris)
     m.triangles = orient_outward(m.points, m.triangles)
     return m
@@ -368,9 +319,9 @@ def box_surface(inside_m: float = BOX_INSIDE_M, wall_height_m: float = BOX_WALL_
         occ.synchronize()
         _mesh_options(gmsh, mesh_size_m)
         gmsh.model.mesh.generate(2)
-        pts, lut = _node_table(gmsh)
+        pts, lut = node_table(gmsh)
         surfaces = [floor] + walls
-        meshes = [compact(pts, _surface_triangles(gmsh, [s], lut)) for s in surfaces]
+        meshes = [compact(pts, surface_triangles(gmsh, [s], lut)) for s in surfaces]
     out = []
     for k, m in enumerate(meshes):
         n = np.cross(m.points[m.triangles[:, 1]] - m.points[m.triangles[:, 0]],
@@ -474,7 +425,7 @@ def assembly_volume(spec: AssemblySpec | None = None, **kw) -> VolumeMesh:
             gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
         gmsh.model.mesh.generate(3)
         gmsh.model.mesh.optimize("Netgen")
-        pts, lut = _node_table(gmsh)
+        pts, lut = node_table(gmsh)
         tets, region = [], []
         for v in all_vols:
             types, _, nodes = gmsh.model.mesh.getElements(3, v)
@@ -486,10 +437,10 @@ def assembly_volume(spec: AssemblySpec | None = None, **kw) -> VolumeMesh:
                 region.append(np.full(len(tt), region_of_vol[v]))
         tets = np.vstack(tets)
         region = np.concatenate(region)
-        surfaces = {"foot_top": _surface_triangles(gmsh, foot_top, lut),
-                    "contact": _surface_triangles(gmsh, contact, lut)}
+        surfaces = {"foot_top": surface_triangles(gmsh, foot_top, lut),
+                    "contact": surface_triangles(gmsh, contact, lut)}
         for k in range(3):
-            surfaces[f"stud_{k}"] = _surface_triangles(gmsh, stud_faces[k], lut)
+            surfaces[f"stud_{k}"] = surface_triangles(gmsh, stud_faces[k], lut)
     # drop nodes not used by tets (gmsh keeps geometry-vertex nodes of all entities)
     used, inv = np.unique(tets.ravel(), return_inverse=True)
     remap = np.full(len(pts), -1, dtype=np.int64)

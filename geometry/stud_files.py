@@ -53,7 +53,7 @@ def read_surface(path: Path, mesh_size_m: float = 1.0e-3) -> tuple[np.ndarray, n
             raise StudFileError(f"{path.name}: holds no triangles")
         return np.asarray(m.points[:, :3], float), np.vstack(tris).astype(np.int64)
     if suffix in OCC_SUFFIXES:
-        from .builders import _node_table, _surface_triangles, gmsh_session
+        from .gmsh_tools import gmsh_session, node_table, surface_triangles
         with gmsh_session() as gmsh:
             try:
                 gmsh.model.occ.importShapes(str(path))
@@ -67,9 +67,9 @@ def read_surface(path: Path, mesh_size_m: float = 1.0e-3) -> tuple[np.ndarray, n
             gmsh.option.setNumber("Mesh.MeshSizeMin", mesh_size_m / 4)
             gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 32)
             gmsh.model.mesh.generate(2)
-            pts, lut = _node_table(gmsh)
+            pts, lut = node_table(gmsh)
             surf = gmsh.model.getBoundary(vols, oriented=False, combined=True)
-            tris = _surface_triangles(gmsh, [abs(tag) for _, tag in surf], lut)
+            tris = surface_triangles(gmsh, [abs(tag) for _, tag in surf], lut)
         if not len(tris):
             raise StudFileError(f"{path.name}: gmsh made no surface triangles")
         return pts, np.asarray(tris, dtype=np.int64)

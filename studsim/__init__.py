@@ -11,13 +11,7 @@ outputs (:mod:`studsim.io`).  The physics lives in the libraries beside it:
     >>> r = studsim.run("cases/infill-rotation", overrides={"solver.seed": 2}, out="runs/seed2")
     >>> r.summary["average_torque_Nmm"], r.table()["torque_z_Nmm"]
 """
-from importlib.metadata import PackageNotFoundError
-from importlib.metadata import version as _version
-
-try:
-    __version__ = _version("studsim")
-except PackageNotFoundError:  # running from a source tree without install
-    __version__ = "0.0.0+src"
+from .version import __version__  # noqa: F401
 
 
 def run(case, overrides=None, out=None, **kw):

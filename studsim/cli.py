@@ -362,7 +362,7 @@ def cmd_config(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from geometry.studs import SHAPES
-    from . import __version__
+    from .version import __version__
     p = argparse.ArgumentParser(prog="studsim", description="Football studs in artificial turf: DEM-FEM pipeline.",
                                 epilog="example: studsim run cases/infill-rotation --force   "
                                        "(studsim COMMAND -h for each command)")

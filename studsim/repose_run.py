@@ -25,7 +25,7 @@ from dem.packing import random_positions, run_until
 from dem.scene import Scene
 from geometry.builders import floor_surface, funnel_surface
 
-from . import __version__
+from .version import __version__
 from .config import to_toml
 from .io.outputs import (atomic_savefig, atomic_write_json, atomic_write_text, git_commit,
                          write_csv)

@@ -28,7 +28,7 @@ import numpy as np
 from coupling.driver import KinematicDriver
 from dem.scene import STATE_FORMAT, Scene, StateError
 
-from . import __version__
+from .version import __version__
 from . import postprocess as pp
 from .config import to_toml
 from .errors import CheckpointDamaged, UserError

@@ -110,3 +110,79 @@ def test_calibrating_a_coupled_case_runs_the_coupled_scheme(tmp_path):
         assert s["coupling"]["scheme"] == "explicit" and s["coupling"]["coupling_steps"] > 0
         assert (r / "coupling.csv").is_file()
     assert json.loads((tmp_path / "calibration.json").read_text())["density_to_use_kg_m3"] > 0
+
+
+def _module_graph():
+    """{module: the modules of the five packages it imports} (every import, a function's own
+    included; ``from . import x`` names the module x when there is one)."""
+    mods = {}
+    for pkg in PACKAGES:
+        for p in (ROOT / pkg).rglob("*.py"):
+            parts = list(p.relative_to(ROOT).with_suffix("").parts)
+            mods[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = p
+
+    def known(name):
+        while name and name not in mods:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph = {}
+    for m, p in mods.items():
+        base = m.split(".") if p.name == "__init__.py" else m.split(".")[:-1]
+        edges = set()
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.Import):
+                edges |= {known(a.name) for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                src = ".".join(base[:len(base) - node.level + 1] + ([node.module] if node.module else [])) \
+                    if node.level else (node.module or "")
+                edges |= {f"{src}.{a.name}" if f"{src}.{a.name}" in mods else known(src) for a in node.names}
+        graph[m] = edges - {None, m}
+    return graph
+
+
+def test_no_module_imports_one_that_imports_it_back():
+    """No import circles, direct or through others (Tarjan's strongly connected components of
+    the module graph): a pair that needs each other's helpers shares them from a third module."""
+    graph = _module_graph()
+    index, low, stack, on, circles = {}, {}, [], set(), []
+
+    def visit(v, counter=[0]):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                circles.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    assert len(graph) > 50 and not circles, circles
+
+
+def test_the_cycle_check_sees_a_circle(tmp_path, monkeypatch):
+    """The check itself: two modules importing each other (inside a function, too) are found."""
+    import sys
+    for name, other in (("a", "b"), ("b", "a")):
+        (tmp_path / "geometry").mkdir(exist_ok=True)
+        (tmp_path / "geometry" / f"{name}.py").write_text(f"def f():\n    from . import {other}\n")
+    for pkg in PACKAGES[1:]:
+        (tmp_path / pkg).mkdir(exist_ok=True)
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
+    g = _module_graph()
+    assert g["geometry.a"] == {"geometry.b"} and g["geometry.b"] == {"geometry.a"}

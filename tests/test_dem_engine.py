@@ -458,8 +458,8 @@ def test_the_compile_ahead_helper_compiles_the_signatures_a_run_calls(fibres):
     """The helper (dem.precompile) compiles its kernels for a tiny scene's argument types; a
     first run gains only if those are the types advance calls the kernels with on any scene
     of that kind, so the tiny scene, run a step, must have compiled exactly those."""
-    from dem import engine, precompile
-    sc = precompile.tiny_scene(fibres)
+    from dem import engine, precompile, precompile_helper
+    sc = precompile_helper.tiny_scene(fibres)
     sigs = sc.phase_signatures()
     sc.run(2)
     ahead, own = precompile.SPLIT[fibres]
@@ -485,7 +485,7 @@ def test_the_compile_ahead_helper_compiles_the_signatures_a_run_calls(fibres):
 
 
 def test_the_compile_ahead_helper_starts_only_on_a_cold_cache(monkeypatch):
-    from dem import precompile
+    from dem import precompile, precompile_helper
     monkeypatch.setenv("STUDSIM_COMPILE_AHEAD", "0")
     assert not precompile.start() and not precompile.helper_running()
     monkeypatch.setenv("STUDSIM_COMPILE_AHEAD", "1")
@@ -493,5 +493,5 @@ def test_the_compile_ahead_helper_starts_only_on_a_cold_cache(monkeypatch):
     assert not precompile.start() and not precompile.helper_running()
     # a warm cache: a scene that has run finds its kernels there
     monkeypatch.undo()
-    precompile.tiny_scene().run(1)
+    precompile_helper.tiny_scene().run(1)
     assert precompile.cache_is_cold() is False

@@ -159,7 +159,7 @@ def _shape_runs(variant, kind, means, spread=0.05, seeds=3):
 def test_thesis_checks_of_the_shape_study(tmp_path):
     """Each finding of the thesis is confirmed by seed means that say it, and refused by
     ones that do not; 'beyond 2 SE' needs separations above the seeds' noise."""
-    from studsim.studies.sweep import shapes_analysis
+    from studsim.studies.shapes import shapes_analysis
     # the thesis's picture: round, hex lowest; square highest; cross 15 below square; bladed
     # +60 %, wedge +50 % force; round least force
     rot = {"round": 100, "hex": 104, "wedge": 110, "bladed": 112, "cross": 107, "square": 122}
@@ -191,7 +191,7 @@ def test_shapes_are_also_compared_seed_by_seed(tmp_path):
     """Where every shape runs on the same seeds (the same beds), the difference to round is
     also paired: a bed effect shared by all shapes at a seed cancels from the paired standard
     error but not from Welch's."""
-    from studsim.studies.sweep import shapes_analysis
+    from studsim.studies.shapes import shapes_analysis
     bed = {1: -30.0, 2: 0.0, 3: 30.0, 4: -10.0, 5: 10.0}   # what each seed's bed adds to every shape
     noise = {1: 0.5, 2: -0.5, 3: 0.0, 4: 0.3, 5: -0.3}
     rows = [{"variant": "rotation", "kind": "rotation", "shape": shape, "seed": k,
@@ -210,7 +210,7 @@ def test_unjammed_rotations_are_checked_apart(tmp_path):
     """Rotations that start with more than 200 N·mm on the studs (a lowering jam) are left
     out of the ``rotation-unjammed`` variant, on which the torque checks are made again: a
     jammed round seed hides the thesis's 'round and hex lowest' from the plain means only."""
-    from studsim.studies.sweep import shapes_analysis
+    from studsim.studies.shapes import shapes_analysis
     rows = _shape_runs("rotation", "rotation", {"round": 100, "hex": 102, "square": 115, "wedge": 125}, spread=0.02,
                        seeds=5)
     for r in rows:
@@ -234,7 +234,7 @@ def test_unjammed_rotations_are_checked_apart(tmp_path):
 def test_shape_table_median_is_not_moved_by_one_jammed_run(tmp_path):
     """One seed in five that jams (5x the torque) moves the mean by 80 %, the median not at all;
     the checks file tabulates both."""
-    from studsim.studies.sweep import shapes_analysis
+    from studsim.studies.shapes import shapes_analysis
     rows = _shape_runs("rotation", "rotation", {"round": 100, "square": 120}, spread=0.02, seeds=5)
     jam = next(r for r in rows if r["shape"] == "square" and r["seed"] == 5)
     jam["average_torque_Nmm"] *= 5

@@ -42,7 +42,7 @@ import time
 import uuid
 from pathlib import Path
 
-from .. import __version__
+from ..version import __version__
 from ..errors import UserError
 
 #: the file that makes a folder a studsim run's own

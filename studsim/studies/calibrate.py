@@ -271,3 +271,37 @@ def _plot(out, res, mean, densities):
     ax.legend(fontsize=7)
     fig.tight_layout()
     atomic_savefig(fig, out / "calibration.png", dpi=120)
+
+
+# ------------------------------------------------------------------ as a sweep's analysis
+RESULT_KEY = "calibration"
+SWEEP_TABLE = "calibration"  # the sweep file's [calibration] table, checked by check_sweep
+
+
+def check_sweep(path, data: dict, grid: dict) -> dict:
+    """A calibration sweep's requirements: the targets, and a grid over two densities."""
+    cal = data.get("calibration", {})
+    if "target_average_torque_Nmm" not in cal:
+        raise UserError(f"{path}: analysis = \"calibration\" needs calibration.target_average_torque_Nmm")
+    dens = grid.get("materials.infill.density_kg_m3")
+    if not dens or len(dens) != 2:
+        raise UserError(f"{path}: analysis = \"calibration\" needs grid.\"materials.infill.density_kg_m3\" "
+                        f"with two densities, got {dens!r}")
+    return cal
+
+
+def analyse_sweep(sw, rows, out: Path) -> dict:
+    """A sweep's calibration (``analysis = "calibration"``): the two-density fit of the seed means
+    (as :func:`calibrate`, each run a task of the sweep)."""
+    key = "materials.infill.density_kg_m3"
+    densities = [float(x) for x in dict.fromkeys(r[key] for r in rows)]
+    runs = [{"density_kg_m3": float(r[key]), "seed": r["seed"], "average_torque_Nmm": r["average_torque_Nmm"],
+             "maximum_torque_Nmm": r["maximum_torque_Nmm"]} for r in rows]
+    if len(densities) != 2:
+        raise ValueError(f"calibration needs runs at two densities, have {densities}")
+    cal = sw["calibration"]
+    res, mean = calibration_from_runs(runs, densities, float(cal["target_average_torque_Nmm"]),
+                                      cal.get("target_maximum_torque_Nmm"))
+    res["case"] = sw["variants"][0]["base"]
+    _plot(out, res, mean, densities)
+    return res

@@ -206,7 +206,7 @@ def _figure(ens: Ensemble, key: str, path: Path):
         ax.plot(x, st["values"], "o", color="C0", zorder=3, label=f"{len(ens.seeds)} seeds")
         start = ens.stats.get("start_torque_Nmm")
         if start is not None:  # the seeds whose lowering left a jam (it sets their maximum)
-            from .sweep import JAM_THRESHOLD_NMM
+            from .shapes import JAM_THRESHOLD_NMM
             for xi, (v, t0) in enumerate(zip(st["values"], start["values"])):
                 if t0 is not None and np.isfinite(t0) and abs(t0) > JAM_THRESHOLD_NMM and np.isfinite(v):
                     ax.annotate(f"jammed start\n({t0:+.0f} N mm)", (xi, v), xytext=(6, -4),

@@ -10,7 +10,7 @@ each run's row carries its grain set's mass-median diameter ``grain_d50_mm`` (fr
   statistically isotropic bed, the start torque's expected value is zero, so its RMS is the
   size of what the lowering leaves on the studs), the lowering's final force;
 - the fraction of runs that start jammed (|start torque| above
-  :data:`studsim.studies.sweep.JAM_THRESHOLD_NMM`, the stud-shape study's threshold), with
+  :data:`studsim.studies.shapes.JAM_THRESHOLD_NMM`, the stud-shape study's threshold), with
   its binomial standard error;
 - the pinch measure: the largest sphere-stud overlap at the end of the lowering as a
   fraction of that sphere's radius (``pinch_max_overlap_fraction``), its mean, and the
@@ -123,7 +123,7 @@ def finest_two_agree(groups: dict, key: str):
 
 def analyse(rows: list[dict], out: Path) -> dict:
     from dem.grains import TABLE_3_1
-    from .sweep import JAM_THRESHOLD_NMM
+    from .shapes import JAM_THRESHOLD_NMM
     variants = list(dict.fromkeys(r["variant"] for r in rows))
     groups = {v: group([r for r in rows if r["variant"] == v], JAM_THRESHOLD_NMM) for v in variants}
     d_real = TABLE_3_1.d50_m * 1e3
@@ -235,3 +235,10 @@ def _plot(out: Path, res: dict):
     fig.suptitle("Grain-size study: mean ± SE over the seeds of each grain set")
     fig.tight_layout()
     atomic_savefig(fig, out / "grain_size.png", dpi=110)
+
+
+RESULT_KEY = "grain_size"  # as a sweep's analysis (studsim.studies.sweep.ANALYSES)
+
+
+def analyse_sweep(sw, rows, out: Path) -> dict:
+    return analyse(rows, out)

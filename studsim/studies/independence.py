@@ -354,3 +354,16 @@ def _plot(out: Path, variant: str, key: str, ref, tol: float, table: list, metri
 def _short(v) -> str:
     """A grid value as a title shows it (numbers in their shortest form)."""
     return f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
+
+
+# ------------------------------------------------------------------ as a sweep's analysis
+RESULT_KEY = "independence"
+SWEEP_TABLE = "independence"  # the sweep file's [independence] table
+
+
+def check_sweep(path, data: dict, grid: dict) -> dict:
+    return settings(path, data.get("independence", {}), grid)
+
+
+def analyse_sweep(sw, rows, out: Path) -> dict:
+    return analyse(rows, sw["independence"], out)

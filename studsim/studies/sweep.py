@@ -74,20 +74,26 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
-
 from ..config import load_case, read_toml, toml_value
 from ..errors import UserError
-from ..io.outputs import atomic_savefig, atomic_write_json, atomic_write_text
+from ..io.outputs import atomic_write_json, atomic_write_text
 from ..io.progress import Progress
+from .rows import mean_std, metric_key
 
-SWEEP_KEYS = {"description", "base", "seeds", "repeats", "set", "analysis", "grid", "variant", "calibration",
-              "independence", "archive", "order", "reuse"}
+#: a sweep file's ``analysis`` -> the module that analyses its runs (None: the generic table).
+#: Each such module has ``analyse_sweep(sw, rows, out) -> dict`` and ``RESULT_KEY`` (its place in
+#: sweep.json's ``analysis``); optionally ``check_sweep(path, data, grid)`` (its requirements of
+#: the sweep file, checked on loading; what it returns is kept as ``sw[SWEEP_TABLE]``) and
+#: ``SWEEP_TABLE`` (the name of its own table in the sweep file).  A new study registers here;
+#: the machinery below knows no study by name.
+ANALYSES = {"table": None, "shapes": ".shapes", "calibration": ".calibrate", "particle-size": ".particle_size",
+            "independence": ".independence", "grain-size": ".grain_size"}
+SWEEP_KEYS = {"description", "base", "seeds", "repeats", "set", "analysis", "grid", "variant", "archive", "order",
+              "reuse"}
 ORDERS = ("seed", "listed")
 MAX_SWEEP_RUNS = 10000  # as an ensemble's seeds (studies/ensemble.py)
 ARCHIVED = ("summary.json", "sweep_run.json")  # what the archive keeps of a finished run
 VARIANT_KEYS = {"name", "base", "set"}
-ANALYSES = ("table", "shapes", "calibration", "particle-size", "independence", "grain-size")
 METRICS = ("kind", "shape", "push_direction", "average_torque_Nmm", "maximum_torque_Nmm", "average_force_N",
            "maximum_force_N", "average_until_s", "time_of_maximum_s", "start_torque_Nmm", "initial_slope_Nmm_per_s",
            "descending_slope_Nmm_per_s", "angle_of_maximum_deg", "initial_slope_Nmm_per_deg",
@@ -105,6 +111,19 @@ COUPLED_METRICS = {"max_tip_deflection_mm": "max_tip_deflection_mm",
                    "fallbacks": "coupling_fallbacks", "implicit_steps": "coupling_implicit_steps"}
 
 # ------------------------------------------------------------------ the sweep file
+def analysis_module(name: str):
+    """The module of analysis ``name`` (:data:`ANALYSES`), or None for the generic table."""
+    import importlib
+    mod = ANALYSES[name]
+    return None if mod is None else importlib.import_module(mod, __package__)
+
+
+def _sweep_tables() -> set:
+    """The study tables a sweep file may hold (each analysis module's ``SWEEP_TABLE``)."""
+    return {getattr(analysis_module(a), "SWEEP_TABLE") for a in ANALYSES
+            if ANALYSES[a] is not None and hasattr(analysis_module(a), "SWEEP_TABLE")}
+
+
 def _sets(src, key, v):
     if v is None:
         return []
@@ -122,8 +141,8 @@ def load_sweep(path: str | Path) -> dict:
         path = path / "sweep.toml"
     data = read_toml(path, "sweep file")
     for k in data:
-        if k not in SWEEP_KEYS:
-            raise UserError(f"{path}: unknown key '{k}' (known: {', '.join(sorted(SWEEP_KEYS))})")
+        if k not in SWEEP_KEYS | _sweep_tables():
+            raise UserError(f"{path}: unknown key '{k}' (known: {', '.join(sorted(SWEEP_KEYS | _sweep_tables()))})")
     analysis = data.get("analysis", "table")
     if analysis not in ANALYSES:
         raise UserError(f"{path}: 'analysis' = {analysis!r}: expected one of {', '.join(ANALYSES)}")
@@ -173,20 +192,12 @@ def load_sweep(path: str | Path) -> dict:
             raise UserError(f"{path}: 'base' = {b!r}: no case.toml at {bpath}")
         out_variants.append({"name": name, "base": str(bpath), "base_rel": os.path.relpath(bpath, path.parent),
                              "set": _sets(path, f"variant[{i}].set", v.get("set"))})
-    cal = data.get("calibration", {})
-    if analysis == "calibration":
-        if "target_average_torque_Nmm" not in cal:
-            raise UserError(f"{path}: analysis = \"calibration\" needs calibration.target_average_torque_Nmm")
-        dens = grid.get("materials.infill.density_kg_m3")
-        if not dens or len(dens) != 2:
-            raise UserError(f"{path}: analysis = \"calibration\" needs grid.\"materials.infill.density_kg_m3\" "
-                            f"with two densities, got {dens!r}")
-    if analysis == "particle-size" and "bed.radius_m" not in grid:
-        raise UserError(f"{path}: analysis = \"particle-size\" needs grid.\"bed.radius_m\"")
-    indep = None
-    if analysis == "independence":
-        from .independence import settings
-        indep = settings(path, data.get("independence", {}), grid)
+    mod = analysis_module(analysis)
+    study = {}  # what the analysis's own check of the sweep file keeps (its table's settings)
+    if mod is not None and hasattr(mod, "check_sweep"):
+        kept = mod.check_sweep(path, data, grid)
+        if hasattr(mod, "SWEEP_TABLE"):
+            study[mod.SWEEP_TABLE] = kept
     order = data.get("order", "seed")
     if order not in ORDERS:
         raise UserError(f"{path}: 'order' = {order!r}: expected one of {', '.join(ORDERS)}")
@@ -234,7 +245,7 @@ def load_sweep(path: str | Path) -> dict:
     if len(set(ids)) != len(ids):
         raise UserError(f"{path}: two runs get the same name; give the grid values distinct short forms")
     return {"path": path, "description": data.get("description", ""), "analysis": analysis, "grid_keys": keys,
-            "seeds": seeds, "variants": out_variants, "runs": runs, "calibration": cal, "independence": indep,
+            "seeds": seeds, "variants": out_variants, "runs": runs, **study,
             "archive": archive, "order": order, "reuse": reuse_files}
 
 
@@ -649,41 +660,20 @@ def _csv(v):
 
 
 # ------------------------------------------------------------------ analyses
-def _metric_key(rows):
-    kinds = {r.get("kind") for r in rows}
-    return "torque_Nmm" if kinds <= {"rotation"} else "force_N"
-
-
 def analyse(sw, rows, out: Path) -> dict:
     ok = [r for r in rows if r["status"] == "done"]
     res = {"runs": len(rows), "done": len(ok), "failed": len(rows) - len(ok)}
     if not ok:
         return res
     try:
-        if sw["analysis"] == "shapes":
-            res["shapes"] = shapes_analysis(ok, out)
-        elif sw["analysis"] == "calibration":
-            res["calibration"] = calibration_analysis(sw, ok, out)
-        elif sw["analysis"] == "particle-size":
-            res["particle_size"] = particle_size_analysis(ok, out)
-        elif sw["analysis"] == "independence":
-            from .independence import analyse as independence
-            res["independence"] = independence(ok, sw["independence"], out)
-        elif sw["analysis"] == "grain-size":
-            from .grain_size import analyse as grain_size
-            res["grain_size"] = grain_size(ok, out)
-        else:
+        mod = analysis_module(sw["analysis"])
+        if mod is None:
             res["groups"] = group_table(sw, ok)
+        else:
+            res[mod.RESULT_KEY] = mod.analyse_sweep(sw, ok, out)
     except (ValueError, ZeroDivisionError, KeyError) as e:  # too few runs yet for the analysis
         res["note"] = f"analysis incomplete: {type(e).__name__}: {e}"
     return res
-
-
-def _stats(vals):
-    a = np.array([v for v in vals if v is not None and np.isfinite(v)], float)
-    if not len(a):
-        return {"mean": None, "std": None, "n": 0}
-    return {"mean": float(a.mean()), "std": float(a.std(ddof=1)) if len(a) > 1 else 0.0, "n": int(len(a))}
 
 
 def group_table(sw, rows):
@@ -694,240 +684,11 @@ def group_table(sw, rows):
         groups.setdefault(key, []).append(r)
     out = []
     for key, rs in groups.items():
-        mk = _metric_key(rs)
+        mk = metric_key(rs)
         g = {"variant": key[0], **{k: rs[0].get(k) for k in sw["grid_keys"]}, "n": len(rs)}
         for m in ("average", "maximum"):
-            st = _stats([r.get(f"{m}_{mk}") for r in rs])
+            st = mean_std([r.get(f"{m}_{mk}") for r in rs])
             g[f"{m}_{mk}_mean"], g[f"{m}_{mk}_std"] = st["mean"], st["std"]
-        g["wall_time_s_mean"] = _stats([r.get("wall_time_s") for r in rs])["mean"]
+        g["wall_time_s_mean"] = mean_std([r.get("wall_time_s") for r in rs])["mean"]
         out.append(g)
     return out
-
-
-JAM_THRESHOLD_NMM = 200.0
-UNJAMMED = "rotation-unjammed"
-
-
-def shapes_analysis(rows, out: Path):
-    """Per variant: mean and std by shape, percent to round, ranking, the spread across
-    shapes; a bar chart each (``shapes_<variant>.png``).  When every rotation run has its
-    ``start_torque_Nmm``, also the variant ``rotation-unjammed``: the rotations that start
-    with at most ``JAM_THRESHOLD_NMM`` on the studs (the thesis's torque checks are made
-    on both)."""
-    from ..io.plots import shape_rows, shapes_plot
-    res = {}
-    groups = {v: [r for r in rows if r["variant"] == v] for v in dict.fromkeys(r["variant"] for r in rows)}
-    rot = groups.get("rotation") or []
-    if rot and all(r.get("start_torque_Nmm") is not None for r in rot):
-        # the lowering can leave spheres pinched under the bracket: such a run starts its
-        # rotation with hundreds of N mm on the studs, which set its maximum (docs/study-stud-shapes.md)
-        groups[UNJAMMED] = [r for r in rot if abs(float(r["start_torque_Nmm"])) <= JAM_THRESHOLD_NMM]
-    for variant, rs in groups.items():
-        table, mk = shape_rows(rs)
-        if not table:
-            continue
-        ranking = {m: [t["shape"] for t in sorted(table, key=lambda t: t[f"{m}_mean"])] for m in ("average", "maximum")}
-        spread = {}
-        for m in ("average", "maximum"):
-            v = [t[f"{m}_mean"] for t in table]
-            spread[f"{m}_percent"] = 100 * (max(v) - min(v)) / min(v) if min(v) > 0 else None
-        res[variant or "all"] = {"metric": mk, "table": table, "ranking_low_to_high": ranking,
-                                 "spread_across_shapes": spread, "vs_round": _vs_round(rs, mk)}
-        shapes_plot(table, mk, out / f"shapes_{variant or 'all'}.png", title=variant)
-    checks = thesis_checks(res)
-    lines = []
-    if checks:
-        res["thesis_checks"] = checks
-        lines = ["| thesis (sections 4.2-4.3) | here | confirmed | beyond 2 SE |", "|---|---|---|---|"]
-        for c in checks:
-            yes = {True: "yes", False: "no", None: "n/a"}
-            lines.append(f"| {c['claim']} | {c['here']} | {yes[c['confirmed']]} | {yes[c['significant']]} |")
-    if res:
-        for variant, v in res.items():
-            if not isinstance(v, dict) or "table" not in v:
-                continue
-            unit = "N·mm" if v["metric"] == "torque_Nmm" else "N"
-            lines += ["", f"{variant}: seeds, mean ± standard deviation and median [{unit}], percent to round (means)",
-                      "", "| shape | n | average | median | maximum | median |", "|---|---|---|---|---|---|"]
-            for t in v["table"]:
-                lines.append(f"| {t['shape']} | {t['n']} | {t['average_mean']:.1f} ± {t['average_std']:.1f} "
-                             f"({t['average_vs_round_percent']:+.0f} %) | {t['average_median']:.1f} | "
-                             f"{t['maximum_mean']:.1f} ± {t['maximum_std']:.1f} ({t['maximum_vs_round_percent']:+.0f} %) | "
-                             f"{t['maximum_median']:.1f} |")
-            if v.get("vs_round"):
-                lines += ["", f"{variant}: difference to round [{unit}], Welch ± SE and, over the seeds both ran "
-                          "(the same seed builds the same bed), paired ± SE", "",
-                          "| shape | average: Welch | paired (n) | maximum: Welch | paired (n) |", "|---|---|---|---|---|"]
-                for shape, c in v["vs_round"].items():
-                    cells = [f"{c[m]['difference']:+.1f} ± {c[m]['difference_se']:.1f} | "
-                             f"{c[m]['paired_difference']:+.1f} ± {c[m]['paired_difference_se']:.1f} ({c[m]['paired_n']})"
-                             for m in ("average", "maximum")]
-                    lines.append(f"| {shape} | " + " | ".join(cells) + " |")
-        atomic_write_text(out / "shapes_thesis_checks.md", "\n".join(lines).lstrip("\n") + "\n")
-    return res
-
-
-def _vs_round(rows, metric_key):
-    """Each shape's difference to round for the average and the maximum: Welch's and,
-    over the seeds both ran, the paired one (``independence.compare``); empty without
-    round runs or without seeds in the rows."""
-    from .independence import compare
-    by = {}
-    for r in rows:
-        if r.get("seed") is None:
-            return {}
-        for m in ("average", "maximum"):
-            v = r.get(f"{m}_{metric_key}")
-            if v is not None and np.isfinite(float(v)):
-                by.setdefault(r["shape"], {}).setdefault(m, {})[r["seed"]] = float(v)
-    ref = by.get("round")
-    if not ref:
-        return {}
-    return {shape: {m: compare(d.get(m, {}), ref.get(m, {}), 5.0) for m in ("average", "maximum")}
-            for shape, d in by.items() if shape != "round"}
-
-
-def _row(table, shape):
-    return next((t for t in table if t["shape"] == shape), None)
-
-
-def _diff(a, b, m="average"):
-    """Mean of a minus mean of b and its standard error (None without two seeds each)."""
-    d = a[f"{m}_mean"] - b[f"{m}_mean"]
-    if a["n"] < 2 or b["n"] < 2:
-        return d, None
-    return d, math.sqrt(a[f"{m}_std"] ** 2 / a["n"] + b[f"{m}_std"] ** 2 / b["n"])
-
-
-def thesis_checks(res: dict) -> list[dict]:
-    """The thesis's findings on the stud shapes (from sections
-    4.2-4.3, Figs 4.5-4.10, 4.16, 4.17), each checked against the seed means of a shapes
-    sweep: ``confirmed`` (the means say what the thesis says) and ``significant`` (the
-    differences that decide it exceed two standard errors of the seed means; None where
-    a shape has fewer than two seeds).  Claims whose shapes did not run are left out."""
-    out = []
-
-    def add(claim, here, confirmed, significant):
-        out.append({"claim": claim, "here": here, "confirmed": bool(confirmed),
-                    "significant": None if significant is None else bool(significant)})
-
-    for variant, tail in (("rotation", ""), (UNJAMMED, f" (rotations starting below {JAM_THRESHOLD_NMM:.0f} N·mm)")):
-        _torque_checks(res, variant, tail, add)
-    _force_checks(res, add)
-    return out
-
-
-def _torque_checks(res, variant, tail, add):
-    rot = res.get(variant, {}).get("table") or []
-    if len(rot) >= 3:
-        order = sorted(rot, key=lambda t: t["average_mean"])
-        names = [t["shape"] for t in order]
-        if _row(rot, "round") and _row(rot, "hex"):
-            low = set(names[:2]) == {"round", "hex"}
-            d, se = _diff(order[2], order[1])
-            add("round and hex lowest in average torque" + tail, "lowest: " + ", ".join(names[:2]), low,
-                None if se is None else (low and d > 2 * se))
-        sq = _row(rot, "square")
-        if sq:
-            top = names.index("square") >= len(names) - 2
-            d, se = _diff(sq, order[-3])
-            add("square among the highest in average torque" + tail,
-                f"square {names.index('square') + 1}. of {len(names)} from the lowest ({sq['average_mean']:.1f} N·mm)", top,
-                None if se is None else (top and d > 2 * se))
-        cr = _row(rot, "cross")
-        if sq and cr:
-            d, se = _diff(sq, cr)
-            add("cross about 15 N·mm below square in average torque" + tail,
-                f"{d:.1f}" + (f" ± {se:.1f}" if se is not None else "") + " N·mm", d > 0 and (se is None or abs(d - 15) <= 2 * se),
-                None if se is None else d > 2 * se)
-        sp = res[variant]["spread_across_shapes"]
-        for m, thesis in (("average", 22.0), ("maximum", 38.0)):
-            v = sp.get(f"{m}_percent")
-            if v is not None:
-                add(f"{m} torque differs across shapes by about {thesis:.0f} %" + tail, f"{v:.0f} %",
-                    thesis / 1.5 <= v <= thesis * 1.5, None)
-
-
-def _force_checks(res, add):
-    pushes = [(k, v["table"]) for k, v in res.items() if k.startswith("push") and isinstance(v, dict)]
-    for shape, thesis in (("bladed", 60.0), ("wedge", 50.0)):
-        for name, table in pushes:
-            a, r = _row(table, shape), _row(table, "round")
-            if a and r and r["average_mean"]:
-                d, se = _diff(a, r)
-                pct, pse = 100 * d / r["average_mean"], (None if se is None else 100 * se / r["average_mean"])
-                add(f"{shape} about {thesis:.0f} % more force than round ({name})",
-                    f"{pct:+.0f}" + (f" ± {pse:.0f}" if pse is not None else "") + " %",
-                    pct > 0 and (pse is None or abs(pct - thesis) <= 2 * pse), None if se is None else d > 2 * se)
-    for name, table in pushes:
-        if _row(table, "round") and len(table) >= 2:
-            order = sorted(table, key=lambda t: t["average_mean"])
-            least = order[0]["shape"] == "round"
-            d, se = _diff(order[1], order[0])
-            add(f"round least force ({name})", "least: " + order[0]["shape"], least,
-                None if se is None else (least and d > 2 * se))
-
-
-def calibration_analysis(sw, rows, out: Path):
-    from .calibrate import calibration_from_runs, _plot
-    key = "materials.infill.density_kg_m3"
-    densities = [float(x) for x in dict.fromkeys(r[key] for r in rows)]
-    runs = [{"density_kg_m3": float(r[key]), "seed": r["seed"], "average_torque_Nmm": r["average_torque_Nmm"],
-             "maximum_torque_Nmm": r["maximum_torque_Nmm"]} for r in rows]
-    if len(densities) != 2:
-        raise ValueError(f"calibration needs runs at two densities, have {densities}")
-    cal = sw["calibration"]
-    res, mean = calibration_from_runs(runs, densities, float(cal["target_average_torque_Nmm"]),
-                                      cal.get("target_maximum_torque_Nmm"))
-    res["case"] = sw["variants"][0]["base"]
-    _plot(out, res, mean, densities)
-    return res
-
-
-def particle_size_analysis(rows, out: Path):
-    """Torque and wall time against the radius; wall time ~ a r^b fitted in log-log."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    mk = _metric_key(rows)
-    radii = sorted({float(r["bed.radius_m"]) for r in rows}, reverse=True)
-    table = []
-    for rad in radii:
-        sel = [r for r in rows if float(r["bed.radius_m"]) == rad]
-        a, m = _stats([r.get(f"average_{mk}") for r in sel]), _stats([r.get(f"maximum_{mk}") for r in sel])
-        w = _stats([r.get("wall_time_s") for r in sel])
-        table.append({"radius_mm": rad * 1e3, "n": a["n"], "spheres": int(np.mean([r["spheres"] for r in sel])),
-                      "steps": int(np.mean([r["steps"] for r in sel])), "average_mean": a["mean"],
-                      "average_std": a["std"], "maximum_mean": m["mean"], "maximum_std": m["std"],
-                      "wall_time_s": w["mean"]})
-    res = {"metric": mk, "table": table}
-    if len(table) >= 2:
-        x = np.log([t["radius_mm"] for t in table])
-        y = np.log([t["wall_time_s"] for t in table])
-        b, a0 = np.polyfit(x, y, 1)
-        res["wall_time_fit"] = {"exponent": float(b), "coefficient_s": float(math.exp(a0)),
-                                "form": "wall_time_s = coefficient_s * radius_mm ** exponent"}
-        res["wall_time_extrapolated_s"] = {f"{r:g}": float(math.exp(a0) * r ** b) for r in (4, 3, 2, 1)}
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    r = [t["radius_mm"] for t in table]
-    unit = "torque [N.mm]" if mk == "torque_Nmm" else "force [N]"
-    axes[0].errorbar(r, [t["average_mean"] for t in table], yerr=[t["average_std"] for t in table], fmt="o-",
-                     label="average", capsize=3)
-    axes[0].errorbar(r, [t["maximum_mean"] for t in table], yerr=[t["maximum_std"] for t in table], fmt="s-",
-                     label="maximum", capsize=3)
-    axes[0].set_xlabel("Sphere radius [mm]")
-    axes[0].set_ylabel(unit.capitalize())
-    axes[0].legend()
-    axes[1].loglog(r, [t["wall_time_s"] for t in table], "o", label="measured")
-    if "wall_time_fit" in res:
-        rr = np.array([1.0, 4.0])
-        f = res["wall_time_fit"]
-        axes[1].loglog(rr, f["coefficient_s"] * rr ** f["exponent"], "--",
-                       label=f"fit: r^{f['exponent']:.2f}")
-    axes[1].axhline(7 * 86400, color="k", ls=":", lw=1, label="thesis 1 mm: over a week")
-    axes[1].set_xlabel("Sphere radius [mm]")
-    axes[1].set_ylabel("Wall time [s]")
-    axes[1].legend(fontsize=8)
-    fig.tight_layout()
-    atomic_savefig(fig, out / "particle_size.png", dpi=120)
-    return res
