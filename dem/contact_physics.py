@@ -11,7 +11,7 @@ Ip2_FrictMat_FrictMat_FrictPhys (Yade pkg/dem/FrictPhys.cpp; thesis eq. 2.1):
   facet), the wall's radius is ``WALL_RADIUS_FACTOR`` r = 2 r, as Yade's
   Ig2_Facet_Sphere_ScGeom sets its refR1 (measured in Yade 2023.02a: a 4 mm sphere of
   E = 3 MPa, ks/kn 0.48, on a facet of E = 3 MPa, ks/kn 0.3: kn = 16000 N/m, ks = 6400 N/m;
-  on steel, 200 GPa: kn = 23999.82 N/m; benchmarks/yade_parity.py);
+  on steel, 200 GPa: kn = 23999.82 N/m; validation/yade_parity.py);
 * tan(phi) = min(tan phi1, tan phi2) (the contact takes the smaller friction angle), unless
   the pair has its own angle (:func:`material_table`'s ``pair_friction_deg``: a measured
   friction of two surfaces is a property of the pair, not of either material, e.g.

@@ -335,7 +335,7 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
     ``x_build``, its position at the lists' build; the engine checks that only after the step,
     and a tuft that snaps free of a stud edge moves its nodes by more than the skin within one
     step (up to 1.8 mm against a 0.18 mm skin in a bare-fibre run,
-    ``benchmarks/fibre_inertia_probe.py``).  A node beyond ``budget_w`` at a sub-step
+    ``validation/grass_fibre_inertia.py``).  A node beyond ``budget_w`` at a sub-step
     therefore tests every wall triangle (the same closest point as its list where the list
     still holds, so nothing changes where no node escapes); the sphere-segment slots carry
     their contact histories and cannot be rebuilt here, so a node beyond ``budget_s`` is

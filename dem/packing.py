@@ -180,7 +180,7 @@ def cut_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, mate
     With the thesis's region (212.3 x 212.3 x 25 mm, r = 4 mm) Yade 2023's
     ``randomDensePack(inAlignedBox(...), spheresInCell=2732, radius=.004)`` keeps 1486 spheres,
     centres spread evenly from 4.0 to 21.0 mm in height, a solid fraction of 0.56 counted over
-    the volume the centres can take (``benchmarks/yade_crosscheck.py`` writes that packing).
+    the volume the centres can take (``validation/yade_crosscheck.py`` writes that packing).
     Grown to ``fraction`` = 0.54 (the growth region's walls take their share), this function
     keeps 1482, 1498 and 1499 spheres for seeds 1-3, and after the thesis's 8000 settling steps
     at 15220 kg/m3 both Yade and this DEM level the bed at 16.9 mm (Yade's own packing: 16.95 mm

@@ -7,7 +7,7 @@
   (G. R. Cowper 1966, J. Appl. Mech. 33:335).
 - ``uniform_traction_forces``: vertex forces of a uniform traction (P1-consistent).
 - ``tip_convergence``: a uniform lateral load on one stud tip of the assembly, tip
-  deflection against mesh size (``benchmarks/fem_tip_convergence.py`` writes the table).
+  deflection against mesh size (``validation/fem_tip_convergence.py`` writes the table).
 """
 from __future__ import annotations
 

@@ -49,7 +49,7 @@ def test_no_access_to_another_packages_private_names():
     """Outside its own class, nobody reads an attribute or imports a name with a leading
     underscore from another module's objects (``self._x`` and ``cls._x`` are the object's own)."""
     bad = []
-    for path in _sources(*PACKAGES, "tests", "benchmarks", "docs"):
+    for path in _sources(*PACKAGES, "tests", "benchmarks", "validation", "tools", "docs"):
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
             if isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__"):
@@ -87,7 +87,7 @@ def test_readme_is_a_guide_within_its_budget():
 def test_no_dates_or_issue_numbers_in_code():
     """Code comments say why, not when: no dates, session or issue numbers."""
     pat = re.compile(r"(20[0-9]{2}-[01][0-9]-[0-3][0-9]|\bissues? [0-9]+|\bsession [0-9]+)", re.I)
-    bad = [f"{p.relative_to(ROOT)}:{i}" for p in _sources(*PACKAGES, "tests", "benchmarks")
+    bad = [f"{p.relative_to(ROOT)}:{i}" for p in _sources(*PACKAGES, "tests", "benchmarks", "validation", "tools")
            for i, line in enumerate(p.read_text().splitlines(), 1) if pat.search(line) and "results/" not in line]
     assert not bad, bad
 
@@ -186,3 +186,17 @@ def test_the_cycle_check_sees_a_circle(tmp_path, monkeypatch):
     monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
     g = _module_graph()
     assert g["geometry.a"] == {"geometry.b"} and g["geometry.b"] == {"geometry.a"}
+
+
+def test_folders_say_what_they_hold():
+    """cases/ holds runnable cases (a case.toml each; one study still running in place may keep
+    its sweep file beside them), studies/ the sweeps (a sweep.toml each), benchmarks/ the speed
+    benchmarks (bench_*.py and the LAMMPS peer they run) and their results only."""
+    cases = [p for p in (ROOT / "cases").iterdir() if p.is_dir()]
+    assert sum((p / "case.toml").is_file() for p in cases) >= 10
+    assert all((p / "sweep.toml").is_file() for p in (ROOT / "studies").iterdir() if p.is_dir())
+    assert sum((p / "sweep.toml").is_file() for p in cases) <= 1
+    scripts = {p.name for p in (ROOT / "benchmarks").glob("*.py")}
+    assert scripts and all(n.startswith("bench_") or n == "lammps_peer.py" for n in scripts), scripts
+    assert all(p.name.startswith(("bench_", "compile_ahead", "rebuild_ab", "threading_layers", "bed_build"))
+               for p in (ROOT / "benchmarks" / "results").iterdir())

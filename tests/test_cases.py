@@ -17,6 +17,7 @@ from .conftest import series_array
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = ROOT / "cases"
+STUDIES = ROOT / "studies"  # the sweeps of the studies (each a sweep.toml with its results/)
 SMOKE = ["bed.box_inside_m=0.1", "protocol.start=\"bed-top\"", "studs.ring_radius_m=0.015", "bed.fill_height_m=0.02",
          "solver.settle_steps_min=200", "solver.settle_steps_max=300", "protocol.lower_depth_m=0.006",
          "protocol.lower_speed_m_s=0.05", "protocol.rotation_deg=4", "protocol.rotation_rate_deg_s=50",

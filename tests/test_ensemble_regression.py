@@ -1,4 +1,4 @@
-"""The ensemble regression benchmark's verdicts (benchmarks/ensemble_regression.py): the same
+"""The ensemble regression benchmark's verdicts (validation/ensemble_regression.py): the same
 bits, a change of round-off (other samples, no metric apart), a change of the physics."""
 import importlib.util
 from pathlib import Path
@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("ensemble_regression", ROOT / "benchmarks" / "ensemble_regression.py")
+spec = importlib.util.spec_from_file_location("ensemble_regression", ROOT / "validation" / "ensemble_regression.py")
 er = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(er)
 

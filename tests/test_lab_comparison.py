@@ -50,7 +50,7 @@ def test_descending_slope_and_the_grass_column():
 
 
 def test_from_a_shipped_ensemble(tmp_path):
-    res = from_ensemble("benchmarks/results/main_job_ensemble_5seeds.json", tmp_path)
+    res = from_ensemble("validation/results/main_job_ensemble_5seeds.json", tmp_path)
     assert res["model"]["average"]["n"] == 5
     assert (tmp_path / "lab_comparison.png").stat().st_size > 10_000
     md = (tmp_path / "lab_comparison.md").read_text()

@@ -13,7 +13,7 @@ import studsim
 from studsim.errors import UserError
 from studsim.studies.independence import analyse, compare, settings
 
-from .test_cases import CASES, SMOKE
+from .test_cases import CASES, SMOKE, STUDIES
 
 SMOKE_DEEP = [*SMOKE, "protocol.lower_depth_m=0.011", "record.field_interval_s=0", "solver.threads=1"]
 
@@ -195,7 +195,7 @@ def test_shipped_independence_sweeps_compare_with_the_thesis_setting():
     d = defaults()
     for name, key, thesis in (("rate-independence", "protocol.time_scale", d["protocol"]["time_scale"]),
                               ("domain-independence", "bed.box_inside_m", d["bed"]["box_inside_m"])):
-        sw = load_sweep(CASES / name)
+        sw = load_sweep(STUDIES / name)
         assert sw["analysis"] == "independence" and len(sw["seeds"]) >= 5
         assert sw["independence"]["key"] == key and sw["independence"]["reference"] == thesis
 

@@ -12,7 +12,7 @@ from studsim.config import load_case
 from studsim.errors import UserError
 from studsim.studies.sweep import load_sweep, run_sweep
 
-from .test_cases import CASES, SMOKE
+from .test_cases import CASES, SMOKE, STUDIES
 
 METRIC_COLS = ("average_torque_Nmm", "maximum_torque_Nmm", "spheres", "steps", "packing_fraction")
 
@@ -132,14 +132,15 @@ def test_bad_sweep_file_one_line_error(tmp_path, text, match):
 
 @pytest.mark.parametrize("name", ["stud-shapes", "calibrate-density", "particle-size"])
 def test_shipped_sweeps_parse(name):
-    sw = load_sweep(CASES / name / "sweep.toml")
+    sw = load_sweep(STUDIES / name / "sweep.toml")
     n = {"stud-shapes": 6 * 3 * 10, "calibrate-density": 2 * 5, "particle-size": 4}[name]
     assert len(sw["runs"]) == n
 
 
-@pytest.mark.parametrize("path", sorted(CASES.glob("*/sweep.toml")), ids=lambda p: p.parent.name)
+@pytest.mark.parametrize("path", sorted(STUDIES.glob("*/sweep.toml")) + sorted(CASES.glob("*/sweep.toml")),
+                         ids=lambda p: p.parent.name)
 def test_every_shipped_sweep_parses(path):
-    """Each sweep file under cases/ names keys that exist, with values its base case accepts."""
+    """Each sweep file under studies/ names keys that exist, with values its base case accepts."""
     sw = load_sweep(path)
     assert len(sw["runs"]) > 0
 
@@ -374,3 +375,9 @@ def test_a_users_folder_in_the_archive_is_left_alone(tmp_path, caplog):
     (arch / "shape=round__seed2" / "sweep_run.json").write_text('{"run_id": "shape=rou')  # truncated: its own
     run_sweep(f, workers=1, progress=False, log=lambda *a: None)
     assert json.loads((arch / "shape=round__seed2" / "sweep_run.json").read_text())["run_id"] == "shape=round__seed2"
+
+
+def test_a_sweep_named_by_its_old_place_in_cases_says_where_it_is(capsys):
+    assert main(["sweep", str(CASES / "stud-shapes"), "--workers", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "moved from cases/ to studies/" in err and str(STUDIES / "stud-shapes") in err

@@ -1,4 +1,4 @@
-"""The engine comparison of ``benchmarks/yade_ensemble.py`` on given cross-check results (no
+"""The engine comparison of ``validation/yade_ensemble.py`` on given cross-check results (no
 Yade, no run): the statistics it reports are the ones the per-packing values give."""
 import importlib.util
 import json
@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("yade_ensemble", ROOT / "benchmarks" / "yade_ensemble.py")
+spec = importlib.util.spec_from_file_location("yade_ensemble", ROOT / "validation" / "yade_ensemble.py")
 ye = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(ye)
 

@@ -1,5 +1,5 @@
 """Yade's contact law, checked on every change without Yade: studsim runs the deterministic
-scenes of ``benchmarks/yade_parity.py`` and compares with the traces Yade 2023.02a recorded
+scenes of ``validation/yade_parity.py`` and compares with the traces Yade 2023.02a recorded
 (``tests/fixtures/yade_parity/``).  Nothing in these scenes is chaotic, so the engines agree
 to round-off; the ``edge`` scene checks the one expected difference."""
 import importlib.util
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("yade_parity", ROOT / "benchmarks" / "yade_parity.py")
+spec = importlib.util.spec_from_file_location("yade_parity", ROOT / "validation" / "yade_parity.py")
 yp = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(yp)
 

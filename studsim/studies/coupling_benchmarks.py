@@ -15,7 +15,7 @@ shows):
 - ``stability``: the explicit scheme in a sustained contact (a sphere pushed onto a tip)
   against ``n_sub`` and the loop gain.
 
-``python benchmarks/coupling_benchmarks.py [--quick] [--only static,impact,stability]``
+``python validation/coupling_benchmarks.py [--quick] [--only static,impact,stability]``
 writes ``coupling_<study>.csv`` / ``.md`` / ``.png`` (``docs/validation/coupling-convergence.md``).
 """
 from __future__ import annotations
@@ -395,7 +395,7 @@ def plot_stability(rows, path: Path):
 def main(argv=None) -> int:
     import argparse
     p = argparse.ArgumentParser(description="the coupling's deterministic benchmarks (docs/validation/coupling-convergence.md)")
-    p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"), help="folder of the tables and plots")
+    p.add_argument("--out", default=str(ROOT / "validation" / "results"), help="folder of the tables and plots")
     p.add_argument("--only", default="static,impact,stability,bed", help="comma-separated: static, impact, stability, bed")
     p.add_argument("--quick", action="store_true", help="fewer and shorter runs (a minute or two)")
     a = p.parse_args(argv)
@@ -409,7 +409,7 @@ def main(argv=None) -> int:
     def report(name, md):
         """Each study its own table, plot and report, so that one can be rerun alone."""
         path = out / f"coupling_{name}{tag}.md"
-        cmd = f"python benchmarks/coupling_benchmarks.py{' --quick' if a.quick else ''} --only {name}"
+        cmd = f"python validation/coupling_benchmarks.py{' --quick' if a.quick else ''} --only {name}"
         path.write_text(f"# Coupling benchmark: {name}\n\n`{cmd}`\n\n{md}\n")
         say(f"wrote {path}")
 

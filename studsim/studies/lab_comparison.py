@@ -11,7 +11,7 @@ The lab's own repeats are what a model ensemble is compared with: a figure of th
 the mean's 95 % interval (mean +- 2 SE) overlaps the lab mean's (for the slope; the lab's
 ten repeats give a mean and an SE).  The targets (113.6 / 391.7 N·mm) are not measurements
 printed in the thesis: they are what its App. D formula needs to return its 9615.2 kg/m3 from
-its own two runs (``cases/calibrate-density``); a user's load frame gives the real ones.
+its own two runs (``studies/calibrate-density``); a user's load frame gives the real ones.
 
 Units: N·mm, N·mm/s at the thesis's 1 deg/s (the ensemble's slope per degree times 1 deg/s
 when it ran at another rate).
@@ -37,8 +37,8 @@ LAB_TARGET_NMM = {"average": 113.6, "maximum": 391.7}
 #: the lab figures by turf: Table 4.1's slopes of the ten repeats [N·mm/s] (no descending slope
 #: for infill alone), its DEM run's initial slope, Table 5.1's standard deviations [N·mm] by
 #: stud depth [mm], and the targets that return the thesis's calibrated density from its own two
-#: runs (infill: 9615.2 kg/m3, cases/calibrate-density; grass+infill: 65226 kg/m3,
-#: cases/calibrate-grass-density)
+#: runs (infill: 9615.2 kg/m3, studies/calibrate-density; grass+infill: 65226 kg/m3,
+#: studies/calibrate-grass-density)
 LAB = {
     "infill": {"initial_slope": LAB_INITIAL_SLOPE_NMM_S, "descending_slope": None,
                "thesis_dem_initial_slope": THESIS_DEM_INITIAL_SLOPE_NMM_S, "sd": LAB_SD_NMM, "target": LAB_TARGET_NMM},

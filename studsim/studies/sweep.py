@@ -137,6 +137,12 @@ def _sets(src, key, v):
 def load_sweep(path: str | Path) -> dict:
     """Parse and check a sweep file; the list of runs (variant, grid point, seed) included."""
     path = Path(path)
+    if not path.exists() and "cases" in path.parts:
+        # the studies' sweeps lived in cases/ beside the runnable cases; they are in studies/ now
+        i = len(path.parts) - 1 - path.parts[::-1].index("cases")
+        moved = Path(*path.parts[:i], "studies", *path.parts[i + 1:])
+        if moved.exists():
+            raise UserError(f"{path}: the studies' sweeps moved from cases/ to studies/: this one is {moved}")
     if path.is_dir():
         path = path / "sweep.toml"
     data = read_toml(path, "sweep file")

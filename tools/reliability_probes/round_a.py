@@ -1,4 +1,4 @@
-"""A new round of reliability probes, as a new user would try them (issue 51)."""
+"""Reliability probes, round a: output folders, locks, resume, odd inputs, caches (tools/reliability_probes/README.md)."""
 import hashlib, json, os, shutil, signal, subprocess, sys, time
 from pathlib import Path
 
