@@ -79,6 +79,20 @@ def labels(folders, configs: list[dict]) -> list[str]:
     return out
 
 
+def design_labels(summaries: list[dict], configs: list[dict]) -> list[str]:
+    """A label per run naming its design and what else differs, never the seed: runs that
+    share a label are seeds of one design ('3 round studs on the 20 mm ring', 'hex ... ,
+    time_scale=3').  The stud design in words (:func:`design_words`), the other differing
+    keys as ``name=value`` (a file as its name)."""
+    keys = [k for k in differing_keys(configs) if k != "solver.seed"]
+    other = [k for k in keys if not k.startswith("studs.")]
+    out = []
+    for s, c in zip(summaries, configs):
+        parts = [design_words(s)] + [f"{k.split('.')[-1]}={_short(c.get(k))}" for k in other[:3]]
+        out.append(", ".join(parts))
+    return out
+
+
 def _short(v):
     if isinstance(v, str) and "/" in v:
         return Path(v).name

@@ -146,3 +146,36 @@ def test_table_and_plot_take_an_ensemble_folder(tmp_path, capsys):
     assert len(rows) == 3 and rows[0].startswith("run,solver.seed")
     assert main(["plot", str(e), "--out", str(tmp_path / "p")]) == 0
     assert (tmp_path / "p" / "timeseries.png").stat().st_size > 1000
+
+
+def test_plot_groups_seeds_by_design_and_keeps_a_reference_on_its_own_time(tmp_path, capsys):
+    """Two designs of two seeds each: two labels naming the design (never the seed), each
+    drawn as the seeds' mean with its SE band; a 60 s lab reference beside 0.2 s runs goes on
+    a time axis of its own, and the legend stays inside the axes."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from studsim.io.plots import timeseries_figure
+    from studsim.tables import design_labels, expand_ensembles, read_run
+    case = ROOT / "cases" / "quick-rotation"
+    for name, shape in (("a", "round"), ("b", "hex")):
+        assert main(["run", str(case), "--seeds", "1-2", "--out", str(tmp_path / name), "--quiet",
+                     "--set", "protocol.rotation_deg=4", "--set", f"studs.shape={shape}"]) == 0
+    runs = expand_ensembles([tmp_path / "a", tmp_path / "b"])
+    got = design_labels([read_run(r)[0] for r in runs], [read_run(r)[1] for r in runs])
+    assert got == ["3 round studs on the 20 mm ring"] * 2 + ["3 hex studs on the 20 mm ring"] * 2
+    figs = []
+    real = plt.Figure.savefig
+    plt.Figure.savefig = lambda self, *a, **k: (figs.append(self), real(self, *a, **k))[1]
+    try:
+        timeseries_figure([tmp_path / "a", tmp_path / "b"], [ROOT / "examples" / "lab" / "round_mean_synthetic.csv"],
+                          tmp_path / "ts.png")
+    finally:
+        plt.Figure.savefig = real
+    ax = figs[0].axes[0]
+    texts = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert any(t.startswith("3 round studs on the 20 mm ring: mean of 2 seeds (1,2) ± SE") for t in texts)
+    assert any("hex" in t for t in texts) and any("on the top axis" in t for t in texts)
+    assert len(ax.collections) >= 2  # the two SE bands
+    assert any("its own time base" in a.get_xlabel() for a in figs[0].axes)

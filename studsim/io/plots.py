@@ -98,46 +98,97 @@ def read_reference(path: Path):
 
 
 def timeseries_figure(run_dirs, references=(), out: Path | None = None):
-    """Resisting torque or force against time of each run, labelled by what differs between
-    the runs; runs of different protocols (:data:`studsim.tables.PROTOCOL_KEYS`) are refused."""
+    """Resisting torque or force against time of each design: the seeds of one design (runs
+    that differ only in ``solver.seed``) as their mean with a band of one standard error, a
+    single run as its filtered signal (with the raw one behind it when it is the only run);
+    labelled by design (:func:`studsim.tables.design_labels`), the legend inside the axes.
+    A reference (``--reference``, lab data) is drawn on its own time axis (top) when its
+    duration is not the runs' (a 0.5 s run beside the lab's 60 s), and the figure says so.
+    Runs of different protocols (:data:`studsim.tables.PROTOCOL_KEYS`) are refused."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..tables import expand_ensembles, labels, protocol_difference, read_run
+    from ..tables import design_labels, expand_ensembles, protocol_difference, read_run
     run_dirs = expand_ensembles(run_dirs)
     configs = [read_run(d)[1] for d in run_dirs]
     why = protocol_difference(configs, [Path(d).name for d in run_dirs])
     if why:
         raise UserError(f"studsim plot: {why}; plot them apart")
-    names = labels(run_dirs, configs)
-    fig, ax = plt.subplots(figsize=(8, 5.2))
-    unit, summary, lo, hi = None, None, np.inf, -np.inf
-    for k, d in enumerate(run_dirs):
-        summary, data = _read_run(d)
-        unit, a, b = draw_resisting(ax, _main_rows(summary, data), summary, f"C{k}", names[k],
-                                    raw=len(run_dirs) == 1)
+    runs = [_read_run(d) for d in run_dirs]
+    names = design_labels([s for s, _ in runs], configs)
+    groups = {}
+    for k, name in enumerate(names):
+        groups.setdefault(name, []).append(k)
+    fig, ax = plt.subplots(figsize=(8, 5.6))
+    unit, summary, lo, hi = None, runs[-1][0], np.inf, -np.inf
+    for g, (name, idx) in enumerate(groups.items()):
+        color = f"C{g % 10}"
+        if len(idx) == 1:
+            s, data = runs[idx[0]]
+            unit, a, b = draw_resisting(ax, _main_rows(s, data), s, color, name, raw=len(run_dirs) == 1)
+        else:
+            unit, a, b = _draw_mean_band(ax, [runs[k] for k in idx], color, name,
+                                         [configs[k].get("solver.seed") for k in idx])
         lo, hi = min(lo, a), max(hi, b)
     c = configs[-1]
     travel = None
     if summary and c:
         travel = c.get("protocol.rotation_deg") if summary["kind"] == "rotation" else \
             1e3 * c.get("protocol.push_travel_m", 0.0)
+    ph = {p["name"]: p for p in summary["phases"]}
+    main = ph.get("rotate") or ph.get("push")
+    run_dur = main["steps"] * main["dt_s"] if main else None
+    ref_ax = None
     for j, r in enumerate(references):
         t, v, name = read_reference(Path(r))
-        ax.plot(t, v, color="k", ls=["--", ":", "-."][j % 3], lw=1.4, label=f"{Path(r).stem} ({name})")
+        span = float(np.nanmax(t) - np.nanmin(t)) if len(t) else 0.0
+        own = bool(run_dur and span and not (0.67 < span / run_dur < 1.5))
+        if own and ref_ax is None:
+            ref_ax = ax.twiny()
+            ref_ax.set_xlabel("reference time [s] (its own time base)")
+        (ref_ax if own else ax).plot(t, v, color="k", ls=["--", ":", "-."][j % 3], lw=1.4,
+                                     label=f"reference {Path(r).stem} ({name})"
+                                           + (f", {span:.3g} s on the top axis" if own else ""))
         lo, hi = min(lo, float(np.nanmin(v))), max(hi, 1.05 * float(np.nanmax(v)))
     ax.set_ylim(lo, hi)
-    _finish_axes(ax, summary, unit, travel)
+    _finish_axes(ax, summary, unit, None if ref_ax is not None else travel, extra=ref_ax)
+    kind = "rotation" if summary["kind"] == "rotation" else f"push ({summary.get('push_direction', '')})"
+    what = (f"{travel:g} deg" if summary["kind"] == "rotation" else f"{travel:g} mm") if travel else ""
+    n = len(run_dirs)
+    ax.set_title(f"{kind}{', ' + what if what else ''}{f' in {run_dur:.3g} s' if run_dur else ''}: "
+                 f"{len(groups)} design{'s' if len(groups) != 1 else ''}, {n} run{'s' if n != 1 else ''}",
+                 fontsize=10)
     fig.tight_layout()
     if out:
         atomic_savefig(fig, out, dpi=120)
     return out
 
 
-def _finish_axes(ax, summary, unit, travel=None):
+def _draw_mean_band(ax, runs, color, label, seeds):
+    """The seeds of one design: the mean of their filtered signals on the first run's sample
+    times, with a band of one standard error (sd / sqrt n).  Returns (unit, low, high)."""
+    s0, d0 = runs[0]
+    torque = s0["kind"] == "rotation"
+    t = _main_rows(s0, d0)["phase_time_s"]
+    curves = []
+    for s, d in runs:
+        rows = _main_rows(s, d)
+        curves.append(np.interp(t, rows["phase_time_s"], resisting(rows, torque)[1]))
+    a = np.array(curves)
+    m = a.mean(axis=0)
+    se = a.std(axis=0, ddof=1) / np.sqrt(len(a))
+    seeds_txt = ",".join(str(x) for x in seeds if x is not None)
+    ax.fill_between(t, m - se, m + se, color=color, alpha=0.25, lw=0)
+    ax.plot(t, m, color=color, lw=1.6, label=f"{label}: mean of {len(a)} seeds ({seeds_txt}) ± SE, filtered (20 Hz)")
+    lo, hi = float(np.nanmin(m - se)), float(np.nanmax(m + se))
+    pad = 0.15 * max(hi - lo, 1e-9)
+    return ("N.mm" if torque else "N"), min(lo - pad, 0.0), hi + pad
+
+
+def _finish_axes(ax, summary, unit, travel=None, extra=None):
     """Labels, grid, legend; with ``travel`` (the main phase's angle [deg] or push travel
-    [mm]) a top axis in it."""
+    [mm]) a top axis in it; ``extra``: a twin axis whose lines join the legend."""
     rot = summary["kind"] == "rotation"
     ax.set_xlabel("time [s]")
     ax.set_ylabel(f"resisting {'torque' if rot else 'force'} [{unit}]")
@@ -149,7 +200,12 @@ def _finish_axes(ax, summary, unit, travel=None):
             ax2 = ax.secondary_xaxis("top", functions=(lambda t: t * travel / dur, lambda a: a * dur / travel))
             ax2.set_xlabel("rotation angle [deg]" if rot else "push travel [mm]")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3, frameon=False)
+    h, lab = ax.get_legend_handles_labels()
+    if extra is not None:
+        h2, l2 = extra.get_legend_handles_labels()
+        h, lab = h + h2, lab + l2
+    # inside the axes, where it cannot leave the canvas (placed where it hides the least)
+    ax.legend(h, lab, fontsize=7, loc="best", framealpha=0.85)
 
 
 def shape_table(run_dirs):
