@@ -195,6 +195,8 @@ def cmd_compare(args) -> int:
     from .studies.ensemble import compare
     if args.out:
         owned.claim([Path(args.out)])
+    if args.plot:
+        owned.claim([Path(args.plot)], "--plot")
     res = compare(args.a, args.b)
     if not res:
         raise UserError(f"{args.a}, {args.b}: no metric in common")
@@ -207,6 +209,12 @@ def cmd_compare(args) -> int:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         atomic_write_json(Path(args.out), res)
         owned.record([Path(args.out)])
+    if args.plot:
+        from .io.plots import compare_figure
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        compare_figure(args.a, args.b, res, Path(args.plot))
+        owned.record([Path(args.plot)])
+        print(args.plot)
     return 0
 
 
@@ -414,6 +422,8 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("a", help="an ensemble folder (studsim run CASE --seeds ... --out A)")
     cp.add_argument("b", help="the other ensemble folder")
     cp.add_argument("--out", help="also write the comparison to this JSON file")
+    cp.add_argument("--plot", metavar="PNG", help="also draw it: each design's seeds, mean ± SE, the difference ± SE "
+                                                 "and Welch's p per metric, and the designs' studs (count, volume, height)")
     cp.set_defaults(func=cmd_compare)
 
     c = sub.add_parser("calibrate", help="density calibration at two densities (thesis App. D)",

@@ -179,3 +179,41 @@ def test_plot_groups_seeds_by_design_and_keeps_a_reference_on_its_own_time(tmp_p
     assert any("hex" in t for t in texts) and any("on the top axis" in t for t in texts)
     assert len(ax.collections) >= 2  # the two SE bands
     assert any("its own time base" in a.get_xlabel() for a in figs[0].axes)
+
+
+def test_compare_draws_the_two_designs(tmp_path, capsys, monkeypatch):
+    """``studsim compare A B --plot``: the figure is written (and a user's file of that name is
+    refused); the volumes line notes a design comparison that is not like for like."""
+    import matplotlib
+    matplotlib.use("Agg")
+    from studsim.io.plots import compare_figure
+    from studsim.studies.ensemble import compare
+    case = ROOT / "cases" / "quick-rotation"
+    for name, shape in (("round", "round"), ("cross", "cross")):
+        assert main(["run", str(case), "--seeds", "1-2", "--out", str(tmp_path / name), "--quiet",
+                     "--set", "protocol.rotation_deg=3", "--set", f"studs.shape={shape}"]) == 0
+    assert main(["compare", str(tmp_path / "round"), str(tmp_path / "cross"), "--plot", str(tmp_path / "c.png")]) == 0
+    assert (tmp_path / "c.png").stat().st_size > 10000
+    (tmp_path / "mine.png").write_text("mine")
+    assert main(["compare", str(tmp_path / "round"), str(tmp_path / "cross"), "--plot", str(tmp_path / "mine.png")]) == 2
+    import matplotlib.pyplot as plt
+
+    import studsim.tables as tables
+    real_read = tables.read_run
+
+    def smaller_cross(folder):  # a user's cross of a quarter of the volume (as a CAD stud would be)
+        s, c = real_read(folder)
+        if s.get("shape") == "cross":
+            s = {**s, "studs": {**s["studs"], "volume_mm3": s["studs"]["volume_mm3"] / 4}}
+        return s, c
+    monkeypatch.setattr(tables, "read_run", smaller_cross)
+    seen = []
+    real = plt.Figure.savefig
+    plt.Figure.savefig = lambda self, *a, **k: (seen.append(self), real(self, *a, **k))[1]
+    try:
+        compare_figure(tmp_path / "round", tmp_path / "cross", compare(tmp_path / "round", tmp_path / "cross"),
+                       tmp_path / "d.png")
+    finally:
+        plt.Figure.savefig = real
+    words = " ".join(t.get_text() for t in seen[0].texts)
+    assert "3 cross studs" in words and "not like for like" in words

@@ -361,3 +361,61 @@ def coupling_figure(path: Path, cols: dict, fc: dict):
         a.set_xlabel("Time [s]")
     fig.tight_layout()
     atomic_savefig(fig, path, dpi=110)
+
+
+def compare_figure(a, b, res: dict, out: Path):
+    """Two ensembles side by side (``studsim compare A B --plot``): per metric of ``res``
+    (:func:`studsim.studies.ensemble.compare`) each design's seed values as points, its mean
+    with one standard error, and the difference b - a with its SE and Welch's p in the panel's
+    title; under the panels each design's studs (count, shape, volume per stud, height), with
+    a note when the volumes differ by more than 10 % (not like for like: the thesis sized its
+    shapes at equal volume, App. A)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..tables import design_words, expand_ensembles, read_run
+    designs = []
+    for x in (a, b):
+        runs = expand_ensembles([x])
+        summaries = [read_run(r)[0] for r in runs]
+        designs.append({"name": Path(x).name, "summaries": summaries, "studs": summaries[0].get("studs") or {},
+                        "words": design_words(summaries[0])})
+    keys = [k for k in res if k in ("average_torque_Nmm", "maximum_torque_Nmm", "start_torque_Nmm",
+                                    "average_force_N", "maximum_force_N", "lowering_final_force_up_N")][:4]
+    if not keys:
+        raise UserError(f"{a}, {b}: no metric to draw")
+    fig, axes = plt.subplots(1, len(keys), figsize=(3.3 * len(keys) + 0.6, 4.6), squeeze=False)
+    rng = np.random.default_rng(0)  # the points' jitter only (the same figure every time)
+    for ax, k in zip(axes[0], keys):
+        r = res[k]
+        for j, (d, mean, se) in enumerate(zip(designs, (r["a_mean"], r["b_mean"]), (r["a_se"], r["b_se"]))):
+            vals = [s.get(k) for s in d["summaries"] if isinstance(s.get(k), (int, float))]
+            ax.plot(j + rng.uniform(-0.12, 0.12, len(vals)), vals, "o", color=f"C{j}", ms=5, alpha=0.55,
+                    mec="none", zorder=2)
+            ax.errorbar(j + 0.28, mean, yerr=se, fmt="s", color=f"C{j}", ms=6, capsize=5, lw=1.6, zorder=3)
+        ax.set_xticks([0, 1], [d["name"] for d in designs], fontsize=8)
+        ax.set_xlim(-0.5, 1.6)
+        unit = k.rsplit("_", 1)[-1].replace("Nmm", "N·mm")
+        ax.set_ylabel(f"{k.rsplit('_', 1)[0].replace('_', ' ')} [{unit}]", fontsize=9)
+        lo, hi = ax.get_ylim()
+        ax.set_ylim(min(lo, 0.0), max(hi, 0.0))
+        ax.axhline(0, color="k", lw=0.6)
+        ax.grid(alpha=0.3, axis="y")
+        verdict = "beyond 2 SE" if r["exceeds_2se"] else "within 2 SE"
+        ax.set_title(f"b - a = {r['difference']:+.3g} ± {r['difference_se']:.2g} {unit}\n{verdict}, Welch p = "
+                     f"{r['welch_p']:.2g}", fontsize=8)
+    lines = []
+    for tag, d in zip("ab", designs):
+        st = d["studs"]
+        lines.append(f"{tag}: {d['name']}: {d['words']}, {len(d['summaries'])} seeds; "
+                     f"{st.get('volume_mm3', float('nan')):.0f} mm³ per stud, {st.get('height_mm', float('nan')):.3g} mm tall")
+    va, vb = (d["studs"].get("volume_mm3") for d in designs)
+    if va and vb and abs(vb - va) > 0.1 * max(va, vb):
+        lines.append(f"the stud volumes differ by {100 * (vb - va) / va:+.0f} %: not like for like "
+                     "(the thesis compares shapes at equal volume)")
+    fig.text(0.01, 0.01, "\n".join(lines), fontsize=7.5, va="bottom", ha="left")
+    fig.suptitle("each design's seeds (points), mean ± SE (squares)", fontsize=9)
+    fig.tight_layout(rect=(0, 0.05 + 0.035 * len(lines), 1, 0.95))
+    atomic_savefig(fig, out, dpi=130)
+    return out
