@@ -45,7 +45,9 @@ FITTED = ("average_torque_Nmm", "maximum_torque_Nmm", "lowering_final_force_up_N
 MEASURES = (("average_torque_Nmm", "average torque [N·mm]"), ("maximum_torque_Nmm", "maximum torque [N·mm]"),
             ("start_torque_Nmm", "start torque [N·mm]"), ("initial_slope_Nmm_per_deg", "initial slope [N·mm/deg]"),
             ("lowering_final_force_up_N", "lowering force [N]"),
-            ("pinch_max_overlap_fraction", "largest overlap / radius"), ("pinched_spheres", "spheres pinched"))
+            ("pinch_max_overlap_fraction", "largest overlap / radius"), ("pinched_spheres", "spheres pinched"),
+            ("bed_top_mm", "levelled bed top [mm]"), ("tip_depth_mm", "tips' final depth below it [mm]"),
+            ("tip_above_floor_mm", "tips' final height above the floor [mm]"))
 
 
 def _vals(rows, key):
@@ -67,6 +69,8 @@ def _fraction(k: int, n: int) -> dict:
 
 def group(rows: list[dict], jam_Nmm: float) -> dict:
     """The figures of one grain set's runs (see the module docstring)."""
+    rows = [{**r, "bed_top_mm": float(r["bed_top_m"]) * 1e3} if r.get("bed_top_m") not in (None, "") else r
+            for r in rows]
     g = {"n": len(rows), "seeds": sorted(int(r["seed"]) for r in rows)}
     d50 = _vals(rows, "grain_d50_mm")
     g["d50_mm"] = float(d50.mean()) if len(d50) else None
@@ -146,8 +150,9 @@ def _pm(s: dict, nd: int = 1) -> str:
 def markdown(res: dict) -> str:
     lines = ["| grain set | d50 [mm] | runs (seeds) | average torque [N·mm] | maximum [N·mm] | start torque (RMS) "
              "[N·mm] | jammed | largest overlap / r | overlap > 0.2 | pinched spheres | CV of average | "
-             "lowering force [N] | spheres | steps | wall time [s] |",
-             "|---" * 15 + "|"]
+             "lowering force [N] | bed top [mm] | tips' depth [mm] | tips over the floor [mm] | spheres | steps | "
+             "wall time [s] |",
+             "|---" * 18 + "|"]
     for name, g in res["groups"].items():
         cv = g["cv_average"]
         cvs = f"{cv['cv']:.2f} ± {cv['se']:.2f}" if cv["cv"] is not None else "-"
@@ -157,7 +162,8 @@ def markdown(res: dict) -> str:
             f"{_pm(g['maximum_torque_Nmm'])} | {_pm(g['start_torque_Nmm'])} ({g['start_torque_rms_Nmm']:.0f}) | "
             f"{g['jammed']['k']}/{g['jammed']['n']} | {_pm(g['pinch_max_overlap_fraction'], 2)} | "
             f"{g['pinch_exceeded']['k']}/{g['pinch_exceeded']['n']} | {_pm(g['pinched_spheres'])} | {cvs} | "
-            f"{_pm(g['lowering_final_force_up_N'])} | {g['spheres']:.0f} | {g['steps']:.0f} | "
+            f"{_pm(g['lowering_final_force_up_N'])} | {_pm(g['bed_top_mm'], 2)} | {_pm(g['tip_depth_mm'], 2)} | "
+            f"{_pm(g['tip_above_floor_mm'], 2)} | {g['spheres']:.0f} | {g['steps']:.0f} | "
             f"{g['wall_time_s']:.0f} |")
     lines.append("")
     lines.append(f"Mean ± standard error over the seeds; start torque: mean ± SE and (RMS); jammed: |start torque| > "

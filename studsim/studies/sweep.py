@@ -328,6 +328,12 @@ def summary_metrics(summary: dict) -> dict:
             m[col] = cp[src]
     if "angle_of_repose_deg" in summary:
         m["angle_of_repose_deg"] = summary["angle_of_repose_deg"]
+    low = ((summary.get("motion") or {}).get("phases") or {}).get("lower") or {}
+    if low.get("depth_m") is not None and summary.get("bed_top_m") is not None:
+        # where the lowering left the tips: below the levelled top, and above the floor (the
+        # bed's depth under them)
+        m["tip_depth_mm"] = low["depth_m"] * 1e3
+        m["tip_above_floor_mm"] = (summary["bed_top_m"] - low["depth_m"]) * 1e3
     g = summary.get("grains") or {}
     if g.get("d50_m") is not None:
         m["grain_d50_mm"] = g["d50_m"] * 1e3
