@@ -20,6 +20,11 @@ from scipy import signal, stats
 
 from .errors import UserError
 
+#: a rotation that starts with more than this on the studs [N·mm] starts jammed: the lowering left
+#: grains pinched under the tips and the maximum is that jam being worked off
+#: (docs/study-stud-shapes.md: the 4 mm runs' start torques split into two groups at about it)
+JAM_THRESHOLD_NMM = 200.0
+
 
 SHORT_PERIODS = 10.0  # a series shorter than this many filter periods is filtered with Gustafsson's method
 

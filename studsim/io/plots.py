@@ -74,7 +74,8 @@ def draw_resisting(ax, rows, summary, color="C0", label="", raw=True):
     lo, hi = min(lo - pad, 0.0), hi + pad
     unit = "N.mm" if torque else "N"
     if raw:
-        ax.plot(t, np.clip(r, lo, hi), color=color, lw=0.4, alpha=0.3)
+        ax.plot(t, np.clip(r, lo, hi), color=color, lw=0.4, alpha=0.3,
+                label=f"{label + ': ' if label else ''}raw (every sample)")
         out = (r < lo) | (r > hi)
         if out.any():
             worst = r[out][np.argmax(np.abs(r[out]))]
@@ -314,8 +315,20 @@ def run_figure(path: Path, timeseries: Path, summary: dict, travel: float):
             ax.axhline(THESIS_LAB_ROTATION_NMM[k], color="0.3", ls=ls, lw=1,
                        label=f"thesis lab {k} (App. D) {THESIS_LAB_ROTATION_NMM[k]} {unit}")
         hi_y = max(hi_y, 1.08 * THESIS_LAB_ROTATION_NMM["maximum"])
+    from ..postprocess import JAM_THRESHOLD_NMM
+    from ..tables import design_words
+    st = summary.get("start_torque_Nmm")
+    ph_main = {p["name"]: p for p in summary["phases"]}.get("rotate" if rot else "push")
+    dur = ph_main["steps"] * ph_main["dt_s"] if ph_main else None
+    if rot and st is not None and abs(st) > JAM_THRESHOLD_NMM and dur and summary.get("time_of_maximum_s") is not None \
+            and summary["time_of_maximum_s"] < 0.1 * dur:
+        # the maximum sits at the start: the jam the lowering left on the studs, worked off by the turn
+        ax.text(0.02, 0.96, f"the maximum is the jam the lowering left\n(start torque {st:.4g} {unit}; "
+                f"|start| > {JAM_THRESHOLD_NMM:.0f}: docs/study-stud-shapes.md)", transform=ax.transAxes, va="top",
+                fontsize=7.5, color="C3")
     ax.set_ylim(lo_y, hi_y)
-    what = summary["shape"] + " studs, " + ("rotation" if rot else f"push ({summary.get('push_direction')})")
+    what = design_words(summary) + ", " + (f"rotation {travel:g} deg" if rot and travel else "rotation" if rot else
+                                           f"push ({summary.get('push_direction')})")
     fig.suptitle(f"{what}: seed {summary.get('seed', '?')}, {summary['spheres']} spheres, "
                  f"{summary['infill_density_kg_m3'] if 'infill_density_kg_m3' in summary else '?'} kg/m3 infill",
                  fontsize=10)
@@ -324,7 +337,7 @@ def run_figure(path: Path, timeseries: Path, summary: dict, travel: float):
         lo = data[data["phase"] == 0]
         ax2 = axes[0, 1]
         r, f = resisting(lo, False)
-        ax2.plot(lo["depth_mm"], r, color="0.75", lw=0.5, label="raw")
+        ax2.plot(lo["depth_mm"], r, color="0.75", lw=0.5, label="raw (every sample)")
         ax2.plot(lo["depth_mm"], f, color="C2", label="filtered (20 Hz)")
         bed = (summary["tip_start_m"] - summary["bed_top_m"]) * 1e3
         if bed > 0:
@@ -333,7 +346,7 @@ def run_figure(path: Path, timeseries: Path, summary: dict, travel: float):
         ax2.set_ylabel("vertical force on the studs [N]")
         ax2.set_title(f"lowering: final force {summary['lowering_final_force_up_N']:.4g} N", fontsize=10)
         ax2.grid(alpha=0.3)
-        ax2.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3, frameon=False)
+        ax2.legend(fontsize=7, loc="best", framealpha=0.85)
     fig.tight_layout()
     atomic_savefig(fig, path, dpi=120)
 

@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 
 from ..io.outputs import atomic_write_text
+from ..postprocess import JAM_THRESHOLD_NMM  # noqa: F401 (the study's threshold, defined with the metrics)
 
 RESULT_KEY = "shapes"  # where sweep.json's "analysis" keeps the result
 
 
-JAM_THRESHOLD_NMM = 200.0
 UNJAMMED = "rotation-unjammed"
 
 
