@@ -303,11 +303,11 @@ def cmd_lab(args) -> int:
           f"(sd {a['repeat_maximum_sd_Nmm']:.2f})")
     if args.compare:
         b = process_lab_folder(Path(args.compare))
-        t = compare_folders(a, b)
+        t_test = compare_folders(a, b)
         res["compare"] = {"folder": args.compare, **{k: v for k, v in b.items() if not k.startswith("_")},
-                          "t_test": t}
+                          "t_test": t_test}
         print(f"{args.compare}: average {b['average_torque_Nmm']:.2f} N.mm, maximum {b['maximum_torque_Nmm']:.2f} N.mm; "
-              f"Welch t-test p = {t['average']['p']:.3g} (averages), {t['maximum']['p']:.3g} (maxima)")
+              f"Welch t-test p = {t_test['average']['p']:.3g} (averages), {t_test['maximum']['p']:.3g} (maxima)")
     out = Path(args.out) if args.out else Path(args.folder)
     from .io import owned
     owned.claim([out / "lab_summary.json", out / "lab_torque.png"])
@@ -316,13 +316,31 @@ def cmd_lab(args) -> int:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(a["_time"], a["_torque"], label=f"{Path(args.folder).name} (mean of {a['repeats']})")
+    import numpy as np
+    fig, ax = plt.subplots(figsize=(7, 4.6))
+    sets = [(a, args.folder)] + ([(b, args.compare)] if args.compare else [])
+    for k, (d, name) in enumerate(sets):
+        q = d["_torques"]
+        sd = q.std(axis=0, ddof=1) if len(q) > 1 else np.zeros(q.shape[1])
+        ax.fill_between(d["_time"], d["_torque"] - sd, d["_torque"] + sd, color=f"C{k}", alpha=0.2, lw=0)
+        ax.plot(d["_time"], d["_torque"], color=f"C{k}",
+                label=f"{Path(name).name}: mean of {d['repeats']} repeats ± sd; average {d['average_torque_Nmm']:.4g} "
+                      f"(sd {d['repeat_average_sd_Nmm']:.2g}), maximum {d['maximum_torque_Nmm']:.4g} "
+                      f"(sd {d['repeat_maximum_sd_Nmm']:.2g}) N·mm")
+    t, ang = a["_time"], a["_angle_deg"]
+    if len(t) > 1 and np.all(np.diff(ang) >= 0) and ang[-1] > ang[0]:
+        top = ax.secondary_xaxis("top", functions=(lambda x: np.interp(x, t, ang), lambda y: np.interp(y, ang, t)))
+        top.set_xlabel("rotation angle [deg] (the frame's, mean over the repeats)")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("torque [N·mm]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best", framealpha=0.85)
     if args.compare:
-        ax.plot(b["_time"], b["_torque"], label=f"{Path(args.compare).name} (mean of {b['repeats']})")
-    ax.set_xlabel("Time [s]")
-    ax.set_ylabel("Torque [N.mm]")
-    ax.legend()
+        ax.set_title(f"Welch's t-test: p = {t_test['average']['p']:.3g} (averages), {t_test['maximum']['p']:.3g} (maxima)",
+                     fontsize=9)
+    if any(d.get("synthetic") for d, _ in sets):
+        ax.text(0.5, 0.5, "SYNTHETIC DATA\nnot a measurement", transform=ax.transAxes, ha="center", va="center",
+                fontsize=26, color="C3", alpha=0.18, rotation=20)
     fig.tight_layout()
     atomic_savefig(fig, out / "lab_torque.png", dpi=120)
     owned.record([out / "lab_summary.json", out / "lab_torque.png"])

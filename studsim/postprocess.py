@@ -132,9 +132,10 @@ def process_lab_folder(folder: Path, cutoff_hz=20.0, order=3, angle_deg=60.0, sh
         idx = np.nonzero(d[:, 1] >= angle_deg)[0]
         cut.append(int(idx[0]) + 1 if len(idx) else len(d))
     n = min(cut)
-    times, torques, per = [], [], []
+    times, torques, per, angles = [], [], [], []
     for f, d in zip(files_, runs):
         t, q = d[:n, 0].copy(), d[:n, 2].copy()
+        angles.append(d[:n, 1].copy())
         m = min(shift_samples, n)
         p = np.polyfit(t[:m], q[:m], 1)
         if p[0] != 0:
@@ -153,7 +154,18 @@ def process_lab_folder(folder: Path, cutoff_hz=20.0, order=3, angle_deg=60.0, sh
             "repeat_average_sd_Nmm": float(avgs.std(ddof=1)) if len(avgs) > 1 else 0.0,
             "repeat_maximum_sd_Nmm": float(maxs.std(ddof=1)) if len(maxs) > 1 else 0.0,
             **{k.replace("_per_s", "_Nmm_per_s"): v for k, v in slopes(tm - tm[0], qm, split_s).items()},
-            "per_repeat": per, "_time": tm, "_torque": qm, "_repeat_averages": avgs, "_repeat_maxima": maxs}
+            # a file that says it is not a measurement (examples/lab/) marks the whole folder
+            "synthetic": any(_says_synthetic(f) for f in files_),
+            "per_repeat": per, "_time": tm, "_torque": qm, "_repeat_averages": avgs, "_repeat_maxima": maxs,
+            "_torques": np.array(torques), "_angle_deg": np.mean(angles, axis=0)}
+
+
+def _says_synthetic(path: Path) -> bool:
+    try:
+        with open(path, errors="replace") as fh:
+            return any("SYNTHETIC" in fh.readline() for _ in range(3))
+    except OSError:
+        return False
 
 
 def compare_folders(a: dict, b: dict) -> dict:

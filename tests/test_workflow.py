@@ -94,6 +94,7 @@ def test_the_synthetic_lab_samples_run_as_the_docs_say(tmp_path, capsys):
     assert main(["lab", str(lab / "round"), "--compare", str(lab / "wedge"), "--out", str(tmp_path)]) == 0
     s = json.loads((tmp_path / "lab_summary.json").read_text())
     assert s["repeats"] == 3 and 0 < s["average_torque_Nmm"] < s["maximum_torque_Nmm"]
+    assert s["synthetic"] is True  # said in the summary, and written across lab_torque.png
     assert "Welch" in capsys.readouterr().out
 
 
