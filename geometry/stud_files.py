@@ -42,9 +42,16 @@ def read_surface(path: Path, mesh_size_m: float = 1.0e-3) -> tuple[np.ndarray, n
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix in MESHIO_SUFFIXES:
+        import warnings
+
         import meshio
         try:
-            m = meshio.read(path)
+            with warnings.catch_warnings():
+                # meshio's STL reader first tries the ASCII format, whose size guess overflows
+                # in numpy on every binary file ("overflow encountered in scalar multiply"),
+                # then reads it as binary: the warning says nothing about the file
+                warnings.filterwarnings("ignore", message="overflow encountered", category=RuntimeWarning)
+                m = meshio.read(path)
         except Exception as e:  # meshio raises many kinds for a damaged file
             raise StudFileError(f"{path.name}: does not read as {suffix[1:].upper()} ({type(e).__name__}: {e})") \
                 from None

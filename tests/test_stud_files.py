@@ -50,8 +50,11 @@ def write_tapered_stud(path, tip_up=True, open_surface=False, scale=1.0, shift=(
 
 
 def test_a_stl_stud_is_read_placed_and_measured(tmp_path):
+    import warnings
     f = write_tapered_stud(tmp_path / "stud.stl")
-    m = load_stud(f, "mm", "auto")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # meshio's overflow warning on a binary STL is not passed on
+        m = load_stud(f, "mm", "auto")
     met = stud_metrics(m)
     assert met["volume_mm3"] == pytest.approx(frustum_volume_mm3(), rel=1e-6)  # binary STL: float32
     assert met["height_mm"] == pytest.approx(H_MM, rel=1e-6)
