@@ -699,7 +699,7 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         travel = p["rotation_deg"] if main == "rotate" else p["push_travel_m"] * 1e3
         run_figure(staging / f"{main}.png", staging / "timeseries.csv", summary, travel)
         if "coupling.csv" in files:
-            coupling_figure(staging / "coupling.png", files["coupling.csv"], files["fem_fields.csv"])
+            coupling_figure(staging / "coupling.png", files["coupling.csv"], files["fem_fields.csv"], summary)
     return summary
 
 

@@ -327,3 +327,9 @@ def test_coupled_outputs_run_on_the_motions_clock(tmp_path):
     ff = np.genfromtxt(out / "fem_fields.csv", delimiter=",", names=True)
     assert np.all(np.atleast_1d(ff["time_s"]) <= ts["time_s"][-1] + 1e-9) and np.atleast_1d(ff["time_s"])[0] > 0
     assert all(g["time_s"] >= 0 for g in s["coupling"]["loop_gain"])
+    # its figure: on that clock, the phases marked, moment and force on axes of their own
+    from studsim.io.plots import coupling_figure
+    cols = {n: cp[n] for n in cp.dtype.names}
+    fc = {n: np.atleast_1d(ff[n]) for n in ff.dtype.names}
+    coupling_figure(tmp_path / "c.png", cols, fc, s)
+    assert (tmp_path / "c.png").stat().st_size > 10000

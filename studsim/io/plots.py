@@ -351,27 +351,51 @@ def run_figure(path: Path, timeseries: Path, summary: dict, travel: float):
     atomic_savefig(fig, path, dpi=120)
 
 
-def coupling_figure(path: Path, cols: dict, fc: dict):
-    """A coupled run's figure from its coupling.csv and fem_fields.csv columns: tip
-    deflection of each stud, peak von Mises by region, the foot proxy's moment and force."""
+def coupling_figure(path: Path, cols: dict, fc: dict, summary: dict | None = None):
+    """A coupled run's figure from its coupling.csv and fem_fields.csv columns, on the
+    motion's clock (as timeseries.csv): each stud's tip deflection (``stud_k``: the columns
+    ``tip_k_*``), the peak von Mises stress by region, and the foot proxy's moment about z
+    and vertical force on axes of their own; the phases marked (the lowering's end), the
+    design and the scheme in the title (``summary``: the run's)."""
     plt = _pyplot()
-    fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
+    fig, ax = plt.subplots(1, 3, figsize=(14, 4.3))
     t = cols["time_s"]
     for k in range(3):
+        if f"tip_{k}_x_mm" not in cols:
+            continue
         mag = np.sqrt(sum(cols[f"tip_{k}_{a}_mm"] ** 2 for a in "xyz"))
-        ax[0].plot(t, mag, label=f"stud {k}")
+        ax[0].plot(t, mag, label=f"stud_{k}")
     ax[0].set_ylabel("tip deflection [mm]")
-    ax[0].legend(fontsize=8)
     for name in fc:
         if name.startswith("peak_von_mises_"):
-            ax[1].plot(fc["time_s"], fc[name], label=name[len("peak_von_mises_"):-len("_MPa")])
-    ax[1].set_ylabel("peak von Mises [MPa]")
-    ax[1].legend(fontsize=8)
-    ax[2].plot(t, cols["foot_moment_z_Nmm"], label="foot moment z [N.mm]")
-    ax[2].plot(t, cols["foot_force_z_N"] * 10, label="foot force z x10 [N]")
-    ax[2].legend(fontsize=8)
+            ax[1].plot(fc["time_s"], fc[name], ".-", ms=3, label=name[len("peak_von_mises_"):-len("_MPa")])
+    ax[1].set_ylabel("peak von Mises stress [MPa]")
+    ax[2].plot(t, cols["foot_moment_z_Nmm"], color="C0", label="foot moment about z [N·mm] (left)")
+    ax2 = ax[2].twinx()
+    ax2.plot(t, cols["foot_force_z_N"], color="C3", label="foot force z [N] (right)")
+    ax[2].set_ylabel("foot moment about z [N·mm]", color="C0")
+    ax2.set_ylabel("foot vertical force [N]", color="C3")
+    h1, l1 = ax[2].get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax[2].legend(h1 + h2, l1 + l2, fontsize=7, loc="best", framealpha=0.85)
+    phases = (summary or {}).get("phases") or []
+    t_lower = sum(p["steps"] * p["dt_s"] for p in phases[:1]) if phases and phases[0]["name"] == "lower" else None
     for a in ax:
-        a.set_xlabel("Time [s]")
+        a.set_xlabel("time since the motion started [s]")
+        a.grid(alpha=0.3)
+        if t_lower:
+            a.axvline(t_lower, color="0.4", ls=":", lw=1)
+            a.text(t_lower, 0.98, f" {phases[1]['name'] if len(phases) > 1 else ''}", transform=a.get_xaxis_transform(),
+                   va="top", fontsize=7, color="0.3")
+            a.text(t_lower, 0.98, "lower ", transform=a.get_xaxis_transform(), va="top", ha="right", fontsize=7,
+                   color="0.3")
+    for a in ax[:2]:
+        a.legend(fontsize=7, loc="best", framealpha=0.85)
+    if summary:
+        from ..tables import design_words
+        cp = summary.get("coupling") or {}
+        fig.suptitle(f"{design_words(summary)}, deformable studs ({cp.get('scheme', '?')} coupling): seed "
+                     f"{summary.get('seed', '?')}", fontsize=10)
     fig.tight_layout()
     atomic_savefig(fig, path, dpi=110)
 
