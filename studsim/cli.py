@@ -182,7 +182,8 @@ def cmd_plot(args) -> int:
     if len(rows) > 1:
         shapes_figure(runs, out / "shapes.png")
         with atomic_path(out / "shapes.csv") as tmp, open(tmp, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            cols = [k for k in rows[0] if not k.endswith("_values")]  # the seeds' values: the runs' own tables
+            w = csv.DictWriter(fh, fieldnames=cols, extrasaction="ignore")
             w.writeheader()
             w.writerows(rows)
         print(out / "shapes.png")

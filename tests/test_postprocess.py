@@ -172,3 +172,20 @@ def test_calibration_holds_a_single_run_fixed_and_says_so():
     # one run at each density: no interval
     res, _ = calibration_from_runs(_runs(2.0, n_low=1, n_high=1), [1522.0, 15220.0], 113.6, 340.8)
     assert res["bootstrap"] is None
+
+
+def test_shape_rows_keep_designs_of_other_layouts_apart():
+    """3 round studs on the ring and 4 round studs in a layout are two designs (each compared
+    with round on its own layout), with the seeds' values and the standard error kept."""
+    from studsim.io.plots import shape_rows
+    ring = {"count": 3, "ring_radius_m": 0.02}
+    four = {"count": 4, "ring_radius_m": None}
+    mk = lambda shape, studs, a: {"kind": "rotation", "shape": shape, "studs": studs, "average_torque_Nmm": a,
+                                  "maximum_torque_Nmm": 2 * a}
+    rows, kind = shape_rows([mk("round", ring, 10.0), mk("round", ring, 12.0), mk("round", four, 20.0),
+                             mk("round", four, 22.0), mk("hex", four, 42.0), mk("hex", four, 44.0)])
+    by = {r["design"]: r for r in rows}
+    assert kind == "torque_Nmm" and sorted(by) == ["hex (4, layout)", "round (3, ring 20 mm)", "round (4, layout)"]
+    assert by["round (3, ring 20 mm)"]["average_values"] == [10.0, 12.0]
+    assert by["round (4, layout)"]["average_se"] == pytest.approx(1.0)
+    assert by["hex (4, layout)"]["average_vs_round_percent"] == pytest.approx(100 * (43 / 21 - 1))

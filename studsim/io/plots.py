@@ -230,17 +230,31 @@ def shape_rows(summaries, names=None):
         a, m = s.get(f"average_{key}"), s.get(f"maximum_{key}")
         if a is None or m is None or not (np.isfinite(a) and np.isfinite(m)):
             continue
-        by.setdefault(s["shape"], []).append((a, m))
+        # a design is the shape on its layout: 3 round studs on the ring and 4 in a layout are
+        # two groups, not one
+        st = s.get("studs") or {}
+        where = (f"ring {st['ring_radius_m'] * 1e3:g} mm" if st.get("ring_radius_m") else "layout") if st else ""
+        by.setdefault((s["shape"], st.get("count"), where), []).append((a, m))
+    layouts = {k[1:] for k in by}
+    order = {sh: i for i, sh in enumerate(SHAPE_ORDER)}
     rows = []
-    for shape in [s for s in SHAPE_ORDER if s in by] + [s for s in by if s not in SHAPE_ORDER]:
-        a = np.array(by[shape])
-        rows.append({"shape": shape, "n": len(a), "average_mean": float(a[:, 0].mean()),
-                     "average_std": float(a[:, 0].std(ddof=1)) if len(a) > 1 else 0.0,
+    for dk in sorted(by, key=lambda k: (order.get(k[0], len(order)), k[0], str(k[1]), k[2])):
+        shape, count, where = dk
+        a = np.array(by[dk])
+        n = len(a)
+        rows.append({"shape": shape, "design": shape if len(layouts) == 1 else f"{shape} ({count}, {where})",
+                     "studs": count, "n": n, "average_mean": float(a[:, 0].mean()),
+                     "average_std": float(a[:, 0].std(ddof=1)) if n > 1 else 0.0,
                      "maximum_mean": float(a[:, 1].mean()),
-                     "maximum_std": float(a[:, 1].std(ddof=1)) if len(a) > 1 else 0.0,
-                     "average_median": float(np.median(a[:, 0])), "maximum_median": float(np.median(a[:, 1]))})
-    ref = next((r for r in rows if r["shape"] == "round"), None)
+                     "maximum_std": float(a[:, 1].std(ddof=1)) if n > 1 else 0.0,
+                     "average_se": float(a[:, 0].std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0,
+                     "maximum_se": float(a[:, 1].std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0,
+                     "average_median": float(np.median(a[:, 0])), "maximum_median": float(np.median(a[:, 1])),
+                     "average_values": [float(x) for x in a[:, 0]], "maximum_values": [float(x) for x in a[:, 1]]})
+    # each design against round on the same layout
+    refs = {(r["studs"], r["design"].partition(" ")[2]): r for r in rows if r["shape"] == "round"}
     for r in rows:
+        ref = refs.get((r["studs"], r["design"].partition(" ")[2]))
         for m in ("average", "maximum"):
             r[f"{m}_vs_round_percent"] = (100 * (r[f"{m}_mean"] / ref[f"{m}_mean"] - 1)
                                           if ref and ref[f"{m}_mean"] else float("nan"))
@@ -254,25 +268,36 @@ def shapes_figure(run_dirs, out: Path | None = None):
 
 
 def shapes_plot(rows, kind, out: Path | None = None, title: str = ""):
-    """Bar charts of average and maximum by shape (mean ± sd), percent to round on each bar."""
+    """Average and maximum by design: each seed as a point, the mean as a bar with one
+    standard error (sd / sqrt n), the percent to round (on the same layout) above the error
+    bar; designs of different stud counts or layouts apart."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    unit = "Torque [N.mm]" if kind == "torque_Nmm" else "Force [N]"
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    unit = "torque [N·mm]" if kind == "torque_Nmm" else "force [N]"
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4))
+    rng = np.random.default_rng(0)  # the points' jitter only
     for ax, m in zip(axes, ("average", "maximum")):
         x = np.arange(len(rows))
         y = [r[f"{m}_mean"] for r in rows]
-        e = [r[f"{m}_std"] for r in rows]
-        bars = ax.bar(x, y, yerr=e, capsize=3, color=["0.55" if r["shape"] == "round" else "C0" for r in rows])
-        for b, r in zip(bars, rows):
+        e = [r.get(f"{m}_se", r[f"{m}_std"] / np.sqrt(max(r["n"], 1))) for r in rows]
+        ax.bar(x, y, yerr=e, capsize=4, color=["0.7" if r["shape"] == "round" else "C0" for r in rows], alpha=0.6,
+               error_kw={"lw": 1.4, "zorder": 4})
+        for k, r in enumerate(rows):
+            vals = r.get(f"{m}_values") or []
+            ax.plot(k + rng.uniform(-0.22, 0.22, len(vals)), vals, "o", color="k", ms=3.2, alpha=0.7, zorder=5)
             p = r[f"{m}_vs_round_percent"]
+            top = max([y[k] + e[k]] + list(vals))
             if r["shape"] != "round" and np.isfinite(p):
-                ax.annotate(f"{p:+.0f} %", (b.get_x() + b.get_width() / 2, b.get_height()),
-                            ha="center", va="bottom", fontsize=8, xytext=(0, 3), textcoords="offset points")
-        ax.set_xticks(x, [f"{r['shape']}\n(n={r['n']})" for r in rows])
-        ax.set_ylabel(f"{m.capitalize()} {unit}")
-        ax.set_title(f"{title + ': ' if title else ''}{m} by stud shape (% vs round)", fontsize=10)
+                ax.annotate(f"{p:+.0f} %", (k, top), ha="center", va="bottom", fontsize=8, xytext=(0, 4),
+                            textcoords="offset points")
+        ax.set_xticks(x, [f"{r.get('design', r['shape'])}\n(n={r['n']})" for r in rows], fontsize=8)
+        ax.set_ylabel(f"{m} {unit}")
+        lo, hi = ax.get_ylim()
+        ax.set_ylim(min(lo, 0.0), hi * 1.08 if hi > 0 else hi)
+        ax.axhline(0, color="k", lw=0.6)
+        ax.set_title(f"{title + ': ' if title else ''}{m}: mean ± SE, points the seeds (% vs round)", fontsize=9)
+        ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
     if out:
         atomic_savefig(fig, out, dpi=120)
