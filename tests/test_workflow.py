@@ -31,10 +31,14 @@ def test_compare_studs_example_quick(tmp_path, monkeypatch, capsys):
     import runpy
     _cases_here(tmp_path, monkeypatch)
     mod = runpy.run_path(str(ROOT / "examples" / "compare_studs.py"))
-    rows = mod["main"](["--quick", "--out", str(tmp_path / "cmp")])
-    assert [r[0] for r in rows] == ["round", "wedge"] and all(r[3] == 2 for r in rows)
+    res = mod["main"](["--quick", "--seeds", "3", "--set", "protocol.rotation_deg=4", "--out", str(tmp_path / "cmp")])
+    assert res["average_torque_Nmm"]["difference_se"] > 0
     text = capsys.readouterr().out
-    assert "2 standard errors" in text and (tmp_path / "cmp" / "compare_studs.png").is_file()
+    assert "Welch p" in text and (tmp_path / "cmp" / "compare_studs.png").is_file()
+    assert sorted(p.name for p in (tmp_path / "cmp" / "wedge").glob("seed*")) == ["seed1", "seed2", "seed3"]
+    csv_text = (tmp_path / "cmp" / "compare_studs.csv").read_text()
+    assert "np.float64" not in csv_text and csv_text.splitlines()[1].endswith(",3")
+    assert "rotation_deg = 4" in (tmp_path / "cmp" / "round" / "seed1" / "config.resolved.toml").read_text()
 
 
 @pytest.fixture(scope="module")
