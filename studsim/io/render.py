@@ -61,10 +61,34 @@ def _quiet_vtk():
     vtkObject.GlobalWarningDisplayOff()
 
 
+def _scale_bar(pl, start, direction, length_m: float = 0.01):
+    """A black bar of ``length_m`` in the scene from ``start`` along ``direction``, labelled
+    with its length: the picture's scale (a perspective view's holds at the bar's depth)."""
+    import pyvista as pv
+    a = np.asarray(start, float)
+    b = a + length_m * np.asarray(direction, float) / np.linalg.norm(direction)
+    pl.add_mesh(pv.Line(a, b), color="black", line_width=4)
+    pl.add_point_labels([0.5 * (a + b)], [f"{length_m * 1e3:g} mm"], font_size=12, text_color="black",
+                        shape=None, show_points=False, always_visible=True)
+
+
+def _axes_arrows(pl, origin, length_m: float, axes=("x", "y")):
+    """Short labelled arrows along the world axes at ``origin``: the picture's orientation."""
+    import pyvista as pv
+    colours = {"x": "red", "y": "green", "z": "blue"}
+    for ax in axes:
+        d = np.eye(3)["xyz".index(ax)]
+        pl.add_mesh(pv.Arrow(origin, d, scale=length_m, tip_length=0.3, tip_radius=0.08, shaft_radius=0.03),
+                    color=colours[ax])
+        pl.add_point_labels([np.asarray(origin) + 1.15 * length_m * d], [ax], font_size=12,
+                            text_color=colours[ax], shape=None, show_points=False, always_visible=True)
+
+
 def render_frame(preset: str, particles=None, walls=None, static=None, fem=None, size=(800, 600),
-                 title: str = "", clim_mm=None, fibres=None, focus_z: float | None = None):
+                 title: str = "", clim_mm=None, fibres=None, focus_z: float | None = None, clim_mpa=None):
     """One image (H, W, 3) uint8 of a preset; ``focus_z`` [m] fixes the camera's height
-    (default: the stud tips of this frame)."""
+    (default: the stud tips of this frame); ``clim_mpa``: the fem-stress colour range (default:
+    0 to this frame's largest stress)."""
     import pyvista as pv
     _quiet_vtk()
     W, H = int(size[0]), int(size[1])
@@ -83,12 +107,16 @@ def render_frame(preset: str, particles=None, walls=None, static=None, fem=None,
         g.points = np.asarray(fem.points) + scale * u
         g.cell_data["von_mises_MPa"] = np.asarray(fem.cell_data["von_mises_Pa"]) * 1e-6
         vm = np.asarray(g.cell_data["von_mises_MPa"])
-        lim = (0.0, float(np.percentile(vm, 99.0)) or 1.0)
+        # the whole range, to the largest element stress (the summary's peak is the largest over
+        # the run: render_output passes it, so every frame shares it)
+        lim = clim_mpa or (0.0, float(vm.max()) or 1.0)
         pl.add_mesh(g, scalars="von_mises_MPa", cmap="viridis", clim=lim, show_edges=False, show_scalar_bar=False)
         title = f"{title}  displacement x{scale:.3g}"
         cbar = ("viridis", lim, "von Mises stress [MPa]")
         c = np.asarray(g.center)
         pl.camera_position = [tuple(c + np.array([0.12, -0.16, -0.10])), tuple(c), (0, 0, 1)]
+        b = np.asarray(g.bounds).reshape(3, 2)
+        _scale_bar(pl, (b[0, 0], b[1, 0], b[2, 0]), (1, 0, 0))
     else:
         tip_z = float(np.asarray(walls.points)[:, 2].min()) if walls is not None else 0.0
         if particles is not None:
@@ -114,11 +142,23 @@ def render_frame(preset: str, particles=None, walls=None, static=None, fem=None,
         if static is not None and preset == "section":
             pl.add_mesh(static, color="lightgrey", opacity=0.15)
         zf = tip_z if focus_z is None else focus_z
+        # the studs' reach sets the framing: the bracket and a margin of infill around it
+        reach = 0.04
+        if walls is not None:
+            wb = np.asarray(walls.bounds).reshape(3, 2)
+            reach = max(0.02, float(np.max(np.abs(wb[:2]))))
         if preset == "studs-below":
-            pl.camera_position = [(0.0, -0.02, zf - 0.16), (0.0, 0.0, zf + 0.01), (0, 1, 0)]
+            pl.camera_position = [(0.0, -0.02, zf - 4.0 * reach), (0.0, 0.0, zf + 0.01), (0, 1, 0)]
+            # seen from below, x runs to the left: the arrows say so
+            _scale_bar(pl, (0.85 * reach, -0.85 * reach, zf - 0.001), (-1, 0, 0))
+            _axes_arrows(pl, (-0.7 * reach, -0.85 * reach, zf - 0.001), 0.25 * reach)
         else:
             zc = zf + 0.01
-            pl.camera_position = [(0.25, 0.0, zc), (0.0, 0.0, zc), (0, 0, 1)]
+            pl.camera_position = [(4.0 * reach, 0.0, zc), (0.0, 0.0, zc), (0, 0, 1)]
+            # just in front of the slice's spheres (x = 10 mm), where the perspective scale is the slice's
+            # within a tenth
+            _scale_bar(pl, (0.01, -1.2 * reach, zf - 0.002), (0, 1, 0))
+            _axes_arrows(pl, (0.01, 1.05 * reach, zf - 0.002), 0.25 * reach, axes=("y", "z"))
     img = pl.screenshot(return_img=True)
     pl.close()
     return _compose(img, W, H, title, cbar)
@@ -140,6 +180,9 @@ def _compose(scene: np.ndarray, W: int, H: int, title: str, cbar) -> np.ndarray:
     d = ImageDraw.Draw(im)
     fs = max(9, top - 5)
     font = ImageFont.load_default(size=fs)
+    while fs > 7 and d.textlength(title, font=font) > W - 12:  # the whole caption, never cut
+        fs -= 1
+        font = ImageFont.load_default(size=fs)
     d.text((6, 2), title, fill="black", font=font)
     if cbar is not None:
         cmap, (lo, hi), label = cbar
@@ -234,13 +277,19 @@ def render_output(folder: Path, presets=None, frames: int | None = 24, size=(800
         dmax = dmax or 1.0
     # one camera height over the frames: the stud tips at the last frame shown
     focus_z = float(np.asarray(pv.read(wall_frames[idx[-1]][1]).points)[:, 2].min())
+    # one stress range over the FEM frames: 0 to the largest element stress of any of them
+    vmax = 0.0
+    if "fem-stress" in presets:
+        for _, f in fems:
+            vmax = max(vmax, float(np.asarray(pv.read(f).cell_data["von_mises_Pa"]).max()) * 1e-6)
     for preset in presets:
         images = []
         seq = idx if preset != "fem-stress" else _pick(len(fems), frames)
         for n, k in enumerate(seq):
             if preset == "fem-stress":
                 t, f = fems[k]
-                img = render_frame(preset, fem=pv.read(f), size=size, title=frame_label(t, summary, cfg))
+                img = render_frame(preset, fem=pv.read(f), size=size, title=frame_label(t, summary, cfg),
+                                   clim_mpa=(0.0, vmax or 1.0))
             else:
                 t, wf = wall_frames[k]
                 pf, ff = parts.get(t), fibres.get(t)
