@@ -525,7 +525,7 @@ def _accepted(key: str, default) -> str:
     if key in CHOICES:
         return ", ".join(f"`{c}`" for c in CHOICES[key])
     kind = {bool: "true / false", int: "integer", float: "number", str: "text",
-            list: "rows [x_m, y_m, turn_deg]"}[type(default)]
+            list: "rows [x_m, y_m, turn_deg]" if leaf == "layout" else "list of numbers"}[type(default)]
     if leaf in RANGES:
         lo, hi = RANGES[leaf]
         return f"{kind} in [{lo:g}, {hi:g}]"
