@@ -58,6 +58,7 @@ RANGES = {"lean_deg": (0.0, 45.0), "poisson_continuum": (0.0, 0.4999), "damping"
           # a wall faster than this is no longer a stud in turf (a 35 mm reach at 1e6 deg/s moves at 611 m/s)
           "lower_speed_m_s": (0.0, 1000.0), "push_speed_m_s": (0.0, 1000.0), "rotation_rate_deg_s": (0.0, 1e6),
           "turn_deg": (0.0, 360.0), "time_scale": (1e-3, 1e4),
+          "time_scale_lower": (0.0, 1e4), "time_scale_rotate": (0.0, 1e4),  # 0: protocol.time_scale
           # a 4096-gon's area is the circle's to 4e-7; more sides only fill the memory (the wall's
           # triangles and each sphere's contact slots with them)
           "facets": (0, 4096),

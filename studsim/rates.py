@@ -45,19 +45,24 @@ QUASI_STATIC_PHASES = ("lower", "rotate")
 
 
 def time_scale(protocol: dict, phase: str) -> float:
-    """The factor by which ``phase`` runs faster than the thesis's protocol (1 for the push)."""
-    return float(protocol["time_scale"]) if phase in QUASI_STATIC_PHASES else 1.0
+    """The factor by which ``phase`` runs faster than the thesis's protocol: the phase's own
+    ``time_scale_<phase>`` when it is set (> 0), else ``time_scale``; 1 for the push."""
+    if phase not in QUASI_STATIC_PHASES:
+        return 1.0
+    own = float(protocol.get(f"time_scale_{phase}", 0.0) or 0.0)
+    return own if own > 0 else float(protocol["time_scale"])
 
 
 def lowering_speed_m_s(protocol: dict) -> float:
-    """The lowering speed [m/s]: ``lower_speed_m_s`` x ``fast_factor`` (when ``fast``) x ``time_scale``."""
+    """The lowering speed [m/s]: ``lower_speed_m_s`` x ``fast_factor`` (when ``fast``) x the
+    lowering's time scale (:func:`time_scale`)."""
     v = protocol["lower_speed_m_s"] * (protocol["fast_factor"] if protocol["fast"] else 1.0)
-    return v * float(protocol["time_scale"])
+    return v * time_scale(protocol, "lower")
 
 
 def rotation_rate_rad_s(protocol: dict) -> float:
-    """The rotation rate [rad/s]: ``rotation_rate_deg_s`` x ``time_scale``."""
-    return math.radians(protocol["rotation_rate_deg_s"]) * float(protocol["time_scale"])
+    """The rotation rate [rad/s]: ``rotation_rate_deg_s`` x the rotation's time scale."""
+    return math.radians(protocol["rotation_rate_deg_s"]) * time_scale(protocol, "rotate")
 
 
 def inertial_number(speed_m_s: float, depth_m: float, solid_fraction: float, grain_diameter_m: float,

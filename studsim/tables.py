@@ -19,7 +19,8 @@ from .errors import UserError
 PROTOCOL_KEYS = ("protocol.kind", "protocol.push_direction", "protocol.lower_depth_m", "protocol.lower_speed_m_s",
                  "protocol.rotation_deg", "protocol.rotation_rate_deg_s", "protocol.push_speed_m_s",
                  "protocol.push_travel_m", "protocol.start", "protocol.start_height_m", "protocol.fast",
-                 "protocol.fast_factor", "protocol.time_scale")
+                 "protocol.fast_factor", "protocol.time_scale", "protocol.time_scale_lower",
+                 "protocol.time_scale_rotate")
 #: config keys that never label a run (bookkeeping)
 _QUIET = ("solver.threads", "solver.chunk_steps", "record.checkpoint_interval_s", "record.plots",
           "record.field_interval_s", "record.contact_network", "studs.layout_file")

@@ -259,3 +259,17 @@ def test_independence_subset_compares_like_with_like(tmp_path):
     assert full["difference_se"] > 50 and sub["difference_se"] < 1.5
     assert sub["difference"] == pytest.approx(1.0, abs=3 * sub["difference_se"])
     assert "The subset" in (tmp_path / "independence.md").read_text() and (tmp_path / "independence_subset.png").exists()
+
+
+def test_each_phase_can_have_its_own_time_scale(tmp_path):
+    """protocol.time_scale_lower / time_scale_rotate set one phase's rate, the other keeps
+    protocol.time_scale: the lowering's steps and the rotation's follow, and the summary's
+    motion block says each phase's factor."""
+    base = studsim.run(CASES / "infill-rotation", [*SMOKE_DEEP, "protocol.time_scale=2"], tmp_path / "a", progress=False)
+    own = studsim.run(CASES / "infill-rotation", [*SMOKE_DEEP, "protocol.time_scale=2", "protocol.time_scale_lower=4"],
+                      tmp_path / "b", progress=False)
+    pa = {p["name"]: p for p in base.summary["phases"]}
+    pb = {p["name"]: p for p in own.summary["phases"]}
+    assert abs(pb["lower"]["steps"] - pa["lower"]["steps"] / 2) <= 1 and pb["rotate"]["steps"] == pa["rotate"]["steps"]
+    m = own.summary["motion"]["phases"]
+    assert m["lower"]["time_scale"] == 4.0 and m["rotate"]["time_scale"] == 2.0
