@@ -136,6 +136,9 @@ class Scene:
         self.radius = np.zeros(0)
         self.mat = np.zeros(0, dtype=np.int64)
         self.blocked = np.zeros(0, dtype=np.int64)
+        #: each sphere's density factor (1: its material's density): mass and rotational
+        #: inertia together, as density scaling does (:meth:`scale_density`)
+        self.mass_scale = np.zeros(0)
         # walls
         self.wall_names: list[str] = []
         self._wall_meshes = []
@@ -188,8 +191,24 @@ class Scene:
         self.mat = np.concatenate([self.mat, np.full(n, material, dtype=np.int64)])
         self.blocked = np.concatenate([self.blocked, np.full(n, blocked, dtype=np.int64)])
         self.lost = np.concatenate([self.lost, np.zeros(n, dtype=bool)])
+        self.mass_scale = np.concatenate([self._mass_scale_or_ones()[:len(self.pos) - n], np.ones(n)])
         self._lists_ok = False
         return ids
+
+    def _mass_scale_or_ones(self) -> np.ndarray:
+        ms = getattr(self, "mass_scale", None)
+        return ms if ms is not None and len(ms) == len(self.radius) else np.ones(len(self.radius))
+
+    def scale_density(self, factors) -> None:
+        """Multiply each sphere's density by ``factors`` (one per sphere, > 0): its mass and
+        rotational inertia together, its contact stiffness unchanged, so its Rayleigh and
+        critical time steps grow as sqrt(factor) (fines mass scaling: the time step then
+        follows the larger grains; a physics approximation that an ensemble study must show
+        harmless).  Gravity acts on the scaled mass, as with any density."""
+        f = np.broadcast_to(np.asarray(factors, dtype=np.float64), (self.n_spheres,))
+        if np.any(~np.isfinite(f)) or np.any(f <= 0):
+            raise ValueError("density factors must be finite and > 0")
+        self.mass_scale = self._mass_scale_or_ones() * f
 
     def remove_spheres(self, mask):
         """Remove the spheres where ``mask`` is True.  The contacts among the spheres kept and
@@ -217,7 +236,8 @@ class Scene:
                                mr=oldw["mr"][sk], n=oldw["n"][sk], on=oldw["on"][sk])
         else:
             self._slots = None
-        for a in ("pos", "vel", "angvel", "radius", "mat", "blocked", "lost"):
+        self.mass_scale = self._mass_scale_or_ones()
+        for a in ("pos", "vel", "angvel", "radius", "mat", "blocked", "lost", "mass_scale"):
             setattr(self, a, np.ascontiguousarray(getattr(self, a)[keep]))
         self._lists_ok = False
         if self._pairs is not None and self._slots is not None:
@@ -232,7 +252,9 @@ class Scene:
     @property
     def mass(self) -> np.ndarray:
         rho = np.array([m.density_kg_m3 for m in self.materials])[self.mat]
-        return 4.0 / 3.0 * math.pi * self.radius**3 * rho
+        m = 4.0 / 3.0 * math.pi * self.radius**3 * rho
+        ms = self._mass_scale_or_ones()
+        return m if not np.any(ms != 1.0) else m * ms
 
     @property
     def inertia(self) -> np.ndarray:
@@ -412,8 +434,12 @@ class Scene:
             self.sphere_torque = np.zeros((self.n_spheres, 3))
 
     def rayleigh_time_step(self) -> float:
-        """Yade's RayleighWaveTimeStep over the spheres [s]."""
+        """Yade's RayleighWaveTimeStep over the spheres [s] (a sphere's density with its
+        :attr:`mass_scale`)."""
         rho = np.array([m.density_kg_m3 for m in self.materials])[self.mat]
+        ms = self._mass_scale_or_ones()
+        if np.any(ms != 1.0):
+            rho = rho * ms
         E = np.array([m.young_Pa for m in self.materials])[self.mat]
         nu = np.array([m.poisson for m in self.materials])[self.mat]
         return rayleigh_time_step(self.radius, rho, E, nu)
@@ -814,6 +840,9 @@ class Scene:
               "step_count": np.array(self.step_count), "dt": np.array(self.dt or 0.0)}
         for k in _STATE_SPHERES + _STATE_WALLS:
             st[k] = getattr(self, k)
+        ms = self._mass_scale_or_ones()
+        if np.any(ms != 1.0):  # only a density-scaled scene carries it (other states stay as they were)
+            st["mass_scale"] = ms
         for k in _STATE_PAIRS:
             st[f"pairs_{k}"] = self._pairs[k]
         for k in _STATE_SLOTS:
@@ -850,6 +879,8 @@ class Scene:
         for k in _STATE_SPHERES + _STATE_WALLS:
             setattr(self, k, np.ascontiguousarray(state[k]))
         self.lost = np.asarray(self.lost, dtype=bool)
+        self.mass_scale = (np.ascontiguousarray(state["mass_scale"], dtype=np.float64) if "mass_scale" in keys
+                           else np.ones(len(self.radius)))
         self._pairs = {k: np.array(state[f"pairs_{k}"]) for k in _STATE_PAIRS}
         self._slots = {k: np.array(state[f"slots_{k}"]) for k in _STATE_SLOTS}
         if self.fibres is not None:

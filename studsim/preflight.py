@@ -139,11 +139,13 @@ def check(cfg, src: str, packing_radii=None):
                         f"needing {mem / 2**30:.3g} GiB, above solver.max_memory_GiB ({limit / 2**30:.3g} GiB); "
                         "raise that key if the machine has the memory")
     m = cfg["materials"]["infill"]
-    dt = infill_time_step(cfg, r_min)
+    # density-scaled fines have the time step (Rayleigh and critical) of a grain of the cut's radius
+    r_dt = max(r_min, b["fines_mass_scaling_radius_m"])
+    dt = infill_time_step(cfg, r_dt)
     if not (math.isfinite(dt) and dt > 0):
         raise UserError(f"{src}: key 'materials.infill.young_Pa' = {m['young_Pa']} with density_kg_m3 = "
                         f"{m['density_kg_m3']} and poisson = {m['poisson']} gives no usable time step ({dt})")
-    crit, other = _critical(cfg, r_min)
+    crit, other = _critical(cfg, r_dt)
     if dt > crit:
         raise UserError(f"{src}: key 'solver.time_step_factor' = {s['time_step_factor']}: an infill-{other} "
                         f"contact needs dt <= {crit:.4g} s (materials.infill and materials.{other}), and the factor "

@@ -38,7 +38,9 @@ def time_step_for(scene: Scene, cfg, wall_speed_m_s: float) -> tuple[float, str]
         rmin = grains(cfg).r_min
         dt_r = s["time_step_factor"] * rayleigh_time_step(np.array([rmin]), np.array([m["density_kg_m3"]]),
                                                            np.array([m["young_Pa"]]), np.array([m["poisson"]]))
-    reason = f"{s['time_step_factor']} x Rayleigh time step (smallest grain, r = {rmin * 1e3:.4g} mm)"
+    cut = cfg["bed"]["fines_mass_scaling_radius_m"]
+    reason = (f"{s['time_step_factor']} x Rayleigh time step (smallest grain, r = {rmin * 1e3:.4g} mm"
+              + (f"; grains below r = {cut * 1e3:.4g} mm density-scaled to its step)" if cut > rmin else ")"))
     dt = dt_r
     if wall_speed_m_s > 0:
         dt_w = s["wall_travel_fraction"] * rmin / wall_speed_m_s
@@ -140,6 +142,7 @@ def build_bed(cfg, progress=None, src: str = "config", governor=None, on_chunk=N
     vol = float(np.sum(4.0 / 3.0 * math.pi * np.broadcast_to(radii, (len(pts),)) ** 3))
     check_bed_depth(cfg, src, vol, z0)
     scene.add_spheres(pts, radii, INFILL)
+    scale_fines(scene, b["fines_mass_scaling_radius_m"])
     dt, _ = time_step_for(scene, cfg, 0.0)
     scene.set_time_step(dt)
     n = settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"], s["settle_steps_min"],
@@ -168,6 +171,30 @@ def level_bed(scene, cfg, steps: int, governor=None, src: str = "config"):
         scene.remove_spheres(mask)
         steps += settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"], 0, governor=governor)
     return bed_top(scene.pos, scene.radius, lo, hi), steps
+
+
+def scale_fines(scene, cut_m: float) -> dict:
+    """Fines mass scaling (``bed.fines_mass_scaling_radius_m``): each grain of radius r below
+    ``cut_m`` gets its density x (cut_m / r)^2, so that its Rayleigh and critical time steps
+    (proportional to r sqrt(rho)) are those of a grain of ``cut_m``.  Returns what it did
+    (the summary's ``grains.fines_mass_scaling``)."""
+    if not cut_m > 0 or scene.n_spheres == 0:
+        return {"radius_m": 0.0, "spheres_scaled": 0}
+    r = scene.radius
+    f = np.where(r < cut_m, (cut_m / r) ** 2, 1.0)
+    scene.scale_density(f)
+    return describe_fines(scene, cut_m)
+
+
+def describe_fines(scene, cut_m: float) -> dict:
+    """The summary's account of a density-scaled bed: the cut, how many grains are scaled, the
+    largest factor, and the share of the bed's mass the scaling added."""
+    ms = scene.mass_scale if len(scene.mass_scale) == scene.n_spheres else np.ones(scene.n_spheres)
+    m = scene.mass
+    scaled = ms != 1.0
+    return {"radius_m": float(cut_m), "spheres_scaled": int(scaled.sum()),
+            "largest_factor": float(ms.max()) if scene.n_spheres else 1.0,
+            "added_mass_fraction": float((m - m / ms).sum() / (m / ms).sum()) if scene.n_spheres else 0.0}
 
 
 def settled_fraction(scene, box_inside_m: float, top_m: float, floor_m: float = 0.0) -> float:

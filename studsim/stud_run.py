@@ -683,6 +683,9 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
     summary["inertial_number"] = summary["motion"]["phases"][main]["inertial_number"]  # of the measured phase
     summary["grains"] = {**gs.describe(), "radius_min_in_bed_m": float(scene.radius.min()) if scene.n_spheres
                          else None, "radius_max_in_bed_m": float(scene.radius.max()) if scene.n_spheres else None}
+    if cfg["bed"]["fines_mass_scaling_radius_m"] > 0:
+        from .scene_build import describe_fines
+        summary["grains"]["fines_mass_scaling"] = describe_fines(scene, cfg["bed"]["fines_mass_scaling_radius_m"])
     summary["studs"] = studs_summary(cfg)
     if scene.fibres is not None:
         summary["grass"] = grass_summary(scene, cfg)
