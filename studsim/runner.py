@@ -101,12 +101,21 @@ def make_driver(cfg, log=_warn):
     from geometry.builders import assembly_volume
 
     from .specs import assembly_spec, coupling_settings, fem_materials
+    from .io.log import logger
     t0 = time.perf_counter()
+    # a minute or two that would otherwise pass without a word: the assembly's gmsh mesh, the
+    # FEM model and the studs' surface compliance (cached in ~/.cache/studsim after a first run)
+    logger.info("setting up the FEM of the studs, sole and foot proxy: meshing the assembly (gmsh), then the "
+                "studs' surface compliance (a minute or more the first time for a mesh; cached after)")
     vm = assembly_volume(assembly_spec(cfg))
     mesh_s = time.perf_counter() - t0
     f = cfg["fem"]
-    return StaggeredDriver(coupling_settings(cfg), vm, fem_materials(cfg), fem_order=f["order"],
-                           fem_backend=f["backend"], mesh_s=mesh_s, log=log)
+    d = StaggeredDriver(coupling_settings(cfg), vm, fem_materials(cfg), fem_order=f["order"],
+                        fem_backend=f["backend"], mesh_s=mesh_s, log=log)
+    logger.info(f"FEM ready: {len(vm.points)} nodes, {len(vm.tets)} tetrahedra; meshed in {mesh_s:.1f} s, model and "
+                f"compliance {d.fem_setup_s:.1f} s" + (" (the compliance from the cache)" if getattr(
+                    d, "compliance_cached", False) else ""))
+    return d
 
 
 def _plan(cfg, path) -> dict:
