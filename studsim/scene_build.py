@@ -159,6 +159,7 @@ def level_bed(scene, cfg, steps: int, governor=None, src: str = "config"):
     b, s = cfg["bed"], cfg["solver"]
     L = b["box_inside_m"]
     lo, hi = (-L / 2, -L / 2), (L / 2, L / 2)
+    check_settled(scene, cfg, steps, src)
     if b["level_top_m"] > 0:
         live = ~np.asarray(scene.lost, dtype=bool)
         try:
@@ -170,7 +171,23 @@ def level_bed(scene, cfg, steps: int, governor=None, src: str = "config"):
         mask[np.nonzero(live)[0][cut]] = True
         scene.remove_spheres(mask)
         steps += settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"], 0, governor=governor)
+        check_settled(scene, cfg, steps, src)
     return bed_top(scene.pos, scene.radius, lo, hi), steps
+
+
+def check_settled(scene, cfg, steps: int, src: str = "config"):
+    """Refuse a bed that blew up while it settled: grains that left the box (a closed box
+    under gravity keeps a stable packing in it) mean the time step is unstable for this bed,
+    below the single contact's critical step that the preflight checks (a grain with several
+    stiff contacts at once has a higher stiffness than one).  Said in one line naming the key,
+    before any stud moves."""
+    lost = int(np.asarray(scene.lost, dtype=bool).sum())
+    if lost:
+        f = cfg["solver"]["time_step_factor"]
+        ke = scene.kinetic_energy() / max(scene.n_spheres, 1)
+        raise UserError(f"{src}: key 'solver.time_step_factor' = {f}: the bed blew up while it settled ({lost} of "
+                        f"{scene.n_spheres} grains left the box in {steps} steps, {ke:.3g} J of kinetic energy a grain "
+                        "left): the time step is unstable for this packing; lower the factor (0.2 is Yade's)")
 
 
 def scale_fines(scene, cut_m: float) -> dict:

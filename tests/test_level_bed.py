@@ -82,3 +82,17 @@ def test_levelled_run_summary_reports_the_level(tmp_path):
     assert main(["run", CASE, "--out", str(out), "--quiet", *sum((["--set", s] for s in sets), [])]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert abs(s["bed_top_m"] - 0.02) < 0.1 * 0.004 and s["tip_start_m"] >= s["bed_top_m"]
+
+
+def test_a_bed_that_blows_up_while_it_settles_is_refused(tmp_path, capsys):
+    """A time step below the single contact's critical one (the preflight lets it through)
+    but unstable for a packing: grains leave the box while the bed settles, and the run is
+    refused in one line naming solver.time_step_factor before any stud moves."""
+    from studsim.cli import main
+    code = main(["run", "cases/quick-rotation", "--out", str(tmp_path / "r"), "--quiet", "--set", "solver.threads=1",
+                 "--set", "solver.time_step_factor=0.38"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "blew up while it settled" in err and "solver.time_step_factor" in err, err
+    assert not (tmp_path / "r").exists()
+    assert main(["run", "cases/quick-rotation", "--out", str(tmp_path / "ok"), "--quiet", "--set", "solver.threads=1",
+                 "--set", "solver.time_step_factor=0.2"]) == 0
