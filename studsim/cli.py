@@ -512,7 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sw = sub.add_parser("sweep", help="a parameter sweep of case runs on Dask distributed (sweep.toml)",
                         epilog="example: studsim sweep studies/stud-shapes-quick --workers 2")
-    sw.add_argument("sweep", help="a sweep file (cases/<sweep>/sweep.toml) or its folder")
+    sw.add_argument("sweep", help="a sweep file (studies/<name>/sweep.toml) or its folder")
     sw.add_argument("--scheduler", help="address of a running Dask scheduler (default: a LocalCluster here)")
     sw.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core)")
     sw.add_argument("--threads-per-run", type=int, help="Numba threads of each run (default: cores / workers)")

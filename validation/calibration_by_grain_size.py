@@ -5,7 +5,7 @@ density calibrations archived at the grain-size study's settings (``protocol.tim
 ``python validation/calibration_by_grain_size.py [OUT]`` (default ``validation/results``): reads
 the calibration tables ``calibrate_density_r4_fast.json``, ``calibrate_density_r2.json`` and
 ``calibrate_density_r2_near.json`` and ``calibrate_density_r1.json`` from ``OUT`` (each written by its sweep's analysis and copied there:
-``studsim sweep cases/calibrate-density-r<k>...``; the sizes whose table is missing are left out)
+``studsim sweep studies/calibrate-density-r<k>...``; the sizes whose table is missing are left out)
 and writes ``calibration_by_grain_size.{md,png}``: per grain diameter [mm] the density [kg/m³]
 that matches the lab's average torque, the one that matches its maximum, and the one to use, each
 with its 95 % interval from the bootstrap over the seeds.

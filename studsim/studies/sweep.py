@@ -1,4 +1,4 @@
-"""Parameter sweeps on Dask distributed: ``studsim sweep cases/<sweep>/sweep.toml``.
+"""Parameter sweeps on Dask distributed: ``studsim sweep studies/<name>/sweep.toml``.
 
 A sweep is many independent case runs.  Each run is one task on ``dask.distributed``
 (a ``LocalCluster`` of worker processes by default, an existing scheduler when an address
@@ -7,7 +7,7 @@ is given, so the same sweep scales to a cluster without code changes).
 The sweep file (TOML; paths relative to it)::
 
     description = "..."
-    base = "../infill-rotation"     # the case every run starts from
+    base = "../../cases/infill-rotation"     # the case every run starts from
     seeds = [1, 2, 3]               # or: repeats = 10  (seeds 1..10)
     set = ["protocol.fast=true"]    # overrides common to every run (as --set)
     analysis = "shapes"             # shapes | calibration | particle-size | independence | grain-size | table
@@ -23,7 +23,7 @@ The sweep file (TOML; paths relative to it)::
 
     [[variant]]                     # optional named variants: each its own base and/or set
     name = "rotation"
-    base = "../infill-rotation"
+    base = "../../cases/infill-rotation"
     set = ["protocol.rotation_deg=30"]
 
     [calibration]                   # analysis = "calibration" (grid over the infill density)
