@@ -183,6 +183,7 @@ class Scene:
         if not 0 <= material < len(self.materials):
             raise ValueError(f"unknown material id {material}")
         ids = np.arange(len(self.pos), len(self.pos) + n)
+        scale = self._mass_scale_or_ones()  # the spheres there so far (before the arrays grow)
         self.pos = np.vstack([self.pos, pos])
         v = np.zeros((n, 3)) if vel is None else np.broadcast_to(np.asarray(vel, float), (n, 3))
         self.vel = np.vstack([self.vel, v])
@@ -191,7 +192,7 @@ class Scene:
         self.mat = np.concatenate([self.mat, np.full(n, material, dtype=np.int64)])
         self.blocked = np.concatenate([self.blocked, np.full(n, blocked, dtype=np.int64)])
         self.lost = np.concatenate([self.lost, np.zeros(n, dtype=bool)])
-        self.mass_scale = np.concatenate([self._mass_scale_or_ones()[:len(self.pos) - n], np.ones(n)])
+        self.mass_scale = np.concatenate([scale, np.ones(n)])
         self._lists_ok = False
         return ids
 
@@ -252,9 +253,8 @@ class Scene:
     @property
     def mass(self) -> np.ndarray:
         rho = np.array([m.density_kg_m3 for m in self.materials])[self.mat]
-        m = 4.0 / 3.0 * math.pi * self.radius**3 * rho
-        ms = self._mass_scale_or_ones()
-        return m if not np.any(ms != 1.0) else m * ms
+        # x 1.0 is exact: an unscaled scene's masses are the bits they always were
+        return 4.0 / 3.0 * math.pi * self.radius**3 * rho * self._mass_scale_or_ones()
 
     @property
     def inertia(self) -> np.ndarray:
@@ -436,10 +436,7 @@ class Scene:
     def rayleigh_time_step(self) -> float:
         """Yade's RayleighWaveTimeStep over the spheres [s] (a sphere's density with its
         :attr:`mass_scale`)."""
-        rho = np.array([m.density_kg_m3 for m in self.materials])[self.mat]
-        ms = self._mass_scale_or_ones()
-        if np.any(ms != 1.0):
-            rho = rho * ms
+        rho = np.array([m.density_kg_m3 for m in self.materials])[self.mat] * self._mass_scale_or_ones()
         E = np.array([m.young_Pa for m in self.materials])[self.mat]
         nu = np.array([m.poisson for m in self.materials])[self.mat]
         return rayleigh_time_step(self.radius, rho, E, nu)

@@ -42,7 +42,9 @@ def test_the_scaling_survives_a_state_and_a_removal():
     st = sc.to_state()
     other = _two_spheres().from_state(st)
     assert np.array_equal(other.mass, sc.mass)
-    sc.remove_spheres(np.array([False, True]))
+    sc.add_spheres(np.array([[0.02, 0, 0.01]]), 0.002, 0)  # a sphere added later keeps the others' scales
+    assert sc.mass_scale.tolist() == [9.0, 1.0, 1.0]
+    sc.remove_spheres(np.array([False, True, True]))
     assert sc.mass_scale.tolist() == [9.0]
     plain = _two_spheres()
     plain.set_time_step(1e-6)

@@ -69,8 +69,6 @@ def _fraction(k: int, n: int) -> dict:
 
 def group(rows: list[dict], jam_Nmm: float) -> dict:
     """The figures of one grain set's runs (see the module docstring)."""
-    rows = [{**r, "bed_top_mm": float(r["bed_top_m"]) * 1e3} if r.get("bed_top_m") not in (None, "") else r
-            for r in rows]
     g = {"n": len(rows), "seeds": sorted(int(r["seed"]) for r in rows)}
     d50 = _vals(rows, "grain_d50_mm")
     g["d50_mm"] = float(d50.mean()) if len(d50) else None

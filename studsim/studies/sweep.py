@@ -120,8 +120,8 @@ def analysis_module(name: str):
 
 def _sweep_tables() -> set:
     """The study tables a sweep file may hold (each analysis module's ``SWEEP_TABLE``)."""
-    return {getattr(analysis_module(a), "SWEEP_TABLE") for a in ANALYSES
-            if ANALYSES[a] is not None and hasattr(analysis_module(a), "SWEEP_TABLE")}
+    mods = [analysis_module(a) for a in ANALYSES]
+    return {m.SWEEP_TABLE for m in mods if m is not None and hasattr(m, "SWEEP_TABLE")}
 
 
 def _sets(src, key, v):
@@ -146,9 +146,10 @@ def load_sweep(path: str | Path) -> dict:
     if path.is_dir():
         path = path / "sweep.toml"
     data = read_toml(path, "sweep file")
+    known = SWEEP_KEYS | _sweep_tables()
     for k in data:
-        if k not in SWEEP_KEYS | _sweep_tables():
-            raise UserError(f"{path}: unknown key '{k}' (known: {', '.join(sorted(SWEEP_KEYS | _sweep_tables()))})")
+        if k not in known:
+            raise UserError(f"{path}: unknown key '{k}' (known: {', '.join(sorted(known))})")
     analysis = data.get("analysis", "table")
     if analysis not in ANALYSES:
         raise UserError(f"{path}: 'analysis' = {analysis!r}: expected one of {', '.join(ANALYSES)}")
@@ -332,6 +333,7 @@ def summary_metrics(summary: dict) -> dict:
     if low.get("depth_m") is not None and summary.get("bed_top_m") is not None:
         # where the lowering left the tips: below the levelled top, and above the floor (the
         # bed's depth under them)
+        m["bed_top_mm"] = summary["bed_top_m"] * 1e3
         m["tip_depth_mm"] = low["depth_m"] * 1e3
         m["tip_above_floor_mm"] = (summary["bed_top_m"] - low["depth_m"]) * 1e3
     g = summary.get("grains") or {}

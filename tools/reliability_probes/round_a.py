@@ -56,6 +56,23 @@ def one_line(out):
     return len(lines) <= 1, lines[-1] if lines else ""
 
 
+def signal_then_resume(d, sig, wait_s=120.0):
+    """A run (120 deg) sent ``sig`` as soon as it has written its first checkpoint (whether the
+    kernels compile first or not): (its exit code, one line or not, whether it left a
+    checkpoint, the resume's exit code, its output)."""
+    ex = ["--set", "record.checkpoint_interval_s=1e-6", "--set", "solver.chunk_steps=300",
+          "--set", "protocol.rotation_deg=120"]
+    p = subprocess.Popen(["studsim", "run", CASE, *Q, "--out", "r", *ex], cwd=d, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    t0 = time.time()
+    while p.poll() is None and not (d / "r.partial" / "checkpoint.npz").is_file() and time.time() - t0 < wait_s:
+        time.sleep(0.05)
+    p.send_signal(sig); o = p.communicate()[0]
+    partial = (d / "r.partial" / "checkpoint.npz").is_file()
+    c2, _ = sh(["run", CASE, *Q, "--out", "r", "--resume", *ex], d)
+    return p.returncode, one_line(o)[0], partial, c2, o
+
+
 def make_run(d, name="r", extra=()):
     c, o = sh(["run", CASE, *Q, "--out", name, *extra], d)
     assert c == 0, o
@@ -298,22 +315,14 @@ def _(d):
 
 @probe("sigint-is-one-line-and-resumes")
 def _(d):
-    ex = ["--set", "record.checkpoint_interval_s=1e-6", "--set", "solver.chunk_steps=300"]
-    p = subprocess.Popen(["studsim", "run", CASE, *Q, "--out", "r", *ex], cwd=d, stdout=subprocess.PIPE,
-                         stderr=subprocess.STDOUT, text=True)
-    time.sleep(3.0); p.send_signal(signal.SIGINT); o = p.communicate()[0]
-    c2, o2 = sh(["run", CASE, *Q, "--out", "r", "--resume", *ex], d)
-    return p.returncode in (130, 0) and one_line(o)[0] and c2 == 0, f"exit {p.returncode} then {c2}; {o.strip()[-160:]!r}"
+    rc, one, partial, c2, o = signal_then_resume(d, signal.SIGINT)
+    return rc == 130 and one and partial and c2 == 0, f"exit {rc}, ckpt {partial}, then {c2}; {o.strip()[-160:]!r}"
 
 
 @probe("sighup-kill-resumes")
 def _(d):
-    ex = ["--set", "record.checkpoint_interval_s=1e-6", "--set", "solver.chunk_steps=300"]
-    p = subprocess.Popen(["studsim", "run", CASE, *Q, "--out", "r", *ex], cwd=d, stdout=subprocess.PIPE,
-                         stderr=subprocess.STDOUT, text=True)
-    time.sleep(3.0); p.send_signal(signal.SIGHUP); o = p.communicate()[0]
-    c2, o2 = sh(["run", CASE, *Q, "--out", "r", "--resume", *ex], d)
-    return c2 == 0, f"exit {p.returncode} then {c2}; {o.strip()[-160:]!r}"
+    rc, one, partial, c2, o = signal_then_resume(d, signal.SIGHUP)
+    return partial and c2 == 0, f"exit {rc}, ckpt {partial}, then {c2}; {o.strip()[-160:]!r}"
 
 
 # ---------------------------------------------------------------- D: runaway and odd inputs

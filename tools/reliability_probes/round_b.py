@@ -64,15 +64,10 @@ def _(d):
     return tree(u) == bb, f"exit {c}; names {names}; user files {'kept' if tree(u) == bb else 'OVERWRITTEN'}"
 
 
-@probe("sigint-long-run-one-line-resumes")
+@probe("sigterm-long-run-one-line-resumes")
 def _(d):
-    ex = ["--set", "record.checkpoint_interval_s=1e-6", "--set", "solver.chunk_steps=300", "--set", "protocol.rotation_deg=120"]
-    p = subprocess.Popen(["studsim", "run", CASE, *Q, "--out", "r", *ex], cwd=d, stdout=subprocess.PIPE,
-                         stderr=subprocess.STDOUT, text=True)
-    time.sleep(4.0); p.send_signal(signal.SIGINT); o = p.communicate()[0]
-    partial = (d / "r.partial" / "checkpoint.npz").is_file()
-    c2, o2 = sh(["run", CASE, *Q, "--out", "r", "--resume", *ex], d)
-    return p.returncode == 130 and one_line(o)[0] and partial and c2 == 0, f"exit {p.returncode}, ckpt {partial}, then {c2}; {o.strip()[-160:]!r}"
+    rc, one, partial, c2, o = signal_then_resume(d, signal.SIGTERM)
+    return rc == 143 and one and partial and c2 == 0, f"exit {rc}, ckpt {partial}, then {c2}; {o.strip()[-160:]!r}"
 
 
 @probe("ensemble-out-with-users-files-and-force")
