@@ -88,12 +88,13 @@ class GrainSizes:
         """How many grains fill ``volume_m3`` at solid ``fraction``."""
         return int(round(fraction * volume_m3 / self.mean_volume_m3()))
 
-    def sample_radii(self, n: int, seed: int) -> np.ndarray:
+    def sample_radii(self, n: int, seed: int, stream: int = 0x5133) -> np.ndarray:
         """``n`` radii [m] drawn from the curve (module docstring), largest first; reproducible
-        from ``seed`` (a stream of its own: the positions' stream is not touched)."""
+        from ``seed`` (a stream of its own, ``stream``: the positions' stream is not touched;
+        a graded bed's outer zone draws from another)."""
         if self.monodisperse:
             return np.full(n, self.radius_m)
-        rng = np.random.default_rng([int(seed), 0x5133])
+        rng = np.random.default_rng([int(seed), int(stream)])
         w = self._number_weights()
         k = rng.choice(len(self.classes), size=n, p=w)
         u = rng.random(n)
@@ -110,6 +111,13 @@ class GrainSizes:
         for a, b, _ in self.classes:
             out.append(v[(d >= a) & (d <= b)].sum())
         return np.array(out) / v.sum()
+
+    def scaled(self, k: float) -> "GrainSizes":
+        """The same curve with every diameter x ``k`` (a graded bed's coarser zone)."""
+        if self.monodisperse:
+            return GrainSizes(radius_m=self.radius_m * k, name=self.name, scale=self.scale * k)
+        return GrainSizes(classes=tuple((a * k, b * k, f) for a, b, f in self.classes), name=self.name,
+                          scale=self.scale * k)
 
     def describe(self) -> dict:
         """What ``summary.json`` says of the grains."""

@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -33,11 +34,17 @@ def region_box_mesh(lo, hi) -> SurfaceMesh:
     return SurfaceMesh(p, outward[:, ::-1].copy())
 
 
-def random_positions(lo, hi, radius, n: int, seed: int, max_tries: int = 200) -> np.ndarray:
+def random_positions(lo, hi, radius, n: int, seed: int, max_tries: int = 200, stream: int | None = None,
+                     inner=None, zone_radius_m: float = 0.0) -> np.ndarray:
     """``n`` non-overlapping centres of spheres of ``radius`` (a number, or one radius per
-    sphere, placed in that order: largest first packs best) inside [lo, hi] (RSA).
+    sphere, placed in that order: largest first packs best) inside [lo, hi] (RSA), reproducible
+    from ``seed`` (and ``stream``: another sequence from the same seed).  With ``inner`` (a
+    mask per sphere) and ``zone_radius_m``: the centres of the inner spheres lie within
+    ``zone_radius_m`` of the z axis, the others' outside it (a graded bed's zones).
     Raises ValueError if the region cannot take them."""
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed if stream is None else [int(seed), int(stream)])
+    zoned = inner is not None
+    R2 = zone_radius_m * zone_radius_m
     radii = np.broadcast_to(np.asarray(radius, float), (n,))
     rmax = float(radii.max()) if n else 0.0
     lo = np.asarray(lo, float)
@@ -51,12 +58,21 @@ def random_positions(lo, hi, radius, n: int, seed: int, max_tries: int = 200) ->
     pts = np.empty((n, 3))
     k = 0
     tries = 0
-    r_at = None
+    r_at, z_at = None, False
     while k < n:
         r = radii[k]
-        if r != r_at:  # the bounds of this radius's centres (once for equal spheres)
-            lo_k, hi_k, r_at = lo + r, hi - r, r
+        zin = bool(inner[k]) if zoned else False
+        if r != r_at or zin != z_at:  # the bounds of this radius's centres (once for equal spheres)
+            lo_k, hi_k, r_at, z_at = lo + r, hi - r, r, zin
+            if zin:  # the inner zone's bounding square
+                lo_k = np.array([max(lo_k[0], -zone_radius_m), max(lo_k[1], -zone_radius_m), lo_k[2]])
+                hi_k = np.array([min(hi_k[0], zone_radius_m), min(hi_k[1], zone_radius_m), hi_k[2]])
         c = lo_k + rng.random(3) * (hi_k - lo_k)
+        if zoned and (c[0] * c[0] + c[1] * c[1] < R2) != zin:
+            tries += 1
+            if tries > max_tries * 50:
+                raise ValueError(f"could only place {k} of {n} spheres in the region")
+            continue
         key = tuple(np.minimum(np.maximum(((c - lo_c) / cell).astype(int), 0), dims - 1))
         ok = True
         for dx in (-1, 0, 1):
@@ -109,7 +125,8 @@ def grow_pack(lo, hi, radius: float, fraction: float, seed: int, material: Frict
 
 
 def grow_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, material: FrictMat,
-                     stages: int = 12, steps_per_stage: int = 400, progress=None, governor=None):
+                     stages: int = 12, steps_per_stage: int = 400, progress=None, governor=None,
+                     stream: int | None = None):
     """Random dense packing of ``grains`` in the box [lo, hi] by radius growth.
 
     ``fraction``: target solid fraction (the number of spheres is fraction V over the
@@ -118,15 +135,17 @@ def grow_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, mat
     then the radii grow in ``stages`` to full size with frictionless contacts, no gravity
     and heavy damping inside the region's six walls.  ``governor``: a
     :class:`dem.jit.ThreadGovernor` that picks each stage's thread count (the result does not
-    depend on it).  Returns (centres (n, 3), radii (n,), achieved fraction)."""
+    depend on it); ``stream``: draw from another random sequence of the same seed.
+    Returns (centres (n, 3), radii (n,), achieved fraction)."""
     from .scene import Scene
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
     vol = float(np.prod(hi - lo))
     n = grains.count_for(vol, fraction)
-    radius = grains.radius_m if grains.monodisperse else grains.sample_radii(n, seed)
+    radius = grains.radius_m if grains.monodisperse else grains.sample_radii(
+        n, seed, **({} if stream is None else {"stream": stream}))
     s0 = 0.5
-    pts = random_positions(lo, hi, s0 * radius, n, seed)
+    pts = random_positions(lo, hi, s0 * radius, n, seed, stream=stream)
     # numbered along a Morton curve, so that neighbours in space sit near one another in the
     # arrays: the same bed runs 2-2.6x faster than numbered at random (docs/performance.md);
     # the grains barely move after growth and settling, so the order lasts the run
@@ -156,6 +175,97 @@ def grow_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, mat
     return sc.pos.copy(), radii, _solid_volume(grains, radii) / vol
 
 
+@dataclass(frozen=True)
+class Zones:
+    """A graded bed's zones: the grains whose centres lie within ``radius_m`` [m] of the z
+    axis (the studs' rotation axis) are the bed's own grains, those farther out are ``outer``
+    (the same curve coarser, :meth:`dem.grains.GrainSizes.scaled`)."""
+
+    radius_m: float
+    outer: GrainSizes
+
+
+#: the random stream of a graded bed's outer grains' radii (the inner ones keep the seed's own)
+OUTER_STREAM = 0x5134
+
+
+def project_into_zones(pos, inner, zone_radius_m: float, margin_m) -> int:
+    """Move each centre that lies on the wrong side of the zone's cylinder back across it, to
+    ``margin_m`` (per sphere) inside its own side (radially, height kept); returns how many
+    moved.  ``inner``: the mask of the spheres that belong inside."""
+    rho = np.hypot(pos[:, 0], pos[:, 1])
+    out_in = inner & (rho > zone_radius_m - margin_m)
+    in_out = ~inner & (rho < zone_radius_m + margin_m)
+    for sel, target in ((out_in, zone_radius_m - margin_m), (in_out, zone_radius_m + margin_m)):
+        if not sel.any():
+            continue
+        t = np.broadcast_to(target, rho.shape)[sel]
+        r = np.maximum(rho[sel], 1e-12)
+        f = t / r
+        pos[sel, 0] *= f
+        pos[sel, 1] *= f
+        centre = rho[sel] < 1e-12  # a centre on the axis: any direction
+        if centre.any():
+            pos[np.nonzero(sel)[0][centre], 0] = t[centre]
+    return int(out_in.sum() + in_out.sum())
+
+
+def grow_pack_zoned(lo, hi, grains: GrainSizes, zones: Zones, fraction: float, seed: int, material: FrictMat,
+                    stages: int = 12, steps_per_stage: int = 400, progress=None, governor=None):
+    """A graded bed's packing in the region [lo, hi]: ``grains`` within ``zones.radius_m`` of
+    the z axis, ``zones.outer`` farther out, grown together as one packing.
+
+    Each zone gets the grains that fill it at ``fraction`` (the inner zone the cylinder of
+    ``zones.radius_m``, the outer the rest of the region), placed at half size with their
+    centres in their own zone (random sequential addition, the coarser outer grains first) and
+    grown as :func:`grow_pack_grains` grows a bed, both zones at once, so that the grains of
+    either press into the other's gaps at the interface as they grow: no wall and no gap between
+    the zones.  Grains at half size travel several diameters while they grow, and left alone the
+    zones would mix over ~16 mm; so after each stage a centre that has crossed the zone's
+    cylinder is moved back to a tenth of its radius inside its own side, and the next stage's
+    steps (frictionless, heavily damped) clear the overlaps that made.  The last stage is not
+    followed by a move: the grains end where the frictionless relaxation leaves them (the
+    interface sharp to about an outer grain's radius; docs/validation/graded-bed.md shows the
+    solid fraction and coordination across it).  Returns (centres (n, 3), radii (n,), solid fraction)."""
+    from .scene import Scene
+    lo = np.asarray(lo, float)
+    hi = np.asarray(hi, float)
+    vol = float(np.prod(hi - lo))
+    R = zones.radius_m
+    v_in = math.pi * R ** 2 * float(hi[2] - lo[2])
+    n_in, n_out = grains.count_for(v_in, fraction), zones.outer.count_for(vol - v_in, fraction)
+    n = n_in + n_out
+    radius = np.concatenate([zones.outer.sample_radii(n_out, seed, stream=OUTER_STREAM),
+                             grains.sample_radii(n_in, seed)])
+    inner = np.arange(n) >= n_out
+    s0 = 0.5
+    pts = random_positions(lo, hi, s0 * radius, n, seed, inner=inner, zone_radius_m=R)
+    # most grains are the inner ones: their neighbours near in the arrays (Morton order)
+    order = spatial_order(pts, 2.0 * grains.r_max)
+    pts, radius, inner = pts[order], radius[order], inner[order]
+    sc = Scene(gravity_m_s2=(0, 0, 0), damping=0.7)
+    slick = FrictMat(material.young_Pa, material.poisson, material.density_kg_m3, 0.0, name="packing")
+    m = sc.add_material(slick)
+    sc.add_wall(region_box_mesh(lo, hi), m, name="region")
+    sc.add_spheres(pts, s0 * radius, m)
+    sc.set_time_step(0.2 * sc.rayleigh_time_step())
+    dt_full = 0.2 * _rayleigh_for(grains.r_min, material)
+    for k in range(1, stages + 1):
+        s = s0 + (1.0 - s0) * k / stages
+        if project_into_zones(sc.pos, inner, R, 0.1 * s * radius):
+            sc.invalidate_lists()
+        sc.radius[:] = s * radius
+        sc.invalidate_lists()
+        sc.dt = min(dt_full, 0.2 * sc.rayleigh_time_step())
+        _run(sc, steps_per_stage, governor)
+        sc.vel[:] = 0.0
+        sc.angvel[:] = 0.0
+        if progress:
+            progress(k, stages)
+    _run(sc, steps_per_stage, governor)
+    return sc.pos.copy(), radius.copy(), _solid_volume(None, radius) / vol
+
+
 def cut_pack(lo, hi, radius: float, fraction: float, seed: int, material: FrictMat, margin_xy_radii: float = 2.0,
              margin_z_radii: float = 6.0, progress=None):
     """A packing of equal spheres cut out of a larger one (:func:`cut_pack_grains` with one
@@ -166,7 +276,8 @@ def cut_pack(lo, hi, radius: float, fraction: float, seed: int, material: FrictM
 
 
 def cut_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, material: FrictMat,
-                    margin_xy_radii: float = 2.0, margin_z_radii: float = 6.0, progress=None, governor=None):
+                    margin_xy_radii: float = 2.0, margin_z_radii: float = 6.0, progress=None, governor=None,
+                    zones: Zones | None = None):
     """A packing cut out of a larger one, as Yade's ``pack.randomDensePack`` does (thesis App. H):
     a random packing of solid fraction ``fraction`` is grown (:func:`grow_pack_grains`) in the region
     [lo, hi] enlarged by ``margin_xy_radii`` radii at the sides and ``margin_z_radii`` radii below
@@ -185,19 +296,25 @@ def cut_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, mate
     keeps 1482, 1498 and 1499 spheres for seeds 1-3, and after the thesis's 8000 settling steps
     at 15220 kg/m3 both Yade and this DEM level the bed at 16.9 mm (Yade's own packing: 16.95 mm
     in Yade, 17.06 mm here).
+    ``zones``: a graded bed (:func:`grow_pack_zoned`; the margins in the outer grains' radii).
     Returns (centres (n, 3), radii (n,), solid fraction of the kept spheres over the whole region)."""
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
-    m = np.array([margin_xy_radii, margin_xy_radii, margin_z_radii]) * grains.r_max
-    pts, radii, _ = grow_pack_grains(lo - m, hi + m, grains, fraction, seed, material, progress=progress,
-                                     governor=governor)
+    r_max = grains.r_max if zones is None else max(grains.r_max, zones.outer.r_max)
+    m = np.array([margin_xy_radii, margin_xy_radii, margin_z_radii]) * r_max
+    if zones is None:
+        pts, radii, _ = grow_pack_grains(lo - m, hi + m, grains, fraction, seed, material, progress=progress,
+                                         governor=governor)
+    else:
+        pts, radii, _ = grow_pack_zoned(lo - m, hi + m, grains, zones, fraction, seed, material, progress=progress,
+                                        governor=governor)
     keep = np.all((pts >= lo + radii[:, None]) & (pts <= hi - radii[:, None]), axis=1)
     pts, radii = pts[keep], radii[keep]
-    return pts, radii, _solid_volume(grains, radii) / float(np.prod(hi - lo))
+    return pts, radii, _solid_volume(grains if zones is None else None, radii) / float(np.prod(hi - lo))
 
 
-def _solid_volume(grains: GrainSizes, radii) -> float:
-    if grains.monodisperse:  # n x one sphere's volume, as the monodisperse packings always summed it
+def _solid_volume(grains: GrainSizes | None, radii) -> float:
+    if grains is not None and grains.monodisperse:  # n x one sphere's volume, as the monodisperse packings always summed it
         return len(radii) * 4.0 / 3.0 * math.pi * grains.radius_m ** 3
     return float(np.sum(4.0 / 3.0 * math.pi * np.asarray(radii) ** 3))
 

@@ -45,7 +45,7 @@ POSITIVE = {
     "foot_thickness_m", "height_m", "spacing_x_m", "spacing_y_m", "segments", "poisson_continuum", "max_substeps", "mass_scaling",
 }
 NON_NEGATIVE = {"facets", "tip_mesh_size_m", "field_interval_s", "lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",
-                "settle_steps_min", "slope_split_s", "level_top_m", "fines_mass_scaling_radius_m", "seed", "max_memory_GiB", "infill_gap_m", "turn_deg"}
+                "settle_steps_min", "slope_split_s", "level_top_m", "fines_mass_scaling_radius_m", "fine_zone_radius_m", "seed", "max_memory_GiB", "infill_gap_m", "turn_deg"}
 RANGES = {"lean_deg": (0.0, 45.0), "poisson_continuum": (0.0, 0.4999), "damping": (0.0, 1.0), "packing_fraction": (0.0, 0.74),
           "restitution": (1e-6, 1.0),  # 0 would be an infinite dashpot (log 0 in its coefficient)
           "friction_deg": (0.0, 89.9), "time_step_factor": (0.0, 1.0),
@@ -62,7 +62,7 @@ RANGES = {"lean_deg": (0.0, 45.0), "poisson_continuum": (0.0, 0.4999), "damping"
           # a 4096-gon's area is the circle's to 4e-7; more sides only fill the memory (the wall's
           # triangles and each sphere's contact slots with them)
           "facets": (0, 4096),
-          "coarse_graining": (1e-3, 1e3), "rolling_friction": (0.0, 1.0), "mass_scaling": (1.0, 1e6),
+          "coarse_graining": (1e-3, 1e3), "outer_coarse_graining": (1.0, 1e3), "rolling_friction": (0.0, 1.0), "mass_scaling": (1.0, 1e6),
           # a stud-test box is a few hundred mm: a 100 m wall is meshed by gmsh at the bed's mesh size
           # for hours before any grain moves
           "box_wall_height_m": (0.0, 2.0)}
@@ -373,18 +373,21 @@ def stud_reach_m(cfg) -> float:
 def validate(cfg: dict, src: str):
     """Cross-key checks that need more than one value."""
     b, p, st = cfg["bed"], cfg["protocol"], cfg["studs"]
-    from .specs import grains
+    from .specs import grains, radius_bounds
     gs = grains(cfg, src)
-    if gs.r_max * 2 >= b["fill_height_m"]:
+    r_max = radius_bounds(cfg, src)[1]
+    if r_max * 2 >= b["fill_height_m"]:
         what = f"'bed.radius_m' = {b['radius_m']}" if gs.monodisperse else \
             f"'bed.size_distribution' = {b['size_distribution']!r} (largest grain {2e3 * gs.r_max:.3g} mm)"
+        if gs.r_max * 2 < b["fill_height_m"]:  # the graded bed's outer grains
+            what = f"'bed.outer_coarse_graining' = {b['outer_coarse_graining']} (largest grain {2e3 * r_max:.3g} mm)"
         raise UserError(f"{src}: key {what}: a sphere does not fit in the fill height {b['fill_height_m']} m")
     if not gs.monodisperse and b["packing"] == "file":
         raise UserError(f"{src}: key 'bed.size_distribution' = {b['size_distribution']!r}: "
                         "a packing file gives its own radii; use \"monodisperse\"")
-    if b["level_top_m"] > 0 and b["level_top_m"] + 2 * gs.r_max > b["fill_height_m"]:
+    if b["level_top_m"] > 0 and b["level_top_m"] + 2 * r_max > b["fill_height_m"]:
         raise UserError(f"{src}: key 'bed.level_top_m' = {b['level_top_m']}: a bed levelled to it needs a fill at "
-                        f"least one grain ({2e3 * gs.r_max:.3g} mm) above it to strike off (bed.fill_height_m = "
+                        f"least one grain ({2e3 * r_max:.3g} mm) above it to strike off (bed.fill_height_m = "
                         f"{b['fill_height_m']})")
     if p["lower_depth_m"] >= b["fill_height_m"]:
         raise UserError(f"{src}: key 'protocol.lower_depth_m' = {p['lower_depth_m']}: the stud would go deeper "

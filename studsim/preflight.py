@@ -22,7 +22,7 @@ from dem.materials import contact_stiffness, critical_time_step, rayleigh_time_s
 
 from .errors import UserError
 from .rates import lowering_speed_m_s, rotation_rate_rad_s
-from .specs import grains
+from .specs import grains, radius_bounds, zones
 
 #: memory per sphere [bytes], an upper estimate: the scene's arrays (position, velocity,
 #: spin, force, torque, mass, inertia, flags: ~0.2 kB), the pair list with its contact
@@ -57,16 +57,19 @@ def expected_spheres(cfg, packing_radii=None) -> float:
         return 0.0
     if packing_radii is not None:
         return float(len(packing_radii))
-    gs = grains(cfg)
+    gs, zn = grains(cfg), zones(cfg)
     L, H, f = (np.float64(b[k]) for k in ("box_inside_m", "fill_height_m", "packing_fraction"))
-    r = np.float64(gs.r_max)
+    r = np.float64(radius_bounds(cfg)[1])
     with np.errstate(all="ignore"):
         if b["packing"] == "cut":  # the growth region: 2 radii wider at the sides, 6 deeper and higher
-            vol = (L + 4 * r) ** 2 * (H + 12 * r)
+            vol, h = (L + 4 * r) ** 2 * (H + 12 * r), H + 12 * r
         else:
-            vol = L * L * H
+            vol, h = L * L * H, H
     with np.errstate(all="ignore"):
-        return float(f * vol / _grain_volume(gs))
+        if zn is None:
+            return float(f * vol / _grain_volume(gs))
+        v_in = math.pi * zn.radius_m ** 2 * h  # the graded bed's fine zone, the rest its outer grains
+        return float(f * v_in / _grain_volume(gs) + f * (vol - v_in) / _grain_volume(zn.outer))
 
 
 def _grain_volume(gs) -> float:
@@ -82,7 +85,13 @@ def expected_kept_spheres(cfg) -> float:
     b = cfg["bed"]
     if b["packing"] != "cut" or cfg["protocol"]["kind"] == "angle-of-repose":
         return expected_spheres(cfg)
-    gs = grains(cfg)
+    gs, zn = grains(cfg), zones(cfg)
+    if zn is not None:  # each zone at the fraction of its own grains, less the shell a cut leaves empty
+        L, H, f = b["box_inside_m"], b["fill_height_m"], b["packing_fraction"]
+        ri, ro = gs.r_max, zn.outer.r_max
+        disc = math.pi * zn.radius_m ** 2
+        return (f * disc * max(H - 2 * ri, 0.0) / _grain_volume(gs)
+                + f * max(max(L - 2 * ro, 0.0) ** 2 - disc, 0.0) * max(H - 2 * ro, 0.0) / _grain_volume(zn.outer))
     r, L, H, f = gs.r_max, b["box_inside_m"], b["fill_height_m"], b["packing_fraction"]
     if not gs.monodisperse:  # the shell a cut leaves empty is about the mean grain's
         r = (3.0 * gs.mean_volume_m3() / (4.0 * math.pi)) ** (1.0 / 3.0)
@@ -124,7 +133,8 @@ def check(cfg, src: str, packing_radii=None):
     """Refuse (UserError, one line) a config whose run would be impossible, endless or too big."""
     b, s, p, rec = cfg["bed"], cfg["solver"], cfg["protocol"], cfg["record"]
     _check_threads(s, src)
-    r_min = float(np.min(packing_radii)) if packing_radii is not None else grains(cfg, src).r_min
+    r_min = float(np.min(packing_radii)) if packing_radii is not None else radius_bounds(cfg, src)[0]
+    check_zones(cfg, src)
     n_sph = expected_spheres(cfg, packing_radii)
     mem = n_sph * BYTES_PER_SPHERE
     limit = memory_limit_bytes(cfg)
@@ -245,3 +255,35 @@ def check_bed_depth(cfg, src: str, sphere_volume_m3: float, floor_m: float):
         raise UserError(f"{src}: key 'protocol.lower_depth_m' = {p['lower_depth_m']}: the bed's spheres settle to a "
                         f"top of at most {top * 1e3:.3g} mm (protocol.start = {p['start']!r}), so the tips would "
                         "end at or below the floor")
+
+
+def check_zones(cfg, src: str):
+    """A graded bed (``bed.fine_zone_radius_m``) must hold every point the studs reach in its
+    fine zone (the studs' farthest point from the rotation axis: the farthest stud axis plus
+    the design's own reach, plus the push's travel), and leave room for outer grains in the box."""
+    b, p = cfg["bed"], cfg["protocol"]
+    R = b["fine_zone_radius_m"]
+    if not R > 0:
+        return
+    key = f"{src}: key 'bed.fine_zone_radius_m' = {R}"
+    if p["kind"] == "angle-of-repose":
+        raise UserError(f"{key}: a graded bed is for the stud cases; the angle of repose pours its own heap")
+    if b["packing"] == "file":
+        raise UserError(f"{key}: a packing file gives its own grains; use bed.packing = \"cut\" or \"grow\"")
+    if not b["outer_coarse_graining"] > 1:
+        raise UserError(f"{src}: key 'bed.outer_coarse_graining' = {b['outer_coarse_graining']}: the outer zone's "
+                        "grains must be coarser than the bed's (> 1)")
+    r_out = zones(cfg, src).outer.r_max
+    if R + 4 * r_out > b["box_inside_m"] / 2:
+        raise UserError(f"{key}: the fine zone leaves less than two outer grains ({4e3 * r_out:.3g} mm) to the box "
+                        f"walls (half width {b['box_inside_m'] / 2:.4g} m); a smaller zone, or no graded bed (0)")
+    from .stud_run import studs_summary
+    st = studs_summary(cfg)
+    far = max(math.hypot(x, y) for x, y, _ in st["layout"]) + st["reach_mm"] * 1e-3
+    if p["kind"] == "push":
+        far += p["push_travel_m"]
+    if far > R:
+        raise UserError(f"{key}: the studs reach {far * 1e3:.4g} mm from the rotation axis"
+                        + (" over the push's travel" if p["kind"] == "push" else "")
+                        + "; the fine zone must hold every point they reach (the studs would work in the outer "
+                          "zone's coarser grains)")

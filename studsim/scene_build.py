@@ -14,12 +14,12 @@ import math
 import numpy as np
 
 from dem.materials import rayleigh_time_step
-from dem.packing import bed_top, cut_pack_grains, grow_pack_grains, load_packing, settle, strike_off, volume_below
+from dem.packing import bed_top, cut_pack_grains, grow_pack_grains, grow_pack_zoned, load_packing, settle, strike_off, volume_below
 from dem.scene import Scene
 from geometry.builders import box_surface
 
 from .errors import UserError
-from .specs import fibre_set, grains, material
+from .specs import fibre_set, grains, material, radius_bounds, zones
 
 #: material ids of every case scene, in the order :func:`base_scene` adds them
 INFILL, STEEL, FIBRE = 0, 1, 2
@@ -59,7 +59,7 @@ def domain_of(cfg):
     """The box interior grown by two radii (top: the wall height plus two radii): a sphere
     thrown out of it is frozen and counted lost (reported in the summary)."""
     b = cfg["bed"]
-    m = 2.0 * grains(cfg).r_max
+    m = 2.0 * radius_bounds(cfg)[1]
     h = b["box_inside_m"] / 2 + m
     return (np.array([-h, -h, -m]), np.array([h, h, b["box_wall_height_m"] + m]))
 
@@ -132,11 +132,17 @@ def build_bed(cfg, progress=None, src: str = "config", governor=None, on_chunk=N
         pts, radii = load_packing(b["packing_file"])
         frac = float(np.sum(4.0 / 3.0 * math.pi * radii**3)) / (L * L * b["fill_height_m"])
     else:
-        pack = cut_pack_grains if b["packing"] == "cut" else grow_pack_grains
         gs = grains(cfg, src)
-        pts, radii, frac = pack((-L / 2, -L / 2, z0), (L / 2, L / 2, z0 + b["fill_height_m"]), gs,
-                                b["packing_fraction"], s["seed"], scene.materials[INFILL], governor=governor)
-        if gs.monodisperse:
+        zn = zones(cfg, src)
+        region = ((-L / 2, -L / 2, z0), (L / 2, L / 2, z0 + b["fill_height_m"]))
+        args = (b["packing_fraction"], s["seed"], scene.materials[INFILL])
+        if b["packing"] == "cut":
+            pts, radii, frac = cut_pack_grains(*region, gs, *args, governor=governor, zones=zn)
+        elif zn is not None:
+            pts, radii, frac = grow_pack_zoned(*region, gs, zn, *args, governor=governor)
+        else:
+            pts, radii, frac = grow_pack_grains(*region, gs, *args, governor=governor)
+        if gs.monodisperse and zn is None:
             radii = gs.radius_m
     from .preflight import check_bed_depth
     vol = float(np.sum(4.0 / 3.0 * math.pi * np.broadcast_to(radii, (len(pts),)) ** 3))
@@ -212,6 +218,17 @@ def describe_fines(scene, cut_m: float) -> dict:
     return {"radius_m": float(cut_m), "spheres_scaled": int(scaled.sum()),
             "largest_factor": float(ms.max()) if scene.n_spheres else 1.0,
             "added_mass_fraction": float((m - m / ms).sum() / (m / ms).sum()) if scene.n_spheres else 0.0}
+
+
+def describe_zones(scene, cfg) -> dict:
+    """The summary's account of a graded bed (``bed.fine_zone_radius_m``): the zone, the outer
+    grains, and how many grains are where (centres within the zone's radius of the axis now)."""
+    zn = zones(cfg)
+    live = ~np.asarray(scene.lost, dtype=bool)
+    rho = np.hypot(scene.pos[live, 0], scene.pos[live, 1])
+    return {"fine_zone_radius_m": zn.radius_m, "outer_coarse_graining": cfg["bed"]["outer_coarse_graining"],
+            "outer": zn.outer.describe(), "spheres_within_zone": int((rho < zn.radius_m).sum()),
+            "spheres_outside_zone": int((rho >= zn.radius_m).sum())}
 
 
 def settled_fraction(scene, box_inside_m: float, top_m: float, floor_m: float = 0.0) -> float:

@@ -11,6 +11,7 @@ import numpy as np
 from coupling.settings import CouplingSettings
 from dem.grains import TABLE_3_1_OPENINGS_MM, TABLE_3_1_RETAINED_G, GrainSizes, sieve_curve
 from dem.materials import FrictMat
+from dem.packing import Zones
 from geometry.builders import AssemblySpec, BracketSpec
 
 from .errors import UserError
@@ -33,6 +34,23 @@ def grains(cfg, src: str = "config") -> GrainSizes:
     except ValueError as e:
         raise UserError(f"{src}: keys 'bed.sieve_openings_mm' = {b['sieve_openings_mm']!r} and 'bed.sieve_retained' = "
                         f"{b['sieve_retained']!r}: {e}") from None
+
+
+def zones(cfg, src: str = "config") -> Zones | None:
+    """A graded bed's zones (``bed.fine_zone_radius_m``, ``bed.outer_coarse_graining``), None
+    for a bed of one grain set."""
+    b = cfg["bed"]
+    if not b["fine_zone_radius_m"] > 0:
+        return None
+    return Zones(b["fine_zone_radius_m"], grains(cfg, src).scaled(b["outer_coarse_graining"]))
+
+
+def radius_bounds(cfg, src: str = "config") -> tuple[float, float]:
+    """(the smallest, the largest) radius a grain of the bed can have [m], over every zone."""
+    g, z = grains(cfg, src), zones(cfg, src)
+    if z is None:
+        return g.r_min, g.r_max
+    return min(g.r_min, z.outer.r_min), max(g.r_max, z.outer.r_max)
 
 
 def material(cfg, name: str) -> FrictMat:

@@ -383,6 +383,9 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
         gs = grains_of(cfg)
         size = (f"of radius {gs.radius_m * 1e3:g} mm" if gs.monodisperse else
                 f"of radius {gs.r_min * 1e3:.3g}-{gs.r_max * 1e3:.3g} mm ({gs.name} x {gs.scale:g})")
+        if b["fine_zone_radius_m"] > 0:
+            size += (f" within {b['fine_zone_radius_m'] * 1e3:g} mm of the studs' axis and those x "
+                     f"{b['outer_coarse_graining']:g} outside (a graded bed)")
         t_bed = time.perf_counter()
         with Progress(cfg["solver"]["settle_steps_max"], progress, desc="settle") as sbar:
             def build():
@@ -683,6 +686,9 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
     summary["inertial_number"] = summary["motion"]["phases"][main]["inertial_number"]  # of the measured phase
     summary["grains"] = {**gs.describe(), "radius_min_in_bed_m": float(scene.radius.min()) if scene.n_spheres
                          else None, "radius_max_in_bed_m": float(scene.radius.max()) if scene.n_spheres else None}
+    if cfg["bed"]["fine_zone_radius_m"] > 0:
+        from .scene_build import describe_zones
+        summary["grains"]["zones"] = describe_zones(scene, cfg)
     if cfg["bed"]["fines_mass_scaling_radius_m"] > 0:
         from .scene_build import describe_fines
         summary["grains"]["fines_mass_scaling"] = describe_fines(scene, cfg["bed"]["fines_mass_scaling_radius_m"])

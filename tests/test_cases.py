@@ -403,3 +403,25 @@ def test_a_resumed_run_reports_the_same_summary(tmp_path, where):
     frames = sorted(p.relative_to(ref) for p in (ref / "fields").rglob("*") if p.is_file())
     assert len(frames) > 10 and frames == sorted(p.relative_to(out) for p in (out / "fields").rglob("*") if p.is_file())
     assert [f for f in frames if (ref / f).read_bytes() != (out / f).read_bytes()] == []
+
+
+def test_field_frames_leave_every_figure_as_it_is(tmp_path):
+    """The output-only keys (``studsim.studies.sweep.OUTPUT_ONLY_KEYS``) do not change the
+    physics: a run writing field frames (each frame ends a chunk) and a contact network reports
+    every figure of summary.json as the same run without them, to the bit (what lets a sweep
+    reuse a run that differs from its own only there)."""
+    from studsim.studies.sweep import OUTPUT_ONLY_KEYS
+    from studsim.tables import flatten
+    assert "field_interval_s" in OUTPUT_ONLY_KEYS
+    base = ["solver.chunk_steps=468", "solver.threads=1", "protocol.rotation_deg=8"]
+    sums = []
+    for name, extra in (("plain", ["record.field_interval_s=0"]),
+                        ("fields", ["record.field_interval_s=0.0107", "record.contact_network=true"])):
+        out = tmp_path / name
+        assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet",
+                     *smoke_args(base + extra)]) == 0
+        sums.append(flatten(json.loads((out / "summary.json").read_text())))
+    assert len(list((tmp_path / "fields" / "fields").glob("particles_*.vtp"))) >= 3
+    a, b = sums
+    keep = [k for k in a if not any(k.startswith(e) or k.endswith(e) for e in _RUN_ENVIRONMENT)]
+    assert {k: b.get(k) for k in keep} == {k: a[k] for k in keep}

@@ -250,16 +250,18 @@ def test_shape_table_median_is_not_moved_by_one_jammed_run(tmp_path):
 
 def test_a_sweep_reuses_the_same_runs_of_another(tmp_path):
     """``reuse``: a run of another sweep's archive with the same seed and resolved configuration
-    (here: a value the base case already has, set explicitly) is taken as finished and copied
-    into this sweep's archive; one with another value is not."""
+    (here: a value the base case already has, set explicitly, and other field frames) is taken
+    as finished and copied into this sweep's archive; one with another value is not."""
     import shutil
     a = tmp_path / "cases"
     shutil.copytree(CASES / "infill-rotation", a / "infill-rotation")
     rho = load_case(a / "infill-rotation")[0]["materials"]["infill"]["density_kg_m3"]
     sets = ", ".join(json.dumps(s) for s in [*SMOKE, "record.field_interval_s=0", "solver.threads=1"])
+    dst_sets = sets.replace("record.field_interval_s=0", "record.field_interval_s=0.5")  # output only: the same run
     for name, extra in (("src", ""), ("dst", f'reuse = ["../src"]\n[grid]\n"materials.infill.density_kg_m3" = [{rho}, {2 * rho}]\n')):
         (a / name).mkdir()
-        (a / name / "sweep.toml").write_text(f'base = "../infill-rotation"\nseeds = [1]\nset = [{sets}]\n'
+        (a / name / "sweep.toml").write_text(f'base = "../infill-rotation"\nseeds = [1]\n'
+                                             f'set = [{sets if name == "src" else dst_sets}]\n'
                                              f'analysis = "table"\narchive = "results"\n{extra}')
     src = load_sweep(a / "src")["runs"][0]
     d = a / "src" / "results" / src["run_id"]

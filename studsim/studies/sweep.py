@@ -390,10 +390,22 @@ def finished_row(run: dict, out_dir: Path):
     return row
 
 
+#: record keys that choose which extra files a run writes, not its physics nor its summary's figures
+#: (the engine's results do not depend on them: a field frame ends a chunk, and a run is the same
+#: to the bit in any chunking): a run that differs from another only in them is the same run
+OUTPUT_ONLY_KEYS = ("field_interval_s", "contact_network", "checkpoint_interval_s", "plots")
+
+
+def physics_of(cfg: dict) -> dict:
+    """``cfg`` without :data:`OUTPUT_ONLY_KEYS` (what decides whether two runs are the same run)."""
+    return {**cfg, "record": {k: v for k, v in cfg["record"].items() if k not in OUTPUT_ONLY_KEYS}}
+
+
 def _reuse(run: dict, sw: dict, log=print):
     """The row of ``run`` taken from the archive of a sweep in ``reuse``: a finished run there
-    with the same seed and the same resolved configuration (the same run, under another name or
-    with a value the base case already has), copied into this sweep's archive with its source in
+    with the same seed and the same resolved configuration but for the :data:`OUTPUT_ONLY_KEYS`
+    (the same run, under another name, with a value the base case already has, or with other
+    field frames), copied into this sweep's archive with its source in
     the marker's ``archived_from``; None when there is none."""
     cfg = None
     for f in sw["reuse"]:
@@ -405,8 +417,8 @@ def _reuse(run: dict, sw: dict, log=print):
             if finished_row(src, d) is None:
                 continue
             if cfg is None:
-                cfg = load_case(run["base"], run["sets"])[0]
-            if load_case(src["base"], src["sets"])[0] != cfg:
+                cfg = physics_of(load_case(run["base"], run["sets"])[0])
+            if physics_of(load_case(src["base"], src["sets"])[0]) != cfg:
                 continue
             dest = sw["archive"] / run["run_id"]
             dest.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,86 @@
+"""Graded beds (``bed.fine_zone_radius_m``, ``bed.outer_coarse_graining``): the grain sizes
+where the config puts them, no overlaps at the interface, the counts, the refusals, and the
+summary's account."""
+import json
+
+import numpy as np
+import pytest
+
+from studsim.cli import main
+from studsim.config import load_case
+
+CASE = "cases/infill-rotation"
+#: a small graded bed: r = 2 mm grains within 30 mm of the axis, 4 mm farther out, 100 mm box
+GRADED = ["bed.radius_m=0.002", "bed.box_inside_m=0.1", "bed.fill_height_m=0.02", "bed.fine_zone_radius_m=0.03",
+          "studs.ring_radius_m=0.015", "solver.threads=1"]
+
+
+@pytest.fixture(scope="module")
+def packing():
+    from dem.packing import cut_pack_grains
+    from studsim.specs import grains, material, zones
+    cfg, _ = load_case(CASE, GRADED)
+    L, H = 0.1, 0.02
+    pts, radii, frac = cut_pack_grains((-L / 2, -L / 2, 0), (L / 2, L / 2, H), grains(cfg), 0.54, 1,
+                                       material(cfg, "infill"), zones=zones(cfg))
+    return pts, radii, frac
+
+
+def test_the_sizes_lie_where_the_config_puts_them(packing):
+    pts, radii, _ = packing
+    rho = np.hypot(pts[:, 0], pts[:, 1])
+    assert set(np.unique(radii).tolist()) == {0.002, 0.004}  # the bed's grains and x 2, nothing else
+    fine = radii == 0.002
+    # the last relaxation (not followed by a move back) leaves the interface sharp to about an outer radius
+    assert not np.any(~fine & (rho < 0.03 - 0.004))
+    assert not np.any(fine & (rho > 0.03 + 0.008))
+    assert np.any(fine & (rho > 0.03)) and np.any(~fine & (rho < 0.0305))  # the zones meet, no gap between them
+    # each zone at about the packing's fraction of its own grains
+    inner_vol = float(np.sum(4 / 3 * np.pi * radii[fine & (rho < 0.028)] ** 3))
+    assert 0.40 < inner_vol / (np.pi * 0.028 ** 2 * 0.02) < 0.62  # (a cut leaves a shell a radius deep emptier)
+
+
+def test_no_overlaps_at_the_interface(packing):
+    from scipy.spatial import cKDTree
+    pts, radii, _ = packing
+    pairs = cKDTree(pts).query_pairs(2 * 0.004, output_type="ndarray")
+    d = np.linalg.norm(pts[pairs[:, 0]] - pts[pairs[:, 1]], axis=1)
+    gap = d - radii[pairs[:, 0]] - radii[pairs[:, 1]]
+    small = np.minimum(radii[pairs[:, 0]], radii[pairs[:, 1]])
+    mixed = radii[pairs[:, 0]] != radii[pairs[:, 1]]
+    assert mixed.sum() > 50  # the zones touch: fine grains against coarse ones
+    # a frictionless grown packing overlaps by ~1e-3 of a radius; a bad join (a grain placed into another) by most of it
+    assert (-gap / small).max() < 0.02
+    assert (-gap[mixed] / small[mixed]).max() < 0.02
+
+
+def test_a_graded_run_says_what_its_zones_hold(tmp_path):
+    from .test_cases import smoke_args
+    out = tmp_path / "r"
+    assert main(["run", CASE, "--out", str(out), "--quiet", *smoke_args(GRADED + ["record.field_interval_s=0"])]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    z = s["grains"]["zones"]
+    assert z["fine_zone_radius_m"] == 0.03 and z["outer"]["radius_max_m"] == 0.004
+    assert z["spheres_within_zone"] > z["spheres_outside_zone"] > 0
+    assert s["grains"]["radius_min_in_bed_m"] == 0.002 and s["grains"]["radius_max_in_bed_m"] == 0.004
+    # the time step follows the fine grains (r = 2 mm), as an all-fine bed's
+    cfg, _ = load_case(CASE, smoke_args(GRADED)[1::2])
+    from studsim.preflight import check
+    assert s["steps"] > 0 and check(cfg, "x")["dt_s"] == pytest.approx(
+        check(load_case(CASE, smoke_args(GRADED + ["bed.fine_zone_radius_m=0"])[1::2])[0], "x")["dt_s"])
+
+
+@pytest.mark.parametrize("extra, says", [
+    (["bed.fine_zone_radius_m=0.02"], "the studs reach"),  # ring 15 mm + a round stud's 9.6 mm
+    (["bed.fine_zone_radius_m=0.04"], "less than two outer grains"),
+    (["bed.fine_zone_radius_m=0.03", "bed.outer_coarse_graining=1.0"], "must be coarser"),
+    (["bed.fine_zone_radius_m=0.03", "protocol.kind=\"push\"", "protocol.push_travel_m=0.01"], "over the push's travel"),
+])
+def test_a_bad_zone_is_refused_before_any_work(tmp_path, capsys, extra, says):
+    from .test_cases import smoke_args
+    out = tmp_path / "r"
+    rc = main(["run", CASE, "--out", str(out), "--quiet", *smoke_args([s for s in GRADED if "fine_zone" not in s] + extra)])
+    err = capsys.readouterr().err
+    assert rc == 2 and says in err and "fine_zone_radius_m" in err or "outer_coarse_graining" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists()

@@ -1,0 +1,120 @@
+"""A cheaper setting against the reference it stands for, per deciding metric, from a sweep's
+archive (docs/validation/graded-bed.md, "The fine preset"): each variant's ensemble (mean, SE,
+seeds), its difference to the ``reference`` variant (Welch: difference +- SE, p; paired over
+the seeds both have, whose beds differ only in the setting when the bed is the same), within
+2 SE or not, and the cost (particle-steps and wall time a run, their ratio to the reference's).
+
+    python validation/preset_report.py studies/fine-preset-1mm
+
+writes ``validation/results/<study name with _>.{md,csv,png}`` (``--out`` for another stem).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+METRICS = [("average_torque_Nmm", "average torque [N·mm]"), ("maximum_torque_Nmm", "maximum torque [N·mm]"),
+           ("start_torque_Nmm", "start torque [N·mm]"), ("initial_slope_Nmm_per_deg", "initial slope [N·mm/deg]"),
+           ("lowering_final_force_up_N", "lowering force [N]")]
+#: the metrics that decide (the others are reported beside them)
+DECIDING = [m for m, _ in METRICS]
+
+
+def load(study: Path) -> dict:
+    """{variant: {seed: summary}} from the study's archive."""
+    out: dict = {}
+    for d in sorted((study / "results").iterdir()):
+        if not (d / "summary.json").is_file() or not (d / "sweep_run.json").is_file():
+            continue
+        m = json.loads((d / "sweep_run.json").read_text())
+        out.setdefault(m["variant"], {})[int(m["seed"])] = json.loads((d / "summary.json").read_text())
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("study", help="a study folder with results/ (studies/<name>)")
+    ap.add_argument("--reference", default="reference")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    from studsim.studies.independence import compare
+    study = Path(a.study)
+    runs = load(study)
+    if a.reference not in runs:
+        sys.exit(f"preset_report: {study}: no '{a.reference}' variant in results/")
+    stem = Path(a.out) if a.out else ROOT / "validation" / "results" / study.name.replace("-", "_")
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    ref = runs[a.reference]
+    ref_cost = np.mean([s["cost"]["particle_steps"] for s in ref.values()])
+    ref_wall = np.mean([s["wall_time_s"] for s in ref.values()])
+    rows, table = [], {}
+    lines = [f"# {study.name}: each variant against `{a.reference}`", "",
+             f"Command: `python validation/preset_report.py {a.study}`; mean ± SE over the seeds named; "
+             "difference to the reference ± its SE (Welch's p), and paired over the same seeds.", "",
+             "| variant | seeds | " + " | ".join(lab for _, lab in METRICS) + " | particle-steps a run | wall time a run [s] |",
+             "|---|---|" + "---|" * (len(METRICS) + 2)]
+    for v, by_seed in runs.items():
+        cells, res = [], {}
+        for key, lab in METRICS:
+            vals = {s: float(x[key]) for s, x in by_seed.items() if x.get(key) is not None}
+            rv = {s: float(x[key]) for s, x in ref.items() if x.get(key) is not None}
+            c = compare(vals, rv, 5.0)
+            res[key] = c
+            if v == a.reference:
+                cells.append(f"{c['mean']:.3g} ± {c['se']:.2g}")
+            else:
+                flag = "" if c["within_2se"] else " **(> 2 SE)**"
+                cells.append(f"{c['mean']:.3g} ± {c['se']:.2g} ({c['difference']:+.3g} ± {c['difference_se']:.2g}, "
+                             f"p = {c['welch_p']:.2g}; paired {c['paired_difference']:+.3g} ± "
+                             f"{c['paired_difference_se']:.2g}){flag}")
+            rows.append({"variant": v, "metric": key, **{k: c[k] for k in ("mean", "se", "n", "difference",
+                                                                                "difference_se", "welch_p",
+                                                                                "paired_difference",
+                                                                                "paired_difference_se",
+                                                                                "within_2se")}})
+        cost = np.mean([s["cost"]["particle_steps"] for s in by_seed.values()])
+        wall = np.mean([s["wall_time_s"] for s in by_seed.values()])
+        table[v] = {"metrics": res, "particle_steps": cost, "wall_s": wall,
+                    "passes": all(res[k]["within_2se"] for k in DECIDING) if v != a.reference else None}
+        lines.append(f"| {v} | {','.join(str(s) for s in sorted(by_seed))} | " + " | ".join(cells)
+                     + f" | {cost:.3g} ({ref_cost / cost:.2f}x fewer) | {wall:.0f} ({ref_wall / wall:.2f}x) |")
+    lines += [""]
+    for v, t in table.items():
+        if t["passes"] is not None:
+            lines.append(f"- **{v}**: {'every deciding metric within 2 SE of the reference' if t['passes'] else 'outside 2 SE on ' + ', '.join(k for k in DECIDING if not t['metrics'][k]['within_2se'])}"
+                         f"; {ref_cost / t['particle_steps']:.2f}x fewer particle-steps a run "
+                         f"({t['particle_steps'] / ref_cost:.3f} of the reference's)")
+    stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    with open(stem.with_suffix(".csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(1, len(METRICS), figsize=(3.0 * len(METRICS), 3.6), constrained_layout=True)
+    names = list(runs)
+    for k, (key, lab) in enumerate(METRICS):
+        for i, v in enumerate(names):
+            vals = [float(x[key]) for x in runs[v].values() if x.get(key) is not None]
+            ax[k].plot(np.full(len(vals), i) + np.linspace(-0.12, 0.12, len(vals)), vals, "o", ms=4, alpha=0.6)
+            c = table[v]["metrics"][key]
+            ax[k].errorbar(i + 0.25, c["mean"], yerr=c["se"], fmt="s", color="k", capsize=4, ms=5)
+        ax[k].set_xticks(range(len(names)), names, rotation=20)
+        ax[k].set_title(lab, fontsize=9)
+    fig.suptitle(f"{study.name}: seeds (dots), mean ± SE (squares)", fontsize=10)
+    fig.savefig(stem.with_suffix(".png"), dpi=120)
+    print(f"wrote {stem}.md, .csv, .png")
+
+
+if __name__ == "__main__":
+    main()
