@@ -12,9 +12,10 @@ import numpy as np
 def gmsh_session(verbose: bool = False):
     """Initialise gmsh quietly (no signal handlers, so it works off the main thread too).
 
-    gmsh's initialise resets the process's SIGINT and SIGTERM actions to the default at the C
-    level (Python's record of its handlers is left as it was), so a Ctrl-C or a SIGTERM after
-    the first mesh would kill the process without its handlers; the handlers are put back."""
+    gmsh's initialise resets the process's SIGINT, SIGTERM and SIGHUP actions to the default at
+    the C level (Python's record of its handlers is left as it was), so a Ctrl-C, a SIGTERM or a
+    closed terminal after the first mesh would kill the process without its handlers; the
+    handlers are put back."""
     import signal
     import threading
 
@@ -22,7 +23,8 @@ def gmsh_session(verbose: bool = False):
     if gmsh.isInitialized():
         gmsh.finalize()
     main = threading.current_thread() is threading.main_thread()
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    caught = [getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n)]
+    saved = {s: signal.getsignal(s) for s in caught} if main else {}
     gmsh.initialize(interruptible=False)
     for sig, handler in saved.items():
         if handler is not None:

@@ -541,17 +541,22 @@ def main(argv=None) -> int:
     import signal
 
     def _terminated(signum, frame):
-        raise Terminated()
+        raise Terminated(signum)
+    # SIGTERM: a scheduler's stop or a shutdown; SIGHUP: the terminal the run was started from closed
+    caught = [sig for sig in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if sig is not None]
+    previous = {}
     try:
-        previous = signal.signal(signal.SIGTERM, _terminated)
+        for sig in caught:
+            previous[sig] = signal.signal(sig, _terminated)
     except ValueError:  # not the main thread (an embedding program): its own handling stays
-        previous = None
+        pass
     try:
         return args.func(args)
-    except Terminated:
-        print("studsim: stopped by SIGTERM; a run keeps its last checkpoint in <out>.partial: continue it with "
+    except Terminated as t:
+        name = signal.Signals(t.signum).name
+        print(f"studsim: stopped by {name}; a run keeps its last checkpoint in <out>.partial: continue it with "
               "--resume (a sweep: run it again)", file=sys.stderr)
-        return 143
+        return 128 + int(t.signum)
     except UserError as e:
         print(f"studsim: error: {e}", file=sys.stderr)
         return e.exit_code
@@ -576,13 +581,17 @@ def main(argv=None) -> int:
         print("studsim: interrupted", file=sys.stderr)
         return 130
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 class Terminated(BaseException):
-    """SIGTERM, raised where the process is: the run's folders are left as a kill leaves them
-    (the last checkpoint kept, the lock released), with one line instead of silence."""
+    """SIGTERM or SIGHUP, raised where the process is: the run's folders are left as a kill
+    leaves them (the last checkpoint kept, the lock released), with one line instead of silence."""
+
+    def __init__(self, signum: int = 15):
+        super().__init__(signum)
+        self.signum = signum
 
 
 def entry() -> None:

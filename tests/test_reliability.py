@@ -575,9 +575,10 @@ def test_a_parallel_process_ends_within_seconds_of_its_work_on_a_busy_host():
         busy.wait()
 
 
-def test_sigterm_is_one_line_and_the_run_resumes(tmp_path, capsys):
-    """SIGTERM (a scheduler's stop, a shutdown) mid-run: one line naming it, exit 143, the
-    checkpoint kept; --resume then finishes the run."""
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_sigterm_is_one_line_and_the_run_resumes(tmp_path, capsys, sig):
+    """SIGTERM (a scheduler's stop, a shutdown) or SIGHUP (the terminal closed) mid-run: one
+    line naming it, exit 128 + the signal, the checkpoint kept; --resume then finishes the run."""
     import time
     out = tmp_path / "r"
     extra = ["solver.chunk_steps=40", "record.checkpoint_interval_s=0.001", "solver.threads=1", "protocol.rotation_deg=8"]
@@ -588,9 +589,9 @@ def test_sigterm_is_one_line_and_the_run_resumes(tmp_path, capsys):
     while time.time() - t0 < 120 and p.poll() is None and not ckpt.exists():
         time.sleep(0.05)
     assert p.poll() is None, "the run finished before it could be stopped"
-    p.send_signal(signal.SIGTERM)
+    p.send_signal(sig)
     err = p.communicate(timeout=60)[1].strip()
-    assert p.returncode == 143 and "SIGTERM" in one_line(err.splitlines()[-1]) and "--resume" in err
+    assert p.returncode == 128 + sig and sig.name in one_line(err.splitlines()[-1]) and "--resume" in err
     assert ckpt.exists() and not (tmp_path / "r.lock").exists()
     rc, err = run_cli(capsys, out, *extra, flags=("--resume",))
     assert rc == 0, err
