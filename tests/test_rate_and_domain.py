@@ -219,10 +219,11 @@ def test_fast_preset_changes_only_the_verified_keys_and_the_thesis_cases_keep_th
         assert cfg["protocol"]["time_scale"] == 1.0 and not cfg["protocol"]["fast"], case
 
 
-def test_fine_preset_is_the_grain_size_reference_with_only_the_verified_reductions():
+def test_fine_preset_is_the_grain_size_reference_with_only_the_tested_reductions():
     """cases/infill-rotation-fine: the set-up of the 1 mm reference ensemble (studies/fine-preset-1mm's
     "reference" variant, the grain-size-levelled study's r = 1 mm set) but for the reductions its
-    ensembles passed: the time scale (3 -> 6) and the time step (0.2 -> 0.24 x Rayleigh)."""
+    ensembles test: the time scale (3 -> 6) and the graded bed (its zone and the fill its coarse
+    outer zone needs to settle above the level), at the reference's time step."""
     from studsim.config import load_case
     from studsim.studies.sweep import load_sweep, physics_of
     from studsim.tables import flatten
@@ -231,10 +232,10 @@ def test_fine_preset_is_the_grain_size_reference_with_only_the_verified_reductio
     pre = next(r for r in sw["runs"] if r["variant"] == "preset" and r["seed"] == 1)
     a = flatten(physics_of(load_case(ref["base"], ref["sets"])[0]))
     b = flatten(physics_of(load_case(pre["base"], pre["sets"])[0]))
-    assert {k for k in a if a[k] != b[k]} == {"protocol.time_scale", "solver.time_step_factor"}
+    assert {k for k in a if a[k] != b[k]} == {"protocol.time_scale", "bed.fine_zone_radius_m", "bed.fill_height_m"}
     assert (a["protocol.time_scale"], b["protocol.time_scale"]) == (3.0, 6.0)
-    assert (a["solver.time_step_factor"], b["solver.time_step_factor"]) == (0.2, 0.24)
-    assert b["bed.radius_m"] == 0.001 and b["protocol.start"] == "light-contact"
+    assert a["bed.fine_zone_radius_m"] == 0 and b["bed.fine_zone_radius_m"] > 0
+    assert b["solver.time_step_factor"] == 0.2 and b["bed.radius_m"] == 0.001 and b["protocol.start"] == "light-contact"
 
 
 def test_pinch_measure_reads_the_overlap_under_a_wall():
