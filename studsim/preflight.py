@@ -277,9 +277,13 @@ def check_zones(cfg, src: str):
     if R + 4 * r_out > b["box_inside_m"] / 2:
         raise UserError(f"{key}: the fine zone leaves less than two outer grains ({4e3 * r_out:.3g} mm) to the box "
                         f"walls (half width {b['box_inside_m'] / 2:.4g} m); a smaller zone, or no graded bed (0)")
-    from .stud_run import studs_summary
-    st = studs_summary(cfg)
-    far = max(math.hypot(x, y) for x, y, _ in st["layout"]) + st["reach_mm"] * 1e-3
+    from geometry.builders import stud_design_surface
+    from geometry.stud_files import stud_metrics
+
+    from .specs import bracket_spec
+    spec = bracket_spec(cfg)
+    reach_mm = stud_metrics(stud_design_surface(spec))["reach_mm"]  # the design's own, from its axis
+    far = max(math.hypot(x, y) for x, y, _ in spec.placements()) + reach_mm * 1e-3
     if p["kind"] == "push":
         far += p["push_travel_m"]
     if far > R:
