@@ -137,7 +137,6 @@ def grow_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, mat
     :class:`dem.jit.ThreadGovernor` that picks each stage's thread count (the result does not
     depend on it); ``stream``: draw from another random sequence of the same seed.
     Returns (centres (n, 3), radii (n,), achieved fraction)."""
-    from .scene import Scene
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
     vol = float(np.prod(hi - lo))
@@ -153,15 +152,30 @@ def grow_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, mat
     pts = pts[order]
     if not grains.monodisperse:
         radius = np.asarray(radius, float)[order]
+    sc = _grow(lo, hi, pts, radius, s0, grains.r_min, material, stages, steps_per_stage, progress, governor)
+    radii = np.broadcast_to(np.asarray(radius, float), (n,)).copy()
+    return sc.pos.copy(), radii, _solid_volume(grains, radii) / vol
+
+
+def _grow(lo, hi, pts, radius, s0: float, r_min: float, material: FrictMat, stages: int, steps_per_stage: int,
+          progress=None, governor=None, before_stage=None):
+    """The radius growth of :func:`grow_pack_grains`: spheres at ``pts`` of ``s0`` x ``radius``
+    in the region's six walls, frictionless, no gravity, heavily damped, grown in ``stages`` to
+    full size (each stage's steps, then the velocities zeroed) and relaxed for one stage more.
+    ``before_stage(scene, s)`` runs before each stage's radii are set (a graded bed moves its
+    centres back into their zones there).  Returns the scene."""
+    from .scene import Scene
     sc = Scene(gravity_m_s2=(0, 0, 0), damping=0.7)
     slick = FrictMat(material.young_Pa, material.poisson, material.density_kg_m3, 0.0, name="packing")
     m = sc.add_material(slick)
     sc.add_wall(region_box_mesh(lo, hi), m, name="region")
     sc.add_spheres(pts, s0 * radius, m)
     sc.set_time_step(0.2 * sc.rayleigh_time_step())
-    dt_full = 0.2 * _rayleigh_for(grains.r_min, material)
+    dt_full = 0.2 * _rayleigh_for(r_min, material)
     for k in range(1, stages + 1):
         s = s0 + (1.0 - s0) * k / stages
+        if before_stage is not None:
+            before_stage(sc, s)
         sc.radius[:] = s * radius
         sc.invalidate_lists()
         sc.dt = min(dt_full, 0.2 * sc.rayleigh_time_step())
@@ -171,8 +185,7 @@ def grow_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, mat
         if progress:
             progress(k, stages)
     _run(sc, steps_per_stage, governor)
-    radii = np.broadcast_to(np.asarray(radius, float), (n,)).copy()
-    return sc.pos.copy(), radii, _solid_volume(grains, radii) / vol
+    return sc
 
 
 @dataclass(frozen=True)
@@ -227,7 +240,6 @@ def grow_pack_zoned(lo, hi, grains: GrainSizes, zones: Zones, fraction: float, s
     followed by a move: the grains end where the frictionless relaxation leaves them (the
     interface sharp to about an outer grain's radius; docs/validation/graded-bed.md shows the
     solid fraction and coordination across it).  Returns (centres (n, 3), radii (n,), solid fraction)."""
-    from .scene import Scene
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
     vol = float(np.prod(hi - lo))
@@ -243,26 +255,12 @@ def grow_pack_zoned(lo, hi, grains: GrainSizes, zones: Zones, fraction: float, s
     # most grains are the inner ones: their neighbours near in the arrays (Morton order)
     order = spatial_order(pts, 2.0 * grains.r_max)
     pts, radius, inner = pts[order], radius[order], inner[order]
-    sc = Scene(gravity_m_s2=(0, 0, 0), damping=0.7)
-    slick = FrictMat(material.young_Pa, material.poisson, material.density_kg_m3, 0.0, name="packing")
-    m = sc.add_material(slick)
-    sc.add_wall(region_box_mesh(lo, hi), m, name="region")
-    sc.add_spheres(pts, s0 * radius, m)
-    sc.set_time_step(0.2 * sc.rayleigh_time_step())
-    dt_full = 0.2 * _rayleigh_for(grains.r_min, material)
-    for k in range(1, stages + 1):
-        s = s0 + (1.0 - s0) * k / stages
+
+    def into_zones(sc, s):
         if project_into_zones(sc.pos, inner, R, 0.1 * s * radius):
             sc.invalidate_lists()
-        sc.radius[:] = s * radius
-        sc.invalidate_lists()
-        sc.dt = min(dt_full, 0.2 * sc.rayleigh_time_step())
-        _run(sc, steps_per_stage, governor)
-        sc.vel[:] = 0.0
-        sc.angvel[:] = 0.0
-        if progress:
-            progress(k, stages)
-    _run(sc, steps_per_stage, governor)
+    sc = _grow(lo, hi, pts, radius, s0, grains.r_min, material, stages, steps_per_stage, progress, governor,
+               before_stage=into_zones)
     return sc.pos.copy(), radius.copy(), _solid_volume(None, radius) / vol
 
 
