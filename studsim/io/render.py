@@ -78,7 +78,7 @@ def _axes_arrows(pl, origin, length_m: float, axes=("x", "y")):
     colours = {"x": "red", "y": "green", "z": "blue"}
     for ax in axes:
         d = np.eye(3)["xyz".index(ax)]
-        pl.add_mesh(pv.Arrow(origin, d, scale=length_m, tip_length=0.3, tip_radius=0.08, shaft_radius=0.03),
+        pl.add_mesh(pv.Arrow(start=origin, direction=d, scale=length_m, tip_length=0.3, tip_radius=0.08, shaft_radius=0.03),
                     color=colours[ax])
         pl.add_point_labels([np.asarray(origin) + 1.15 * length_m * d], [ax], font_size=12,
                             text_color=colours[ax], shape=None, show_points=False, always_visible=True)
