@@ -34,15 +34,15 @@ def region_box_mesh(lo, hi) -> SurfaceMesh:
     return SurfaceMesh(p, outward[:, ::-1].copy())
 
 
-def random_positions(lo, hi, radius, n: int, seed: int, max_tries: int = 200, stream: int | None = None,
-                     inner=None, zone_radius_m: float = 0.0) -> np.ndarray:
+def random_positions(lo, hi, radius, n: int, seed: int, max_tries: int = 200, inner=None,
+                     zone_radius_m: float = 0.0) -> np.ndarray:
     """``n`` non-overlapping centres of spheres of ``radius`` (a number, or one radius per
     sphere, placed in that order: largest first packs best) inside [lo, hi] (RSA), reproducible
-    from ``seed`` (and ``stream``: another sequence from the same seed).  With ``inner`` (a
+    from ``seed``.  With ``inner`` (a
     mask per sphere) and ``zone_radius_m``: the centres of the inner spheres lie within
     ``zone_radius_m`` of the z axis, the others' outside it (a graded bed's zones).
     Raises ValueError if the region cannot take them."""
-    rng = np.random.default_rng(seed if stream is None else [int(seed), int(stream)])
+    rng = np.random.default_rng(seed)
     zoned = inner is not None
     R2 = zone_radius_m * zone_radius_m
     radii = np.broadcast_to(np.asarray(radius, float), (n,))
@@ -125,8 +125,7 @@ def grow_pack(lo, hi, radius: float, fraction: float, seed: int, material: Frict
 
 
 def grow_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, material: FrictMat,
-                     stages: int = 12, steps_per_stage: int = 400, progress=None, governor=None,
-                     stream: int | None = None):
+                     stages: int = 12, steps_per_stage: int = 400, progress=None, governor=None):
     """Random dense packing of ``grains`` in the box [lo, hi] by radius growth.
 
     ``fraction``: target solid fraction (the number of spheres is fraction V over the
@@ -135,16 +134,14 @@ def grow_pack_grains(lo, hi, grains: GrainSizes, fraction: float, seed: int, mat
     then the radii grow in ``stages`` to full size with frictionless contacts, no gravity
     and heavy damping inside the region's six walls.  ``governor``: a
     :class:`dem.jit.ThreadGovernor` that picks each stage's thread count (the result does not
-    depend on it); ``stream``: draw from another random sequence of the same seed.
-    Returns (centres (n, 3), radii (n,), achieved fraction)."""
+    depend on it).  Returns (centres (n, 3), radii (n,), achieved fraction)."""
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
     vol = float(np.prod(hi - lo))
     n = grains.count_for(vol, fraction)
-    radius = grains.radius_m if grains.monodisperse else grains.sample_radii(
-        n, seed, **({} if stream is None else {"stream": stream}))
+    radius = grains.radius_m if grains.monodisperse else grains.sample_radii(n, seed)
     s0 = 0.5
-    pts = random_positions(lo, hi, s0 * radius, n, seed, stream=stream)
+    pts = random_positions(lo, hi, s0 * radius, n, seed)
     # numbered along a Morton curve, so that neighbours in space sit near one another in the
     # arrays: the same bed runs 2-2.6x faster than numbered at random (docs/performance.md);
     # the grains barely move after growth and settling, so the order lasts the run
