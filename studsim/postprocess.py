@@ -81,6 +81,36 @@ def push_metrics(t_s, y) -> dict:
             "time_of_maximum_s": float(np.asarray(t_s)[k]), "average_until_s": float(np.asarray(t_s)[end - 1])}
 
 
+#: the trend's slope in :func:`end_value` is fitted over this many windows (fewer where the
+#: series is shorter): an oscillation of the window's period tilts a line over N periods by
+#: about 1 / N^2 of its amplitude at the end
+END_TREND_WINDOWS = 3.0
+
+
+def end_value(x, y, window) -> float:
+    """The value of y's trend at the last x (x increasing; the units of y): the mean of y over
+    the last ``window`` of x, carried to the last x along the slope of a least-squares line
+    through the last :data:`END_TREND_WINDOWS` windows.
+
+    The force on studs pressed into a bed of grains oscillates about its trend with the
+    period of the grain layers the tips pass, about one grain diameter of travel (the
+    lowering force's autocorrelation on 1 mm beds: +0.3 at a quarter diameter, -0.3 at half,
+    docs/validation/graded-bed.md), so its last sample says where in that period the lowering
+    stopped as much as what the bed holds.  The mean over one period removes the oscillation;
+    a line over that period alone would not (a sine over one period tilts it by its own
+    amplitude at the end).  With fewer than two samples in the window, the last sample."""
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    if len(x) == 0:
+        return float("nan")
+    m = x >= x[-1] - window
+    if m.sum() < 2 or np.ptp(x[m]) == 0:
+        return float(y[-1])
+    t = x >= x[-1] - END_TREND_WINDOWS * window
+    slope = np.polyfit(x[t], y[t], 1)[0]
+    return float(y[m].mean() + slope * (x[-1] - x[m].mean()))
+
+
 def slopes(t_s, y, split_s: float = 2.0) -> dict:
     """Initial ascending (t <= split) and descending (t > split) least-squares slopes [unit/s]."""
     t = np.asarray(t_s, float) - float(np.asarray(t_s)[0])

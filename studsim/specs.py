@@ -53,6 +53,13 @@ def radius_bounds(cfg, src: str = "config") -> tuple[float, float]:
     return min(g.r_min, z.outer.r_min), max(g.r_max, z.outer.r_max)
 
 
+def lowering_force_window_m(cfg, src: str = "config") -> float:
+    """The travel over which the lowering's end force is fitted [m]: one mass-median diameter
+    of the grains the studs meet (the bed's, or a graded bed's inner zone's), the period of the
+    grain layers' oscillation in the force (:func:`studsim.postprocess.end_value`)."""
+    return grains(cfg, src).d50_m
+
+
 def material(cfg, name: str) -> FrictMat:
     """The DEM material ``materials.<name>`` (Yade's FrictMat and its two extensions)."""
     m = cfg["materials"][name]

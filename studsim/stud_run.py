@@ -40,7 +40,7 @@ from .io.progress import Progress
 from .scene_build import (STEEL, base_scene, build_bed, light_contact, pinch, resume_bed, settled_fraction,
                           spheres_in_wall, time_step_for)
 from .rates import lowering_speed_m_s, motion_summary, rotation_rate_rad_s, time_scale
-from .specs import PUSH_DIRECTIONS, grains
+from .specs import PUSH_DIRECTIONS, grains, lowering_force_window_m
 
 #: layout of a run checkpoint (``checkpoint.npz``): the run's own ``meta`` and records
 #: beside the scene's state (:meth:`dem.scene.Scene.to_state`) under ``scene.``, and a
@@ -567,6 +567,7 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
                   thread_use=None, predicted: dict | None = None) -> dict:
     rec = cfg["record"]
     S = series(phases, state, cfg)
+    lower_rows = None
     # timeseries.csv at the record rate
     # (phase_name last: the numeric columns before it load with np.loadtxt(..., usecols=range(18)))
     cols = {k: [] for k in ("phase", "time_s", "phase_time_s", "depth_mm", "angle_deg",
@@ -596,6 +597,8 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         # the resisting load: a force [N] while lowering (up) and pushing (against the push), a
         # torque [N.mm] while rotating; the other pair of columns is empty in that phase
         torque = ph.name == "rotate"
+        if ph.name == "lower":  # the rows the end force is fitted to, as timeseries.csv has them
+            lower_rows = (d["depth_m"][idx], d["resist"][idx])
         for name, col in (("", "resist"), ("_filtered", "resist_filt")):
             cols[f"resisting_torque{name}_Nmm"].append(d[col][idx] if torque else nan)
             cols[f"resisting_force{name}_N"].append(nan if torque else d[col][idx])
@@ -635,7 +638,15 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         "seed": cfg["solver"]["seed"], "infill_density_kg_m3": cfg["materials"]["infill"]["density_kg_m3"],
         "push_direction": cfg["protocol"]["push_direction"] if main == "push" else None,
         **metrics,
+        # the filtered force at the lowering's last sample: a near-instantaneous value (20 Hz is
+        # 0.05 mm of travel at 1 mm/s), which the grain layers' oscillation makes noisy
         "lowering_final_force_up_N": float(lower["resist_filt"][-1]) if lower is not None else None,
+        # the force at the end depth from a line through the raw force (the rows of
+        # timeseries.csv) over the last grain diameter of travel (d50 of the grains the studs meet, the inner zone's on a graded bed):
+        # the oscillation averaged out (postprocess.end_value)
+        "lowering_end_force_up_N": (pp.end_value(*lower_rows, lowering_force_window_m(cfg))
+                                    if lower_rows is not None else None),
+        "lowering_end_force_window_mm": lowering_force_window_m(cfg) * 1e3 if lower is not None else None,
         # what the lowering leaves on the studs: T_z filtered over the lowering alone, its last sample
         # (start_torque_Nmm is it in the rotation's resisting sense); the mirror symmetry of a
         # symmetric set-up makes its ensemble mean zero

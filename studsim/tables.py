@@ -152,7 +152,7 @@ def main_columns(t: dict, keys: list[str]) -> list[str]:
     """What ``studsim table`` prints: the run, what differs, the headline metrics."""
     lead = ["run", *keys]
     metrics = [k for k in ("average_torque_Nmm", "maximum_torque_Nmm", "average_force_N", "maximum_force_N",
-                           "start_torque_Nmm", "lowering_final_force_up_N", "studs.volume_mm3", "spheres",
+                           "start_torque_Nmm", "lowering_end_force_up_N", "studs.volume_mm3", "spheres",
                            "wall_time_s") if k in t and any(v is not None for v in t[k])]
     return list(dict.fromkeys(lead + metrics))
 

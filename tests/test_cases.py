@@ -52,6 +52,13 @@ def test_shipped_rigid_case_smoke(case, tmp_path):
         tz = low["torque_z_filtered_Nmm"]
         assert abs(s["start_torque_Nmm"] + s["lowering_final_torque_z_Nmm"]) < 1e-9
         assert abs(s["lowering_final_torque_z_Nmm"] - tz[-1]) <= abs(tz[-1] - tz[-2]) + 1e-6
+        # the end force: a line through the rows' raw force over the last grain diameter of depth
+        d_mm, f = low["depth_mm"], low["resisting_force_N"]
+        w = s["lowering_end_force_window_mm"]
+        assert w == pytest.approx(2e3 * 0.004)  # the thesis's 4 mm grains: one diameter
+        m = d_mm >= d_mm[-1] - w
+        assert m.sum() >= 2
+        assert s["lowering_end_force_up_N"] == pytest.approx(np.polyval(np.polyfit(d_mm[m], f[m], 1), d_mm[-1]), rel=1e-6)
         from studsim.studies.sweep import start_torque_from_timeseries  # for runs from before the key
         assert start_torque_from_timeseries(out) == y[0]
     else:

@@ -189,3 +189,20 @@ def test_shape_rows_keep_designs_of_other_layouts_apart():
     assert by["round (3, ring 20 mm)"]["average_values"] == [10.0, 12.0]
     assert by["round (4, layout)"]["average_se"] == pytest.approx(1.0)
     assert by["hex (4, layout)"]["average_vs_round_percent"] == pytest.approx(100 * (43 / 21 - 1))
+
+
+def test_end_value_averages_the_grain_layers_out_and_keeps_the_trend():
+    # a force rising 1 N/mm with a layer oscillation of one grain diameter's period (2 mm) and
+    # 0.5 N: the last sample depends on the oscillation's phase, the line over one period does not
+    from studsim.postprocess import end_value
+    x = np.linspace(0.0, 17.0, 4001)
+    ends = []
+    for phase in np.linspace(0, 2 * np.pi, 7)[:-1]:
+        y = 1.0 * x + 0.5 * np.sin(2 * np.pi * x / 2.0 + phase)
+        ends.append((y[-1], end_value(x, y, 2.0)))
+    last, fit = np.array(ends).T
+    assert np.ptp(last) > 0.8  # the last sample swings with the phase
+    assert np.ptp(fit) < 0.15 * np.ptp(last) and np.all(np.abs(fit - 17.0) < 0.06)
+    # a straight line is returned exactly; a window holding one sample gives that sample
+    assert end_value(x, 3.0 * x + 1.0, 2.0) == pytest.approx(52.0)
+    assert end_value([0.0, 1.0], [5.0, 7.0], 0.5) == 7.0

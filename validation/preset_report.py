@@ -7,6 +7,13 @@ the seeds both have, whose beds differ only in the setting when the bed is the s
     python validation/preset_report.py studies/fine-preset-1mm
 
 writes ``validation/results/<study name with _>.{md,csv,png}`` (``--out`` for another stem).
+
+Runs whose summary predates ``lowering_end_force_up_N`` get it from their own
+``timeseries.csv`` (the study's ``output/runs/<run>``, or the output of the study an archived
+copy came from) by the function the runs use (:func:`studsim.postprocess.end_value` over
+:func:`studsim.specs.lowering_force_window_m`); what is derived so is kept in
+``studies/<name>/derived_lowering_end_force.json`` (run, value, the timeseries' SHA-256), which
+stands in when the timeseries is gone (a fresh clone).
 """
 from __future__ import annotations
 
@@ -24,19 +31,67 @@ sys.path.insert(0, str(ROOT))
 
 METRICS = [("average_torque_Nmm", "average torque [N·mm]"), ("maximum_torque_Nmm", "maximum torque [N·mm]"),
            ("start_torque_Nmm", "start torque [N·mm]"), ("initial_slope_Nmm_per_deg", "initial slope [N·mm/deg]"),
-           ("lowering_final_force_up_N", "lowering force [N]")]
-#: the metrics that decide (the others are reported beside them)
-DECIDING = [m for m, _ in METRICS]
+           ("lowering_end_force_up_N", "lowering end force [N]"),
+           ("lowering_final_force_up_N", "lowering force, last sample [N]")]
+#: the metrics that decide (the others are reported beside them): the lowering's last filtered
+#: sample is reported, not decided on; it samples the grain layers' oscillation
+#: (studsim.postprocess.end_value)
+DECIDING = [m for m, _ in METRICS if m != "lowering_final_force_up_N"]
+
+
+DERIVED = "derived_lowering_end_force.json"
+
+
+def _timeseries_of(study: Path, d: Path, marker: dict) -> Path | None:
+    """The timeseries.csv of the archived run ``d``: in this study's output, or in the output of
+    the study its copy was archived from."""
+    cands = [study / "output" / "runs" / d.name / "timeseries.csv"]
+    src = marker.get("archived_from")
+    if src:
+        rel = Path(src.split(" (")[0])  # "../<study>/results/<run> (the same resolved configuration)"
+        src_dir = (study / rel).resolve()
+        cands.append(src_dir.parent.parent / "output" / "runs" / src_dir.name / "timeseries.csv")
+    return next((c for c in cands if c.is_file()), None)
+
+
+def lowering_end_force(ts: Path, cfg_file: Path) -> float:
+    """``lowering_end_force_up_N`` of a run from its timeseries.csv and resolved configuration."""
+    import tomllib
+    from studsim import postprocess as pp
+    from studsim.specs import lowering_force_window_m
+    data = np.genfromtxt(ts, delimiter=",", names=True, dtype=None, encoding="utf-8")
+    lo = data[data["phase_name"] == "lower"]
+    cfg = tomllib.loads(cfg_file.read_text())
+    return pp.end_value(lo["depth_mm"] * 1e-3, lo["resisting_force_N"], lowering_force_window_m(cfg))
 
 
 def load(study: Path) -> dict:
-    """{variant: {seed: summary}} from the study's archive."""
+    """{variant: {seed: summary}} from the study's archive, each summary with
+    ``lowering_end_force_up_N`` (derived from the run's timeseries when it lacks it)."""
+    import hashlib
     out: dict = {}
+    derived_path = study / DERIVED
+    derived = json.loads(derived_path.read_text()) if derived_path.is_file() else {}
+    changed = False
     for d in sorted((study / "results").iterdir()):
         if not (d / "summary.json").is_file() or not (d / "sweep_run.json").is_file():
             continue
         m = json.loads((d / "sweep_run.json").read_text())
-        out.setdefault(m["variant"], {})[int(m["seed"])] = json.loads((d / "summary.json").read_text())
+        s = json.loads((d / "summary.json").read_text())
+        if s.get("lowering_end_force_up_N") is None:
+            ts = _timeseries_of(study, d, m)
+            if ts is not None and (ts.parent / "config.resolved.toml").is_file():
+                v = lowering_end_force(ts, ts.parent / "config.resolved.toml")
+                rec = {"lowering_end_force_up_N": v, "timeseries": str(ts.relative_to(study.resolve().parent.parent)
+                                                                       if ts.is_absolute() else ts),
+                       "timeseries_sha256": hashlib.sha256(ts.read_bytes()).hexdigest()}
+                changed |= derived.get(d.name) != rec
+                derived[d.name] = rec
+            if d.name in derived:
+                s["lowering_end_force_up_N"] = derived[d.name]["lowering_end_force_up_N"]
+        out.setdefault(m["variant"], {})[int(m["seed"])] = s
+    if changed:
+        derived_path.write_text(json.dumps(derived, indent=2, sort_keys=True) + "\n")
     return out
 
 
@@ -67,6 +122,9 @@ def main(argv=None):
         for key, lab in METRICS:
             vals = {s: float(x[key]) for s, x in by_seed.items() if x.get(key) is not None}
             rv = {s: float(x[key]) for s, x in ref.items() if x.get(key) is not None}
+            if not vals or not rv:  # a summary from before the key, its timeseries gone
+                cells.append("n/a (summaries without it, no timeseries)")
+                continue
             c = compare(vals, rv, 5.0)
             res[key] = c
             if v == a.reference:
@@ -84,13 +142,13 @@ def main(argv=None):
         cost = np.mean([s["cost"]["particle_steps"] for s in by_seed.values()])
         wall = np.mean([s["wall_time_s"] for s in by_seed.values()])
         table[v] = {"metrics": res, "particle_steps": cost, "wall_s": wall,
-                    "passes": all(res[k]["within_2se"] for k in DECIDING) if v != a.reference else None}
+                    "passes": all(res[k]["within_2se"] for k in DECIDING if k in res) if v != a.reference else None}
         lines.append(f"| {v} | {','.join(str(s) for s in sorted(by_seed))} | " + " | ".join(cells)
                      + f" | {cost:.3g} ({ref_cost / cost:.2f}x fewer) | {wall:.0f} ({ref_wall / wall:.2f}x) |")
     lines += [""]
     for v, t in table.items():
         if t["passes"] is not None:
-            lines.append(f"- **{v}**: {'every deciding metric within 2 SE of the reference' if t['passes'] else 'outside 2 SE on ' + ', '.join(k for k in DECIDING if not t['metrics'][k]['within_2se'])}"
+            lines.append(f"- **{v}**: {'every deciding metric within 2 SE of the reference' if t['passes'] else 'outside 2 SE on ' + ', '.join(k for k in DECIDING if k in t['metrics'] and not t['metrics'][k]['within_2se'])}"
                          f"; {ref_cost / t['particle_steps']:.2f}x fewer particle-steps a run "
                          f"({t['particle_steps'] / ref_cost:.3f} of the reference's)")
     stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
@@ -107,7 +165,9 @@ def main(argv=None):
         for i, v in enumerate(names):
             vals = [float(x[key]) for x in runs[v].values() if x.get(key) is not None]
             ax[k].plot(np.full(len(vals), i) + np.linspace(-0.12, 0.12, len(vals)), vals, "o", ms=4, alpha=0.6)
-            c = table[v]["metrics"][key]
+            c = table[v]["metrics"].get(key)
+            if c is None:
+                continue
             ax[k].errorbar(i + 0.25, c["mean"], yerr=c["se"], fmt="s", color="k", capsize=4, ms=5)
         ax[k].set_xticks(range(len(names)), names, rotation=20)
         ax[k].set_title(lab, fontsize=9)

@@ -369,7 +369,20 @@ def run_figure(path: Path, timeseries: Path, summary: dict, travel: float):
             ax2.axvline(bed, color="0.4", ls="--", lw=1, label=f"bed top ({summary['bed_top_m'] * 1e3:.1f} mm high)")
         ax2.set_xlabel("stud depth below the start [mm]")
         ax2.set_ylabel("vertical force on the studs [N]")
-        ax2.set_title(f"lowering: final force {summary['lowering_final_force_up_N']:.4g} N", fontsize=10)
+        end = summary.get("lowering_end_force_up_N")
+        if end is not None:
+            # the end force's line over its window, drawn where it was fitted
+            w = summary["lowering_end_force_window_mm"]
+            x_end = float(lo["depth_mm"][-1])
+            m = lo["depth_mm"] >= x_end - w
+            if m.sum() >= 2:
+                a, b = np.polyfit(lo["depth_mm"][m], r[m], 1)
+                xs = np.array([max(x_end - w, float(lo["depth_mm"][0])), x_end])
+                ax2.plot(xs, a * xs + b, color="k", lw=1.5, label=f"end force: line over the last {w:.3g} mm")
+            ax2.set_title(f"lowering: end force {end:.4g} N (last sample {summary['lowering_final_force_up_N']:.4g} N)",
+                          fontsize=10)
+        else:
+            ax2.set_title(f"lowering: final force {summary['lowering_final_force_up_N']:.4g} N", fontsize=10)
         ax2.grid(alpha=0.3)
         ax2.legend(fontsize=7, loc="best", framealpha=0.85)
     fig.tight_layout()
@@ -444,7 +457,7 @@ def compare_figure(a, b, res: dict, out: Path):
         designs.append({"name": Path(x).name, "summaries": summaries, "studs": summaries[0].get("studs") or {},
                         "words": design_words(summaries[0])})
     keys = [k for k in res if k in ("average_torque_Nmm", "maximum_torque_Nmm", "start_torque_Nmm",
-                                    "average_force_N", "maximum_force_N", "lowering_final_force_up_N")][:4]
+                                    "average_force_N", "maximum_force_N", "lowering_end_force_up_N")][:4]
     if not keys:
         raise UserError(f"{a}, {b}: no metric to draw")
     fig, axes = plt.subplots(1, len(keys), figsize=(3.3 * len(keys) + 0.6, 4.6), squeeze=False)

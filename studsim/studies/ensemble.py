@@ -28,7 +28,7 @@ from ..io.outputs import atomic_savefig, atomic_write_json, write_csv_rows
 _NOT_METRICS = {"seed", "threads", "settle_steps", "steps", "simulated_s", "spheres_lost"}
 #: what the printed line of an ensemble leads with
 HEADLINE = ("average_torque_Nmm", "maximum_torque_Nmm", "average_force_N", "maximum_force_N", "start_torque_Nmm",
-            "lowering_final_force_up_N", "angle_of_repose_deg")
+            "lowering_end_force_up_N", "angle_of_repose_deg")
 
 
 #: the most seeds an ensemble takes, and the largest seed (the generators take 32-bit seeds)
