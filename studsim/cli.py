@@ -127,6 +127,11 @@ def cmd_run(args) -> int:
     mkey = key.replace("average", "maximum")
     print(f"{path}: {key} = {s[key]:.4g}, {mkey} = {s[mkey]:.4g} ({design_words(s)}; seed {s['seed']}; "
           f"{s['spheres']} spheres, {s['steps']} steps, {s['wall_time_s']:.1f} s) -> {out}")
+    from .runner import resolve
+    from .studies.case_ensemble import remark
+    said = remark(args.case, resolve(args.case, args.set)[0])
+    if said:
+        print(f"{path}: one seed of a chaotic run; {said}")
     return 0
 
 
