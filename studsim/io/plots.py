@@ -371,14 +371,18 @@ def run_figure(path: Path, timeseries: Path, summary: dict, travel: float):
         ax2.set_ylabel("vertical force on the studs [N]")
         end = summary.get("lowering_end_force_up_N")
         if end is not None:
-            # the end force's line over its window, drawn where it was fitted
+            # the end force over its window: the window's mean on the trend's slope, ending at the
+            # end force (postprocess.end_value)
+            from ..postprocess import END_TREND_WINDOWS
             w = summary["lowering_end_force_window_mm"]
-            x_end = float(lo["depth_mm"][-1])
-            m = lo["depth_mm"] >= x_end - w
-            if m.sum() >= 2:
-                a, b = np.polyfit(lo["depth_mm"][m], r[m], 1)
-                xs = np.array([max(x_end - w, float(lo["depth_mm"][0])), x_end])
-                ax2.plot(xs, a * xs + b, color="k", lw=1.5, label=f"end force: line over the last {w:.3g} mm")
+            x = np.asarray(lo["depth_mm"], float)
+            t = x >= x[-1] - END_TREND_WINDOWS * w
+            if t.sum() >= 2:
+                slope = np.polyfit(x[t], np.asarray(r, float)[t], 1)[0]
+                xs = np.array([max(x[-1] - w, x[0]), x[-1]])
+                ax2.plot(xs, end + slope * (xs - x[-1]), color="k", lw=1.8,
+                         label=f"end force: the last {w:.3g} mm's mean, on the trend")
+                ax2.plot([x[-1]], [end], "ko", ms=4)
             ax2.set_title(f"lowering: end force {end:.4g} N (last sample {summary['lowering_final_force_up_N']:.4g} N)",
                           fontsize=10)
         else:
