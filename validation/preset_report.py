@@ -125,6 +125,11 @@ def main(argv=None):
             if not vals or not rv:  # a summary from before the key, its timeseries gone
                 cells.append("n/a (summaries without it, no timeseries)")
                 continue
+            if v != a.reference and len(vals) < 2:  # one seed has no SE: shown, not judged
+                (s1, x1), = vals.items()
+                paired = f"; paired {x1 - rv[s1]:+.3g}" if s1 in rv else ""
+                cells.append(f"{x1:.3g} (seed {s1}{paired}; one seed: not judged)")
+                continue
             c = compare(vals, rv, 5.0)
             res[key] = c
             if v == a.reference:
@@ -142,7 +147,8 @@ def main(argv=None):
         cost = np.mean([s["cost"]["particle_steps"] for s in by_seed.values()])
         wall = np.mean([s["wall_time_s"] for s in by_seed.values()])
         table[v] = {"metrics": res, "particle_steps": cost, "wall_s": wall,
-                    "passes": all(res[k]["within_2se"] for k in DECIDING if k in res) if v != a.reference else None}
+                    "passes": (all(res[k]["within_2se"] for k in DECIDING if k in res)
+                               if v != a.reference and res else None)}
         lines.append(f"| {v} | {','.join(str(s) for s in sorted(by_seed))} | " + " | ".join(cells)
                      + f" | {cost:.3g} ({ref_cost / cost:.2f}x fewer) | {wall:.0f} ({ref_wall / wall:.2f}x) |")
     lines += [""]
@@ -151,6 +157,8 @@ def main(argv=None):
             lines.append(f"- **{v}**: {'every deciding metric within 2 SE of the reference' if t['passes'] else 'outside 2 SE on ' + ', '.join(k for k in DECIDING if k in t['metrics'] and not t['metrics'][k]['within_2se'])}"
                          f"; {ref_cost / t['particle_steps']:.2f}x fewer particle-steps a run "
                          f"({t['particle_steps'] / ref_cost:.3f} of the reference's)")
+        elif v != a.reference:
+            lines.append(f"- **{v}**: one seed, not judged")
     stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
     with open(stem.with_suffix(".csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
