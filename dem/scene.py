@@ -940,6 +940,14 @@ class Scene:
             return 0, 0
         return int((Q["valid"] > 0).sum()), int((fw[4] > 0).sum()) + int((fw[11] > 0).sum())
 
+    def tuft_contact_count(self) -> int:
+        """Tuft-tuft contacts (segment pairs of two tufts) touching at the last step: the lists
+        hold each pair twice, once from each tuft."""
+        T = getattr(self, "_ftuft", None)
+        if self.fibres is None or T is None or len(T[5]) == 0:
+            return 0
+        return int((T[5] > 0).sum()) // 2
+
     # ---------------------------------------------------------------- queries
     def kinetic_energy(self) -> float:
         """Translational + rotational kinetic energy [J] (leapfrog mid-step velocities)."""

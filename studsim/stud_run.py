@@ -754,6 +754,8 @@ def grass_summary(scene, cfg) -> dict:
             "critical_substep_s": (f.critical_substep(scene.fibre_contact_stiffness()) if not f.rigid else None),
             "max_tip_deflection_mm": float(defl.max() * 1e3), "mean_tip_deflection_mm": float(defl.mean() * 1e3),
             "sphere_fibre_contacts": nsf, "fibre_wall_contacts": nfw,
+            "tuft_tuft_contacts": scene.tuft_contact_count(),
+            "tuft_tuft_candidates": int(len(scene._ftuft[1]) // 2) if getattr(scene, "_ftuft", None) is not None else 0,
             # nodes that moved beyond their contact lists' reach within a step (a tuft snapping
             # free): those node sub-steps scanned every wall triangle; beyond the sphere-segment
             # lists they are only counted (this process)

@@ -47,6 +47,8 @@ def test_grass_infill_smoke(tmp_path, mode):
     g = s["grass"]
     assert s["spheres"] > 100 and g["mode"] == mode
     assert g["sphere_fibre_contacts"] > 10  # the infill rests on and among the tufts
+    # tuft-tuft contacts are off in the case: no candidate pair, none touching
+    assert g["tuft_tuft_candidates"] == 0 and g["tuft_tuft_contacts"] == 0
     if mode == "rigid":
         assert g["substeps_per_step"] == 1 and g["max_tip_deflection_mm"] == 0.0
     else:
