@@ -940,13 +940,13 @@ class Scene:
             return 0, 0
         return int((Q["valid"] > 0).sum()), int((fw[4] > 0).sum()) + int((fw[11] > 0).sum())
 
-    def tuft_contact_count(self) -> int:
-        """Tuft-tuft contacts (segment pairs of two tufts) touching at the last step: the lists
+    def tuft_contact_counts(self) -> tuple[int, int]:
+        """(tuft-tuft segment pairs touching at the last step, pairs in the lists): the lists
         hold each pair twice, once from each tuft."""
         T = getattr(self, "_ftuft", None)
         if self.fibres is None or T is None or len(T[5]) == 0:
-            return 0
-        return int((T[5] > 0).sum()) // 2
+            return 0, 0
+        return int((T[5] > 0).sum()) // 2, len(T[5]) // 2
 
     # ---------------------------------------------------------------- queries
     def kinetic_energy(self) -> float:

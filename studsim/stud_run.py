@@ -641,9 +641,10 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         # the filtered force at the lowering's last sample: a near-instantaneous value (20 Hz is
         # 0.05 mm of travel at 1 mm/s), which the grain layers' oscillation makes noisy
         "lowering_final_force_up_N": float(lower["resist_filt"][-1]) if lower is not None else None,
-        # the force at the end depth from a line through the raw force (the rows of
-        # timeseries.csv) over the last grain diameter of travel (d50 of the grains the studs meet, the inner zone's on a graded bed):
-        # the oscillation averaged out (postprocess.end_value)
+        # the force at the end depth: the raw force's mean (the rows of timeseries.csv) over the
+        # last grain diameter of travel (d50 of the grains the studs meet, the inner zone's on a
+        # graded bed), carried to the end along its trend: the layers' oscillation averaged out
+        # (postprocess.end_value)
         "lowering_end_force_up_N": (pp.end_value(*lower_rows, lowering_force_window_m(cfg))
                                     if lower_rows is not None else None),
         "lowering_end_force_window_mm": lowering_force_window_m(cfg) * 1e3 if lower is not None else None,
@@ -754,8 +755,7 @@ def grass_summary(scene, cfg) -> dict:
             "critical_substep_s": (f.critical_substep(scene.fibre_contact_stiffness()) if not f.rigid else None),
             "max_tip_deflection_mm": float(defl.max() * 1e3), "mean_tip_deflection_mm": float(defl.mean() * 1e3),
             "sphere_fibre_contacts": nsf, "fibre_wall_contacts": nfw,
-            "tuft_tuft_contacts": scene.tuft_contact_count(),
-            "tuft_tuft_candidates": int(len(scene._ftuft[1]) // 2) if getattr(scene, "_ftuft", None) is not None else 0,
+            **dict(zip(("tuft_tuft_contacts", "tuft_tuft_candidates"), scene.tuft_contact_counts())),
             # nodes that moved beyond their contact lists' reach within a step (a tuft snapping
             # free): those node sub-steps scanned every wall triangle; beyond the sphere-segment
             # lists they are only counted (this process)

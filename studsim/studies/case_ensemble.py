@@ -31,8 +31,9 @@ METRICS = ("average_torque_Nmm", "maximum_torque_Nmm", "start_torque_Nmm", "aver
 
 def physics_digest(cfg: dict) -> str:
     """SHA-256 of the configuration's physics: ``cfg`` without ``solver.seed``, ``solver.threads``
-    (a run is the same to the bit on any thread count) and the record keys that only choose extra
-    output files (:data:`studsim.studies.sweep.OUTPUT_ONLY_KEYS`)."""
+    (a run is the same to the bit on any thread count), the record keys that only choose extra
+    output files and the protocol keys that only change what a run says
+    (:func:`studsim.studies.sweep.physics_of`)."""
     from .sweep import physics_of
     p = physics_of(cfg)
     p = {**p, "solver": {k: v for k, v in p["solver"].items() if k not in ("seed", "threads")}}
