@@ -45,7 +45,7 @@ POSITIVE = {
     "foot_thickness_m", "height_m", "spacing_x_m", "spacing_y_m", "segments", "poisson_continuum", "max_substeps", "mass_scaling",
 }
 NON_NEGATIVE = {"facets", "tip_mesh_size_m", "field_interval_s", "lower_depth_m", "friction_deg", "rolling_friction", "damping", "threads",
-                "settle_steps_min", "slope_split_s", "level_top_m", "verified_inertial_number", "fines_mass_scaling_radius_m", "fine_zone_radius_m", "seed", "max_memory_GiB", "infill_gap_m", "turn_deg"}
+                "settle_steps_min", "slope_split_s", "level_top_m", "fines_mass_scaling_radius_m", "fine_zone_radius_m", "seed", "max_memory_GiB", "infill_gap_m", "turn_deg"}
 RANGES = {"lean_deg": (0.0, 45.0), "poisson_continuum": (0.0, 0.4999), "damping": (0.0, 1.0), "packing_fraction": (0.0, 0.74),
           "restitution": (1e-6, 1.0),  # 0 would be an infinite dashpot (log 0 in its coefficient)
           "friction_deg": (0.0, 89.9), "time_step_factor": (0.0, 1.0),

@@ -28,9 +28,7 @@ overburden at half the tips' final depth h below the levelled bed top,
 p = phi rho_s g h / 2 (phi: the settled bed's solid fraction), the mean along the buried
 stud.  So I = v / (10 sqrt(phi g h / 2)): neither the grain size nor the density enters.
 Granular stresses stop depending on the rate below I ~ 1e-3 (``QUASI_STATIC_I``); a
-lowering or rotation above it gets a warning in the log and in ``summary.json``, unless
-``protocol.verified_inertial_number`` says an ensemble study showed the case's figures rate
-independent up to a larger one (then above that).
+lowering or rotation above it gets a warning in the log and in ``summary.json``.
 """
 from __future__ import annotations
 
@@ -91,22 +89,14 @@ def motion_summary(phases, protocol: dict, bed_top_m: float, tip_start_m: float,
     """``summary.json``'s ``motion`` block (per phase: the time scale and the inertial number)
     and the warnings for quasi-static phases above :data:`QUASI_STATIC_I`."""
     depth = bed_top_m - (tip_start_m - protocol["lower_depth_m"])
-    verified = float(protocol.get("verified_inertial_number", 0.0))
     out = {"time_scale": float(protocol["time_scale"]), "definition": DEFINITION,
            "quasi_static_bound": QUASI_STATIC_I, "phases": {}}
-    if verified > 0:
-        out["verified_inertial_number"] = verified
     warnings = []
     for ph in phases:
         d = inertial_number(ph.speed_m_s, depth, solid_fraction, grain_diameter_m, density_kg_m3)
         d["time_scale"] = time_scale(protocol, ph.name)
         out["phases"][ph.name] = d
-        if ph.name in QUASI_STATIC_PHASES and d["inertial_number"] > max(QUASI_STATIC_I, verified):
-            if verified > 0:
-                warnings.append(f"{ph.name}: inertial number {d['inertial_number']:.3g} is above "
-                                f"protocol.verified_inertial_number = {verified:g}, where the case's rate study "
-                                "showed its figures rate independent: the torques may depend on the rate")
-                continue
+        if ph.name in QUASI_STATIC_PHASES and d["inertial_number"] > QUASI_STATIC_I:
             warnings.append(f"{ph.name}: inertial number {d['inertial_number']:.3g} is above {QUASI_STATIC_I:g}: "
                             "the motion is not quasi-static, the torques may depend on the rate "
                             "(protocol.time_scale; docs/validation/rate-and-domain.md)")

@@ -49,22 +49,6 @@ def test_inertial_number_matches_a_hand_computation(scaled_runs):
     assert [w.split(":")[0] for w in s["warnings"]] == ["lower", "rotate"]
 
 
-def test_a_verified_inertial_number_moves_the_warning_to_it():
-    from types import SimpleNamespace
-    from studsim.rates import motion_summary
-    phases = [SimpleNamespace(name="lower", speed_m_s=0.0027), SimpleNamespace(name="rotate", speed_m_s=0.0031)]
-    args = (0.022, 0.0226, 0.55, 0.002, 1522.0)
-    proto = {"lower_depth_m": 0.017, "time_scale": 6.0, "time_scale_lower": 0.0, "time_scale_rotate": 0.0}
-    m, w = motion_summary(phases, {**proto, "verified_inertial_number": 0.0}, *args)
-    i = {k: v["inertial_number"] for k, v in m["phases"].items()}
-    assert 1e-3 < i["lower"] < i["rotate"] and [x.split(":")[0] for x in w] == ["lower", "rotate"]
-    # verified up to a bound between the two: only the rotation is warned of, naming the key
-    m, w = motion_summary(phases, {**proto, "verified_inertial_number": (i["lower"] + i["rotate"]) / 2}, *args)
-    assert len(w) == 1 and w[0].startswith("rotate:") and "verified_inertial_number" in w[0]
-    assert m["verified_inertial_number"] == pytest.approx((i["lower"] + i["rotate"]) / 2)
-    assert motion_summary(phases, {**proto, "verified_inertial_number": 2 * i["rotate"]}, *args)[1] == []
-
-
 def test_time_scale_runs_the_same_travel_in_a_kth_of_the_time(scaled_runs):
     a, b = (r.summary for r in scaled_runs)
     assert a["bed_top_m"] == b["bed_top_m"]  # the same seed settles the same bed

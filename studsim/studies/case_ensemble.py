@@ -15,15 +15,17 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import sys
 from pathlib import Path
 
 from ..config import load_case
 from ..errors import UserError
 from ..io.outputs import atomic_write_text
+from .ensemble import stats
 
 FILE = "ensemble.json"
+#: beside a sweep file: the end forces derived from the timeseries of runs from before the key
+DERIVED = "derived_lowering_end_force.json"
 #: the figures the file keeps (those a run has)
 METRICS = ("average_torque_Nmm", "maximum_torque_Nmm", "start_torque_Nmm", "average_force_N", "maximum_force_N",
            "lowering_end_force_up_N")
@@ -31,9 +33,8 @@ METRICS = ("average_torque_Nmm", "maximum_torque_Nmm", "start_torque_Nmm", "aver
 
 def physics_digest(cfg: dict) -> str:
     """SHA-256 of the configuration's physics: ``cfg`` without ``solver.seed``, ``solver.threads``
-    (a run is the same to the bit on any thread count), the record keys that only choose extra
-    output files and the protocol keys that only change what a run says
-    (:func:`studsim.studies.sweep.physics_of`)."""
+    (a run is the same to the bit on any thread count) and the record keys that only choose extra
+    output files (:func:`studsim.studies.sweep.physics_of`)."""
     from .sweep import physics_of
     p = physics_of(cfg)
     p = {**p, "solver": {k: v for k, v in p["solver"].items() if k not in ("seed", "threads")}}
@@ -41,10 +42,15 @@ def physics_digest(cfg: dict) -> str:
 
 
 def _stats(vals: list[float]) -> dict:
-    n = len(vals)
-    mean = sum(vals) / n
-    sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1)) if n > 1 else float("nan")
-    return {"mean": mean, "se": sd / math.sqrt(n) if n > 1 else float("nan"), "sd": sd, "n": n}
+    s = stats(vals)
+    return {k: s[k] for k in ("mean", "se", "sd", "n")}
+
+
+def derived_end_forces(study) -> dict:
+    """{run id: lowering_end_force_up_N} of the study's runs whose summaries predate the key,
+    derived from their timeseries (validation/preset_report.py writes :data:`DERIVED`)."""
+    f = Path(study) / DERIVED
+    return {k: v["lowering_end_force_up_N"] for k, v in json.loads(f.read_text()).items()} if f.is_file() else {}
 
 
 def build(case, study, variant: str) -> dict:
@@ -53,10 +59,7 @@ def build(case, study, variant: str) -> dict:
     case, study = Path(case), Path(study)
     want = physics_digest(load_case(case)[0])
     runs = []
-    # the end force of runs from before the key, derived from their timeseries
-    # (validation/preset_report.py keeps them beside the sweep file)
-    derived_f = study / "derived_lowering_end_force.json"
-    derived = json.loads(derived_f.read_text()) if derived_f.is_file() else {}
+    derived = derived_end_forces(study)
     for d in sorted((study / "results").glob(f"{variant}__seed*")):
         marker = json.loads((d / "sweep_run.json").read_text())
         base = (study / marker["base_rel"]).resolve() if marker.get("base_rel") else Path(marker["base"])
@@ -64,7 +67,7 @@ def build(case, study, variant: str) -> dict:
             raise UserError(f"{d}: not the configuration of {case} (but for its seed): not this case's ensemble")
         s = json.loads((d / "summary.json").read_text())
         if s.get("lowering_end_force_up_N") is None and d.name in derived:
-            s["lowering_end_force_up_N"] = derived[d.name]["lowering_end_force_up_N"]
+            s["lowering_end_force_up_N"] = derived[d.name]
         runs.append(s)
     if len(runs) < 2:
         raise UserError(f"{study}/results: {len(runs)} run(s) of variant '{variant}'; an ensemble takes two at least")

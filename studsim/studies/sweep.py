@@ -396,15 +396,9 @@ def finished_row(run: dict, out_dir: Path):
 OUTPUT_ONLY_KEYS = ("field_interval_s", "contact_network", "checkpoint_interval_s", "plots")
 
 
-#: protocol keys that change what a run says, not what it computes (the bound it warns above)
-REMARK_ONLY_KEYS = ("verified_inertial_number",)
-
-
 def physics_of(cfg: dict) -> dict:
-    """``cfg`` without :data:`OUTPUT_ONLY_KEYS` and :data:`REMARK_ONLY_KEYS` (what decides whether
-    two runs are the same run)."""
-    return {**cfg, "record": {k: v for k, v in cfg["record"].items() if k not in OUTPUT_ONLY_KEYS},
-            "protocol": {k: v for k, v in cfg["protocol"].items() if k not in REMARK_ONLY_KEYS}}
+    """``cfg`` without :data:`OUTPUT_ONLY_KEYS` (what decides whether two runs are the same run)."""
+    return {**cfg, "record": {k: v for k, v in cfg["record"].items() if k not in OUTPUT_ONLY_KEYS}}
 
 
 def _reuse(run: dict, sw: dict, log=print):
