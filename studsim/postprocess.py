@@ -88,7 +88,12 @@ END_TREND_WINDOWS = 3.0
 
 
 def end_value(x, y, window) -> float:
-    """The value of y's trend at the last x (x increasing; the units of y): the mean of y over
+    """:func:`end_trend`'s value."""
+    return end_trend(x, y, window)[0]
+
+
+def end_trend(x, y, window) -> tuple[float, float]:
+    """(value, slope): the value of y's trend at the last x (x increasing; the units of y): the mean of y over
     the last ``window`` of x, carried to the last x along the slope of a least-squares line
     through the last :data:`END_TREND_WINDOWS` windows.
 
@@ -98,17 +103,18 @@ def end_value(x, y, window) -> float:
     docs/validation/graded-bed.md), so its last sample says where in that period the lowering
     stopped as much as what the bed holds.  The mean over one period removes the oscillation;
     a line over that period alone would not (a sine over one period tilts it by its own
-    amplitude at the end).  With fewer than two samples in the window, the last sample."""
+    amplitude at the end).  With fewer than two samples in the window, the last sample (and a
+    slope of nan)."""
     x = np.asarray(x, float)
     y = np.asarray(y, float)
     if len(x) == 0:
-        return float("nan")
+        return float("nan"), float("nan")
     m = x >= x[-1] - window
     if m.sum() < 2 or np.ptp(x[m]) == 0:
-        return float(y[-1])
+        return float(y[-1]), float("nan")
     t = x >= x[-1] - END_TREND_WINDOWS * window
-    slope = np.polyfit(x[t], y[t], 1)[0]
-    return float(y[m].mean() + slope * (x[-1] - x[m].mean()))
+    slope = float(np.polyfit(x[t], y[t], 1)[0])
+    return float(y[m].mean() + slope * (x[-1] - x[m].mean())), slope
 
 
 def slopes(t_s, y, split_s: float = 2.0) -> dict:

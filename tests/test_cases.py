@@ -52,13 +52,16 @@ def test_shipped_rigid_case_smoke(case, tmp_path):
         tz = low["torque_z_filtered_Nmm"]
         assert abs(s["start_torque_Nmm"] + s["lowering_final_torque_z_Nmm"]) < 1e-9
         assert abs(s["lowering_final_torque_z_Nmm"] - tz[-1]) <= abs(tz[-1] - tz[-2]) + 1e-6
-        # the end force: a line through the rows' raw force over the last grain diameter of depth
+        # the end force from the rows of timeseries.csv: the raw force's mean over the last grain
+        # diameter of depth, carried to the end along a line through the last three (this smoke
+        # lowers 6 mm, less than one 8 mm diameter: the mean of every row on the line through them)
         d_mm, f = low["depth_mm"], low["resisting_force_N"]
         w = s["lowering_end_force_window_mm"]
         assert w == pytest.approx(2e3 * 0.004)  # the thesis's 4 mm grains: one diameter
-        m = d_mm >= d_mm[-1] - w
+        m, t = d_mm >= d_mm[-1] - w, d_mm >= d_mm[-1] - 3 * w
         assert m.sum() >= 2
-        assert s["lowering_end_force_up_N"] == pytest.approx(np.polyval(np.polyfit(d_mm[m], f[m], 1), d_mm[-1]), rel=1e-6)
+        slope = np.polyfit(d_mm[t], f[t], 1)[0]
+        assert s["lowering_end_force_up_N"] == pytest.approx(f[m].mean() + slope * (d_mm[-1] - d_mm[m].mean()), rel=1e-6)
         from studsim.studies.sweep import start_torque_from_timeseries  # for runs from before the key
         assert start_torque_from_timeseries(out) == y[0]
     else:

@@ -39,9 +39,6 @@ METRICS = [("average_torque_Nmm", "average torque [N·mm]"), ("maximum_torque_Nm
 DECIDING = [m for m, _ in METRICS if m != "lowering_final_force_up_N"]
 
 
-DERIVED = "derived_lowering_end_force.json"
-
-
 def _timeseries_of(study: Path, d: Path, marker: dict) -> Path | None:
     """The timeseries.csv of the archived run ``d``: in this study's output, or in the output of
     the study its copy was archived from."""
@@ -69,6 +66,7 @@ def load(study: Path) -> dict:
     """{variant: {seed: summary}} from the study's archive, each summary with
     ``lowering_end_force_up_N`` (derived from the run's timeseries when it lacks it)."""
     import hashlib
+    from studsim.studies.case_ensemble import DERIVED
     out: dict = {}
     derived_path = study / DERIVED
     derived = json.loads(derived_path.read_text()) if derived_path.is_file() else {}

@@ -372,13 +372,12 @@ def run_figure(path: Path, timeseries: Path, summary: dict, travel: float):
         end = summary.get("lowering_end_force_up_N")
         if end is not None:
             # the end force over its window: the window's mean on the trend's slope, ending at the
-            # end force (postprocess.end_value)
-            from ..postprocess import END_TREND_WINDOWS
+            # end force (postprocess.end_trend)
+            from ..postprocess import end_trend
             w = summary["lowering_end_force_window_mm"]
             x = np.asarray(lo["depth_mm"], float)
-            t = x >= x[-1] - END_TREND_WINDOWS * w
-            if t.sum() >= 2:
-                slope = np.polyfit(x[t], np.asarray(r, float)[t], 1)[0]
+            slope = end_trend(x, r, w)[1]
+            if np.isfinite(slope):
                 xs = np.array([max(x[-1] - w, x[0]), x[-1]])
                 ax2.plot(xs, end + slope * (xs - x[-1]), color="k", lw=1.8,
                          label=f"end force: the last {w:.3g} mm's mean, on the trend")
