@@ -150,10 +150,11 @@ class FibreState(NamedTuple):
     (:meth:`dem.fibres.FibreSet.arrays`), ``par`` = (material id, radius [m], sub-steps per
     step, damping, skin [m], 1 / mass scaling, tuft-tuft contacts on), ``slots`` (the
     sphere-segment contact slots by tuft and their sphere CSR), ``wall`` (the node- and
-    segment-wall contacts), ``tufts`` (the tuft-tuft contact pairs), ``escapes`` (int64[3],
+    segment-wall contacts), ``tufts`` (the tuft-tuft contact pairs), ``escapes`` (int64[5],
     added to by each step: node sub-steps taken beyond the node's wall-candidate list, which
     then scanned every triangle; steps with any; node sub-steps beyond the sphere-segment
-    lists' reach, counted only)."""
+    lists' reach; sphere contact sub-steps found outside those lists and acted on; such
+    contacts left out, :func:`dem.fibres.fibre_step`)."""
 
     arrays: tuple
     par: np.ndarray
@@ -656,7 +657,7 @@ def phase_spheres(ctl, sph, mprop, walls, pairs, slots, rolling, store_force, di
     pc, pair_mr, pair_start, tr_start, tr_pair = pairs.c, pairs.mr, pairs.start, pairs.tr_start, pairs.tr_pair
     ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on = slots.start, slots.tri, slots.fs, slots.mr, slots.n, slots.on
     ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f = slots.q, slots.d, slots.feat, slots.k, slots.valid, slots.f
-    fs_f, fs_t, sph_start, sph_slot = fib_slots[7], fib_slots[8], fib_slots[10], fib_slots[11]
+    fs_f, fs_t, sph_start, sph_slot, fs_extra = fib_slots[7], fib_slots[8], fib_slots[10], fib_slots[11], fib_slots[13]
     n = pos.shape[0]
     dmax2 = 0.0
     for i in prange(n):
@@ -703,6 +704,13 @@ def phase_spheres(ctl, sph, mprop, walls, pairs, slots, rolling, store_force, di
                 tx += fs_t[c, 0]
                 ty += fs_t[c, 1]
                 tz += fs_t[c, 2]
+            # the fibre contacts found outside the lists this step (dem.fibres.fibre_step; zero elsewhere)
+            fx += fs_extra[i, 0]
+            fy += fs_extra[i, 1]
+            fz += fs_extra[i, 2]
+            tx += fs_extra[i, 3]
+            ty += fs_extra[i, 4]
+            tz += fs_extra[i, 5]
         if store_force:
             sphere_force[i, 0] = fx
             sphere_force[i, 1] = fy
@@ -939,11 +947,13 @@ def advance(n_steps, ctl, sph, mprop, walls, pairs, slots, rec, fib_slots, fib):
                 # skin); a node that snaps further within the step scans every triangle
                 budget_w = skin - _wall_moved(xv, xv_build, vv, dt)
                 budget_s = skin - _sphere_reach(pos, sph.pos_build, vel, dt)
-                ew, es = _fibre_substeps(dt, gravity, fib, pos, vel, angvel, radius, mass, mat, mprop,
-                                         xv, vv, tris, twall, wall_mat, wall_w, budget_w, budget_s)
+                ew, es, gs, ms = _fibre_substeps(dt, gravity, fib, pos, vel, angvel, radius, mass, mat, mprop,
+                                                 xv, vv, tris, twall, wall_mat, wall_w, budget_w, budget_s)
                 fib.escapes[0] += ew
                 fib.escapes[1] += 1 if ew > 0 else 0
                 fib.escapes[2] += es
+                fib.escapes[3] += gs
+                fib.escapes[4] += ms
         dmax2 = phase_spheres(ctl, sph, mprop, walls, pairs, slots, rolling, step == n_steps - 1, disp2, fib_slots,
                               has_fib)
         # the counts are written here, in the serial kernel: written inside the parallel
@@ -990,16 +1000,17 @@ def _fibre_substeps(dt, gravity, fib, pos, vel, angvel, radius, mass, mat, mprop
     """One step's fibre sub-steps (:func:`dem.fibres.fibre_step`) with ``fib``'s parameters:
     material, radius, sub-steps, damping, skin, 1 / mass scaling (``FibreState.par``), and the
     lists' validity budgets [m] (a node farther than ``budget_w`` from where the lists were
-    built scans every wall triangle; one beyond ``budget_s`` is counted); returns the two
-    counts of node sub-steps."""
+    built scans every wall triangle; one beyond ``budget_s`` is counted, and its segments
+    tested against every sphere); returns the four counts of :func:`dem.fibres.fibre_step`."""
     fib_par = fib.par
     fmat, frad, fsub, fdamp = int(fib_par[0]), fib_par[1], int(fib_par[2]), fib_par[3]
     fgrav = gravity * fib_par[5]  # the fibres' weight is the physical one when their inertia is scaled
-    fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, sph_start, sph_slot, fx_build \
-        = fib.slots
+    fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, sph_start, sph_slot, fx_build, \
+        fs_extra, fs_extra_ids = fib.slots
     return fibre_step(dt, fsub, fgrav, fdamp, fib.arrays, fmat, frad, pos, vel, angvel, radius, mass, mat, mprop,
-                      fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
-                      xv, vv, tris, twall, wall_mat, wall_w, fib.wall, fib.tufts, fx_build, budget_w, budget_s)
+                      fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, fs_extra,
+                      fs_extra_ids, xv, vv, tris, twall, wall_mat, wall_w, fib.wall, fib.tufts, fx_build, budget_w,
+                      budget_s)
 
 
 @kernel

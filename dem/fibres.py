@@ -300,12 +300,13 @@ def segment_contact_owned(p, x, seg_a, seg_b, seg_prev, seg_next, s):
 
 @kernel(parallel=True)
 def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, radius, mass, mat, mprop,
-               fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start,
+               fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, fs_extra, fs_extra_ids,
                xv, vv, tris, twall, wall_mat, wall_w, fwall, ftuft, x_build, budget_w, budget_s):
     """Advance every tuft over one DEM step dt in ``n_sub`` leapfrog sub-steps, parallel
-    over tufts (each writes only its own nodes and contact slots).  Returns two counts of
-    node sub-steps: those taken beyond the node's wall-candidate list, and beyond the
-    sphere-segment lists' reach (below).
+    over tufts (each writes only its own nodes and contact slots).  Returns four counts:
+    node sub-steps taken beyond the node's wall-candidate list, node sub-steps beyond the
+    sphere-segment lists' reach, the sphere contacts (contact sub-steps) found outside the
+    lists and acted on, and those left out (below).
 
     Contact slots are ordered by tuft (``fs_tuft_start``); at each sub-step a slot's sphere
     is at pos + vel tau (tau the time into the step).  ``fs_f``/``fs_t`` receive the
@@ -339,7 +340,16 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
     therefore tests every wall triangle (the same closest point as its list where the list
     still holds, so nothing changes where no node escapes); the sphere-segment slots carry
     their contact histories and cannot be rebuilt here, so a node beyond ``budget_s`` is
-    counted (the second count), and the lists are rebuilt after the step.
+    counted (the second count), and the lists are rebuilt after the step.  The budget is a
+    bound, not a miss: the segments of such a node are tested against every sphere, and a
+    sphere that overlaps one with no slot for the pair is a contact outside the lists.  It
+    acts at once with the law of the listed contacts, without history (as every new contact
+    starts; it gets its slot, and its history, at the rebuild after the step): the force on
+    the nodes here, the sub-step average on the sphere through ``fs_extra`` (per sphere,
+    force and torque, filled after the parallel loop in the clusters' order, so the same in
+    any thread count; ``fs_extra_ids`` the rows written, zeroed at the next call).  Each
+    cluster holds up to :data:`UNLISTED_PER_CLUSTER` such spheres a step; one more is left
+    out and counted (the fourth count), never half applied.
     """
     x, v, m, free, node_start, seg_a, seg_b, seg_l0, seg_ks, seg_prev, seg_next, seg_start, bend, bend_kb, \
         bend_start, ext = fib
@@ -355,6 +365,17 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
     with_spheres = pos.shape[0] > 0
     esc_w = np.zeros(max(ncl, 1), np.int64)
     esc_s = np.zeros(max(ncl, 1), np.int64)
+    got_s = np.zeros(max(ncl, 1), np.int64)
+    miss_s = np.zeros(max(ncl, 1), np.int64)
+    # the contacts outside the lists, per cluster: their spheres and the sub-step average of the force and
+    # torque on each (rows written before they are read: no fill needed)
+    ex_n = np.zeros(max(ncl, 1), np.int64)
+    ex_sph = np.empty((max(ncl, 1), UNLISTED_PER_CLUSTER), np.int64)
+    ex_f = np.empty((max(ncl, 1), UNLISTED_PER_CLUSTER, 6))
+    for a in range(fs_extra_ids[0]):  # the last call's rows, which the spheres have taken since
+        for d in range(6):
+            fs_extra[fs_extra_ids[1 + a], d] = 0.0
+    fs_extra_ids[0] = 0
     for k in prange(ncl):
         k0, k1 = cl_start[k], cl_start[k + 1]
         rows = 0
@@ -362,6 +383,7 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
             rows += node_start[cl_tuft[i] + 1] - node_start[cl_tuft[i]]
         F = np.zeros((rows, 3))
         E = np.zeros(rows, np.bool_)  # the node is beyond its wall-candidate list this sub-step
+        ES = np.zeros(rows, np.bool_)  # the node is beyond the sphere-segment lists' reach this sub-step
         p = np.empty(3)
         for i in range(k0, k1):
             q = cl_tuft[i]
@@ -476,8 +498,17 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
                     E[g - base] = beyond
                     if beyond and n_walls > 0:
                         esc_w[k] += 1
-                    if with_spheres and free[g] and d2 >= bs2:
+                    ES[g - base] = with_spheres and free[g] and d2 >= bs2
+                    if ES[g - base]:
                         esc_s[k] += 1
+                # a segment with a node beyond the lists' reach: every sphere, once a segment
+                for s in range(seg_start[q], seg_start[q + 1]):
+                    if ES[seg_a[s] - base] or ES[seg_b[s] - base]:
+                        got, lost = _unlisted_spheres(s, k, base, F, tau, h, n_sub, pos, vel, angvel, radius, mass,
+                                                      mat, mprop, fmat, rf, x, v, m, seg_a, seg_b, seg_prev, seg_next,
+                                                      fs_seg, fs_sph, c0, c1, ex_n, ex_sph, ex_f)
+                        got_s[k] += got
+                        miss_s[k] += lost
                 # node-wall contacts at this sub-step
                 if n_walls > 0:
                     s0, ns = seg_start[q], seg_start[q + 1] - seg_start[q]
@@ -528,7 +559,105 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
                             v[g, d] += h * acc
                             x[g, d] += h * v[g, d]
                 off += n1 - n0
-    return esc_w.sum(), esc_s.sum()
+    # serial, in the clusters' order: a sphere's rows from several clusters add up the same way every time
+    for k in range(ncl):
+        for j in range(ex_n[k]):
+            i = ex_sph[k, j]
+            for d in range(6):
+                fs_extra[i, d] += ex_f[k, j, d]
+            if fs_extra_ids[0] < fs_extra_ids.shape[0] - 1:
+                fs_extra_ids[1 + fs_extra_ids[0]] = i
+                fs_extra_ids[0] += 1
+    return esc_w.sum(), esc_s.sum(), got_s.sum(), miss_s.sum()
+
+
+#: spheres a cluster of tufts may touch outside its lists within one step (each acts on the
+#: nodes and the sphere; one more is left out and counted, :func:`fibre_step`)
+UNLISTED_PER_CLUSTER = 16
+
+
+@kernel
+def _unlisted_spheres(s, k, base, F, tau, h, n_sub, pos, vel, angvel, radius, mass, mat, mprop, fmat, rf, x, v, m,
+                      seg_a, seg_b, seg_prev, seg_next, fs_seg, fs_sph, c0, c1, ex_n, ex_sph, ex_f):
+    """The spheres (at pos + vel tau) that overlap segment s, owned by it, with no slot of the
+    tuft's lists (``c0:c1``) for the pair: each acts with the listed contacts' law and no
+    history, on the nodes (``F``, rows from ``base``) and, through cluster ``k``'s rows of
+    ``ex_*``, on the sphere.  Every sphere is tested: this runs only for a segment with a node
+    beyond the lists' reach, which is rare.  Returns (contacts acted on, contacts left out for
+    want of a row)."""
+    p = np.empty(3)
+    got = 0
+    lost = 0
+    inv_n = 1.0 / n_sub
+    for i in range(pos.shape[0]):
+        r = radius[i]
+        for d in range(3):
+            p[d] = pos[i, d] + vel[i, d] * tau
+        ok, t, qx, qy, qz = segment_contact_owned(p, x, seg_a, seg_b, seg_prev, seg_next, s)
+        if not ok:
+            continue
+        dx, dy, dz = p[0] - qx, p[1] - qy, p[2] - qz
+        dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+        un = r + rf - dist
+        if un <= 0.0 or dist <= 1e-12 * r:
+            continue
+        listed = False
+        for c in range(c0, c1):
+            if fs_seg[c] == s and fs_sph[c] == i:
+                listed = True
+                break
+        if listed:
+            continue
+        row = -1
+        for j in range(ex_n[k]):
+            if ex_sph[k, j] == i:
+                row = j
+                break
+        if row < 0:
+            if ex_n[k] >= ex_sph.shape[1]:
+                lost += 1
+                continue
+            row = ex_n[k]
+            ex_n[k] += 1
+            ex_sph[k, row] = i
+            for d in range(6):
+                ex_f[k, row, d] = 0.0
+        inv = 1.0 / dist
+        nx, ny, nz = dx * inv, dy * inv, dz * inv
+        kn, ks, tan_phi, e, mur = contact_properties(mprop, mat[i], r, fmat, rf)
+        w2x, w2y, w2z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
+        twist = 0.5 * h * (nx * w2x + ny * w2y + nz * w2z)
+        a2 = r - 0.5 * un
+        cx, cy, cz = p[0] - a2 * nx, p[1] - a2 * ny, p[2] - a2 * nz
+        a, b = seg_a[s], seg_b[s]
+        vfx = (1.0 - t) * v[a, 0] + t * v[b, 0]
+        vfy = (1.0 - t) * v[a, 1] + t * v[b, 1]
+        vfz = (1.0 - t) * v[a, 2] + t * v[b, 2]
+        rcx, rcy, rcz = cx - p[0], cy - p[1], cz - p[2]
+        vx = vel[i, 0] + (w2y * rcz - w2z * rcy) - vfx
+        vy = vel[i, 1] + (w2z * rcx - w2x * rcz) - vfy
+        vz = vel[i, 2] + (w2x * rcy - w2y * rcx) - vfz
+        cn = 0.0
+        if e < 1.0:
+            cn = dashpot(e, kn, m[b] * mass[i] / (m[b] + mass[i]))
+        f1x, f1y, f1z, _, _, _, mrx, mry, mrz = frict_law(
+            0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, nx, ny, nz, nx, ny, nz, twist, un, kn, ks, tan_phi, cn,
+            vx * nx + vy * ny + vz * nz, mur, r, vx, vy, vz, -w2x, -w2y, -w2z, h)
+        wa, wb = 1.0 - t, t
+        F[a - base, 0] += wa * f1x
+        F[a - base, 1] += wa * f1y
+        F[a - base, 2] += wa * f1z
+        F[b - base, 0] += wb * f1x
+        F[b - base, 1] += wb * f1y
+        F[b - base, 2] += wb * f1z
+        ex_f[k, row, 0] -= f1x * inv_n
+        ex_f[k, row, 1] -= f1y * inv_n
+        ex_f[k, row, 2] -= f1z * inv_n
+        ex_f[k, row, 3] += (a2 * (ny * f1z - nz * f1y) - mrx) * inv_n
+        ex_f[k, row, 4] += (a2 * (nz * f1x - nx * f1z) - mry) * inv_n
+        ex_f[k, row, 5] += (a2 * (nx * f1y - ny * f1x) - mrz) * inv_n
+        got += 1
+    return got, lost
 
 
 @inline
@@ -1047,7 +1176,8 @@ def empty_wall_slots(n_nodes, n_walls, n_segments=0):
 def _no_slots(n_tufts):
     z3 = np.zeros((0, 3))
     return (np.zeros(0, np.int64), np.zeros(0, np.int64), z3, z3.copy(), z3.copy(), np.zeros(0, np.uint8),
-            np.zeros(0, np.int64), z3.copy(), z3.copy(), np.zeros(n_tufts + 1, np.int64))
+            np.zeros(0, np.int64), z3.copy(), z3.copy(), np.zeros(n_tufts + 1, np.int64), np.zeros((0, 6)),
+            np.zeros(1, np.int64))
 
 
 def advance_alone(fibres: FibreSet, dt: float, n_steps: int, n_sub: int, gravity=(0.0, 0.0, 0.0),

@@ -64,7 +64,7 @@ _STATE_SLOTS = ("start", "tri", "fs", "mr", "n", "on")
 _STATE_FSLOTS = ("seg", "sph", "fs", "mr", "n", "on")
 #: the fibre slots in the order :func:`dem.fibres.fibre_step` takes them
 _FIBRE_SLOT_FIELDS = ("seg", "sph", "fs", "mr", "n", "on", "valid", "f", "t", "tuft_start", "sph_start", "sph_slot",
-                      "x_build")
+                      "x_build", "extra", "extra_ids")
 
 
 #: the contact-history arrays a list rebuild carries over: (trailing shape, dtype) of each
@@ -125,8 +125,9 @@ class Scene:
         self.n_rebuilds = 0
         #: fibre nodes beyond their lists' reach within a step (:class:`dem.engine.FibreState`
         #: ``escapes``): node sub-steps that scanned every wall triangle, steps with any, node
-        #: sub-steps beyond the sphere-segment lists' reach
-        self.fibre_escapes = np.zeros(3, np.int64)
+        #: sub-steps beyond the sphere-segment lists' reach, sphere contact sub-steps found outside
+        #: those lists and acted on, such contacts left out
+        self.fibre_escapes = np.zeros(5, np.int64)
         #: wall time spent building neighbour lists [s] (benchmarks report it apart)
         self.rebuild_time_s = 0.0
         # spheres
@@ -615,7 +616,7 @@ class Scene:
         sph_start = np.concatenate([[0], np.cumsum(np.bincount(sph, minlength=n))]).astype(np.int64)
         self._fslots = dict(seg=seg, sph=sph, fs=fs, mr=mr, n=nn, on=on, valid=np.zeros(m, np.int64),
                             f=np.zeros((m, 3)), t=np.zeros((m, 3)), tuft_start=tstart, sph_start=sph_start,
-                            sph_slot=order.astype(np.int64), x_build=f.x.copy())
+                            sph_slot=order.astype(np.int64), x_build=f.x.copy(), **_unlisted_rows(n, f.n_tufts))
         # node-wall candidates (the fibre nodes as spheres of radius rf), node CSR
         nn_ = len(f.x)
         nwall = len(self.wall_names)
@@ -1017,7 +1018,15 @@ def _empty_fibre_slots(n_spheres):
     z, z3 = np.zeros(0, np.int64), np.zeros((0, 3))
     return dict(seg=z, sph=z.copy(), fs=z3, mr=z3.copy(), n=z3.copy(), on=np.zeros(0, np.uint8), valid=z.copy(),
                 f=z3.copy(), t=z3.copy(), tuft_start=np.zeros(1, np.int64), sph_start=np.zeros(n_spheres + 1, np.int64),
-                sph_slot=z.copy(), x_build=z3.copy())
+                sph_slot=z.copy(), x_build=z3.copy(), **_unlisted_rows(n_spheres, 0))
+
+
+def _unlisted_rows(n_spheres, n_tufts):
+    """The per-sphere force and torque of fibre contacts found outside the lists within a step,
+    and the rows written (:func:`dem.fibres.fibre_step`): at most UNLISTED_PER_CLUSTER per
+    tuft a step."""
+    from .fibres import UNLISTED_PER_CLUSTER
+    return dict(extra=np.zeros((n_spheres, 6)), extra_ids=np.zeros(1 + UNLISTED_PER_CLUSTER * n_tufts, np.int64))
 
 
 def _csr_start(row, n):

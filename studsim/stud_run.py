@@ -627,6 +627,8 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         sl = pp.slopes(d["phase_time_s"], d["resist_filt"], rec["slope_split_s"] / time_scale(cfg["protocol"], "rotate"))
         metrics.update({k.replace("_per_s", "_Nmm_per_s"): v for k, v in sl.items()})
         metrics.update({k.replace("_per_s", "_Nmm_per_deg"): v / rate_deg_s for k, v in sl.items()})
+        # has the torque settled: its trend's change over the second half of the turn
+        metrics["torque_drift_second_half_Nmm"] = pp.second_half_drift(d["phase_time_s"], d["resist_filt"])
     else:
         m = pp.push_metrics(d["phase_time_s"], d["resist_filt"])
         metrics = {"average_force_N": m["average"], "maximum_force_N": m["maximum"],
@@ -758,7 +760,11 @@ def grass_summary(scene, cfg) -> dict:
             **dict(zip(("tuft_tuft_contacts", "tuft_tuft_candidates"), scene.tuft_contact_counts())),
             # nodes that moved beyond their contact lists' reach within a step (a tuft snapping
             # free): those node sub-steps scanned every wall triangle; beyond the sphere-segment
-            # lists they are only counted (this process)
+            # lists their segments were tested against every sphere, the contacts found so acted
+            # (without history until the rebuild), and what could not act is the last count
+            # (0: nothing left out; this process)
             "list_escapes": {"node_substeps_scanning_all_triangles": int(scene.fibre_escapes[0]),
                              "steps_with_such": int(scene.fibre_escapes[1]),
-                             "node_substeps_beyond_sphere_lists": int(scene.fibre_escapes[2])}}
+                             "node_substeps_beyond_sphere_lists": int(scene.fibre_escapes[2]),
+                             "sphere_contact_substeps_outside_lists": int(scene.fibre_escapes[3]),
+                             "sphere_contacts_left_out": int(scene.fibre_escapes[4])}}

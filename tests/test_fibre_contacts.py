@@ -252,3 +252,43 @@ def test_a_node_that_outruns_its_list_within_a_step_still_meets_the_wall():
     assert f_small[0] > 0.0  # pushed along +x, onto the sheet
     assert np.array_equal(x_small, x_big) and np.array_equal(f_small, f_big)
     assert x_small[free, 0].max() < 0.0025  # no node went through
+
+
+def _grain_at_a_tuft(skin_fraction):
+    """One vertical polyethylene tuft at the origin and a dense rubber-like grain of r = 1 mm at
+    mid-segment height, 0.3 mm clear of the capsule and moving at it along -x at 5 m/s: within
+    one step of 0.1 ms it travels 0.5 mm, 0.2 mm into the capsule."""
+    from dem.materials import FrictMat
+    from dem.scene import Scene
+    from geometry.mesh import SurfaceMesh
+    spec = FibreSpec(segments=10)
+    rf, r = spec.radius_m, 1e-3
+    sc = Scene(gravity_m_s2=(0.0, 0.0, 0.0), damping=0.0, skin_fraction=skin_fraction)
+    grain = sc.add_material(FrictMat(young_Pa=3e6, poisson=0.49, density_kg_m3=1e4, friction_deg=30.0, name="grain"))
+    pe = sc.add_material(FrictMat(young_Pa=E_PE, poisson=NU, density_kg_m3=920.0, friction_deg=30.0, name="fibre"))
+    sc.add_fibres(FibreSet([[0.0, 0.0, 0.0]], spec, pe, damping=0.0, mass_scaling=1.0))
+    sc.add_spheres(np.array([[rf + r + 3e-4, 0.0, 0.0121]]), np.array([r]), grain, vel=np.array([[-5.0, 0.0, 0.0]]))
+    pts = [[0.1, 0.1, -0.01], [0.12, 0.1, -0.01], [0.12, 0.12, -0.01]]
+    sc.add_wall(SurfaceMesh(np.array(pts), np.array([[0, 1, 2]]), np.zeros(1, np.int64)), grain, name="far")
+    sc.set_time_step(1e-4)
+    return sc
+
+
+def test_a_grain_that_outruns_the_fibre_lists_within_a_step_still_meets_the_tuft():
+    """The same grain and tuft twice: with a skin of 3 mm the grain is in the tuft's lists from
+    the start; with 0.05 mm it is not, and reaches the capsule within the step.  The contact
+    outside the lists acts as the listed one does, but without history until the lists are
+    rebuilt: the grain leaves the step with the same normal velocity, and a tangential one
+    that differs only by the shear spring the listed contact built up over the sub-steps (the
+    fibre's own sliding along its axis), a millionth of the normal change here."""
+    listed, unlisted = _grain_at_a_tuft(3.0), _grain_at_a_tuft(0.05)
+    for sc in (listed, unlisted):
+        sc.run(1)
+    assert listed.fibre_substeps == unlisted.fibre_substeps > 5
+    dv = listed.vel[0, 0] + 5.0
+    assert dv > 0.1  # the tuft pushed back on it: 0.48 m/s of its 5
+    assert unlisted.vel[0, 0] == pytest.approx(listed.vel[0, 0], rel=1e-9)
+    assert abs(unlisted.vel[0, 2] - listed.vel[0, 2]) < 1e-4 * dv
+    np.testing.assert_allclose(unlisted.fibres.x, listed.fibres.x, rtol=0, atol=1e-4 * float(np.abs(listed.fibres.x - listed.fibres.x0).max()))
+    assert listed.fibre_escapes[3] == 0 and listed.fibre_escapes[4] == 0
+    assert unlisted.fibre_escapes[2] > 0 and unlisted.fibre_escapes[3] > 0 and unlisted.fibre_escapes[4] == 0

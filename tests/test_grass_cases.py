@@ -41,18 +41,30 @@ def test_grass_only_studs_bend_the_tufts(tmp_path):
     assert m["bending_moment_Nm"].max() > 0 and "velocity_m_s" in m.point_data
 
 
+#: flexible tufts that touch one another: rows 6 mm apart (the case's 9 mm) leaning up to 12 degrees
+TOUCHING_TUFTS = ["grass.tuft_contact=true", "grass.spacing_x_m=0.006", "grass.lean_deg=12"]
+
+
 @pytest.mark.parametrize("mode", ["rigid", "flexible"])
 def test_grass_infill_smoke(tmp_path, mode):
-    out, s = _run(tmp_path, "grass-infill-rotation", [f'grass.mode="{mode}"'])
+    extra = TOUCHING_TUFTS if mode == "flexible" else []
+    out, s = _run(tmp_path, "grass-infill-rotation", [f'grass.mode="{mode}"', *extra])
     g = s["grass"]
     assert s["spheres"] > 100 and g["mode"] == mode
     assert g["sphere_fibre_contacts"] > 10  # the infill rests on and among the tufts
-    # tuft-tuft contacts are off in the case: no candidate pair, none touching
-    assert g["tuft_tuft_candidates"] == 0 and g["tuft_tuft_contacts"] == 0
+    esc = g["list_escapes"]
     if mode == "rigid":
         assert g["substeps_per_step"] == 1 and g["max_tip_deflection_mm"] == 0.0
+        # tuft-tuft contacts are off in the case, and frozen tufts never move
+        assert g["tuft_tuft_candidates"] == 0 and g["tuft_tuft_contacts"] == 0
+        assert esc["node_substeps_beyond_sphere_lists"] == 0
     else:
         assert g["substeps_per_step"] > 1 and g["max_tip_deflection_mm"] > 0.0
+        # the tufts press on one another where the studs and the grains push them together
+        assert g["tuft_tuft_contacts"] > 0 and g["tuft_tuft_candidates"] >= g["tuft_tuft_contacts"]
+        # the smoke's studs move 50-110 times the thesis's rates: nodes outrun their lists within a step
+        # (thousands of node sub-steps), and every grain they meet outside them still acts
+        assert esc["node_substeps_beyond_sphere_lists"] > 0 and esc["sphere_contacts_left_out"] == 0
 
 
 def test_grass_run_resumes_to_the_same_time_series(tmp_path):
