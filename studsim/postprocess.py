@@ -117,6 +117,25 @@ def end_trend(x, y, window) -> tuple[float, float]:
     return float(y[m].mean() + slope * (x[-1] - x[m].mean())), slope
 
 
+def second_half_drift(x, y) -> float:
+    """How far y's trend moves over the second half of x (x increasing; the units of y): the
+    slope of a least-squares line through the samples with x at or past the middle of x's span,
+    times half that span.  Near zero when y has settled (a steady torque); a torque still
+    rising at the end of a turn gives a drift of the order of its level.  A chaotic signal
+    drifts by chance too: over a seed ensemble the mean drift and its standard error say
+    whether a set-up settles (docs/validation/quick-steady.md).  nan with fewer than three
+    samples in the half."""
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    if len(x) < 2:
+        return float("nan")
+    mid = 0.5 * (x[0] + x[-1])
+    h = x >= mid
+    if h.sum() < 3 or np.ptp(x[h]) == 0:
+        return float("nan")
+    return float(np.polyfit(x[h], y[h], 1)[0] * (x[-1] - mid))
+
+
 def slopes(t_s, y, split_s: float = 2.0) -> dict:
     """Initial ascending (t <= split) and descending (t > split) least-squares slopes [unit/s]."""
     t = np.asarray(t_s, float) - float(np.asarray(t_s)[0])

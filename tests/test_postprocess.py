@@ -206,3 +206,16 @@ def test_end_value_averages_the_grain_layers_out_and_keeps_the_trend():
     # a straight line is returned exactly; a window holding one sample gives that sample
     assert end_value(x, 3.0 * x + 1.0, 2.0) == pytest.approx(52.0)
     assert end_value([0.0, 1.0], [5.0, 7.0], 0.5) == 7.0
+
+
+def test_second_half_drift_tells_a_settled_torque_from_a_rising_one():
+    x = np.linspace(0.0, 60.0, 1201)                      # degrees of the turn
+    rng = np.random.default_rng(3)
+    settled = 40.0 * (1.0 - np.exp(-x / 1.5)) + 2.0 * np.sin(x * 2.1) + rng.normal(0.0, 0.5, x.size)
+    assert abs(pp.second_half_drift(x, settled)) < 1.0
+    rising = 3.0 * x                                      # 3 N.mm/deg: 90 N.mm more over 30 deg
+    assert pp.second_half_drift(x, rising) == pytest.approx(90.0, rel=1e-9)
+    # only the second half counts: a ramp that stops at the middle has settled
+    ramp_then_flat = np.minimum(x, 30.0)
+    assert abs(pp.second_half_drift(x, ramp_then_flat)) < 1e-9
+    assert np.isnan(pp.second_half_drift(x[:3], rising[:3]))

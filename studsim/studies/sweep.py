@@ -97,7 +97,7 @@ VARIANT_KEYS = {"name", "base", "set"}
 METRICS = ("kind", "shape", "push_direction", "average_torque_Nmm", "maximum_torque_Nmm", "average_force_N",
            "maximum_force_N", "average_until_s", "time_of_maximum_s", "start_torque_Nmm", "initial_slope_Nmm_per_s",
            "descending_slope_Nmm_per_s", "angle_of_maximum_deg", "initial_slope_Nmm_per_deg",
-           "descending_slope_Nmm_per_deg", "lowering_final_force_up_N", "lowering_end_force_up_N", "inertial_number", "bed_packing_fraction",
+           "descending_slope_Nmm_per_deg", "torque_drift_second_half_Nmm", "lowering_final_force_up_N", "lowering_end_force_up_N", "inertial_number", "bed_packing_fraction",
            "bed_top_m", "pinched_spheres", "pinch_max_overlap_fraction", "spheres", "spheres_lost",
            "packing_fraction", "steps", "simulated_s", "wall_time_s", "threads")
 
