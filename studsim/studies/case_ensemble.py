@@ -8,8 +8,9 @@ resolved configuration but for the seed and the output-only record keys).  A run
 physics (a ``--set`` of a physical key, or a case file changed since the ensemble) is told that
 the ensemble is not its own.
 
-``python -m studsim.studies.case_ensemble CASE STUDY VARIANT`` writes the file from a sweep's
-archive (every run of the variant must be the case's configuration but for its seed).
+``python -m studsim.studies.case_ensemble CASE STUDY [VARIANT]`` writes the file from a sweep's
+archive (every run of the variant, or of a sweep without variants, must be the case's
+configuration but for its seed).
 """
 from __future__ import annotations
 
@@ -60,7 +61,7 @@ def build(case, study, variant: str) -> dict:
     want = physics_digest(load_case(case)[0])
     runs = []
     derived = derived_end_forces(study)
-    for d in sorted((study / "results").glob(f"{variant}__seed*")):
+    for d in sorted((study / "results").glob(f"{variant}__seed*" if variant else "seed*")):  # a sweep of no variants
         marker = json.loads((d / "sweep_run.json").read_text())
         base = (study / marker["base_rel"]).resolve() if marker.get("base_rel") else Path(marker["base"])
         if physics_digest(load_case(base, marker["sets"])[0]) != want:
@@ -81,7 +82,7 @@ def build(case, study, variant: str) -> dict:
             "particle_steps": _stats([float(s["cost"]["particle_steps"]) for s in runs])["mean"],
             "study": str(study.as_posix()), "variant": variant,
             "versions": sorted({s.get("version", "?") for s in runs}),
-            "command": f"python -m studsim.studies.case_ensemble {case.as_posix()} {study.as_posix()} {variant}"}
+            "command": f"python -m studsim.studies.case_ensemble {case.as_posix()} {study.as_posix()} {variant}".rstrip()}
 
 
 def read(case) -> dict | None:
@@ -120,10 +121,11 @@ def remark(case, cfg: dict) -> str | None:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 3:
-        print("usage: python -m studsim.studies.case_ensemble CASE STUDY VARIANT", file=sys.stderr)
+    if len(argv) not in (2, 3):
+        print("usage: python -m studsim.studies.case_ensemble CASE STUDY [VARIANT] (no variant: a sweep of none)",
+              file=sys.stderr)
         return 2
-    case, study, variant = argv
+    case, study, variant = (*argv, "")[:3]
     try:
         rec = build(case, study, variant)
     except UserError as e:
