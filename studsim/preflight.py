@@ -257,6 +257,18 @@ def check_bed_depth(cfg, src: str, sphere_volume_m3: float, floor_m: float):
                         "end at or below the floor")
 
 
+def studs_farthest_m(cfg) -> float:
+    """The studs' farthest point from the rotation axis [m]: the farthest stud axis plus the
+    design's own reach from its axis (its surface, not a bound)."""
+    from geometry.builders import stud_design_surface
+    from geometry.stud_files import stud_metrics
+
+    from .specs import bracket_spec
+    spec = bracket_spec(cfg)
+    reach_mm = stud_metrics(stud_design_surface(spec))["reach_mm"]  # the design's own, from its axis
+    return max(math.hypot(x, y) for x, y, _ in spec.placements()) + reach_mm * 1e-3
+
+
 def check_zones(cfg, src: str):
     """A graded bed (``bed.fine_zone_radius_m``) must hold every point the studs reach in its
     fine zone (the studs' farthest point from the rotation axis: the farthest stud axis plus
@@ -277,13 +289,7 @@ def check_zones(cfg, src: str):
     if R + 4 * r_out > b["box_inside_m"] / 2:
         raise UserError(f"{key}: the fine zone leaves less than two outer grains ({4e3 * r_out:.3g} mm) to the box "
                         f"walls (half width {b['box_inside_m'] / 2:.4g} m); a smaller zone, or no graded bed (0)")
-    from geometry.builders import stud_design_surface
-    from geometry.stud_files import stud_metrics
-
-    from .specs import bracket_spec
-    spec = bracket_spec(cfg)
-    reach_mm = stud_metrics(stud_design_surface(spec))["reach_mm"]  # the design's own, from its axis
-    far = max(math.hypot(x, y) for x, y, _ in spec.placements()) + reach_mm * 1e-3
+    far = studs_farthest_m(cfg)
     if p["kind"] == "push":
         far += p["push_travel_m"]
     if far > R:

@@ -231,6 +231,49 @@ def describe_zones(scene, cfg) -> dict:
             "spheres_outside_zone": int((rho >= zn.radius_m).sum())}
 
 
+def surface_profile(pos, radius, box_inside_m: float, ring_m: float = 0.005, spacing_m: float | None = None) -> dict:
+    """The settled bed's surface height by distance from the studs' axis (the box's vertical
+    centre line): over a square grid of xy points (``spacing_m``: half the smallest radius by
+    default, at most 250 points across the box) the height where a vertical line down each
+    point first meets a grain, averaged per annulus of ``ring_m`` out to the box's half side
+    less one largest radius (the corners left out).  What the bed's top really is where the studs work and around them, unlike
+    :func:`dem.packing.bed_top` (a probe's reading over cells of the largest grain's
+    diameter, so higher for coarser grains).  Returns {"annulus_edges_m": [...],
+    "mean_height_m": [...] (nan where no point), "points": [...]}."""
+    from scipy.spatial import cKDTree
+    pos = np.asarray(pos, float)
+    radius = np.asarray(radius, float)
+    rmax = float(radius.max())
+    h = spacing_m or max(0.5 * float(radius.min()), box_inside_m / 250.0)
+    half = 0.5 * box_inside_m - rmax
+    # only the grains near the top can be the first a vertical line meets
+    top = pos[:, 2] + radius
+    near = top > np.max(top) - 6.0 * rmax
+    keep = np.nonzero(near)[0]
+    g = np.arange(-half, half + 0.5 * h, h)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    R = np.hypot(X, Y).ravel()
+    pts = np.c_[X.ravel(), Y.ravel()][R < half]
+    R = R[R < half]
+    tree = cKDTree(pos[keep, :2])
+    height = np.full(len(pts), np.nan)
+    for k, nb in enumerate(tree.query_ball_point(pts, rmax)):
+        if nb:
+            j = keep[nb]
+            d2 = ((pos[j, :2] - pts[k]) ** 2).sum(axis=1)
+            ok = d2 < radius[j] ** 2
+            if ok.any():
+                height[k] = float(np.max(pos[j[ok], 2] + np.sqrt(radius[j[ok]] ** 2 - d2[ok])))
+    edges = np.arange(0.0, half + ring_m, ring_m)
+    edges[-1] = min(edges[-1], half)
+    mean, count = [], []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = (R >= lo) & (R < hi) & np.isfinite(height)
+        mean.append(float(height[m].mean()) if m.any() else float("nan"))
+        count.append(int(m.sum()))
+    return {"annulus_edges_m": [float(e) for e in edges], "mean_height_m": mean, "points": count}
+
+
 def settled_fraction(scene, box_inside_m: float, top_m: float, floor_m: float = 0.0) -> float:
     """Solid fraction of the settled bed below its levelled top: the spheres' volume between
     the floor and the top (cut by the top plane) over the box's volume there."""

@@ -37,7 +37,7 @@ from .io.outputs import (arrays_digest, atomic_path, atomic_savez, atomic_write_
 from .io.rundir import RunFolder, crash_point
 from .io.log import logger, run_log
 from .io.progress import Progress
-from .scene_build import (STEEL, base_scene, build_bed, light_contact, pinch, resume_bed, settled_fraction,
+from .scene_build import (STEEL, base_scene, build_bed, light_contact, pinch, resume_bed, settled_fraction, surface_profile,
                           spheres_in_wall, time_step_for)
 from .rates import lowering_speed_m_s, motion_summary, rotation_rate_rad_s, time_scale
 from .specs import PUSH_DIRECTIONS, grains, lowering_force_window_m
@@ -81,6 +81,26 @@ class RunState:
     pinch_count: int = -1           # ... and how many spheres the studs overlap by more than PINCH_FRACTION
     start_removed: int = 0          # spheres inside or overlapping the studs where they were placed, removed
     fields_pos0: np.ndarray | None = None  # the field exports' reference positions (float64, the motion's start)
+    # the settled bed's surface height by distance from the studs' axis, before the studs
+    # (scene_build.surface_profile): rows of (annulus inner edge, outer edge [m], mean height [m])
+    bed_surface: np.ndarray | None = None
+
+
+def _surface_summary(rows, cfg) -> dict:
+    """The summary's view of the settled bed's surface (:func:`scene_build.surface_profile`):
+    ``bed_surface_profile`` (per annulus about the studs' axis: inner and outer edge and mean
+    height [m]) and ``bed_surface_under_studs_m``, the mean height within the studs' reach
+    (their farthest point from the axis), weighted by each annulus's share of that disc."""
+    if rows is None or not len(rows):
+        return {}
+    from .preflight import studs_farthest_m
+    reach = studs_farthest_m(cfg)
+    w = np.clip(np.minimum(rows[:, 1], reach) ** 2 - rows[:, 0] ** 2, 0.0, None)
+    ok = np.isfinite(rows[:, 2]) & (w > 0)
+    under = float(np.sum(w[ok] * rows[ok, 2]) / np.sum(w[ok])) if ok.any() else None
+    return {"bed_surface_under_studs_m": under,
+            "bed_surface_profile": [{"r_from_m": float(a), "r_to_m": float(b), "mean_height_m": float(c)}
+                                    for a, b, c in rows]}
 
 
 def plan_phases(scene: Scene, cfg, stud_wall: int) -> list[Phase]:
@@ -133,6 +153,8 @@ def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str, dr
                      state.start_removed, float(state.bed_cached)])
     if state.fields_pos0 is not None:  # else a resume would read them back from the first frame's float32
         arrs["fields_pos0"] = np.asarray(state.fields_pos0, dtype=float)
+    if state.bed_surface is not None:
+        arrs["bed_surface"] = np.asarray(state.bed_surface, dtype=float)
     arrs.update(checkpoint_format=np.array(CHECKPOINT_FORMAT), meta=meta, config=np.array(cfg_text),
                 driver_state_sha256=np.array(driver_sha256))
     atomic_savez(path, checksum=np.array(arrays_digest(arrs)), **arrs)
@@ -208,7 +230,8 @@ def load_checkpoint(path: Path, scene: Scene, cfg_text: str, d: dict | None = No
                   pinch_count=int(meta[12]) if len(meta) > 12 else -1,
                   start_removed=int(meta[13]) if len(meta) > 13 else 0,
                   bed_cached=bool(meta[14]) if len(meta) > 14 else False,
-                  fields_pos0=d["fields_pos0"].copy() if "fields_pos0" in d else None)
+                  fields_pos0=d["fields_pos0"].copy() if "fields_pos0" in d else None,
+                  bed_surface=d["bed_surface"].copy() if "bed_surface" in d else None)
     for k in d:
         if k.startswith("rec_") and k.endswith("_F"):
             name = k[4:-2]
@@ -412,6 +435,12 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                     f"{top * 1e3:.2f} mm, {nset} settling steps, {time.perf_counter() - t_bed:.1f} s"
                     + (" (most of it compiling the DEM kernels: a first run's cost, cached after)" if cold else ""))
         level = top
+        surface = None
+        if scene.n_spheres and cfg["protocol"]["kind"] != "angle-of-repose":
+            live = ~scene.lost
+            prof = surface_profile(scene.pos[live], scene.radius[live], cfg["bed"]["box_inside_m"])
+            e = prof["annulus_edges_m"]
+            surface = np.array([(a, b, hgt) for a, b, hgt in zip(e[:-1], e[1:], prof["mean_height_m"])])
         removed = []
         w, top = place_studs(scene, cfg, driver, top, removed)
         if cfg["protocol"]["kind"] != "angle-of-repose" and cfg["protocol"]["lower_depth_m"] >= top:
@@ -420,7 +449,7 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                             f"{top * 1e3:.2f} mm)")
         state = RunState(bed_top_m=top, settle_steps=nset, packing_fraction=frac, bed_level_m=level,
                          bed_fraction=settled_fraction(scene, cfg["bed"]["box_inside_m"], level), bed_cached=cached,
-                         start_removed=removed[0])
+                         start_removed=removed[0], bed_surface=surface)
     phases = plan_phases(scene, cfg, w)
     from .io.fields import FieldWriter
     fields = FieldWriter(staging / "fields", cfg["record"]["field_interval_s"], cfg["record"]["contact_network"],
@@ -659,6 +688,7 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         # settled bed below its levelled top (what a bed's solid fraction usually means)
         "packing_fraction": state.packing_fraction, "bed_packing_fraction": state.bed_fraction,
         "bed_top_m": state.bed_level_m, "tip_start_m": state.bed_top_m, "start": cfg["protocol"]["start"],
+        **_surface_summary(state.bed_surface, cfg),
         # spheres that overlapped the studs or lay inside them where they were placed, removed
         # before the first step (a run never starts with a sphere inside a wall)
         "spheres_removed_at_start": state.start_removed,

@@ -84,3 +84,25 @@ def test_a_bad_zone_is_refused_before_any_work(tmp_path, capsys, extra, says):
     assert rc == 2 and says in err and "fine_zone_radius_m" in err or "outer_coarse_graining" in err
     assert len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_surface_profile_reads_a_layer_of_spheres_and_a_step_in_it():
+    """A square layer of touching spheres (r = 1 mm) with centres at 20 mm: a vertical line that
+    meets a sphere meets it at the centre height plus sqrt(r^2 - d^2), 2 r / 3 on average over
+    the disc; the inner 12 mm raised by 1.5 mm reads 1.5 mm higher there, the rest not."""
+    from studsim.scene_build import surface_profile
+    r, L = 1e-3, 0.06
+    g = np.arange(-L / 2 + r, L / 2, 2 * r)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    pos = np.c_[X.ravel(), Y.ravel(), np.full(X.size, 0.020)]
+    rad = np.full(len(pos), r)
+    # a grid finer than the default's: the lattice's regular centres would alias with it
+    flat = surface_profile(pos, rad, L, spacing_m=1.7e-4)
+    assert np.allclose(flat["mean_height_m"], 0.020 + 2 * r / 3, atol=0.02 * r)
+    inner = np.hypot(pos[:, 0], pos[:, 1]) < 0.012
+    pos[inner, 2] += 1.5e-3
+    step = surface_profile(pos, rad, L, spacing_m=1.7e-4)
+    e = np.array(step["annulus_edges_m"])
+    h = np.array(step["mean_height_m"])
+    assert np.allclose(h[e[1:] <= 0.010], 0.0215 + 2 * r / 3, atol=0.02 * r)
+    assert np.allclose(h[e[:-1] >= 0.015], 0.020 + 2 * r / 3, atol=0.02 * r)
