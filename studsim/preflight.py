@@ -32,6 +32,10 @@ BYTES_PER_SPHERE = 4096
 #: the loosest solid fraction a settled bed reaches (walls included): the thesis bed levels
 #: at 0.52 below its top; a stud deeper than the top of a bed this loose cannot fit
 LOOSEST_SETTLED_FRACTION = 0.40
+#: the solid fraction of a settled bed of one grain size below its levelled top, walls included:
+#: the 100 mm boxes levelled to 22 mm hold 0.554 (r = 1 mm, 29,300 grains) and 0.542 (r = 2 mm),
+#: the graded ones 0.534 (bed_packing_fraction of the graded-bed studies)
+LEVELLED_FRACTION = 0.55
 #: rows the time series must get from each driven phase
 MIN_ROWS = 2
 
@@ -86,6 +90,13 @@ def expected_kept_spheres(cfg) -> float:
     if b["packing"] != "cut" or cfg["protocol"]["kind"] == "angle-of-repose":
         return expected_spheres(cfg)
     gs, zn = grains(cfg), zones(cfg)
+    if b["level_top_m"] > 0 and cfg["grass"]["mode"] == "none":
+        # struck off: what stays is the settled bed below the level, zone by zone
+        L, H = b["box_inside_m"], b["level_top_m"]
+        if zn is None:
+            return LEVELLED_FRACTION * L * L * H / _grain_volume(gs)
+        disc = math.pi * zn.radius_m ** 2
+        return LEVELLED_FRACTION * H * (disc / _grain_volume(gs) + max(L * L - disc, 0.0) / _grain_volume(zn.outer))
     if zn is not None:  # each zone at the fraction of its own grains, less the shell a cut leaves empty
         L, H, f = b["box_inside_m"], b["fill_height_m"], b["packing_fraction"]
         ri, ro = gs.r_max, zn.outer.r_max

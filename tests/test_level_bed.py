@@ -57,6 +57,10 @@ def test_levelled_bed_reads_its_level_and_resettles():
     f_free = settled_fraction(free, 0.08, 0.02)
     f_lev = settled_fraction(lev, 0.08, top)
     assert abs(f_lev - f_free) < 0.05 * f_free
+    # the preflight's count (the cost it prints before work) is the levelled bed's: within 15 %
+    # on this bed ten grains across, whose wall layers are looser than the study beds' (3 %)
+    from studsim.preflight import expected_kept_spheres
+    assert abs(expected_kept_spheres(cfg_l) - lev.n_spheres) < 0.15 * lev.n_spheres
 
 
 @pytest.mark.parametrize("sets, words", [
