@@ -13,7 +13,8 @@ Runs whose summary predates ``lowering_end_force_up_N`` get it from their own
 copy came from) by the function the runs use (:func:`studsim.postprocess.end_value` over
 :func:`studsim.specs.lowering_force_window_m`); what is derived so is kept in
 ``studies/<name>/derived_lowering_end_force.json`` (run, value, the timeseries' SHA-256), which
-stands in when the timeseries is gone (a fresh clone).
+stands in when the timeseries is gone (a fresh clone); a run reused from another study takes that
+study's derived value.
 """
 from __future__ import annotations
 
@@ -87,6 +88,13 @@ def load(study: Path) -> dict:
                 derived[d.name] = rec
             if d.name in derived:
                 s["lowering_end_force_up_N"] = derived[d.name]["lowering_end_force_up_N"]
+            elif m.get("archived_from"):  # a reused run: the study it came from may have derived it
+                src_dir = (study / Path(m["archived_from"].split(" (")[0])).resolve()
+                src_file = src_dir.parent.parent / DERIVED
+                if src_file.is_file():
+                    rec = json.loads(src_file.read_text()).get(src_dir.name)
+                    if rec is not None:
+                        s["lowering_end_force_up_N"] = rec["lowering_end_force_up_N"]
         out.setdefault(m["variant"], {})[int(m["seed"])] = s
     if changed:
         derived_path.write_text(json.dumps(derived, indent=2, sort_keys=True) + "\n")
