@@ -298,6 +298,39 @@ def segment_contact_owned(p, x, seg_a, seg_b, seg_prev, seg_next, s):
     return ok, t, qx, qy, qz
 
 
+@kernel
+def _sphere_segment_law(i, r, s, p, t, dx, dy, dz, dist, un, h, vel, angvel, mass, mat, mprop, fmat, rf, v, m, seg_a,
+                        seg_b, on, fs0, fs1, fs2, mr0, mr1, mr2, n0, n1, n2):
+    """The contact of sphere i (radius r, centre at p, ``(dx, dy, dz)`` = p less its closest point on
+    segment s, at parameter t, ``dist`` apart, overlapping by ``un``) with the segment over a
+    sub-step h, from the history ``on``, shear ``fs*``, rolling moment ``mr*`` and last normal
+    ``n*``: the law of :func:`dem.contact_law.frict_law` with the sphere's and the fibre's
+    materials.  Returns the force on the fibre (f1), the new shear and rolling moment, the
+    normal and the sphere's lever arm a2 = r - un / 2."""
+    inv = 1.0 / dist
+    nx, ny, nz = dx * inv, dy * inv, dz * inv
+    kn, ks, tan_phi, e, mur = contact_properties(mprop, mat[i], r, fmat, rf)
+    w2x, w2y, w2z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
+    twist = 0.5 * h * (nx * w2x + ny * w2y + nz * w2z)
+    a2 = r - 0.5 * un
+    cx, cy, cz = p[0] - a2 * nx, p[1] - a2 * ny, p[2] - a2 * nz
+    a, b = seg_a[s], seg_b[s]
+    vfx = (1.0 - t) * v[a, 0] + t * v[b, 0]
+    vfy = (1.0 - t) * v[a, 1] + t * v[b, 1]
+    vfz = (1.0 - t) * v[a, 2] + t * v[b, 2]
+    rcx, rcy, rcz = cx - p[0], cy - p[1], cz - p[2]
+    vx = vel[i, 0] + (w2y * rcz - w2z * rcy) - vfx
+    vy = vel[i, 1] + (w2z * rcx - w2x * rcz) - vfy
+    vz = vel[i, 2] + (w2x * rcy - w2y * rcx) - vfz
+    cn = 0.0
+    if e < 1.0:
+        cn = dashpot(e, kn, m[b] * mass[i] / (m[b] + mass[i]))
+    f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz = frict_law(
+        on, fs0, fs1, fs2, mr0, mr1, mr2, n0, n1, n2, nx, ny, nz, twist, un, kn, ks, tan_phi, cn,
+        vx * nx + vy * ny + vz * nz, mur, r, vx, vy, vz, -w2x, -w2y, -w2z, h)
+    return f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz, nx, ny, nz, a2
+
+
 @kernel(parallel=True)
 def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, radius, mass, mat, mprop,
                fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, fs_extra, fs_extra_ids,
@@ -448,29 +481,11 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
                                 fs_fs[c, d] = 0.0
                                 fs_mr[c, d] = 0.0
                         continue
-                    inv = 1.0 / dist
-                    nx, ny, nz = dx * inv, dy * inv, dz * inv
-                    ms = mat[i]
-                    kn, ks, tan_phi, e, mur = contact_properties(mprop, ms, r, fmat, rf)
-                    w2x, w2y, w2z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
-                    twist = 0.5 * h * (nx * w2x + ny * w2y + nz * w2z)
-                    a2 = r - 0.5 * un
-                    cx, cy, cz = p[0] - a2 * nx, p[1] - a2 * ny, p[2] - a2 * nz
+                    f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz, nx, ny, nz, a2 = _sphere_segment_law(
+                        i, r, s, p, t, dx, dy, dz, dist, un, h, vel, angvel, mass, mat, mprop, fmat, rf, v, m, seg_a,
+                        seg_b, fs_on[c], fs_fs[c, 0], fs_fs[c, 1], fs_fs[c, 2], fs_mr[c, 0], fs_mr[c, 1],
+                        fs_mr[c, 2], fs_n[c, 0], fs_n[c, 1], fs_n[c, 2])
                     a, b = seg_a[s], seg_b[s]
-                    vfx = (1.0 - t) * v[a, 0] + t * v[b, 0]
-                    vfy = (1.0 - t) * v[a, 1] + t * v[b, 1]
-                    vfz = (1.0 - t) * v[a, 2] + t * v[b, 2]
-                    rcx, rcy, rcz = cx - p[0], cy - p[1], cz - p[2]
-                    vx = vel[i, 0] + (w2y * rcz - w2z * rcy) - vfx
-                    vy = vel[i, 1] + (w2z * rcx - w2x * rcz) - vfy
-                    vz = vel[i, 2] + (w2x * rcy - w2y * rcx) - vfz
-                    cn = 0.0
-                    if e < 1.0:
-                        cn = dashpot(e, kn, m[b] * mass[i] / (m[b] + mass[i]))
-                    f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz = frict_law(
-                        fs_on[c], fs_fs[c, 0], fs_fs[c, 1], fs_fs[c, 2], fs_mr[c, 0], fs_mr[c, 1], fs_mr[c, 2],
-                        fs_n[c, 0], fs_n[c, 1], fs_n[c, 2], nx, ny, nz, twist, un, kn, ks, tan_phi, cn,
-                        vx * nx + vy * ny + vz * nz, mur, r, vx, vy, vz, -w2x, -w2y, -w2z, h)
                     fs_fs[c, 0], fs_fs[c, 1], fs_fs[c, 2] = fsx, fsy, fsz
                     fs_mr[c, 0], fs_mr[c, 1], fs_mr[c, 2] = mrx, mry, mrz
                     fs_n[c, 0], fs_n[c, 1], fs_n[c, 2] = nx, ny, nz
@@ -623,26 +638,10 @@ def _unlisted_spheres(s, k, base, F, tau, h, n_sub, pos, vel, angvel, radius, ma
             for d in range(6):
                 ex_f[k, row, d] = 0.0
         inv = 1.0 / dist
-        nx, ny, nz = dx * inv, dy * inv, dz * inv
-        kn, ks, tan_phi, e, mur = contact_properties(mprop, mat[i], r, fmat, rf)
-        w2x, w2y, w2z = angvel[i, 0], angvel[i, 1], angvel[i, 2]
-        twist = 0.5 * h * (nx * w2x + ny * w2y + nz * w2z)
-        a2 = r - 0.5 * un
-        cx, cy, cz = p[0] - a2 * nx, p[1] - a2 * ny, p[2] - a2 * nz
+        f1x, f1y, f1z, _, _, _, mrx, mry, mrz, nx, ny, nz, a2 = _sphere_segment_law(
+            i, r, s, p, t, dx, dy, dz, dist, un, h, vel, angvel, mass, mat, mprop, fmat, rf, v, m, seg_a, seg_b,
+            0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, dx * inv, dy * inv, dz * inv)  # no history: the normal is its own last
         a, b = seg_a[s], seg_b[s]
-        vfx = (1.0 - t) * v[a, 0] + t * v[b, 0]
-        vfy = (1.0 - t) * v[a, 1] + t * v[b, 1]
-        vfz = (1.0 - t) * v[a, 2] + t * v[b, 2]
-        rcx, rcy, rcz = cx - p[0], cy - p[1], cz - p[2]
-        vx = vel[i, 0] + (w2y * rcz - w2z * rcy) - vfx
-        vy = vel[i, 1] + (w2z * rcx - w2x * rcz) - vfy
-        vz = vel[i, 2] + (w2x * rcy - w2y * rcx) - vfz
-        cn = 0.0
-        if e < 1.0:
-            cn = dashpot(e, kn, m[b] * mass[i] / (m[b] + mass[i]))
-        f1x, f1y, f1z, _, _, _, mrx, mry, mrz = frict_law(
-            0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, nx, ny, nz, nx, ny, nz, twist, un, kn, ks, tan_phi, cn,
-            vx * nx + vy * ny + vz * nz, mur, r, vx, vy, vz, -w2x, -w2y, -w2z, h)
         wa, wb = 1.0 - t, t
         F[a - base, 0] += wa * f1x
         F[a - base, 1] += wa * f1y
