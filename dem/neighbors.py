@@ -182,18 +182,23 @@ def build_pairs(pos, radius, skin, lo, cell, dims):
     cap = 12
     buf = np.empty(n * (cap + 1), dtype=np.int64)  # each slot: cap places + its spare
     found = np.zeros(n, dtype=np.int64)
-    for zy in prange(dims[1] * dims[2]):  # row by row of cells: no divisions to find a cell's place
+    for q in prange(dims[1] * dims[2]):  # row by row of cells: no divisions to find a cell's place
+        # the loop index is int64 where Numba types the kernel and uint64 in the function it
+        # outlines for the threads: cast, so that each called kernel compiles for one signature
+        zy = np.int64(q)
         iz = zy // dims[1]
         iy = zy - iz * dims[1]
         for ix in range(dims[0]):
             c = zy * dims[0] + ix
             for a in range(cstart[c], cstart[c + 1]):
-                found[a] = _forward_pairs(a, ix, iy, iz, skin, cstart, citems, sx, dims, nr, buf, a * (cap + 1), cap)
+                found[a] = _forward_pairs(a, ix, iy, iz, skin, cstart, citems, sx, dims, nr, buf, a * (cap + 1),
+                                          np.int64(cap))
     big_start = np.zeros(n + 1, dtype=np.int64)
     for a in range(n):  # each overflowing slot's row: its pairs and its own spare place
         big_start[a + 1] = big_start[a] + (found[a] + 1 if found[a] > cap else 0)
     big = np.empty(big_start[n], dtype=np.int64)
-    for a in prange(n):
+    for q in prange(n):
+        a = np.int64(q)  # one signature of _forward_pairs (see above)
         if found[a] > cap:
             c = cid[citems[a]]
             iz = c // (dims[0] * dims[1])
@@ -302,12 +307,14 @@ def build_wall_slots(pos, radius, skin, xv, tris, lo, cell, dims, reach):
     has_tri = np.zeros(ncell, dtype=np.uint8)
     for c in range(ncell):
         has_tri[c] = 1 if tcount[c + 1] > tcount[c] else 0
-    for i in prange(n):
+    for q in prange(n):
+        i = np.int64(q)  # one signature of _scan_tris (see build_pairs)
         counts[i] = _scan_tris(i, pos, radius, skin, xv, tris, plane, cid, tcount, titems, buf, i * cap,
-                               cap) if has_tri[cid[i]] else 0
+                               np.int64(cap)) if has_tri[cid[i]] else 0
     start = _prefix(counts)
     slot_tri = np.empty(start[n], dtype=np.int64)
-    for i in prange(n):
+    for q in prange(n):
+        i = np.int64(q)
         c = counts[i]
         if c <= cap:
             for x in range(c):
