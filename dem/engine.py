@@ -339,8 +339,6 @@ def _pair_force(i, k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pa
 # LANES * 8 = 960 bytes apart, not a multiple of 4 KiB, so that the 34 rows do not fall
 # into the same L1 cache sets; a block's staging (34 x 120 doubles, 33 KB) stays in L1.
 LANES = 120
-#: spheres per call of the per-sphere phase (:func:`phase_spheres`)
-SPHERE_BLOCK = 64
 NSTAGE = 26  # staged inputs per contact (then the 8 results)
 
 
@@ -604,35 +602,6 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mprop,
     return fx, fy, fz, tx, ty, tz
 
 
-@kernel
-def _pairs_block(q, m, nb, nvb, npair, nv, dt, pos, vel, angvel, radius, mass, mat, mprop, plain, pair_i, pair_j,
-                 pair_mr, pair_on, pc, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w):
-    """Block ``q`` of :func:`phase_pairs`'s loop (a block of pairs or of wall vertices, interleaved);
-    returns the pairs in contact in it."""
-    if q < 2 * m:
-        b = q // 2
-        is_pairs = q % 2 == 0
-    else:
-        b = q - m
-        is_pairs = nb > nvb
-    c = 0
-    if is_pairs:
-        k0 = b * LANES
-        k1 = min(npair, k0 + LANES)
-        if plain:
-            c = _plain_pairs(k0, k1, dt, pos, vel, angvel, radius, mat, mprop, pair_i, pair_j, pair_mr,
-                             pair_on, pc)
-        else:
-            for k in range(k0, k1):
-                if _pair_force(pair_i[k], k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pair_mr,
-                               pair_on, pc):
-                    c += 1
-    else:
-        for k in range(b * LANES, min(nv, (b + 1) * LANES)):
-            _place_vertex(k, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
-    return c
-
-
 @kernel(parallel=True)
 def phase_pairs(dt, sph, mprop, plain, pairs, walls):
     """Parallel region 1: every sphere pair's contact (one row per pair, no scatter), in
@@ -655,18 +624,39 @@ def phase_pairs(dt, sph, mprop, plain, pairs, walls):
     # the static split of the loop gives each thread its share of both: a stud mesh has
     # about as many vertices as the thesis bed has spheres, and a vertex is cheap
     for q in prange(nb + nvb):
-        # q is int64 where Numba types the kernel and uint64 in the function it outlines for
-        # the threads: one type, so that the block function compiles once
-        ncontact += _pairs_block(np.int64(q), m, nb, nvb, npair, nv, dt, pos, vel, angvel, radius, mass, mat, mprop, plain,
-                                 pair_i, pair_j, pair_mr, pair_on, pc, Xref, u, du, vwall, xv, vv, wall_R, wall_t,
-                                 wall_p, wall_v, wall_w)
+        if q < 2 * m:
+            b = q // 2
+            is_pairs = q % 2 == 0
+        else:
+            b = q - m
+            is_pairs = nb > nvb
+        c = 0
+        if is_pairs:
+            k0 = b * LANES
+            k1 = min(npair, k0 + LANES)
+            if plain:
+                c = _plain_pairs(k0, k1, dt, pos, vel, angvel, radius, mat, mprop, pair_i, pair_j, pair_mr,
+                                 pair_on, pc)
+            else:
+                for k in range(k0, k1):
+                    if _pair_force(pair_i[k], k, dt, pos, vel, angvel, radius, mass, mat, mprop, pair_j, pair_mr,
+                                   pair_on, pc):
+                        c += 1
+        else:
+            for k in range(b * LANES, min(nv, (b + 1) * LANES)):
+                _place_vertex(k, Xref, u, du, vwall, xv, vv, wall_R, wall_t, wall_p, wall_v, wall_w)
+        ncontact += c
     return ncontact
 
 
-@kernel
-def _spheres_block(i0, i1, ctl, sph, mprop, walls, pairs, slots, rolling, store_force, disp2, fib_slots, has_fib):
-    """The spheres i0..i1-1 of :func:`phase_spheres`, one after the other; returns their largest
-    disp2 [m^2]."""
+@kernel(parallel=True)
+def phase_spheres(ctl, sph, mprop, walls, pairs, slots, rolling, store_force, disp2, fib_slots, has_fib):
+    """Parallel region 2, per sphere: its wall contacts, the gather of its pair forces
+    (and, with ``has_fib``, of its fibre contact slots' sub-step average force and torque,
+    ``fs_f``/``fs_t`` through the sphere CSR ``sph_start``/``sph_slot``),
+    Newton's law with Cundall damping (Yade cundallDamp2nd, gravity damped) and the
+    leapfrog update; disp2[i] = squared displacement since the last list build.
+    Returns the largest disp2 [m^2] (a max: the same in any order)."""
     dt, gravity, damping = ctl.dt, ctl.gravity, ctl.damping
     pos, vel, angvel, radius, mass, inertia = sph.pos, sph.vel, sph.angvel, sph.radius, sph.mass, sph.inertia
     mat, blocked, pos_build, sphere_force, sphere_torque = sph.mat, sph.blocked, sph.pos_build, sph.force, sph.torque
@@ -675,8 +665,9 @@ def _spheres_block(i0, i1, ctl, sph, mprop, walls, pairs, slots, rolling, store_
     ws_start, ws_tri, ws_fs, ws_mr, ws_n, ws_on = slots.start, slots.tri, slots.fs, slots.mr, slots.n, slots.on
     ws_q, ws_d, ws_feat, ws_k, ws_valid, ws_f = slots.q, slots.d, slots.feat, slots.k, slots.valid, slots.f
     fs_f, fs_t, sph_start, sph_slot, fs_extra = fib_slots[7], fib_slots[8], fib_slots[10], fib_slots[11], fib_slots[13]
+    n = pos.shape[0]
     dmax2 = 0.0
-    for i in range(i0, i1):
+    for i in prange(n):
         fx, fy, fz, tx, ty, tz = wall_contacts(
             i, dt, pos, vel, angvel, radius, mass, mat, mprop,
             xv, vv, tris, twall, wall_mat, wall_w,
@@ -757,31 +748,7 @@ def _spheres_block(i0, i1, ctl, sph, mprop, walls, pairs, slots, rolling, store_
     return dmax2
 
 
-@kernel(parallel=True)
-def phase_spheres(ctl, sph, mprop, walls, pairs, slots, rolling, store_force, disp2, fib_slots, has_fib):
-    """Parallel region 2, per sphere: its wall contacts, the gather of its pair forces
-    (and, with ``has_fib``, of its fibre contact slots' sub-step average force and torque,
-    ``fs_f``/``fs_t`` through the sphere CSR ``sph_start``/``sph_slot``),
-    Newton's law with Cundall damping (Yade cundallDamp2nd, gravity damped) and the
-    leapfrog update; disp2[i] = squared displacement since the last list build.
-    Returns the largest disp2 [m^2] (a max: the same in any order).
-
-    The loop runs over blocks of :data:`SPHERE_BLOCK` spheres, each a call of the serial
-    :func:`_spheres_block`: Numba types a ``prange`` body twice (in the kernel and again in the
-    function it outlines for the threads), so a body of one call compiles in a fraction of the
-    time the whole per-sphere law took, and a call per block costs nothing measurable."""
-    n = sph.pos.shape[0]
-    nb = (n + SPHERE_BLOCK - 1) // SPHERE_BLOCK
-    dmax2 = 0.0
-    for q in prange(nb):
-        i0 = np.int64(q) * SPHERE_BLOCK  # one type for q (see phase_pairs): one compilation
-        d = _spheres_block(i0, min(n, i0 + SPHERE_BLOCK), ctl, sph, mprop, walls, pairs, slots, rolling, store_force,
-                           disp2, fib_slots, has_fib)
-        dmax2 = max(dmax2, d)
-    return dmax2
-
-
-@kernel
+@inline
 def _book_slots(a, b, step, tris, twall, wall_p, wall_R, ws_tri, ws_q, ws_valid, ws_f, rec_force, rec_torque,
                 vertex_force, accumulate_vertex):
     """Book the sphere-wall slots a..b-1 in contact onto their walls' records at ``step``
@@ -818,17 +785,16 @@ def phase_walls(step, walls, slots, rec, accumulate_vertex):
             rec_torque[step, w, d] = 0.0
     nwc = 0
     if accumulate_vertex or nslot < 4096:
-        nwc = _book_slots(np.int64(0), nslot, step, tris, twall, wall_p, wall_R, ws_tri, ws_q, ws_valid, ws_f,
+        nwc = _book_slots(0, nslot, step, tris, twall, wall_p, wall_R, ws_tri, ws_q, ws_valid, ws_f,
                           rec_force, rec_torque, vertex_force, accumulate_vertex)
     else:
         nch = 64
         part_f = np.zeros((nch, 1, nw, 3))
         part_t = np.zeros((nch, 1, nw, 3))
         part_n = np.zeros(nch, dtype=np.int64)
-        for q in prange(nch):
-            c = np.int64(q)  # one signature of _book_slots (the index is uint64 in the threads' function)
-            part_n[c] = _book_slots(nslot * c // nch, nslot * (c + 1) // nch, np.int64(0), tris, twall, wall_p, wall_R,
-                                    ws_tri, ws_q, ws_valid, ws_f, part_f[c], part_t[c], vertex_force, accumulate_vertex)
+        for c in prange(nch):
+            part_n[c] = _book_slots(nslot * c // nch, nslot * (c + 1) // nch, 0, tris, twall, wall_p, wall_R, ws_tri,
+                                    ws_q, ws_valid, ws_f, part_f[c], part_t[c], vertex_force, False)
         for c in range(nch):
             nwc += part_n[c]
             for w in range(nw):

@@ -331,191 +331,6 @@ def _sphere_segment_law(i, r, s, p, t, dx, dy, dz, dist, un, h, vel, angvel, mas
     return f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz, nx, ny, nz, a2
 
 
-@kernel
-def _cluster_step(k, dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, radius, mass, mat, mprop,
-                  fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, fs_extra, fs_extra_ids,
-                  xv, vv, tris, twall, wall_mat, wall_w, fwall, ftuft, x_build, budget_w, budget_s, esc_w, esc_s, got_s,
-                  miss_s, ex_n, ex_sph, ex_f):
-    """Cluster ``k`` of :func:`fibre_step` over the whole step (its own nodes, slots and rows of the
-    per-cluster counts and unlisted contacts)."""
-    x, v, m, free, node_start, seg_a, seg_b, seg_l0, seg_ks, seg_prev, seg_next, seg_start, bend, bend_kb, \
-        bend_start, ext = fib
-    nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt, sw_fs, sw_n, sw_on, sw_f, sw_q, sw_tri, sw_wt, \
-        sw_s = fwall
-    n_walls = fw_on.shape[1]
-    seg_walls = sw_on.shape[0] > 0
-    tp_start, tp_seg, tp_oth, tp_fs, tp_n, tp_on, cl_start, cl_tuft = ftuft
-    ncl = cl_start.shape[0] - 1
-    h = dt / n_sub
-    bw2 = budget_w * budget_w if budget_w > 0.0 else -1.0
-    bs2 = budget_s * budget_s if budget_s > 0.0 else -1.0
-    with_spheres = pos.shape[0] > 0
-    k0, k1 = cl_start[k], cl_start[k + 1]
-    rows = 0
-    for i in range(k0, k1):
-        rows += node_start[cl_tuft[i] + 1] - node_start[cl_tuft[i]]
-    F = np.zeros((rows, 3))
-    E = np.zeros(rows, np.bool_)  # the node is beyond its wall-candidate list this sub-step
-    ES = np.zeros(rows, np.bool_)  # the node is beyond the sphere-segment lists' reach this sub-step
-    p = np.empty(3)
-    for i in range(k0, k1):
-        q = cl_tuft[i]
-        n0, n1 = node_start[q], node_start[q + 1]
-        c0, c1 = fs_tuft_start[q], fs_tuft_start[q + 1]
-        for c in range(c0, c1):
-            for d in range(3):
-                fs_f[c, d] = 0.0
-                fs_t[c, d] = 0.0
-            fs_valid[c] = 0
-        for g in range(n0, n1):
-            for w in range(n_walls):
-                fw_f[g, w, 0] = 0.0
-                fw_f[g, w, 1] = 0.0
-                fw_f[g, w, 2] = 0.0
-        if seg_walls:
-            for s in range(seg_start[q], seg_start[q + 1]):
-                for w in range(n_walls):
-                    sw_f[s, w, 0] = 0.0
-                    sw_f[s, w, 1] = 0.0
-                    sw_f[s, w, 2] = 0.0
-    for sub in range(n_sub):
-        tau = sub * h
-        off = 0
-        for i in range(k0, k1):
-            q = cl_tuft[i]
-            n0, n1 = node_start[q], node_start[q + 1]
-            c0, c1 = fs_tuft_start[q], fs_tuft_start[q + 1]
-            base = n0 - off  # F's row of node g is g - base
-            for a in range(n1 - n0):
-                F[off + a, 0] = ext[n0 + a, 0] + m[n0 + a] * gravity[0]
-                F[off + a, 1] = ext[n0 + a, 1] + m[n0 + a] * gravity[1]
-                F[off + a, 2] = ext[n0 + a, 2] + m[n0 + a] * gravity[2]
-            for s in range(seg_start[q], seg_start[q + 1]):
-                a, b = seg_a[s], seg_b[s]
-                ex, ey, ez = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
-                L = math.sqrt(ex * ex + ey * ey + ez * ez)
-                f = seg_ks[s] * (L - seg_l0[s]) / L
-                F[a - base, 0] += f * ex
-                F[a - base, 1] += f * ey
-                F[a - base, 2] += f * ez
-                F[b - base, 0] -= f * ex
-                F[b - base, 1] -= f * ey
-                F[b - base, 2] -= f * ez
-            for bb in range(bend_start[q], bend_start[q + 1]):
-                _bend_local(F, x, base, bend[bb, 0], bend[bb, 1], bend[bb, 2], bend_kb[bb])
-            # sphere contacts at this sub-step
-            for c in range(c0, c1):
-                i = fs_sph[c]
-                s = fs_seg[c]
-                r = radius[i]
-                for d in range(3):
-                    p[d] = pos[i, d] + vel[i, d] * tau
-                ok, t, qx, qy, qz = segment_contact_owned(p, x, seg_a, seg_b, seg_prev, seg_next, s)
-                dx, dy, dz = p[0] - qx, p[1] - qy, p[2] - qz
-                dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-                un = r + rf - dist
-                if not ok or un <= 0.0 or dist <= 1e-12 * r:
-                    if fs_on[c]:
-                        fs_on[c] = 0
-                        for d in range(3):
-                            fs_fs[c, d] = 0.0
-                            fs_mr[c, d] = 0.0
-                    continue
-                f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz, nx, ny, nz, a2 = _sphere_segment_law(
-                    i, r, s, p, t, dx, dy, dz, dist, un, h, vel, angvel, mass, mat, mprop, fmat, rf, v, m, seg_a,
-                    seg_b, fs_on[c], fs_fs[c, 0], fs_fs[c, 1], fs_fs[c, 2], fs_mr[c, 0], fs_mr[c, 1],
-                    fs_mr[c, 2], fs_n[c, 0], fs_n[c, 1], fs_n[c, 2])
-                a, b = seg_a[s], seg_b[s]
-                fs_fs[c, 0], fs_fs[c, 1], fs_fs[c, 2] = fsx, fsy, fsz
-                fs_mr[c, 0], fs_mr[c, 1], fs_mr[c, 2] = mrx, mry, mrz
-                fs_n[c, 0], fs_n[c, 1], fs_n[c, 2] = nx, ny, nz
-                fs_on[c] = 1
-                fs_valid[c] += 1
-                wa, wb = 1.0 - t, t
-                F[a - base, 0] += wa * f1x
-                F[a - base, 1] += wa * f1y
-                F[a - base, 2] += wa * f1z
-                F[b - base, 0] += wb * f1x
-                F[b - base, 1] += wb * f1y
-                F[b - base, 2] += wb * f1z
-                inv_n = 1.0 / n_sub
-                fs_f[c, 0] -= f1x * inv_n
-                fs_f[c, 1] -= f1y * inv_n
-                fs_f[c, 2] -= f1z * inv_n
-                fs_t[c, 0] += (a2 * (ny * f1z - nz * f1y) - mrx) * inv_n
-                fs_t[c, 1] += (a2 * (nz * f1x - nx * f1z) - mry) * inv_n
-                fs_t[c, 2] += (a2 * (nx * f1y - ny * f1x) - mrz) * inv_n
-            # where each node stands against its lists' reach
-            for g in range(n0, n1):
-                d2 = (x[g, 0] - x_build[g, 0]) ** 2 + (x[g, 1] - x_build[g, 1]) ** 2 \
-                    + (x[g, 2] - x_build[g, 2]) ** 2
-                beyond = free[g] and d2 >= bw2
-                E[g - base] = beyond
-                if beyond and n_walls > 0:
-                    esc_w[k] += 1
-                ES[g - base] = with_spheres and free[g] and d2 >= bs2
-                if ES[g - base]:
-                    esc_s[k] += 1
-            # a segment with a node beyond the lists' reach: every sphere, once a segment
-            for s in range(seg_start[q], seg_start[q + 1]):
-                if ES[seg_a[s] - base] or ES[seg_b[s] - base]:
-                    got, lost = _unlisted_spheres(s, k, base, F, tau, h, n_sub, pos, vel, angvel, radius, mass,
-                                                  mat, mprop, fmat, rf, x, v, m, seg_a, seg_b, seg_prev, seg_next,
-                                                  fs_seg, fs_sph, c0, c1, ex_n, ex_sph, ex_f)
-                    got_s[k] += got
-                    miss_s[k] += lost
-            # node-wall contacts at this sub-step
-            if n_walls > 0:
-                s0, ns = seg_start[q], seg_start[q + 1] - seg_start[q]
-                if seg_walls:
-                    for s in range(s0, s0 + ns):
-                        esc_seg = E[seg_a[s] - base] | E[seg_b[s] - base]
-                        _segment_walls(s, base, F, tau, h, n_sub, x, v, seg_a, seg_b, seg_prev, fmat, rf, mprop,
-                                       xv, vv, tris, twall, wall_mat, wall_w, nw_start, nw_tri, sw_fs, sw_n, sw_on,
-                                       sw_f, sw_q, (sw_tri, sw_wt, sw_s), esc_seg)
-                for g in range(n0, n1):
-                    esc_node = E[g - base]
-                    if free[g] and (esc_node or nw_start[g + 1] > nw_start[g]):
-                        # the tuft's layout (ghost, root, free nodes): node n0 + j ends segment s0 + j - 2 and
-                        # starts segment s0 + j - 1
-                        j = g - n0
-                        lo_s = s0 + j - 2 if seg_walls and 0 <= j - 2 < ns else -1
-                        up_s = s0 + j - 1 if seg_walls and 0 <= j - 1 < ns else -1
-                        _node_walls(g, g - base, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twall,
-                                    wall_mat, wall_w, nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri,
-                                    fw_wt, lo_s, up_s, (sw_on, sw_q), esc_node)
-            off += n1 - n0
-        # tuft-tuft contacts: every tuft of the cluster at this sub-step (positions before any moves)
-        if k1 - k0 > 1:
-            off = 0
-            for i in range(k0, k1):
-                q = cl_tuft[i]
-                n0, n1 = node_start[q], node_start[q + 1]
-                base = n0 - off
-                for c in range(tp_start[q], tp_start[q + 1]):
-                    _tuft_contact(c, base, F, h, x, v, seg_a, seg_b, seg_prev, seg_next, fmat, rf, mprop,
-                                  tp_seg, tp_oth, tp_fs, tp_n, tp_on)
-                off += n1 - n0
-        off = 0
-        for i in range(k0, k1):
-            q = cl_tuft[i]
-            n0, n1 = node_start[q], node_start[q + 1]
-            # leapfrog with Cundall damping on the free nodes
-            for a in range(n1 - n0):
-                g = n0 + a
-                if free[g]:
-                    im = 1.0 / m[g]
-                    for d in range(3):
-                        acc = F[off + a, d] * im
-                        if damping > 0.0:
-                            vh = v[g, d] + 0.5 * h * acc
-                            sg = 1.0 if acc * vh > 0.0 else (-1.0 if acc * vh < 0.0 else 0.0)
-                            acc *= 1.0 - damping * sg
-                        v[g, d] += h * acc
-                        x[g, d] += h * v[g, d]
-            off += n1 - n0
-
-
 @kernel(parallel=True)
 def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, radius, mass, mat, mprop,
                fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, fs_extra, fs_extra_ids,
@@ -569,7 +384,18 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
     cluster holds up to :data:`UNLISTED_PER_CLUSTER` such spheres a step; one more is left
     out and counted (the fourth count), never half applied.
     """
-    ncl = ftuft[6].shape[0] - 1  # the clusters of tufts (cl_start: see _cluster_step)
+    x, v, m, free, node_start, seg_a, seg_b, seg_l0, seg_ks, seg_prev, seg_next, seg_start, bend, bend_kb, \
+        bend_start, ext = fib
+    nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri, fw_wt, sw_fs, sw_n, sw_on, sw_f, sw_q, sw_tri, sw_wt, \
+        sw_s = fwall
+    n_walls = fw_on.shape[1]
+    seg_walls = sw_on.shape[0] > 0
+    tp_start, tp_seg, tp_oth, tp_fs, tp_n, tp_on, cl_start, cl_tuft = ftuft
+    ncl = cl_start.shape[0] - 1
+    h = dt / n_sub
+    bw2 = budget_w * budget_w if budget_w > 0.0 else -1.0
+    bs2 = budget_s * budget_s if budget_s > 0.0 else -1.0
+    with_spheres = pos.shape[0] > 0
     esc_w = np.zeros(max(ncl, 1), np.int64)
     esc_s = np.zeros(max(ncl, 1), np.int64)
     got_s = np.zeros(max(ncl, 1), np.int64)
@@ -584,13 +410,170 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
             fs_extra[fs_extra_ids[1 + a], d] = 0.0
     fs_extra_ids[0] = 0
     for k in prange(ncl):
-        # one call per cluster: Numba types a prange body twice (in the kernel and again in the
-        # function it outlines for the threads), and this one is the fibre step's every contact;
-        # the index cast gives the cluster function one signature
-        _cluster_step(np.int64(k), dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, radius, mass, mat, mprop,
-                      fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, fs_extra, fs_extra_ids,
-                      xv, vv, tris, twall, wall_mat, wall_w, fwall, ftuft, x_build, budget_w, budget_s, esc_w, esc_s, got_s,
-                      miss_s, ex_n, ex_sph, ex_f)
+        k0, k1 = cl_start[k], cl_start[k + 1]
+        rows = 0
+        for i in range(k0, k1):
+            rows += node_start[cl_tuft[i] + 1] - node_start[cl_tuft[i]]
+        F = np.zeros((rows, 3))
+        E = np.zeros(rows, np.bool_)  # the node is beyond its wall-candidate list this sub-step
+        ES = np.zeros(rows, np.bool_)  # the node is beyond the sphere-segment lists' reach this sub-step
+        p = np.empty(3)
+        for i in range(k0, k1):
+            q = cl_tuft[i]
+            n0, n1 = node_start[q], node_start[q + 1]
+            c0, c1 = fs_tuft_start[q], fs_tuft_start[q + 1]
+            for c in range(c0, c1):
+                for d in range(3):
+                    fs_f[c, d] = 0.0
+                    fs_t[c, d] = 0.0
+                fs_valid[c] = 0
+            for g in range(n0, n1):
+                for w in range(n_walls):
+                    fw_f[g, w, 0] = 0.0
+                    fw_f[g, w, 1] = 0.0
+                    fw_f[g, w, 2] = 0.0
+            if seg_walls:
+                for s in range(seg_start[q], seg_start[q + 1]):
+                    for w in range(n_walls):
+                        sw_f[s, w, 0] = 0.0
+                        sw_f[s, w, 1] = 0.0
+                        sw_f[s, w, 2] = 0.0
+        for sub in range(n_sub):
+            tau = sub * h
+            off = 0
+            for i in range(k0, k1):
+                q = cl_tuft[i]
+                n0, n1 = node_start[q], node_start[q + 1]
+                c0, c1 = fs_tuft_start[q], fs_tuft_start[q + 1]
+                base = n0 - off  # F's row of node g is g - base
+                for a in range(n1 - n0):
+                    F[off + a, 0] = ext[n0 + a, 0] + m[n0 + a] * gravity[0]
+                    F[off + a, 1] = ext[n0 + a, 1] + m[n0 + a] * gravity[1]
+                    F[off + a, 2] = ext[n0 + a, 2] + m[n0 + a] * gravity[2]
+                for s in range(seg_start[q], seg_start[q + 1]):
+                    a, b = seg_a[s], seg_b[s]
+                    ex, ey, ez = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
+                    L = math.sqrt(ex * ex + ey * ey + ez * ez)
+                    f = seg_ks[s] * (L - seg_l0[s]) / L
+                    F[a - base, 0] += f * ex
+                    F[a - base, 1] += f * ey
+                    F[a - base, 2] += f * ez
+                    F[b - base, 0] -= f * ex
+                    F[b - base, 1] -= f * ey
+                    F[b - base, 2] -= f * ez
+                for bb in range(bend_start[q], bend_start[q + 1]):
+                    _bend_local(F, x, base, bend[bb, 0], bend[bb, 1], bend[bb, 2], bend_kb[bb])
+                # sphere contacts at this sub-step
+                for c in range(c0, c1):
+                    i = fs_sph[c]
+                    s = fs_seg[c]
+                    r = radius[i]
+                    for d in range(3):
+                        p[d] = pos[i, d] + vel[i, d] * tau
+                    ok, t, qx, qy, qz = segment_contact_owned(p, x, seg_a, seg_b, seg_prev, seg_next, s)
+                    dx, dy, dz = p[0] - qx, p[1] - qy, p[2] - qz
+                    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+                    un = r + rf - dist
+                    if not ok or un <= 0.0 or dist <= 1e-12 * r:
+                        if fs_on[c]:
+                            fs_on[c] = 0
+                            for d in range(3):
+                                fs_fs[c, d] = 0.0
+                                fs_mr[c, d] = 0.0
+                        continue
+                    f1x, f1y, f1z, fsx, fsy, fsz, mrx, mry, mrz, nx, ny, nz, a2 = _sphere_segment_law(
+                        i, r, s, p, t, dx, dy, dz, dist, un, h, vel, angvel, mass, mat, mprop, fmat, rf, v, m, seg_a,
+                        seg_b, fs_on[c], fs_fs[c, 0], fs_fs[c, 1], fs_fs[c, 2], fs_mr[c, 0], fs_mr[c, 1],
+                        fs_mr[c, 2], fs_n[c, 0], fs_n[c, 1], fs_n[c, 2])
+                    a, b = seg_a[s], seg_b[s]
+                    fs_fs[c, 0], fs_fs[c, 1], fs_fs[c, 2] = fsx, fsy, fsz
+                    fs_mr[c, 0], fs_mr[c, 1], fs_mr[c, 2] = mrx, mry, mrz
+                    fs_n[c, 0], fs_n[c, 1], fs_n[c, 2] = nx, ny, nz
+                    fs_on[c] = 1
+                    fs_valid[c] += 1
+                    wa, wb = 1.0 - t, t
+                    F[a - base, 0] += wa * f1x
+                    F[a - base, 1] += wa * f1y
+                    F[a - base, 2] += wa * f1z
+                    F[b - base, 0] += wb * f1x
+                    F[b - base, 1] += wb * f1y
+                    F[b - base, 2] += wb * f1z
+                    inv_n = 1.0 / n_sub
+                    fs_f[c, 0] -= f1x * inv_n
+                    fs_f[c, 1] -= f1y * inv_n
+                    fs_f[c, 2] -= f1z * inv_n
+                    fs_t[c, 0] += (a2 * (ny * f1z - nz * f1y) - mrx) * inv_n
+                    fs_t[c, 1] += (a2 * (nz * f1x - nx * f1z) - mry) * inv_n
+                    fs_t[c, 2] += (a2 * (nx * f1y - ny * f1x) - mrz) * inv_n
+                # where each node stands against its lists' reach
+                for g in range(n0, n1):
+                    d2 = (x[g, 0] - x_build[g, 0]) ** 2 + (x[g, 1] - x_build[g, 1]) ** 2 \
+                        + (x[g, 2] - x_build[g, 2]) ** 2
+                    beyond = free[g] and d2 >= bw2
+                    E[g - base] = beyond
+                    if beyond and n_walls > 0:
+                        esc_w[k] += 1
+                    ES[g - base] = with_spheres and free[g] and d2 >= bs2
+                    if ES[g - base]:
+                        esc_s[k] += 1
+                # a segment with a node beyond the lists' reach: every sphere, once a segment
+                for s in range(seg_start[q], seg_start[q + 1]):
+                    if ES[seg_a[s] - base] or ES[seg_b[s] - base]:
+                        got, lost = _unlisted_spheres(s, k, base, F, tau, h, n_sub, pos, vel, angvel, radius, mass,
+                                                      mat, mprop, fmat, rf, x, v, m, seg_a, seg_b, seg_prev, seg_next,
+                                                      fs_seg, fs_sph, c0, c1, ex_n, ex_sph, ex_f)
+                        got_s[k] += got
+                        miss_s[k] += lost
+                # node-wall contacts at this sub-step
+                if n_walls > 0:
+                    s0, ns = seg_start[q], seg_start[q + 1] - seg_start[q]
+                    if seg_walls:
+                        for s in range(s0, s0 + ns):
+                            esc_seg = E[seg_a[s] - base] | E[seg_b[s] - base]
+                            _segment_walls(s, base, F, tau, h, n_sub, x, v, seg_a, seg_b, seg_prev, fmat, rf, mprop,
+                                           xv, vv, tris, twall, wall_mat, wall_w, nw_start, nw_tri, sw_fs, sw_n, sw_on,
+                                           sw_f, sw_q, (sw_tri, sw_wt, sw_s), esc_seg)
+                    for g in range(n0, n1):
+                        esc_node = E[g - base]
+                        if free[g] and (esc_node or nw_start[g + 1] > nw_start[g]):
+                            # the tuft's layout (ghost, root, free nodes): node n0 + j ends segment s0 + j - 2 and
+                            # starts segment s0 + j - 1
+                            j = g - n0
+                            lo_s = s0 + j - 2 if seg_walls and 0 <= j - 2 < ns else -1
+                            up_s = s0 + j - 1 if seg_walls and 0 <= j - 1 < ns else -1
+                            _node_walls(g, g - base, F, tau, h, n_sub, x, v, fmat, rf, mprop, xv, vv, tris, twall,
+                                        wall_mat, wall_w, nw_start, nw_tri, fw_fs, fw_n, fw_on, fw_f, fw_q, fw_tri,
+                                        fw_wt, lo_s, up_s, (sw_on, sw_q), esc_node)
+                off += n1 - n0
+            # tuft-tuft contacts: every tuft of the cluster at this sub-step (positions before any moves)
+            if k1 - k0 > 1:
+                off = 0
+                for i in range(k0, k1):
+                    q = cl_tuft[i]
+                    n0, n1 = node_start[q], node_start[q + 1]
+                    base = n0 - off
+                    for c in range(tp_start[q], tp_start[q + 1]):
+                        _tuft_contact(c, base, F, h, x, v, seg_a, seg_b, seg_prev, seg_next, fmat, rf, mprop,
+                                      tp_seg, tp_oth, tp_fs, tp_n, tp_on)
+                    off += n1 - n0
+            off = 0
+            for i in range(k0, k1):
+                q = cl_tuft[i]
+                n0, n1 = node_start[q], node_start[q + 1]
+                # leapfrog with Cundall damping on the free nodes
+                for a in range(n1 - n0):
+                    g = n0 + a
+                    if free[g]:
+                        im = 1.0 / m[g]
+                        for d in range(3):
+                            acc = F[off + a, d] * im
+                            if damping > 0.0:
+                                vh = v[g, d] + 0.5 * h * acc
+                                sg = 1.0 if acc * vh > 0.0 else (-1.0 if acc * vh < 0.0 else 0.0)
+                                acc *= 1.0 - damping * sg
+                            v[g, d] += h * acc
+                            x[g, d] += h * v[g, d]
+                off += n1 - n0
     # serial, in the clusters' order: a sphere's rows from several clusters add up the same way every time
     for k in range(ncl):
         for j in range(ex_n[k]):
@@ -1091,7 +1074,9 @@ def build_fibre_slots(pos, radius, skin, x, seg_a, seg_b, rf, seg_tuft, n_tufts,
     n = pos.shape[0]
     counts = np.zeros(n, dtype=np.int64)
     for q in prange(n):
-        i = np.int64(q)  # one signature of _scan_segments (as in neighbors.build_pairs)
+        # the loop index is int64 where Numba types the kernel and uint64 in the function it outlines for
+        # the threads, and literal flags are types of their own: cast, so that _scan_segments compiles once
+        i = np.int64(q)
         counts[i] = _scan_segments(i, pos, radius, skin, x, seg_a, seg_b, rf, cell_lo, cell, dims, cell_start,
                                    cell_items, counts, np.int64(0), np.bool_(False))
     start = np.zeros(n + 1, dtype=np.int64)
@@ -1101,7 +1086,7 @@ def build_fibre_slots(pos, radius, skin, x, seg_a, seg_b, rf, seg_tuft, n_tufts,
     for q in prange(n):
         i = np.int64(q)
         _scan_segments(i, pos, radius, skin, x, seg_a, seg_b, rf, cell_lo, cell, dims, cell_start, cell_items,
-                       tmp, start[i], np.bool_(True))  # (a typed flag: one signature)
+                       tmp, start[i], np.bool_(True))
     m = start[n]
     sph = np.empty(m, dtype=np.int64)
     for i in range(n):
