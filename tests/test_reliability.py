@@ -591,7 +591,8 @@ def test_sigterm_is_one_line_and_the_run_resumes(tmp_path, capsys, sig):
     assert p.poll() is None, "the run finished before it could be stopped"
     p.send_signal(sig)
     err = p.communicate(timeout=60)[1].strip()
-    assert p.returncode == 128 + sig and sig.name in one_line(err.splitlines()[-1]) and "--resume" in err
+    # the run's stderr in the message, so that a rare other exit status shows what the run printed
+    assert p.returncode == 128 + sig and sig.name in one_line(err.splitlines()[-1]) and "--resume" in err, err[-4000:]
     assert ckpt.exists() and not (tmp_path / "r.lock").exists()
     rc, err = run_cli(capsys, out, *extra, flags=("--resume",))
     assert rc == 0, err
