@@ -556,7 +556,16 @@ def main(argv=None) -> int:
     except ValueError:  # not the main thread (an embedding program): its own handling stays
         pass
     try:
-        return args.func(args)
+        try:
+            return args.func(args)
+        except Exception as e:
+            # a signal whose handler ran inside a compiled kernel's call back into Python
+            # (Numba unpickling a constant) reaches here as that kernel's SystemError, the
+            # stop as its cause: it is still the stop
+            stop = _stop_in_chain(e)
+            if stop is None:
+                raise
+            raise stop from None
     except Terminated as t:
         name = signal.Signals(t.signum).name
         print(f"studsim: stopped by {name}; a run keeps its last checkpoint in <out>.partial: continue it with "
@@ -588,6 +597,18 @@ def main(argv=None) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def _stop_in_chain(e: BaseException):
+    """The :class:`Terminated` or KeyboardInterrupt among the causes and contexts of ``e``
+    (None when there is none)."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, (Terminated, KeyboardInterrupt)):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
 
 
 class Terminated(BaseException):

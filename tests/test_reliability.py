@@ -599,6 +599,32 @@ def test_sigterm_is_one_line_and_the_run_resumes(tmp_path, capsys, sig):
     assert (out / "summary.json").is_file() and not staging_of(out).exists()
 
 
+def test_a_stop_raised_inside_a_compiled_call_is_still_the_stop(monkeypatch, capsys):
+    """A signal whose handler runs while a Numba kernel calls back into Python (it unpickles
+    a constant) surfaces as the kernel's SystemError with the stop as its cause: still one
+    line and 128 + the signal (a SIGTERM sent right after a checkpoint hit it about one run in
+    25); an error without a stop behind it is not taken for one."""
+    import studsim.cli as cli
+
+    def stopped_in_kernel(args):
+        try:
+            raise cli.Terminated(int(signal.SIGTERM))
+        except cli.Terminated as t:
+            raise SystemError("CPUDispatcher(build_wall_slots) returned a result with an exception set") from t
+
+    monkeypatch.setattr(cli, "cmd_run", stopped_in_kernel)
+    rc = cli.main(["run", str(CASE), "--out", "unused"])
+    err = capsys.readouterr().err
+    assert rc == 128 + signal.SIGTERM and "stopped by SIGTERM" in one_line(err.strip()) and "--resume" in err
+
+    def broken(args):
+        raise SystemError("a kernel's own failure")
+
+    monkeypatch.setattr(cli, "cmd_run", broken)
+    with pytest.raises(SystemError):
+        cli.main(["run", str(CASE), "--out", "unused"])
+
+
 @pytest.mark.parametrize("command", ["table", "plot"])
 def test_a_damaged_summary_is_one_line_naming_the_file(tmp_path, capsys, command):
     out = tmp_path / "r"
