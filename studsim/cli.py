@@ -12,7 +12,7 @@ from pathlib import Path
 
 from coupling.staggered import CouplingDivergence
 
-from .errors import UserError
+from .errors import Terminated, UserError, stop_in_chain
 from .io.outputs import atomic_savefig, atomic_write_json
 
 
@@ -558,11 +558,8 @@ def main(argv=None) -> int:
     try:
         try:
             return args.func(args)
-        except Exception as e:
-            # a signal whose handler ran inside a compiled kernel's call back into Python
-            # (Numba unpickling a constant) reaches here as that kernel's SystemError, the
-            # stop as its cause: it is still the stop
-            stop = _stop_in_chain(e)
+        except Exception as e:  # a stop that surfaced as another error (errors.stop_in_chain) is the stop
+            stop = stop_in_chain(e)
             if stop is None:
                 raise
             raise stop from None
@@ -597,27 +594,6 @@ def main(argv=None) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-
-
-def _stop_in_chain(e: BaseException):
-    """The :class:`Terminated` or KeyboardInterrupt among the causes and contexts of ``e``
-    (None when there is none)."""
-    seen = set()
-    while e is not None and id(e) not in seen:
-        if isinstance(e, (Terminated, KeyboardInterrupt)):
-            return e
-        seen.add(id(e))
-        e = e.__cause__ or e.__context__
-    return None
-
-
-class Terminated(BaseException):
-    """SIGTERM or SIGHUP, raised where the process is: the run's folders are left as a kill
-    leaves them (the last checkpoint kept, the lock released), with one line instead of silence."""
-
-    def __init__(self, signum: int = 15):
-        super().__init__(signum)
-        self.signum = signum
 
 
 def entry() -> None:

@@ -625,6 +625,35 @@ def test_a_stop_raised_inside_a_compiled_call_is_still_the_stop(monkeypatch, cap
         cli.main(["run", str(CASE), "--out", "unused"])
 
 
+def test_a_stop_inside_a_sweep_run_stops_the_sweep(monkeypatch, tmp_path):
+    """A sweep's run records a failure and the sweep goes on, but a stop (SIGTERM, Ctrl-C),
+    raised directly or behind a kernel's SystemError, stops it: the run's checkpoint stays for
+    the sweep's next start."""
+    import studsim.runner as runner
+    from studsim.errors import Terminated
+    from studsim.studies.sweep import run_one
+    run = {"run_id": "x__seed1", "variant": "x", "seed": 1, "base": str(CASE), "sets": list(SMOKE), "params": {}}
+
+    def raising(exc):
+        def fake(*a, **k):
+            raise exc
+        return fake
+
+    def wrapped(*a, **k):
+        try:
+            raise Terminated(int(signal.SIGTERM))
+        except Terminated as t:
+            raise SystemError("CPUDispatcher(build_pairs) returned a result with an exception set") from t
+
+    monkeypatch.setattr(runner, "run", raising(ValueError("a blown-up scene")))
+    assert run_one(run, str(tmp_path / "a"), 1)["status"] == "failed"
+    for fake, stop in ((raising(KeyboardInterrupt()), KeyboardInterrupt), (raising(Terminated(15)), Terminated),
+                       (wrapped, Terminated)):
+        monkeypatch.setattr(runner, "run", fake)
+        with pytest.raises(stop):
+            run_one(run, str(tmp_path / "b"), 1)
+
+
 @pytest.mark.parametrize("command", ["table", "plot"])
 def test_a_damaged_summary_is_one_line_naming_the_file(tmp_path, capsys, command):
     out = tmp_path / "r"

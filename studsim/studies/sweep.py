@@ -75,7 +75,7 @@ import time
 from pathlib import Path
 
 from ..config import load_case, read_toml, toml_value
-from ..errors import UserError
+from ..errors import UserError, stop_in_chain
 from ..io.outputs import atomic_write_json, atomic_write_text
 from ..io.progress import Progress
 from .rows import mean_std, metric_key
@@ -264,7 +264,8 @@ def _short(v):
 
 # ------------------------------------------------------------------ one run (a Dask task)
 def run_one(run: dict, out_dir: str, threads: int) -> dict:
-    """Run one case of the sweep into ``out_dir``; returns its table row (never raises)."""
+    """Run one case of the sweep into ``out_dir``; returns its table row (a failure is a row; only
+    a stop, Ctrl-C or SIGTERM, raises: it stops the sweep, and the run keeps its checkpoint)."""
     t0 = time.perf_counter()
     row = _row_head(run)
     try:
@@ -291,8 +292,11 @@ def run_one(run: dict, out_dir: str, threads: int) -> dict:
                           {**_marker(run), "summary_sha256": summary_sha256(Path(out_dir) / "summary.json")})
         row.update(status="done", error="", **summary_metrics(summary))
     except BaseException as e:  # a failing run is recorded, the sweep goes on
-        if isinstance(e, KeyboardInterrupt):
+        stop = stop_in_chain(e)  # a stop (Ctrl-C, SIGTERM) stops the sweep: the run keeps its checkpoint
+        if stop is e:
             raise
+        if stop is not None:
+            raise stop from None
         msg = str(e).splitlines()[0] if str(e) else ""
         row.update(status="failed", error=f"{type(e).__name__}: {msg}"[:500])
     row["task_s"] = time.perf_counter() - t0
