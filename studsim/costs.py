@@ -6,7 +6,8 @@ spheres times the run's steps over its wall time, settling included) with its sp
 and threads in ``$STUDSIM_CACHE/rates.json`` (default ``~/.cache/studsim/rates.json``; safe
 to delete).  A prediction takes the recorded runs with the same thread count and interpolates
 the rate in log(spheres) between the nearest sizes below and above (the nearest one alone
-beyond them): small beds run slower per particle (per-step overheads), large ones faster
+beyond them), among the runs of the same kind of work (:func:`workload`: a bed of spheres alone,
+or with flexible grass, whose fibre sub-steps cost more than its spheres, or coupled to the FEM): small beds run slower per particle (per-step overheads), large ones faster
 until memory latency sets in, so the rate depends on the size more than on anything else.
 A size is predicted only from runs within a factor 2 of it, or between two recorded sizes at
 most a factor 8 apart; otherwise, or with no recorded run on this machine, the wall time is
@@ -39,13 +40,30 @@ def _records() -> list[dict]:
         return []
 
 
-def record(spheres: int, threads: int, particle_steps: float, wall_s: float) -> None:
-    """Add a finished run's measured rate (a cache: a failure to write it is ignored)."""
+#: the kind of work of a run whose rate is not told apart (the records written before kinds were)
+SPHERES = "spheres"
+
+
+def workload(cfg) -> str:
+    """The kind of work a run's rate per particle-step depends on besides its size: the spheres
+    alone, with flexible grass (each DEM step carries the fibres' sub-steps: a grass + infill
+    bed steps several times slower per sphere) or with the FEM coupling (a solve per exchange)."""
+    kinds = [SPHERES]
+    if cfg["grass"]["mode"] == "flexible":
+        kinds.append("flexible grass")
+    if cfg["coupling"]["scheme"] != "none":
+        kinds.append("FEM coupling")
+    return " + ".join(kinds)
+
+
+def record(spheres: int, threads: int, particle_steps: float, wall_s: float, kind: str = SPHERES) -> None:
+    """Add a finished run's measured rate, of a run of ``kind`` (:func:`workload`; a cache: a
+    failure to write it is ignored)."""
     if not (spheres > 0 and wall_s >= MIN_WALL_S and particle_steps > 0):
         return  # a run of a few seconds measures its start-up, not its rate
     runs = _records()
     runs.append({"spheres": int(spheres), "threads": int(threads), "particle_steps_per_s": particle_steps / wall_s,
-                 "when": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+                 "kind": kind, "when": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     try:
         from .io.outputs import atomic_write_json
         rates_file().parent.mkdir(parents=True, exist_ok=True)
@@ -54,13 +72,14 @@ def record(spheres: int, threads: int, particle_steps: float, wall_s: float) -> 
         pass
 
 
-def predict(spheres: float, steps: float, threads: int) -> dict:
+def predict(spheres: float, steps: float, threads: int, kind: str = SPHERES) -> dict:
     """{particle_steps, rate, wall_s, basis}: ``rate`` [particle-steps/s] and ``wall_s`` None
-    when no earlier run with ``threads`` threads is recorded here."""
+    when no earlier run of ``kind`` (:func:`workload`) with ``threads`` threads is recorded here."""
     ps = float(spheres) * float(steps)
+    what = "" if kind == SPHERES else f" of {kind}"
     out = {"particle_steps": ps, "particle_steps_per_s": None, "wall_s": None,
-           "basis": "no earlier run on this machine with this thread count"}
-    runs = [r for r in _records() if r["threads"] == threads]
+           "basis": f"no earlier run{what} on this machine with this thread count"}
+    runs = [r for r in _records() if r["threads"] == threads and r.get("kind", SPHERES) == kind]
     if not runs or not spheres > 0:
         return out
     near = [r for r in runs if 0.5 <= r["spheres"] / spheres <= 2.0]
@@ -68,7 +87,7 @@ def predict(spheres: float, steps: float, threads: int) -> dict:
                 for a in runs for b in runs)
     if not near and not spans:
         n = min(runs, key=lambda r: abs(math.log(r["spheres"] / spheres)))["spheres"]
-        out["basis"] = (f"no earlier run of a similar size on this machine with {threads} thread(s) "
+        out["basis"] = (f"no earlier run{what} of a similar size on this machine with {threads} thread(s) "
                         f"(the nearest: {n} spheres)")
         return out
     by_size: dict[int, list[float]] = {}
@@ -87,7 +106,7 @@ def predict(spheres: float, steps: float, threads: int) -> dict:
         n = below[-1] if below else above[0]
         rate = med[n]
         basis = f"the rate of {len(by_size[n])} earlier run(s) of {n} spheres"
-    out.update(particle_steps_per_s=rate, wall_s=ps / rate, basis=f"{basis} on {threads} thread(s)")
+    out.update(particle_steps_per_s=rate, wall_s=ps / rate, basis=f"{basis}{what} on {threads} thread(s)")
     return out
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import load_case, merge, parse_set, resolve_stud_files, validate
-from .costs import describe, predict, record
+from .costs import describe, predict, record, workload
 from .errors import UserError
 
 
@@ -131,7 +131,7 @@ def _plan(cfg, path) -> dict:
     from .preflight import expected_kept_spheres
     threads = int(cfg["solver"]["threads"]) or (os.cpu_count() or 1)
     spheres = len(radii) if radii is not None else expected_kept_spheres(cfg)
-    return predict(spheres, fig["steps"], threads)
+    return predict(spheres, fig["steps"], threads, workload(cfg))
 
 
 def plan(case, overrides=None) -> dict:
@@ -177,5 +177,5 @@ def run(case, overrides=None, out=None, force: bool = False, resume: bool = Fals
             return None
         if not resume:  # a resumed run's wall time covers only part of it
             record(summary["spheres"] + summary.get("spheres_removed_at_start", 0), summary["threads"],
-                   summary["cost"]["particle_steps"], summary["wall_time_s"])
+                   summary["cost"]["particle_steps"], summary["wall_time_s"], workload(cfg))
     return load_run(out) if (out / "summary.json").is_file() else Result(summary, out)

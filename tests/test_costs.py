@@ -39,3 +39,19 @@ def test_dry_run_prints_the_cost_and_runs_nothing(cache, tmp_path, capsys):
     line = capsys.readouterr().out
     assert "particle-steps" in line and not out.exists()
     assert main(["run", str(CASES / "quick-rotation"), "--dry-run", "--set", "solver.seed=-1"]) == 2
+
+
+def test_a_grass_run_predicts_from_grass_runs_alone(cache):
+    """Flexible grass steps its fibres many times per DEM step: an infill run's rate would
+    promise a grass + infill run a fraction of its wall time (and a grass run's would slow an
+    infill run's), so each kind predicts from its own."""
+    from studsim.config import load_case
+    grass = costs.workload(load_case(CASES / "grass-infill-rotation-fine")[0])
+    infill = costs.workload(load_case(CASES / "infill-rotation-fine")[0])
+    assert infill == costs.SPHERES and "flexible grass" in grass
+    costs.record(10000, 1, 1e9, 100.0)            # 1e7 particle-steps/s, spheres alone
+    assert costs.predict(10000, 1e4, 1, grass)["wall_s"] is None
+    assert "flexible grass" in costs.predict(10000, 1e4, 1, grass)["basis"]
+    costs.record(10000, 1, 1e8, 100.0, grass)     # 1e6 with the fibres
+    assert costs.predict(10000, 1e4, 1, grass)["wall_s"] == pytest.approx(100.0)
+    assert costs.predict(10000, 1e4, 1)["wall_s"] == pytest.approx(10.0)
