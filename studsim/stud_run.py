@@ -80,6 +80,9 @@ class RunState:
     pinch_max: float = float("nan")  # end of the lowering: the largest sphere-stud overlap / the sphere's radius
     pinch_count: int = -1           # ... and how many spheres the studs overlap by more than PINCH_FRACTION
     start_removed: int = 0          # spheres inside or overlapping the studs where they were placed, removed
+    # the most tuft-tuft segment pairs touching at the end of any chunk of the motion (a run's
+    # last step alone says nothing of the tufts that touched while the studs bent them)
+    tuft_contacts_max: int = 0
     fields_pos0: np.ndarray | None = None  # the field exports' reference positions (float64, the motion's start)
     # the settled bed's surface height by distance from the studs' axis, before the studs
     # (scene_build.surface_profile): rows of (annulus inner edge, outer edge [m], mean height [m])
@@ -150,7 +153,7 @@ def save_checkpoint(path: Path, scene: Scene, state: RunState, cfg_text: str, dr
     meta = np.array([scene.time_s, scene.step_count, state.phase_index, state.phase_done, state.bed_top_m,
                      state.settle_steps, state.wall_s_before, state.packing_fraction, scene.dt or 0.0,
                      state.bed_level_m, state.bed_fraction, state.pinch_max, state.pinch_count,
-                     state.start_removed, float(state.bed_cached)])
+                     state.start_removed, float(state.bed_cached), state.tuft_contacts_max])
     if state.fields_pos0 is not None:  # else a resume would read them back from the first frame's float32
         arrs["fields_pos0"] = np.asarray(state.fields_pos0, dtype=float)
     if state.bed_surface is not None:
@@ -230,6 +233,7 @@ def load_checkpoint(path: Path, scene: Scene, cfg_text: str, d: dict | None = No
                   pinch_count=int(meta[12]) if len(meta) > 12 else -1,
                   start_removed=int(meta[13]) if len(meta) > 13 else 0,
                   bed_cached=bool(meta[14]) if len(meta) > 14 else False,
+                  tuft_contacts_max=int(meta[15]) if len(meta) > 15 else 0,
                   fields_pos0=d["fields_pos0"].copy() if "fields_pos0" in d else None,
                   bed_surface=d["bed_surface"].copy() if "bed_surface" in d else None)
     for k in d:
@@ -505,6 +509,8 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                     _drop_last(recs, back)
                     fields.rewind(driver.rewound_to_s - t_motion0, driver.rewound_to_s)
                 recs.append((rec.wall_force_N[:, w].copy(), rec.wall_torque_Nm[:, w].copy()))
+                if scene.fibres is not None:
+                    state.tuft_contacts_max = max(state.tuft_contacts_max, scene.tuft_contact_counts()[0])
                 state.phase_done += k
                 if ph.name == "lower" and state.phase_done >= ph.steps:
                     # what the lowering left under the tips, from its last step's contacts: taken
@@ -738,7 +744,7 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         summary["grains"]["fines_mass_scaling"] = describe_fines(scene, cfg["bed"]["fines_mass_scaling_radius_m"])
     summary["studs"] = studs_summary(cfg)
     if scene.fibres is not None:
-        summary["grass"] = grass_summary(scene, cfg)
+        summary["grass"] = grass_summary(scene, cfg, state)
     files = driver.finish(summary) if driver is not None else {}
     for name, arrays in files.items():
         if name.endswith(".csv"):
@@ -772,9 +778,11 @@ def studs_summary(cfg) -> dict:
             "layout": [[x, y, t] for x, y, t in places], **stud_metrics(stud_design_surface(spec))}
 
 
-def grass_summary(scene, cfg) -> dict:
+def grass_summary(scene, cfg, state: RunState | None = None) -> dict:
     """What the grass was and how it ran: tufts, segments, the fibre sub-steps per DEM step
-    and the critical fibre step, the largest tip deflection at the end of the run."""
+    and the critical fibre step, the largest tip deflection at the end of the run, the
+    contacts at its last step and the most tuft-tuft contacts at the end of any chunk
+    (``solver.chunk_steps``) of the motion."""
     f = scene.fibres
     tips = f.tip_nodes()
     defl = np.linalg.norm(f.x[tips] - f.x0[tips], axis=1)
@@ -788,6 +796,7 @@ def grass_summary(scene, cfg) -> dict:
             "max_tip_deflection_mm": float(defl.max() * 1e3), "mean_tip_deflection_mm": float(defl.mean() * 1e3),
             "sphere_fibre_contacts": nsf, "fibre_wall_contacts": nfw,
             **dict(zip(("tuft_tuft_contacts", "tuft_tuft_candidates"), scene.tuft_contact_counts())),
+            "tuft_tuft_contacts_most_at_a_chunk_end": int(state.tuft_contacts_max) if state is not None else None,
             # nodes that moved beyond their contact lists' reach within a step (a tuft snapping
             # free): those node sub-steps scanned every wall triangle; beyond the sphere-segment
             # lists their segments were tested against every sphere, the contacts found so acted

@@ -57,18 +57,20 @@ def test_grass_infill_smoke(tmp_path, mode):
         assert g["substeps_per_step"] == 1 and g["max_tip_deflection_mm"] == 0.0
         # tuft-tuft contacts are off in the case, and frozen tufts never move
         assert g["tuft_tuft_candidates"] == 0 and g["tuft_tuft_contacts"] == 0
+        assert g["tuft_tuft_contacts_most_at_a_chunk_end"] == 0
         assert esc["node_substeps_beyond_sphere_lists"] == 0
     else:
         assert g["substeps_per_step"] > 1 and g["max_tip_deflection_mm"] > 0.0
         # the tufts press on one another where the studs and the grains push them together
         assert g["tuft_tuft_contacts"] > 0 and g["tuft_tuft_candidates"] >= g["tuft_tuft_contacts"]
+        assert g["tuft_tuft_contacts_most_at_a_chunk_end"] >= g["tuft_tuft_contacts"]
         # the smoke's studs move 50-110 times the thesis's rates: nodes outrun their lists within a step
         # (thousands of node sub-steps), and every grain they meet outside them still acts
         assert esc["node_substeps_beyond_sphere_lists"] > 0 and esc["sphere_contacts_left_out"] == 0
 
 
 def test_grass_run_resumes_to_the_same_time_series(tmp_path):
-    sets = [*GRASS_SMOKE, 'grass.mode="flexible"', "solver.chunk_steps=40", "record.field_interval_s=0"]
+    sets = [*GRASS_SMOKE, 'grass.mode="flexible"', *TOUCHING_TUFTS, "solver.chunk_steps=40", "record.field_interval_s=0"]
     cfg, path = load_case(CASES / "grass-infill-rotation", sets)
     ref = run_summary(cfg, tmp_path / "ref", force=True, progress=False)
     assert run_summary(cfg, tmp_path / "cut", force=True, progress=False, stop_after_steps=200) is None
@@ -77,6 +79,9 @@ def test_grass_run_resumes_to_the_same_time_series(tmp_path):
     b = series_array(tmp_path / "cut" / "timeseries.csv")
     assert a.shape == b.shape and np.array_equal(np.nan_to_num(a[:, 2:]), np.nan_to_num(b[:, 2:]))
     assert res["grass"]["max_tip_deflection_mm"] == ref["grass"]["max_tip_deflection_mm"]
+    # the most tuft contacts over the chunks survives the checkpoint
+    key = "tuft_tuft_contacts_most_at_a_chunk_end"
+    assert res["grass"][key] == ref["grass"][key] > 0
 
 
 @pytest.mark.parametrize("sets, match", [
