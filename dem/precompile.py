@@ -46,17 +46,20 @@ def _usable_cpus() -> int:
         return os.cpu_count() or 1
 
 
-def cache_is_cold() -> bool:
-    """True when Numba's cache holds no machine code of ``engine.phase_spheres`` for this
-    version of the sources (a first run)."""
+def cache_is_cold(fibres: bool = False) -> bool:
+    """True when Numba's cache holds no machine code of ``engine.phase_spheres`` (and, for a
+    scene with tufts, ``fibres``, of ``engine._fibre_substeps``) for this version of the
+    sources: a first run, or a first run with grass after runs without (the fibre kernels
+    compile for minutes of their own)."""
     from pathlib import Path
 
     from . import engine
+    names = ("phase_spheres", "_fibre_substeps") if fibres else ("phase_spheres",)
     try:
         # Numba names a kernel's cache index <module>.<name>-<line>.py<version>.nbi; the
         # folder is this version's (dem/jit.py names it by a digest of the sources)
-        folder = engine.phase_spheres.stats.cache_path
-        return not any(Path(folder).glob("*.phase_spheres-*.nbi"))
+        folder = Path(engine.phase_spheres.stats.cache_path)
+        return not all(any(folder.glob(f"*.{n}-*.nbi")) for n in names)
     except Exception:  # Numba's layout changed: assume warm (no helper; never wrong)
         return False
 
@@ -68,7 +71,7 @@ def start(fibres: bool = False) -> bool:
     global _helper, _started_s, _fibres
     if _helper is not None or os.environ.get("STUDSIM_COMPILE_AHEAD", "1") == "0":
         return _helper is not None
-    if os.environ.get("NUMBA_DISABLE_JIT") == "1" or _usable_cpus() < 2 or not cache_is_cold():
+    if os.environ.get("NUMBA_DISABLE_JIT") == "1" or _usable_cpus() < 2 or not cache_is_cold(fibres):
         return False
     try:
         _helper = subprocess.Popen([sys.executable, "-m", "dem.precompile_helper", *(["--fibres"] if fibres else [])],

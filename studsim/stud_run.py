@@ -381,7 +381,8 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
     from dem import precompile
     from dem.jit import ThreadGovernor, set_threads
     t_start = time.perf_counter()
-    cold = precompile.start(fibres=cfg["grass"]["mode"] != "none") or precompile.cache_is_cold()
+    fibres = cfg["grass"]["mode"] != "none"
+    cold = precompile.start(fibres=fibres) or precompile.cache_is_cold(fibres)
     if cfg["solver"]["threads"]:
         set_threads(cfg["solver"]["threads"])
     threads = numba.get_num_threads()
@@ -419,8 +420,9 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                 logger.info(f"building the bed: about {expected_kept_spheres(cfg):.0f} spheres {size} "
                             f"(bed.packing = {b['packing']!r}), then settling for at most "
                             f"{cfg['solver']['settle_steps_max']} steps"
-                            + ("; this first run compiles the DEM kernels before that (1-2 minutes; cached "
-                               "after)" if cold else ""))
+                            + ((f"; this first run compiles the DEM kernels before that ("
+                                f"{'a few minutes with the fibre kernels' if fibres else '1-2 minutes'}; cached after)")
+                               if cold else ""))
                 # a governor of its own: the bed's step rates are not the motion's
                 bed_gov = ThreadGovernor(threads) if gov is not None else None
                 saver = _SettleSaver(settle_ckpt, cfg_text, cfg["record"]["checkpoint_interval_s"])

@@ -489,7 +489,7 @@ def test_the_compile_ahead_helper_starts_only_on_a_cold_cache(monkeypatch):
     monkeypatch.setenv("STUDSIM_COMPILE_AHEAD", "0")
     assert not precompile.start() and not precompile.helper_running()
     monkeypatch.setenv("STUDSIM_COMPILE_AHEAD", "1")
-    monkeypatch.setattr(precompile, "cache_is_cold", lambda: False)
+    monkeypatch.setattr(precompile, "cache_is_cold", lambda fibres=False: False)
     assert not precompile.start() and not precompile.helper_running()
     # a warm cache: a scene that has run finds its kernels there
     monkeypatch.undo()
