@@ -222,3 +222,24 @@ def test_compare_draws_the_two_designs(tmp_path, capsys, monkeypatch):
         plt.Figure.savefig = real
     words = " ".join(t.get_text() for t in seen[0].texts)
     assert "3 cross studs" in words and "not like for like" in words
+
+
+def test_a_run_names_the_commit_its_process_loaded(tmp_path):
+    """A sweep's worker runs the code it imported: the commit it records is read then, not
+    when a summary is written (a checkout committed to in between would be named otherwise),
+    and a checkout with changed tracked files is marked dirty."""
+    import subprocess
+
+    from studsim.io import outputs
+    assert outputs.git_commit() is outputs.git_commit()  # read once
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-C", str(repo)]
+    subprocess.run([*git, "init", "-q"], check=True)
+    (repo / "a.py").write_text("x = 1\n")
+    subprocess.run([*git, "add", "a.py"], check=True)
+    subprocess.run([*git, "commit", "-qm", "a"], check=True)
+    head = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    assert outputs.head_commit(repo) == head
+    (repo / "a.py").write_text("x = 2\n")
+    assert outputs.head_commit(repo) == head + "-dirty"

@@ -103,13 +103,31 @@ def write_csv_rows(path: Path, columns: dict[str, list]):
     atomic_write_text(path, buf.getvalue())
 
 
-def git_commit() -> str | None:
+def head_commit(folder=None) -> str | None:
+    """The commit of the checkout holding ``folder`` (default: this package), ``-dirty``
+    appended when tracked files differ from it; None outside a git checkout."""
     try:
-        here = Path(__file__).resolve().parent
+        here = Path(folder) if folder is not None else Path(__file__).resolve().parent
         r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
-        return r.stdout.strip() or None
+        head = r.stdout.strip()
+        if not head:
+            return None
+        d = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True,
+                           text=True, timeout=5)
+        return head + ("-dirty" if d.returncode == 0 and d.stdout.strip() else "")
     except Exception:
         return None
+
+
+#: the commit of the code this process imported, read when it imported it: a long-lived process
+#: (a sweep's worker) runs the code it loaded, whatever the checkout is committed to later
+_COMMIT = head_commit()
+
+
+def git_commit() -> str | None:
+    """The commit of the code this process runs (read at import; ``-dirty``: tracked files
+    differed from it then), None outside a git checkout."""
+    return _COMMIT
 
 
 def arrays_digest(arrays: dict) -> str:
