@@ -40,19 +40,20 @@ def _records() -> list[dict]:
         return []
 
 
-#: the kind of work of a run whose rate is not told apart (the records written before kinds were)
+#: the kind of work of a bed of spheres alone (also that of a record that names none)
 SPHERES = "spheres"
 
 
 def workload(cfg) -> str:
     """The kind of work a run's rate per particle-step depends on besides its size: the spheres
     alone, with flexible grass (each DEM step carries the fibres' sub-steps: a grass + infill
-    bed steps several times slower per sphere) or with the FEM coupling (a solve per exchange)."""
+    bed steps several times slower per sphere) or with the FEM coupling, by scheme (the assembly's
+    mesh and compliance set up, and a solve per exchange for the deformable schemes)."""
     kinds = [SPHERES]
     if cfg["grass"]["mode"] == "flexible":
         kinds.append("flexible grass")
-    if cfg["coupling"]["scheme"] != "none":
-        kinds.append("FEM coupling")
+    if cfg["coupling"]["scheme"] != "none":  # rigid: the assembly's mesh as a wall; explicit, implicit: solves
+        kinds.append(f"FEM coupling ({cfg['coupling']['scheme']})")
     return " + ".join(kinds)
 
 
