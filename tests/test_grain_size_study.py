@@ -58,3 +58,25 @@ def test_analysis_writes_its_table_and_plot(tmp_path):
     assert (tmp_path / "grain_size.png").stat().st_size > 10_000
     f = res["finest_two"]["average_torque_Nmm"]
     assert f["d_mm"] == [4.0, 8.0] and f["difference"] == pytest.approx(-15.0) and f["within_2se"] is False  # 15 against 2 x 6.5
+
+
+def test_the_extrapolation_is_tested_on_the_finest_set_and_the_halvings_reported():
+    """On a straight line the coarser sets predict the finest one within 2 SE; on a curve
+    (100 / d) they miss it, and the changes per halving grow as the curve does."""
+    from studsim.studies.grain_size import finest_left_out, halvings
+    rng = np.random.default_rng(1)
+    line = {f"d{d}": group(_rows(f"d{d}", d, "monodisperse", 10 + 5 * d + rng.normal(0, 1, 6), [0] * 6, [0.1] * 6),
+                           200.0) for d in (8.0, 4.0, 2.0, 1.0)}
+    t = finest_left_out(line, "average_torque_Nmm")
+    assert t["finest_mm"] == 1.0 and t["from_mm"] == [8.0, 4.0, 2.0] and t["within_2se"]
+    assert abs(t["predicted"] - 15.0) < 3 * t["predicted_se"]
+    curve = {f"d{d}": group(_rows(f"d{d}", d, "monodisperse", 100 / d + rng.normal(0, 0.5, 6), [0] * 6, [0.1] * 6),
+                            200.0) for d in (8.0, 4.0, 2.0, 1.0)}
+    t = finest_left_out(curve, "average_torque_Nmm")
+    assert not t["within_2se"] and t["measured"] > t["predicted"]  # 100 against the line's ~70
+    hs = halvings(curve, "average_torque_Nmm")
+    assert [(h["from_mm"], h["to_mm"]) for h in hs] == [(8.0, 4.0), (4.0, 2.0), (2.0, 1.0)]
+    assert [round(h["change"] / 12.5) for h in hs] == [1, 2, 4]  # 12.5, 25, 50: doubling each halving
+    assert all(not h["within_2se_of_none"] for h in hs)
+    del curve["d1.0"], curve["d2.0"]
+    assert finest_left_out(curve, "average_torque_Nmm") is None  # two sets: nothing to test on

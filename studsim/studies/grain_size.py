@@ -25,8 +25,10 @@ metric is fitted as m(d) = m0 + c d (weighted least squares in the diameter d, w
 1 / se^2) and evaluated at the real infill's mass-median diameter (Table 3.1,
 :data:`dem.grains.TABLE_3_1`), with the fit's standard error and its chi^2 per degree of
 freedom (a value well above 1 says the straight line does not hold and the extrapolation is
-not to be used).  Beside it, whether the two finest sizes agree within 2 SE (a sign of
-convergence in the grain size, not a proof).
+not to be used).  The extrapolation is tested where it can be: the line through the coarser
+sets predicts the finest one, against what it measured (:func:`finest_left_out`).  Beside it,
+the change from each size to the next finer one with its SE (:func:`halvings`) and whether
+the two finest sizes agree within 2 SE (a sign of convergence in the grain size, not a proof).
 
 Outputs beside ``sweep.csv``: ``grain_size.md`` (the table), ``grain_size.png`` (each metric
 against d50 with error bars) and ``analysis.grain_size`` in ``sweep.json``.
@@ -95,13 +97,16 @@ def group(rows: list[dict], jam_Nmm: float) -> dict:
     return g
 
 
-def extrapolate(groups: dict, key: str, d_target_mm: float):
-    """m(d) = m0 + c d fitted over the monodisperse sets (weights 1 / se^2), at d_target_mm;
-    None with fewer than three sets of two or more runs."""
+def _mono_points(groups: dict, key: str) -> list[tuple[float, float, float]]:
+    """(d50 [mm], mean, se) of each monodisperse set with two or more runs, coarsest first."""
     pts = [(g["d50_mm"], g[key]["mean"], g[key]["se"]) for g in groups.values()
            if g["distribution"] == "monodisperse" and g[key]["n"] > 1 and g[key]["se"] and g[key]["se"] > 0]
-    if len(pts) < 3:
-        return None
+    return sorted(pts, key=lambda t: -t[0])
+
+
+def _line(pts, d_target_mm: float) -> dict:
+    """m(d) = m0 + c d through ``pts`` (weights 1 / se^2) at ``d_target_mm``: value, its SE
+    from the fit's covariance, slope, chi^2 per degree of freedom (None for two points)."""
     d, m, se = (np.array(x, float) for x in zip(*pts))
     A = np.column_stack([np.ones_like(d), d]) / se[:, None]
     coef, *_ = np.linalg.lstsq(A, m / se, rcond=None)
@@ -109,7 +114,46 @@ def extrapolate(groups: dict, key: str, d_target_mm: float):
     chi2 = float(np.sum(((m - (coef[0] + coef[1] * d)) / se) ** 2))
     x = np.array([1.0, d_target_mm])
     return {"d_mm": d_target_mm, "value": float(x @ coef), "se": float(math.sqrt(x @ cov @ x)),
-            "slope_per_mm": float(coef[1]), "chi2_per_dof": chi2 / (len(d) - 2), "sizes_mm": d.tolist()}
+            "slope_per_mm": float(coef[1]), "chi2_per_dof": chi2 / (len(d) - 2) if len(d) > 2 else None,
+            "sizes_mm": d.tolist()}
+
+
+def extrapolate(groups: dict, key: str, d_target_mm: float):
+    """m(d) = m0 + c d fitted over the monodisperse sets (weights 1 / se^2), at d_target_mm;
+    None with fewer than three sets of two or more runs."""
+    pts = _mono_points(groups, key)
+    return _line(pts, d_target_mm) if len(pts) >= 3 else None
+
+
+def finest_left_out(groups: dict, key: str):
+    """The extrapolation's own test: the line through the coarser monodisperse sets (two or
+    more; with two it has no chi^2) evaluated at the finest set's d50, against what the finest
+    set measured: the difference, its SE (the prediction's and the measurement's in
+    quadrature), and whether it lies within 2 SE.  A line that cannot predict the finest set
+    from the coarser ones is not to be trusted one halving further.  None with fewer than
+    three sets."""
+    pts = _mono_points(groups, key)
+    if len(pts) < 3:
+        return None
+    d, m, se = pts[-1]
+    pred = _line(pts[:-1], d)
+    diff, dse = m - pred["value"], math.hypot(se, pred["se"])
+    return {"finest_mm": d, "from_mm": pred["sizes_mm"], "predicted": pred["value"], "predicted_se": pred["se"],
+            "measured": m, "measured_se": se, "difference": diff, "se": dse, "within_2se": bool(abs(diff) <= 2 * dse)}
+
+
+def halvings(groups: dict, key: str) -> list[dict]:
+    """The change from each monodisperse set to the next finer one (coarsest first): the
+    difference of the means with its SE (independent ensembles), the diameter ratio, and
+    whether the change is within 2 SE of none.  Changes that shrink by a steady factor per
+    halving are what an extrapolation in d can rest on."""
+    pts = _mono_points(groups, key)
+    out = []
+    for (d0, m0, s0), (d1, m1, s1) in zip(pts, pts[1:]):
+        ch, se = m1 - m0, math.hypot(s0, s1)
+        out.append({"from_mm": d0, "to_mm": d1, "ratio": d0 / d1, "change": ch, "se": se,
+                    "within_2se_of_none": bool(abs(ch) <= 2 * se)})
+    return out
 
 
 def finest_two_agree(groups: dict, key: str):
@@ -132,6 +176,8 @@ def analyse(rows: list[dict], out: Path) -> dict:
     res = {"jam_threshold_Nmm": JAM_THRESHOLD_NMM, "pinch_fraction": PINCH_FRACTION, "real_infill_d50_mm": d_real,
            "groups": groups,
            "extrapolated": {k: extrapolate(groups, k, d_real) for k in FITTED},
+           "finest_left_out": {k: finest_left_out(groups, k) for k in FITTED},
+           "halvings": {k: halvings(groups, k) for k in FITTED},
            "finest_two": {k: finest_two_agree(groups, k) for k in FITTED}}
     atomic_write_text(out / "grain_size.md", markdown(res))
     _plot(out, res)
@@ -174,6 +220,16 @@ def markdown(res: dict) -> str:
         else:
             lines.append(f"- {k} at d = {e['d_mm']:.2f} mm (straight line in d over {e['sizes_mm']} mm): "
                          f"{e['value']:.1f} ± {e['se']:.1f}, chi^2/dof {e['chi2_per_dof']:.2f}")
+    for k, hs in res.get("halvings", {}).items():
+        if hs:
+            lines.append(f"- {k}, change per step to the next finer set: " + "; ".join(
+                f"{h['from_mm']:g} -> {h['to_mm']:g} mm: {h['change']:+.1f} ± {h['se']:.1f}" for h in hs))
+    for k, t in res.get("finest_left_out", {}).items():
+        if t is not None:
+            lines.append(f"- {k}, the extrapolation's test: the line through {t['from_mm']} mm predicts "
+                         f"{t['predicted']:.1f} ± {t['predicted_se']:.1f} at {t['finest_mm']:g} mm, measured "
+                         f"{t['measured']:.1f} ± {t['measured_se']:.1f}: {t['difference']:+.1f} ± {t['se']:.1f} "
+                         f"({'within' if t['within_2se'] else 'beyond'} 2 SE)")
     for k, f in res["finest_two"].items():
         if f is not None:
             lines.append(f"- {k}, the two finest sizes ({f['d_mm'][0]:g} and {f['d_mm'][1]:g} mm): difference "
