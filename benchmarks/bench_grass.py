@@ -30,9 +30,12 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 CASE = HERE.parent / "cases" / "grass-only-rotation"
 SETS = ["bed.box_inside_m=0.1", "protocol.time_scale=3", "record.field_interval_s=0", "solver.threads=1"]
+#: ``--case grass-infill-rotation-fine``: the fine preset's bed among the tufts, as the case has it
+CASE_SETS = {"grass-only-rotation": SETS + ["grass.mass_scaling={mass_scaling}"],
+             "grass-infill-rotation-fine": ["record.field_interval_s=0", "solver.threads=1"]}
 
 
-def _state_run(tmp: Path, state: Path, sets: list[str], warm: int) -> Path:
+def _state_run(tmp: Path, state: Path, sets: list[str], warm: int, case: Path = CASE) -> Path:
     """A run folder whose staging holds the checkpoint at ``warm`` steps (made once, or
     copied from ``state``)."""
     import studsim
@@ -40,7 +43,7 @@ def _state_run(tmp: Path, state: Path, sets: list[str], warm: int) -> Path:
     staging = tmp / "run.partial"
     if not state.is_file():
         print(f"making the state: {warm} steps of the lowering (kept in {state})", flush=True)
-        studsim.run(str(CASE), sets, out=out, progress=True, stop_after_steps=warm)
+        studsim.run(str(case), sets, out=out, progress=True, stop_after_steps=warm)
         shutil.copy(staging / "checkpoint.npz", state)
         shutil.copy(staging / "config.resolved.toml", state.with_suffix(".toml"))
         shutil.rmtree(staging)
@@ -57,16 +60,19 @@ def main(argv=None) -> int:
     ap.add_argument("--warm-steps", type=int, default=15000)
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--rounds", type=int, default=2)
-    ap.add_argument("--mass-scaling", type=float, default=100.0)
+    ap.add_argument("--mass-scaling", type=float, default=100.0, help="grass-only-rotation's fibre mass scaling")
+    ap.add_argument("--case", default="grass-only-rotation", choices=sorted(CASE_SETS),
+                    help="the scene: the deep grass-only rotation (default) or the grass + infill case on the "
+                         "fine preset's bed (take --warm-steps past its lowering's start, e.g. 30000)")
     ap.add_argument("--json", help="also write the figures to this file")
     a = ap.parse_args(argv)
     import studsim
-    sets = SETS + [f"grass.mass_scaling={a.mass_scaling}"]
+    sets = [x.format(mass_scaling=a.mass_scaling) for x in CASE_SETS[a.case]]
     state = Path(a.state)
     rates = []
     for k in range(a.rounds):
         with tempfile.TemporaryDirectory() as td:
-            out = _state_run(Path(td), state, sets, a.warm_steps)
+            out = _state_run(Path(td), state, sets, a.warm_steps, HERE.parent / "cases" / a.case)
             ck = np.load(out.parent / "run.partial" / "checkpoint.npz", allow_pickle=True)
             s0, n_sub = int(ck["scene.step_count"]), int(ck["scene.fibre_substeps"])
             cfg = out.parent / "run.partial" / "config.resolved.toml"

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from studsim.config import load_case
+from studsim.config import load_case, to_toml
 from studsim.errors import UserError
 from studsim.studies import case_ensemble as ce
 
@@ -75,3 +75,25 @@ def test_studsim_run_prints_the_case_s_ensemble_beside_its_own_figures(tmp_path,
     out = capsys.readouterr().out.strip().splitlines()
     assert out[-1].endswith("one seed of a chaotic run; the case's ensemble over seeds 1-3: average 20 +- 1 (sd 1.7), "
                             "maximum 30 +- 2 (sd 3.4)")
+
+
+def test_a_seed_ensemble_folder_makes_the_record_from_its_runs_own_configurations(tmp_path):
+    # `studsim run CASE --seeds ... --out E`: E/seedN/ hold each run's resolved configuration
+    case, _ = _study(tmp_path, {}, {})
+    ens = tmp_path / "ens"
+    for seed, avg, sets in ((1, 10.0, []), (2, 14.0, ["record.field_interval_s=0"])):
+        d = ens / f"seed{seed}"
+        d.mkdir(parents=True)
+        cfg = load_case(case, [*sets, f"solver.seed={seed}"])[0]
+        (d / "config.resolved.toml").write_text(to_toml(cfg))
+        (d / "summary.json").write_text(json.dumps({"seed": seed, "average_torque_Nmm": avg, "spheres": 100,
+                                                    "cost": {"particle_steps": 1e6}, "version": "x"}))
+    rec = ce.build(case, ens, "")
+    assert rec["seeds"] == [1, 2] and rec["metrics"]["average_torque_Nmm"]["mean"] == pytest.approx(12.0)
+    # a run of other physics in the folder is refused, as in a sweep's archive
+    cfg = load_case(case, ["bed.radius_m=0.005", "solver.seed=3"])[0]
+    (ens / "seed3").mkdir()
+    (ens / "seed3" / "config.resolved.toml").write_text(to_toml(cfg))
+    (ens / "seed3" / "summary.json").write_text((ens / "seed1" / "summary.json").read_text())
+    with pytest.raises(UserError, match="not the configuration of"):
+        ce.build(case, ens, "")

@@ -10,7 +10,9 @@ the ensemble is not its own.
 
 ``python -m studsim.studies.case_ensemble CASE STUDY [VARIANT]`` writes the file from a sweep's
 archive (every run of the variant, or of a sweep without variants, must be the case's
-configuration but for its seed).
+configuration but for its seed), or from a seed ensemble's folder (``studsim run CASE --seeds
+... --out STUDY``, or its runs' ``seed*/summary.json`` and ``config.resolved.toml`` kept in the
+repository): each run's resolved configuration must then be the case's but for its seed.
 """
 from __future__ import annotations
 
@@ -61,17 +63,27 @@ def build(case, study, variant: str) -> dict:
     want = physics_digest(load_case(case)[0])
     runs = []
     derived = derived_end_forces(study)
-    for d in sorted((study / "results").glob(f"{variant}__seed*" if variant else "seed*")):  # a sweep of no variants
-        marker = json.loads((d / "sweep_run.json").read_text())
-        base = (study / marker["base_rel"]).resolve() if marker.get("base_rel") else Path(marker["base"])
-        if physics_digest(load_case(base, marker["sets"])[0]) != want:
+    seed_runs = not (study / "results").is_dir() and not variant
+    found = sorted(study.glob("seed*")) if seed_runs else \
+        sorted((study / "results").glob(f"{variant}__seed*" if variant else "seed*"))  # a sweep of no variants
+    for d in found:
+        if seed_runs:  # a seed ensemble's run: its own resolved configuration says what it ran
+            if not (d / "config.resolved.toml").is_file():
+                raise UserError(f"{d}: no config.resolved.toml: not a run of a seed ensemble")
+            cfg = load_case(d / "config.resolved.toml")[0]
+        else:
+            marker = json.loads((d / "sweep_run.json").read_text())
+            base = (study / marker["base_rel"]).resolve() if marker.get("base_rel") else Path(marker["base"])
+            cfg = load_case(base, marker["sets"])[0]
+        if physics_digest(cfg) != want:
             raise UserError(f"{d}: not the configuration of {case} (but for its seed): not this case's ensemble")
         s = json.loads((d / "summary.json").read_text())
         if s.get("lowering_end_force_up_N") is None and d.name in derived:
             s["lowering_end_force_up_N"] = derived[d.name]
         runs.append(s)
     if len(runs) < 2:
-        raise UserError(f"{study}/results: {len(runs)} run(s) of variant '{variant}'; an ensemble takes two at least")
+        where = study if seed_runs else f"{study}/results"
+        raise UserError(f"{where}: {len(runs)} run(s) of variant '{variant}'; an ensemble takes two at least")
     metrics = {}
     for k in METRICS:
         vals = [float(s[k]) for s in runs if s.get(k) is not None]
