@@ -48,8 +48,59 @@ def _state_run(tmp: Path, state: Path, sets: list[str], warm: int, case: Path = 
         shutil.copy(staging / "config.resolved.toml", state.with_suffix(".toml"))
         shutil.rmtree(staging)
     staging.mkdir(parents=True)
+    # a staging folder is a run's only with its marker (studsim.io.rundir): a resume refuses one without
+    from studsim.io.rundir import write_marker
+    write_marker(staging, "running", str(case))
     shutil.copy(state, staging / "checkpoint.npz")
     shutil.copy(state.with_suffix(".toml"), staging / "config.resolved.toml")
+    return out
+
+
+def phase_times(state: Path, steps: int = 1000, calls: int = 300, threads: int = 1) -> dict:
+    """Milliseconds a step of the checkpoint ``state`` spends in each part, each timed alone:
+    the whole step (``Scene.run``), the fibre sub-steps (budgets 0.9 of the skin: the lists
+    mostly valid, as within a real step), the sphere pair and sphere phases, and the list
+    rebuilds over those steps.  Calling the kernels one by one moves the fibres without the
+    spheres answering: the figures are costs, not a run."""
+    import numba
+    from dem import engine
+    from studsim.config import load_case
+    from studsim.runner import make_driver
+    from studsim.stud_run import STEEL, base_scene, load_checkpoint, open_checkpoint
+    cfg = load_case(state.with_suffix(".toml"))[0]
+    driver = make_driver(cfg)
+    scene = base_scene(cfg)
+    d = open_checkpoint(state)
+    driver.add_walls(scene, STEEL, float(d["meta"][4]))
+    load_checkpoint(state, scene, state.with_suffix(".toml").read_text(), d)
+    numba.set_num_threads(threads)
+    scene.run(50)  # the kernels loaded, the lists built
+    r0, tr0 = scene.n_rebuilds, scene.rebuild_time_s
+    t0 = time.perf_counter()
+    scene.run(steps)
+    out = {"step_ms": (time.perf_counter() - t0) / steps * 1e3, "rebuilds": scene.n_rebuilds - r0,
+           "rebuild_ms_per_step": (scene.rebuild_time_s - tr0) / steps * 1e3}
+    ctl = engine.Controls(float(scene.dt), scene.gravity, float(scene.damping), float(scene.skin), False)
+    fib, fib_par = scene._fibre_args()
+    v = scene._views(ctl, scene.mass, scene.inertia, scene.material_table(), fib, fib_par)
+    sp, w = v.spheres, v.walls
+    rolling, plain = engine.law_flags(v.mprop)
+    budget = 0.9 * scene.skin
+    disp2 = np.zeros(len(sp.pos))
+    parts = {
+        "fibre_substeps_ms": lambda: engine._fibre_substeps(ctl.dt, ctl.gravity, v.fibres, sp.pos, sp.vel, sp.angvel,
+                                                            sp.radius, sp.mass, sp.mat, v.mprop, w.xv, w.vv, w.tris,
+                                                            w.twall, w.mat, w.w, budget, budget),
+        "phase_pairs_ms": lambda: engine.phase_pairs(ctl.dt, sp, v.mprop, plain, v.pairs, w),
+        "phase_spheres_ms": lambda: engine.phase_spheres(ctl, sp, v.mprop, w, v.pairs, v.slots, rolling, False, disp2,
+                                                         v.fibres.slots, scene.fibres is not None)}
+    for k, f in parts.items():
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            f()
+        out[k] = (time.perf_counter() - t0) / calls * 1e3
+    out.update(spheres=scene.n_spheres, substeps=scene.fibre_substeps, fibre_slots=len(scene._fslots["seg"]),
+               node_wall_candidates=len(scene._fwall[1]), threads=threads)
     return out
 
 
@@ -65,10 +116,27 @@ def main(argv=None) -> int:
                     help="the scene: the deep grass-only rotation (default) or the grass + infill case on the "
                          "fine preset's bed (take --warm-steps past its lowering's start, e.g. 30000)")
     ap.add_argument("--json", help="also write the figures to this file")
+    ap.add_argument("--phases", action="store_true",
+                    help="instead of the rounds: the milliseconds a step of the state spends in each part "
+                         "(the fibre sub-steps, the sphere phases, the list rebuilds), each timed alone")
     a = ap.parse_args(argv)
     import studsim
     sets = [x.format(mass_scaling=a.mass_scaling) for x in CASE_SETS[a.case]]
     state = Path(a.state)
+    if a.phases:
+        if not state.is_file():
+            with tempfile.TemporaryDirectory() as td:
+                _state_run(Path(td), state, sets, a.warm_steps, HERE.parent / "cases" / a.case)
+        ph = phase_times(state)
+        print(f"{ph['spheres']} spheres, {ph['substeps']} fibre sub-steps a step, {ph['fibre_slots']} sphere-segment "
+              f"slots, {ph['node_wall_candidates']} node-wall candidates, {ph['threads']} thread(s):")
+        print(f"  whole step {ph['step_ms']:.2f} ms ({ph['rebuilds']} rebuilds in the steps: "
+              f"{ph['rebuild_ms_per_step']:.2f} ms a step)")
+        for k in ("fibre_substeps_ms", "phase_pairs_ms", "phase_spheres_ms"):
+            print(f"  {k[:-3]:<16} {ph[k]:.2f} ms")
+        if a.json:
+            Path(a.json).write_text(json.dumps({"phases": ph, "sets": sets}, indent=1))
+        return 0
     rates = []
     for k in range(a.rounds):
         with tempfile.TemporaryDirectory() as td:
