@@ -64,6 +64,7 @@ def phase_times(state: Path, steps: int = 1000, calls: int = 300, threads: int =
     spheres answering: the figures are costs, not a run."""
     import numba
     from dem import engine
+    from dem.fibres import fibre_step
     from studsim.config import load_case
     from studsim.runner import make_driver
     from studsim.stud_run import STEEL, base_scene, load_checkpoint, open_checkpoint
@@ -80,27 +81,32 @@ def phase_times(state: Path, steps: int = 1000, calls: int = 300, threads: int =
     scene.run(steps)
     out = {"step_ms": (time.perf_counter() - t0) / steps * 1e3, "rebuilds": scene.n_rebuilds - r0,
            "rebuild_ms_per_step": (scene.rebuild_time_s - tr0) / steps * 1e3}
-    ctl = engine.Controls(float(scene.dt), scene.gravity, float(scene.damping), float(scene.skin), False)
-    fib, fib_par = scene._fibre_args()
-    v = scene._views(ctl, scene.mass, scene.inertia, scene.material_table(), fib, fib_par)
-    sp, w = v.spheres, v.walls
+    v = scene.engine_views()
+    sp, w, fb = v.spheres, v.walls, v.fibres
     rolling, plain = engine.law_flags(v.mprop)
     budget = 0.9 * scene.skin
     disp2 = np.zeros(len(sp.pos))
-    parts = {
-        "fibre_substeps_ms": lambda: engine._fibre_substeps(ctl.dt, ctl.gravity, v.fibres, sp.pos, sp.vel, sp.angvel,
-                                                            sp.radius, sp.mass, sp.mat, v.mprop, w.xv, w.vv, w.tris,
-                                                            w.twall, w.mat, w.w, budget, budget),
-        "phase_pairs_ms": lambda: engine.phase_pairs(ctl.dt, sp, v.mprop, plain, v.pairs, w),
-        "phase_spheres_ms": lambda: engine.phase_spheres(ctl, sp, v.mprop, w, v.pairs, v.slots, rolling, False, disp2,
-                                                         v.fibres.slots, scene.fibres is not None)}
+    fmat, frad, fsub, fdamp = int(fb.par[0]), fb.par[1], int(fb.par[2]), fb.par[3]
+    fgrav = v.ctl.gravity * fb.par[5]
+    (fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, _, _, fx_build, fs_extra,
+     fs_extra_ids) = fb.slots
+    parts = {  # the fibre sub-steps as dem.engine.advance calls them (its _fibre_substeps)
+        "fibre_substeps_ms": lambda: fibre_step(v.ctl.dt, fsub, fgrav, fdamp, fb.arrays, fmat, frad, sp.pos, sp.vel,
+                                                sp.angvel, sp.radius, sp.mass, sp.mat, v.mprop, fs_seg, fs_sph, fs_fs,
+                                                fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, fs_extra,
+                                                fs_extra_ids, w.xv, w.vv, w.tris, w.twall, w.mat, w.w, fb.wall,
+                                                fb.tufts, fx_build, budget, budget),
+        "phase_pairs_ms": lambda: engine.phase_pairs(v.ctl.dt, sp, v.mprop, plain, v.pairs, w),
+        "phase_spheres_ms": lambda: engine.phase_spheres(v.ctl, sp, v.mprop, w, v.pairs, v.slots, rolling, False,
+                                                         disp2, fb.slots, scene.fibres is not None)}
     for k, f in parts.items():
         t0 = time.perf_counter()
         for _ in range(calls):
             f()
         out[k] = (time.perf_counter() - t0) / calls * 1e3
-    out.update(spheres=scene.n_spheres, substeps=scene.fibre_substeps, fibre_slots=len(scene._fslots["seg"]),
-               node_wall_candidates=len(scene._fwall[1]), threads=threads)
+    lists = scene.contact_lists()
+    out.update(spheres=scene.n_spheres, substeps=scene.fibre_substeps, fibre_slots=len(lists["fibre_slots"]["seg"]),
+               node_wall_candidates=len(lists["fibre_wall"][1]), threads=threads)
     return out
 
 

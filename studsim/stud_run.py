@@ -34,6 +34,7 @@ from .config import to_toml
 from .errors import CheckpointDamaged, UserError
 from .io.outputs import (arrays_digest, atomic_path, atomic_savez, atomic_write_json, atomic_write_text, git_commit,
                          write_csv)
+from .io.compile_watch import CompileWatch
 from .io.rundir import RunFolder, crash_point
 from .io.log import logger, run_log
 from .io.progress import Progress
@@ -383,6 +384,8 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
     t_start = time.perf_counter()
     fibres = cfg["grass"]["mode"] != "none"
     cold = precompile.start(fibres=fibres) or precompile.cache_is_cold(fibres)
+    # a first run compiles for a minute or more before a bar moves: the count of compiled kernels shows it
+    watch = CompileWatch(fibres).start() if cold and progress else None
     if cfg["solver"]["threads"]:
         set_threads(cfg["solver"]["threads"])
     threads = numba.get_num_threads()
@@ -416,6 +419,8 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                      f"{b['outer_coarse_graining']:g} outside (a graded bed)")
         t_bed = time.perf_counter()
         with Progress(cfg["solver"]["settle_steps_max"], progress, desc="settle") as sbar:
+            if watch is not None:
+                watch.attach(sbar)
             def build():
                 logger.info(f"building the bed: about {expected_kept_spheres(cfg):.0f} spheres {size} "
                             f"(bed.packing = {b['packing']!r}), then settling for at most "
@@ -435,8 +440,12 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                                      governor=bed_gov, on_chunk=saver)
                 finally:
                     numba.set_num_threads(threads)
-            scene, top, nset, frac, cached = bed_cache.load_or_build(
-                cfg, build, base_scene, Path(case_path).parent if case_path else None)
+            try:
+                scene, top, nset, frac, cached = bed_cache.load_or_build(
+                    cfg, build, base_scene, Path(case_path).parent if case_path else None)
+            finally:
+                if watch is not None:
+                    watch.attach(None)  # the settle bar closes here
         logger.info(f"bed {'from the cache' if cached else 'settled'}: {scene.n_spheres} spheres, levelled top "
                     f"{top * 1e3:.2f} mm, {nset} settling steps, {time.perf_counter() - t_bed:.1f} s"
                     + (" (most of it compiling the DEM kernels: a first run's cost, cached after)" if cold else ""))
@@ -478,6 +487,8 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
         logger.info(f"{ph.name}: {ph.steps} steps of {ph.dt:.4g} s ({ph.dt_limit})")
     bar = Progress(total, progress)
     bar.update(sum(p.steps for p in phases[:state.phase_index]) + state.phase_done)
+    if watch is not None:
+        watch.attach(bar)
     last_ckpt = time.perf_counter()
     interval = cfg["record"]["checkpoint_interval_s"]
     chunk_steps = cfg["solver"]["chunk_steps"]
@@ -519,6 +530,9 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                     # before any checkpoint of this state, so that a resume from it has it too
                     state.pinch_max, state.pinch_count = pinch(scene, w)
                 steps_this_call += k
+                if watch is not None:  # a chunk has run: every kernel of the step is compiled
+                    watch.stop()
+                    watch = None
                 bar.update(k)
                 fields.maybe_write(scene, scene.time_s - t_motion0, driver)
                 now = time.perf_counter()
@@ -535,6 +549,8 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
             state.phase_index = pi + 1
             state.phase_done = 0
     finally:
+        if watch is not None:
+            watch.stop()
         bar.close()
         numba.set_num_threads(threads)  # the governor's choice ends with the run
     if fields.enabled and fields.last_t is not None and fields.last_t < scene.time_s - t_motion0 - 1e-9:
