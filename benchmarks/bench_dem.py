@@ -286,7 +286,14 @@ def vs_lammps(a) -> dict:
 def main(argv=None):
     import numba
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scene", choices=["thesis", "large", "both"], default="both")
+    ap.add_argument("--scene", choices=["thesis", "large", "both", "case"], default="both",
+                    help="case: a case's run from a checkpoint taken --warm-steps into its motion (--case, --state)")
+    ap.add_argument("--case", default="infill-rotation-fine",
+                    help="--scene case: the case (a folder of cases/ or a case path; no grass: benchmarks/bench_grass.py)")
+    ap.add_argument("--state", help="--scene case: the checkpoint to time from, made when missing (default: "
+                                    "<tmp>/studsim_bench_<case>_<warm-steps>.npz)")
+    ap.add_argument("--warm-steps", type=int, default=130_000,
+                    help="--scene case: steps into the motion (the fine preset's rotation begins after 99,569)")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--spheres", type=int, default=100_000)
@@ -319,6 +326,23 @@ def main(argv=None):
                 json.dump(out, f, indent=2)
         return out
     out = {"threads": numba.get_num_threads(), "competitors": a.competitor}
+    if a.scene == "case":
+        import tempfile
+        from pathlib import Path
+
+        from case_state import load_scene, make_state
+        state = Path(a.state) if a.state else \
+            Path(tempfile.gettempdir()) / f"studsim_bench_{Path(a.case).name}_{a.warm_steps}.npz"
+        if not state.is_file():
+            make_state(a.case, ["record.field_interval_s=0", f"solver.threads={numba.get_num_threads()}"],
+                       a.warm_steps, state)
+        sc = load_scene(state)
+        if sc.fibres is not None:
+            raise SystemExit(f"--case {a.case}: a case with grass; time it with benchmarks/bench_grass.py")
+        numba.set_num_threads(out["threads"])
+        with competitors(a.competitor):
+            out["case"] = measure(sc, a.steps or 2000)
+        out["case"].update(case=a.case, state=str(state), from_step=int(sc.step_count))
     if a.scene in ("thesis", "both"):
         sc = thesis_scene(skin=a.skin)
         with competitors(a.competitor):
@@ -336,10 +360,10 @@ def main(argv=None):
             (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) * 1024.0 / sc.n_spheres
         out["large"].update(settle_steps=sc.settle_steps, vrms_m_s_at_start=float(np.sqrt((v ** 2).mean())),
                             vmax_m_s_at_start=float(v.max()))
-    for k in ("thesis", "large"):
+    for k in ("thesis", "large", "case"):
         if k in out:
             d = out[k]
-            print(f"[{k}] {d['spheres']} spheres, {d['steps']} steps on {out['threads']} threads "
+            print(f"[{k if k != 'case' else d['case'] + ' from step ' + str(d['from_step'])}] {d['spheres']} spheres, {d['steps']} steps on {out['threads']} threads "
                   f"({numba.threading_layer()}; {a.competitor} competing processes): "
                   f"{d['particle_steps_per_s'] / 1e6:.2f} M particle-steps/s, {d['ms_per_step']:.3f} ms/step, "
                   f"{d['rebuilds']} rebuilds ({d['ms_per_rebuild']:.1f} ms each; {d['stepping_ms_per_step']:.3f} "

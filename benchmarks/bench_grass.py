@@ -38,15 +38,11 @@ CASE_SETS = {"grass-only-rotation": SETS + ["grass.mass_scaling={mass_scaling}"]
 def _state_run(tmp: Path, state: Path, sets: list[str], warm: int, case: Path = CASE) -> Path:
     """A run folder whose staging holds the checkpoint at ``warm`` steps (made once, or
     copied from ``state``)."""
-    import studsim
     out = tmp / "run"
     staging = tmp / "run.partial"
     if not state.is_file():
-        print(f"making the state: {warm} steps of the lowering (kept in {state})", flush=True)
-        studsim.run(str(case), sets, out=out, progress=True, stop_after_steps=warm)
-        shutil.copy(staging / "checkpoint.npz", state)
-        shutil.copy(staging / "config.resolved.toml", state.with_suffix(".toml"))
-        shutil.rmtree(staging)
+        from case_state import make_state
+        make_state(str(case), sets, warm, state)
     staging.mkdir(parents=True)
     # a staging folder is a run's only with its marker (studsim.io.rundir): a resume refuses one without
     from studsim.io.rundir import write_marker
@@ -56,24 +52,17 @@ def _state_run(tmp: Path, state: Path, sets: list[str], warm: int, case: Path = 
     return out
 
 
-def phase_times(state: Path, steps: int = 1000, calls: int = 300, threads: int = 1) -> dict:
-    """Milliseconds a step of the checkpoint ``state`` spends in each part, each timed alone:
-    the whole step (``Scene.run``), the fibre sub-steps (budgets 0.9 of the skin: the lists
-    mostly valid, as within a real step), the sphere pair and sphere phases, and the list
-    rebuilds over those steps.  Calling the kernels one by one moves the fibres without the
-    spheres answering: the figures are costs, not a run."""
+def phase_times(state: Path, steps: int = 1000, reps: int = 20, threads: int = 1) -> dict:
+    """Milliseconds a step of the checkpoint ``state`` spends in each part: the whole step
+    (``Scene.run`` over ``steps``, the list rebuilds counted apart), then one step split into
+    the fibre sub-steps (budgets 0.9 of the skin: the lists mostly valid, as within a real
+    step), the sphere pair phase and the sphere phase, called in step order for ``reps`` steps
+    after a rebuild (repeating one phase alone would apply the same forces again and again)."""
     import numba
+    from case_state import load_scene
     from dem import engine
     from dem.fibres import fibre_step
-    from studsim.config import load_case
-    from studsim.runner import make_driver
-    from studsim.stud_run import STEEL, base_scene, load_checkpoint, open_checkpoint
-    cfg = load_case(state.with_suffix(".toml"))[0]
-    driver = make_driver(cfg)
-    scene = base_scene(cfg)
-    d = open_checkpoint(state)
-    driver.add_walls(scene, STEEL, float(d["meta"][4]))
-    load_checkpoint(state, scene, state.with_suffix(".toml").read_text(), d)
+    scene = load_scene(state)
     numba.set_num_threads(threads)
     scene.run(50)  # the kernels loaded, the lists built
     r0, tr0 = scene.n_rebuilds, scene.rebuild_time_s
@@ -81,6 +70,7 @@ def phase_times(state: Path, steps: int = 1000, calls: int = 300, threads: int =
     scene.run(steps)
     out = {"step_ms": (time.perf_counter() - t0) / steps * 1e3, "rebuilds": scene.n_rebuilds - r0,
            "rebuild_ms_per_step": (scene.rebuild_time_s - tr0) / steps * 1e3}
+    scene.rebuild_lists()
     v = scene.engine_views()
     sp, w, fb = v.spheres, v.walls, v.fibres
     rolling, plain = engine.law_flags(v.mprop)
@@ -90,20 +80,22 @@ def phase_times(state: Path, steps: int = 1000, calls: int = 300, threads: int =
     fgrav = v.ctl.gravity * fb.par[5]
     (fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, _, _, fx_build, fs_extra,
      fs_extra_ids) = fb.slots
-    parts = {  # the fibre sub-steps as dem.engine.advance calls them (its _fibre_substeps)
+    parts = {  # in step order; the fibre sub-steps as dem.engine.advance calls them (its _fibre_substeps)
+        "phase_pairs_ms": lambda: engine.phase_pairs(v.ctl.dt, sp, v.mprop, plain, v.pairs, w),
         "fibre_substeps_ms": lambda: fibre_step(v.ctl.dt, fsub, fgrav, fdamp, fb.arrays, fmat, frad, sp.pos, sp.vel,
                                                 sp.angvel, sp.radius, sp.mass, sp.mat, v.mprop, fs_seg, fs_sph, fs_fs,
                                                 fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, fs_extra,
                                                 fs_extra_ids, w.xv, w.vv, w.tris, w.twall, w.mat, w.w, fb.wall,
                                                 fb.tufts, fx_build, budget, budget),
-        "phase_pairs_ms": lambda: engine.phase_pairs(v.ctl.dt, sp, v.mprop, plain, v.pairs, w),
         "phase_spheres_ms": lambda: engine.phase_spheres(v.ctl, sp, v.mprop, w, v.pairs, v.slots, rolling, False,
                                                          disp2, fb.slots, scene.fibres is not None)}
-    for k, f in parts.items():
-        t0 = time.perf_counter()
-        for _ in range(calls):
+    acc = dict.fromkeys(parts, 0.0)
+    for _ in range(reps):
+        for k, f in parts.items():
+            t0 = time.perf_counter()
             f()
-        out[k] = (time.perf_counter() - t0) / calls * 1e3
+            acc[k] += time.perf_counter() - t0
+    out.update({k: t / reps * 1e3 for k, t in acc.items()})
     lists = scene.contact_lists()
     out.update(spheres=scene.n_spheres, substeps=scene.fibre_substeps, fibre_slots=len(lists["fibre_slots"]["seg"]),
                node_wall_candidates=len(lists["fibre_wall"][1]), threads=threads)
@@ -131,8 +123,8 @@ def main(argv=None) -> int:
     state = Path(a.state)
     if a.phases:
         if not state.is_file():
-            with tempfile.TemporaryDirectory() as td:
-                _state_run(Path(td), state, sets, a.warm_steps, HERE.parent / "cases" / a.case)
+            from case_state import make_state
+            make_state(a.case, sets, a.warm_steps, state)
         ph = phase_times(state)
         print(f"{ph['spheres']} spheres, {ph['substeps']} fibre sub-steps a step, {ph['fibre_slots']} sphere-segment "
               f"slots, {ph['node_wall_candidates']} node-wall candidates, {ph['threads']} thread(s):")
