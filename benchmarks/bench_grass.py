@@ -35,7 +35,7 @@ CASE_SETS = {"grass-only-rotation": SETS + ["grass.mass_scaling={mass_scaling}"]
              "grass-infill-rotation-fine": ["record.field_interval_s=0", "solver.threads=1"]}
 
 
-def _state_run(tmp: Path, state: Path, sets: list[str], warm: int, case: Path = CASE) -> Path:
+def state_run(tmp: Path, state: Path, sets: list[str], warm: int, case: Path = CASE) -> Path:
     """A run folder whose staging holds the checkpoint at ``warm`` steps (made once, or
     copied from ``state``)."""
     out = tmp / "run"
@@ -138,7 +138,7 @@ def main(argv=None) -> int:
     rates = []
     for k in range(a.rounds):
         with tempfile.TemporaryDirectory() as td:
-            out = _state_run(Path(td), state, sets, a.warm_steps, HERE.parent / "cases" / a.case)
+            out = state_run(Path(td), state, sets, a.warm_steps, HERE.parent / "cases" / a.case)
             ck = np.load(out.parent / "run.partial" / "checkpoint.npz", allow_pickle=True)
             s0, n_sub = int(ck["scene.step_count"]), int(ck["scene.fibre_substeps"])
             cfg = out.parent / "run.partial" / "config.resolved.toml"

@@ -190,13 +190,13 @@ def test_the_cycle_check_sees_a_circle(tmp_path, monkeypatch):
 
 def test_folders_say_what_they_hold():
     """cases/ holds runnable cases (a case.toml each), studies/ the sweeps (a sweep.toml each),
-    benchmarks/ the speed benchmarks (bench_*.py and the LAMMPS peer they run) and their results
-    only."""
+    benchmarks/ the speed benchmarks (bench_*.py, the LAMMPS peer they run and the case states
+    they time) and their results only."""
     cases = [p for p in (ROOT / "cases").iterdir() if p.is_dir()]
     assert sum((p / "case.toml").is_file() for p in cases) >= 10
     assert all((p / "sweep.toml").is_file() for p in (ROOT / "studies").iterdir() if p.is_dir())
     assert not any((p / "sweep.toml").is_file() for p in cases)
     scripts = {p.name for p in (ROOT / "benchmarks").glob("*.py")}
-    assert scripts and all(n.startswith("bench_") or n == "lammps_peer.py" for n in scripts), scripts
+    assert scripts and all(n.startswith("bench_") or n in ("lammps_peer.py", "case_state.py") for n in scripts), scripts
     assert all(p.name.startswith(("bench_", "compile_ahead", "rebuild_ab", "threading_layers", "bed_build"))
                for p in (ROOT / "benchmarks" / "results").iterdir())
