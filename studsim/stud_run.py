@@ -37,7 +37,7 @@ from .io.outputs import (arrays_digest, atomic_path, atomic_savez, atomic_write_
 from .io.compile_watch import CompileWatch
 from .io.rundir import RunFolder, crash_point
 from .io.log import logger, run_log
-from .io.progress import Progress
+from .io.progress import Progress, ProgressFile
 from .scene_build import (STEEL, base_scene, build_bed, light_contact, pinch, resume_bed, settled_fraction, surface_profile,
                           spheres_in_wall, time_step_for)
 from .rates import lowering_speed_m_s, motion_summary, rotation_rate_rad_s, time_scale
@@ -386,6 +386,7 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
     cold = precompile.start(fibres=fibres) or precompile.cache_is_cold(fibres)
     # a first run compiles for a minute or more before a bar moves: the count of compiled kernels shows it
     watch = CompileWatch(fibres).start() if cold and progress else None
+    pfile = ProgressFile(staging)
     if cfg["solver"]["threads"]:
         set_threads(cfg["solver"]["threads"])
     threads = numba.get_num_threads()
@@ -421,6 +422,10 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
         with Progress(cfg["solver"]["settle_steps_max"], progress, desc="settle") as sbar:
             if watch is not None:
                 watch.attach(sbar)
+
+            def settle_progress(done, _bar=sbar, _n=cfg["solver"]["settle_steps_max"]):
+                _bar.update_to(done)
+                pfile.update("settle", done, _n)
             def build():
                 logger.info(f"building the bed: about {expected_kept_spheres(cfg):.0f} spheres {size} "
                             f"(bed.packing = {b['packing']!r}), then settling for at most "
@@ -435,8 +440,8 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                     if settled_from is not None:
                         logger.info(f"resuming the settling at step {settled_from['done']}")
                         return resume_bed(cfg, settled_from["state"], settled_from["done"], settled_from["frac"],
-                                          progress=sbar.update_to, governor=bed_gov, on_chunk=saver)
-                    return build_bed(cfg, progress=sbar.update_to, src=str(case_path) if case_path else "config",
+                                          progress=settle_progress, governor=bed_gov, on_chunk=saver)
+                    return build_bed(cfg, progress=settle_progress, src=str(case_path) if case_path else "config",
                                      governor=bed_gov, on_chunk=saver)
                 finally:
                     numba.set_num_threads(threads)
@@ -534,6 +539,7 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                     watch.stop()
                     watch = None
                 bar.update(k)
+                pfile.update(ph.name, sum(p.steps for p in phases[:pi]) + state.phase_done, total)
                 fields.maybe_write(scene, scene.time_s - t_motion0, driver)
                 now = time.perf_counter()
                 if stop_after_steps is not None and steps_this_call >= stop_after_steps:
@@ -560,6 +566,7 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
                             gov.describe() if gov is not None else None, predicted)
     for p in (ckpt, staging / "driver_state.pkl", settle_ckpt):
         p.unlink(missing_ok=True)
+    pfile.remove()
     return summary
 
 

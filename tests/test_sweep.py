@@ -383,3 +383,29 @@ def test_a_sweep_named_by_its_old_place_in_cases_says_where_it_is(capsys):
     assert main(["sweep", str(CASES / "stud-shapes"), "--workers", "1"]) == 2
     err = capsys.readouterr().err
     assert "moved from cases/ to studies/" in err and str(STUDIES / "stud-shapes") in err
+
+
+def test_the_bar_shows_the_running_runs_own_progress(tmp_path, monkeypatch):
+    # a run can take hours: the sweep's bar names each running run and how far it is (its progress file)
+    from studsim.studies import sweep as sweep_mod
+    said = []
+
+    class Bar:
+        def __init__(self, *a, **k):
+            pass
+
+        def status(self, text):
+            said.append(text)
+
+        def update(self, n):
+            pass
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(sweep_mod, "Progress", Bar)
+    monkeypatch.setattr(sweep_mod, "TICK_S", 0.05)
+    f = _write_sweep(tmp_path / "s", shapes=("round",), seeds=(1,))
+    run_sweep(f, workers=1, progress=True, log=lambda *a: None)
+    assert said[0].startswith("done 0, running 1 (shape=round__seed1 ") and said[-1] == "done 1, running 0, failed 0"
+    assert any("shape=round__seed1 lower " in t or "shape=round__seed1 rotate " in t for t in said), said[-5:]

@@ -52,7 +52,7 @@ MARKER = ".studsim-run.json"
 RUN_FILE_NAMES = frozenset({
     "summary.json", "config.resolved.toml", "timeseries.csv", "run.log", "rotate.png", "push.png",
     "coupling.csv", "coupling.png", "fem_fields.csv", "fem_displacement.npz", "spheres.csv", "pile.png",
-    "checkpoint.npz", "settle_checkpoint.npz", "driver_state.pkl"})
+    "checkpoint.npz", "settle_checkpoint.npz", "driver_state.pkl", "progress.json"})
 #: what studsim writes into a finished run's folder after it is published (a sweep's record of the run)
 ADDED_AFTER = frozenset({"sweep_run.json"})
 #: the folders a run (fields/) or ``studsim render`` (render/) writes, and what they may hold

@@ -71,13 +71,14 @@ import itertools
 import json
 import math
 import os
+import threading
 import time
 from pathlib import Path
 
 from ..config import load_case, read_toml, toml_value
 from ..errors import UserError, stop_in_chain
 from ..io.outputs import atomic_write_json, atomic_write_text
-from ..io.progress import Progress
+from ..io.progress import Progress, describe_progress, read_progress
 from .rows import mean_std, metric_key
 
 #: a sweep file's ``analysis`` -> the module that analyses its runs (None: the generic table).
@@ -614,6 +615,7 @@ def _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress
     tpr = int(threads_per_run) if threads_per_run else max(1, ncpu // nthreads) if not scheduler else 1
     ran = []
     bar = Progress(len(todo), progress, unit="run", smoothing=0.0)
+    stop_tick = threading.Event()
     failed = 0
     try:
         # in the order of ``todo``: no more tasks in flight than the cluster has threads, the
@@ -622,17 +624,30 @@ def _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress
         queue = list(todo)
         futs = {}
 
+        running = {}  # run id -> its staging folder, while it runs
+        counts = {"done": 0, "failed": 0}
+
+        def status():
+            # the running runs' own progress (their staging folders' progress files): a run can take hours
+            parts = [f"{rid} {describe_progress(read_progress(st))}" for rid, st in list(running.items())]
+            bar.status(f"done {counts['done'] - counts['failed']}, running {len(running)}"
+                       + (f" ({'; '.join(parts)})" if parts else "") + f", failed {counts['failed']}")
+
         def submit():
             r = queue.pop(0)
             f = client.submit(run_one, r, str(out / "runs" / r["run_id"]), tpr, key=f"run-{r['run_id']}", pure=False)
             futs[f] = r
+            running[r["run_id"]] = out / "runs" / f"{r['run_id']}.partial"
             return f
 
         pending = as_completed([submit() for _ in range(min(nthreads, len(queue)))])
-        bar.status(f"done 0, running {len(futs)}, failed 0")
+        status()
+        ticker = threading.Thread(target=_tick, args=(status, stop_tick), daemon=True)
+        ticker.start()
         done = 0
         for fut in pending:
             r = futs[fut]
+            running.pop(r["run_id"], None)
             if queue:
                 pending.add(submit())
             try:
@@ -645,15 +660,29 @@ def _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress
                 archive_run(out / "runs" / r["run_id"], sw["archive"] / r["run_id"])
             done += 1
             failed += row["status"] == "failed"
+            counts.update(done=done, failed=failed)
             write_tables(sw, out, rows)
-            bar.status(f"done {done - failed}, running {len(futs) - done}, failed {failed}")
+            status()
             bar.update(1)
     finally:
+        stop_tick.set()
         bar.close()
         client.close()
         if cluster is not None:
             cluster.close()
     return ran
+
+
+#: how often a sweep's bar reads its running runs' progress [s]
+TICK_S = 5.0
+
+
+def _tick(status, stop):
+    while not stop.wait(TICK_S):
+        try:
+            status()
+        except Exception:  # a status line must never end the sweep
+            pass
 
 
 def _ordered(sw, rows):
