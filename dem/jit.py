@@ -136,19 +136,24 @@ class ThreadGovernor:
 
     Policy: run ``max_threads``; measure every chunk's rate [steps/s]; probe the other setting
     (one thread, or back to ``max_threads``) for one chunk on the second chunk, every
-    ``probe_every`` chunks after, and at once when the rate falls below ``slow_down`` of the
-    setting's previous chunk; keep the probe's setting when it ran ``gain`` times faster.  A
-    probe that loses doubles the interval to the next periodic one (up to 8x), since on a
+    ``probe_every`` chunks or ``probe_every_s`` seconds of measured chunks after (whichever
+    comes first: a large bed's chunk lasts a minute, and 50 of them kept a run on one thread
+    for an hour after a passing load), and at once when the rate falls below ``slow_down`` of
+    the setting's previous chunk; keep the probe's setting when it ran ``gain`` times faster.
+    A probe that loses doubles both intervals to the next periodic one (up to 8x), since on a
     busy machine a probe of the slow setting costs several chunks' time.  Chunks shorter than
-    ``min_chunk_s`` [s] are not measured."""
+    ``min_chunk_s`` [s] are not measured.  The clock is the chunks' own recorded seconds."""
 
     def __init__(self, max_threads: int, probe_every: int = 50, slow_down: float = 0.6, gain: float = 1.1,
-                 min_chunk_s: float = 0.05):
+                 min_chunk_s: float = 0.05, probe_every_s: float = 300.0):
         self.max_threads = max(1, int(max_threads))
         self.n = self.max_threads
         self.probe_every, self.slow_down, self.gain, self.min_chunk_s = probe_every, slow_down, gain, min_chunk_s
+        self.probe_every_s = float(probe_every_s)
         self.rate = {}        # threads -> the last measured rate [steps/s]
         self.rate_at = {}     # threads -> the chunk index of that measurement
+        self.rate_t = {}      # threads -> the measured seconds run before that measurement
+        self._t = 0.0         # the measured chunks' seconds so far
         self.chunks = {}      # threads -> chunks run
         self.switches = []    # (chunk index, from, to, rate from, rate to)
         self._i = 0
@@ -162,7 +167,8 @@ class ThreadGovernor:
         n = self.n
         if self.max_threads > 1 and self._i > 1:
             other = 1 if self.n == self.max_threads else self.max_threads
-            stale = other not in self.rate or self._i - self.rate_at[other] >= self._every
+            stale = other not in self.rate or self._i - self.rate_at[other] >= self._every \
+                or self._t - self.rate_t[other] >= self.probe_every_s * self._every / self.probe_every
             if stale or self._suspect:
                 n = other
                 self._probing = other
@@ -179,7 +185,8 @@ class ThreadGovernor:
             return None
         r = steps / seconds
         prev = self.rate.get(threads)
-        self.rate[threads], self.rate_at[threads] = r, self._i
+        self.rate[threads], self.rate_at[threads], self.rate_t[threads] = r, self._i, self._t
+        self._t += seconds
         if probe is not None:
             cur = self.rate.get(self.n)
             if cur is not None and r > self.gain * cur:

@@ -387,6 +387,28 @@ def test_thread_governor_runs_one_thread_while_that_is_faster():
         numba.set_num_threads(n0)
 
 
+def test_the_governor_probes_back_within_minutes_when_chunks_are_long():
+    """A large bed's chunk lasts a minute: after a passing load moved the run to one thread, the
+    probe of two threads comes after ``probe_every_s`` of measured chunks, not 50 chunks (an
+    hour); a losing probe doubles that interval, up to 8x."""
+    from dem.jit import ThreadGovernor
+    n0 = numba.get_num_threads()
+    try:
+        g = ThreadGovernor(2, probe_every=50, probe_every_s=300.0)
+        used = []
+        for i in range(40):
+            n = g.choose()
+            used.append(n)
+            rate = {2: 5.0, 1: 30.0}[n] if 2 <= i < 6 else {2: 45.0, 1: 27.0}[n]  # busy for a few chunks
+            g.record(n, 2000, 2000 / rate)
+        first_back = next(i for i in range(6, 40) if used[i] == 2)
+        assert used[1] == 1 and 1 in used[2:6]            # the first probe; the load moves it to one thread
+        assert first_back <= 6 + 300 / (2000 / 27) + 1   # back within about 300 s of one-thread chunks
+        assert used[-10:].count(2) == 10 and g.describe()["switches"] >= 2
+    finally:
+        numba.set_num_threads(n0)
+
+
 def test_a_governed_bed_is_the_same_bed():
     """The bed's growth and settling run chunk by chunk on the thread count a governor picks;
     the kernels give the same bits on any count, so the governed bed is the ungoverned one."""
