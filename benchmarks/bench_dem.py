@@ -43,6 +43,7 @@ import numpy as np
 
 def _scene_arrays(s):
     from dem import engine
+    from dem.fibres import fibre_step
     v = s.engine_views()
     disp2 = np.zeros(s.n_spheres)
     nw = max(1, len(s.wall_names))
@@ -50,16 +51,28 @@ def _scene_arrays(s):
                              np.zeros_like(v.walls.xv))
     ncontact = [0]
     rolling, plain = engine.law_flags(v.mprop)
-    no_fib = v.fibres  # the scene has no tufts: its empty fibre slots
+    fb = v.fibres  # without tufts: the empty fibre slots
+    has_fib = s.fibres is not None
 
     def pairs():
         ncontact[0] = engine.phase_pairs(v.ctl.dt, v.spheres, v.mprop, plain, v.pairs, v.walls)
+
+    def fibres():
+        # the tufts' sub-steps as dem.engine.advance calls them (its _fibre_substeps), the lists'
+        # budgets at 0.9 of the skin (mostly valid, as within a real step)
+        sp, w, budget = v.spheres, v.walls, 0.9 * v.ctl.skin
+        (fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, _, _, fx_build, fs_extra,
+         fs_extra_ids) = fb.slots
+        fibre_step(v.ctl.dt, int(fb.par[2]), v.ctl.gravity * fb.par[5], fb.par[3], fb.arrays, int(fb.par[0]),
+                   fb.par[1], sp.pos, sp.vel, sp.angvel, sp.radius, sp.mass, sp.mat, v.mprop, fs_seg, fs_sph, fs_fs,
+                   fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, fs_extra, fs_extra_ids, w.xv, w.vv,
+                   w.tris, w.twall, w.mat, w.w, fb.wall, fb.tufts, fx_build, budget, budget)
 
     dmax2 = [0.0]
 
     def spheres():
         dmax2[0] = engine.phase_spheres(v.ctl, v.spheres, v.mprop, v.walls, v.pairs, v.slots, rolling, True, disp2,
-                                        no_fib.slots, False)
+                                        fb.slots, has_fib)
 
     def walls():
         engine.phase_walls(0, v.walls, v.slots, rec, False)
@@ -67,8 +80,8 @@ def _scene_arrays(s):
     def check():
         engine.lists_stale(dmax2[0], disp2, v.walls.xv, v.walls.xv_build, v.walls.vv, v.ctl.dt, v.ctl.skin)
 
-    return {"contacts + wall vertices": pairs, "wall contacts + integration": spheres, "wall totals": walls,
-            "list check": check}
+    return {"contacts + wall vertices": pairs, **({"fibre sub-steps": fibres} if has_fib else {}),
+            "wall contacts + integration": spheres, "wall totals": walls, "list check": check}
 
 
 def measure(s, steps: int) -> dict:
@@ -289,7 +302,7 @@ def main(argv=None):
     ap.add_argument("--scene", choices=["thesis", "large", "both", "case"], default="both",
                     help="case: a case's run from a checkpoint taken --warm-steps into its motion (--case, --state)")
     ap.add_argument("--case", default="infill-rotation-fine",
-                    help="--scene case: the case (a folder of cases/ or a case path; no grass: benchmarks/bench_grass.py)")
+                    help="--scene case: the case (a folder of cases/ or a case path; with grass, its fibre sub-steps are a phase)")
     ap.add_argument("--state", help="--scene case: the checkpoint to time from, made when missing (default: "
                                     "<tmp>/studsim_bench_<case>_<warm-steps>.npz)")
     ap.add_argument("--warm-steps", type=int, default=130_000,
@@ -337,8 +350,6 @@ def main(argv=None):
             make_state(a.case, ["record.field_interval_s=0", f"solver.threads={numba.get_num_threads()}"],
                        a.warm_steps, state)
         sc = load_scene(state)
-        if sc.fibres is not None:
-            raise SystemExit(f"--case {a.case}: a case with grass; time it with benchmarks/bench_grass.py")
         numba.set_num_threads(out["threads"])
         with competitors(a.competitor):
             out["case"] = measure(sc, a.steps or 2000)

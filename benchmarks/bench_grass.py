@@ -52,54 +52,20 @@ def state_run(tmp: Path, state: Path, sets: list[str], warm: int, case: Path = C
     return out
 
 
-def phase_times(state: Path, steps: int = 1000, reps: int = 20, threads: int = 1) -> dict:
-    """Milliseconds a step of the checkpoint ``state`` spends in each part: the whole step
-    (``Scene.run`` over ``steps``, the list rebuilds counted apart), then one step split into
-    the fibre sub-steps (budgets 0.9 of the skin: the lists mostly valid, as within a real
-    step), the sphere pair phase and the sphere phase, called in step order for ``reps`` steps
-    after a rebuild (repeating one phase alone would apply the same forces again and again)."""
+def phase_times(state: Path, steps: int = 1000, threads: int = 1) -> dict:
+    """Milliseconds a step of the checkpoint ``state`` spends in each part: the whole step over
+    ``steps`` with the list rebuilds apart, and one step split into its phases, the fibre
+    sub-steps among them, called in step order (``bench_dem.measure``); with the scene's list
+    sizes."""
     import numba
+    from bench_dem import measure
     from case_state import load_scene
-    from dem import engine
-    from dem.fibres import fibre_step
     scene = load_scene(state)
     numba.set_num_threads(threads)
-    scene.run(50)  # the kernels loaded, the lists built
-    r0, tr0 = scene.n_rebuilds, scene.rebuild_time_s
-    t0 = time.perf_counter()
-    scene.run(steps)
-    out = {"step_ms": (time.perf_counter() - t0) / steps * 1e3, "rebuilds": scene.n_rebuilds - r0,
-           "rebuild_ms_per_step": (scene.rebuild_time_s - tr0) / steps * 1e3}
-    scene.rebuild_lists()
-    v = scene.engine_views()
-    sp, w, fb = v.spheres, v.walls, v.fibres
-    rolling, plain = engine.law_flags(v.mprop)
-    budget = 0.9 * scene.skin
-    disp2 = np.zeros(len(sp.pos))
-    fmat, frad, fsub, fdamp = int(fb.par[0]), fb.par[1], int(fb.par[2]), fb.par[3]
-    fgrav = v.ctl.gravity * fb.par[5]
-    (fs_seg, fs_sph, fs_fs, fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, _, _, fx_build, fs_extra,
-     fs_extra_ids) = fb.slots
-    parts = {  # in step order; the fibre sub-steps as dem.engine.advance calls them (its _fibre_substeps)
-        "phase_pairs_ms": lambda: engine.phase_pairs(v.ctl.dt, sp, v.mprop, plain, v.pairs, w),
-        "fibre_substeps_ms": lambda: fibre_step(v.ctl.dt, fsub, fgrav, fdamp, fb.arrays, fmat, frad, sp.pos, sp.vel,
-                                                sp.angvel, sp.radius, sp.mass, sp.mat, v.mprop, fs_seg, fs_sph, fs_fs,
-                                                fs_mr, fs_n, fs_on, fs_valid, fs_f, fs_t, fs_tuft_start, fs_extra,
-                                                fs_extra_ids, w.xv, w.vv, w.tris, w.twall, w.mat, w.w, fb.wall,
-                                                fb.tufts, fx_build, budget, budget),
-        "phase_spheres_ms": lambda: engine.phase_spheres(v.ctl, sp, v.mprop, w, v.pairs, v.slots, rolling, False,
-                                                         disp2, fb.slots, scene.fibres is not None)}
-    acc = dict.fromkeys(parts, 0.0)
-    for _ in range(reps):
-        for k, f in parts.items():
-            t0 = time.perf_counter()
-            f()
-            acc[k] += time.perf_counter() - t0
-    out.update({k: t / reps * 1e3 for k, t in acc.items()})
+    m = measure(scene, steps)
     lists = scene.contact_lists()
-    out.update(spheres=scene.n_spheres, substeps=scene.fibre_substeps, fibre_slots=len(lists["fibre_slots"]["seg"]),
-               node_wall_candidates=len(lists["fibre_wall"][1]), threads=threads)
-    return out
+    return {**m, "substeps": scene.fibre_substeps, "fibre_slots": len(lists["fibre_slots"]["seg"]),
+            "node_wall_candidates": len(lists["fibre_wall"][1]), "threads": threads}
 
 
 def main(argv=None) -> int:
@@ -116,7 +82,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="also write the figures to this file")
     ap.add_argument("--phases", action="store_true",
                     help="instead of the rounds: the milliseconds a step of the state spends in each part "
-                         "(the fibre sub-steps, the sphere phases, the list rebuilds), each timed alone")
+                         "(the fibre sub-steps, the sphere phases, the list rebuilds), called in step order")
     a = ap.parse_args(argv)
     import studsim
     sets = [x.format(mass_scaling=a.mass_scaling) for x in CASE_SETS[a.case]]
@@ -128,10 +94,10 @@ def main(argv=None) -> int:
         ph = phase_times(state)
         print(f"{ph['spheres']} spheres, {ph['substeps']} fibre sub-steps a step, {ph['fibre_slots']} sphere-segment "
               f"slots, {ph['node_wall_candidates']} node-wall candidates, {ph['threads']} thread(s):")
-        print(f"  whole step {ph['step_ms']:.2f} ms ({ph['rebuilds']} rebuilds in the steps: "
-              f"{ph['rebuild_ms_per_step']:.2f} ms a step)")
-        for k in ("fibre_substeps_ms", "phase_pairs_ms", "phase_spheres_ms"):
-            print(f"  {k[:-3]:<16} {ph[k]:.2f} ms")
+        print(f"  whole step {ph['ms_per_step']:.2f} ms ({ph['rebuilds']} rebuilds in the steps: "
+              f"{ph['phase_ms']['list rebuilds (amortised)']:.2f} ms a step)")
+        for k, ms in ph["phase_ms"].items():
+            print(f"  {k:<32} {ms:.2f} ms")
         if a.json:
             Path(a.json).write_text(json.dumps({"phases": ph, "sets": sets}, indent=1))
         return 0

@@ -39,5 +39,5 @@ def test_a_grass_state_resumes_as_a_run_and_splits_its_step(tmp_path):
     # the copied checkpoint is a run's staging folder (its marker): a resume takes it
     studsim.run(str(out.parent / "run.partial" / "config.resolved.toml"), out=out, resume=True, progress=False,
                 stop_after_steps=20)
-    ph = bench_grass.phase_times(state, steps=20, reps=2)
-    assert ph["substeps"] >= 1 and ph["step_ms"] > 0 and ph["fibre_substeps_ms"] > 0
+    ph = bench_grass.phase_times(state, steps=20)
+    assert ph["substeps"] >= 1 and ph["ms_per_step"] > 0 and ph["phase_ms"]["fibre sub-steps"] > 0

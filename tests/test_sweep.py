@@ -403,9 +403,17 @@ def test_the_bar_shows_the_running_runs_own_progress(tmp_path, monkeypatch):
         def close(self):
             pass
 
+    read = []
+
+    def progress_of(folder):  # what the run's progress file says (a smoke run is over before a tick sees it)
+        read.append(Path(folder))
+        return {"phase": "rotate", "steps_done": 300, "steps_total": 1000, "steps_per_s": 10.0}
+
     monkeypatch.setattr(sweep_mod, "Progress", Bar)
     monkeypatch.setattr(sweep_mod, "TICK_S", 0.05)
+    monkeypatch.setattr(sweep_mod, "read_progress", progress_of)
     f = _write_sweep(tmp_path / "s", shapes=("round",), seeds=(1,))
     run_sweep(f, workers=1, progress=True, log=lambda *a: None)
-    assert said[0].startswith("done 0, running 1 (shape=round__seed1 ") and said[-1] == "done 1, running 0, failed 0"
-    assert any("shape=round__seed1 lower " in t or "shape=round__seed1 rotate " in t for t in said), said[-5:]
+    assert said[0] == "done 0, running 1 (shape=round__seed1 rotate 30 %, about 1 min left), failed 0"
+    assert said[-1] == "done 1, running 0, failed 0"
+    assert read and all(r.name == "shape=round__seed1.partial" for r in read)  # the run's staging folder

@@ -114,9 +114,3 @@ class CompileWatch:
                 return
             if bar is not None:
                 bar.status(self.text())
-
-    def __enter__(self):
-        return self.start()
-
-    def __exit__(self, *exc):
-        self.stop()

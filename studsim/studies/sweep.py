@@ -79,6 +79,7 @@ from ..config import load_case, read_toml, toml_value
 from ..errors import UserError, stop_in_chain
 from ..io.outputs import atomic_write_json, atomic_write_text
 from ..io.progress import Progress, describe_progress, read_progress
+from ..io.rundir import staging_of
 from .rows import mean_std, metric_key
 
 #: a sweep file's ``analysis`` -> the module that analyses its runs (None: the generic table).
@@ -308,7 +309,6 @@ def _can_resume(out: Path, cfg: dict) -> bool:
     """Whether the run into ``out`` left a checkpoint (``<out>.partial/``) written with this
     very configuration."""
     from ..config import to_toml
-    from ..io.rundir import staging_of
     staging = staging_of(out)
     try:
         return (staging / "checkpoint.npz").is_file() and \
@@ -616,7 +616,6 @@ def _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress
     ran = []
     bar = Progress(len(todo), progress, unit="run", smoothing=0.0)
     stop_tick = threading.Event()
-    failed = 0
     try:
         # in the order of ``todo``: no more tasks in flight than the cluster has threads, the
         # next one submitted as one finishes (Dask's priorities alone let a later task start
@@ -637,14 +636,12 @@ def _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress
             r = queue.pop(0)
             f = client.submit(run_one, r, str(out / "runs" / r["run_id"]), tpr, key=f"run-{r['run_id']}", pure=False)
             futs[f] = r
-            running[r["run_id"]] = out / "runs" / f"{r['run_id']}.partial"
+            running[r["run_id"]] = staging_of(out / "runs" / r["run_id"])
             return f
 
         pending = as_completed([submit() for _ in range(min(nthreads, len(queue)))])
         status()
-        ticker = threading.Thread(target=_tick, args=(status, stop_tick), daemon=True)
-        ticker.start()
-        done = 0
+        threading.Thread(target=_tick, args=(status, stop_tick), daemon=True).start()
         for fut in pending:
             r = futs[fut]
             running.pop(r["run_id"], None)
@@ -658,9 +655,8 @@ def _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress
             ran.append(r["run_id"])
             if row["status"] == "done" and sw["archive"] is not None:
                 archive_run(out / "runs" / r["run_id"], sw["archive"] / r["run_id"])
-            done += 1
-            failed += row["status"] == "failed"
-            counts.update(done=done, failed=failed)
+            counts["done"] += 1
+            counts["failed"] += row["status"] == "failed"
             write_tables(sw, out, rows)
             status()
             bar.update(1)
