@@ -50,12 +50,13 @@ def _scene_arrays(s):
     rec = engine.StepRecords(np.zeros((1, nw, 3)), np.zeros((1, nw, 3)), np.zeros((1, 2), np.int64),
                              np.zeros_like(v.walls.xv))
     ncontact = [0]
-    rolling, plain = engine.law_flags(v.mprop)
+    rolling, _ = engine.law_flags(v.mprop)
+    general = engine.pair_law(v.mprop)
     fb = v.fibres  # without tufts: the empty fibre slots
     has_fib = s.fibres is not None
 
     def pairs():
-        ncontact[0] = engine.phase_pairs(v.ctl.dt, v.spheres, v.mprop, plain, v.pairs, v.walls)
+        ncontact[0] = engine.phase_pairs(v.ctl.dt, v.spheres, v.mprop, general, v.pairs, v.walls)
 
     def fibres():
         # the tufts' sub-steps as dem.engine.advance calls them (its _fibre_substeps), the lists'

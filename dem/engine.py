@@ -603,12 +603,14 @@ def wall_contacts(i, dt, pos, vel, angvel, radius, mass, mat, mprop,
 
 
 @kernel(parallel=True)
-def phase_pairs(dt, sph, mprop, plain, pairs, walls):
+def phase_pairs(dt, sph, mprop, general, pairs, walls):
     """Parallel region 1: every sphere pair's contact (one row per pair, no scatter), in
     blocks of LANES pairs of the half list, vectorised (:func:`_plain_pairs`) when
-    ``plain`` (no material with a dashpot or rolling friction), else pair by pair
+    ``general`` is None (no material with a dashpot or rolling friction), else pair by pair
     (:func:`_pair_force`); and the placement of every wall vertex at the walls' current
-    pose.  Returns the number of sphere pairs in contact (an integer sum: the same in any
+    pose.  ``general`` is None or True (:func:`pair_law`), not a flag: Numba prunes the
+    branch of the law not used before typing it, so that a scene compiles one law only
+    (a plain scene has no use for the general law's code).  Returns the number of sphere pairs in contact (an integer sum: the same in any
     order)."""
     pos, vel, angvel, radius, mass, mat = sph.pos, sph.vel, sph.angvel, sph.radius, sph.mass, sph.mat
     pair_i, pair_j, pair_mr, pair_on, pc = pairs.i, pairs.j, pairs.mr, pairs.on, pairs.c
@@ -634,7 +636,7 @@ def phase_pairs(dt, sph, mprop, plain, pairs, walls):
         if is_pairs:
             k0 = b * LANES
             k1 = min(npair, k0 + LANES)
-            if plain:
+            if general is None:
                 c = _plain_pairs(k0, k1, dt, pos, vel, angvel, radius, mat, mprop, pair_i, pair_j, pair_mr,
                                  pair_on, pc)
             else:
@@ -917,8 +919,14 @@ def law_flags(mprop):
     return rolling, plain
 
 
+def pair_law(mprop):
+    """The ``general`` argument of :func:`phase_pairs` and :func:`advance` for the material
+    table ``mprop``: None when every material is plain (:func:`law_flags`), else True."""
+    return None if law_flags(mprop)[1] else True
+
+
 @kernel
-def advance(n_steps, ctl, sph, mprop, walls, pairs, slots, rec, fib_slots, fib):
+def advance(n_steps, ctl, sph, mprop, walls, pairs, slots, rec, fib_slots, fib, general):
     """Run up to ``n_steps`` steps; returns (steps done, lists stale): fewer steps when the
     lists need a rebuild, and ``stale`` true when they do (checked after every step).
 
@@ -931,7 +939,8 @@ def advance(n_steps, ctl, sph, mprop, walls, pairs, slots, rec, fib_slots, fib):
     fibre step (a third of the engine's compilation).  Each step, after the pair forces, the
     tufts advance over dt in sub-steps against the spheres (moving at their velocity), and
     each sphere gets the sub-step average of its fibre forces; the fibre nodes' wall
-    contacts are added to the wall records."""
+    contacts are added to the wall records.  ``general`` is :func:`pair_law` of ``mprop``
+    (None: the plain pair law only, compiled without the general one)."""
     dt, gravity, skin, accumulate_vertex = ctl.dt, ctl.gravity, ctl.skin, ctl.accumulate_vertex
     pos, vel, angvel, radius, mass, mat = sph.pos, sph.vel, sph.angvel, sph.radius, sph.mass, sph.mat
     xv, vv, xv_build, tris, twall, wall_mat = walls.xv, walls.vv, walls.xv_build, walls.tris, walls.twall, walls.mat
@@ -940,13 +949,16 @@ def advance(n_steps, ctl, sph, mprop, walls, pairs, slots, rec, fib_slots, fib):
     done = 0
     stale = False
     rolling, plain = law_flags(mprop)
+    if general is None and not plain:
+        raise ValueError("advance: general=None (the plain pair law) for materials with a dashpot or rolling "
+                         "friction; pass pair_law(mprop)")
     # False, but not the literal: typed bool either way, so that phase_spheres is compiled
     # once for scenes with and without tufts (a grass case builds its bed without them)
     has_fib = n_steps < 0
     if fib is not None:
         has_fib = fib.arrays[0].shape[0] > 0
     for step in range(n_steps):
-        ncontact = phase_pairs(dt, sph, mprop, plain, pairs, walls)
+        ncontact = phase_pairs(dt, sph, mprop, general, pairs, walls)
         if fib is not None:
             if has_fib:
                 # the lists stay valid for a node while it has moved less than these since they

@@ -35,16 +35,19 @@ def region_box_mesh(lo, hi) -> SurfaceMesh:
 
 
 def random_positions(lo, hi, radius, n: int, seed: int, max_tries: int = 200, inner=None,
-                     zone_radius_m: float = 0.0) -> np.ndarray:
+                     zone_radius_m: float = 0.0, zone_travel_xy_m=(0.0, 0.0)) -> np.ndarray:
     """``n`` non-overlapping centres of spheres of ``radius`` (a number, or one radius per
     sphere, placed in that order: largest first packs best) inside [lo, hi] (RSA), reproducible
     from ``seed``.  With ``inner`` (a
     mask per sphere) and ``zone_radius_m``: the centres of the inner spheres lie within
-    ``zone_radius_m`` of the z axis, the others' outside it (a graded bed's zones).
+    ``zone_radius_m`` of the z axis (of the segment from it to ``zone_travel_xy_m`` [m]: a
+    push's path, :func:`path_distance`), the others' outside it (a graded bed's zones).
     Raises ValueError if the region cannot take them."""
     rng = np.random.default_rng(seed)
     zoned = inner is not None
     R2 = zone_radius_m * zone_radius_m
+    tx, ty = float(zone_travel_xy_m[0]), float(zone_travel_xy_m[1])
+    T2 = tx * tx + ty * ty
     radii = np.broadcast_to(np.asarray(radius, float), (n,))
     rmax = float(radii.max()) if n else 0.0
     lo = np.asarray(lo, float)
@@ -64,11 +67,17 @@ def random_positions(lo, hi, radius, n: int, seed: int, max_tries: int = 200, in
         zin = bool(inner[k]) if zoned else False
         if r != r_at or zin != z_at:  # the bounds of this radius's centres (once for equal spheres)
             lo_k, hi_k, r_at, z_at = lo + r, hi - r, r, zin
-            if zin:  # the inner zone's bounding square
-                lo_k = np.array([max(lo_k[0], -zone_radius_m), max(lo_k[1], -zone_radius_m), lo_k[2]])
-                hi_k = np.array([min(hi_k[0], zone_radius_m), min(hi_k[1], zone_radius_m), hi_k[2]])
+            if zin:  # the inner zone's bounding box
+                lo_k = np.array([max(lo_k[0], min(0.0, tx) - zone_radius_m),
+                                 max(lo_k[1], min(0.0, ty) - zone_radius_m), lo_k[2]])
+                hi_k = np.array([min(hi_k[0], max(0.0, tx) + zone_radius_m),
+                                 min(hi_k[1], max(0.0, ty) + zone_radius_m), hi_k[2]])
         c = lo_k + rng.random(3) * (hi_k - lo_k)
-        if zoned and (c[0] * c[0] + c[1] * c[1] < R2) != zin:
+        if zoned:
+            # the nearest point of the path (the origin for a rotation: the same test as before)
+            f = min(1.0, max(0.0, (c[0] * tx + c[1] * ty) / T2)) if T2 > 0.0 else 0.0
+            ex, ey = c[0] - f * tx, c[1] - f * ty
+        if zoned and (ex * ex + ey * ey < R2) != zin:
             tries += 1
             if tries > max_tries * 50:
                 raise ValueError(f"could only place {k} of {n} spheres in the region")
@@ -185,25 +194,54 @@ def _grow(lo, hi, pts, radius, s0: float, r_min: float, material: FrictMat, stag
     return sc
 
 
+def path_distance(x, y, travel_xy=(0.0, 0.0)):
+    """Horizontal distance [m] of the points (``x``, ``y``) [m] from the studs' axis over its
+    path: the segment from the origin to ``travel_xy`` (a push's travel; (0, 0) for a
+    rotation, whose axis stays on the z axis).  Returns (distance, foot x, foot y): the
+    foot is the path's point nearest to each."""
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    tx, ty = float(travel_xy[0]), float(travel_xy[1])
+    L2 = tx * tx + ty * ty
+    t = np.clip((x * tx + y * ty) / L2, 0.0, 1.0) if L2 > 0.0 else np.zeros_like(x)
+    fx, fy = t * tx, t * ty
+    return np.hypot(x - fx, y - fy), fx, fy
+
+
 @dataclass(frozen=True)
 class Zones:
-    """A graded bed's zones: the grains whose centres lie within ``radius_m`` [m] of the z
-    axis (the studs' rotation axis) are the bed's own grains, those farther out are ``outer``
-    (the same curve coarser, :meth:`dem.grains.GrainSizes.scaled`)."""
+    """A graded bed's zones: the grains whose centres lie within ``radius_m`` [m] of the
+    studs' axis over its path are the bed's own grains, those farther out are ``outer``
+    (the same curve coarser, :meth:`dem.grains.GrainSizes.scaled`).  The path: the z axis
+    for a rotation; for a push the segment from the z axis to ``travel_xy_m`` [m] (the
+    push's travel), so that the zone is a horizontal stadium round the ground the studs
+    cross, not a disk wide enough to hold it."""
 
     radius_m: float
     outer: GrainSizes
+    travel_xy_m: tuple = (0.0, 0.0)
+
+    def area_m2(self) -> float:
+        """The zone's horizontal area [m^2] (a disk, or a stadium along the travel)."""
+        return math.pi * self.radius_m ** 2 + 2.0 * self.radius_m * math.hypot(*self.travel_xy_m)
+
+    def bounds_xy_m(self) -> tuple:
+        """(x min, x max, y min, y max) [m] of the zone."""
+        tx, ty = self.travel_xy_m
+        R = self.radius_m
+        return min(0.0, tx) - R, max(0.0, tx) + R, min(0.0, ty) - R, max(0.0, ty) + R
 
 
 #: the random stream of a graded bed's outer grains' radii (the inner ones keep the seed's own)
 OUTER_STREAM = 0x5134
 
 
-def project_into_zones(pos, inner, zone_radius_m: float, margin_m) -> int:
-    """Move each centre that lies on the wrong side of the zone's cylinder back across it, to
-    ``margin_m`` (per sphere) inside its own side (radially, height kept); returns how many
-    moved.  ``inner``: the mask of the spheres that belong inside."""
-    rho = np.hypot(pos[:, 0], pos[:, 1])
+def project_into_zones(pos, inner, zone_radius_m: float, margin_m, travel_xy_m=(0.0, 0.0)) -> int:
+    """Move each centre that lies on the wrong side of the zone's boundary (the points at
+    ``zone_radius_m`` from the path, :func:`path_distance`) back across it, to ``margin_m``
+    (per sphere) inside its own side (away from or towards the path's nearest point, height
+    kept); returns how many moved.  ``inner``: the mask of the spheres that belong inside."""
+    rho, fx, fy = path_distance(pos[:, 0], pos[:, 1], travel_xy_m)
     out_in = inner & (rho > zone_radius_m - margin_m)
     in_out = ~inner & (rho < zone_radius_m + margin_m)
     for sel, target in ((out_in, zone_radius_m - margin_m), (in_out, zone_radius_m + margin_m)):
@@ -212,11 +250,13 @@ def project_into_zones(pos, inner, zone_radius_m: float, margin_m) -> int:
         t = np.broadcast_to(target, rho.shape)[sel]
         r = np.maximum(rho[sel], 1e-12)
         f = t / r
-        pos[sel, 0] *= f
-        pos[sel, 1] *= f
-        centre = rho[sel] < 1e-12  # a centre on the axis: any direction
+        pos[sel, 0] = fx[sel] + (pos[sel, 0] - fx[sel]) * f
+        pos[sel, 1] = fy[sel] + (pos[sel, 1] - fy[sel]) * f
+        centre = rho[sel] < 1e-12  # a centre on the path: any direction
         if centre.any():
-            pos[np.nonzero(sel)[0][centre], 0] = t[centre]
+            k = np.nonzero(sel)[0][centre]
+            pos[k, 0] = fx[k] + t[centre]
+            pos[k, 1] = fy[k]
     return int(out_in.sum() + in_out.sum())
 
 
@@ -240,21 +280,24 @@ def grow_pack_zoned(lo, hi, grains: GrainSizes, zones: Zones, fraction: float, s
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
     vol = float(np.prod(hi - lo))
-    R = zones.radius_m
-    v_in = math.pi * R ** 2 * float(hi[2] - lo[2])
+    R, T = zones.radius_m, zones.travel_xy_m
+    x0, x1, y0, y1 = zones.bounds_xy_m()
+    if x0 < lo[0] or x1 > hi[0] or y0 < lo[1] or y1 > hi[1]:
+        raise ValueError("the fine zone does not fit in the packing's region")
+    v_in = zones.area_m2() * float(hi[2] - lo[2])
     n_in, n_out = grains.count_for(v_in, fraction), zones.outer.count_for(vol - v_in, fraction)
     n = n_in + n_out
     radius = np.concatenate([zones.outer.sample_radii(n_out, seed, stream=OUTER_STREAM),
                              grains.sample_radii(n_in, seed)])
     inner = np.arange(n) >= n_out
     s0 = 0.5
-    pts = random_positions(lo, hi, s0 * radius, n, seed, inner=inner, zone_radius_m=R)
+    pts = random_positions(lo, hi, s0 * radius, n, seed, inner=inner, zone_radius_m=R, zone_travel_xy_m=T)
     # most grains are the inner ones: their neighbours near in the arrays (Morton order)
     order = spatial_order(pts, 2.0 * grains.r_max)
     pts, radius, inner = pts[order], radius[order], inner[order]
 
     def into_zones(sc, s):
-        if project_into_zones(sc.pos, inner, R, 0.1 * s * radius):
+        if project_into_zones(sc.pos, inner, R, 0.1 * s * radius, T):
             sc.invalidate_lists()
     sc = _grow(lo, hi, pts, radius, s0, grains.r_min, material, stages, steps_per_stage, progress, governor,
                before_stage=into_zones)

@@ -687,7 +687,7 @@ class Scene:
             k, stale = engine.advance(min(n_steps - done, chunk_steps), v.ctl, v.spheres, v.mprop, v.walls, v.pairs,
                                       v.slots, engine.StepRecords(rec_f[done:], rec_t[done:], rec_c[done:],
                                                                   self.vertex_force_sum), v.fibres.slots,
-                                      v.fibres if self.fibres is not None else None)
+                                      v.fibres if self.fibres is not None else None, engine.pair_law(v.mprop))
             done += k
             self.step_count += k
             # the kernel stops when the lists are stale (it says so), or at a chunk's end
@@ -708,7 +708,8 @@ class Scene:
         b, i = typeof(True), typeof(0)
         rec = engine.StepRecords(rec_f, rec_t, rec_c, self.vertex_force_sum)
         disp2 = np.zeros(len(self.pos))
-        return {"phase_pairs": (typeof(v.ctl.dt), typeof(v.spheres), typeof(v.mprop), b, typeof(v.pairs),
+        return {"phase_pairs": (typeof(v.ctl.dt), typeof(v.spheres), typeof(v.mprop),
+                                typeof(engine.pair_law(v.mprop)), typeof(v.pairs),
                                 typeof(v.walls)),
                 "phase_spheres": (typeof(v.ctl), typeof(v.spheres), typeof(v.mprop), typeof(v.walls),
                                   typeof(v.pairs), typeof(v.slots), b, b, typeof(disp2), typeof(v.fibres.slots), b),

@@ -8,7 +8,7 @@ the same key continues from it exactly as it would have from its own settling (t
 checkpoints' restore: the same numbers to the bit; ``tests/test_grains.py``).
 
 The key: every config key except those that act only after the bed is settled (the
-protocol, studs, recording, coupling, FEM, the funnel test, and the solver's threads,
+protocol, save a push's travel for a graded bed's zone, studs, recording, coupling, FEM, the funnel test, and the solver's threads,
 chunking and limits), the content of a packing file, the scene-state format, and a digest
 of the source of the code that builds and settles the bed (``dem/``,
 ``studsim/scene_build.py``, ``studsim/specs.py``, ``geometry/builders.py``), so a change of
@@ -22,6 +22,8 @@ a damaged or changed file (a sphere moved by hand) is rebuilt, with a warning.
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import functools
 import hashlib
 import json
@@ -68,6 +70,10 @@ def key(cfg, case_dir: Path | None = None) -> str:
     from dem.scene import STATE_FORMAT
     keep = {k: v for k, v in cfg.items() if k not in AFTER_BED_SECTIONS}
     keep["solver"] = {k: v for k, v in cfg["solver"].items() if k not in AFTER_BED_SOLVER}
+    if cfg["bed"]["fine_zone_radius_m"] > 0:
+        # a push's graded bed follows the push's path (studsim.specs.zones): a protocol key that shapes the bed
+        from .specs import zone_travel_xy_m
+        keep["fine_zone_travel_xy_m"] = list(zone_travel_xy_m(cfg))
     h = hashlib.sha256(json.dumps(keep, sort_keys=True, default=str).encode())
     if cfg["bed"]["packing"] == "file":
         p = Path(cfg["bed"]["packing_file"])
@@ -77,6 +83,32 @@ def key(cfg, case_dir: Path | None = None) -> str:
     return h.hexdigest()[:32]
 
 
+@contextlib.contextmanager
+def _building(path: Path):
+    """Hold ``<bed>.building`` with an exclusive ``flock`` while the bed is looked up and
+    built: two runs of one sweep that need the same bed at once (two shapes on one seed)
+    build it once, the second waiting for the first and loading its file.  The kernel
+    releases the lock when its holder ends, killed or not, so a dead builder never blocks
+    anyone; the file is left in place (an unlinked lock file would let a waiter and a
+    newcomer hold two locks).  Where the folder cannot hold it (read-only), no lock."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path.with_suffix(".building"), os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+    except OSError:
+        yield
+        return
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            logger.info(f"waiting for another run building the same bed ({path.name}): it is loaded from the cache "
+                        "after")
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
 def load_or_build(cfg, build, base_scene, case_dir: Path | None = None):
     """``build()`` -> (scene, top, settle steps, packing fraction), through the cache:
     returns that and whether it came from the cache."""
@@ -84,6 +116,11 @@ def load_or_build(cfg, build, base_scene, case_dir: Path | None = None):
         return (*build(), False)
     k = key(cfg, case_dir)
     path = folder() / f"bed-{k}.npz"
+    with _building(path):
+        return _load_or_build(k, path, cfg, build, base_scene)
+
+
+def _load_or_build(k, path, cfg, build, base_scene):
     if path.is_file():
         try:
             with np.load(path, allow_pickle=False) as z:

@@ -72,7 +72,7 @@ def expected_spheres(cfg, packing_radii=None) -> float:
     with np.errstate(all="ignore"):
         if zn is None:
             return float(f * vol / _grain_volume(gs))
-        v_in = math.pi * zn.radius_m ** 2 * h  # the graded bed's fine zone, the rest its outer grains
+        v_in = zn.area_m2() * h  # the graded bed's fine zone, the rest its outer grains
         return float(f * v_in / _grain_volume(gs) + f * (vol - v_in) / _grain_volume(zn.outer))
 
 
@@ -95,12 +95,12 @@ def expected_kept_spheres(cfg) -> float:
         L, H = b["box_inside_m"], b["level_top_m"]
         if zn is None:
             return LEVELLED_FRACTION * L * L * H / _grain_volume(gs)
-        disc = math.pi * zn.radius_m ** 2
+        disc = zn.area_m2()
         return LEVELLED_FRACTION * H * (disc / _grain_volume(gs) + max(L * L - disc, 0.0) / _grain_volume(zn.outer))
     if zn is not None:  # each zone at the fraction of its own grains, less the shell a cut leaves empty
         L, H, f = b["box_inside_m"], b["fill_height_m"], b["packing_fraction"]
         ri, ro = gs.r_max, zn.outer.r_max
-        disc = math.pi * zn.radius_m ** 2
+        disc = zn.area_m2()
         return (f * disc * max(H - 2 * ri, 0.0) / _grain_volume(gs)
                 + f * max(max(L - 2 * ro, 0.0) ** 2 - disc, 0.0) * max(H - 2 * ro, 0.0) / _grain_volume(zn.outer))
     r, L, H, f = gs.r_max, b["box_inside_m"], b["fill_height_m"], b["packing_fraction"]
@@ -282,8 +282,9 @@ def studs_farthest_m(cfg) -> float:
 
 def check_zones(cfg, src: str):
     """A graded bed (``bed.fine_zone_radius_m``) must hold every point the studs reach in its
-    fine zone (the studs' farthest point from the rotation axis: the farthest stud axis plus
-    the design's own reach, plus the push's travel), and leave room for outer grains in the box."""
+    fine zone (the studs' farthest point from their axis: the farthest stud axis plus the
+    design's own reach; a push's zone follows the axis over the travel), and leave room for
+    outer grains in the box."""
     b, p = cfg["bed"], cfg["protocol"]
     R = b["fine_zone_radius_m"]
     if not R > 0:
@@ -296,15 +297,17 @@ def check_zones(cfg, src: str):
     if not b["outer_coarse_graining"] > 1:
         raise UserError(f"{src}: key 'bed.outer_coarse_graining' = {b['outer_coarse_graining']}: the outer zone's "
                         "grains must be coarser than the bed's (> 1)")
-    r_out = zones(cfg, src).outer.r_max
-    if R + 4 * r_out > b["box_inside_m"] / 2:
+    zn = zones(cfg, src)
+    r_out = zn.outer.r_max
+    if max(abs(x) for x in zn.bounds_xy_m()) + 4 * r_out > b["box_inside_m"] / 2:
         raise UserError(f"{key}: the fine zone leaves less than two outer grains ({4e3 * r_out:.3g} mm) to the box "
-                        f"walls (half width {b['box_inside_m'] / 2:.4g} m); a smaller zone, or no graded bed (0)")
+                        f"walls (half width {b['box_inside_m'] / 2:.4g} m"
+                        + (f", the zone following the push's travel of {p['push_travel_m'] * 1e3:.4g} mm"
+                           if p["kind"] == "push" else "")
+                        + "); a smaller zone, or no graded bed (0)")
     far = studs_farthest_m(cfg)
-    if p["kind"] == "push":
-        far += p["push_travel_m"]
     if far > R:
-        raise UserError(f"{key}: the studs reach {far * 1e3:.4g} mm from the rotation axis"
-                        + (" over the push's travel" if p["kind"] == "push" else "")
+        raise UserError(f"{key}: the studs reach {far * 1e3:.4g} mm from their axis"
+                        + (" (the zone follows it over the push's travel)" if p["kind"] == "push" else "")
                         + "; the fine zone must hold every point they reach (the studs would work in the outer "
                           "zone's coarser grains)")

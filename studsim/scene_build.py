@@ -221,12 +221,15 @@ def describe_fines(scene, cut_m: float) -> dict:
 
 
 def describe_zones(scene, cfg) -> dict:
-    """The summary's account of a graded bed (``bed.fine_zone_radius_m``): the zone, the outer
-    grains, and how many grains are where (centres within the zone's radius of the axis now)."""
+    """The summary's account of a graded bed (``bed.fine_zone_radius_m``): the zone (for a push
+    the travel it follows), the outer grains, and how many grains are where (centres within the
+    zone's radius of the studs' axis over its path, now)."""
+    from dem.packing import path_distance
     zn = zones(cfg)
     live = ~np.asarray(scene.lost, dtype=bool)
-    rho = np.hypot(scene.pos[live, 0], scene.pos[live, 1])
-    return {"fine_zone_radius_m": zn.radius_m, "outer_coarse_graining": cfg["bed"]["outer_coarse_graining"],
+    rho = path_distance(scene.pos[live, 0], scene.pos[live, 1], zn.travel_xy_m)[0]
+    return {"fine_zone_radius_m": zn.radius_m, "fine_zone_travel_xy_m": list(zn.travel_xy_m),
+            "fine_zone_area_m2": zn.area_m2(), "outer_coarse_graining": cfg["bed"]["outer_coarse_graining"],
             "outer": zn.outer.describe(), "spheres_within_zone": int((rho < zn.radius_m).sum()),
             "spheres_outside_zone": int((rho >= zn.radius_m).sum())}
 

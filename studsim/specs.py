@@ -36,13 +36,24 @@ def grains(cfg, src: str = "config") -> GrainSizes:
                         f"{b['sieve_retained']!r}: {e}") from None
 
 
+def zone_travel_xy_m(cfg) -> tuple[float, float]:
+    """The xy path [m] of the studs' axis that a graded bed's fine zone follows: a push's
+    travel along its direction, (0, 0) for a rotation (the axis stays put)."""
+    p = cfg["protocol"]
+    if p["kind"] != "push":
+        return 0.0, 0.0
+    d = PUSH_DIRECTIONS[p["push_direction"]] * p["push_travel_m"]
+    return float(d[0]), float(d[1])
+
+
 def zones(cfg, src: str = "config") -> Zones | None:
-    """A graded bed's zones (``bed.fine_zone_radius_m``, ``bed.outer_coarse_graining``), None
+    """A graded bed's zones (``bed.fine_zone_radius_m``, ``bed.outer_coarse_graining``; for a
+    push the zone follows the studs' axis over the travel: :func:`zone_travel_xy_m`), None
     for a bed of one grain set."""
     b = cfg["bed"]
     if not b["fine_zone_radius_m"] > 0:
         return None
-    return Zones(b["fine_zone_radius_m"], grains(cfg, src).scaled(b["outer_coarse_graining"]))
+    return Zones(b["fine_zone_radius_m"], grains(cfg, src).scaled(b["outer_coarse_graining"]), zone_travel_xy_m(cfg))
 
 
 def radius_bounds(cfg, src: str = "config") -> tuple[float, float]:

@@ -416,7 +416,8 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
         size = (f"of radius {gs.radius_m * 1e3:g} mm" if gs.monodisperse else
                 f"of radius {gs.r_min * 1e3:.3g}-{gs.r_max * 1e3:.3g} mm ({gs.name} x {gs.scale:g})")
         if b["fine_zone_radius_m"] > 0:
-            size += (f" within {b['fine_zone_radius_m'] * 1e3:g} mm of the studs' axis and those x "
+            size += (f" within {b['fine_zone_radius_m'] * 1e3:g} mm of the studs' axis"
+                     + (" over the push's travel" if cfg["protocol"]["kind"] == "push" else "") + " and those x "
                      f"{b['outer_coarse_graining']:g} outside (a graded bed)")
         t_bed = time.perf_counter()
         with Progress(cfg["solver"]["settle_steps_max"], progress, desc="settle") as sbar:

@@ -88,3 +88,46 @@ def test_another_beds_file_under_this_key_is_caught(cache, tmp_path, caplog):
     again = _run(tmp_path / "c")
     assert not again.summary["bed_from_cache"] and "holds another bed" in caplog.text
     assert again.summary["average_torque_Nmm"] == first.summary["average_torque_Nmm"]
+
+
+def test_two_runs_that_need_one_bed_at_once_build_it_once(cache):
+    """Two runs of one sweep asking for the same bed at the same time (two shapes on one
+    seed): the second waits on the first's build lock and loads the bed it wrote; the lock
+    file stays (a lock, not a bed), and a third run after them builds nothing."""
+    import threading
+    import time
+
+    import numpy as np
+
+    from dem.materials import FrictMat
+    from dem.scene import Scene
+    cfg = {"solver": {"bed_cache": True, "seed": 1}, "bed": {"packing": "random", "fine_zone_radius_m": 0.0}}
+
+    def base(_cfg):
+        s = Scene(gravity_m_s2=(0.0, 0.0, -9.81))
+        s.add_material(FrictMat(young_Pa=3e6, poisson=0.48, density_kg_m3=1000.0, friction_deg=38.0))
+        return s
+
+    builds = []
+
+    def build():
+        builds.append(threading.get_ident())
+        time.sleep(0.6)  # the second run asks meanwhile
+        s = base(cfg)
+        s.add_spheres(np.array([[0.0, 0.0, 0.004], [0.0075, 0.0, 0.004]]), np.full(2, 0.004), 0)
+        s.set_time_step(1e-5)
+        return s, 0.008, 7, 0.55
+
+    got = {}
+    threads = [threading.Thread(target=lambda n=n: got.__setitem__(n, bed_cache.load_or_build(cfg, build, base)))
+               for n in ("first", "second")]
+    for t in threads:
+        t.start()
+        time.sleep(0.15)
+    for t in threads:
+        t.join(timeout=30)
+    assert len(builds) == 1
+    assert got["first"][-1] is False and got["second"][-1] is True
+    assert np.array_equal(got["second"][0].pos, got["first"][0].pos) and got["second"][1:4] == (0.008, 7, 0.55)
+    assert len(list(cache.glob("bed-*.npz"))) == 1 and len(list(cache.glob("bed-*.building"))) == 1
+    assert bed_cache.load_or_build(cfg, build, base)[-1] is True and len(builds) == 1

@@ -143,15 +143,15 @@ def test_vectorised_pair_law_equals_the_pair_by_pair_law_bitwise():
     assert np.all(mprop[:, RESTITUTION] >= 1.0) and np.all(mprop[:, ROLLING] <= 0.0)
     s.vel[:] += np.random.default_rng(0).normal(0.0, 0.5, s.vel.shape)  # shear the contacts: some slide
     rows = {}
-    for plain in (True, False):
+    for general in (None, True):
         c, on, mr = P.c.copy(), P.on.copy(), P.mr.copy()
         W = v.walls
         walls = engine.Walls(W.Xref, W.u, W.du, W.vwall, W.xv.copy(), W.vv.copy(), W.xv_build, W.tris, W.twall,
                              W.mat, W.R, W.t, W.p, W.v, W.w)
         pairs = engine.Pairs(P.i, P.j, mr, on, c, P.start, P.tr_start, P.tr_pair)
-        n = engine.phase_pairs(s.dt, v.spheres, mprop, plain, pairs, walls)
-        rows[plain] = (n, c, on)
-    (na, ca, oa), (nb, cb, ob) = rows[True], rows[False]
+        n = engine.phase_pairs(s.dt, v.spheres, mprop, general, pairs, walls)
+        rows[general] = (n, c, on)
+    (na, ca, oa), (nb, cb, ob) = rows[None], rows[True]
     assert na == nb == int(oa.sum()) > 8 and len(P.j) > 2 * engine.LANES
     assert np.array_equal(ca, cb) and np.array_equal(oa, ob)
     fs = np.linalg.norm(ca[:, 0:3], axis=1)

@@ -74,7 +74,8 @@ def test_a_graded_run_says_what_its_zones_hold(tmp_path):
     (["bed.fine_zone_radius_m=0.02"], "the studs reach"),  # ring 15 mm + a round stud's 9.6 mm
     (["bed.fine_zone_radius_m=0.04"], "less than two outer grains"),
     (["bed.fine_zone_radius_m=0.03", "bed.outer_coarse_graining=1.0"], "must be coarser"),
-    (["bed.fine_zone_radius_m=0.03", "protocol.kind=\"push\"", "protocol.push_travel_m=0.01"], "over the push's travel"),
+    # a push's zone follows the studs' axis: 30 mm + 10 mm of travel leaves 10 mm, not two 4 mm grains, to the wall
+    (["bed.fine_zone_radius_m=0.03", "protocol.kind=\"push\"", "protocol.push_travel_m=0.01"], "push's travel of 10"),
 ])
 def test_a_bad_zone_is_refused_before_any_work(tmp_path, capsys, extra, says):
     from .test_cases import smoke_args
@@ -106,3 +107,58 @@ def test_surface_profile_reads_a_layer_of_spheres_and_a_step_in_it():
     h = np.array(step["mean_height_m"])
     assert np.allclose(h[e[1:] <= 0.010], 0.0215 + 2 * r / 3, atol=0.02 * r)
     assert np.allclose(h[e[:-1] >= 0.015], 0.020 + 2 * r / 3, atol=0.02 * r)
+
+
+def test_a_push_beds_fine_zone_follows_the_push():
+    """A push's graded bed: the fine grains lie within the zone's radius of the studs' axis
+    over its travel (a stadium along the push, here +y for the three-stud direction), the
+    coarse ones outside it, the fine grains' count scales with the stadium's area (not a
+    disk's), and the bed's cache key follows the push's path (a protocol key that shapes it)."""
+    from dem.packing import cut_pack_grains, path_distance
+    from studsim import bed_cache
+    from studsim.preflight import expected_spheres
+    from studsim.specs import grains, material, zones
+    push = ["protocol.kind=\"push\"", "protocol.push_direction=\"three-stud\"", "protocol.push_travel_m=0.012"]
+    sets = [s for s in GRADED if "fine_zone" not in s] + ["bed.fine_zone_radius_m=0.026", *push]
+    cfg, _ = load_case(CASE, sets)
+    zn = zones(cfg)
+    assert zn.travel_xy_m == (0.0, 0.012) and zn.area_m2() == pytest.approx(np.pi * 0.026 ** 2 + 2 * 0.026 * 0.012)
+    L, H = 0.1, 0.02
+    pts, radii, _ = cut_pack_grains((-L / 2, -L / 2, 0), (L / 2, L / 2, H), grains(cfg), 0.54, 1,
+                                    material(cfg, "infill"), zones=zn)
+    d = path_distance(pts[:, 0], pts[:, 1], zn.travel_xy_m)[0]
+    fine = radii == 0.002
+    assert not np.any(~fine & (d < 0.026 - 0.004)) and not np.any(fine & (d > 0.026 + 0.008))
+    # the stadium's far end holds fine grains a disk about the axis would not
+    assert np.any(fine & (pts[:, 1] > 0.026 + 0.004)) and not np.any(fine & (pts[:, 1] < -0.026 - 0.008))
+    disk = load_case(CASE, [s for s in sets if "push" not in s])[0]
+    n_fine, n_disk = fine.sum(), expected_spheres(disk)
+    ratio = zn.area_m2() / (np.pi * 0.026 ** 2)
+    assert expected_spheres(cfg) > n_disk
+    # the fine grains in the kept bed per unit of zone area, as the disk's prediction gives them
+    per_area = 0.54 * (H - 2 * 0.002) / (4 / 3 * np.pi * 0.002 ** 3)
+    assert n_fine == pytest.approx(per_area * zn.area_m2(), rel=0.12)
+    assert n_fine > 1.15 * per_area * zn.area_m2() / ratio  # more than a disk about the axis holds
+    keys = {bed_cache.key(load_case(CASE, s)[0]) for s in
+            (sets, [*sets, "protocol.push_direction=\"two-stud\""], [*sets, "protocol.push_travel_m=0.01"],
+             [s for s in sets if "push" not in s])}
+    assert len(keys) == 4
+    # a bed of one grain set does not depend on the push
+    plain = [s for s in sets if "fine_zone" not in s]
+    assert bed_cache.key(load_case(CASE, plain)[0]) == bed_cache.key(
+        load_case(CASE, [*plain, "protocol.push_direction=\"two-stud\""])[0])
+
+
+def test_a_graded_push_runs_and_says_where_its_zone_lies(tmp_path):
+    from .test_cases import smoke_args
+    out = tmp_path / "r"
+    sets = [s for s in GRADED if "fine_zone" not in s] + [
+        "bed.fine_zone_radius_m=0.026", "protocol.kind=\"push\"", "protocol.push_direction=\"two-stud\"",
+        "record.field_interval_s=0"]
+    assert main(["run", CASE, "--out", str(out), "--quiet", *smoke_args(sets), "--set",
+                 "protocol.push_travel_m=0.008"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    z = s["grains"]["zones"]
+    assert z["fine_zone_travel_xy_m"] == [0.008, 0.0] and s["maximum_force_N"] > 0
+    assert z["fine_zone_area_m2"] == pytest.approx(np.pi * 0.026 ** 2 + 2 * 0.026 * 0.008)
+    assert z["spheres_within_zone"] > z["spheres_outside_zone"] > 0
