@@ -417,3 +417,17 @@ def test_the_bar_shows_the_running_runs_own_progress(tmp_path, monkeypatch):
     assert said[0] == "done 0, running 1 (shape=round__seed1 rotate 30 %, about 1 min left), failed 0"
     assert said[-1] == "done 1, running 0, failed 0"
     assert read and all(r.name == "shape=round__seed1.partial" for r in read)  # the run's staging folder
+
+
+def test_the_next_run_is_one_whose_bed_no_running_run_is_building():
+    from studsim.studies.sweep import next_run
+    queue = [{"id": "square-s1", "bed": "s1"}, {"id": "hex-s1", "bed": "s1"}, {"id": "round-s2", "bed": "s2"},
+             {"id": "repose", "bed": None}]
+    key = lambda r: r["bed"]  # noqa: E731
+    # round-s1 is building bed s1: the next core takes seed 2's first run, not a wait on s1
+    assert next_run(queue, ["s1"], key, lambda k: False) == 2
+    assert next_run(queue, ["s1"], key, lambda k: k == "s1") == 0  # s1 is in the cache now: the listed order
+    assert next_run(queue, [], key, lambda k: False) == 0
+    assert next_run(queue[:2], ["s1"], key, lambda k: False) == 0  # nothing else to run: wait on the bed
+    assert next_run(queue, ["s1", "s2"], key, lambda k: False) == 3  # a run without a cached bed never waits
+    assert next_run(queue, [None], key, lambda k: False) == 0

@@ -305,6 +305,34 @@ def run_one(run: dict, out_dir: str, threads: int) -> dict:
     return row
 
 
+def next_run(queue: list, running_keys, key_of, cached) -> int:
+    """The index in ``queue`` of the run to start next: the first whose bed (``key_of(run)``,
+    None for none) no running run is building (``running_keys``: the running runs' bed keys;
+    ``cached(key)``: the bed is in the cache already), else the first.  Two runs that need one
+    bed wait for each other (:mod:`studsim.bed_cache` holds a lock while one builds it), so
+    starting the second beside the first would idle a core; a run on another bed keeps it
+    busy, and the order stays seed by seed but for that swap."""
+    building = {k for k in running_keys if k is not None and not cached(k)}
+    for i, r in enumerate(queue):
+        if key_of(r) not in building:
+            return i
+    return 0
+
+
+def _bed_key(run: dict) -> str | None:
+    """The bed cache's key of a run's bed (:func:`studsim.bed_cache.key`), None where it has no
+    cached bed (the cache off, a repose heap) or its configuration does not resolve here."""
+    from .. import bed_cache
+    from ..runner import resolve
+    try:
+        cfg, case_path = resolve(run["base"], list(run["sets"]))
+        if not bed_cache.enabled(cfg) or cfg["protocol"]["kind"] == "angle-of-repose":
+            return None
+        return bed_cache.key(cfg, Path(case_path).parent if case_path else None)
+    except Exception:  # the run reports its own error when it runs
+        return None
+
+
 def _can_resume(out: Path, cfg: dict) -> bool:
     """Whether the run into ``out`` left a checkpoint (``<out>.partial/``) written with this
     very configuration."""
@@ -632,8 +660,21 @@ def _dispatch(sw, out, todo, rows, scheduler, workers, threads_per_run, progress
             bar.status(f"done {counts['done'] - counts['failed']}, running {len(running)}"
                        + (f" ({'; '.join(parts)})" if parts else "") + f", failed {counts['failed']}")
 
+        keys = {}
+
+        def bed_key(run):
+            if run["run_id"] not in keys:
+                keys[run["run_id"]] = _bed_key(run)
+            return keys[run["run_id"]]
+
+        def pick():
+            from .. import bed_cache
+            started = [bed_key(x) for x in futs.values() if x["run_id"] in running]
+            return queue.pop(next_run(queue, started, bed_key,
+                                      lambda k: (bed_cache.folder() / f"bed-{k}.npz").is_file()))
+
         def submit():
-            r = queue.pop(0)
+            r = pick()
             f = client.submit(run_one, r, str(out / "runs" / r["run_id"]), tpr, key=f"run-{r['run_id']}", pure=False)
             futs[f] = r
             running[r["run_id"]] = staging_of(out / "runs" / r["run_id"])
