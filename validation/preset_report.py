@@ -34,10 +34,30 @@ METRICS = [("average_torque_Nmm", "average torque [N·mm]"), ("maximum_torque_Nm
            ("start_torque_Nmm", "start torque [N·mm]"), ("initial_slope_Nmm_per_deg", "initial slope [N·mm/deg]"),
            ("lowering_end_force_up_N", "lowering end force [N]"),
            ("lowering_final_force_up_N", "lowering force, last sample [N]")]
+#: a push study's metrics (the summary's push force over the travel, then the lowering's)
+PUSH_METRICS = [("average_force_N", "average push force [N]"), ("maximum_force_N", "maximum push force [N]"),
+                ("lowering_end_force_up_N", "lowering end force [N]"),
+                ("lowering_final_force_up_N", "lowering force, last sample [N]")]
 #: the metrics that decide (the others are reported beside them): the lowering's last filtered
 #: sample is reported, not decided on; it samples the grain layers' oscillation
 #: (studsim.postprocess.end_value)
-DECIDING = [m for m, _ in METRICS if m != "lowering_final_force_up_N"]
+NOT_DECIDING = ("lowering_final_force_up_N",)
+DECIDING = [m for m, _ in METRICS if m not in NOT_DECIDING]
+
+
+def group_name(marker: dict) -> str:
+    """A run's group: its variant, and its grid values where the sweep has a grid (each
+    (variant, grid cell) is one ensemble over the seeds)."""
+    params = marker.get("params") or {}
+    if not params:
+        return marker["variant"]
+    return marker["variant"] + " [" + ", ".join(f"{str(v).strip(chr(34))}" for v in params.values()) + "]"
+
+
+def reference_of(group: str, variant: str, reference: str) -> str:
+    """The reference group of ``group`` (of ``variant``): the reference variant's run in the same
+    grid cell."""
+    return reference + group[len(variant):]
 
 
 def _timeseries_of(study: Path, d: Path, marker: dict) -> Path | None:
@@ -64,7 +84,7 @@ def lowering_end_force(ts: Path, cfg_file: Path) -> float:
 
 
 def load(study: Path) -> dict:
-    """{variant: {seed: summary}} from the study's archive, each summary with
+    """{group (:func:`group_name`): {seed: summary}} from the study's archive, each summary with
     ``lowering_end_force_up_N`` (derived from the run's timeseries when it lacks it)."""
     import hashlib
     from studsim.studies.case_ensemble import DERIVED
@@ -95,7 +115,7 @@ def load(study: Path) -> dict:
                     rec = json.loads(src_file.read_text()).get(src_dir.name)
                     if rec is not None:
                         s["lowering_end_force_up_N"] = rec["lowering_end_force_up_N"]
-        out.setdefault(m["variant"], {})[int(m["seed"])] = s
+        out.setdefault(group_name(m), {})[int(m["seed"])] = s
     if changed:
         derived_path.write_text(json.dumps(derived, indent=2, sort_keys=True) + "\n")
     return out
@@ -110,35 +130,44 @@ def main(argv=None):
     from studsim.studies.independence import compare
     study = Path(a.study)
     runs = load(study)
-    if a.reference not in runs:
-        sys.exit(f"preset_report: {study}: no '{a.reference}' variant in results/")
+    variants = {g: g.split(" [")[0] for g in runs}
+    refs = {g: reference_of(g, variants[g], a.reference) for g in runs}
+    if not any(variants[g] == a.reference for g in runs) or any(r not in runs for r in refs.values()):
+        sys.exit(f"preset_report: {study}: no '{a.reference}' variant in results/ for "
+                 + ", ".join(sorted(g for g, r in refs.items() if r not in runs) or ["any run"]))
     stem = Path(a.out) if a.out else ROOT / "validation" / "results" / study.name.replace("-", "_")
     stem.parent.mkdir(parents=True, exist_ok=True)
-    ref = runs[a.reference]
-    ref_cost = np.mean([s["cost"]["particle_steps"] for s in ref.values()])
-    ref_wall = np.mean([s["wall_time_s"] for s in ref.values()])
+    push = any(x.get("kind") == "push" for by_seed in runs.values() for x in by_seed.values())
+    metrics = PUSH_METRICS if push else METRICS
+    deciding = [m for m, _ in metrics if m not in NOT_DECIDING]
     rows, table = [], {}
     lines = [f"# {study.name}: each variant against `{a.reference}`", "",
-             f"Command: `python validation/preset_report.py {a.study}`; mean ± SE over the seeds named; "
-             "difference to the reference ± its SE (Welch's p), and paired over the same seeds.", "",
-             "| variant | seeds | " + " | ".join(lab for _, lab in METRICS) + " | particle-steps a run | wall time a run [s] |",
-             "|---|---|" + "---|" * (len(METRICS) + 2)]
+             f"Command: `python validation/preset_report.py {a.study}"
+             + (f" --reference {a.reference}" if a.reference != "reference" else "") + "`; mean ± SE over the seeds "
+             "named; difference to the reference (in the same grid cell) ± its SE (Welch's p), and paired over the "
+             "same seeds.", "",
+             "| variant | seeds | " + " | ".join(lab for _, lab in metrics) + " | particle-steps a run | wall time a run [s] |",
+             "|---|---|" + "---|" * (len(metrics) + 2)]
     for v, by_seed in runs.items():
+        ref = runs[refs[v]]
+        ref_cost = np.mean([s["cost"]["particle_steps"] for s in ref.values()])
+        ref_wall = np.mean([s["wall_time_s"] for s in ref.values()])
+        is_ref = variants[v] == a.reference
         cells, res = [], {}
-        for key, lab in METRICS:
+        for key, lab in metrics:
             vals = {s: float(x[key]) for s, x in by_seed.items() if x.get(key) is not None}
             rv = {s: float(x[key]) for s, x in ref.items() if x.get(key) is not None}
             if not vals or not rv:  # a summary from before the key, its timeseries gone
                 cells.append("n/a (summaries without it, no timeseries)")
                 continue
-            if v != a.reference and len(vals) < 2:  # one seed has no SE: shown, not judged
+            if not is_ref and len(vals) < 2:  # one seed has no SE: shown, not judged
                 (s1, x1), = vals.items()
                 paired = f"; paired {x1 - rv[s1]:+.3g}" if s1 in rv else ""
                 cells.append(f"{x1:.3g} (seed {s1}{paired}; one seed: not judged)")
                 continue
             c = compare(vals, rv, 5.0)
             res[key] = c
-            if v == a.reference:
+            if is_ref:
                 cells.append(f"{c['mean']:.3g} ± {c['se']:.2g}")
             else:
                 flag = "" if c["within_2se"] else " **(> 2 SE)**"
@@ -152,18 +181,18 @@ def main(argv=None):
                                                                                 "within_2se")}})
         cost = np.mean([s["cost"]["particle_steps"] for s in by_seed.values()])
         wall = np.mean([s["wall_time_s"] for s in by_seed.values()])
-        table[v] = {"metrics": res, "particle_steps": cost, "wall_s": wall,
-                    "passes": (all(res[k]["within_2se"] for k in DECIDING if k in res)
-                               if v != a.reference and res else None)}
+        table[v] = {"metrics": res, "particle_steps": cost, "wall_s": wall, "ref_cost": ref_cost, "is_ref": is_ref,
+                    "passes": (all(res[k]["within_2se"] for k in deciding if k in res)
+                               if not is_ref and res else None)}
         lines.append(f"| {v} | {','.join(str(s) for s in sorted(by_seed))} | " + " | ".join(cells)
                      + f" | {cost:.3g} ({ref_cost / cost:.2f}x fewer) | {wall:.0f} ({ref_wall / wall:.2f}x) |")
     lines += [""]
     for v, t in table.items():
         if t["passes"] is not None:
-            lines.append(f"- **{v}**: {'every deciding metric within 2 SE of the reference' if t['passes'] else 'outside 2 SE on ' + ', '.join(k for k in DECIDING if k in t['metrics'] and not t['metrics'][k]['within_2se'])}"
-                         f"; {ref_cost / t['particle_steps']:.2f}x fewer particle-steps a run "
-                         f"({t['particle_steps'] / ref_cost:.3f} of the reference's)")
-        elif v != a.reference:
+            lines.append(f"- **{v}**: {'every deciding metric within 2 SE of the reference' if t['passes'] else 'outside 2 SE on ' + ', '.join(k for k in deciding if k in t['metrics'] and not t['metrics'][k]['within_2se'])}"
+                         f"; {t['ref_cost'] / t['particle_steps']:.2f}x fewer particle-steps a run "
+                         f"({t['particle_steps'] / t['ref_cost']:.3f} of the reference's)")
+        elif not t["is_ref"]:
             lines.append(f"- **{v}**: one seed, not judged")
     stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
     with open(stem.with_suffix(".csv"), "w", newline="") as f:
@@ -173,9 +202,9 @@ def main(argv=None):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(1, len(METRICS), figsize=(3.0 * len(METRICS), 3.6), constrained_layout=True)
+    fig, ax = plt.subplots(1, len(metrics), figsize=(3.0 * len(metrics), 3.6), constrained_layout=True)
     names = list(runs)
-    for k, (key, lab) in enumerate(METRICS):
+    for k, (key, lab) in enumerate(metrics):
         for i, v in enumerate(names):
             vals = [float(x[key]) for x in runs[v].values() if x.get(key) is not None]
             ax[k].plot(np.full(len(vals), i) + np.linspace(-0.12, 0.12, len(vals)), vals, "o", ms=4, alpha=0.6)
