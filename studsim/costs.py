@@ -46,10 +46,15 @@ SPHERES = "spheres"
 
 def workload(cfg) -> str:
     """The kind of work a run's rate per particle-step depends on besides its size: the spheres
-    alone, with flexible grass (each DEM step carries the fibres' sub-steps: a grass + infill
+    alone (with the plain contact law, or the general one of a dashpot or rolling resistance), with flexible grass (each DEM step carries the fibres' sub-steps: a grass + infill
     bed steps several times slower per sphere) or with the FEM coupling, by scheme (the assembly's
     mesh and compliance set up, and a solve per exchange for the deformable schemes)."""
     kinds = [SPHERES]
+    used = ["infill", "steel"] + (["fibre"] if cfg["grass"]["mode"] != "none" else [])
+    if any(cfg["materials"][m]["restitution"] < 1.0 or cfg["materials"][m]["rolling_friction"] > 0.0 for m in used):
+        # a dashpot or rolling resistance: the pair phase runs the general law pair by pair, not the
+        # vectorised plain one (dem.engine.phase_pairs)
+        kinds.append("general contact law")
     if cfg["grass"]["mode"] == "flexible":
         kinds.append("flexible grass")
     if cfg["coupling"]["scheme"] != "none":  # rigid: the assembly's mesh as a wall; explicit, implicit: solves

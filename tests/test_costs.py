@@ -55,3 +55,6 @@ def test_a_grass_run_predicts_from_grass_runs_alone(cache):
     costs.record(10000, 1, 1e8, 100.0, grass)     # 1e6 with the fibres
     assert costs.predict(10000, 1e4, 1, grass)["wall_s"] == pytest.approx(100.0)
     assert costs.predict(10000, 1e4, 1)["wall_s"] == pytest.approx(10.0)
+    # rolling resistance runs the general pair law: its own kind too
+    rolling = costs.workload(load_case(CASES / "infill-rotation-fine", ["materials.infill.rolling_friction=0.14"])[0])
+    assert rolling == "spheres + general contact law" and costs.predict(10000, 1e4, 1, rolling)["wall_s"] is None
