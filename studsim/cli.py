@@ -240,10 +240,29 @@ def cmd_table(args) -> int:
     return 0
 
 
+def _hours(s: float) -> str:
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h"
+
+
 def cmd_sweep(args) -> int:
     from .studies.sweep import run_sweep
     if args.scheduler and args.workers:
         raise UserError("sweep: give --scheduler ADDRESS or --workers N, not both")
+    if args.dry_run:
+        from .costs import describe
+        from .studies.sweep import plan_sweep
+        p = plan_sweep(args.sweep, args.out, args.workers, args.threads_per_run, args.force)
+        for rid, q in p["todo"]:
+            print(f"  {rid}: {describe(q)}")
+        line = (f"{args.sweep}: {p['runs']} runs, {p['finished']} finished, {len(p['todo'])} to run: about "
+                f"{p['particle_steps']:.3g} particle-steps")
+        if p["todo"] and p["unpredicted"] < len(p["todo"]):
+            line += (f"; about {_hours(p['core_s'])} of runs on {p['threads_per_run']} thread(s) each, "
+                     f"{_hours(p['wall_s'])} on {p['workers']} worker(s)")
+        if p["unpredicted"]:
+            line += f" ({p['unpredicted']} run(s) without a rate on this machine left out of the times)"
+        print(line)
+        return 0
     r = run_sweep(args.sweep, args.out, args.scheduler, args.workers, args.threads_per_run, args.force,
                   progress=not args.quiet, limit=args.limit)
     a = r["analysis"]
@@ -525,6 +544,9 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--limit", type=int, help="run at most this many new runs this time")
     sw.add_argument("--force", action="store_true", help="rerun finished runs")
     sw.add_argument("--quiet", action="store_true")
+    sw.add_argument("--dry-run", action="store_true",
+                    help="print the runs still to run and what they would cost (particle-steps and, from this "
+                         "machine's earlier runs, wall time), then stop")
     sw.set_defaults(func=cmd_sweep)
 
     lb = sub.add_parser("lab", help="post-process load-frame data (thesis App. D/E)",

@@ -431,3 +431,20 @@ def test_the_next_run_is_one_whose_bed_no_running_run_is_building():
     assert next_run(queue[:2], ["s1"], key, lambda k: False) == 0  # nothing else to run: wait on the bed
     assert next_run(queue, ["s1", "s2"], key, lambda k: False) == 3  # a run without a cached bed never waits
     assert next_run(queue, [None], key, lambda k: False) == 0
+
+
+def test_a_dry_run_says_what_is_left_and_what_it_costs_writing_nothing(full_sweep, tmp_path, capsys):
+    f, full = full_sweep
+    assert main(["sweep", str(f), "--dry-run", "--workers", "2"]) == 0
+    assert "4 runs, 4 finished, 0 to run" in capsys.readouterr().out
+    fresh = _write_sweep(tmp_path / "s")
+    assert main(["sweep", str(fresh), "--dry-run", "--workers", "2", "--threads-per-run", "1"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 5 and all("particle-steps" in line for line in out)
+    assert out[0].startswith("shape=round__seed1: about ")  # (the leading spaces stripped above)
+    assert "4 runs, 0 finished, 4 to run" in out[-1]
+    # the runs' predictions add up to the total
+    from studsim.studies.sweep import plan_sweep
+    p = plan_sweep(fresh, workers=2, threads_per_run=1)
+    assert p["particle_steps"] == pytest.approx(sum(q["particle_steps"] for _, q in p["todo"])) and p["workers"] == 2
+    assert not (tmp_path / "s" / "output").exists()

@@ -434,12 +434,13 @@ def physics_of(cfg: dict) -> dict:
     return {**cfg, "record": {k: v for k, v in cfg["record"].items() if k not in OUTPUT_ONLY_KEYS}}
 
 
-def _reuse(run: dict, sw: dict, log=print):
+def _reuse(run: dict, sw: dict, log=print, copy: bool = True):
     """The row of ``run`` taken from the archive of a sweep in ``reuse``: a finished run there
     with the same seed and the same resolved configuration but for the :data:`OUTPUT_ONLY_KEYS`
     (the same run, under another name, with a value the base case already has, or with other
     field frames), copied into this sweep's archive with its source in
-    the marker's ``archived_from``; None when there is none."""
+    the marker's ``archived_from``; None when there is none.  ``copy`` False: nothing is
+    written, and the source's own row says that there is one."""
     cfg = None
     for f in sw["reuse"]:
         other = load_sweep(f)
@@ -453,6 +454,8 @@ def _reuse(run: dict, sw: dict, log=print):
                 cfg = physics_of(load_case(run["base"], run["sets"])[0])
             if physics_of(load_case(src["base"], src["sets"])[0]) != cfg:
                 continue
+            if not copy:
+                return finished_row(src, d)
             dest = sw["archive"] / run["run_id"]
             dest.mkdir(parents=True, exist_ok=True)
             atomic_write_text(dest / "summary.json", (d / "summary.json").read_text())
@@ -519,6 +522,41 @@ def start_torque_from_timeseries(out_dir: Path):
 
 
 # ------------------------------------------------------------------ the sweep
+def plan_sweep(sweep_file, out=None, workers=None, threads_per_run=None, force=False) -> dict:
+    """What a sweep would run and cost, without running or writing anything (``studsim sweep
+    --dry-run``): the runs not finished yet (in its output, its archive or a reused study's),
+    each run's preflight prediction (:func:`studsim.runner.plan`, with the sweep's threads per
+    run), and the totals: {"runs", "finished", "todo": [(run id, plan)], "particle_steps",
+    "core_s" (the predicted wall times summed, where known), "unpredicted" (runs without a
+    rate), "workers", "wall_s" (core_s over the workers: the runs spread evenly)}."""
+    from ..runner import plan
+    sw = load_sweep(sweep_file)
+    out = Path(os.path.abspath(out)) if out else sw["path"].parent / "output"
+    check_configs(sw)
+    ncpu = os.cpu_count() or 1
+    n_workers = int(workers) if workers else ncpu
+    tpr = int(threads_per_run) if threads_per_run else max(1, ncpu // n_workers)
+    todo, finished = [], 0
+    for r in sw["runs"]:
+        done = not force and (finished_row(r, out / "runs" / r["run_id"]) is not None
+                              or (sw["archive"] is not None and finished_row(r, sw["archive"] / r["run_id"]))
+                              or (sw["reuse"] and _reuse(r, sw, copy=False)))
+        if done:
+            finished += 1
+            continue
+        sets = list(r["sets"])
+        if load_case(r["base"], sets)[0]["solver"]["threads"] == 0:  # the sweep's share, as run_one sets it
+            sets.append(f"solver.threads={tpr}")
+        todo.append((r["run_id"], plan(r["base"], sets)))
+    known = [p["wall_s"] for _, p in todo if p["wall_s"] is not None]
+    core_s = float(sum(known))
+    n_workers = max(1, min(n_workers, len(todo))) if todo else n_workers
+    return {"runs": len(sw["runs"]), "finished": finished, "todo": todo,
+            "particle_steps": float(sum(p["particle_steps"] for _, p in todo)), "core_s": core_s,
+            "unpredicted": len(todo) - len(known), "workers": n_workers, "threads_per_run": tpr,
+            "wall_s": core_s / n_workers}
+
+
 def run_sweep(sweep_file, out=None, scheduler=None, workers=None, threads_per_run=None, force=False,
               progress=True, limit=None, log=print) -> dict:
     """Run (or resume) a sweep; returns {"rows", "analysis", "ran"} (``ran``: run ids run now).
