@@ -298,6 +298,19 @@ def segment_contact_owned(p, x, seg_a, seg_b, seg_prev, seg_next, s):
     return ok, t, qx, qy, qz
 
 
+@inline
+def _spread_to_nodes(F, ka, kb, t, fx, fy, fz):
+    """Add the force (fx, fy, fz) [N] at the point ``t`` along a segment to the segment's
+    nodes ``ka`` and ``kb`` (rows of ``F``), in proportion (1 - t, t): the lever rule."""
+    wa, wb = 1.0 - t, t
+    F[ka, 0] += wa * fx
+    F[ka, 1] += wa * fy
+    F[ka, 2] += wa * fz
+    F[kb, 0] += wb * fx
+    F[kb, 1] += wb * fy
+    F[kb, 2] += wb * fz
+
+
 @kernel
 def _sphere_segment_law(i, r, s, p, t, dx, dy, dz, dist, un, h, vel, angvel, mass, mat, mprop, fmat, rf, v, m, seg_a,
                         seg_b, on, fs0, fs1, fs2, mr0, mr1, mr2, n0, n1, n2):
@@ -491,13 +504,7 @@ def fibre_step(dt, n_sub, gravity, damping, fib, fmat, rf, pos, vel, angvel, rad
                     fs_n[c, 0], fs_n[c, 1], fs_n[c, 2] = nx, ny, nz
                     fs_on[c] = 1
                     fs_valid[c] += 1
-                    wa, wb = 1.0 - t, t
-                    F[a - base, 0] += wa * f1x
-                    F[a - base, 1] += wa * f1y
-                    F[a - base, 2] += wa * f1z
-                    F[b - base, 0] += wb * f1x
-                    F[b - base, 1] += wb * f1y
-                    F[b - base, 2] += wb * f1z
+                    _spread_to_nodes(F, a - base, b - base, t, f1x, f1y, f1z)
                     inv_n = 1.0 / n_sub
                     fs_f[c, 0] -= f1x * inv_n
                     fs_f[c, 1] -= f1y * inv_n
@@ -642,13 +649,7 @@ def _unlisted_spheres(s, k, base, F, tau, h, n_sub, pos, vel, angvel, radius, ma
             i, r, s, p, t, dx, dy, dz, dist, un, h, vel, angvel, mass, mat, mprop, fmat, rf, v, m, seg_a, seg_b,
             np.uint8(0), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, dx * inv, dy * inv, dz * inv)  # no history: the normal is its own last
         a, b = seg_a[s], seg_b[s]
-        wa, wb = 1.0 - t, t
-        F[a - base, 0] += wa * f1x
-        F[a - base, 1] += wa * f1y
-        F[a - base, 2] += wa * f1z
-        F[b - base, 0] += wb * f1x
-        F[b - base, 1] += wb * f1y
-        F[b - base, 2] += wb * f1z
+        _spread_to_nodes(F, a - base, b - base, t, f1x, f1y, f1z)
         ex_f[k, row, 0] -= f1x * inv_n
         ex_f[k, row, 1] -= f1y * inv_n
         ex_f[k, row, 2] -= f1z * inv_n
