@@ -28,7 +28,7 @@ logger = logging.getLogger("studsim")
 #: {scene with tufts: (compiled by the helper, compiled by the run meanwhile before it waits)}:
 #: the split that keeps the two processes about equally busy (the run also compiles the list
 #: builders first, and what is left of advance after)
-SPLIT = {False: (("phase_spheres", "phase_walls", "lists_stale", "update_wall_poses"), ("phase_pairs",)),
+SPLIT = {False: (("phase_spheres", "lists_stale", "update_wall_poses"), ("phase_pairs", "phase_walls")),
          True: (("phase_spheres", "_fibre_substeps"), ("phase_pairs", "phase_walls", "lists_stale",
                                                        "update_wall_poses"))}
 #: how long a run waits for the helper [s] before compiling the rest itself
