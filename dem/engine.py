@@ -609,9 +609,8 @@ def phase_pairs(dt, sph, mprop, general, pairs, walls):
     ``general`` is None (no material with a dashpot or rolling friction), else pair by pair
     (:func:`_pair_force`); and the placement of every wall vertex at the walls' current
     pose.  ``general`` is None or True (:func:`pair_law`), not a flag: Numba prunes the
-    branch of the law not used before typing it, so that a scene compiles one law only
-    (a plain scene has no use for the general law's code).  Returns the number of sphere pairs in contact (an integer sum: the same in any
-    order)."""
+    branch of the law not used before typing it, so that a scene compiles one law only.
+    Returns the number of sphere pairs in contact (an integer sum: the same in any order)."""
     pos, vel, angvel, radius, mass, mat = sph.pos, sph.vel, sph.angvel, sph.radius, sph.mass, sph.mat
     pair_i, pair_j, pair_mr, pair_on, pc = pairs.i, pairs.j, pairs.mr, pairs.on, pairs.c
     Xref, u, du, vwall, xv, vv = walls.Xref, walls.u, walls.du, walls.vwall, walls.xv, walls.vv

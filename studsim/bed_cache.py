@@ -8,8 +8,8 @@ the same key continues from it exactly as it would have from its own settling (t
 checkpoints' restore: the same numbers to the bit; ``tests/test_grains.py``).
 
 The key: every config key except those that act only after the bed is settled (the
-protocol, save a push's travel for a graded bed's zone, studs, recording, coupling, FEM, the funnel test, and the solver's threads,
-chunking and limits), the content of a packing file, the scene-state format, and a digest
+protocol, save a push's travel for a graded bed's zone, studs, recording, coupling, FEM, the
+funnel test, and the solver's threads, chunking and limits), the content of a packing file, the scene-state format, and a digest
 of the source of the code that builds and settles the bed (``dem/``,
 ``studsim/scene_build.py``, ``studsim/specs.py``, ``geometry/builders.py``), so a change of
 the engine never reuses a bed it would not build.

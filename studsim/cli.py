@@ -240,16 +240,12 @@ def cmd_table(args) -> int:
     return 0
 
 
-def _hours(s: float) -> str:
-    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h"
-
-
 def cmd_sweep(args) -> int:
     from .studies.sweep import run_sweep
     if args.scheduler and args.workers:
         raise UserError("sweep: give --scheduler ADDRESS or --workers N, not both")
     if args.dry_run:
-        from .costs import describe
+        from .costs import describe, duration
         from .studies.sweep import plan_sweep
         p = plan_sweep(args.sweep, args.out, args.workers, args.threads_per_run, args.force)
         for rid, q in p["todo"]:
@@ -257,8 +253,8 @@ def cmd_sweep(args) -> int:
         line = (f"{args.sweep}: {p['runs']} runs, {p['finished']} finished, {len(p['todo'])} to run: about "
                 f"{p['particle_steps']:.3g} particle-steps")
         if p["todo"] and p["unpredicted"] < len(p["todo"]):
-            line += (f"; about {_hours(p['core_s'])} of runs on {p['threads_per_run']} thread(s) each, "
-                     f"{_hours(p['wall_s'])} on {p['workers']} worker(s)")
+            line += (f"; about {duration(p['core_s'])} of runs on {p['threads_per_run']} thread(s) each, "
+                     f"{duration(p['wall_s'])} on {p['workers']} worker(s)")
         if p["unpredicted"]:
             line += f" ({p['unpredicted']} run(s) without a rate on this machine left out of the times)"
         print(line)

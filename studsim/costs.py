@@ -46,9 +46,10 @@ SPHERES = "spheres"
 
 def workload(cfg) -> str:
     """The kind of work a run's rate per particle-step depends on besides its size: the spheres
-    alone (with the plain contact law, or the general one of a dashpot or rolling resistance), with flexible grass (each DEM step carries the fibres' sub-steps: a grass + infill
-    bed steps several times slower per sphere) or with the FEM coupling, by scheme (the assembly's
-    mesh and compliance set up, and a solve per exchange for the deformable schemes)."""
+    alone (with the plain contact law, or the general one of a dashpot or rolling resistance),
+    with flexible grass (each DEM step carries the fibres' sub-steps: a grass + infill bed steps
+    several times slower per sphere) or with the FEM coupling, by scheme (the assembly's mesh and
+    compliance set up, and a solve per exchange for the deformable schemes)."""
     kinds = [SPHERES]
     used = ["infill", "steel"] + (["fibre"] if cfg["grass"]["mode"] != "none" else [])
     if any(cfg["materials"][m]["restitution"] < 1.0 or cfg["materials"][m]["rolling_friction"] > 0.0 for m in used):
@@ -116,12 +117,17 @@ def predict(spheres: float, steps: float, threads: int, kind: str = SPHERES) -> 
     return out
 
 
+def duration(seconds: float) -> str:
+    """A wall time for people: seconds under 2 minutes, minutes under 2 hours, else hours."""
+    w = seconds
+    return f"{w:.0f} s" if w < 120 else f"{w / 60:.1f} min" if w < 7200 else f"{w / 3600:.1f} h"
+
+
 def describe(p: dict) -> str:
     """One line: the particle-steps and, where known, the wall time."""
     line = f"about {p['particle_steps']:.3g} particle-steps"
     if p["wall_s"] is not None:
-        w = p["wall_s"]
-        t = f"{w:.0f} s" if w < 120 else f"{w / 60:.1f} min" if w < 7200 else f"{w / 3600:.1f} h"
+        t = duration(p["wall_s"])
         line += f", about {t} here at {p['particle_steps_per_s'] / 1e6:.3g} M particle-steps/s ({p['basis']})"
     else:
         line += f" (wall time not predicted: {p['basis']})"

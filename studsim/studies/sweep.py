@@ -538,10 +538,7 @@ def plan_sweep(sweep_file, out=None, workers=None, threads_per_run=None, force=F
     tpr = int(threads_per_run) if threads_per_run else max(1, ncpu // n_workers)
     todo, finished = [], 0
     for r in sw["runs"]:
-        done = not force and (finished_row(r, out / "runs" / r["run_id"]) is not None
-                              or (sw["archive"] is not None and finished_row(r, sw["archive"] / r["run_id"]))
-                              or (sw["reuse"] and _reuse(r, sw, copy=False)))
-        if done:
+        if _done_row(r, sw, out, force, log=print, write=False) is not None:
             finished += 1
             continue
         sets = list(r["sets"])
@@ -631,20 +628,30 @@ def check_configs(sw):
                         + (f" ({n_bad - 1} more run(s) refused likewise)" if n_bad > 1 else "") + "; no run was started")
 
 
+def _done_row(r, sw, out, force, log, write: bool = True):
+    """The row of a run finished before (in the sweep's output, its archive, or a reused
+    study's archive), None when it has to run; ``write``: repair the archive's copy and copy a
+    reused run in (False: look only, as the dry run does)."""
+    if force:
+        return None
+    d = out / "runs" / r["run_id"]
+    row = finished_row(r, d)
+    if write and row is not None and sw["archive"] is not None and finished_row(r, sw["archive"] / r["run_id"]) is None:
+        # the archive's copy is missing, truncated or edited while the run's own folder holds it whole
+        if archive_run(d, sw["archive"] / r["run_id"]):
+            log(f"{r['run_id']}: archived again from {d} (the archive's copy was missing or damaged)")
+    if row is None and sw["archive"] is not None:
+        row = finished_row(r, sw["archive"] / r["run_id"])
+    if row is None and sw["reuse"]:
+        row = _reuse(r, sw, log, copy=write)
+    return row
+
+
 def _run_sweep(sw, out, scheduler, workers, threads_per_run, force, progress, limit, log) -> dict:
     rows = {}
     todo = []
     for r in sw["runs"]:
-        d = out / "runs" / r["run_id"]
-        row = None if force else finished_row(r, d)
-        if row is not None and sw["archive"] is not None and finished_row(r, sw["archive"] / r["run_id"]) is None:
-            # the archive's copy is missing, truncated or edited while the run's own folder holds it whole
-            if archive_run(d, sw["archive"] / r["run_id"]):
-                log(f"{r['run_id']}: archived again from {d} (the archive's copy was missing or damaged)")
-        if row is None and not force and sw["archive"] is not None:
-            row = finished_row(r, sw["archive"] / r["run_id"])
-        if row is None and not force and sw["reuse"]:
-            row = _reuse(r, sw, log)
+        row = _done_row(r, sw, out, force, log)
         if row is not None:
             rows[r["run_id"]] = row
             continue
