@@ -10,6 +10,8 @@
 * :func:`bed_top` - the bed surface height as a levelling probe sees it.
 * :func:`strike_off` - the grains a straightedge drawn across the box removes to level a
   settled bed to a chosen top.
+* :func:`first_hit` / :func:`strike_off_surface` - the real surface (where a vertical line
+  first meets a grain) and a strike-off per zone that levels it.
 """
 from __future__ import annotations
 
@@ -551,3 +553,85 @@ def strike_off(pos, radius, lo_xy, hi_xy, top_m: float, tol_m: float = 1e-7) -> 
         else:
             lo = mid
     return z > lo
+
+
+def _cover_pairs(pos, radius, pts):
+    """Every (point, grain) pair of a vertical line down an xy point of ``pts`` [m] that
+    passes through a grain, with the height [m] where it enters that grain: (point index,
+    grain index, height) arrays."""
+    from scipy.spatial import cKDTree
+    pts = np.asarray(pts, float).reshape(-1, 2)
+    if len(pos) == 0 or len(pts) == 0:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e, np.zeros(0)
+    lists = cKDTree(pos[:, :2]).query_ball_point(pts, float(radius.max()))
+    n = np.fromiter(map(len, lists), dtype=np.int64, count=len(pts))
+    pi = np.repeat(np.arange(len(pts)), n)
+    gi = np.fromiter((j for nb in lists for j in nb), dtype=np.int64, count=int(n.sum()))
+    d2 = ((pos[gi, :2] - pts[pi]) ** 2).sum(axis=1)
+    ok = d2 < radius[gi] ** 2
+    pi, gi = pi[ok], gi[ok]
+    return pi, gi, pos[gi, 2] + np.sqrt(radius[gi] ** 2 - d2[ok])
+
+
+def _highest(pi, h, n_points: int) -> np.ndarray:
+    best = np.full(n_points, -np.inf)
+    np.maximum.at(best, pi, h)
+    best[~np.isfinite(best)] = np.nan
+    return best
+
+
+def first_hit(pos, radius, pts) -> np.ndarray:
+    """Height [m] at which a vertical line down each xy point of ``pts`` [m] first meets a
+    grain (nan where it meets none): the bed's real surface there."""
+    pos = np.asarray(pos, float)
+    r = np.broadcast_to(np.asarray(radius, float), (len(pos),))
+    pi, _, h = _cover_pairs(pos, r, pts)
+    return _highest(pi, h, len(np.asarray(pts).reshape(-1, 2)))
+
+
+def strike_off_surface(pos, radius, zone_of, zone_points, top_m: float, tol_m: float = 1e-7) -> np.ndarray:
+    """Mask of the grains a straightedge removes to level each zone's real surface to
+    ``top_m`` [m].
+
+    Zone k (the grains with ``zone_of == k``) is struck at its own height H_k (its grains
+    with centre z <= H_k kept, as :func:`strike_off`), H_k found by bisection so that the
+    mean of :func:`first_hit` over ``zone_points[k]`` (xy points [m]) is ``top_m`` to within
+    the step one grain makes.  A levelling probe reads the highest grain top per cell, so
+    coarser grains read higher over a lower surface: struck by the probe, a graded bed's
+    coarse zone and the fine zone beside it settle lower than a one-size bed.  Each zone's
+    points must lie at least the largest radius inside it, so that only its own grains
+    are over them.  Raises ValueError when a zone's surface with every grain kept is below
+    ``top_m``."""
+    pos = np.asarray(pos, float)
+    r = np.broadcast_to(np.asarray(radius, float), (len(pos),))
+    zone_of = np.asarray(zone_of)
+    cut = np.zeros(len(pos), dtype=bool)
+    for k, pts in enumerate(zone_points):
+        mine = np.nonzero(zone_of == k)[0]
+        pts = np.asarray(pts, float).reshape(-1, 2)
+        if len(mine) == 0 or len(pts) == 0:
+            continue
+        # only grains near the top can be the first a line meets after a cut near top_m
+        near = mine[pos[mine, 2] + r[mine] > top_m - 6.0 * float(r.max())]
+        pi, gi, h = _cover_pairs(pos[near], r[near], pts)
+        zc = pos[near, 2][gi]
+
+        def surface(H):
+            keep = zc <= H
+            return float(np.nanmean(_highest(pi[keep], h[keep], len(pts)))) if keep.any() else -np.inf
+
+        have = surface(np.inf)
+        if have < top_m:
+            raise ValueError(f"zone {k}'s settled surface {have * 1e3:.3f} mm is below the level {top_m * 1e3:.3f} mm")
+        lo, hi = top_m - 2.0 * float(r.max()), float(zc.max())
+        while surface(lo) > top_m:
+            lo -= 2.0 * float(r.max())
+        while hi - lo > tol_m:
+            mid = 0.5 * (lo + hi)
+            if surface(mid) > top_m:
+                hi = mid
+            else:
+                lo = mid
+        cut[mine] = pos[mine, 2] > lo
+    return cut

@@ -26,6 +26,7 @@ CHOICES = {
     "protocol.start": ("bed-top", "light-contact", "height"),
     "bed.packing": ("cut", "grow", "file"),
     "bed.size_distribution": ("monodisperse", "table-3.1", "sieve"),
+    "bed.level_by": ("probe", "surface"),
     "grass.mode": ("none", "rigid", "flexible"),
     "grass.wall_contact": ("segments", "nodes"),
     "coupling.scheme": ("none", "rigid", "explicit", "implicit"),

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from dem.materials import rayleigh_time_step
-from dem.packing import bed_top, cut_pack_grains, grow_pack_grains, grow_pack_zoned, load_packing, settle, strike_off, volume_below
+from dem.packing import bed_top, cut_pack_grains, first_hit, grow_pack_grains, grow_pack_zoned, load_packing, settle, strike_off, strike_off_surface, volume_below
 from dem.scene import Scene
 from geometry.builders import box_surface
 
@@ -158,10 +158,12 @@ def build_bed(cfg, progress=None, src: str = "config", governor=None, on_chunk=N
 
 def level_bed(scene, cfg, steps: int, governor=None, src: str = "config"):
     """(bed top [m], settle steps) of a settled bed.  With ``bed.level_top_m`` > 0 the grains
-    above it are struck off first (:func:`dem.packing.strike_off`: a straightedge drawn
-    across the box at the height that leaves a levelled top of ``bed.level_top_m``) and the
-    bed settles again (the grains below relax under the lost overburden; at most
-    ``solver.settle_steps_max`` more steps, counted in the steps returned)."""
+    above it are struck off first and the bed settles again (the grains below relax under the
+    lost overburden; at most ``solver.settle_steps_max`` more steps, counted in the steps
+    returned).  ``bed.level_by``: "probe", a straightedge drawn across the box at the height
+    that leaves a levelling probe's top of ``bed.level_top_m`` (:func:`dem.packing.strike_off`);
+    "surface", each zone of the bed struck at its own height so that its real surface is
+    ``bed.level_top_m`` (:func:`strike_off_by_surface`)."""
     b, s = cfg["bed"], cfg["solver"]
     L = b["box_inside_m"]
     lo, hi = (-L / 2, -L / 2), (L / 2, L / 2)
@@ -169,7 +171,10 @@ def level_bed(scene, cfg, steps: int, governor=None, src: str = "config"):
     if b["level_top_m"] > 0:
         live = ~np.asarray(scene.lost, dtype=bool)
         try:
-            cut = strike_off(scene.pos[live], scene.radius[live], lo, hi, b["level_top_m"])
+            if b["level_by"] == "surface":
+                cut = strike_off_by_surface(scene.pos[live], scene.radius[live], cfg)
+            else:
+                cut = strike_off(scene.pos[live], scene.radius[live], lo, hi, b["level_top_m"])
         except ValueError as e:
             raise UserError(f"{src}: key 'bed.level_top_m' = {b['level_top_m']}: {e}; raise bed.fill_height_m "
                             f"(= {b['fill_height_m']})") from None
@@ -179,6 +184,31 @@ def level_bed(scene, cfg, steps: int, governor=None, src: str = "config"):
         steps += settle(scene, s["settle_ke_per_sphere_J"], s["settle_steps_max"], 0, governor=governor)
         check_settled(scene, cfg, steps, src)
     return bed_top(scene.pos, scene.radius, lo, hi), steps
+
+
+def strike_off_by_surface(pos, radius, cfg) -> np.ndarray:
+    """Mask of the grains to strike off so that the real surface of each zone of the bed
+    (:func:`dem.packing.strike_off_surface`) is ``bed.level_top_m``: a one-size bed is one
+    zone (the box less one largest radius at its walls); a graded bed's fine zone and outer
+    zone are two, each judged over the points more than one largest radius from the zones'
+    border (so that only its own grains are over them), on a grid of half the smallest
+    radius (at most 250 points across the box)."""
+    from dem.packing import path_distance
+    b = cfg["bed"]
+    r = np.broadcast_to(np.asarray(radius, float), (len(pos),))
+    rmax, L = float(r.max()), b["box_inside_m"]
+    h = max(0.5 * float(r.min()), L / 250.0)
+    g = np.arange(-0.5 * L + rmax, 0.5 * L - rmax + 0.5 * h, h)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    pts = np.c_[X.ravel(), Y.ravel()]
+    if b["fine_zone_radius_m"] > 0:
+        zn = zones(cfg)
+        d_pts = path_distance(pts[:, 0], pts[:, 1], zn.travel_xy_m)[0]
+        zone_of = (path_distance(pos[:, 0], pos[:, 1], zn.travel_xy_m)[0] >= zn.radius_m).astype(int)
+        groups = [pts[d_pts < zn.radius_m - rmax], pts[d_pts > zn.radius_m + rmax]]
+    else:
+        zone_of, groups = np.zeros(len(pos), dtype=int), [pts]
+    return strike_off_surface(pos, r, zone_of, groups, b["level_top_m"])
 
 
 def check_settled(scene, cfg, steps: int, src: str = "config"):
@@ -243,7 +273,6 @@ def surface_profile(pos, radius, box_inside_m: float, ring_m: float = 0.005, spa
     :func:`dem.packing.bed_top` (a probe's reading over cells of the largest grain's
     diameter, so higher for coarser grains).  Returns {"annulus_edges_m": [...],
     "mean_height_m": [...] (nan where no point), "points": [...]}."""
-    from scipy.spatial import cKDTree
     pos = np.asarray(pos, float)
     radius = np.asarray(radius, float)
     rmax = float(radius.max())
@@ -258,15 +287,7 @@ def surface_profile(pos, radius, box_inside_m: float, ring_m: float = 0.005, spa
     R = np.hypot(X, Y).ravel()
     pts = np.c_[X.ravel(), Y.ravel()][R < half]
     R = R[R < half]
-    tree = cKDTree(pos[keep, :2])
-    height = np.full(len(pts), np.nan)
-    for k, nb in enumerate(tree.query_ball_point(pts, rmax)):
-        if nb:
-            j = keep[nb]
-            d2 = ((pos[j, :2] - pts[k]) ** 2).sum(axis=1)
-            ok = d2 < radius[j] ** 2
-            if ok.any():
-                height[k] = float(np.max(pos[j[ok], 2] + np.sqrt(radius[j[ok]] ** 2 - d2[ok])))
+    height = first_hit(pos[keep], radius[keep], pts)
     edges = np.arange(0.0, half + ring_m, ring_m)
     edges[-1] = min(edges[-1], half)
     mean, count = [], []

@@ -162,3 +162,37 @@ def test_a_graded_push_runs_and_says_where_its_zone_lies(tmp_path):
     assert z["fine_zone_travel_xy_m"] == [0.008, 0.0] and s["maximum_force_N"] > 0
     assert z["fine_zone_area_m2"] == pytest.approx(np.pi * 0.026 ** 2 + 2 * 0.026 * 0.008)
     assert z["spheres_within_zone"] > z["spheres_outside_zone"] > 0
+
+
+def test_a_bed_struck_by_its_surface_has_that_surface_in_each_zone(packing):
+    """``bed.level_by = "surface"`` (dem.packing.strike_off_surface): each zone of the graded
+    packing struck at its own height leaves its real surface at the level, to within the step
+    one grain makes; the probe's one strike height (dem.packing.strike_off) leaves both below it
+    (the probe reads the highest grain top per cell of the largest grain's diameter)."""
+    from dem.packing import first_hit, strike_off, strike_off_surface
+    from studsim.config import load_case as load
+    from studsim.scene_build import strike_off_by_surface
+    pts, radii, _ = packing
+    L, level = 0.1, 0.012
+    cfg, _ = load(CASE, GRADED + ["bed.level_top_m=0.012", "bed.level_by=\"surface\""])
+    cut = strike_off_by_surface(pts, radii, cfg)
+    g = np.arange(-L / 2 + 0.004, L / 2 - 0.004, 0.001)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    grid = np.c_[X.ravel(), Y.ravel()]
+    rho = np.hypot(grid[:, 0], grid[:, 1])
+    fine_pts, coarse_pts = grid[rho < 0.03 - 0.004], grid[rho > 0.03 + 0.004]
+
+    def surfaces(keep):
+        h = first_hit(pts[keep], radii[keep], grid)
+        return np.nanmean(h[rho < 0.026]), np.nanmean(h[rho > 0.034])
+
+    fine_s, coarse_s = surfaces(~cut)
+    # below the level by less than one grain's step (the largest grain: 4 mm across), each zone
+    assert level - 1e-3 < fine_s <= level + 2e-4 and level - 1e-3 < coarse_s <= level + 2e-4
+    assert abs(fine_s - coarse_s) < 6e-4
+    probe_fine, probe_coarse = surfaces(~strike_off(pts, radii, (-L / 2, -L / 2), (L / 2, L / 2), level))
+    # the probe reads the highest grain top per 8 mm cell: its strike leaves the real surface a grain radius or more low
+    assert probe_fine < level - 1e-3 and probe_coarse < level - 1e-3
+    zone_of = (np.hypot(pts[:, 0], pts[:, 1]) >= 0.03).astype(int)
+    with pytest.raises(ValueError, match="below the level"):
+        strike_off_surface(pts, radii, zone_of, [fine_pts, coarse_pts], 0.05)
