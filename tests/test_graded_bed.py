@@ -196,3 +196,31 @@ def test_a_bed_struck_by_its_surface_has_that_surface_in_each_zone(packing):
     zone_of = (np.hypot(pts[:, 0], pts[:, 1]) >= 0.03).astype(int)
     with pytest.raises(ValueError, match="below the level"):
         strike_off_surface(pts, radii, zone_of, [fine_pts, coarse_pts], 0.05)
+
+
+def test_a_run_levelled_by_the_surface_has_one_surface_across_its_zones(tmp_path):
+    """The same small graded bed run with ``bed.level_by`` "probe" and "surface" (level 10 mm, settled
+    fully before and after the strike):
+    struck by the probe, its outer zone's settled surface lies below its fine zone's; struck by
+    the surface, the two zones' settled surfaces (the summary's ``bed_surface_profile``, after
+    the settling that follows the strike) are within a quarter of a fine grain's radius of each
+    other and of the level, and the beds differ (the level_by key is part of the bed's cache key)."""
+    from .test_cases import smoke_args
+    prof = {}
+    for how in ("probe", "surface"):
+        out = tmp_path / how
+        sets = GRADED + ["record.field_interval_s=0", "bed.level_top_m=0.010", f"bed.level_by=\"{how}\"",
+                         "solver.settle_steps_min=3000", "solver.settle_steps_max=6000"]
+        assert main(["run", CASE, "--out", str(out), "--quiet", *smoke_args(sets)]) == 0
+        s = json.loads((out / "summary.json").read_text())
+        p = s["bed_surface_profile"]
+        inner = [a["mean_height_m"] for a in p if a["r_to_m"] <= 0.025]
+        outer = [a["mean_height_m"] for a in p if a["r_from_m"] >= 0.035]
+        prof[how] = (float(np.mean(inner)), float(np.mean(outer)), s["spheres"])
+    fine, coarse, n_surface = prof["surface"]
+    # (measured: 10.12 and 10.05 mm struck by the surface; 8.01 and 7.48 by the probe)
+    assert abs(fine - coarse) < 5e-4 and abs(fine - 0.010) < 5e-4 and abs(coarse - 0.010) < 5e-4
+    assert prof["probe"][2] != n_surface
+    probe_fine, probe_coarse, _ = prof["probe"]
+    assert probe_fine < 0.010 - 1e-3  # the probe reads grain tops: the surface it leaves lies lower
+    assert probe_coarse < probe_fine - 2.5e-4  # and lower still where the grains are coarser
