@@ -36,3 +36,25 @@ def test_a_grid_study_compares_each_cell_with_its_own_reference_on_push_forces(t
     three = next(line for line in lines if line.startswith("- **zone46 [three-stud]**"))
     assert "outside 2 SE on average_force_N, maximum_force_N" in three and "lowering_end_force_up_N" not in three
     assert "0.83x fewer particle-steps" in three  # against zone36 [three-stud], its own cell's reference
+
+
+def test_a_run_reused_twice_finds_the_end_force_its_first_study_derived(tmp_path):
+    # study C derived a run's end force from its timeseries; B reused the run from C, A from B: A's
+    # report finds the value by following the archives' archived_from back to C
+    sys.path.insert(0, str(ROOT / "validation"))
+    import preset_report
+    from studsim.studies.case_ensemble import DERIVED
+    run = "reference__seed1"
+    for name, src in (("C", None), ("B", "C"), ("A", "B")):
+        d = tmp_path / name / "results" / run
+        d.mkdir(parents=True)
+        marker = {"run_id": run, "variant": "reference", "seed": 1, "params": {}}
+        if src:
+            marker["archived_from"] = f"../{src}/results/{run} (the same resolved configuration)"
+        (d / "sweep_run.json").write_text(json.dumps(marker))
+        (d / "summary.json").write_text(json.dumps({"kind": "rotation", "average_torque_Nmm": 39.0}))
+    (tmp_path / "C" / DERIVED).write_text(json.dumps({run: {"lowering_end_force_up_N": 6.76}}))
+    got = preset_report.load(tmp_path / "A")
+    assert got["reference"][1]["lowering_end_force_up_N"] == 6.76
+    (tmp_path / "C" / DERIVED).unlink()
+    assert preset_report.load(tmp_path / "A")["reference"][1].get("lowering_end_force_up_N") is None

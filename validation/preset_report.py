@@ -83,6 +83,27 @@ def lowering_end_force(ts: Path, cfg_file: Path) -> float:
     return pp.end_value(lo["depth_mm"] * 1e-3, lo["resisting_force_N"], lowering_force_window_m(cfg))
 
 
+def _derived_upstream(study: Path, marker: dict, derived_name: str, hops: int = 8):
+    """The derived end force of a reused run from the studies it was archived from, following
+    each archive's ``archived_from`` (a study may reuse runs another study reused); None."""
+    here = study
+    for _ in range(hops):
+        src = marker.get("archived_from")
+        if not src:
+            return None
+        src_dir = (here / Path(src.split(" (")[0])).resolve()
+        f = src_dir.parent.parent / derived_name
+        if f.is_file():
+            rec = json.loads(f.read_text()).get(src_dir.name)
+            if rec is not None:
+                return rec["lowering_end_force_up_N"]
+        m = src_dir / "sweep_run.json"
+        if not m.is_file():
+            return None
+        marker, here = json.loads(m.read_text()), src_dir.parent.parent
+    return None
+
+
 def load(study: Path) -> dict:
     """{group (:func:`group_name`): {seed: summary}} from the study's archive, each summary with
     ``lowering_end_force_up_N`` (derived from the run's timeseries when it lacks it)."""
@@ -108,13 +129,10 @@ def load(study: Path) -> dict:
                 derived[d.name] = rec
             if d.name in derived:
                 s["lowering_end_force_up_N"] = derived[d.name]["lowering_end_force_up_N"]
-            elif m.get("archived_from"):  # a reused run: the study it came from may have derived it
-                src_dir = (study / Path(m["archived_from"].split(" (")[0])).resolve()
-                src_file = src_dir.parent.parent / DERIVED
-                if src_file.is_file():
-                    rec = json.loads(src_file.read_text()).get(src_dir.name)
-                    if rec is not None:
-                        s["lowering_end_force_up_N"] = rec["lowering_end_force_up_N"]
+            else:  # a reused run: a study it came from (reused in turn, maybe) may have derived it
+                v = _derived_upstream(study, m, DERIVED)
+                if v is not None:
+                    s["lowering_end_force_up_N"] = v
         out.setdefault(group_name(m), {})[int(m["seed"])] = s
     if changed:
         derived_path.write_text(json.dumps(derived, indent=2, sort_keys=True) + "\n")
