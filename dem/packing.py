@@ -546,13 +546,20 @@ def strike_off(pos, radius, lo_xy, hi_xy, top_m: float, tol_m: float = 1e-7) -> 
     lo, hi = top_m - 2.0 * float(r.max()), float(z.max())
     if top_below(lo) > top_m:  # even a cut a grain below the level leaves a higher top (cannot happen
         lo = float(z.min())    # for a bed of spheres, kept as a guard)
+    return z > _highest_cut(top_below, top_m, lo, hi, tol_m)
+
+
+def _highest_cut(level_below, top_m: float, lo: float, hi: float, tol_m: float) -> float:
+    """Bisection for the strike height H in [lo, hi] [m] (``level_below(lo) <= top_m``) at
+    which ``level_below(H)``, the level a strike at H leaves (non-decreasing in H), is still at
+    most ``top_m``, to ``tol_m``."""
     while hi - lo > tol_m:
         mid = 0.5 * (lo + hi)
-        if top_below(mid) > top_m:
+        if level_below(mid) > top_m:
             hi = mid
         else:
             lo = mid
-    return z > lo
+    return lo
 
 
 def _cover_pairs(pos, radius, pts):
@@ -627,11 +634,5 @@ def strike_off_surface(pos, radius, zone_of, zone_points, top_m: float, tol_m: f
         lo, hi = top_m - 2.0 * float(r.max()), float(zc.max())
         while surface(lo) > top_m:
             lo -= 2.0 * float(r.max())
-        while hi - lo > tol_m:
-            mid = 0.5 * (lo + hi)
-            if surface(mid) > top_m:
-                hi = mid
-            else:
-                lo = mid
-        cut[mine] = pos[mine, 2] > lo
+        cut[mine] = pos[mine, 2] > _highest_cut(surface, top_m, lo, hi, tol_m)
     return cut

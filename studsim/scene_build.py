@@ -14,7 +14,8 @@ import math
 import numpy as np
 
 from dem.materials import rayleigh_time_step
-from dem.packing import bed_top, cut_pack_grains, first_hit, grow_pack_grains, grow_pack_zoned, load_packing, settle, strike_off, strike_off_surface, volume_below
+from dem.packing import (bed_top, cut_pack_grains, first_hit, grow_pack_grains, grow_pack_zoned, load_packing, path_distance,
+                         settle, strike_off, strike_off_surface, volume_below)
 from dem.scene import Scene
 from geometry.builders import box_surface
 
@@ -193,7 +194,6 @@ def strike_off_by_surface(pos, radius, cfg) -> np.ndarray:
     zone are two, each judged over the points more than one largest radius from the zones'
     border (so that only its own grains are over them), on a grid of half the smallest
     radius (at most 250 points across the box)."""
-    from dem.packing import path_distance
     b = cfg["bed"]
     r = np.broadcast_to(np.asarray(radius, float), (len(pos),))
     rmax, L = float(r.max()), b["box_inside_m"]
@@ -254,7 +254,6 @@ def describe_zones(scene, cfg) -> dict:
     """The summary's account of a graded bed (``bed.fine_zone_radius_m``): the zone (for a push
     the travel it follows), the outer grains, and how many grains are where (centres within the
     zone's radius of the studs' axis over its path, now)."""
-    from dem.packing import path_distance
     zn = zones(cfg)
     live = ~np.asarray(scene.lost, dtype=bool)
     rho = path_distance(scene.pos[live, 0], scene.pos[live, 1], zn.travel_xy_m)[0]
