@@ -24,6 +24,7 @@ CHOICES = {
     "protocol.kind": ("rotation", "push", "angle-of-repose"),
     "protocol.push_direction": ("two-stud", "three-stud"),
     "protocol.start": ("bed-top", "light-contact", "height"),
+    "protocol.approach": ("lowered", "placed"),
     "bed.packing": ("cut", "grow", "file"),
     "bed.size_distribution": ("monodisperse", "table-3.1", "sieve"),
     "bed.level_by": ("probe", "surface"),
@@ -396,6 +397,9 @@ def validate(cfg: dict, src: str):
     if p["start"] == "height" and p["kind"] != "angle-of-repose" and p["lower_depth_m"] >= p["start_height_m"]:
         raise UserError(f"{src}: key 'protocol.lower_depth_m' = {p['lower_depth_m']}: the tips would end at or below "
                         f"the floor (they start at protocol.start_height_m = {p['start_height_m']} m)")
+    if p["approach"] == "placed" and p["start"] != "height":
+        raise UserError(f"{src}: key 'protocol.approach' = 'placed': only a start at a height has an approach to "
+                        f"skip (protocol.start = {p['start']!r} starts the studs on the bed)")
     reach = stud_reach_m(cfg)
     if p["kind"] == "push" and p["push_travel_m"] + reach > b["box_inside_m"] / 2:
         raise UserError(f"{src}: key 'protocol.push_travel_m' = {p['push_travel_m']}: the studs would leave "

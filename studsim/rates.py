@@ -84,11 +84,20 @@ DEFINITION = (f"I = gamma_dot d / sqrt(p / rho_s); gamma_dot = v / ({SHEAR_ZONE_
               f"settled bed's solid fraction; quasi-static below {QUASI_STATIC_I:g} (GDR MiDi 2004)")
 
 
+def lowering_travel_m(protocol: dict, tip_start_m: float) -> float:
+    """The lowering's travel [m]: ``protocol.lower_depth_m``, less what a placed approach
+    (``protocol.approach = "placed"``) skipped, so that the tips end at the start height less
+    the depth either way."""
+    if protocol["start"] == "height" and protocol["approach"] == "placed":
+        return protocol["lower_depth_m"] - max(0.0, protocol["start_height_m"] - tip_start_m)
+    return protocol["lower_depth_m"]
+
+
 def motion_summary(phases, protocol: dict, bed_top_m: float, tip_start_m: float, solid_fraction: float,
                    grain_diameter_m: float, density_kg_m3: float) -> tuple[dict, list[str]]:
     """``summary.json``'s ``motion`` block (per phase: the time scale and the inertial number)
     and the warnings for quasi-static phases above :data:`QUASI_STATIC_I`."""
-    depth = bed_top_m - (tip_start_m - protocol["lower_depth_m"])
+    depth = bed_top_m - (tip_start_m - lowering_travel_m(protocol, tip_start_m))
     out = {"time_scale": float(protocol["time_scale"]), "definition": DEFINITION,
            "quasi_static_bound": QUASI_STATIC_I, "phases": {}}
     warnings = []

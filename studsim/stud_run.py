@@ -40,7 +40,7 @@ from .io.log import logger, run_log
 from .io.progress import Progress, ProgressFile
 from .scene_build import (STEEL, base_scene, build_bed, light_contact, pinch, resume_bed, settled_fraction, surface_profile,
                           spheres_in_wall, time_step_for)
-from .rates import lowering_speed_m_s, motion_summary, rotation_rate_rad_s, time_scale
+from .rates import lowering_speed_m_s, lowering_travel_m, motion_summary, rotation_rate_rad_s, time_scale
 from .specs import PUSH_DIRECTIONS, grains, lowering_force_window_m
 
 #: layout of a run checkpoint (``checkpoint.npz``): the run's own ``meta`` and records
@@ -107,15 +107,17 @@ def _surface_summary(rows, cfg) -> dict:
                                     for a, b, c in rows]}
 
 
-def plan_phases(scene: Scene, cfg, stud_wall: int) -> list[Phase]:
+def plan_phases(scene: Scene, cfg, stud_wall: int, tip_start_m: float | None = None) -> list[Phase]:
     """The driven phases of the protocol (lowering, then rotation or push), each with its dt
-    (``protocol.time_scale`` applied: :mod:`studsim.rates`)."""
+    (``protocol.time_scale`` applied: :mod:`studsim.rates`); ``tip_start_m``: where the tips
+    were placed [m] (a placed approach shortens the lowering by what it skipped)."""
     p = cfg["protocol"]
     lower_v = lowering_speed_m_s(p)
     phases = []
-    if p["lower_depth_m"] > 0:
+    travel = p["lower_depth_m"] if tip_start_m is None else lowering_travel_m(p, tip_start_m)
+    if travel > 0:
         dt, why = time_step_for(scene, cfg, lower_v)
-        n = int(round(p["lower_depth_m"] / lower_v / dt))
+        n = int(round(travel / lower_v / dt))
         phases.append(Phase("lower", n, dt, np.array([0.0, 0.0, -lower_v]), np.zeros(3), why, lower_v))
     if p["kind"] == "rotation":
         w = rotation_rate_rad_s(p)
@@ -355,10 +357,23 @@ def place_studs(scene, cfg: dict, driver, bed_top_m: float, removed: list | None
     top, a start height below the bed's top, a layout or a stud file reaching where the
     bed is), are removed before the first step; their count is appended to ``removed``
     (and reported as ``spheres_removed_at_start``)."""
-    top = cfg["protocol"]["start_height_m"] if cfg["protocol"]["start"] == "height" else bed_top_m
+    p = cfg["protocol"]
+    top = p["start_height_m"] if p["start"] == "height" else bed_top_m
     w = driver.add_walls(scene, STEEL, top)
-    if cfg["protocol"]["start"] == "light-contact":
+    if p["start"] == "light-contact":
         top += light_contact(scene, w, top)
+    elif p["start"] == "height" and p["approach"] == "placed" and top > bed_top_m:
+        # the tips put where the lowering would first bring them onto a grain (never below the
+        # lowering's end, never above the start): nothing touches the studs over the travel skipped
+        end = top - p["lower_depth_m"]
+        at = max(bed_top_m, end)
+        scene.move_wall(w, (0.0, 0.0, at - top))
+        at += light_contact(scene, w, at)
+        to = min(max(at, end), top)
+        scene.move_wall(w, (0.0, 0.0, to - at))
+        logger.info(f"approach placed: the tips put at {to * 1e3:.2f} mm (the start height "
+                    f"{top * 1e3:.2f} mm; {(top - to) * 1e3:.2f} mm of travel through air skipped)")
+        top = to
     bad = spheres_in_wall(scene, w)
     n = int(bad.sum())
     if n:
@@ -464,14 +479,14 @@ def _run_in(staging: Path, cfg: dict, driver, case_path, resume, progress, stop_
             surface = np.array([(a, b, hgt) for a, b, hgt in zip(e[:-1], e[1:], prof["mean_height_m"])])
         removed = []
         w, top = place_studs(scene, cfg, driver, top, removed)
-        if cfg["protocol"]["kind"] != "angle-of-repose" and cfg["protocol"]["lower_depth_m"] >= top:
+        if cfg["protocol"]["kind"] != "angle-of-repose" and lowering_travel_m(cfg["protocol"], top) >= top:
             raise UserError(f"{case_path}: key 'protocol.lower_depth_m' = {cfg['protocol']['lower_depth_m']}: the tips would end "
                             f"at or below the floor (protocol.start = {cfg['protocol']['start']!r} puts them at "
                             f"{top * 1e3:.2f} mm)")
         state = RunState(bed_top_m=top, settle_steps=nset, packing_fraction=frac, bed_level_m=level,
                          bed_fraction=settled_fraction(scene, cfg["bed"]["box_inside_m"], level), bed_cached=cached,
                          start_removed=removed[0], bed_surface=surface)
-    phases = plan_phases(scene, cfg, w)
+    phases = plan_phases(scene, cfg, w, state.bed_top_m)
     from .io.fields import FieldWriter
     fields = FieldWriter(staging / "fields", cfg["record"]["field_interval_s"], cfg["record"]["contact_network"],
                          static_walls=[i for i, n in enumerate(scene.wall_names) if n == "box"])
@@ -720,6 +735,10 @@ def write_outputs(staging: Path, cfg, scene, phases, state, wall_s, threads, cas
         # settled bed below its levelled top (what a bed's solid fraction usually means)
         "packing_fraction": state.packing_fraction, "bed_packing_fraction": state.bed_fraction,
         "bed_top_m": state.bed_level_m, "tip_start_m": state.bed_top_m, "start": cfg["protocol"]["start"],
+        "tip_end_m": state.bed_top_m - lowering_travel_m(cfg["protocol"], state.bed_top_m),
+        # the travel through air a placed approach skipped (protocol.approach = "placed")
+        "approach_skipped_m": (cfg["protocol"]["start_height_m"] - state.bed_top_m
+                               if cfg["protocol"]["start"] == "height" else 0.0),
         **_surface_summary(state.bed_surface, cfg),
         # spheres that overlapped the studs or lay inside them where they were placed, removed
         # before the first step (a run never starts with a sphere inside a wall)

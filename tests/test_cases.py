@@ -435,3 +435,34 @@ def test_field_frames_leave_every_figure_as_it_is(tmp_path):
     a, b = sums
     keep = [k for k in a if not any(k.startswith(e) or k.endswith(e) for e in _RUN_ENVIRONMENT)]
     assert {k: b.get(k) for k in keep} == {k: a[k] for k in keep}
+
+
+def test_a_placed_approach_skips_only_the_travel_through_air(tmp_path):
+    """``protocol.approach = "placed"``: the tips start where the lowering from the start height
+    would first bring them onto a grain, touching none, and the lowering goes on from there to
+    the same end height as the lowered approach, with as many fewer steps as the travel skipped."""
+    height = ['protocol.start="height"', "protocol.start_height_m=0.03", "protocol.lower_depth_m=0.019",
+              "protocol.kind=\"rotation\"", "protocol.rotation_deg=1"]
+    runs = {}
+    for approach in ("lowered", "placed"):
+        out = tmp_path / approach
+        assert main(["run", str(CASES / "infill-rotation"), "--out", str(out), "--quiet",
+                     *smoke_args([*height, f'protocol.approach="{approach}"'])]) == 0
+        runs[approach] = json.loads((out / "summary.json").read_text())
+    low, placed = runs["lowered"], runs["placed"]
+    assert low["tip_start_m"] == 0.03 and low["approach_skipped_m"] == 0.0
+    skipped = placed["approach_skipped_m"]
+    assert skipped > 0.005 and placed["tip_start_m"] == pytest.approx(0.03 - skipped)
+    # the placed tips are no lower than the bed's grains let them be: a grain stands at or above the levelled top
+    assert placed["tip_start_m"] >= placed["bed_top_m"]
+    assert placed["tip_end_m"] == pytest.approx(low["tip_end_m"], abs=1e-12) == pytest.approx(0.03 - 0.019)
+    n_low, n_placed = (r["phases"][0]["steps"] for r in (low, placed))
+    dt = low["phases"][0]["dt_s"]
+    assert n_low - n_placed == pytest.approx(skipped / 0.05 / dt, abs=1)
+
+
+def test_a_placed_approach_needs_a_start_height(tmp_path, capsys):
+    assert main(["run", str(CASES / "infill-rotation"), "--out", str(tmp_path / "o"), "--quiet",
+                 *smoke_args(['protocol.approach="placed"'])]) == 2
+    err = capsys.readouterr().err
+    assert "protocol.approach" in err and "bed-top" in err and not (tmp_path / "o").exists()

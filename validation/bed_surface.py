@@ -124,7 +124,7 @@ def main(argv=None) -> int:
                 continue
             pos, rad, how = bed
             prof = surface_profile(pos, rad, cfg["bed"]["box_inside_m"])
-        tips_end = s["tip_start_m"] - cfg["protocol"]["lower_depth_m"]
+        tips_end = s.get("tip_end_m", s["tip_start_m"] - cfg["protocol"]["lower_depth_m"])
         rows.append({"variant": run["variant"], "seed": run["seed"], "run": run["run_id"], "found": how,
                      **{f"surface_{lo * 1e3:.0f}_{hi * 1e3:.0f}mm": h * 1e3 for (lo, hi), h in zip(BANDS, band_means(prof))},
                      "tip_start_mm": s["tip_start_m"] * 1e3, "tips_end_above_floor_mm": tips_end * 1e3,
