@@ -448,3 +448,40 @@ def test_a_dry_run_says_what_is_left_and_what_it_costs_writing_nothing(full_swee
     p = plan_sweep(fresh, workers=2, threads_per_run=1)
     assert p["particle_steps"] == pytest.approx(sum(q["particle_steps"] for _, q in p["todo"])) and p["workers"] == 2
     assert not (tmp_path / "s" / "output").exists()
+
+
+def test_a_run_of_a_base_case_edited_since_runs_again(tmp_path, caplog):
+    """A finished run's marker keeps its physics: after its base case changes a physical key
+    the sweep runs it again (it is not that case's run any more) and says which key; a key
+    added to the defaults since (absent from the record) and a changed description are not
+    changes."""
+    import shutil
+    from studsim.studies import sweep as sweep_mod
+    a = tmp_path / "cases"
+    shutil.copytree(CASES / "infill-rotation", a / "infill-rotation")
+    sets = ", ".join(json.dumps(s) for s in [*SMOKE, "record.field_interval_s=0", "solver.threads=1",
+                                                 "protocol.rotation_deg=1"])
+    (a / "sw").mkdir()
+    (a / "sw" / "sweep.toml").write_text(f'base = "../infill-rotation"\nseeds = [1]\nset = [{sets}]\n'
+                                         'archive = "results"\n')
+    first = run_sweep(a / "sw", workers=1, progress=False, log=lambda *x: None)
+    assert first["ran"] == ["seed1"]
+    marker = a / "sw" / "results" / "seed1" / "sweep_run.json"
+    rec = json.loads(marker.read_text())["physics"]
+    assert rec["materials.infill.density_kg_m3"] == load_case(a / "infill-rotation")[0]["materials"]["infill"][
+        "density_kg_m3"] and "solver.threads" not in rec
+    # a key the record does not have (added to the defaults after the run) is not a change
+    m = json.loads(marker.read_text())
+    del m["physics"]["protocol.approach"]
+    marker.write_text(json.dumps(m))
+    (a / "sw" / "output" / "runs" / "seed1" / "sweep_run.json").write_text(json.dumps(m))
+    case = a / "infill-rotation" / "case.toml"
+    case.write_text(case.read_text().replace('description = "', 'description = "Edited. ', 1))
+    assert run_sweep(a / "sw", workers=1, progress=False, limit=0, log=lambda *x: None)["rows"][0]["status"] == "done"
+    # the density changed in the case: the run is another configuration's, both copies of it
+    case.write_text(case.read_text() + "\n[materials.infill]\ndensity_kg_m3 = 99999.0\n")
+    run_sets = json.loads(marker.read_text())["sets"]
+    assert sweep_mod.physics_changes(rec, load_case(case, run_sets)[0]) == ["materials.infill.density_kg_m3"]
+    with caplog.at_level("WARNING"):
+        again = run_sweep(a / "sw", workers=1, progress=False, limit=0, log=lambda *x: None)
+    assert again["rows"] == [] and "materials.infill.density_kg_m3" in caplog.text

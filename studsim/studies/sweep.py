@@ -291,7 +291,8 @@ def run_one(run: dict, out_dir: str, threads: int) -> dict:
         else:
             summary = run_case(run["base"], sets, out, force=True, progress=False).summary
         atomic_write_json(Path(out_dir) / "sweep_run.json",
-                          {**_marker(run), "summary_sha256": summary_sha256(Path(out_dir) / "summary.json")})
+                          {**_marker(run), "summary_sha256": summary_sha256(Path(out_dir) / "summary.json"),
+                           "physics": physics_record(cfg)})
         row.update(status="done", error="", **summary_metrics(summary))
     except BaseException as e:  # a failing run is recorded, the sweep goes on
         stop = stop_in_chain(e)  # a stop (Ctrl-C, SIGTERM) stops the sweep: the run keeps its checkpoint
@@ -389,6 +390,34 @@ def summary_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def physics_record(cfg: dict) -> dict:
+    """The run's physics as a flat {dotted key: value} (:func:`physics_of`, without
+    ``solver.threads``: a run is the same to the bit on any thread count), kept in its sweep
+    marker so that a later start can tell whether the base case still resolves to it."""
+    out = {}
+
+    def walk(d, pre):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, f"{pre}{k}.")
+            else:
+                out[f"{pre}{k}"] = v
+    walk(physics_of(cfg), "")
+    out.pop("solver.threads", None)
+    for k, v in out.items():  # a file by its content: the same run in another clone has another path
+        if k.endswith("_file") and v and Path(v).is_file():
+            out[k] = "sha256:" + summary_sha256(Path(v))
+    return json.loads(json.dumps(out, default=str))  # as the marker's JSON reads it back
+
+
+def physics_changes(recorded: dict, cfg: dict) -> list[str]:
+    """The keys whose value in ``cfg`` differs from a marker's :func:`physics_record`.  A key the
+    record lacks is one added to the defaults since the run; it is not a change (a new key's
+    default keeps the behaviour from before it)."""
+    now = physics_record(cfg)
+    return [k for k, v in now.items() if k in recorded and recorded[k] != v]
+
+
 def _row_head(run):
     return {"run_id": run["run_id"], "variant": run["variant"], **run["params"], "seed": run["seed"]}
 
@@ -415,6 +444,18 @@ def finished_row(run: dict, out_dir: Path):
                                              and (marker.get("base_rel") is None
                                                   or marker.get("base_rel") != run.get("base_rel"))):
         return None
+    if marker.get("physics") is not None:
+        # the base case edited since (a density, a grain size): the run is not this configuration's
+        try:
+            changed = physics_changes(marker["physics"], load_case(run["base"], run["sets"])[0])
+        except UserError:
+            changed = None  # the run's own check refuses it when it runs
+        if changed:
+            from ..io.log import logger
+            logger.warning(f"{out_dir}: run with other physics than {run['base']} now gives (" + ", ".join(
+                f"{k} = {marker['physics'][k]!r}" for k in changed[:3]) + (", ..." if len(changed) > 3 else "")
+                + "): running it again")
+            return None
     row = _row_head(run)
     row.update(status="done", error="", **summary_metrics(summary))
     if row.get("start_torque_Nmm") is None and summary.get("kind") == "rotation":
@@ -463,7 +504,7 @@ def _reuse(run: dict, sw: dict, log=print, copy: bool = True):
             src_marker = json.loads((d / "sweep_run.json").read_text()) if (d / "sweep_run.json").is_file() else {}
             atomic_write_text(dest / "sweep_run.json", json.dumps(
                 {**_marker(run), "archived_from": f"{rel} (the same resolved configuration)",
-                 **({"summary_sha256": src_marker["summary_sha256"]} if "summary_sha256" in src_marker else {})},
+                 **{k: src_marker[k] for k in ("summary_sha256", "physics") if k in src_marker}},
                 indent=2) + "\n")
             log(f"{run['run_id']}: reused from {rel}")
             return finished_row(run, dest)
