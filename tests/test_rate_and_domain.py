@@ -292,3 +292,24 @@ def test_each_phase_can_have_its_own_time_scale(tmp_path):
     assert abs(pb["lower"]["steps"] - pa["lower"]["steps"] / 2) <= 1 and pb["rotate"]["steps"] == pa["rotate"]["steps"]
     m = own.summary["motion"]["phases"]
     assert m["lower"]["time_scale"] == 4.0 and m["rotate"]["time_scale"] == 2.0
+
+
+def test_graded_preset_is_the_reference_with_only_the_reductions_verified_alone():
+    """cases/infill-rotation-graded: the 1 mm reference set-up (studies/fine-preset-surface-1mm's
+    "reference", the grain-size-levelled r = 1 mm set) but for the graded bed levelled by its
+    surface (its zone, the fill its outer zone needs, the strike and its level) and the lowering's
+    own time scale; and it is the configuration its ensemble was measured on (the study's
+    "candidate" runs)."""
+    from studsim.config import load_case
+    from studsim.studies.sweep import load_sweep, physics_of
+    from studsim.tables import flatten
+    sw = load_sweep(STUDIES / "fine-preset-surface-1mm")
+    ref = next(r for r in sw["runs"] if r["variant"] == "reference" and r["seed"] == 1)
+    cand = next(r for r in sw["runs"] if r["variant"] == "candidate" and r["seed"] == 1)
+    a = flatten(physics_of(load_case(ref["base"], ref["sets"])[0]))
+    b = flatten(physics_of(load_case(CASES / "infill-rotation-graded", ["solver.seed=1"])[0]))
+    assert {k for k in a if a[k] != b[k]} == {"bed.fine_zone_radius_m", "bed.fill_height_m", "bed.level_by",
+                                              "bed.level_top_m", "protocol.time_scale_lower"}
+    assert (a["protocol.time_scale"], b["protocol.time_scale"], b["protocol.time_scale_lower"]) == (3.0, 3.0, 6.0)
+    assert b["bed.level_by"] == "surface" and b["solver.time_step_factor"] == 0.2 and b["bed.radius_m"] == 0.001
+    assert flatten(physics_of(load_case(cand["base"], cand["sets"])[0])) == b
