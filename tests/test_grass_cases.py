@@ -95,3 +95,17 @@ def test_bad_grass_settings_refused(tmp_path, sets, match):
     with pytest.raises((UserError, ValueError), match=match):
         cfg, path = load_case(CASES / "grass-infill-rotation", cfg_sets)
         run_summary(cfg, tmp_path / "x", force=True, progress=False)
+
+
+def test_the_fine_grass_case_is_the_graded_preset_with_grass():
+    """cases/grass-infill-rotation-fine: the graded preset's bed and protocol (so that grass + infill
+    against infill alone at one density is the grass's share), with the tufts, the fill above them
+    and the thesis's grass + infill density."""
+    from studsim.studies.sweep import physics_of
+    from studsim.tables import flatten
+    a = flatten(physics_of(load_case(CASES / "infill-rotation-graded")[0]))
+    b = flatten(physics_of(load_case(CASES / "grass-infill-rotation-fine")[0]))
+    differ = {k for k in a if a[k] != b[k]}
+    assert differ and all(k.startswith("grass.") for k in differ - {"bed.box_wall_height_m",
+                                                                      "materials.infill.density_kg_m3"})
+    assert b["grass.mode"] == "flexible" and b["grass.tuft_contact"] and b["bed.level_top_m"] < b["grass.height_m"]
