@@ -20,6 +20,9 @@ surface, so B is A's experiment on the mirrored bed:
 * mean(T_A - T_B) / 2 is the part that comes with the bed: zero if the packing process
   makes beds and their mirror images equally often.
 
+``--case`` names another set-up, run as its case file has it (field frames off, one thread a worker):
+``--case cases/infill-rotation-graded`` is the graded preset's 1 mm bed, about 11 minutes a seed.
+
 Usage (about 2-3 minutes a seed of one core; two workers):
     python validation/handedness_study.py --seeds 1-10 --workers 2
     python validation/handedness_study.py --seeds 1-10 --workers 2 --keep-overlaps \
@@ -45,8 +48,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+#: the 2 mm grain-size configuration, on the default case only: another ``--case`` runs as it is
 SETS = ["bed.radius_m=0.002", "protocol.time_scale=3", "bed.box_inside_m=0.1", "record.field_interval_s=0",
         "solver.threads=1"]
+#: what every lowering here needs whatever the case: no field frames, one thread a worker
+RUN_SETS = ["record.field_interval_s=0", "solver.threads=1"]
+DEFAULT_CASE = ROOT / "cases" / "infill-rotation"
 
 
 def _lower(scene, wall, phase, sign_x=1.0):
@@ -63,6 +70,7 @@ def _lower(scene, wall, phase, sign_x=1.0):
 
 def one_seed(args):
     seed, case, extra, check_c, keep_overlaps, history = args
+    base_sets = SETS if Path(case).resolve() == DEFAULT_CASE.resolve() else RUN_SETS
     import numba
     numba.set_num_threads(1)
     from coupling.driver import KinematicDriver
@@ -73,7 +81,7 @@ def one_seed(args):
     from studsim.specs import bracket_spec
     from studsim.stud_run import place_studs, plan_phases
     t0 = time.perf_counter()
-    cfg, _ = load_case(case, SETS + list(extra) + [f"solver.seed={seed}"])
+    cfg, _ = load_case(case, base_sets + list(extra) + [f"solver.seed={seed}"])
     scene, top, _, _ = build_bed(cfg)
     driver = KinematicDriver(bracket_surface(bracket_spec(cfg)))
     removed = []
@@ -118,7 +126,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", default="1-10")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--case", default=str(ROOT / "cases" / "infill-rotation"))
+    ap.add_argument("--case", default=str(DEFAULT_CASE),
+                    help="the case (default: the thesis's, at the 2 mm grain-size configuration; another case as it is)")
     ap.add_argument("--set", action="append", default=[], help="extra key=value (as studsim run --set)")
     ap.add_argument("--check-c", action="store_true", help="also run the full mirror C on the first seed")
     ap.add_argument("--keep-overlaps", action="store_true",
@@ -137,7 +146,8 @@ def main(argv=None):
         rows = list(ex.map(one_seed, jobs))
     TA = [r["T_A_Nmm"] for r in rows]
     TB = [r["T_B_Nmm"] for r in rows]
-    res = {"configuration": SETS + a.set, "case": Path(a.case).name, "keep_overlaps": a.keep_overlaps, "history": a.history,
+    base_sets = SETS if Path(a.case).resolve() == DEFAULT_CASE.resolve() else RUN_SETS
+    res = {"configuration": base_sets + a.set, "case": Path(a.case).name, "keep_overlaps": a.keep_overlaps, "history": a.history,
            "rows": rows,
            "T_A_Nmm": mean_se(TA), "T_B_Nmm": mean_se(TB),
            "setup_part_Nmm": mean_se([(x + y) / 2 for x, y in zip(TA, TB)]),
