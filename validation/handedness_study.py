@@ -56,6 +56,11 @@ RUN_SETS = ["record.field_interval_s=0", "solver.threads=1"]
 DEFAULT_CASE = ROOT / "cases" / "infill-rotation"
 
 
+def base_sets(case) -> list[str]:
+    """The overrides every lowering of ``case`` takes: :data:`SETS` on the default case, else :data:`RUN_SETS`."""
+    return SETS if Path(case).resolve() == DEFAULT_CASE.resolve() else RUN_SETS
+
+
 def _lower(scene, wall, phase, sign_x=1.0):
     from studsim import postprocess as pp
     scene.set_time_step(phase.dt)
@@ -70,7 +75,6 @@ def _lower(scene, wall, phase, sign_x=1.0):
 
 def one_seed(args):
     seed, case, extra, check_c, keep_overlaps, history = args
-    base_sets = SETS if Path(case).resolve() == DEFAULT_CASE.resolve() else RUN_SETS
     import numba
     numba.set_num_threads(1)
     from coupling.driver import KinematicDriver
@@ -81,7 +85,7 @@ def one_seed(args):
     from studsim.specs import bracket_spec
     from studsim.stud_run import place_studs, plan_phases
     t0 = time.perf_counter()
-    cfg, _ = load_case(case, base_sets + list(extra) + [f"solver.seed={seed}"])
+    cfg, _ = load_case(case, base_sets(case) + list(extra) + [f"solver.seed={seed}"])
     scene, top, _, _ = build_bed(cfg)
     driver = KinematicDriver(bracket_surface(bracket_spec(cfg)))
     removed = []
@@ -146,8 +150,7 @@ def main(argv=None):
         rows = list(ex.map(one_seed, jobs))
     TA = [r["T_A_Nmm"] for r in rows]
     TB = [r["T_B_Nmm"] for r in rows]
-    base_sets = SETS if Path(a.case).resolve() == DEFAULT_CASE.resolve() else RUN_SETS
-    res = {"configuration": base_sets + a.set, "case": Path(a.case).name, "keep_overlaps": a.keep_overlaps, "history": a.history,
+    res = {"configuration": base_sets(a.case) + a.set, "case": Path(a.case).name, "keep_overlaps": a.keep_overlaps, "history": a.history,
            "rows": rows,
            "T_A_Nmm": mean_se(TA), "T_B_Nmm": mean_se(TB),
            "setup_part_Nmm": mean_se([(x + y) / 2 for x, y in zip(TA, TB)]),

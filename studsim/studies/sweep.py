@@ -394,15 +394,8 @@ def physics_record(cfg: dict) -> dict:
     """The run's physics as a flat {dotted key: value} (:func:`physics_of`, without
     ``solver.threads``: a run is the same to the bit on any thread count), kept in its sweep
     marker so that a later start can tell whether the base case still resolves to it."""
-    out = {}
-
-    def walk(d, pre):
-        for k, v in d.items():
-            if isinstance(v, dict):
-                walk(v, f"{pre}{k}.")
-            else:
-                out[f"{pre}{k}"] = v
-    walk(physics_of(cfg), "")
+    from ..tables import flatten
+    out = flatten(physics_of(cfg))
     out.pop("solver.threads", None)
     for k, v in out.items():  # a file by its content: the same run in another clone has another path
         if k.endswith("_file") and v and Path(v).is_file():
