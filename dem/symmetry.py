@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .contact_geometry import closest_point_triangle
+from .jit import kernel
 from .scene import Scene
 
 #: the quarter turn about z: (x, y, z) -> (-y, x, z)
@@ -104,15 +106,16 @@ def transformed(scene: Scene, q=None, reverse_windings: bool = True, walls: bool
     domain.  ``history``: the contact histories carried into the image, mapped (shear forces
     and contact normals as vectors, rolling moments as pseudo-vectors): ``"none"`` (the image
     starts without them, as the identity's copy does), ``"pairs"`` (the sphere pairs' only:
-    a settled bed's internal shear history) or ``"all"`` (the sphere-wall contacts' too; needs
-    ``walls=True``, since a wall contact's history belongs to a triangle).  ``walls=False`` maps
-    the spheres only and keeps the walls as they are (for a set-up that should be symmetric
-    itself: its result on a mapped bed is then the image of its result on the bed).  Scenes
-    with grass are refused (the fibres' state is not mapped here)."""
+    a settled bed's internal shear history) or ``"all"`` (the sphere-wall contacts' too).
+    ``walls=False`` maps the spheres only and keeps the walls as they are (for a set-up that
+    should be symmetric itself: its result on a mapped bed is then the image of its result on
+    the bed); with ``"all"`` each wall contact's history then moves onto the triangle of the
+    same wall that lies under the mapped contact point (the walls' triangles do not map onto
+    one another, but their surface does if the set-up is symmetric: a contact point farther
+    than 1e-6 of the sphere's radius from the wall raises ValueError).  Scenes with grass
+    are refused (the fibres' state is not mapped here)."""
     if history not in ("none", "pairs", "all"):
         raise ValueError(f"history must be none, pairs or all, got {history!r}")
-    if history == "all" and not walls:
-        raise ValueError("history='all' needs walls=True: a wall contact's history belongs to its triangle")
     if scene.fibres is not None:
         raise ValueError("transformed(): scenes with fibres are not supported")
     q = _as_map(q)
@@ -152,7 +155,10 @@ def transformed(scene: Scene, q=None, reverse_windings: bool = True, walls: bool
     if scene.dt is not None:
         out.set_time_step(scene.dt)
     if history != "none" and scene.n_spheres:
-        out.from_state(_mapped_state(scene.to_state(), out, q, history))
+        st = _mapped_state(scene.to_state(), out, q, history)
+        if history == "all" and not walls and len(st["slots_tri"]):
+            st.update(_wall_history_moved(scene, out, q, st))
+        out.from_state(st)
     return out
 
 
@@ -182,6 +188,78 @@ def _mapped_state(st: dict, out: Scene, q: SignedPermutation, history: str) -> d
             m[f"slots_{k}"] = np.zeros((0, 3))
         m["slots_on"] = np.zeros(0, dtype=np.uint8)
     return m
+
+
+def _wall_history_moved(scene: Scene, out: Scene, q: SignedPermutation, st: dict) -> dict:
+    """The wall contacts' history of ``st`` (already mapped by ``q``) moved onto the triangles of
+    ``out``'s walls (the unmapped walls) that lie under the mapped contact points: the slot
+    arrays (start, tri, fs, mr, n, on), each sphere's row in increasing triangle order."""
+    scene.place_wall_vertices()
+    out.place_wall_vertices()
+    start = np.asarray(st["slots_start"], dtype=np.int64)
+    tri = np.asarray(st["slots_tri"], dtype=np.int64)
+    on = np.asarray(st["slots_on"]).astype(bool)
+    sph = np.repeat(np.arange(len(start) - 1), np.diff(start))
+    keep = np.flatnonzero(on)
+    # the contact point of each kept slot on the original wall, mapped
+    pts = np.empty((len(keep), 3))
+    _closest_points(scene.pos[sph[keep]], scene.xv, scene.tris, tri[keep], pts)
+    mapped = q.vectors(pts)
+    new_tri = np.empty(len(keep), dtype=np.int64)
+    dist = np.empty(len(keep))
+    _nearest_triangles(mapped, scene.twall[tri[keep]], out.xv, out.tris, out.twall, new_tri, dist)
+    r = scene.radius[sph[keep]]
+    bad = np.flatnonzero(dist > 1e-6 * r)
+    if len(bad):
+        k = bad[0]
+        raise ValueError(f"the wall history of sphere {sph[keep][k]} does not map onto wall "
+                         f"{scene.wall_names[scene.twall[tri[keep][k]]]!r}: its mapped contact point lies "
+                         f"{dist[k]:.3g} m from it (the wall is not symmetric under the map)")
+    # per sphere, in increasing triangle order, one history per triangle (the first)
+    order = np.lexsort((new_tri, sph[keep]))
+    s_sph, s_tri = sph[keep][order], new_tri[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = (s_sph[1:] != s_sph[:-1]) | (s_tri[1:] != s_tri[:-1])
+    sel = keep[order[first]]
+    n = len(start) - 1
+    counts = np.bincount(s_sph[first], minlength=n)
+    new = {"slots_start": np.concatenate(([0], np.cumsum(counts))).astype(np.int64),
+           "slots_tri": s_tri[first].astype(np.int64),
+           "slots_on": np.ones(len(sel), dtype=np.asarray(st["slots_on"]).dtype)}
+    for k in ("fs", "mr", "n"):
+        new[f"slots_{k}"] = np.ascontiguousarray(np.asarray(st[f"slots_{k}"])[sel])
+    return new
+
+
+@kernel
+def _closest_points(p, xv, tris, tri, out):
+    """The closest point of triangle ``tri[k]`` to ``p[k]``, into ``out[k]``."""
+    for k in range(len(tri)):
+        a, b, c = tris[tri[k], 0], tris[tri[k], 1], tris[tri[k], 2]
+        qx, qy, qz, _, _, _, _ = closest_point_triangle(
+            p[k, 0], p[k, 1], p[k, 2], xv[a, 0], xv[a, 1], xv[a, 2], xv[b, 0], xv[b, 1], xv[b, 2],
+            xv[c, 0], xv[c, 1], xv[c, 2])
+        out[k, 0], out[k, 1], out[k, 2] = qx, qy, qz
+
+
+@kernel
+def _nearest_triangles(pts, wall, xv, tris, twall, out_tri, out_dist):
+    """For each point the triangle of wall ``wall[k]`` nearest to it and its distance (a scan of
+    the wall's triangles: for the few thousand wall contacts of a settled bed)."""
+    for k in range(len(pts)):
+        best, bestd = -1, 1e300
+        for t in range(len(tris)):
+            if twall[t] != wall[k]:
+                continue
+            a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+            qx, qy, qz, _, _, _, _ = closest_point_triangle(
+                pts[k, 0], pts[k, 1], pts[k, 2], xv[a, 0], xv[a, 1], xv[a, 2], xv[b, 0], xv[b, 1], xv[b, 2],
+                xv[c, 0], xv[c, 1], xv[c, 2])
+            d = (qx - pts[k, 0]) ** 2 + (qy - pts[k, 1]) ** 2 + (qz - pts[k, 2]) ** 2
+            if d < bestd:
+                best, bestd = t, d
+        out_tri[k] = best
+        out_dist[k] = bestd ** 0.5
 
 
 def reflected(scene: Scene, axis: int | None = 0, reverse_windings: bool = True, walls: bool = True,

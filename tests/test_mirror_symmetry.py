@@ -154,3 +154,30 @@ def test_the_image_carries_the_contact_history_mapped():
     assert np.array_equal(a.pos, base.pos) and np.array_equal(ra.wall_torque_Nm, r0.wall_torque_Nm)
     assert np.array_equal(b.pos, mirror_vectors(a.pos, 0))
     assert np.array_equal(rb.wall_torque_Nm, mirror_pseudovectors(ra.wall_torque_Nm, 0))
+
+
+def test_the_mirrored_bed_takes_its_wall_history_onto_the_walls_as_they_are():
+    """The bed mirrored with every history and the walls kept (``walls=False``): each wall
+    contact's history moves onto the triangle under its mirrored contact point, so on a
+    set-up that is symmetric as a surface (the box, the studs on the ring) it runs as the
+    geometric mirror does to round-off, where dropping the wall history moves the grains by
+    microns in one step; walls that are not symmetric are refused."""
+    n0 = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        base, w = _bed(rolling=True)
+        base.set_wall_motion(w, LOWER[0], LOWER[1])
+        base.run(150)
+        assert base.contact_lists()["wall_slots"]["on"].sum() > 10  # wall contacts with history
+        c = reflected(base, 0, reverse_windings=True, history="all")
+        b = reflected(base, 0, walls=False, history="all")
+        bp = reflected(base, 0, walls=False, history="pairs")
+        rc, rb, _ = c.run(10), b.run(10), bp.run(10)
+        assert np.abs(b.pos - c.pos).max() < 1e-12
+        assert np.allclose(rb.wall_torque_Nm, rc.wall_torque_Nm, rtol=1e-9, atol=1e-15)
+        assert np.abs(bp.pos - c.pos).max() > 1e-9
+        base.set_wall_displacement(w, np.tile([0.002, 0.0, 0.0], (len(base.wall_reference_points(w)), 1)))
+        with pytest.raises(ValueError, match="not symmetric"):
+            reflected(base, 0, walls=False, history="all")
+    finally:
+        numba.set_num_threads(n0)

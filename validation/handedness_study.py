@@ -3,7 +3,8 @@
 For each seed the 2 mm grain-size configuration (round studs on the 20 mm ring, r = 2 mm,
 ``protocol.time_scale = 3``, 100 mm box) is built as a run builds it (settled bed, studs at
 their start height) and lowered three ways, each from the settled bed without its contact
-history (``--history pairs``: with the sphere pairs' history, mapped):
+history (``--history pairs``: with the sphere pairs' history, mapped; ``--history all``: the
+wall contacts' too, so that ``A`` is the run the case makes from that bed):
 
 * ``A``: as built;
 * ``B``: the bed mirrored (x -> -x, spheres only), the studs and box as they are;
@@ -22,6 +23,14 @@ surface, so B is A's experiment on the mirrored bed:
 
 ``--case`` names another set-up, run as its case file has it (field frames off, one thread a worker):
 ``--case cases/infill-rotation-graded`` is the graded preset's 1 mm bed, about 11 minutes a seed.
+With ``--history all``, A is the run the case makes from that bed (seed 1 of the graded preset:
+the archived run's lowering torque to 12 digits), so ``--a-from`` can read A from the case's
+archived runs and lower B alone (half the time):
+    python validation/handedness_study.py --seeds 1-10 --workers 2 --history all \
+        --case cases/infill-rotation-graded \
+        --a-from studies/fine-preset-surface-1mm/results/candidate__seed{1,2,3,4,5}/summary.json \
+                 studies/fine-preset-surface-start-1mm/results/seed{6,7,8,9,10}/summary.json \
+        --out validation/results/handedness_graded_1mm_all.json
 
 Usage (about 2-3 minutes a seed of one core; two workers):
     python validation/handedness_study.py --seeds 1-10 --workers 2
@@ -74,7 +83,7 @@ def _lower(scene, wall, phase, sign_x=1.0):
 
 
 def one_seed(args):
-    seed, case, extra, check_c, keep_overlaps, history = args
+    seed, case, extra, check_c, keep_overlaps, history, a_runs = args
     import numba
     numba.set_num_threads(1)
     from coupling.driver import KinematicDriver
@@ -99,9 +108,12 @@ def one_seed(args):
     out = {"seed": seed, "spheres": int(scene.n_spheres), "bed_top_mm": top * 1e3, "tip_start_mm": tip * 1e3,
            "lower_steps": lower.steps,
            "spheres_removed_at_start": max(removed[0], 0), "spheres_left_in_studs": max(-removed[0], 0)}
-    a = _lower(transformed(scene, None, history=history), w, lower)
+    if a_runs is not None:  # A is the case's own run of this bed, archived: its lowering is not repeated
+        a = (a_runs[seed]["lowering_final_torque_z_Nmm"], None, None)  # its force is filtered another way
+    else:
+        a = _lower(transformed(scene, None, history=history), w, lower)
     b = _lower(reflected(scene, 0, walls=False, history=history), w, lower)
-    out.update(T_A_Nmm=a[0], T_B_Nmm=b[0], Fz_A_N=a[1], Fz_B_N=b[1])
+    out.update(T_A_Nmm=a[0], T_B_Nmm=b[0], Fz_A_N=a[1], Fz_B_N=b[1], A_from_archive=a_runs is not None)
     if check_c:
         c = _lower(reflected(scene, 0, reverse_windings=False, history=history), w, lower, sign_x=-1.0)
         out["C_is_mirror_of_A_to_the_bit"] = bool(np.array_equal(c[2], -a[2]))
@@ -137,20 +149,37 @@ def main(argv=None):
     ap.add_argument("--keep-overlaps", action="store_true",
                     help="leave the grains that overlap the studs where they start (the start before the clean "
                          "start; protocol.start = \"height\" only)")
-    ap.add_argument("--history", choices=("none", "pairs"), default="none",
-                    help="the settled bed's contact history carried into both lowerings: none, or the sphere "
-                         "pairs' (mapped onto the mirrored bed; the wall contacts' history belongs to triangles "
-                         "that the mirrored bed does not touch, so both lowerings start without it)")
+    ap.add_argument("--history", choices=("none", "pairs", "all"), default="none",
+                    help="the settled bed's contact history carried into both lowerings: none, the sphere "
+                         "pairs' (mapped onto the mirrored bed), or all (the wall contacts' too, each moved "
+                         "onto the triangle under its mirrored contact point: A is then the case's own run)")
+    ap.add_argument("--a-from", nargs="+", default=None, metavar="SUMMARY",
+                    help="summary.json files of the case's own runs (studsim run or a sweep's archive), one per "
+                         "seed: with --history all A is that run (the lowering's torque and force read from its "
+                         "summary), so only B is lowered")
     ap.add_argument("--out", default=str(ROOT / "validation" / "results" / "handedness_2mm.json"))
     a = ap.parse_args(argv)
     seeds = parse_seeds(a.seeds)
+    a_runs = None
+    if a.a_from is not None:
+        if a.history != "all" or a.keep_overlaps:
+            ap.error("--a-from needs --history all (and no --keep-overlaps): only then is A the case's own run")
+        a_runs = {}
+        for f in a.a_from:
+            d = json.loads(Path(f).read_text())
+            a_runs[int(d["seed"])] = d
+        missing = sorted(set(seeds) - set(a_runs))
+        if missing:
+            ap.error(f"--a-from has no run of seed(s) {missing}")
     print(f"{len(seeds)} seeds, {a.workers} workers: each builds its bed and lowers it twice", flush=True)
-    jobs = [(s, a.case, tuple(a.set), a.check_c and k == 0, a.keep_overlaps, a.history) for k, s in enumerate(seeds)]
+    jobs = [(s, a.case, tuple(a.set), a.check_c and k == 0, a.keep_overlaps, a.history, a_runs)
+            for k, s in enumerate(seeds)]
     with ProcessPoolExecutor(a.workers) as ex:
         rows = list(ex.map(one_seed, jobs))
     TA = [r["T_A_Nmm"] for r in rows]
     TB = [r["T_B_Nmm"] for r in rows]
-    res = {"configuration": base_sets(a.case) + a.set, "case": Path(a.case).name, "keep_overlaps": a.keep_overlaps, "history": a.history,
+    res = {"configuration": base_sets(a.case) + a.set, "case": Path(a.case).name, "keep_overlaps": a.keep_overlaps,
+           "history": a.history, "A_from": a.a_from,
            "rows": rows,
            "T_A_Nmm": mean_se(TA), "T_B_Nmm": mean_se(TB),
            "setup_part_Nmm": mean_se([(x + y) / 2 for x, y in zip(TA, TB)]),
