@@ -190,6 +190,22 @@ def _mapped_state(st: dict, out: Scene, q: SignedPermutation, history: str) -> d
     return m
 
 
+def surface_asymmetry_m(points, triangles, q=0) -> float:
+    """How far a triangle mesh is from mapping onto itself under ``q`` (a mirror axis, a
+    :class:`SignedPermutation`) as a surface: the largest distance [m] from the mesh of the
+    images of its vertices, triangle centroids and edge midpoints (0 to round-off for a
+    symmetric surface, whatever its triangulation)."""
+    P = np.ascontiguousarray(points, dtype=np.float64)
+    T = np.ascontiguousarray(triangles, dtype=np.int64)
+    pts = np.vstack([P, P[T].mean(axis=1), 0.5 * (P[T[:, 0]] + P[T[:, 1]]), 0.5 * (P[T[:, 1]] + P[T[:, 2]]),
+                     0.5 * (P[T[:, 2]] + P[T[:, 0]])])
+    img = np.ascontiguousarray(_as_map(q).vectors(pts))
+    tri = np.empty(len(img), dtype=np.int64)
+    dist = np.empty(len(img))
+    _nearest_triangles(img, np.zeros(len(img), np.int64), P, T, np.zeros(len(T), np.int64), tri, dist)
+    return float(dist.max()) if len(dist) else 0.0
+
+
 def _wall_history_moved(scene: Scene, out: Scene, q: SignedPermutation, st: dict) -> dict:
     """The wall contacts' history of ``st`` (already mapped by ``q``) moved onto the triangles of
     ``out``'s walls (the unmapped walls) that lie under the mapped contact points: the slot

@@ -181,3 +181,24 @@ def test_the_mirrored_bed_takes_its_wall_history_onto_the_walls_as_they_are():
             reflected(base, 0, walls=False, history="all")
     finally:
         numba.set_num_threads(n0)
+
+
+@pytest.mark.parametrize("case", ["infill-rotation", "infill-rotation-graded", "quick-rotation"])
+def test_the_cases_set_ups_are_mirror_symmetric_surfaces(case):
+    """The studs and the box of the rotation cases map onto themselves under x -> -x as
+    surfaces (whatever their triangulations), so that a handedness in their runs can only come
+    from the bed; a stud ring turned off its symmetric pose is caught."""
+    from pathlib import Path
+
+    from dem.symmetry import surface_asymmetry_m
+    from studsim.config import load_case
+    from studsim.scene_build import base_scene
+    from studsim.specs import bracket_spec
+    cfg, _ = load_case(Path(__file__).resolve().parents[1] / "cases" / case, [])
+    studs = bracket_surface(bracket_spec(cfg))
+    assert surface_asymmetry_m(studs.points, studs.triangles, 0) < 1e-12
+    sc = base_scene(cfg)
+    for w in range(len(sc.wall_names)):
+        assert surface_asymmetry_m(sc.wall_reference_points(w), sc.wall_triangles(w), 0) < 1e-12
+    turned = bracket_surface(BracketSpec(turn_deg=7.0, facets=12))
+    assert surface_asymmetry_m(turned.points, turned.triangles, 0) > 1e-4

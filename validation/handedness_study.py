@@ -109,7 +109,11 @@ def one_seed(args):
            "lower_steps": lower.steps,
            "spheres_removed_at_start": max(removed[0], 0), "spheres_left_in_studs": max(-removed[0], 0)}
     if a_runs is not None:  # A is the case's own run of this bed, archived: its lowering is not repeated
-        a = (a_runs[seed]["lowering_final_torque_z_Nmm"], None, None)  # its force is filtered another way
+        run = a_runs[seed]
+        if run.get("spheres") != out["spheres"] or abs(run.get("tip_start_m", -1.0) - tip) > 1e-12:
+            raise SystemExit(f"--a-from: the archived run of seed {seed} ({run.get('spheres')} spheres, tips at "
+                             f"{run.get('tip_start_m')} m) is not this bed ({out['spheres']}, {tip} m)")
+        a = (run["lowering_final_torque_z_Nmm"], None, None)  # its force is filtered another way
     else:
         a = _lower(transformed(scene, None, history=history), w, lower)
     b = _lower(reflected(scene, 0, walls=False, history=history), w, lower)
@@ -171,7 +175,8 @@ def main(argv=None):
         missing = sorted(set(seeds) - set(a_runs))
         if missing:
             ap.error(f"--a-from has no run of seed(s) {missing}")
-    print(f"{len(seeds)} seeds, {a.workers} workers: each builds its bed and lowers it twice", flush=True)
+    print(f"{len(seeds)} seeds, {a.workers} workers: each builds its bed and lowers it "
+          + ("once (B; A is the archived run)" if a_runs is not None else "twice"), flush=True)
     jobs = [(s, a.case, tuple(a.set), a.check_c and k == 0, a.keep_overlaps, a.history, a_runs)
             for k, s in enumerate(seeds)]
     with ProcessPoolExecutor(a.workers) as ex:
