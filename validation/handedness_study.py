@@ -168,6 +168,8 @@ def main(argv=None):
     if a.a_from is not None:
         if a.history != "all" or a.keep_overlaps:
             ap.error("--a-from needs --history all (and no --keep-overlaps): only then is A the case's own run")
+        if a.check_c:
+            ap.error("--check-c compares C with A's lowering, which --a-from does not run")
         a_runs = {}
         for f in a.a_from:
             d = json.loads(Path(f).read_text())
